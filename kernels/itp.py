@@ -186,7 +186,10 @@ def _violation(theta: Tensor, low: Tensor, high: Tensor) -> Tensor:
 
 
 class _Step(NamedTuple):
-    """Everything one chain step needs about ``n`` joints, as dot products; shapes ``(*, n)``."""
+    """Everything one chain step needs about ``n`` joints of ``M`` hands, as dot products.
+
+    Shapes ``(n, M)`` (keypoint-major, see :func:`lift_hands`); ``low``/``high`` ``(n, 1)``. The
+    solvers only broadcast, so any shapes that broadcast together work."""
 
     ray_sq: Tensor  # r . r
     ray_parent: Tensor  # r . P1
@@ -196,7 +199,7 @@ class _Step(NamedTuple):
     previous_sq: Tensor | None  # A . A, A = parent - grandparent (None on the wrist links)
     previous_ray: Tensor | None  # A . r
     previous_parent: Tensor | None  # A . P1
-    low: Tensor  # (n,) range with the margin
+    low: Tensor  # (n, 1) range with the margin
     high: Tensor
     measured: Tensor
     measured_ok: Tensor
@@ -206,9 +209,10 @@ class _Step(NamedTuple):
     pixel_sigma: float = 0.0  # keypoint noise in radians (pixels / focal length)
 
     def widen(self) -> "_Step":
-        """The same step with a trailing candidate dimension on every tensor."""
+        """The same step with a leading candidate dimension on every tensor (``(1, n, M)``: the
+        candidates of one joint lie ``n * M`` apart, so every op runs over contiguous hands)."""
         return self._replace(**{
-            name: value.unsqueeze(-1) for name, value in zip(self._fields, self) if isinstance(value, Tensor)
+            name: value.unsqueeze(0) for name, value in zip(self._fields, self) if isinstance(value, Tensor)
         })
 
     def link_sq(self, z: Tensor) -> Tensor:
@@ -297,19 +301,20 @@ def _solve_exact(step: _Step) -> tuple[Tensor, Tensor]:
     return torch.where(z > 0, z, torch.full_like(z, float("nan"))), source
 
 
-def _masked_argmin(score: Tensor, mask: Tensor) -> Tensor:
-    """Index of the smallest ``score`` where ``mask`` (first on ties) along the last dim, keepdim."""
-    return torch.argmin(torch.where(mask, score, float("inf")), dim=-1, keepdim=True)
+def _masked_argmin(score: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
+    """Index of the smallest ``score`` where ``mask`` (first on ties) along ``dim``, keepdim."""
+    return torch.argmin(torch.where(mask, score, float("inf")), dim=dim, keepdim=True)
 
 
 def _solve_sweep(step: _Step, spacing: float) -> tuple[Tensor, Tensor]:
-    """Thesis sweep: candidates ``z1 - l + k * spacing``, ``k < ceil(2 l / spacing)``; ``z, source (*, n)``."""
+    """Thesis sweep: candidates ``z1 - l + k * spacing``, ``k < ceil(2 l / spacing)``; ``z, source`` shaped
+    like ``step.parent_z``. The candidates run along a new leading dimension ``(K, n, M)``."""
     counts = torch.ceil(2 * step.length / spacing)
     finite_counts = counts[torch.isfinite(counts)]
     k_max = max(int(finite_counts.max().item()), 1) if finite_counts.numel() else 1
-    k = torch.arange(k_max, device=counts.device)
-    candidates = (step.parent_z - step.length).unsqueeze(-1) + k.to(counts.dtype) * spacing  # (*, n, K)
-    exists = (k < counts.unsqueeze(-1)) & (candidates > 0)
+    k = torch.arange(k_max, device=counts.device).reshape(-1, *([1] * counts.dim()))  # (K, 1, 1)
+    candidates = (step.parent_z - step.length).unsqueeze(0) + k.to(counts.dtype) * spacing  # (K, n, M)
+    exists = (k < counts.unsqueeze(0)) & (candidates > 0)
     wide = step.widen()
     link_sq = wide.link_sq(candidates)
     error = (torch.sqrt(torch.clamp(link_sq, min=0)) - wide.length).abs()
@@ -323,20 +328,20 @@ def _solve_sweep(step: _Step, spacing: float) -> tuple[Tensor, Tensor]:
     zm, ok = wide.measured, wide.measured_ok
     # The sweep's "roots": candidates whose length error is a local minimum among the passing ones.
     masked = torch.where(feasible, error, float("inf"))
-    edge = torch.full_like(masked[..., :1], float("inf"))
-    local_best = feasible & (masked <= torch.cat((edge, masked[..., :-1]), -1)) & (masked <= torch.cat((masked[..., 1:], edge), -1))
+    edge = torch.full_like(masked[:1], float("inf"))
+    local_best = feasible & (masked <= torch.cat((edge, masked[:-1]))) & (masked <= torch.cat((masked[1:], edge)))
     distance = (candidates - zm).abs()
     agrees = local_best & ok & (distance <= step.agreement)
     unseen = feasible & (~ok | (candidates >= zm - step.agreement))
-    preferred = torch.where(unseen.any(-1, keepdim=True), unseen, feasible)
-    any_agrees = agrees.any(-1, keepdim=True)
-    any_feasible = feasible.any(-1, keepdim=True)
+    preferred = torch.where(unseen.any(0, keepdim=True), unseen, feasible)
+    any_agrees = agrees.any(0, keepdim=True)
+    any_feasible = feasible.any(0, keepdim=True)
     # one argmin: the agreeing roots by distance, else the preferred / any candidate by length error
     allowed = torch.where(any_agrees, agrees, torch.where(any_feasible, preferred, exists))
-    pick = _masked_argmin(torch.where(any_agrees, distance, error), allowed)
-    z = torch.gather(candidates, -1, pick).squeeze(-1)
-    z = torch.where(exists.any(-1), z, float("nan"))
-    source = torch.where(any_agrees, SOURCE_FUSED, torch.where(any_feasible, SOURCE_CONSTRAINED, SOURCE_NO_ANGLE)).squeeze(-1)
+    pick = _masked_argmin(torch.where(any_agrees, distance, error), allowed, dim=0)
+    z = torch.gather(candidates, 0, pick).squeeze(0)
+    z = torch.where(exists.any(0), z, float("nan"))
+    source = torch.where(any_agrees, SOURCE_FUSED, torch.where(any_feasible, SOURCE_CONSTRAINED, SOURCE_NO_ANGLE)).squeeze(0)
     return z, source
 
 
@@ -390,12 +395,13 @@ def _bridge(rays: Tensor, anchor: Tensor, reach: Tensor, measured: Tensor, measu
     ``|z r - anchor| <= reach + agreement``. Inside it the
     measured depth decides (clamped into the segment, allowing ``agreement`` of measurement error
     in front of it); a depth further in front is an occluder, a depth missing is no evidence:
-    then the joint stays missing (no guess). Shapes ``(*, n, 3)`` rays/anchor, ``(*, n)`` the
-    rest; returns ``z (*, n)`` and ``ok (*, n)``."""
-    a = (rays * rays).sum(-1)
-    b = (rays * anchor).sum(-1)
+    then the joint stays missing (no guess). Shapes ``(3, n, M)`` rays/anchor (component first,
+    the chain walk's keypoint-major layout), ``(n, M)`` the rest; returns ``z (n, M)`` and
+    ``ok (n, M)``."""
+    a = (rays * rays).sum(0)
+    b = (rays * anchor).sum(0)
     reach = reach + agreement  # the anchor carries the chain's error too
-    disc = b * b - a * ((anchor * anchor).sum(-1) - reach * reach)
+    disc = b * b - a * ((anchor * anchor).sum(0) - reach * reach)
     sq = torch.sqrt(torch.clamp(disc, min=0))
     near, far = (b - sq) / a, (b + sq) / a
     ok = measured_ok & (disc >= 0) & (measured >= near - agreement) & (measured <= far + agreement) & (far > 0)
@@ -567,24 +573,40 @@ def lift_hands(
         wrist_measured, SOURCE_MEASURED, torch.where(wrist_from_palm, SOURCE_WRIST_FROM_PALM, SOURCE_MISSING)
     )
 
-    low = angle_limits[:, 0] - angle_margin_rad
-    high = angle_limits[:, 1] + angle_margin_rad
+    low = (angle_limits[:, 0] - angle_margin_rad).unsqueeze(-1)  # (21, 1): broadcasts over hands
+    high = (angle_limits[:, 1] + angle_margin_rad).unsqueeze(-1)
     measured_ok = measured_ok & fuse_measured
+
+    # The chain walk runs keypoint-major: every per-keypoint tensor is (21, M) over the M hands, so
+    # the rows of one chain step (keypoints 1+p, 5+p, ..., 17+p) are contiguous runs of M values and
+    # every elementwise op vectorises (hands-major slices with a stride of 4 keypoints do not).
+    def keypoint_major(value: Tensor) -> Tensor:
+        return value.reshape(-1, NUM_KEYPOINTS).t().contiguous()
+
+    hands = wrist_z.numel()
+    wrist_z_km, wrist_valid_km = wrist_z.reshape(1, hands), wrist_valid.reshape(1, hands)
+    present_km, depth_km, depth_ok_km = keypoint_major(present), keypoint_major(measured_depth), keypoint_major(measured_ok)
+    lengths_km = keypoint_major(bone_lengths)
+    expected_km = None if expected_depth is None else keypoint_major(expected_depth)
+    expected_ok_km = None if expected_depth is None else keypoint_major(expected_ok)
     # Rays have z = 1, so a joint is its depth times its ray and every dot product the solve needs
     # is a combination of ray dot products: the chain walk carries depths only.
-    rx, ry = rays[..., 0], rays[..., 1]
+    rx, ry = keypoint_major(rays[..., 0]), keypoint_major(rays[..., 1])
     ray_sq = rx * rx + ry * ry + 1
 
     def ray_dot(i: slice, j: slice) -> Tensor:
-        return rx[..., i] * rx[..., j] + ry[..., i] * ry[..., j] + 1
+        return rx[i] * rx[j] + ry[i] * ry[j] + 1
+
+    def ray_rows(i: slice) -> Tensor:  # (3, n, M) rays of keypoints i, component first
+        return torch.stack((rx[i], ry[i], torch.ones_like(rx[i])))
 
     fingers = len(FINGER_CHAINS)
-    parent_z = wrist_z.unsqueeze(-1).expand(*lead, fingers)
-    parent_valid = wrist_valid.unsqueeze(-1).expand(*lead, fingers)
+    parent_z = wrist_z_km.expand(fingers, hands)
+    parent_valid = wrist_valid_km.expand(fingers, hands)
     grand_z = None
     steps_z, steps_valid, steps_source = [], [], []
-    if bridge_gaps:  # the last placed joint of every finger and the bone length since it
-        anchor_point = (rays[..., :1, :] * wrist_z[..., None, None]).expand(*lead, fingers, 3)
+    if bridge_gaps:  # the last placed joint of every finger and the bone length since it, (3, 5, M) points
+        anchor_point = (ray_rows(slice(0, 1)) * wrist_z_km).expand(3, fingers, hands)
         anchor_valid = parent_valid
         anchor_length = torch.zeros_like(parent_z)
         parent_point, parent_bridged = anchor_point, torch.zeros_like(parent_valid)
@@ -593,68 +615,66 @@ def lift_hands(
         joints = slice(1 + position, NUM_KEYPOINTS, 4)  # keypoints 1+p, 5+p, ..., 17+p
         parents = slice(0, 1) if position == 0 else slice(position, NUM_KEYPOINTS, 4)  # the wrist broadcasts
         joint_parent = ray_dot(joints, parents)
-        parent_sq_ray = ray_sq[..., parents]
+        parent_sq_ray = ray_sq[parents]
         if grand_z is None:
             previous_sq = previous_ray = previous_parent = None
         else:
             grands = slice(0, 1) if position == 1 else slice(position - 1, NUM_KEYPOINTS, 4)
             parent_grand = ray_dot(parents, grands)
-            grand_sq_ray = ray_sq[..., grands]
+            grand_sq_ray = ray_sq[grands]
             # A = P1 - P0 with P1 = z1 r1, P0 = z0 r0
             previous_sq = (parent_z * parent_sq_ray - 2 * grand_z * parent_grand) * parent_z + grand_z * grand_z * grand_sq_ray
             previous_ray = parent_z * joint_parent - grand_z * ray_dot(joints, grands)
             previous_parent = parent_z * (parent_z * parent_sq_ray - grand_z * parent_grand)
+        zm, zm_ok = depth_km[joints], depth_ok_km[joints]
+        length = lengths_km[joints]
         step = _Step(
-            ray_sq=ray_sq[..., joints], ray_parent=parent_z * joint_parent, parent_sq=parent_z * parent_z * parent_sq_ray,
-            parent_z=parent_z, length=bone_lengths[..., joints],
+            ray_sq=ray_sq[joints], ray_parent=parent_z * joint_parent, parent_sq=parent_z * parent_z * parent_sq_ray,
+            parent_z=parent_z, length=length,
             previous_sq=previous_sq, previous_ray=previous_ray, previous_parent=previous_parent,
             low=low[joints], high=high[joints],
-            measured=measured_depth[..., joints], measured_ok=measured_ok[..., joints], agreement=depth_agreement_m,
-            expected=None if expected_depth is None else expected_depth[..., joints],
-            expected_ok=None if expected_depth is None else expected_ok[..., joints],
+            measured=zm, measured_ok=zm_ok, agreement=depth_agreement_m,
+            expected=None if expected_km is None else expected_km[joints],
+            expected_ok=None if expected_km is None else expected_ok_km[joints],
             pixel_sigma=pixel_sigma_px / camera.fx,
         )
+        if bridge_gaps:
+            joint_rays = ray_rows(joints)
         if bridge_gaps and position > 0:
             # after a bridge the previous link runs from the anchor to the bridged joint
             link = parent_point - grand_point
-            joint_rays = rays[..., joints, :]
             bridged_parent = parent_bridged & parent_valid
             step = step._replace(
-                previous_sq=torch.where(bridged_parent, (link * link).sum(-1), step.previous_sq),
-                previous_ray=torch.where(bridged_parent, (link * joint_rays).sum(-1), step.previous_ray),
-                previous_parent=torch.where(bridged_parent, (link * parent_point).sum(-1), step.previous_parent),
+                previous_sq=torch.where(bridged_parent, (link * link).sum(0), step.previous_sq),
+                previous_ray=torch.where(bridged_parent, (link * joint_rays).sum(0), step.previous_ray),
+                previous_parent=torch.where(bridged_parent, (link * parent_point).sum(0), step.previous_parent),
             )
         z, source = _solve_exact(step) if mode == "exact" else _solve_sweep(step, sweep_step_m)
         if fusion_weight > 0:
             # a fused root agrees with an independent measurement: combine the two estimates
-            fused = source == SOURCE_FUSED
-            z = torch.where(fused, z + fusion_weight * (measured_depth[..., joints] - z), z)
-        valid = present[..., joints] & parent_valid & torch.isfinite(z)
+            z = torch.where(source == SOURCE_FUSED, z + fusion_weight * (zm - z), z)
+        valid = present_km[joints] & parent_valid & torch.isfinite(z)
         slack = depth_agreement_m if surface_slack_m is None else surface_slack_m
         if miss_measured_weight > 0 and mode == "exact":
             # the closest point is a guess from a wrong parent or a foreshortened noisy bone; the
             # joint's own measurement does not carry the chain's error: combine the two when in reach
-            zm = measured_depth[..., joints]
-            reach = step.length + slack
-            missed = valid & (source == SOURCE_CLOSEST_POINT) & measured_ok[..., joints] & (step.link_sq(zm) <= reach * reach)
+            reach = length + slack
+            missed = valid & (source == SOURCE_CLOSEST_POINT) & zm_ok & (step.link_sq(zm) <= reach * reach)
             z = torch.where(missed, z + miss_measured_weight * (zm - z), z)
             source = torch.where(missed, SOURCE_MISS_MEASURED, source)
         if surface_bound:
             # the ToF camera sees the first surface: a joint placed in front of its measured depth
             # would have been seen there, so the chain has drifted and the measurement is the
             # nearest the joint can be (an occluder would only put the truth further back) ...
-            zm = measured_depth[..., joints]
             # ... unless the measurement is out of the bone's reach: the pixel missed the finger
-            reach = step.length + slack
-            in_front = valid & measured_ok[..., joints] & (z < zm - depth_agreement_m) & (step.link_sq(zm) <= reach * reach)
+            reach = length + slack
+            in_front = valid & zm_ok & (z < zm - depth_agreement_m) & (step.link_sq(zm) <= reach * reach)
             z = torch.where(in_front, zm, z)
             source = torch.where(in_front, SOURCE_SURFACE, source)
-        bridged = torch.zeros_like(valid)
         if bridge_gaps:
-            reach = anchor_length + bone_lengths[..., joints]
-            z_bridge, bridged = _bridge(rays[..., joints, :], anchor_point, reach, measured_depth[..., joints],
-                                        measured_ok[..., joints], depth_agreement_m)
-            bridged &= present[..., joints] & ~parent_valid & anchor_valid
+            reach = anchor_length + length
+            z_bridge, bridged = _bridge(joint_rays, anchor_point, reach, zm, zm_ok, depth_agreement_m)
+            bridged &= present_km[joints] & ~parent_valid & anchor_valid
             z = torch.where(bridged, z_bridge, z)
             source = torch.where(bridged, SOURCE_BRIDGED, source)
             valid = valid | bridged
@@ -663,20 +683,24 @@ def lift_hands(
         steps_valid.append(valid)
         steps_source.append(torch.where(valid, source, SOURCE_MISSING))
         if bridge_gaps:
-            point = rays[..., joints, :] * z.unsqueeze(-1)
-            grand_point = torch.where(bridged.unsqueeze(-1), anchor_point, parent_point)
+            point = joint_rays * z
+            grand_point = torch.where(bridged, anchor_point, parent_point)
             parent_point, parent_bridged = point, bridged
-            anchor_point = torch.where(valid.unsqueeze(-1), point, anchor_point)
-            anchor_length = torch.where(valid, torch.zeros_like(anchor_length), anchor_length + bone_lengths[..., joints])
+            anchor_point = torch.where(valid, point, anchor_point)
+            anchor_length = torch.where(valid, torch.zeros_like(anchor_length), anchor_length + length)
             anchor_valid = anchor_valid | valid
         grand_z, parent_z, parent_valid = parent_z, z, valid
 
-    # (*, 5 fingers, 4 steps) in finger-major order is keypoints 1..20
-    depth = torch.cat((wrist_z.unsqueeze(-1), torch.stack(steps_z, dim=-1).reshape(*lead, NUM_KEYPOINTS - 1)), dim=-1)
-    valid = torch.cat((wrist_valid.unsqueeze(-1), torch.stack(steps_valid, dim=-1).reshape(*lead, NUM_KEYPOINTS - 1)), dim=-1)
-    source = torch.cat((wrist_source.unsqueeze(-1), torch.stack(steps_source, dim=-1).reshape(*lead, NUM_KEYPOINTS - 1)), dim=-1)
+    def hands_major(wrist: Tensor, steps: list[Tensor]) -> Tensor:
+        # (5 fingers, 4 steps, M) in finger-major order is keypoints 1..20
+        rows = torch.cat((wrist, torch.stack(steps, dim=1).reshape(NUM_KEYPOINTS - 1, hands)))
+        return rows.t().reshape(*lead, NUM_KEYPOINTS)
+
+    depth = hands_major(wrist_z_km, steps_z)
+    valid = hands_major(wrist_valid_km, steps_valid)
+    source = hands_major(wrist_source.reshape(1, hands).to(torch.int8), [s.to(torch.int8) for s in steps_source])
     points = rays * depth.unsqueeze(-1)  # NaN depth where not valid
-    return LiftResult(points, valid, source.to(torch.int8))
+    return LiftResult(points, valid, source)
 
 
 def bone_vectors(points: Tensor) -> Tensor:
