@@ -56,6 +56,18 @@ ik:
   start_deg: [0, 30, 0, -60, 0, 90, 0]   # first start pose (elbow bent, wrist bent)
   seed: 0                          # random starts are reproducible
   max_joint_step_deg: 30.0         # consecutive solutions further apart: a branch flip ("jump")
+  # Redundancy resolution. The 7th joint leaves a circle of joint angles per pose (the elbow
+  # swivel); a plain warm start drifts along it into a range end and then has to flip branch.
+  # After every answer, up to null_space_steps self-motion steps (at most null_space_step_deg
+  # each, pose held, FK-checked) move the joints out of the last null_space_influence_deg of
+  # their ranges (gradient projection, Liegeois 1977).
+  null_space_steps: 3
+  null_space_influence_deg: 30.0
+  null_space_step_deg: 2.0
+  # Where the warm-started track still jumps or reaches a range end, the arm's other answers at
+  # that sample are followed up to this many samples backwards and forwards, and the joint
+  # sequence with the fewest jumps, then range-end samples, then joint motion is kept.
+  repair_samples: 100
 
 singularity:
   manipulability_min: 0.005        # Yoshikawa sqrt(det(J J^T)) of the 6x7 base Jacobian; the

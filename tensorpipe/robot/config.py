@@ -115,6 +115,10 @@ class IkConfig:
     start_deg: tuple[float, ...] = (0.0, 30.0, 0.0, -60.0, 0.0, 90.0, 0.0)
     candidates: int = 8
     seed: int = 0
+    null_space_steps: int = 3
+    null_space_influence_deg: float = 30.0
+    null_space_step_deg: float = 2.0
+    repair_samples: int = 100
 
     def __post_init__(self) -> None:
         require(self.position_tolerance_m > 0, "position_tolerance_m must be positive")
@@ -123,6 +127,10 @@ class IkConfig:
         require(self.max_joint_step_deg > 0, "max_joint_step_deg must be positive")
         require(len(self.start_deg) == 7, f"start_deg needs 7 angles, got {len(self.start_deg)}")
         require(self.candidates >= 1, "candidates must be >= 1")
+        require(self.null_space_steps >= 0, "null_space_steps must not be negative (0 = no self-motion)")
+        require(self.null_space_influence_deg > 0 and self.null_space_step_deg > 0,
+                "null_space_influence_deg and null_space_step_deg must be positive")
+        require(self.repair_samples >= 0, "repair_samples must not be negative (0 = no re-solving)")
 
 
 @dataclass(frozen=True)

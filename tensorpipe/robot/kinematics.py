@@ -65,6 +65,8 @@ class IkResult:
             IK_UNREACHABLE (no joint angles reach the pose), -1 for samples not asked.
         position_error_m, orientation_error_deg: ``(N,)`` FK check of the answer (NaN if none).
         seconds_per_sample: wall time of the IK loop divided by the samples asked.
+        track_breaks: samples where the warm-started track jumped or reached a range end and the
+            arm's other answers were followed from there (see :meth:`Arm.ik`).
     """
 
     q: np.ndarray
@@ -72,6 +74,7 @@ class IkResult:
     position_error_m: np.ndarray
     orientation_error_deg: np.ndarray
     seconds_per_sample: float
+    track_breaks: int = 0
 
 
 class Arm:
@@ -170,10 +173,54 @@ class Arm:
         margin = np.deg2rad(self.config.arm.limit_margin_deg)
         return bool(np.any((q < self.limits[:, 0] + margin) | (q > self.limits[:, 1] - margin)))
 
-    def _global(self, target: np.ndarray, previous: np.ndarray | None) -> np.ndarray | None:
-        """Best of several IK answers from different starts (the configured start pose, then
-        random ones): a redundant arm reaches most poses with a whole family of joint angles, and
-        the one kept should stay clear of the joint ranges (and close to ``previous``)."""
+    def _limit_cost(self, q: np.ndarray) -> float:
+        """Joint-limit avoidance criterion (radians squared): ``1/2 sum(max(0, influence - d)^2)``
+        over both ends of every range, ``d`` the distance to that end; zero outside the influence zone."""
+        influence = np.deg2rad(self.config.ik.null_space_influence_deg)
+        low = np.maximum(0.0, influence - (q - self.limits[:, 0]))
+        high = np.maximum(0.0, influence - (self.limits[:, 1] - q))
+        return 0.5 * float(np.sum(low ** 2 + high ** 2))
+
+    def _refine(self, q: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Self-motion away from the joint-range ends, the pose held (gradient projection,
+        Liegeois 1977): the iiwa's seventh joint leaves a one-dimensional family of joint angles
+        per pose (the elbow circle); steps along ``(I - J+ J) (-grad cost)`` move along it without
+        moving the flange to first order, and each step is pulled back onto the pose by the IK
+        solver and kept only when FK confirms it and the cost went down.
+
+        Without this a warm-started track drifts along the family wherever the least-squares
+        steps push it, into a range end, after which the next pose has no continuous answer.
+        """
+        settings = self.config.ik
+        cost = self._limit_cost(q)
+        cap = np.deg2rad(settings.null_space_step_deg)
+        influence = np.deg2rad(settings.null_space_influence_deg)
+        for _ in range(settings.null_space_steps):
+            if cost == 0.0:
+                break
+            push = (np.maximum(0.0, influence - (q - self.limits[:, 0]))
+                    - np.maximum(0.0, influence - (self.limits[:, 1] - q)))  # -grad cost
+            jacobian = self.robot.jacob0(q, end=self.end)
+            dq = (np.eye(len(q)) - np.linalg.pinv(jacobian) @ jacobian) @ push
+            largest = float(np.max(np.abs(dq)))
+            if largest < 1e-9:  # the range end cannot be left without moving the flange
+                break
+            dq *= min(1.0, cap / largest)
+            moved = self._accept(self._solve(target, q + dq, True, 1), target, True)
+            if moved is None or self._limit_cost(moved) >= cost:
+                break
+            q, cost = moved, self._limit_cost(moved)
+        return q
+
+    def _follow(self, target: np.ndarray, previous: np.ndarray, refine: bool) -> np.ndarray | None:
+        """The answer warm-started from ``previous`` (within the ranges, FK-checked), with
+        self-motion away from the range ends if ``refine``."""
+        q = self._accept(self._solve(target, previous, True, 1), target, True)
+        return self._refine(q, target) if q is not None and refine else q
+
+    def _solutions(self, target: np.ndarray, previous: np.ndarray | None) -> list[np.ndarray]:
+        """Up to ``ik.candidates`` FK-checked answers within the ranges from different starts
+        (``previous``, the configured start pose, then random ones), each refined."""
         settings = self.config.ik
         starts = [np.deg2rad(np.asarray(settings.start_deg, dtype=float))]
         if previous is not None:
@@ -183,9 +230,16 @@ class Arm:
             q0 = starts[attempt] if attempt < len(starts) else self._rng.uniform(self.limits[:, 0], self.limits[:, 1])
             q = self._accept(self._solve(target, q0, True, 1), target, True)
             if q is not None:
-                found.append(q)
+                found.append(self._refine(q, target))
                 if len(found) >= settings.candidates:
                     break
+        return found
+
+    def _global(self, target: np.ndarray, previous: np.ndarray | None) -> np.ndarray | None:
+        """Best of several IK answers from different starts: a redundant arm reaches most poses
+        with a whole family of joint angles, and the one kept should stay clear of the joint
+        ranges (and close to ``previous``)."""
+        found = self._solutions(target, previous)
         if not found:
             return None
         span = self.limits[:, 1] - self.limits[:, 0]
@@ -197,18 +251,95 @@ class Arm:
 
         return max(found, key=score)
 
+    def _step_deg(self, q_a: np.ndarray, q_b: np.ndarray, intervals: int) -> float:
+        """Largest joint move per sample interval (degrees) from ``q_a`` to ``q_b`` over
+        ``intervals`` intervals: what the feasibility check sees after interpolating the gap."""
+        return float(np.degrees(np.max(np.abs(q_b - q_a)))) / intervals
+
+    def _forward(self, targets: np.ndarray, rows: np.ndarray, previous: np.ndarray | None) -> list:
+        """The warm-started track over ``rows`` (indices into ``targets``): per row an answer or None."""
+        track = []
+        for i in rows:
+            target = targets[i]
+            # a sample at a range end stays in the track: ik() repairs it from the other
+            # branches followed backwards (switching here would be a step, not a move)
+            q = self._follow(target, previous, False) if previous is not None else None
+            if q is None:
+                q = self._global(target, previous)
+            track.append(q)
+            if q is not None:
+                previous = q
+        return track
+
+    def _branch_tracks(self, targets: np.ndarray, rows: np.ndarray, at: int, seed: np.ndarray) -> list:
+        """A track through row position ``at`` started from ``seed``: followed backwards and
+        forwards (at most ``ik.repair_samples`` each way) until an answer fails, leaves the
+        ranges' margin or moves more than ``max_joint_step_deg`` per interval. Per row position
+        the answer or None."""
+        settings = self.config.ik
+        track = [None] * len(rows)
+        track[at] = seed
+        for direction in (-1, 1):
+            previous, position = seed, at
+            for _ in range(settings.repair_samples):
+                position += direction
+                if not 0 <= position < len(rows):
+                    break
+                q = self._follow(targets[rows[position]], previous, True)
+                gap = abs(int(rows[position]) - int(rows[position - direction]))
+                if q is None or self._near_limit(q) or self._step_deg(previous, q, gap) > settings.max_joint_step_deg:
+                    break
+                track[position] = q
+                previous = q
+        return track
+
+    def _choose(self, rows: np.ndarray, candidates: list[list[np.ndarray]]) -> list:
+        """Per row position one of its candidates: the sequence with the fewest jumps, then the
+        fewest samples at a range end, then the least joint motion (dynamic programming over the
+        candidates of consecutive solved rows, a ladder graph as in Cartesian path planners)."""
+        settings = self.config.ik
+        solved = [p for p in range(len(rows)) if candidates[p]]
+        chosen = [None] * len(rows)
+        if not solved:
+            return chosen
+        jump_cost, limit_cost = 1e6, 1e3  # lexicographic: jumps >> samples at a range end >> degrees
+
+        def node(q):
+            return limit_cost if self._near_limit(q) else 0.0
+
+        total = [np.array([node(q) for q in candidates[solved[0]]])]
+        back = []
+        for before, after in zip(solved[:-1], solved[1:]):
+            gap = int(rows[after]) - int(rows[before])
+            edges = np.array([[self._step_deg(a, b, gap) for a in candidates[before]] for b in candidates[after]])
+            edges = edges + jump_cost * (edges > settings.max_joint_step_deg)
+            paths = total[-1][None, :] + edges  # (after, before)
+            back.append(np.argmin(paths, axis=1))
+            total.append(paths[np.arange(len(candidates[after])), back[-1]]
+                         + np.array([node(q) for q in candidates[after]]))
+        pick = int(np.argmin(total[-1]))
+        for k in range(len(solved) - 1, -1, -1):
+            chosen[solved[k]] = candidates[solved[k]][pick]
+            if k:
+                pick = int(back[k - 1][pick])
+        return chosen
+
     def ik(self, tcp_world: np.ndarray, q_start: np.ndarray | None = None, ask: np.ndarray | None = None) -> IkResult:
-        """Joint angles for ``(N, 4, 4)`` TCP poses (world), each warm-started from the previous answer.
+        """Joint angles for ``(N, 4, 4)`` TCP poses (world) that the arm can move through continuously.
 
         Args:
             tcp_world: ``(N, 4, 4)`` target TCP poses in the world frame, metres.
             q_start: ``(7,)`` radians to warm-start the first sample (default: a global search).
             ask: ``(N,)`` bool, samples to solve (others get status -1 and NaN).
 
-        rtb's IK is one pose per call (its C++ Levenberg-Marquardt solver); the loop over samples
-        is the warm start itself, each answer seeding the next. A sample whose warm start fails
-        gets a global search with random restarts; one that only solves with the joint ranges
-        switched off is a joint-limit failure, one that never solves is unreachable.
+        rtb's IK is one pose per call (its C++ Levenberg-Marquardt solver). First a track
+        warm-started from each previous answer, with self-motion away from the range ends
+        (:meth:`_refine`). Where that track breaks (a jump of more than ``max_joint_step_deg``
+        or a sample at a range end) the arm's other answers at that sample are followed
+        backwards and forwards from there, and the answers kept are the sequence with the
+        fewest jumps (:meth:`_choose`): a warm start that ran into a dead end of its branch is
+        re-solved on a branch that passes. A sample without an answer within the ranges is a
+        joint-limit failure if it solves with the ranges switched off, unreachable if not.
         """
         targets = self.flange_targets(np.asarray(tcp_world, dtype=float))
         n = len(targets)
@@ -217,30 +348,37 @@ class Arm:
         status = np.full(n, -1, dtype=np.int8)
         position_error = np.full(n, np.nan)
         angle_error = np.full(n, np.nan)
-        previous = None if q_start is None else np.asarray(q_start, dtype=float)
         started = time.perf_counter()
-        for i in np.flatnonzero(ask):
-            target = targets[i]
-            q = None
-            if previous is not None:
-                q = self._accept(self._solve(target, previous, True, 1), target, True)
-                if q is not None and self._near_limit(q):
-                    # the warm start drifted towards a joint range end: a redundant arm may reach
-                    # the pose with the elbow elsewhere; take that if it is a continuous move
-                    other = self._global(target, q)
-                    step = np.degrees(np.max(np.abs(other - previous))) if other is not None else np.inf
-                    if step <= self.config.ik.max_joint_step_deg and not self._near_limit(other):
-                        q = other
+        rows = np.flatnonzero(ask)
+        forward = self._forward(targets, rows, None if q_start is None else np.asarray(q_start, dtype=float))
+        candidates = [[q] if q is not None else [] for q in forward]
+        settings = self.config.ik
+        breaks = 0
+        last = None  # position of the previous solved row
+        for position, q in enumerate(forward):
             if q is None:
-                q = self._global(target, previous)
+                continue
+            jumped = last is not None and self._step_deg(
+                forward[last], q, int(rows[position] - rows[last])) > settings.max_joint_step_deg
+            limited = self._near_limit(q) and (last is None or not self._near_limit(forward[last]))
+            last = position
+            if not (jumped or limited):
+                continue
+            breaks += 1
+            seeds = [q] + [s for s in self._solutions(targets[rows[position]], None) if not self._near_limit(s)]
+            for seed in seeds:
+                for p, answer in enumerate(self._branch_tracks(targets, rows, position, seed)):
+                    if answer is not None and not any(np.allclose(answer, c, atol=1e-6) for c in candidates[p]):
+                        candidates[p].append(answer)
+        chosen = self._choose(rows, candidates)
+        for i, q in zip(rows, chosen):
+            target = targets[i]
             if q is not None:
                 status[i] = IK_OK
                 q_out[i] = q
                 position_error[i], angle_error[i] = self._fk_error(q, target)
-                previous = q
                 continue
-            free = self._accept(self._solve(target, previous, False, self.config.ik.searches), target, False)
+            free = self._accept(self._solve(target, None, False, settings.searches), target, False)
             status[i] = IK_JOINT_LIMIT if free is not None else IK_UNREACHABLE
-        asked = int(ask.sum())
-        seconds = (time.perf_counter() - started) / asked if asked else 0.0
-        return IkResult(q_out, status, position_error, angle_error, seconds)
+        seconds = (time.perf_counter() - started) / len(rows) if len(rows) else 0.0
+        return IkResult(q_out, status, position_error, angle_error, seconds, breaks)
