@@ -56,6 +56,11 @@ ik:
   start_deg: [0, 30, 0, -60, 0, 90, 0]   # first start pose (elbow bent, wrist bent)
   seed: 0                          # random starts are reproducible
   max_joint_step_deg: 30.0         # consecutive solutions further apart: a branch flip ("jump")
+  # consecutive targets further apart than this are a discontinuity of the input ("target_jump",
+  # e.g. a hand frame flipped by 180 degrees), reported instead of "jump": 30 degrees or 10 cm in
+  # one sample is 3000 deg/s or 10 m/s at the 100 Hz output rate, 900 deg/s or 3 m/s at 30 Hz
+  max_target_rotation_step_deg: 30.0
+  max_target_position_step_m: 0.1
   # Redundancy resolution. The 7th joint leaves a circle of joint angles per pose (the elbow
   # swivel); a plain warm start drifts along it into a range end and then has to flip branch.
   # After every answer, up to null_space_steps self-motion steps (at most null_space_step_deg

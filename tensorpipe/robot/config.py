@@ -119,6 +119,8 @@ class IkConfig:
     null_space_influence_deg: float = 30.0
     null_space_step_deg: float = 2.0
     repair_samples: int = 100
+    max_target_rotation_step_deg: float = 30.0
+    max_target_position_step_m: float = 0.1
 
     def __post_init__(self) -> None:
         require(self.position_tolerance_m > 0, "position_tolerance_m must be positive")
@@ -130,6 +132,8 @@ class IkConfig:
         require(self.null_space_steps >= 0, "null_space_steps must not be negative (0 = no self-motion)")
         require(self.null_space_influence_deg > 0 and self.null_space_step_deg > 0,
                 "null_space_influence_deg and null_space_step_deg must be positive")
+        require(self.max_target_rotation_step_deg > 0 and self.max_target_position_step_m > 0,
+                "max_target_rotation_step_deg and max_target_position_step_m must be positive")
         require(self.repair_samples >= 0, "repair_samples must not be negative (0 = no re-solving)")
 
 

@@ -7,8 +7,11 @@ checked by forward kinematics (:mod:`.kinematics`), then each sample is tested f
 - ``unreachable``: no joint angles put the TCP there;
 - ``joint_limit``: only joint angles outside the iiwa's ranges (or within ``limit_margin_deg``);
 - ``singularity``: manipulability below ``singularity.manipulability_min``;
-- ``jump``: the joints move more than ``ik.max_joint_step_deg`` between two samples (a branch
-  flip such as a 180-degree turn of the hand: the TCP would leave the path in between);
+- ``jump``: the joints move more than ``ik.max_joint_step_deg`` between two samples although the
+  target moves little (IK found no continuous branch: the TCP would leave the path in between);
+- ``target_jump``: the target itself turns more than ``ik.max_target_rotation_step_deg`` or moves
+  more than ``ik.max_target_position_step_m`` between two consecutive samples (a hand-orientation
+  flip in the input, not something any joint path can follow); replaces ``jump`` there;
 - ``speed`` / ``acceleration``: joint rates above the published / assumed limits;
 - ``collision``: the two arms' capsules overlap (two hands only).
 
@@ -25,11 +28,12 @@ import numpy as np
 
 from .collision import arm_distance
 from .config import RobotConfig, load_robot_config
-from .kinematics import IK_JOINT_LIMIT, IK_OK, IK_UNREACHABLE, Arm, IkResult
+from .kinematics import IK_JOINT_LIMIT, IK_OK, IK_UNREACHABLE, Arm, IkResult, rotation_angle
 from .timing import TimeScaling, interval_overload, joint_rates, scale_time, scale_time_together, window_samples
 from .trajectory import Trajectory, read_processing_output
 
-REASONS = ("unreachable", "joint_limit", "singularity", "jump", "speed", "acceleration", "collision")
+# new reasons go at the end: the bit values are part of the output
+REASONS = ("unreachable", "joint_limit", "singularity", "jump", "speed", "acceleration", "collision", "target_jump")
 BIT = {name: 1 << i for i, name in enumerate(REASONS)}
 #: reasons time scaling can remove
 TIMING_REASONS = BIT["speed"] | BIT["acceleration"]
@@ -139,7 +143,7 @@ class ArmCheck:
             "counts": counts,
             "segments": segments(self.flags, self.t, {
                 "speed": self.speed_overload, "acceleration": self.acceleration_overload,
-                "jump": self.joint_step_deg, "singularity": self.manipulability,
+                "jump": self.joint_step_deg, "target_jump": self.joint_step_deg, "singularity": self.manipulability,
             }),
             "duration_s": duration,
             "scaled_duration_s": None,
@@ -213,9 +217,12 @@ def check_arm(trajectory: Trajectory, arm: Arm, config: RobotConfig, offset_m=(0
     step = np.full(n, np.nan)
     step_interval = np.degrees(np.max(np.abs(np.diff(q_path, axis=0)), axis=1))
     step[1:] = np.where(connected, step_interval, np.nan)
+    target_jump = _target_steps(tcp_targets(trajectory, config, offset_m), checked, config)
     jump = connected & (step_interval > config.ik.max_joint_step_deg)
-    flags[1:][jump] |= BIT["jump"]
-    smooth = connected & ~jump  # jumps are not a matter of speed: scaling does not make them follow the path
+    flags[1:][jump & ~target_jump] |= BIT["jump"]
+    flags[1:][target_jump] |= BIT["target_jump"]
+    # jumps are not a matter of speed: scaling does not make them follow the path
+    smooth = connected & ~jump & ~target_jump
 
     v_max, a_max = config.arm.velocity_limits_rad_s, config.arm.acceleration_limits_rad_s2
     half_window = window_samples(t, config.arm.acceleration_window_s)
@@ -235,6 +242,15 @@ def check_arm(trajectory: Trajectory, arm: Arm, config: RobotConfig, offset_m=(0
                             config.time_scaling.smoothing_samples, half_window)
     return ArmCheck(trajectory.hand, arm.base, t, checked, flags, ik, manipulability, speed, accel,
                     step, smooth, timing, np.asarray(offset_m, dtype=float), q_path=q_path)
+
+
+def _target_steps(targets: np.ndarray, checked: np.ndarray, config: RobotConfig) -> np.ndarray:
+    """``(N - 1,)`` bool: interval ``i -> i + 1`` joins two checked samples whose ``(N, 4, 4)``
+    targets differ by more than the configured rotation or translation step."""
+    both = checked[1:] & checked[:-1]
+    angle = np.degrees(rotation_angle(targets[:-1, :3, :3], targets[1:, :3, :3]))
+    distance = np.linalg.norm(np.diff(targets[:, :3, 3], axis=0), axis=1)
+    return both & ((angle > config.ik.max_target_rotation_step_deg) | (distance > config.ik.max_target_position_step_m))
 
 
 def _interpolate_gaps(q: np.ndarray, t: np.ndarray, solved: np.ndarray) -> np.ndarray:

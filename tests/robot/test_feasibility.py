@@ -34,7 +34,11 @@ def test_thesis_orientation_flip_is_flagged_before_the_robot_meets_it(robot_conf
     check = check_feasibility({"right": flipped}, robot_config).arms["right"]
     assert not check.feasible
     assert check.verdicts()[:6] == ["ok"] * 6
-    assert "jump" in check.verdicts()[6]  # the arm would swing ~130-180 degrees between two samples
+    # the arm would swing ~130-180 degrees between two samples because the input turned 180: a
+    # discontinuity of the target, reported as such (not as an IK branch flip)
+    assert "target_jump" in check.verdicts()[6].split("+")
+    assert "jump" not in check.verdicts()[6].split("+")
+    assert [s["start_index"] for s in check.summary()["segments"] if s["reason"] == "target_jump"] == [6]
     assert not check.feasible_after_time_scaling  # slowing down does not fix a flip
 
 
