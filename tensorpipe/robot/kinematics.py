@@ -271,11 +271,13 @@ class Arm:
                 previous = q
         return track
 
-    def _branch_tracks(self, targets: np.ndarray, rows: np.ndarray, at: int, seed: np.ndarray) -> list:
+    def _branch_tracks(self, targets: np.ndarray, rows: np.ndarray, at: int, seed: np.ndarray,
+                       candidates: list[list[np.ndarray]]) -> list:
         """A track through row position ``at`` started from ``seed``: followed backwards and
         forwards (at most ``ik.repair_samples`` each way) until an answer fails, leaves the
-        ranges' margin or moves more than ``max_joint_step_deg`` per interval. Per row position
-        the answer or None."""
+        ranges' margin, moves more than ``max_joint_step_deg`` per interval or meets one of the
+        ``candidates`` already known there (within 0.5 degrees: from there on it is that track).
+        Per row position the answer or None."""
         settings = self.config.ik
         track = [None] * len(rows)
         track[at] = seed
@@ -291,6 +293,8 @@ class Arm:
                     break
                 track[position] = q
                 previous = q
+                if any(np.max(np.abs(q - c)) < np.deg2rad(0.5) for c in candidates[position]):
+                    break
         return track
 
     def _choose(self, rows: np.ndarray, candidates: list[list[np.ndarray]]) -> list:
@@ -367,7 +371,7 @@ class Arm:
             breaks += 1
             seeds = [q] + [s for s in self._solutions(targets[rows[position]], None) if not self._near_limit(s)]
             for seed in seeds:
-                for p, answer in enumerate(self._branch_tracks(targets, rows, position, seed)):
+                for p, answer in enumerate(self._branch_tracks(targets, rows, position, seed, candidates)):
                     if answer is not None and not any(np.allclose(answer, c, atol=1e-6) for c in candidates[p]):
                         candidates[p].append(answer)
         chosen = self._choose(rows, candidates)
