@@ -73,6 +73,9 @@ ik:
   # that sample are followed up to this many samples backwards and forwards, and the joint
   # sequence with the fewest jumps, then range-end samples, then joint motion is kept.
   repair_samples: 100
+  # The first sample's answers (up to `candidates`) are each followed by plain warm starts for up
+  # to this many samples; the track starts from the one that goes furthest before it breaks.
+  start_lookahead_samples: 300
 
 singularity:
   manipulability_min: 0.005        # Yoshikawa sqrt(det(J J^T)) of the 6x7 base Jacobian; the
@@ -80,7 +83,7 @@ singularity:
 
 time_scaling:
   enabled: true
-  max_iterations: 20
+  max_iterations: 50               # passes; each stretch also changes its neighbours' accelerations (the demo's right arm needs 22)
   smoothing_samples: 5             # spread each local slow-down over this many samples
 
 placement:

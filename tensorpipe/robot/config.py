@@ -119,6 +119,7 @@ class IkConfig:
     null_space_influence_deg: float = 30.0
     null_space_step_deg: float = 2.0
     repair_samples: int = 100
+    start_lookahead_samples: int = 300
     max_target_rotation_step_deg: float = 30.0
     max_target_position_step_m: float = 0.1
 
@@ -134,6 +135,7 @@ class IkConfig:
                 "null_space_influence_deg and null_space_step_deg must be positive")
         require(self.max_target_rotation_step_deg > 0 and self.max_target_position_step_m > 0,
                 "max_target_rotation_step_deg and max_target_position_step_m must be positive")
+        require(self.start_lookahead_samples >= 1, "start_lookahead_samples must be >= 1")
         require(self.repair_samples >= 0, "repair_samples must not be negative (0 = no re-solving)")
 
 
@@ -148,7 +150,7 @@ class SingularityConfig:
 @dataclass(frozen=True)
 class TimeScalingConfig:
     enabled: bool = True
-    max_iterations: int = 20
+    max_iterations: int = 50
     smoothing_samples: int = 5
 
     def __post_init__(self) -> None:

@@ -192,7 +192,7 @@ def check_arm(trajectory: Trajectory, arm: Arm, config: RobotConfig, offset_m=(0
     checked = trajectory.valid.copy() if ask is None else (trajectory.valid & ask)
     t = trajectory.t
     n = len(t)
-    ik = arm.ik(tcp_targets(trajectory, config, offset_m), ask=checked)
+    ik = arm.ik(tcp_targets(trajectory, config, offset_m), ask=checked, t=trajectory.t)
     flags = np.zeros(n, dtype=np.int64)
     flags[ik.status == IK_UNREACHABLE] |= BIT["unreachable"]
     flags[ik.status == IK_JOINT_LIMIT] |= BIT["joint_limit"]

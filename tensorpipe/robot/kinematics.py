@@ -256,11 +256,44 @@ class Arm:
         ``intervals`` intervals: what the feasibility check sees after interpolating the gap."""
         return float(np.degrees(np.max(np.abs(q_b - q_a)))) / intervals
 
+    def _unbroken(self, targets: np.ndarray, rows: np.ndarray, seed: np.ndarray) -> int:
+        """How many of ``rows`` (at most ``ik.start_lookahead_samples``) a plain warm-started
+        track from ``seed`` at ``rows[0]`` follows before an answer fails, reaches a range end or
+        jumps."""
+        settings = self.config.ik
+        previous, count = seed, 1
+        for before, row in zip(rows[:settings.start_lookahead_samples], rows[1:settings.start_lookahead_samples]):
+            q = self._follow(targets[row], previous, False)
+            if q is None or self._near_limit(q) or \
+                    self._step_deg(previous, q, int(row - before)) > settings.max_joint_step_deg:
+                break
+            previous, count = q, count + 1
+        return count
+
+    def _first_answer(self, targets: np.ndarray, rows: np.ndarray) -> np.ndarray | None:
+        """The answer for ``rows[0]`` to start the track from: of the arm's answers there (clear
+        of the range ends), the one whose track goes furthest unbroken (ties: the clearest)."""
+        options = [q for q in self._solutions(targets[rows[0]], None) if not self._near_limit(q)]
+        if not options:
+            return self._global(targets[rows[0]], None)
+        span = self.limits[:, 1] - self.limits[:, 0]
+
+        def clearance(q: np.ndarray) -> float:
+            return float(np.min(np.minimum(q - self.limits[:, 0], self.limits[:, 1] - q) / span))
+
+        return max(options, key=lambda q: (self._unbroken(targets, rows, q), clearance(q)))
+
     def _forward(self, targets: np.ndarray, rows: np.ndarray, previous: np.ndarray | None) -> list:
-        """The warm-started track over ``rows`` (indices into ``targets``): per row an answer or None."""
+        """The warm-started track over ``rows`` (indices into ``targets``): per row an answer or
+        None; without ``previous`` it starts from :meth:`_first_answer`."""
         track = []
-        for i in rows:
+        for position, i in enumerate(rows):
             target = targets[i]
+            if previous is None and position == 0:
+                q = self._first_answer(targets, rows)
+                track.append(q)
+                previous = q
+                continue
             # a sample at a range end stays in the track: ik() repairs it from the other
             # branches followed backwards (switching here would be a step, not a move)
             q = self._follow(target, previous, False) if previous is not None else None
@@ -297,16 +330,21 @@ class Arm:
                     break
         return track
 
-    def _choose(self, rows: np.ndarray, candidates: list[list[np.ndarray]]) -> list:
+    def _choose(self, rows: np.ndarray, candidates: list[list[np.ndarray]], t: np.ndarray | None) -> list:
         """Per row position one of its candidates: the sequence with the fewest jumps, then the
-        fewest samples at a range end, then the least joint motion (dynamic programming over the
-        candidates of consecutive solved rows, a ladder graph as in Cartesian path planners)."""
+        fewest samples at a range end, then the shortest duration at the joints' speed limits
+        (each move takes ``max(interval, max_j |dq_j| / v_max_j)``; with no times ``t``, the
+        least joint motion): dynamic programming over the candidates of consecutive solved rows,
+        a ladder graph as in Cartesian path planners. The duration is what time scaling will
+        have to give the path, so the choice does not trade a sample at a range end for a
+        path that has to be slowed down much."""
         settings = self.config.ik
         solved = [p for p in range(len(rows)) if candidates[p]]
         chosen = [None] * len(rows)
         if not solved:
             return chosen
-        jump_cost, limit_cost = 1e6, 1e3  # lexicographic: jumps >> samples at a range end >> degrees
+        jump_cost, limit_cost = 1e6, 1e3  # lexicographic: jumps >> samples at a range end >> seconds
+        v_max = self.config.arm.velocity_limits_rad_s
 
         def node(q):
             return limit_cost if self._near_limit(q) else 0.0
@@ -315,8 +353,14 @@ class Arm:
         back = []
         for before, after in zip(solved[:-1], solved[1:]):
             gap = int(rows[after]) - int(rows[before])
-            edges = np.array([[self._step_deg(a, b, gap) for a in candidates[before]] for b in candidates[after]])
-            edges = edges + jump_cost * (edges > settings.max_joint_step_deg)
+            moves = np.array([[b - a for a in candidates[before]] for b in candidates[after]])  # (after, before, 7)
+            steps = np.degrees(np.max(np.abs(moves), axis=-1)) / gap
+            if t is None:
+                edges = steps
+            else:
+                interval = float(t[rows[after]] - t[rows[before]])
+                edges = np.maximum(interval, np.max(np.abs(moves) / v_max, axis=-1))
+            edges = edges + jump_cost * (steps > settings.max_joint_step_deg)
             paths = total[-1][None, :] + edges  # (after, before)
             back.append(np.argmin(paths, axis=1))
             total.append(paths[np.arange(len(candidates[after])), back[-1]]
@@ -328,13 +372,16 @@ class Arm:
                 pick = int(back[k - 1][pick])
         return chosen
 
-    def ik(self, tcp_world: np.ndarray, q_start: np.ndarray | None = None, ask: np.ndarray | None = None) -> IkResult:
+    def ik(self, tcp_world: np.ndarray, q_start: np.ndarray | None = None, ask: np.ndarray | None = None,
+           t: np.ndarray | None = None) -> IkResult:
         """Joint angles for ``(N, 4, 4)`` TCP poses (world) that the arm can move through continuously.
 
         Args:
             tcp_world: ``(N, 4, 4)`` target TCP poses in the world frame, metres.
             q_start: ``(7,)`` radians to warm-start the first sample (default: a global search).
             ask: ``(N,)`` bool, samples to solve (others get status -1 and NaN).
+            t: ``(N,)`` seconds; where given, the repaired sequence is the quickest to follow at
+                the joints' speed limits rather than the one with the least joint motion.
 
         rtb's IK is one pose per call (its C++ Levenberg-Marquardt solver). First a track
         warm-started from each previous answer, with self-motion away from the range ends
@@ -374,7 +421,7 @@ class Arm:
                 for p, answer in enumerate(self._branch_tracks(targets, rows, position, seed, candidates)):
                     if answer is not None and not any(np.allclose(answer, c, atol=1e-6) for c in candidates[p]):
                         candidates[p].append(answer)
-        chosen = self._choose(rows, candidates)
+        chosen = self._choose(rows, candidates, None if t is None else np.asarray(t, dtype=float))
         for i, q in zip(rows, chosen):
             target = targets[i]
             if q is not None:
