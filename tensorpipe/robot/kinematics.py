@@ -281,7 +281,15 @@ class Arm:
         def clearance(q: np.ndarray) -> float:
             return float(np.min(np.minimum(q - self.limits[:, 0], self.limits[:, 1] - q) / span))
 
-        return max(options, key=lambda q: (self._unbroken(targets, rows, q), clearance(q)))
+        best, best_length = None, -1
+        full = min(len(rows), self.config.ik.start_lookahead_samples)
+        for q in sorted(options, key=clearance, reverse=True):
+            length = self._unbroken(targets, rows, q)
+            if length > best_length:
+                best, best_length = q, length
+            if length >= full:  # unbroken as far as it looks: no clearer option can beat it
+                break
+        return best
 
     def _forward(self, targets: np.ndarray, rows: np.ndarray, previous: np.ndarray | None) -> list:
         """The warm-started track over ``rows`` (indices into ``targets``): per row an answer or
