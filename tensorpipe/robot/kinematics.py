@@ -293,20 +293,19 @@ class Arm:
 
     def _forward(self, targets: np.ndarray, rows: np.ndarray, previous: np.ndarray | None) -> list:
         """The warm-started track over ``rows`` (indices into ``targets``): per row an answer or
-        None; without ``previous`` it starts from :meth:`_first_answer`."""
+        None; until a row is solved (without ``previous``) each row starts from :meth:`_first_answer`."""
         track = []
         for position, i in enumerate(rows):
-            target = targets[i]
-            if previous is None and position == 0:
-                q = self._first_answer(targets, rows)
+            if previous is None:
+                q = self._first_answer(targets, rows[position:])
                 track.append(q)
                 previous = q
                 continue
             # a sample at a range end stays in the track: ik() repairs it from the other
             # branches followed backwards (switching here would be a step, not a move)
-            q = self._follow(target, previous, False) if previous is not None else None
+            q = self._follow(targets[i], previous, False)
             if q is None:
-                q = self._global(target, previous)
+                q = self._global(targets[i], previous)
             track.append(q)
             if q is not None:
                 previous = q
@@ -392,12 +391,14 @@ class Arm:
                 the joints' speed limits rather than the one with the least joint motion.
 
         rtb's IK is one pose per call (its C++ Levenberg-Marquardt solver). First a track
-        warm-started from each previous answer, with self-motion away from the range ends
-        (:meth:`_refine`). Where that track breaks (a jump of more than ``max_joint_step_deg``
-        or a sample at a range end) the arm's other answers at that sample are followed
-        backwards and forwards from there, and the answers kept are the sequence with the
-        fewest jumps (:meth:`_choose`): a warm start that ran into a dead end of its branch is
-        re-solved on a branch that passes. A sample without an answer within the ranges is a
+        warm-started from each previous answer (the least joint motion), started from the first
+        sample's answer that it can follow furthest (:meth:`_first_answer`). Where that track
+        breaks (a jump of more than ``max_joint_step_deg`` or a sample at a range end) the arm's
+        other answers at that sample are followed backwards and forwards from there, with
+        self-motion away from the range ends (:meth:`_refine`), and the answers kept are the
+        sequence with the fewest jumps, then range-end samples, then the shortest duration
+        (:meth:`_choose`): a warm start that ran into a dead end of its branch is re-solved on a
+        branch that passes. Every answer kept is confirmed by FK. A sample without an answer within the ranges is a
         joint-limit failure if it solves with the ranges switched off, unreachable if not.
         """
         targets = self.flange_targets(np.asarray(tcp_world, dtype=float))

@@ -9,6 +9,7 @@ the path on the branch that passes.
 """
 
 import numpy as np
+import pytest
 
 from handtraj.tensorpipe.robot.feasibility import check_feasibility
 from handtraj.tensorpipe.robot.kinematics import IK_OK, Arm, rotation_angle
@@ -82,3 +83,35 @@ def test_self_motion_leaves_the_range_end_and_holds_the_pose(robot_config):
     assert np.degrees(rotation_angle(reached[:3, :3], target[:3, :3])) < robot_config.ik.orientation_tolerance_deg
     step = np.degrees(np.max(np.abs(refined - q)))
     assert step <= robot_config.ik.null_space_steps * robot_config.ik.null_space_step_deg + 0.5
+
+
+def test_choice_of_candidates_matches_brute_force(robot_config):
+    """The dynamic programme of Arm._choose against trying every sequence (plain reference)."""
+    import itertools
+
+    arm = Arm(robot_config, np.eye(4))
+    rng = np.random.default_rng(3)
+    rows = np.array([0, 1, 2, 4, 5])  # row 3 unsolved: the move 2 -> 4 spans two intervals
+    t = np.arange(6) / 100.0  # (N,) seconds of all samples, 100 Hz
+    limits = arm.limits
+    candidates = []
+    for count in (2, 3, 1, 3, 2):
+        options = [rng.uniform(limits[:, 0] * 0.3, limits[:, 1] * 0.3) for _ in range(count)]
+        candidates.append(options)
+    candidates[2].append(limits[:, 1] - 1e-3)  # one candidate at a range end
+    v_max = robot_config.arm.velocity_limits_rad_s
+
+    def cost(sequence):
+        total = 1e3 * sum(arm._near_limit(q) for q in sequence)
+        for k in range(1, len(sequence)):
+            move = np.abs(sequence[k] - sequence[k - 1])
+            gap = rows[k] - rows[k - 1]
+            total += 1e6 * (np.degrees(move.max()) / gap > robot_config.ik.max_joint_step_deg)
+            total += max(t[rows[k]] - t[rows[k - 1]], float(np.max(move / v_max)))
+        return total
+
+    best = min(itertools.product(*candidates), key=cost)
+    chosen = arm._choose(rows, [list(c) for c in candidates], t)
+    assert cost(chosen) == pytest.approx(cost(best))
+    for got, want in zip(chosen, best):
+        np.testing.assert_array_equal(got, want)
