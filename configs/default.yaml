@@ -80,6 +80,11 @@ itp:
                             # parent, is combined with it like a fused root (fusion_weight of the way)
                             # and the children are placed from there (re-anchored on the joint's surface);
                             # off where fusion_weight is 0
+  max_miss_m: 0.015         # exact: a joint still on the closest point after that (own depth out of reach
+                            # or missing) whose ray passes further than bone + this from the parent is
+                            # supported by neither chain nor depth: no point (source "rejected"), children
+                            # bridged from the last placed ancestor; a smaller miss (bone across the ray,
+                            # pixel noise) keeps its closest point; null keeps every closest point
 
 trajectory:
   position_keypoint: 5                # index MCP, rarely occluded (thesis)

@@ -32,6 +32,8 @@ Source codes (``LiftResult.source``, ``int8``, also written to ``keypoints3d.npz
 9   ``SOURCE_SURFACE``         the solution lay in front of the measured surface: moved back onto it
 10  ``SOURCE_MISS_MEASURED``   ``exact``: the ray misses the bone sphere, but the joint's own measured
                                depth is within reach of the parent (bone + slack): moved towards it
+11  ``SOURCE_REJECTED``        ``exact``, ``max_miss_m``: no point (``valid`` False); the ray missed
+                               the bone sphere by more than that and no measurement supported it
 ==  =========================  ==============================================================
 
 Fallback rules (the thesis has none):
@@ -94,6 +96,12 @@ the processing pipeline (``itp`` settings, ``tensorpipe.hand.lift_from_config``)
   fraction of the way from the closest point to it (10), like a fused root (the pipeline uses
   ``fusion_weight``: the same two independent estimates), and the chain goes on from there, so
   the children are re-anchored on the joint's own surface instead of inheriting the guess.
+- ``max_miss_m``: a joint still on the closest point after that (rule 6, source 4: its ray
+  misses the bone sphere and its own measurement is out of reach or missing) whose ray passes
+  further than ``bone + max_miss_m`` from the parent contradicts both its chain and its depth; it
+  gets no point (source 11) and its children are placed from the last placed ancestor
+  (``bridge_gaps``) or stay missing. A smaller miss is what a bone across the ray, a slightly
+  short bone model or pixel noise give, and its closest point is millimetres from the truth.
 
 Conventions: OpenCV camera frame (x right, y down, z forward), metres, radians; bones indexed by
 their child keypoint (``kernels.hand_model.PARENT``).
@@ -120,6 +128,7 @@ SOURCE_TEMPORAL = 7
 SOURCE_BRIDGED = 8
 SOURCE_SURFACE = 9
 SOURCE_MISS_MEASURED = 10
+SOURCE_REJECTED = 11
 
 SOURCE_NAMES = {
     SOURCE_MISSING: "missing",
@@ -133,6 +142,7 @@ SOURCE_NAMES = {
     SOURCE_BRIDGED: "bridged",
     SOURCE_SURFACE: "surface_bound",
     SOURCE_MISS_MEASURED: "miss_measured",
+    SOURCE_REJECTED: "rejected",
 }
 
 # The batched chain walk relies on this layout: chain step p of every finger is keypoints 1+p::4.
@@ -461,6 +471,7 @@ def lift_hands(
     surface_slack_m: float | None = None,
     pixel_sigma_px: float = 0.0,
     miss_measured_weight: float = 0.0,
+    max_miss_m: float | None = None,
 ) -> LiftResult:
     """2D hand keypoints + depth to 3D joints (thesis ITP), for any batch of hands.
 
@@ -510,6 +521,9 @@ def lift_hands(
             ``surface_slack_m`` (default ``depth_agreement_m``) of the parent in 3D, the joint moves
             this fraction of the way from the closest point to the measured depth (source 10) and
             its children are placed from there (0: off, the closest point; 1: the measurement).
+        max_miss_m: ``exact``: a joint left on the closest point of its ray (source 4, after
+            ``miss_measured_weight``) whose ray passes further than its bone length plus this from
+            the parent gets no point instead (source 11, ``valid`` False). None: always kept.
 
     Returns:
         :class:`LiftResult` with ``points (*, 21, 3)`` metres, ``valid (*, 21)``, ``source (*, 21)``.
@@ -662,6 +676,13 @@ def lift_hands(
             missed = valid & (source == SOURCE_CLOSEST_POINT) & zm_ok & (step.link_sq(zm) <= reach * reach)
             z = torch.where(missed, z + miss_measured_weight * (zm - z), z)
             source = torch.where(missed, SOURCE_MISS_MEASURED, source)
+        rejected = torch.zeros_like(valid)
+        if max_miss_m is not None and mode == "exact":
+            # a ray passing this far beyond the bone's reach: neither the chain nor the joint's own
+            # depth supports the point, no guess (z is the closest point here: |z r - P1| is the miss)
+            reach = length + max_miss_m
+            rejected = valid & (source == SOURCE_CLOSEST_POINT) & (step.link_sq(z) > reach * reach)
+            valid = valid & ~rejected
         if surface_bound:
             # the ToF camera sees the first surface: a joint placed in front of its measured depth
             # would have been seen there, so the chain has drifted and the measurement is the
@@ -681,7 +702,7 @@ def lift_hands(
         z = torch.where(valid, z, nan)
         steps_z.append(z)
         steps_valid.append(valid)
-        steps_source.append(torch.where(valid, source, SOURCE_MISSING))
+        steps_source.append(torch.where(valid, source, torch.where(rejected, SOURCE_REJECTED, SOURCE_MISSING)))
         if bridge_gaps:
             point = joint_rays * z
             grand_point = torch.where(bridged, anchor_point, parent_point)
@@ -818,5 +839,5 @@ __all__ = [
     "estimate_hand_scale",
     "LiftResult", "lift_hands", "estimate_bone_lengths", "joint_angle", "bone_vectors", "SOURCE_NAMES",
     "SOURCE_MISSING", "SOURCE_MEASURED", "SOURCE_CONSTRAINED", "SOURCE_FUSED", "SOURCE_CLOSEST_POINT",
-    "SOURCE_NO_ANGLE", "SOURCE_WRIST_FROM_PALM", "SOURCE_TEMPORAL", "SOURCE_BRIDGED", "SOURCE_SURFACE", "SOURCE_MISS_MEASURED", "PALM_MCP", "MODES",
+    "SOURCE_NO_ANGLE", "SOURCE_WRIST_FROM_PALM", "SOURCE_TEMPORAL", "SOURCE_BRIDGED", "SOURCE_SURFACE", "SOURCE_MISS_MEASURED", "SOURCE_REJECTED", "PALM_MCP", "MODES",
 ]

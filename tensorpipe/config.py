@@ -329,6 +329,15 @@ class ItpConfig:
     #: rest of the chain goes on from there (off where fusion_weight is 0). false: the closest
     #: point on the ray (source "closest_point")
     miss_measured: bool = True
+    #: exact ITP: a joint still on the closest point of its ray after that (its own measured depth
+    #: out of reach or missing) whose ray passes further than its bone length plus this from the
+    #: parent is supported by neither its chain nor its depth: no point (source "rejected"), and its
+    #: children are bridged from the last placed ancestor. A smaller miss is a bone across the ray
+    #: seen through pixel noise or a slightly short bone model (its closest point is mm from the
+    #: truth). The same tolerance as depth_agreement_m: a wrong point is silent downstream, a
+    #: missing one is flagged and bridged (at 0.05 the heavy-noise simulations keep their
+    #: outliers, docs/benchmarks.md). null keeps every closest point
+    max_miss_m: Optional[float] = 0.015
 
     def __post_init__(self) -> None:
         require(self.mode in ("exact", "sweep", "naive"), f"itp.mode must be exact, sweep or naive, got {self.mode!r}")
@@ -342,6 +351,7 @@ class ItpConfig:
                 "wrist_palm_tolerance_m must be >= 0 metres or null")
         require(0 <= self.keypoint_sigma_px <= 20, "keypoint_sigma_px must be within 0..20 pixels")
         require(self.surface_slack_m >= 0, "surface_slack_m must be >= 0 metres")
+        require(self.max_miss_m is None or self.max_miss_m >= 0, "max_miss_m must be >= 0 metres or null")
         require(0 <= self.fusion_weight <= 1, "fusion_weight must be within 0..1")
         require(self.wrist_jump_m > 0, "wrist_jump_m must be positive metres")
         require(0 <= self.gap_fill_max_s <= 2, "gap_fill_max_s must be within 0..2 seconds")

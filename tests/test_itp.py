@@ -19,6 +19,7 @@ from handtraj.kernels.itp import (
     SOURCE_FUSED,
     SOURCE_MEASURED,
     SOURCE_MISSING,
+    SOURCE_REJECTED,
     SOURCE_MISS_MEASURED,
     SOURCE_NO_ANGLE,
     SOURCE_BRIDGED,
@@ -313,6 +314,31 @@ def test_ray_missing_the_sphere_takes_the_closest_point():
     wrist, point = result.points[0], result.points[5]
     ray = point / point[2]
     assert abs(float(torch.dot(point - wrist, ray))) < 1e-9  # perpendicular foot of the wrist on the ray
+
+
+def test_rejected_closest_point_gets_no_point_and_its_children_are_bridged():
+    points, uv, depth, confidence = one_hand()
+    lengths = torch.as_tensor(LENGTHS)
+    uv[6, 0] += 40.0  # a wrong index PIP keypoint: its ray passes centimetres beyond the bone's reach
+    depth[6] = float("nan")  # and no measurement to support it
+    depth[7] = points[7, 2]  # the DIP is visible (one_hand occludes it)
+    limits = angle_limits_tensor(THESIS.hand)
+    kept = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", bridge_gaps=True)
+    assert kept.source[6] == SOURCE_CLOSEST_POINT and kept.valid[6]
+    result = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", bridge_gaps=True,
+                        max_miss_m=0.015)
+    assert result.source[6] == SOURCE_REJECTED and not result.valid[6] and torch.isnan(result.points[6]).all()
+    # the DIP is placed from the MCP (the last placed ancestor) by its own measured depth: exact here
+    assert result.source[7] == SOURCE_BRIDGED and result.valid[7:9].all()
+    assert float(torch.linalg.vector_norm(result.points[7] - points[7])) < 1e-9
+    # everything else is untouched
+    others = [j for j in range(21) if j not in (6, 7, 8)]
+    assert torch.equal(result.points[others], kept.points[others])
+    # the rule needs the exact solve: the sweep has no closest point to reject
+    sweep = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="sweep", max_miss_m=0.015)
+    # a miss within the tolerance keeps its closest point
+    assert lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", max_miss_m=1.0).source[6] == SOURCE_CLOSEST_POINT
+    assert (sweep.source != SOURCE_REJECTED).all()
 
 
 @pytest.mark.parametrize("mode", ["exact", "sweep"])
