@@ -425,7 +425,10 @@ class Arm:
             if not (jumped or limited):
                 continue
             breaks += 1
-            seeds = [q] + [s for s in self._solutions(targets[rows[position]], None) if not self._near_limit(s)]
+            # the track's own answer, moved along its elbow circle away from the range end, and
+            # the arm's other answers there
+            target = targets[rows[position]]
+            seeds = [q, self._refine(q, target)] + [s for s in self._solutions(target, None) if not self._near_limit(s)]
             for seed in seeds:
                 for p, answer in enumerate(self._branch_tracks(targets, rows, position, seed, candidates)):
                     if answer is not None and not any(np.allclose(answer, c, atol=1e-6) for c in candidates[p]):
