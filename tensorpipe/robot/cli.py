@@ -22,6 +22,9 @@ def _describe(report) -> list[str]:
             "feasible after time scaling" if s["feasible_after_time_scaling"] else "NOT feasible")
         lines.append(f"{hand} hand: {verdict}: {s['ok']}/{s['checked']} samples ok "
                      f"(IK {1000 * s['ik_seconds_per_sample']:.2f} ms/sample)")
+        if s["max_target_angular_speed_deg_s"] is not None:
+            lines.append(f"  target: turns up to {s['max_target_angular_speed_deg_s']:.0f} deg/s "
+                         f"(t {s['t_max_target_angular_speed_s']:.2f} s), moves up to {s['max_target_speed_m_s']:.2f} m/s")
         bad = {k: v for k, v in s["counts"].items() if v}
         if bad:
             lines.append("  failing samples: " + ", ".join(f"{k} {v}" for k, v in bad.items()))

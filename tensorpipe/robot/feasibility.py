@@ -85,6 +85,9 @@ class ArmCheck:
         speed_overload, acceleration_overload: ``(N,)`` worst joint rate / limit at each sample.
         timing: the time scaling result (None when not needed or disabled).
         offset_m: ``(3,)`` translation applied to the whole trajectory (placement search).
+        target_rotation_deg, target_distance_m: ``(N - 1,)`` how far the target turns / moves
+            from each sample to the next (NaN unless both are checked): the input's own rates,
+            to tell a demonstration the arm has to be slowed down for from an implausible one.
     """
 
     hand: str
@@ -102,6 +105,8 @@ class ArmCheck:
     offset_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     timing_note: str = ""
     q_path: Optional[np.ndarray] = None  # (N, 7) q with unsolved gaps interpolated (the rates' input)
+    target_rotation_deg: Optional[np.ndarray] = None
+    target_distance_m: Optional[np.ndarray] = None
 
     @property
     def q(self) -> np.ndarray:
@@ -149,6 +154,10 @@ class ArmCheck:
             "scaled_duration_s": None,
             "time_scaling_succeeded": None,
             "ik_seconds_per_sample": self.ik.seconds_per_sample,
+            "ik_track_breaks": self.ik.track_breaks,
+            "max_target_angular_speed_deg_s": _fastest(self.target_rotation_deg, self.t)[0],
+            "t_max_target_angular_speed_s": _fastest(self.target_rotation_deg, self.t)[1],
+            "max_target_speed_m_s": _fastest(self.target_distance_m, self.t)[0],
             "max_ik_position_error_m": float(np.max(self.ik.position_error_m[solved])) if solved.any() else None,
             "max_ik_orientation_error_deg": float(np.max(self.ik.orientation_error_deg[solved])) if solved.any() else None,
             "min_manipulability": float(np.nanmin(self.manipulability)) if np.isfinite(self.manipulability).any() else None,
@@ -217,7 +226,10 @@ def check_arm(trajectory: Trajectory, arm: Arm, config: RobotConfig, offset_m=(0
     step = np.full(n, np.nan)
     step_interval = np.degrees(np.max(np.abs(np.diff(q_path, axis=0)), axis=1))
     step[1:] = np.where(connected, step_interval, np.nan)
-    target_jump = _target_steps(tcp_targets(trajectory, config, offset_m), checked, config)
+    target_rotation, target_distance = _target_steps(tcp_targets(trajectory, config, offset_m), checked)
+    with np.errstate(invalid="ignore"):
+        target_jump = ((target_rotation > config.ik.max_target_rotation_step_deg)
+                       | (target_distance > config.ik.max_target_position_step_m))
     jump = connected & (step_interval > config.ik.max_joint_step_deg)
     flags[1:][jump & ~target_jump] |= BIT["jump"]
     flags[1:][target_jump] |= BIT["target_jump"]
@@ -241,16 +253,27 @@ def check_arm(trajectory: Trajectory, arm: Arm, config: RobotConfig, offset_m=(0
         timing = scale_time(q_path, t, smooth, v_max, a_max, config.time_scaling.max_iterations,
                             config.time_scaling.smoothing_samples, half_window)
     return ArmCheck(trajectory.hand, arm.base, t, checked, flags, ik, manipulability, speed, accel,
-                    step, smooth, timing, np.asarray(offset_m, dtype=float), q_path=q_path)
+                    step, smooth, timing, np.asarray(offset_m, dtype=float), q_path=q_path,
+                    target_rotation_deg=target_rotation, target_distance_m=target_distance)
 
 
-def _target_steps(targets: np.ndarray, checked: np.ndarray, config: RobotConfig) -> np.ndarray:
-    """``(N - 1,)`` bool: interval ``i -> i + 1`` joins two checked samples whose ``(N, 4, 4)``
-    targets differ by more than the configured rotation or translation step."""
+def _target_steps(targets: np.ndarray, checked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(N - 1,)`` degrees and ``(N - 1,)`` metres between the ``(N, 4, 4)`` targets of
+    consecutive samples; NaN unless both are ``checked``."""
     both = checked[1:] & checked[:-1]
     angle = np.degrees(rotation_angle(targets[:-1, :3, :3], targets[1:, :3, :3]))
     distance = np.linalg.norm(np.diff(targets[:, :3, 3], axis=0), axis=1)
-    return both & ((angle > config.ik.max_target_rotation_step_deg) | (distance > config.ik.max_target_position_step_m))
+    return np.where(both, angle, np.nan), np.where(both, distance, np.nan)
+
+
+def _fastest(values: Optional[np.ndarray], t: np.ndarray) -> tuple[Optional[float], Optional[float]]:
+    """The largest of ``(N - 1,)`` per-interval amounts divided by the interval, and when (the
+    interval's start, seconds); ``(None, None)`` if none is known."""
+    if values is None or not np.isfinite(values).any():
+        return None, None
+    rates = values / np.diff(t)
+    worst = int(np.nanargmax(rates))
+    return float(rates[worst]), float(t[worst])
 
 
 def _interpolate_gaps(q: np.ndarray, t: np.ndarray, solved: np.ndarray) -> np.ndarray:

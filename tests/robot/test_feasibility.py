@@ -63,6 +63,8 @@ def test_speed_only_failure_is_fixed_by_time_scaling(robot_config):
     assert check.geometric_failures() == 0
     assert summary["feasible_after_time_scaling"] and summary["time_scaling_succeeded"]
     assert summary["scaled_duration_s"] > 1.5 * summary["duration_s"]  # A7 alone would need 240/135
+    assert summary["max_target_angular_speed_deg_s"] == pytest.approx(240.0, rel=1e-6)  # the input's own rate
+    assert summary["max_target_speed_m_s"] == pytest.approx(0.0, abs=1e-9)
     velocity = np.diff(check.q, axis=0) / np.diff(check.timing.t)[:, None]
     assert np.all(np.abs(velocity) <= robot_config.arm.velocity_limits_rad_s + 1e-9)
 
