@@ -64,10 +64,12 @@ itp:
   temporal_window_frames: 2 # exact: 2nd pass, a root choice without depth evidence prefers the
                             # median depth of the joint in the +-2 neighbouring frames (0 = off)
   bridge_gaps: true         # exact: a joint after a missing one is placed from the last placed
-                            # ancestor when its measured depth is within reach (summed bones)
+                            # ancestor when its measured depth is within reach (summed bones
+                            # + surface_slack_m)
   surface_bound: true       # exact: a joint solved > depth_agreement_m in front of its measured
                             # surface is moved onto it (the camera would have seen it there)
-  surface_slack_m: 0.05     # ... when the measurement is within bone + this of the parent (chain error);
+  surface_slack_m: 0.05     # ... when the measurement is within bone + this of the parent (chain error;
+                            # also the reach of bridge_gaps and miss_measured);
                             # further is the background past the hand (body >= 30 cm behind)
   keypoint_sigma_px: 1.5    # exact: 2D keypoint noise; the measured depth agrees with a root within
                             # depth_agreement_m widened by the root's own depth uncertainty (<= 5 cm)

@@ -83,8 +83,9 @@ the processing pipeline (``itp`` settings, ``tensorpipe.hand.lift_from_config``)
   the joint is moved onto it (9) and the chain goes on from there. (A measurement out of reach is
   the background through a missed pixel and is ignored.)
 - ``bridge_gaps``: a joint whose parent is missing is placed from the last placed ancestor of
-  its finger: it lies on its ray within the summed bone lengths of that ancestor, and its
-  measured depth, when inside that reach (allowing ``depth_agreement_m`` in front), decides (8).
+  its finger: it lies on its ray within the summed bone lengths of that ancestor plus
+  ``surface_slack_m`` (the ancestor's own chain error), and its measured depth, when inside that
+  reach (allowing ``depth_agreement_m`` in front), decides (8).
   Without a usable measured depth it stays missing: no joint is guessed.
 - ``miss_measured_weight``: where the ray misses the sphere of radius ``l`` around the parent
   (rule 6), the closest point on the ray is a guess from a parent that is itself off (the ray can
@@ -397,12 +398,12 @@ def _wrist_from_palm(rays, measured_depth, measured, bone_lengths, agreement):
 
 
 def _bridge(rays: Tensor, anchor: Tensor, reach: Tensor, measured: Tensor, measured_ok: Tensor,
-            agreement: float) -> tuple[Tensor, Tensor]:
+            agreement: float, slack: float) -> tuple[Tensor, Tensor]:
     """A joint whose parent is missing, placed from the last placed ancestor ``anchor``.
 
     The joint lies on its ray within ``reach`` (the summed bone lengths in between, plus
-    ``agreement`` for the anchor's own error) of the anchor: the ray segment ``[near, far]`` where
-    ``|z r - anchor| <= reach + agreement``. Inside it the
+    ``slack`` for the anchor's own error) of the anchor: the ray segment ``[near, far]`` where
+    ``|z r - anchor| <= reach + slack``. Inside it the
     measured depth decides (clamped into the segment, allowing ``agreement`` of measurement error
     in front of it); a depth further in front is an occluder, a depth missing is no evidence:
     then the joint stays missing (no guess). Shapes ``(3, n, M)`` rays/anchor (component first,
@@ -410,7 +411,7 @@ def _bridge(rays: Tensor, anchor: Tensor, reach: Tensor, measured: Tensor, measu
     ``ok (n, M)``."""
     a = (rays * rays).sum(0)
     b = (rays * anchor).sum(0)
-    reach = reach + agreement  # the anchor carries the chain's error too
+    reach = reach + slack  # the anchor carries the chain's error too
     disc = b * b - a * ((anchor * anchor).sum(0) - reach * reach)
     sq = torch.sqrt(torch.clamp(disc, min=0))
     near, far = (b - sq) / a, (b + sq) / a
@@ -515,7 +516,8 @@ def lift_hands(
             measured depth is moved back onto it (source 9) and the chain continues from there
             (False: the thesis' chain, unchecked against the first surface). Only measurements
             within the bone length plus ``surface_slack_m`` (default ``depth_agreement_m``) of the
-            parent count: one further away is the background seen past the hand.
+            parent count: one further away is the background seen past the hand. The same slack
+            widens the reach of ``bridge_gaps`` and ``miss_measured_weight``.
         miss_measured_weight: ``exact``: where the ray misses the bone sphere around the parent
             (source 4) and the joint's valid measured depth lies within the bone length plus
             ``surface_slack_m`` (default ``depth_agreement_m``) of the parent in 3D, the joint moves
@@ -694,7 +696,7 @@ def lift_hands(
             source = torch.where(in_front, SOURCE_SURFACE, source)
         if bridge_gaps:
             reach = anchor_length + length
-            z_bridge, bridged = _bridge(joint_rays, anchor_point, reach, zm, zm_ok, depth_agreement_m)
+            z_bridge, bridged = _bridge(joint_rays, anchor_point, reach, zm, zm_ok, depth_agreement_m, slack)
             bridged &= present_km[joints] & ~parent_valid & anchor_valid
             z = torch.where(bridged, z_bridge, z)
             source = torch.where(bridged, SOURCE_BRIDGED, source)

@@ -304,12 +304,14 @@ class ItpConfig:
     temporal_window_frames: int = 2
     #: exact ITP: a joint whose parent is missing (dropped by the detector, often under occlusion)
     #: is placed from its last placed ancestor when its measured depth is within reach (the summed
-    #: bone lengths): source "bridged". false: a missing joint makes its descendants missing
+    #: bone lengths plus surface_slack_m): source "bridged". false: a missing joint makes its
+    #: descendants missing
     bridge_gaps: bool = True
     #: exact ITP: a joint solved in front of its measured surface (impossible: the ToF camera sees
     #: the first surface) is moved back onto it; the chain has drifted there. false: thesis chain
     surface_bound: bool = True
-    #: ... when the measurement is within the bone length plus this of the parent: the chain's own
+    #: ... when the measurement is within the bone length plus this of the parent (the same reach
+    #: for bridge_gaps and miss_measured): the chain's own
     #: error (a parent a few cm off) is allowed for, a measurement further away is the background
     #: past the hand (the body is >= 30 cm behind the hands in an inspection)
     surface_slack_m: float = 0.05

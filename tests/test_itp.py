@@ -334,10 +334,10 @@ def test_rejected_closest_point_gets_no_point_and_its_children_are_bridged():
     # everything else is untouched
     others = [j for j in range(21) if j not in (6, 7, 8)]
     assert torch.equal(result.points[others], kept.points[others])
-    # the rule needs the exact solve: the sweep has no closest point to reject
-    sweep = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="sweep", max_miss_m=0.015)
     # a miss within the tolerance keeps its closest point
     assert lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", max_miss_m=1.0).source[6] == SOURCE_CLOSEST_POINT
+    # the rule needs the exact solve: the sweep has no closest point to reject
+    sweep = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="sweep", max_miss_m=0.015)
     assert (sweep.source != SOURCE_REJECTED).all()
 
 
@@ -560,6 +560,25 @@ def test_bridge_refuses_an_occluder_in_front_of_the_reach():
     # the tip, measured right, is bridged from joint 5 over both missing joints
     assert (result.source[:, 8] == SOURCE_BRIDGED).all()
     assert torch.linalg.vector_norm(result.points[:, 8] - points[:, 8], dim=-1).max() < 1e-3
+
+
+def test_bridge_reach_allows_the_chain_error_slack():
+    """The anchor's chain is 4 cm short of the truth (a bone model too short for this person, or
+    an ancestor off): the bridged joint's measured depth lies beyond the summed bones plus the
+    15 mm agreement, but within the ``surface_slack_m`` the other reach tests allow for."""
+    truth, measured = visible_hands(10, seed=15)
+    points, uv, depth, confidence = as_inputs(truth, measured)
+    confidence[:, 6] = 0.0  # the index PIP dropped: the DIP is bridged from the MCP
+    limits = angle_limits_tensor(THESIS.hand)
+    lengths = torch.as_tensor(LENGTHS).repeat(len(truth), 1)
+    span = torch.linalg.vector_norm(points[:, 7] - points[:, 5], dim=-1)
+    lengths[:, 6] = span - lengths[:, 7] - 0.04  # summed bones 4 cm short of the MCP-DIP distance
+    assert (lengths[:, 6] > 0).all()
+    tight = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", bridge_gaps=True)
+    assert not tight.valid[:, 7].any()
+    loose = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", bridge_gaps=True, surface_slack_m=0.05)
+    assert (loose.source[:, 7] == SOURCE_BRIDGED).all()
+    assert torch.linalg.vector_norm(loose.points[:, 7] - points[:, 7], dim=-1).max() < 1e-9
 
 
 def test_surface_bound_moves_drifted_joints_behind_the_first_surface(dtype, device):
