@@ -92,6 +92,11 @@ trajectory:
   position_keypoint: 5                # index MCP, rarely occluded (thesis)
   orientation_keypoints: [0, 9, 12]   # (origin o, z target b, plane point c): z = v(o,b), x = v(o,c) x v(o,b)
                                       # thesis' final choice (middle finger); its first was [5, 8, 17]
+  orientation_outlier_window_s: 0.3   # a frame whose orientation disagrees with most valid frames within
+                                      # this window is dropped before resampling (a one-frame flip); 0 = off
+  max_turn_rate_deg_s: 360.0          # ... disagree: differ by more than noise + this rate x dt (a brisk
+                                      # wrist turn; generous for an inspection)
+  orientation_noise_deg: 60.0         # ... two good per-frame estimates differ by less (errors ~15-25 deg each)
 
 resample:                   # uniform clock from the real frame timestamps (not an assumed 15 Hz)
   rate_hz: null             # null: the session's nominal rate

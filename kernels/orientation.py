@@ -231,6 +231,66 @@ def rotation_angle_between(R_a: Tensor, R_b: Tensor) -> Tensor:
     return torch.acos(((trace - 1) / 2).clamp(-1.0, 1.0))
 
 
+def rotation_outliers(
+    R: Tensor,
+    valid: Tensor,
+    t: Tensor,
+    *,
+    window_s: float,
+    max_rate_rad_s: float,
+    noise_rad: float,
+    min_neighbours: int = 2,
+) -> Tensor:
+    """Frames whose rotation disagrees with most of their neighbours in time (a flipped frame).
+
+    A hand cannot turn faster than ``max_rate_rad_s``, so two frames ``dt`` apart differ by at most
+    ``max_rate_rad_s * dt`` plus both estimates' errors (``noise_rad``). A frame is an outlier when
+    it breaks that bound with more than half of the valid frames within ``window_s`` of it, and at
+    least ``min_neighbours`` such frames exist: a single flipped frame breaks it with all of its
+    neighbours, a good frame only with the flipped one. A run of flipped frames longer than half
+    the window cannot be told from a real turn and is kept. The loop runs over window offsets
+    (a handful), never over frames.
+
+    Args:
+        R: ``(*, F, 3, 3)`` rotations over ``F`` frames in time order (NaN where not valid).
+        valid: ``(*, F)`` bool.
+        t: ``(F,)`` seconds, increasing.
+        window_s: neighbours up to this far in time are compared.
+        max_rate_rad_s: the fastest plausible turn, radians per second.
+        noise_rad: the largest angle two good estimates of one rotation can differ by.
+        min_neighbours: fewer comparable neighbours than this: not judged (kept).
+
+    Returns:
+        ``(*, F)`` bool, True where a valid frame is an outlier.
+    """
+    _check_trailing(R, (3, 3), "R")
+    frames = R.shape[-3]
+    if valid.shape != R.shape[:-2]:
+        raise ValueError(f"valid must have shape {tuple(R.shape[:-2])}, got {tuple(valid.shape)}")
+    t = torch.as_tensor(t, dtype=R.dtype, device=R.device)
+    if t.shape != (frames,):
+        raise ValueError(f"t must have shape ({frames},), got {tuple(t.shape)}")
+    valid = valid.to(torch.bool)
+    compared = torch.zeros(valid.shape, dtype=torch.int64, device=R.device)
+    broken = torch.zeros_like(compared)
+    steps = torch.diff(t)
+    if frames < 2 or window_s <= 0:
+        return torch.zeros_like(valid)
+    # the most frames one window can hold (from the shortest frame interval)
+    smallest = float(steps.min()) if steps.numel() else window_s
+    offsets = min(frames - 1, int(window_s / max(smallest, 1e-9)))
+    for k in range(1, offsets + 1):  # frames i and i + k, counted for both
+        dt = t[k:] - t[:-k]  # (F - k,)
+        angle = rotation_angle_between(R[..., :-k, :, :], R[..., k:, :, :])  # (*, F - k)
+        close = valid[..., :-k] & valid[..., k:] & (dt <= window_s)
+        bad = close & ~(angle <= noise_rad + max_rate_rad_s * dt)  # NaN angles count as broken
+        compared[..., :-k] += close
+        compared[..., k:] += close
+        broken[..., :-k] += bad
+        broken[..., k:] += bad
+    return valid & (compared >= min_neighbours) & (2 * broken > compared)
+
+
 def quaternion_multiply(a: Tensor, b: Tensor) -> Tensor:
     """Hamilton product ``a * b`` of ``(*, 4)`` quaternions ``(w, x, y, z)`` (broadcast)."""
     _check_trailing(a, (4,), "a")

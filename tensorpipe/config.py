@@ -368,11 +368,25 @@ class TrajectoryConfig:
     position_keypoint: int = 5
     #: (origin, z-axis target, plane point): z = v(o, b), x = v(o, c) x v(o, b), y = z x x
     orientation_keypoints: tuple[int, int, int] = (0, 9, 12)
+    #: a frame whose orientation disagrees with most of its neighbours within this window (seconds)
+    #: is dropped before resampling: a flipped frame (a wrong keypoint makes the frame turn by
+    #: 150-180 deg for one frame) would otherwise be filtered into a fast swing. 0 = off
+    orientation_outlier_window_s: float = 0.3
+    #: ... two frames dt apart disagree when they differ by more than
+    #: orientation_noise_deg + max_turn_rate_deg_s * dt: the fastest plausible hand turn (a brisk
+    #: wrist rotation, generous for an inspection) ...
+    max_turn_rate_deg_s: float = 360.0
+    #: ... and the largest difference of two good per-frame estimates of one orientation (their
+    #: errors are ~15-25 deg each, docs/benchmarks.md)
+    orientation_noise_deg: float = 60.0
 
     def __post_init__(self) -> None:
         require(0 <= self.position_keypoint < 21, f"position_keypoint must be 0..20, got {self.position_keypoint}")
         require(len(set(self.orientation_keypoints)) == 3 and all(0 <= k < 21 for k in self.orientation_keypoints),
                  f"orientation_keypoints must be 3 different keypoints 0..20, got {self.orientation_keypoints}")
+        require(0 <= self.orientation_outlier_window_s <= 5, "orientation_outlier_window_s must be within 0..5 seconds")
+        require(self.max_turn_rate_deg_s > 0, "max_turn_rate_deg_s must be positive")
+        require(0 < self.orientation_noise_deg < 180, "orientation_noise_deg must be within (0, 180) degrees")
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from handtraj.kernels.orientation import (
     quaternion_sign_continuity,
     quaternion_to_rotation,
     rotation_angle_between,
+    rotation_outliers,
     rotation_to_quaternion,
     rotation_to_rpy,
     rpy_to_rotation,
@@ -162,3 +163,57 @@ def test_sign_continuity_time_first_axis():
     q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
     out = quaternion_sign_continuity(q, torch.ones(3, 2, dtype=torch.bool), dim=0)
     assert bool((out[:, :, 0] > 0).all())
+
+
+def _turning_hand(frames: int, rate_deg_s: float, noise_deg: float, seed: int):
+    """Rotations of a hand turning steadily about a slowly moving axis, 15 fps with timing
+    jitter, plus per-frame estimation noise: ``R (F, 3, 3)``, ``t (F,)``."""
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(rng.uniform(0.05, 0.085, frames))
+    axis = np.stack([np.cos(0.3 * t), np.sin(0.3 * t), np.full_like(t, 0.5)], 1)
+    angle = np.deg2rad(rate_deg_s) * t
+    truth = Rotation.from_rotvec(axis / np.linalg.norm(axis, axis=1, keepdims=True) * angle[:, None])
+    noise = Rotation.from_rotvec(rng.normal(size=(frames, 3)) * np.deg2rad(noise_deg) / math.sqrt(3))
+    return (noise * truth).as_matrix(), t
+
+
+OUTLIER_SETTINGS = dict(window_s=0.3, max_rate_rad_s=math.radians(360), noise_rad=math.radians(60))
+
+
+def test_rotation_outliers_finds_flipped_frames_only(device, dtype):
+    R, t = _turning_hand(150, rate_deg_s=90, noise_deg=12, seed=3)
+    flipped = [20, 21, 70, 121]  # one two-frame run and two single frames
+    R[flipped] = R[flipped] @ Rotation.from_euler("x", 170, degrees=True).as_matrix()
+    valid = np.ones(150, dtype=bool)
+    valid[115:121] = False  # frame 121 starts a run after a gap: judged by its later neighbours
+    R[~valid] = np.nan
+    out = rotation_outliers(torch.tensor(R, dtype=dtype, device=device), torch.tensor(valid, device=device),
+                            torch.tensor(t, dtype=dtype, device=device), **OUTLIER_SETTINGS)
+    assert out.device.type == torch.device(device).type
+    assert sorted(np.flatnonzero(out.cpu().numpy()).tolist()) == flipped
+
+
+def test_rotation_outliers_keep_a_fast_real_turn_and_long_runs():
+    R, t = _turning_hand(120, rate_deg_s=300, noise_deg=12, seed=4)  # fast but below 360 deg/s
+    valid = torch.ones(120, dtype=torch.bool)
+    assert not rotation_outliers(torch.tensor(R), valid, torch.tensor(t), **OUTLIER_SETTINGS).any()
+    # a flipped run as long as the window cannot be told from a real turn: kept, not guessed
+    R[40:46] = R[40:46] @ Rotation.from_euler("y", 170, degrees=True).as_matrix()
+    out = rotation_outliers(torch.tensor(R), valid, torch.tensor(t), **OUTLIER_SETTINGS)
+    assert not out[40:46].all()
+
+
+def test_rotation_outliers_batch_and_sparse_frames():
+    R, t = _turning_hand(60, rate_deg_s=60, noise_deg=5, seed=5)
+    R[30] = R[30] @ Rotation.from_euler("z", 175, degrees=True).as_matrix()
+    both = torch.tensor(np.stack([R, R]))  # (2 hands, F, 3, 3)
+    valid = torch.ones(2, 60, dtype=torch.bool)
+    valid[1, 25:30] = False
+    valid[1, 31:36] = False  # hand 1: frame 30 has no neighbour within the window: not judged
+    out = rotation_outliers(both, valid, torch.tensor(t), **OUTLIER_SETTINGS)
+    assert out[0].nonzero().flatten().tolist() == [30]
+    assert not out[1].any()
+    with pytest.raises(ValueError, match="valid"):
+        rotation_outliers(both, valid[0], torch.tensor(t), **OUTLIER_SETTINGS)
+    with pytest.raises(ValueError, match="t must"):
+        rotation_outliers(both, valid, torch.tensor(t[:-1]), **OUTLIER_SETTINGS)

@@ -31,6 +31,7 @@ Python API for tensors (no files): :func:`lift_keypoints` (``[F, 2, 21, 3]`` key
 from __future__ import annotations
 
 import logging
+import math
 import platform
 import time
 import warnings
@@ -54,6 +55,7 @@ from handtraj.kernels.orientation import (
     quaternion_sign_continuity,
     quaternion_to_rotation,
     rotation_to_quaternion,
+    rotation_outliers,
     rotation_to_rpy,
 )
 from handtraj.kernels.resample import bracket, resample_positions, resample_rotations, segments, uniform_clock
@@ -146,6 +148,7 @@ class TrajectoryStages:
     uniform: Trajectories
     filtered: Trajectories
     output: Trajectories
+    orientation_outliers: Tensor | None = None  # (F, 2) frames dropped as orientation outliers
 
 
 @dataclass
@@ -438,7 +441,16 @@ def trajectories_from_keypoints(
     k = cfg.trajectory.position_keypoint
     raw_position = points[:, :, k]
     raw_rotation, rotation_valid = frames_from_keypoints(points, cfg.trajectory.orientation_keypoints)
-    raw_valid = valid[:, :, k] & rotation_valid & torch.isfinite(raw_position).all(-1)
+    outliers = torch.zeros_like(rotation_valid)
+    if cfg.trajectory.orientation_outlier_window_s > 0:
+        # a flipped frame (one wrong keypoint turns the frame by 150-180 deg) would be filtered into a swing
+        outliers = rotation_outliers(
+            raw_rotation.movedim(0, 1), rotation_valid.movedim(0, 1), t_src.to(dtype=dtype, device=device),
+            window_s=cfg.trajectory.orientation_outlier_window_s,
+            max_rate_rad_s=math.radians(cfg.trajectory.max_turn_rate_deg_s),
+            noise_rad=math.radians(cfg.trajectory.orientation_noise_deg),
+        ).movedim(0, 1)
+    raw_valid = valid[:, :, k] & rotation_valid & ~outliers & torch.isfinite(raw_position).all(-1)
     # sign-continuous before anything interpolates or filters them (q and -q are one rotation)
     raw_quaternion = quaternion_sign_continuity(rotation_to_quaternion(raw_rotation), raw_valid, dim=0)
 
@@ -477,7 +489,7 @@ def trajectories_from_keypoints(
         quaternion_o = quaternion_multiply(quaternion_t, quaternion_o)
         frame = cfg.output.frame_name
     output = _finish(out_clock, position_o, quaternion_o, valid_o, interp_o, frame, out_rate)
-    return TrajectoryStages(raw_position, raw_rotation, raw_valid, uniform, filtered, output)
+    return TrajectoryStages(raw_position, raw_rotation, raw_valid, uniform, filtered, output, outliers)
 
 
 # ---------------------------------------------------------------------------- whole command
@@ -613,6 +625,7 @@ def _counts(stages: TrajectoryStages, keypoints2d: Tensor, lifted: LiftedKeypoin
             "frames_detected": int(present[:, h].sum()),
             "frames_valid": int(stages.raw_valid[:, h].sum()),
             "frames_invalid": int((~stages.raw_valid[:, h]).sum()),
+            "frames_orientation_outliers": 0 if stages.orientation_outliers is None else int(stages.orientation_outliers[:, h].sum()),
             "samples": int(valid.numel()),
             "samples_valid": int(valid.sum()),
             "samples_interpolated": int(interp.sum()),

@@ -145,6 +145,31 @@ def test_trajectories_exact_on_clean_keypoints(scene):
     assert float(angle[inner].max()) < math.radians(2)
 
 
+def test_flipped_orientation_frame_is_dropped_before_filtering(scene):
+    """One wrong keypoint 12 (turned half a turn about the 0-9 axis) flips that frame's
+    orientation by 180 deg. Kept, the zero-phase filter spreads it into a swing of tens of degrees
+    over its neighbours; dropped as an outlier, the frame is interpolated and the output stays on
+    the true motion."""
+    points = torch.from_numpy(scene.points).clone()
+    f = 22
+    wrist, mcp, tip = points[f, 0, 0], points[f, 0, 9], points[f, 0, 12]
+    axis = (mcp - wrist) / torch.linalg.vector_norm(mcp - wrist)
+    along = wrist + axis * torch.dot(tip - wrist, axis)
+    points[f, 0, 12] = 2 * along - tip  # the tip mirrored through the 0-9 axis
+    valid = torch.ones(points.shape[:-1], dtype=torch.bool)
+    kept_cfg = load_processing_config(overrides={"trajectory": {"orientation_outlier_window_s": 0.0}})
+    stages = trajectories_from_keypoints(points, valid, scene.t)
+    kept = trajectories_from_keypoints(points, valid, scene.t, kept_cfg)
+    assert stages.orientation_outliers.nonzero().tolist() == [[f, 0]]
+    assert not stages.raw_valid[f, 0] and kept.raw_valid[f, 0]
+    truth = truth_trajectory(scene, stages.output.t)
+    inner = slice(50, -50)
+    error = rotation_angle_between(stages.output.rotation[inner, 0], truth.rotation[inner, 0])
+    error_kept = rotation_angle_between(kept.output.rotation[inner, 0], truth.rotation[inner, 0])
+    assert float(error.max()) < math.radians(3)
+    assert float(error_kept.max()) > math.radians(10)
+
+
 def test_thesis_fixed_rate_assumption(scene):
     """Real timestamps vs the thesis' assumed 15 Hz: with jittered frames, assuming a fixed rate
     misplaces samples in time; the resampler puts them where they were recorded."""
