@@ -82,6 +82,10 @@ itp:
                             # parent, is combined with it like a fused root (fusion_weight of the way)
                             # and the children are placed from there (re-anchored on the joint's surface);
                             # off where fusion_weight is 0
+  inside_weight: 0.5        # exact: a measured depth between the two roots (inside the bone sphere),
+                            # agreeing with neither, is the joint's surface with the chain drifted or an
+                            # occluder just in front: the root moves this fraction of the way to it
+                            # (source "inside"; 0.5 weighs the two equally; 0 = off)
   max_miss_m: 0.015         # exact: a joint still on the closest point after that (own depth out of reach
                             # or missing) whose ray passes further than bone + this from the parent is
                             # supported by neither chain nor depth: no point (source "rejected"), children

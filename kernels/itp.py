@@ -34,6 +34,8 @@ Source codes (``LiftResult.source``, ``int8``, also written to ``keypoints3d.npz
                                depth is within reach of the parent (bone + slack): moved towards it
 11  ``SOURCE_REJECTED``        ``exact``, ``max_miss_m``: no point (``valid`` False); the ray missed
                                the bone sphere by more than that and no measurement supported it
+12  ``SOURCE_INSIDE``          ``exact``, ``inside_weight``: the measured depth lies between the two
+                               roots (agreeing with neither): the root moved towards it
 ==  =========================  ==============================================================
 
 Fallback rules (the thesis has none):
@@ -97,6 +99,14 @@ the processing pipeline (``itp`` settings, ``tensorpipe.hand.lift_from_config``)
   fraction of the way from the closest point to it (10), like a fused root (the pipeline uses
   ``fusion_weight``: the same two independent estimates), and the chain goes on from there, so
   the children are re-anchored on the joint's own surface instead of inheriting the guess.
+- ``inside_weight``: where a constrained root (2 or 7) was chosen although the joint's valid
+  measured depth lies between the two roots (the measured point is inside the sphere of radius
+  ``l`` around the parent), the measurement is either the joint's own surface and the chain has
+  drifted (the parent or the bone length is off, so the bone looks short) or an occluder just in
+  front of the joint (then the truth lies between it and the root); the root moves that fraction
+  of the way to the measured depth (12) and the chain goes on from there. Not on the wrist->first
+  links: their palm-long bones (7-9 cm) put nearly every occluder in front, such as the folded
+  fingers over the knuckles, inside the sphere.
 - ``max_miss_m``: a joint still on the closest point after that (rule 6, source 4: its ray
   misses the bone sphere and its own measurement is out of reach or missing) whose ray passes
   further than ``bone + max_miss_m`` from the parent contradicts both its chain and its depth; it
@@ -130,6 +140,7 @@ SOURCE_BRIDGED = 8
 SOURCE_SURFACE = 9
 SOURCE_MISS_MEASURED = 10
 SOURCE_REJECTED = 11
+SOURCE_INSIDE = 12
 
 SOURCE_NAMES = {
     SOURCE_MISSING: "missing",
@@ -144,6 +155,7 @@ SOURCE_NAMES = {
     SOURCE_SURFACE: "surface_bound",
     SOURCE_MISS_MEASURED: "miss_measured",
     SOURCE_REJECTED: "rejected",
+    SOURCE_INSIDE: "inside",
 }
 
 # The batched chain walk relies on this layout: chain step p of every finger is keypoints 1+p::4.
@@ -473,6 +485,7 @@ def lift_hands(
     pixel_sigma_px: float = 0.0,
     miss_measured_weight: float = 0.0,
     max_miss_m: float | None = None,
+    inside_weight: float = 0.0,
 ) -> LiftResult:
     """2D hand keypoints + depth to 3D joints (thesis ITP), for any batch of hands.
 
@@ -523,6 +536,9 @@ def lift_hands(
             ``surface_slack_m`` (default ``depth_agreement_m``) of the parent in 3D, the joint moves
             this fraction of the way from the closest point to the measured depth (source 10) and
             its children are placed from there (0: off, the closest point; 1: the measurement).
+        inside_weight: ``exact``: where a constrained root was chosen and the joint's valid measured
+            depth lies between the two roots, the joint moves this fraction of the way from the
+            root to the measurement (source 12), from the first joint on. 0: off.
         max_miss_m: ``exact``: a joint left on the closest point of its ray (source 4, after
             ``miss_measured_weight``) whose ray passes further than its bone length plus this from
             the parent gets no point instead (source 11, ``valid`` False). None: always kept.
@@ -670,6 +686,15 @@ def lift_hands(
             # a fused root agrees with an independent measurement: combine the two estimates
             z = torch.where(source == SOURCE_FUSED, z + fusion_weight * (zm - z), z)
         valid = present_km[joints] & parent_valid & torch.isfinite(z)
+        if inside_weight > 0 and mode == "exact" and position > 0:
+            # the measured point lies inside the bone's sphere, between the two roots and agreeing
+            # with neither: the joint's own surface with the chain drifted (parent or bone off) or
+            # an occluder just in front; meet it that fraction of the way (not on the palm-long
+            # wrist links, whose spheres hold the folded fingers in front of the knuckles)
+            constrained = (source == SOURCE_CONSTRAINED) | (source == SOURCE_TEMPORAL)
+            inside = valid & constrained & zm_ok & (step.link_sq(zm) < length * length)
+            z = torch.where(inside, z + inside_weight * (zm - z), z)
+            source = torch.where(inside, SOURCE_INSIDE, source)
         slack = depth_agreement_m if surface_slack_m is None else surface_slack_m
         if miss_measured_weight > 0 and mode == "exact":
             # the closest point is a guess from a wrong parent or a foreshortened noisy bone; the
@@ -841,5 +866,5 @@ __all__ = [
     "estimate_hand_scale",
     "LiftResult", "lift_hands", "estimate_bone_lengths", "joint_angle", "bone_vectors", "SOURCE_NAMES",
     "SOURCE_MISSING", "SOURCE_MEASURED", "SOURCE_CONSTRAINED", "SOURCE_FUSED", "SOURCE_CLOSEST_POINT",
-    "SOURCE_NO_ANGLE", "SOURCE_WRIST_FROM_PALM", "SOURCE_TEMPORAL", "SOURCE_BRIDGED", "SOURCE_SURFACE", "SOURCE_MISS_MEASURED", "SOURCE_REJECTED", "PALM_MCP", "MODES",
+    "SOURCE_NO_ANGLE", "SOURCE_WRIST_FROM_PALM", "SOURCE_TEMPORAL", "SOURCE_BRIDGED", "SOURCE_SURFACE", "SOURCE_MISS_MEASURED", "SOURCE_REJECTED", "SOURCE_INSIDE", "PALM_MCP", "MODES",
 ]

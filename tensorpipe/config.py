@@ -340,6 +340,14 @@ class ItpConfig:
     #: missing one is flagged and bridged (at 0.05 the heavy-noise simulations keep their
     #: outliers, docs/benchmarks.md). null keeps every closest point
     max_miss_m: Optional[float] = 0.015
+    #: exact ITP: a valid measured depth that lies between the two roots (inside the bone's
+    #: sphere around the parent) and agrees with neither is the joint's own surface with the chain
+    #: drifted (parent or bone length off) or an occluder just in front of the joint; one frame
+    #: cannot tell them apart, so the constrained root moves this fraction of the way to it
+    #: (source "inside"; 0.5: the two weighed equally). Not on the wrist->MCP links (palm-long
+    #: bones: the folded fingers in front of the knuckles lie inside their sphere). 0: the root
+    #: stands (source "constrained")
+    inside_weight: float = 0.5
 
     def __post_init__(self) -> None:
         require(self.mode in ("exact", "sweep", "naive"), f"itp.mode must be exact, sweep or naive, got {self.mode!r}")
@@ -355,6 +363,7 @@ class ItpConfig:
         require(self.surface_slack_m >= 0, "surface_slack_m must be >= 0 metres")
         require(self.max_miss_m is None or self.max_miss_m >= 0, "max_miss_m must be >= 0 metres or null")
         require(0 <= self.fusion_weight <= 1, "fusion_weight must be within 0..1")
+        require(0 <= self.inside_weight <= 1, "inside_weight must be within 0..1")
         require(self.wrist_jump_m > 0, "wrist_jump_m must be positive metres")
         require(0 <= self.gap_fill_max_s <= 2, "gap_fill_max_s must be within 0..2 seconds")
         require(0 < self.gap_fill_confidence_scale <= 1, "gap_fill_confidence_scale must be in (0, 1]")

@@ -154,6 +154,7 @@ def lift_from_config(
         pixel_sigma_px=itp.keypoint_sigma_px if exact else 0.0,
         miss_measured_weight=itp.fusion_weight if itp.miss_measured and exact else 0.0,
         max_miss_m=itp.max_miss_m if exact else None,
+        inside_weight=itp.inside_weight if exact else 0.0,
         sweep_step_m=itp.sweep_step_m,
         angle_margin_rad=math.radians(itp.angle_margin_deg),
         min_confidence=itp.min_confidence,

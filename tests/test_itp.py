@@ -20,6 +20,7 @@ from handtraj.kernels.itp import (
     SOURCE_MEASURED,
     SOURCE_MISSING,
     SOURCE_REJECTED,
+    SOURCE_INSIDE,
     SOURCE_MISS_MEASURED,
     SOURCE_NO_ANGLE,
     SOURCE_BRIDGED,
@@ -560,6 +561,33 @@ def test_bridge_refuses_an_occluder_in_front_of_the_reach():
     # the tip, measured right, is bridged from joint 5 over both missing joints
     assert (result.source[:, 8] == SOURCE_BRIDGED).all()
     assert torch.linalg.vector_norm(result.points[:, 8] - points[:, 8], dim=-1).max() < 1e-3
+
+
+def test_measured_depth_between_the_roots_pulls_the_root_towards_it():
+    """The index PIP is measured between its two roots, far from both (an occluder just in front,
+    or the skin seen from a chain that drifted): the measured point is inside the bone's sphere,
+    agrees with neither root, and the root moves inside_weight of the way to it; the rest of the
+    finger is placed from there."""
+    points, uv, depth, confidence = one_hand()
+    limits = angle_limits_tensor(THESIS.hand)
+    lengths = torch.as_tensor(LENGTHS)
+    ray = points[6] / points[6, 2]
+    # the two roots of |z ray - P5| = l: the truth and its mirror through the ray's closest point
+    middle = float(torch.dot(ray, points[5]) / torch.dot(ray, ray))
+    assert abs(float(points[6, 2]) - middle) > 0.02  # far enough from both for no agreement
+    depth[6] = (points[6, 2] + middle) / 2  # between the truth and the middle of the roots
+    plain = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact")
+    assert plain.source[6] == SOURCE_CONSTRAINED
+    assert torch.linalg.vector_norm(plain.points[6] - points[6]) < 1e-9  # the angle test picked the truth
+    for weight in (0.5, 1.0):
+        moved = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", inside_weight=weight)
+        assert moved.source[6] == SOURCE_INSIDE
+        assert abs(float(moved.points[6, 2] - (points[6, 2] + weight * (depth[6] - points[6, 2])))) < 1e-9
+        assert moved.valid[7:9].all()
+        assert torch.equal(moved.points[:6], plain.points[:6])
+    # a measured depth outside the roots (the background past the finger) is no such evidence
+    depth[6] = points[6, 2] + 0.3
+    assert lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", inside_weight=0.5).source[6] != SOURCE_INSIDE
 
 
 def test_bridge_reach_allows_the_chain_error_slack():
