@@ -14,10 +14,17 @@ from .export import EXPORTS, export_report
 from .trajectory import TrajectoryError, read_processing_output
 
 
+#: failures that depend on where the demonstration sits relative to the arms' bases
+PLACEABLE = ("unreachable", "joint_limit", "singularity", "jump")
+
+
 def _describe(report) -> list[str]:
     lines = []
+    stuck = []  # hands that time scaling cannot save and a placement might
     for hand, check in report.arms.items():
         s = check.summary()
+        if not s["feasible_after_time_scaling"] and any(s["counts"].get(reason) for reason in PLACEABLE):
+            stuck.append(hand)
         verdict = "FEASIBLE" if s["feasible"] else (
             "feasible after time scaling" if s["feasible_after_time_scaling"] else "NOT feasible")
         lines.append(f"{hand} hand: {verdict}: {s['ok']}/{s['checked']} samples ok "
@@ -47,6 +54,9 @@ def _describe(report) -> list[str]:
         p = report.placement
         found = f"offset {p['offset_m']} m" if p["found"] else f"no feasible translation found, {p['stopped']}"
         lines.append(f"placement: {found} ({p['candidates_screened']} candidates, {p['seconds']:.1f} s)")
+    elif stuck:
+        lines.append(f"hint: {', '.join(stuck)} fails on reach or joint ranges; `--place` searches a translation "
+                     "of the demonstration relative to the bases that the arms can follow")
     return lines
 
 

@@ -67,3 +67,13 @@ def test_reader_keeps_going_past_a_bad_row(tmp_path):
     trajectory = read_processing_output(folder)["left"]
     assert trajectory.bad_rows == [3]
     assert trajectory.valid.tolist() == [True, False]  # bad row dropped (no time), valid=0 kept as invalid
+
+
+def test_robot_command_points_to_placement_when_reach_fails(tmp_path):
+    far = write_output_folder(tmp_path / "far", {"right": gentle_trajectory(centre=(-0.25, 0.1, 3.5))})
+    result = CliRunner().invoke(cli, ["robot", str(far)])
+    assert result.exit_code == 0, result.output
+    assert "right hand: NOT feasible" in result.output and "unreachable" in result.output
+    assert "hint: right fails on reach or joint ranges; `--place`" in result.output
+    near = write_output_folder(tmp_path / "near", {"right": gentle_trajectory(centre=(-0.25, 0.1, 1.2))})
+    assert "hint:" not in CliRunner().invoke(cli, ["robot", str(near)]).output
