@@ -34,8 +34,16 @@ clock:
   candidate_separation_s: 0.5   # residual minima closer than this are one candidate (noise wiggles)
   interval_tolerance: 0.02  # report the interval of offsets scoring within 2 % of the best ...
   max_interval_s: 0.5       # ... and warn when it is wider than this (slow movement, noisy trajectory)
+  lever: true               # registration: where the truth has an orientation (segment or hand
+                            # markers), its position marker is a point on the back of the hand a
+                            # constant lever (estimated, hand frame) from the joint we track; without
+                            # it every turn of the hand is a residual the fit trades against the clock
+  lever_prior_m: 0.03       # registration: prior SD of each lever component (a marker 1-3 cm from
+                            # the joint centre, thesis Figure 57); a hand that hardly turns keeps ~0
+  refine_step_s: 0.002      # registration: the best candidate refined on this grid over one candidate
+                            # step either side, same cost, truth interpolated (null: parabola only)
   smoothing_s: 0.1          # moving average over the speeds (differentiation amplifies jitter)
-  refine: true              # polish the lag by minimising the registered position RMSE (both methods)
+  refine: true              # speed: polish the lag by minimising the registered position RMSE
   refine_window_s: 0.1
   ranks: true               # speed: correlate speed ranks (Spearman): a few outlier jumps cannot dominate
   ambiguity_margin: 0.1     # speed: warn when a second peak scores within this of the best (periodic

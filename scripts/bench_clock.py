@@ -3,9 +3,10 @@
 Every setting (movement x seed x moving hands, 12-15 s) is simulated with ``simulate_session``,
 processed with ``run_process`` (default settings, from the session's OpenPose JSON), and the
 offset ``t_truth = t_ours + offset`` is estimated from the output and the simulated Vicon export
-by both methods in the same run, each followed by the same RMSE polish ``evaluate`` applies:
+by both methods in the same run, as ``evaluate`` runs them:
 
-- old: speed cross-correlation (masked, ranks, pooled over hands; ``clock.method: speed``);
+- old: speed cross-correlation (masked, ranks, pooled over hands; ``clock.method: speed``),
+  polished by minimising the registered position RMSE;
 - new: every offset on a 1 / rate_hz grid scored by the trimmed residual of one rigid
   registration of both hands' 3D positions (``clock.method: registration``).
 
@@ -14,6 +15,11 @@ seeds, ``--offsets``); the estimators know only the search range (``clock.max_of
 
     .venv/bin/python scripts/bench_clock.py                       # 18 settings, ~2.5 min on 2 cores
     .venv/bin/python scripts/bench_clock.py --seeds 0 1 2 --work /tmp/clock   # keep the sessions
+    .venv/bin/python scripts/bench_clock.py --work /tmp/clock --set clock.lever=false   # a variant of "new"
+
+The new estimator models the Vicon marker as a point on the hand a constant lever from the joint
+our trajectory tracks (``clock.lever``, using the truth's orientation) and refines the best
+candidate on a 2 ms grid (``clock.refine_step_s``); ``--set`` switches them for comparison.
 """
 
 from __future__ import annotations
@@ -51,12 +57,32 @@ def make_session(work: Path, motion: str, seed: int, hands: int, duration: float
     return out, session / "ground_truth" / "vicon.csv", true_offset
 
 
-def estimate(out: Path, vicon: Path, method: str) -> tuple[float, list[str], float]:
-    """Offset, warnings and seconds taken by ``evaluate_output`` with ``clock.method = method``."""
+def parse_settings(items: list[str]) -> dict:
+    """``["clock.lever=false", ...]`` to a nested override mapping (values read as YAML)."""
+    import yaml
+
+    overrides: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set expects KEY=VALUE, got {item!r}")
+        *parents, leaf = key.split(".")
+        node = overrides
+        for parent in parents:
+            node = node.setdefault(parent, {})
+        node[leaf] = yaml.safe_load(value)
+    return overrides
+
+
+def estimate(out: Path, vicon: Path, method: str, overrides: dict | None = None) -> tuple[float, list[str], float]:
+    """Offset, warnings and seconds taken by ``evaluate_output`` with ``clock.method = method``
+    (and ``overrides`` laid over the settings)."""
     from handtraj.tensorpipe.evaluate.config import load_evaluate_config
     from handtraj.tensorpipe.evaluate.evaluation import evaluate_output
 
-    config = load_evaluate_config(overrides={"clock": {"method": method}})
+    settings = {**(overrides or {})}
+    settings["clock"] = {**settings.get("clock", {}), "method": method}
+    config = load_evaluate_config(overrides=settings)
     started = time.perf_counter()
     report = evaluate_output(out, vicon, config=config, plots_dir=False, write=False)
     return report["clock"]["offset_s"], report["warnings"], time.perf_counter() - started
@@ -72,12 +98,15 @@ def main() -> None:
     parser.add_argument("--offsets", nargs="+", type=float, default=[1.737, 0.6, 4.3],
                         help="true clock offsets (Vicon minus camera, s), one per seed in turn")
     parser.add_argument("--work", type=Path, default=None, help="keep (and reuse) the sessions here")
+    parser.add_argument("--set", dest="settings", nargs="+", default=[], metavar="KEY=VALUE",
+                        help="evaluate settings for the new estimator, e.g. clock.lever=false clock.refine_step_s=null")
     args = parser.parse_args()
+    overrides = parse_settings(args.settings)
     torch.set_num_threads(1)
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_clock_"))
     work.mkdir(parents=True, exist_ok=True)
     print(f"machine: {describe_machine()}")
-    print(f"sessions in {work}; success = |error| < {SUCCESS_S * 1000:.0f} ms\n")
+    print(f"sessions in {work}; success = |error| < {SUCCESS_S * 1000:.0f} ms; new with {args.settings or 'defaults'}\n")
     header = f"{'motion':9} {'seed':>4} {'hands':>5} {'dur s':>5} {'true s':>7} | {'old s':>7} {'err ms':>8} | " \
              f"{'new s':>7} {'err ms':>8} {'new t s':>7} | new warnings"
     print(header)
@@ -91,7 +120,7 @@ def main() -> None:
         out, vicon, true_offset = make_session(work, motion, seed, hands, duration, clock_offset)
         row = {}
         for method in ("speed", "registration"):
-            offset, warnings, seconds = estimate(out, vicon, method)
+            offset, warnings, seconds = estimate(out, vicon, method, overrides if method == "registration" else None)
             errors[method].append(offset - true_offset)
             times[method].append(seconds)
             row[method] = (offset, warnings)
@@ -105,6 +134,7 @@ def main() -> None:
         e = np.abs(np.array(errors[method]))
         ok = e < SUCCESS_S
         print(f"{label:30} success {ok.sum()}/{len(e)} ({ok.mean():.0%}), median |error| {np.median(e) * 1000:.1f} ms, "
+              f"max {e.max() * 1000:.1f} ms, "
               f"median |error| of successes {np.median(e[ok]) * 1000 if ok.any() else float('nan'):.1f} ms, "
               f"evaluate time median {np.median(times[method]):.2f} s")
 

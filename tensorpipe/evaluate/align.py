@@ -95,6 +95,40 @@ def resample_rotations(times: np.ndarray, rotations: np.ndarray, query: np.ndarr
     return out, ok
 
 
+def continuous_quaternions(rotations: np.ndarray) -> np.ndarray:
+    """``(N, 3, 3)`` rotations (NaN = missing) to ``(N, 4)`` unit quaternions ``x y z w`` (scipy
+    order), each on the hemisphere of the previous valid one, so that linear interpolation between
+    neighbours is a normalised lerp (nlerp) of the short way round; NaN rows stay NaN."""
+    out = np.full((len(rotations), 4), np.nan)
+    valid = np.isfinite(rotations).all(axis=(1, 2))
+    if valid.any():
+        q = Rotation.from_matrix(rotations[valid]).as_quat()
+        flips = np.concatenate([[False], np.einsum("ij,ij->i", q[1:], q[:-1]) < 0])
+        q *= np.where(np.cumsum(flips) % 2 == 1, -1.0, 1.0)[:, None]
+        out[valid] = q
+    return out
+
+
+def resample_rotations_nlerp(times: np.ndarray, quaternions: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations at ``query`` by nlerp between bracketing valid samples (never across a gap).
+
+    Within one sample interval of a densely sampled truth (60 Hz) nlerp and slerp differ by far
+    less than a marker's noise, and nlerp is a few array operations for every candidate offset
+    (scipy's slerp is ~100x slower on the 10^6 queries of a search).
+
+    Args:
+        times: ``(N,)`` s; quaternions: ``(N, 4)`` from :func:`continuous_quaternions`; query: ``(M,)`` s.
+
+    Returns:
+        ``(M, 3, 3)`` rotation matrices (NaN where not valid) and ``(M,)`` bool valid.
+    """
+    q, ok = resample_positions(times, quaternions, query)
+    out = np.full((len(query), 3, 3), np.nan)
+    if ok.any():
+        out[ok] = Rotation.from_quat(q[ok]).as_matrix()  # from_quat normalises
+    return out, ok
+
+
 # ---------------------------------------------------------------------------- clock
 @dataclass
 class OffsetEstimate:
@@ -314,38 +348,148 @@ class RegisteredOffsetEstimate:
         return 1.0 - best[0][1] / best[1][1]
 
 
-def batched_rigid_residuals(source: np.ndarray, target: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    """Residuals of the weighted least-squares rigid fit ``target ~ R source + t`` (Kabsch),
-    one fit per candidate, all candidates at once.
+#: alternations of the lever fit from zero levers (the levers are small against the movement)
+LEVER_ITERATIONS = 4
+
+
+def _weighted_sum(weight: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``(C, K)`` sums ``sum_n weight[c, n] values[c, n, :]`` of ``(C, N)`` weights and ``(C, N, K)``
+    values (a batched matrix product: far faster than the equivalent einsum)."""
+    return (weight[:, None, :] @ values)[:, 0]
+
+
+def _weighted_kabsch(source: np.ndarray, target: np.ndarray, weight: np.ndarray,
+                     with_scale: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least-squares rigid fit ``target ~ R source + t`` per candidate (Kabsch), or the
+    similarity ``target ~ s R source + t`` (Umeyama) with ``with_scale``.
 
     Args:
-        source: ``(N, 3)`` points shared by every candidate (e.g. our positions, camera frame).
-        target: ``(C, N, 3)`` their partners under each of ``C`` candidates (finite where weighted).
-        weight: ``(C, N)`` >= 0 (0 = not paired).
+        source: ``(N, 3)``; target: ``(C, N, 3)`` (finite where weighted); weight: ``(C, N)`` >= 0.
 
     Returns:
-        ``(C, N)`` distances ``|R_c source_n + t_c - target_cn|`` (target units), NaN where the
-        candidate has fewer than 3 weighted pairs.
+        ``s R`` ``(C, 3, 3)`` (proper rotations times the scale) and ``t`` ``(C, 3)`` (target units).
     """
-    total = weight.sum(axis=1)
-    safe = np.maximum(total, 1e-300)[:, None]
+    safe = np.maximum(weight.sum(axis=1), 1e-300)[:, None]
     target = np.where(weight[..., None] > 0, target, 0.0)
     mu_s = weight @ source / safe  # (C, 3)
-    mu_t = np.einsum("cn,cnk->ck", weight, target) / safe
+    mu_t = _weighted_sum(weight, target) / safe
     xs = source[None] - mu_s[:, None]  # (C, N, 3)
     xt = target - mu_t[:, None]
-    H = np.einsum("cni,cnj->cij", xs * weight[..., None], xt)  # sum w xs^T xt
+    H = np.swapaxes(xs * weight[..., None], 1, 2) @ xt  # sum w xs^T xt
     U, _, Vt = np.linalg.svd(H)
     V = np.swapaxes(Vt, 1, 2)
     sign = np.sign(np.linalg.det(V @ np.swapaxes(U, 1, 2)))
     V[:, :, 2] *= np.where(sign == 0, 1.0, sign)[:, None]  # proper rotation (no reflection)
     R = V @ np.swapaxes(U, 1, 2)  # xt ~ R xs
-    residual = np.linalg.norm(np.einsum("cij,cnj->cni", R, xs) - xt, axis=2)
-    return np.where((total >= 3)[:, None], residual, np.nan)
+    if with_scale:  # Umeyama: s = sum w xt . R xs / sum w |xs|^2
+        spread = np.maximum((weight[..., None] * xs * xs).sum(axis=(1, 2)), 1e-300)
+        R = R * ((xt * weight[..., None] * (xs @ np.swapaxes(R, 1, 2))).sum(axis=(1, 2)) / spread)[:, None, None]
+    return R, mu_t - (R @ mu_s[..., None])[..., 0]
+
+
+def _solve_translation_and_levers(residual_target: np.ndarray, frames: np.ndarray, groups: np.ndarray, count: int,
+                                  weight: np.ndarray, ridge: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares ``y_n ~ t + Q_n d_g(n)`` for ``t`` and one lever ``d_g`` per group, per candidate,
+    with a ridge ``ridge |d_g|^2`` (a zero-mean Gaussian prior on the levers).
+
+    Args:
+        residual_target: ``(C, N, 3)`` ``y = target - R source``; frames: ``(C, N, 3, 3)`` ``Q``
+            (rotations; all zero for a sample without a lever); groups: ``(N,)`` ints < count;
+            weight: ``(C, N)``; ridge: ``(C,)``.
+
+    Returns:
+        ``t`` ``(C, 3)`` and ``d`` ``(C, count, 3)``.
+    """
+    C = residual_target.shape[0]
+    size = 3 + 3 * count
+    A = np.zeros((C, size, size))
+    b = np.zeros((C, size))
+    eye = np.eye(3)
+    A[:, :3, :3] = weight.sum(axis=1)[:, None, None] * eye
+    y = np.where(weight[..., None] > 0, residual_target, 0.0)
+    b[:, :3] = _weighted_sum(weight, y)
+    qty = (frames * y[..., :, None]).sum(axis=2)  # (C, N, 3): Q^T y
+    has_lever = np.abs(frames).sum(axis=(2, 3)) > 0  # Q^T Q = I, or 0 without a lever
+    for g in range(count):
+        w = np.where(groups[None] == g, weight, 0.0)
+        block = slice(3 + 3 * g, 6 + 3 * g)
+        S = _weighted_sum(w, frames.reshape(*frames.shape[:2], 9)).reshape(-1, 3, 3)  # sum w Q
+        A[:, :3, block] = S
+        A[:, block, :3] = np.swapaxes(S, 1, 2)
+        A[:, block, block] = ((w * has_lever).sum(axis=1) + ridge)[:, None, None] * eye
+        b[:, block] = _weighted_sum(w, qty)  # sum w Q^T y
+    x = np.linalg.solve(A + 1e-12 * np.eye(size), b[..., None])[..., 0]
+    return x[:, :3], x[:, 3:].reshape(C, count, 3)
+
+
+def batched_rigid_residuals(source: np.ndarray, target: np.ndarray, weight: np.ndarray, frames: np.ndarray | None = None,
+                            groups: np.ndarray | None = None, lever_prior_m: float = 0.03,
+                            iterations: int = LEVER_ITERATIONS, with_scale: bool = False) -> np.ndarray:
+    """Residuals of the weighted least-squares rigid fit ``target ~ R source + t`` (Kabsch),
+    one fit per candidate, all candidates at once.
+
+    With ``frames`` (the truth's body-to-world rotations at each pair) the target is a marker
+    fixed to the body a constant lever ``d`` away from the point our trajectory tracks:
+    ``target_n ~ R source_n + t + Q_n d_g(n)``, one ``d`` (body frame) per group (hand). A Vicon
+    marker sits on the skin of the back of the hand (thesis Figure 57), 1-3 cm from the joint
+    centre we estimate; unmodelled, that lever turns every rotation of the hand into a position
+    difference the rigid fit can partly absorb by shifting the clock. Solved by alternating
+    Kabsch (levers fixed) with a linear solve of ``t`` and the levers (rotation fixed), under a
+    zero-mean Gaussian prior of standard deviation ``lever_prior_m`` on each lever component
+    (MAP: ridge ``sigma_residual^2 / lever_prior_m^2``), so a hand that hardly turns keeps its
+    lever near 0 instead of using it as a free per-hand translation.
+
+    Args:
+        source: ``(N, 3)`` points shared by every candidate (e.g. our positions, camera frame).
+        target: ``(C, N, 3)`` their partners under each of ``C`` candidates (finite where weighted).
+        weight: ``(C, N)`` >= 0 (0 = not paired).
+        frames: ``(C, N, 3, 3)`` rotations (finite where weighted) or None (no lever).
+        groups: ``(N,)`` ints: the lever each sample uses (None: one lever).
+        lever_prior_m: prior standard deviation of a lever component (target units).
+        iterations: alternations (a few suffice: the levers are small against the movement).
+        with_scale: fit a similarity (Umeyama scale) instead of a rigid transform.
+
+    Returns:
+        ``(C, N)`` distances ``|R_c source_n + t_c (+ Q_cn d_c) - target_cn|`` (target units), NaN
+        where the candidate has fewer than 3 weighted pairs.
+    """
+    return _fit_residuals(source, target, weight, frames, groups, lever_prior_m, iterations, with_scale)[0]
+
+
+def _fit_residuals(source: np.ndarray, target: np.ndarray, weight: np.ndarray, frames: np.ndarray | None,
+                   groups: np.ndarray | None, lever_prior_m: float, iterations: int, with_scale: bool,
+                   levers: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`batched_rigid_residuals`, started from ``levers`` ``(C, G, 3)`` (None: no lever);
+    also returns the levers it ends with (None without ``frames``)."""
+    total = weight.sum(axis=1)
+    target = np.where(weight[..., None] > 0, target, 0.0)
+    if frames is None:
+        R, t = _weighted_kabsch(source, target, weight, with_scale)
+        residual = np.linalg.norm(source @ np.swapaxes(R, 1, 2) + t[:, None] - target, axis=2)
+        return np.where((total >= 3)[:, None], residual, np.nan), None
+    groups = np.zeros(len(source), dtype=int) if groups is None else np.asarray(groups)
+    count = int(groups.max()) + 1 if len(groups) else 1
+    frames = np.where(weight[..., None, None] > 0, frames, 0.0)
+    safe = np.maximum(total, 1e-300)
+    levers = np.zeros((len(target), count, 3)) if levers is None else levers
+    lever_points = (frames * levers[:, groups][:, :, None, :]).sum(axis=3)  # Q d
+    R, t = _weighted_kabsch(source, target - lever_points, weight, with_scale)
+    fitted = source @ np.swapaxes(R, 1, 2) + t[:, None] + lever_points
+    for _ in range(iterations):
+        sigma2 = (weight * ((fitted - target) ** 2).sum(axis=2)).sum(axis=1) / (3 * safe)
+        rotated = source @ np.swapaxes(R, 1, 2)
+        t, levers = _solve_translation_and_levers(target - rotated, frames, groups, count, weight,
+                                                  sigma2 / lever_prior_m ** 2)
+        lever_points = (frames * levers[:, groups][:, :, None, :]).sum(axis=3)
+        R, t = _weighted_kabsch(source, target - lever_points, weight, with_scale)
+        fitted = source @ np.swapaxes(R, 1, 2) + t[:, None] + lever_points
+    residual = np.linalg.norm(fitted - target, axis=2)
+    return np.where((total >= 3)[:, None], residual, np.nan), levers
 
 
 def trimmed_rigid_residual(source: np.ndarray, target: np.ndarray, paired: np.ndarray, keep: int,
-                           iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+                           iterations: int = 3, frames: np.ndarray | None = None, groups: np.ndarray | None = None,
+                           lever_prior_m: float = 0.03, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Least-trimmed-squares rigid fit per candidate: the RMS residual of the ``keep`` pairs that
     fit best, and the RMS spread of those targets.
 
@@ -357,6 +501,8 @@ def trimmed_rigid_residual(source: np.ndarray, target: np.ndarray, paired: np.nd
 
     Args:
         source: ``(N, 3)``; target: ``(C, N, 3)``; paired: ``(C, N)`` bool; keep: 3..N.
+        frames, groups, lever_prior_m, with_scale: the marker lever model and the similarity of
+            :func:`batched_rigid_residuals`.
 
     Returns:
         ``(C,)`` RMS residual over the kept pairs and ``(C,)`` RMS distance of the kept targets
@@ -365,12 +511,14 @@ def trimmed_rigid_residual(source: np.ndarray, target: np.ndarray, paired: np.nd
     keep = int(min(max(keep, 3), source.shape[0]))
     enough = paired.sum(axis=1) >= keep
     weight = paired.astype(float)
-    residual = batched_rigid_residuals(source, target, weight)
+    model = (frames, groups, lever_prior_m)
+    residual, levers = _fit_residuals(source, target, weight, *model, LEVER_ITERATIONS, with_scale)
     for _ in range(iterations):
         masked = np.where(paired & np.isfinite(residual), residual, np.inf)
         threshold = np.partition(masked, keep - 1, axis=1)[:, keep - 1]
         weight = (paired & (masked <= threshold[:, None])).astype(float)
-        residual = batched_rigid_residuals(source, target, weight)
+        # the kept pairs change little between refits: one alternation from the last levers
+        residual, levers = _fit_residuals(source, target, weight, *model, 1, with_scale, levers)
     kept = np.maximum(weight.sum(axis=1), 1.0)
     y = np.where(weight[..., None] > 0, target, 0.0)
     mean = np.einsum("cn,cnk->ck", weight, y) / kept[:, None]
@@ -380,9 +528,10 @@ def trimmed_rigid_residual(source: np.ndarray, target: np.ndarray, paired: np.nd
 
 
 def estimate_time_offset_by_registration(
-        pairs: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], rate_hz: float, max_offset_s: float,
+        pairs: Sequence[tuple], rate_hz: float, max_offset_s: float,
         keep: float = 0.8, max_samples: int = 400, normalise: bool = True,
-        chunk: int = 128) -> RegisteredOffsetEstimate:
+        chunk: int = 128, lever: bool = True, lever_prior_m: float = 0.03,
+        refine_step_s: float | None = 0.002, with_scale: bool = False) -> RegisteredOffsetEstimate:
     """Time offset that lets one rigid transform map our 3D positions onto the truth best.
 
     Every offset on a grid of ``1 / rate_hz`` over ``[-max_offset_s, max_offset_s]`` around lining
@@ -392,10 +541,20 @@ def estimate_time_offset_by_registration(
     positions are not: a wrong offset leaves the non-repeating part of the movement (sway, drift,
     the other hand's phase, every axis separately) unexplained by a single rigid transform.
 
+    Where the truth has an orientation, its position marker is modelled as a point fixed to the
+    hand a constant lever away from the joint our trajectory tracks (:func:`batched_rigid_residuals`):
+    without it, the marker's extra motion whenever the hand turns is a residual the fit trades
+    against the clock (on the simulated benchmark the minimum moved by 30-450 ms).
+
+    The best grid candidate is then refined on a grid of ``refine_step_s`` over one coarse step
+    either side, scored the same way (the truth interpolated in continuous time), with a
+    parabola through the finest minimum.
+
     Args:
-        pairs: ``(t_ours (N,), p_ours (N, 3), t_truth (M,), p_truth (M, 3))`` per tracked point,
-            one camera and one truth frame for all; metres; NaN = missing.
-        rate_hz: candidate spacing ``1 / rate_hz`` (the result is refined below it by a parabola).
+        pairs: ``(t_ours (N,), p_ours (N, 3), t_truth (M,), p_truth (M, 3)[, R_truth (M, 3, 3) | None])``
+            per tracked point, one camera and one truth frame for all; metres; NaN = missing.
+            ``R_truth``: the truth's body-to-world rotations for the lever model.
+        rate_hz: coarse candidate spacing ``1 / rate_hz``.
         max_offset_s: search half-range (s).
         keep: a candidate must pair this fraction of our scored samples with truth and is scored
             on that many best-fitting pairs (:func:`trimmed_rigid_residual`).
@@ -405,51 +564,86 @@ def estimate_time_offset_by_registration(
             fraction of the movement left unexplained, like 1 - correlation): an offset that pairs
             a quiet stretch of the truth cannot win by there being little to explain.
         chunk: candidates scored at once (bounds the memory: chunk x samples x 3 floats).
+        lever: model the marker lever where ``R_truth`` is given.
+        lever_prior_m: prior standard deviation of each lever component (m).
+        refine_step_s: spacing of the sub-sample refinement (None: parabola on the coarse grid).
+        with_scale: score by a similarity (the frame registration estimates a scale too).
 
     Returns:
-        :class:`RegisteredOffsetEstimate`.
+        :class:`RegisteredOffsetEstimate` (``lags_s`` / ``scores``: the coarse grid).
 
     Raises:
         ValueError: no pairs, too few valid samples, or no candidate with enough overlap.
     """
     if not pairs:
         raise ValueError("estimate_time_offset_by_registration needs at least one trajectory pair")
-    sources, times, truths = [], [], []
-    for t_ours, p_ours, t_truth, p_truth in pairs:
+    sources, times, truths, groups = [], [], [], []
+    use_lever = False
+    for group, pair in enumerate(pairs):
+        t_ours, p_ours, t_truth, p_truth = pair[:4]
+        rotations = pair[4] if len(pair) > 4 and lever else None
         ok = np.isfinite(p_ours).all(axis=1)
         index = np.flatnonzero(ok)
         if len(index) > max_samples:
             index = index[np.round(np.linspace(0, len(index) - 1, max_samples)).astype(int)]
         sources.append(p_ours[index])
         times.append(t_ours[index])
-        truths.append((t_truth, p_truth))
-    source = np.concatenate(sources)
+        quaternions = continuous_quaternions(rotations) if rotations is not None else None
+        use_lever |= quaternions is not None
+        truths.append((t_truth, p_truth, quaternions))
+        groups.append(np.full(len(index), group))
+    source, group_of = np.concatenate(sources), np.concatenate(groups)
     if len(source) < 3:
         raise ValueError("not enough valid samples to estimate the time offset")
-    base = min(t[0] for t, _ in truths) - min(t[0] for t, _, _, _ in pairs)
+    keep_count = int(np.ceil(keep * len(source)))
+
+    def score(lags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(L,)`` scores and paired counts of candidate offsets, ``chunk`` at a time."""
+        scores, counts = np.full(len(lags), np.nan), np.zeros(len(lags), dtype=int)
+        for start in range(0, len(lags), chunk):
+            block = lags[start:start + chunk]
+            targets, paired, frames = [], [], []
+            for t_src, (t_truth, p_truth, quaternions) in zip(times, truths):
+                query = (t_src[None, :] + block[:, None]).ravel()
+                values, ok = resample_positions(t_truth, p_truth, query)
+                shape = (len(block), len(t_src))
+                if use_lever:
+                    if quaternions is not None:
+                        R, ok_R = resample_rotations_nlerp(t_truth, quaternions, query)
+                        ok &= ok_R
+                    else:
+                        R = np.zeros((len(query), 3, 3))  # no lever for this point
+                    frames.append(R.reshape(*shape, 3, 3))
+                targets.append(values.reshape(*shape, 3))
+                paired.append(ok.reshape(shape))
+            target, ok = np.concatenate(targets, axis=1), np.concatenate(paired, axis=1)
+            counts[start:start + chunk] = ok.sum(axis=1)
+            rms, spread = trimmed_rigid_residual(source, target, ok, keep_count,
+                                                 frames=np.concatenate(frames, axis=1) if use_lever else None,
+                                                 groups=group_of, lever_prior_m=lever_prior_m,
+                                                 with_scale=with_scale)
+            with np.errstate(all="ignore"):
+                scores[start:start + chunk] = np.where(spread > 0, rms / spread, np.nan) if normalise else rms
+        return scores, counts
+
+    base = min(t[0] for t, _, _ in truths) - min(pair[0][0] for pair in pairs)
     dt = 1.0 / rate_hz
     steps = int(np.floor(max_offset_s / dt + 1e-9))
     lags = base + np.arange(-steps, steps + 1) * dt
-    scores = np.full(len(lags), np.nan)
-    counts = np.zeros(len(lags), dtype=int)
-    for start in range(0, len(lags), chunk):
-        block = lags[start:start + chunk]
-        targets, paired = [], []
-        for t_src, (t_truth, p_truth) in zip(times, truths):
-            query = (t_src[None, :] + block[:, None]).ravel()
-            values, ok = resample_positions(t_truth, p_truth, query)
-            targets.append(values.reshape(len(block), len(t_src), 3))
-            paired.append(ok.reshape(len(block), len(t_src)))
-        target, ok = np.concatenate(targets, axis=1), np.concatenate(paired, axis=1)
-        counts[start:start + chunk] = ok.sum(axis=1)
-        rms, spread = trimmed_rigid_residual(source, target, ok, int(np.ceil(keep * len(source))))
-        with np.errstate(all="ignore"):
-            scores[start:start + chunk] = np.where(spread > 0, rms / spread, np.nan) if normalise else rms
+    scores, counts = score(lags)
     if not np.isfinite(scores).any():
         raise ValueError("no offset within the search range overlaps enough; raise max_offset_s or pass --time-offset")
     best = int(np.nanargmin(scores))
     offset = _parabolic(lags, -scores, best)
-    return RegisteredOffsetEstimate(offset, float(scores[best]), lags, scores, counts)
+    best_score = float(scores[best])
+    if refine_step_s is not None and refine_step_s < dt:
+        half = int(np.ceil(dt / refine_step_s))
+        fine = lags[best] + np.arange(-half, half + 1) * refine_step_s
+        fine_scores, _ = score(fine)
+        if np.isfinite(fine_scores).any():
+            finest = int(np.nanargmin(fine_scores))
+            offset, best_score = _parabolic(fine, -fine_scores, finest), float(fine_scores[finest])
+    return RegisteredOffsetEstimate(offset, best_score, lags, scores, counts)
 
 
 # ---------------------------------------------------------------------------- frame

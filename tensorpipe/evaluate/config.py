@@ -25,8 +25,11 @@ class ClockConfig:
     candidate_separation_s: float = 0.5  #: registration minima closer than this are one candidate
     interval_tolerance: float = 0.02  #: registration: report the offsets scoring within this of the best
     max_interval_s: float = 0.5  #: ... and warn when that interval is wider (the offset is poorly pinned)
+    lever: bool = True  #: registration: model the marker as a point on the hand a constant lever from ours
+    lever_prior_m: float = 0.03  #: registration: prior SD of each lever component (marker on the skin)
+    refine_step_s: float | None = 0.002  #: registration: sub-sample refinement spacing (null: parabola only)
     smoothing_s: float = 0.1  #: moving average over the speeds (marker jitter, differentiated)
-    refine: bool = True  #: refine the lag by minimising the registered RMSE
+    refine: bool = True  #: speed: refine the lag by minimising the registered RMSE
     refine_window_s: float = 0.1
     ranks: bool = True  #: correlate speed ranks (Spearman): outlier jumps in ours cannot dominate
     ambiguity_margin: float = 0.1  #: warn when another peak scores within this of the best
@@ -42,6 +45,9 @@ class ClockConfig:
         require(self.rate_hz > 0 and self.max_offset_s > 0, "clock.rate_hz and clock.max_offset_s must be positive")
         require(0 < self.min_overlap <= 1, "clock.min_overlap must be within (0, 1]")
         require(self.refine_window_s > 0, "clock.refine_window_s must be positive")
+        require(self.lever_prior_m > 0, "clock.lever_prior_m must be positive")
+        require(self.refine_step_s is None or 0 < self.refine_step_s < 1 / self.rate_hz,
+                "clock.refine_step_s must be null or positive and below the candidate spacing 1 / rate_hz")
         require(self.smoothing_s >= 0, "clock.smoothing_s must be >= 0")
 
 

@@ -142,15 +142,19 @@ def _orientation(series_R_ours: np.ndarray, truth_R: np.ndarray, remove_offset: 
     return result, shown
 
 
-def _estimate_clock(pairs: list, config: EvaluateConfig, warnings: list[str]) -> tuple[float, dict]:
+def _estimate_clock(pairs: list, config: EvaluateConfig, warnings: list[str], with_scale: bool = False) -> tuple[float, dict]:
     """Coarse clock offset (before the RMSE polish) and its report; ambiguity goes to ``warnings``."""
     clock_cfg = config.clock
     if clock_cfg.method == "registration":
         found = estimate_time_offset_by_registration(pairs, clock_cfg.rate_hz, clock_cfg.max_offset_s,
-                                                     keep=clock_cfg.keep_fraction, max_samples=clock_cfg.max_samples)
+                                                     keep=clock_cfg.keep_fraction, max_samples=clock_cfg.max_samples,
+                                                     lever=clock_cfg.lever, lever_prior_m=clock_cfg.lever_prior_m,
+                                                     refine_step_s=clock_cfg.refine_step_s, with_scale=with_scale)
         candidates = found.candidates(3, clock_cfg.candidate_separation_s)
         margin = found.margin(clock_cfg.candidate_separation_s)
-        clock = {"method": "rigid registration over candidate offsets", "coarse_offset_s": found.offset_s,
+        lever = clock_cfg.lever and any(len(pair) > 4 and pair[4] is not None for pair in pairs)
+        clock = {"method": "rigid registration over candidate offsets" + (", marker lever on the hand" if lever else ""),
+                 "coarse_offset_s": found.offset_s, "refine_step_s": clock_cfg.refine_step_s,
                  "unexplained_fraction": found.score, "peaks_s": [c[0] for c in candidates],
                  "peak_unexplained_fractions": [c[1] for c in candidates], "margin": margin}
         low, high = found.interval(clock_cfg.interval_tolerance)
@@ -163,7 +167,7 @@ def _estimate_clock(pairs: list, config: EvaluateConfig, warnings: list[str]) ->
                             f"unexplained at {candidates[0][0]:.3f} s and {candidates[1][1]:.1%} at {candidates[1][0]:.3f} s "
                             f"(margin {margin:.0%}); check the plots or pass --time-offset")
         return found.offset_s, clock
-    estimate = estimate_time_offset(pairs, clock_cfg.rate_hz, clock_cfg.max_offset_s, clock_cfg.min_overlap,
+    estimate = estimate_time_offset([pair[:4] for pair in pairs], clock_cfg.rate_hz, clock_cfg.max_offset_s, clock_cfg.min_overlap,
                                     clock_cfg.smoothing_s, clock_cfg.ranks)
     peaks = estimate.candidates(3)
     peak_scores = [float(np.interp(p, estimate.lags_s, np.nan_to_num(estimate.scores, nan=-1.0))) for p in peaks]
@@ -225,12 +229,16 @@ def evaluate_output(out_dir: str | Path, truth_path: str | Path, *, hands: list[
     warnings: list[str] = []
     # clock
     if time_offset_s is None:
-        pairs = [(our[h].times, our[h].positions, tracks[h].times, tracks[h].positions) for h in tracks]
-        offset, clock = _estimate_clock(pairs, config, warnings)
+        # the truth's orientation (when it has one) lets the registration model the marker's lever
+        pairs = [(our[h].times, our[h].positions, tracks[h].times, tracks[h].positions, tracks[h].rotations)
+                 for h in tracks]
+        offset, clock = _estimate_clock(pairs, config, warnings, with_scale and transform_path is None)
     else:
         offset, clock = float(time_offset_s), {"method": "given"}
     known = load_transform(transform_path) if transform_path is not None else None
-    if time_offset_s is None and config.clock.refine:
+    # the registration estimate is already refined on its own cost; this polish (the frame fit's
+    # RMSE, which has no lever) serves the speed estimate, which is only a coarse peak
+    if time_offset_s is None and config.clock.refine and config.clock.method == "speed":
         def rmse_at(candidate: float) -> float:
             try:
                 return _register(our, tracks, candidate, with_scale, known, config)[2]

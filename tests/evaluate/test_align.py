@@ -268,3 +268,128 @@ def test_batched_rigid_residuals_match_umeyama_per_candidate():
     paired[3, 10:] = False
     rms, spread = trimmed_rigid_residual(source, broken, paired, keep=40)
     assert np.all(rms[:3] < 0.1) and np.isnan(rms[3]) and np.all(spread[:3] > 1.0)
+
+
+def _turning_pull_session(offset, rng, lever_m=(0.0, 0.012, 0.02), noise_m=0.001):
+    """A slow traction (each hand pulls 5 cm outwards every 3.5 s, the body sways) while the wrist
+    turns out of phase with the pull. Our trajectory tracks the joint (camera frame, ``noise_m``);
+    the truth is a marker fixed to the back of the hand ``lever_m`` (hand frame) from that joint,
+    with the hand's orientation. Returns the pairs with the truth rotations."""
+    t_truth = np.arange(0, 18, 1 / 60)
+    t_ours = np.arange(2.0, 14.0, 1 / 15) - offset
+
+    def motion(t, hand):
+        side = 1.0 if hand == "right" else -1.0
+        pull = 0.05 * side * (1 - np.cos(2 * np.pi * t / 3.5)) / 2
+        sway = 0.01 * np.stack([np.sin(2 * np.pi * t / 5.3), np.sin(2 * np.pi * t / 7.1 + 1),
+                                np.sin(2 * np.pi * t / 6.1 + 2)], axis=1)
+        position = np.array([0.2 * side, 1.0, 1.1]) + sway + np.stack([pull, 0 * t, 0 * t], axis=1)
+        turn = np.stack([0.35 * np.sin(2 * np.pi * t / 3.5 + 1.0), 0.2 * np.sin(2 * np.pi * t / 4.4), 0 * t + 0.3 * side], 1)
+        return position, Rotation.from_rotvec(turn).as_matrix()
+
+    camera = Rotation.from_rotvec([0.3, -1.2, 0.5]).as_matrix()
+    pairs = []
+    for hand in ("left", "right"):
+        joint, rotation = motion(t_truth, hand)
+        marker = joint + rotation @ np.asarray(lever_m)
+        ours = (motion(t_ours + offset, hand)[0] - [0.3, 2.7, 1.2]) @ camera
+        pairs.append((t_ours, ours + rng.normal(scale=noise_m, size=ours.shape), t_truth, marker, rotation))
+    return pairs
+
+
+def test_registration_models_the_marker_lever():
+    """A Vicon marker sits on the back of the hand, ~2 cm from the joint centre our trajectory
+    tracks (thesis Figure 57). Every turn of the hand moves it relative to our point; a plain rigid
+    fit explains part of that by shifting the clock (here ~80 ms). With the truth's orientation the
+    lever (constant in the hand frame) is estimated jointly with the rigid transform."""
+    from handtraj.tensorpipe.evaluate.align import estimate_time_offset_by_registration
+
+    offset = 1.234
+    pairs = _turning_pull_session(offset, np.random.default_rng(21))
+    plain = estimate_time_offset_by_registration(pairs, 60.0, max_offset_s=6.0, lever=False)
+    without_rotations = estimate_time_offset_by_registration([p[:4] for p in pairs], 60.0, max_offset_s=6.0)
+    found = estimate_time_offset_by_registration(pairs, 60.0, max_offset_s=6.0)
+    assert abs(plain.offset_s - offset) > 0.05  # the bias without the lever
+    assert without_rotations.offset_s == pytest.approx(plain.offset_s, abs=1e-9)  # no orientation: no lever
+    assert found.offset_s == pytest.approx(offset, abs=0.01)
+    assert found.score < 0.5 * plain.score  # the lever explains what the rigid fit could not
+
+
+def test_registration_is_exact_without_noise_below_the_candidate_spacing():
+    """Noise-free marker with a lever: the refined offset lands within a millisecond of an offset
+    that is no multiple of the 1/60 s candidate spacing."""
+    from handtraj.tensorpipe.evaluate.align import estimate_time_offset_by_registration
+
+    offset = 0.6071
+    pairs = _turning_pull_session(offset, np.random.default_rng(0), noise_m=0.0)
+    found = estimate_time_offset_by_registration(pairs, 60.0, max_offset_s=3.0)
+    assert found.offset_s == pytest.approx(offset, abs=0.001)
+    assert found.score < 1e-3
+
+
+def _lever_reference_rms(source, target, frames, groups, count):
+    """Plain least squares (scipy) of ``target ~ R source + t + Q d_group`` over rotation vector,
+    translation and levers: the RMS residual at the optimum."""
+    from scipy.optimize import least_squares
+
+    def residual(x):
+        R = Rotation.from_rotvec(x[:3]).as_matrix()
+        d = x[6:].reshape(count, 3)
+        return (source @ R.T + x[3:6] + np.einsum("nij,nj->ni", frames, d[groups]) - target).ravel()
+
+    start = np.zeros(6 + 3 * count)
+    start[:3] = Rotation.from_matrix(umeyama(source, target).rotation).as_rotvec()
+    solution = least_squares(residual, start, xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    return float(np.sqrt(np.mean(solution.fun.reshape(-1, 3) ** 2) * 3))
+
+
+@pytest.mark.parametrize("second_group_has_lever", [True, False])
+def test_lever_fit_matches_plain_least_squares(second_group_has_lever):
+    from handtraj.tensorpipe.evaluate.align import batched_rigid_residuals
+
+    rng = np.random.default_rng(17)
+    n = 120
+    source = rng.normal(scale=0.1, size=(n, 3))
+    groups = np.repeat([0, 1], n // 2)
+    frames = Rotation.from_rotvec(rng.normal(scale=0.6, size=(n, 3))).as_matrix()
+    if not second_group_has_lever:
+        frames[groups == 1] = 0.0  # a point without orientation: no lever
+    levers = np.array([[0.01, -0.02, 0.015], [-0.02, 0.0, 0.01]])
+    R = Rotation.from_rotvec([0.4, -1.0, 2.0]).as_matrix()
+    target = source @ R.T + [0.3, 2.7, 1.2] + np.einsum("nij,nj->ni", frames, levers[groups])
+    target += rng.normal(scale=0.002, size=target.shape)
+    weight = np.ones((1, n))
+    # a wide prior: the ridge is negligible and the fit is the plain least-squares optimum
+    residual = batched_rigid_residuals(source, target[None], weight, frames[None], groups, lever_prior_m=10.0,
+                                       iterations=30)
+    rms = float(np.sqrt(np.mean(residual ** 2)))
+    assert rms == pytest.approx(_lever_reference_rms(source, target, frames, groups, 2), rel=1e-3)
+    assert rms < 0.004  # the levers are found: the noise, 2 mm per axis (without them: centimetres)
+    plain = batched_rigid_residuals(source, target[None], weight)
+    assert np.sqrt(np.mean(plain ** 2)) > 0.01
+
+
+def test_batched_similarity_matches_umeyama_with_scale():
+    from handtraj.tensorpipe.evaluate.align import batched_rigid_residuals
+
+    rng = np.random.default_rng(19)
+    source = rng.normal(size=(60, 3))
+    target = 1.08 * source @ Rotation.from_rotvec([0.2, 0.5, -0.3]).as_matrix().T + 2.0
+    target = target + rng.normal(scale=0.01, size=target.shape)
+    fit = umeyama(source, target, with_scale=True)
+    residual = batched_rigid_residuals(source, target[None], np.ones((1, 60)), with_scale=True)[0]
+    np.testing.assert_allclose(residual, np.linalg.norm(fit.apply(source) - target, axis=1), atol=1e-9)
+
+
+def test_rotation_nlerp_matches_slerp_between_dense_samples():
+    from handtraj.tensorpipe.evaluate.align import continuous_quaternions, resample_rotations_nlerp
+
+    t = np.arange(0, 5, 1 / 60)
+    R = Rotation.from_rotvec(np.stack([np.sin(t), 0.5 * np.cos(2 * t), 3.0 + 0 * t], axis=1)).as_matrix()
+    R[100:105] = np.nan  # a gap stays a gap
+    query = np.random.default_rng(2).uniform(0, 4.9, 500)
+    fast, ok_fast = resample_rotations_nlerp(t, continuous_quaternions(R), query)
+    slow, ok_slow = resample_rotations(t, R, query)
+    np.testing.assert_array_equal(ok_fast, ok_slow)
+    angle = Rotation.from_matrix(np.swapaxes(fast[ok_fast], 1, 2) @ slow[ok_slow]).magnitude()
+    assert np.degrees(angle).max() < 1e-3

@@ -214,6 +214,6 @@ def test_unreliable_clock_is_reported_not_hidden(tmp_path):
                             config=load_evaluate_config(overrides={"clock": {"method": "speed"}}))
     assert any("clock offset" in w for w in speed["warnings"])
     report = evaluate_output(out, vicon, plots_dir=False, write=False)
-    assert report["clock"]["method"] == "rigid registration over candidate offsets"
+    assert report["clock"]["method"].startswith("rigid registration over candidate offsets")
     assert report["clock"]["offset_s"] == pytest.approx(1.737, abs=0.02)
     assert report["clock"]["margin"] > 0.1
