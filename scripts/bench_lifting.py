@@ -53,7 +53,8 @@ LEGACY = """\
 depth: {surface_offset_mcp_m: 0.009, core_window_px: 0}
 itp: {bone_length_model: per_bone, wrist_palm_tolerance_m: null, gap_fill_max_s: 0.0,
       temporal_window_frames: 0, bridge_gaps: false, surface_bound: false, fusion_weight: 0.0,
-      keypoint_sigma_px: 0.0, max_miss_m: null}
+      keypoint_sigma_px: 0.0, max_miss_m: null, inside_weight: 0.0}
+trajectory: {orientation_outlier_window_s: 0.0}
 """
 #: exact synthetic scenes of tests/process/synthetic.py: name -> (occluder_row, pixel_noise)
 SYNTHETIC = {"clean": (None, 0.0), "plate": (200, 0.0), "noise-1.5px": (None, 1.5), "plate+noise": (200, 1.5)}
