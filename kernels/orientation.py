@@ -273,12 +273,11 @@ def rotation_outliers(
     valid = valid.to(torch.bool)
     compared = torch.zeros(valid.shape, dtype=torch.int64, device=R.device)
     broken = torch.zeros_like(compared)
-    steps = torch.diff(t)
     if frames < 2 or window_s <= 0:
         return torch.zeros_like(valid)
-    # the most frames one window can hold (from the shortest frame interval)
-    smallest = float(steps.min()) if steps.numel() else window_s
-    offsets = min(frames - 1, int(window_s / max(smallest, 1e-9)))
+    # the largest k with frames i and i + k within the window, for any i
+    reach = torch.searchsorted(t, t + window_s, right=True) - torch.arange(frames, device=t.device) - 1
+    offsets = int(reach.max())
     for k in range(1, offsets + 1):  # frames i and i + k, counted for both
         dt = t[k:] - t[:-k]  # (F - k,)
         angle = rotation_angle_between(R[..., :-k, :, :], R[..., k:, :, :])  # (*, F - k)
