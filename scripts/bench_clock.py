@@ -20,6 +20,8 @@ seeds, ``--offsets``); the estimators know only the search range (``clock.max_of
 The new estimator models the Vicon marker as a point on the hand a constant lever from the joint
 our trajectory tracks (``clock.lever``, using the truth's orientation) and refines the best
 candidate on a 2 ms grid (``clock.refine_step_s``); ``--set`` switches them for comparison.
+Column "exact": the new estimator on the simulator's exact joint positions at our samples (no
+trajectory error), which separates the estimator's own bias from our trajectory's errors.
 """
 
 from __future__ import annotations
@@ -55,6 +57,33 @@ def make_session(work: Path, motion: str, seed: int, hands: int, duration: float
         run_process(session, out, keypoints=session / "openpose_json")
     true_offset = float(np.load(session / "ground_truth" / "truth.npz")["clock_offset_s"])
     return out, session / "ground_truth" / "vicon.csv", true_offset
+
+
+def estimate_on_exact_joints(out: Path, vicon: Path, overrides: dict | None = None) -> float:
+    """The new estimator on the simulator's exact joint (index MCP, the point our trajectory
+    tracks) in the camera frame, at our samples' times and validity, against the same Vicon
+    export: what the estimator itself gets wrong, without our trajectory's errors."""
+    from handtraj.tensorpipe.evaluate.align import estimate_time_offset_by_registration, resample_positions
+    from handtraj.tensorpipe.evaluate.config import load_evaluate_config
+    from handtraj.tensorpipe.evaluate.trajectory import read_output
+    from handtraj.tensorpipe.evaluate.truth import load_truth
+
+    config = load_evaluate_config(overrides=overrides)
+    ours, _ = read_output(out)
+    tracks, _ = load_truth(vicon, config, list(ours))
+    truth = np.load(vicon.parent / "truth.npz")
+    world_from_camera = truth["world_from_camera"]
+    pairs = []
+    for hand, track in tracks.items():
+        joint = truth["vicon_position"][:, {"left": 0, "right": 1}[hand]]
+        camera = (joint - world_from_camera[:3, 3]) @ world_from_camera[:3, :3]
+        exact, _ = resample_positions(truth["vicon_times"] - float(truth["clock_offset_s"]), camera, ours[hand].times)
+        exact[~ours[hand].valid] = np.nan
+        pairs.append((ours[hand].times, exact, track.times, track.positions, track.rotations))
+    c = config.clock
+    return estimate_time_offset_by_registration(pairs, c.rate_hz, c.max_offset_s, keep=c.keep_fraction,
+                                                max_samples=c.max_samples, lever=c.lever, lever_prior_m=c.lever_prior_m,
+                                                refine_step_s=c.refine_step_s).offset_s
 
 
 def parse_settings(items: list[str]) -> dict:
@@ -108,11 +137,11 @@ def main() -> None:
     print(f"machine: {describe_machine()}")
     print(f"sessions in {work}; success = |error| < {SUCCESS_S * 1000:.0f} ms; new with {args.settings or 'defaults'}\n")
     header = f"{'motion':9} {'seed':>4} {'hands':>5} {'dur s':>5} {'true s':>7} | {'old s':>7} {'err ms':>8} | " \
-             f"{'new s':>7} {'err ms':>8} {'new t s':>7} | new warnings"
+             f"{'new s':>7} {'err ms':>8} {'new t s':>7} | {'exact':>7} | new warnings"
     print(header)
     print("-" * len(header))
     settings = list(itertools.product(args.motions, args.seeds, args.hands))
-    errors: dict[str, list[float]] = {"speed": [], "registration": []}
+    errors: dict[str, list[float]] = {"speed": [], "registration": [], "exact": []}
     times: dict[str, list[float]] = {"speed": [], "registration": []}
     for index, (motion, seed, hands) in enumerate(settings):
         duration = args.durations[index % len(args.durations)]
@@ -125,18 +154,22 @@ def main() -> None:
             times[method].append(seconds)
             row[method] = (offset, warnings)
         (old, _), (new, new_warnings) = row["speed"], row["registration"]
+        exact = estimate_on_exact_joints(out, vicon, overrides)
+        errors["exact"].append(exact - true_offset)
         print(f"{motion:9} {seed:>4} {hands:>5} {duration:>5.0f} {true_offset:>7.3f} | {old:>7.3f} "
               f"{(old - true_offset) * 1000:>8.1f} | {new:>7.3f} {(new - true_offset) * 1000:>8.1f} "
-              f"{times['registration'][-1]:>7.2f} | {'; '.join(w.split(':')[0] for w in new_warnings) or '-'}",
+              f"{times['registration'][-1]:>7.2f} | {(exact - true_offset) * 1000:>7.1f} | "
+              f"{'; '.join(w.split(':')[0] for w in new_warnings) or '-'}",
               flush=True)
     print()
-    for method, label in (("speed", "old: speed cross-correlation"), ("registration", "new: rigid registration")):
+    for method, label in (("speed", "old: speed cross-correlation"), ("registration", "new: rigid registration"),
+                          ("exact", "new on the exact joints")):
         e = np.abs(np.array(errors[method]))
         ok = e < SUCCESS_S
+        timing = f", evaluate time median {np.median(times[method]):.2f} s" if method in times else ""
         print(f"{label:30} success {ok.sum()}/{len(e)} ({ok.mean():.0%}), median |error| {np.median(e) * 1000:.1f} ms, "
               f"max {e.max() * 1000:.1f} ms, "
-              f"median |error| of successes {np.median(e[ok]) * 1000 if ok.any() else float('nan'):.1f} ms, "
-              f"evaluate time median {np.median(times[method]):.2f} s")
+              f"median |error| of successes {np.median(e[ok]) * 1000 if ok.any() else float('nan'):.1f} ms{timing}")
 
 
 if __name__ == "__main__":

@@ -387,15 +387,16 @@ def _weighted_kabsch(source: np.ndarray, target: np.ndarray, weight: np.ndarray,
     return R, mu_t - (R @ mu_s[..., None])[..., 0]
 
 
-def _solve_translation_and_levers(residual_target: np.ndarray, frames: np.ndarray, groups: np.ndarray, count: int,
-                                  weight: np.ndarray, ridge: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _solve_translation_and_levers(residual_target: np.ndarray, frames: np.ndarray, has_lever: np.ndarray,
+                                  groups: np.ndarray, count: int, weight: np.ndarray,
+                                  ridge: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Least squares ``y_n ~ t + Q_n d_g(n)`` for ``t`` and one lever ``d_g`` per group, per candidate,
     with a ridge ``ridge |d_g|^2`` (a zero-mean Gaussian prior on the levers).
 
     Args:
         residual_target: ``(C, N, 3)`` ``y = target - R source``; frames: ``(C, N, 3, 3)`` ``Q``
-            (rotations; all zero for a sample without a lever); groups: ``(N,)`` ints < count;
-            weight: ``(C, N)``; ridge: ``(C,)``.
+            (rotations; all zero for a sample without a lever); has_lever: ``(C, N)`` bool, which
+            are not zero; groups: ``(N,)`` ints < count; weight: ``(C, N)``; ridge: ``(C,)``.
 
     Returns:
         ``t`` ``(C, 3)`` and ``d`` ``(C, count, 3)``.
@@ -408,15 +409,14 @@ def _solve_translation_and_levers(residual_target: np.ndarray, frames: np.ndarra
     A[:, :3, :3] = weight.sum(axis=1)[:, None, None] * eye
     y = np.where(weight[..., None] > 0, residual_target, 0.0)
     b[:, :3] = _weighted_sum(weight, y)
-    qty = (frames * y[..., :, None]).sum(axis=2)  # (C, N, 3): Q^T y
-    has_lever = np.abs(frames).sum(axis=(2, 3)) > 0  # Q^T Q = I, or 0 without a lever
+    qty = (np.swapaxes(frames, 2, 3) @ y[..., None])[..., 0]  # (C, N, 3): Q^T y
     for g in range(count):
         w = np.where(groups[None] == g, weight, 0.0)
         block = slice(3 + 3 * g, 6 + 3 * g)
         S = _weighted_sum(w, frames.reshape(*frames.shape[:2], 9)).reshape(-1, 3, 3)  # sum w Q
         A[:, :3, block] = S
         A[:, block, :3] = np.swapaxes(S, 1, 2)
-        A[:, block, block] = ((w * has_lever).sum(axis=1) + ridge)[:, None, None] * eye
+        A[:, block, block] = ((w * has_lever).sum(axis=1) + ridge)[:, None, None] * eye  # Q^T Q = I or 0
         b[:, block] = _weighted_sum(w, qty)  # sum w Q^T y
     x = np.linalg.solve(A + 1e-12 * np.eye(size), b[..., None])[..., 0]
     return x[:, :3], x[:, 3:].reshape(C, count, 3)
@@ -462,25 +462,28 @@ def _fit_residuals(source: np.ndarray, target: np.ndarray, weight: np.ndarray, f
     """:func:`batched_rigid_residuals`, started from ``levers`` ``(C, G, 3)`` (None: no lever);
     also returns the levers it ends with (None without ``frames``)."""
     total = weight.sum(axis=1)
-    target = np.where(weight[..., None] > 0, target, 0.0)
+    # unpaired entries (NaN) to 0; every paired sample gets its true residual, weighted or not
+    # (the trimming picks the kept pairs from them)
+    target = np.nan_to_num(target)
     if frames is None:
         R, t = _weighted_kabsch(source, target, weight, with_scale)
         residual = np.linalg.norm(source @ np.swapaxes(R, 1, 2) + t[:, None] - target, axis=2)
         return np.where((total >= 3)[:, None], residual, np.nan), None
     groups = np.zeros(len(source), dtype=int) if groups is None else np.asarray(groups)
     count = int(groups.max()) + 1 if len(groups) else 1
-    frames = np.where(weight[..., None, None] > 0, frames, 0.0)
+    frames = np.nan_to_num(frames)
+    has_lever = frames[..., 0, 0] ** 2 + frames[..., 1, 0] ** 2 + frames[..., 2, 0] ** 2 > 0.5  # unit columns or 0
     safe = np.maximum(total, 1e-300)
     levers = np.zeros((len(target), count, 3)) if levers is None else levers
-    lever_points = (frames * levers[:, groups][:, :, None, :]).sum(axis=3)  # Q d
+    lever_points = (frames @ levers[:, groups][..., None])[..., 0]  # Q d
     R, t = _weighted_kabsch(source, target - lever_points, weight, with_scale)
     fitted = source @ np.swapaxes(R, 1, 2) + t[:, None] + lever_points
     for _ in range(iterations):
         sigma2 = (weight * ((fitted - target) ** 2).sum(axis=2)).sum(axis=1) / (3 * safe)
         rotated = source @ np.swapaxes(R, 1, 2)
-        t, levers = _solve_translation_and_levers(target - rotated, frames, groups, count, weight,
+        t, levers = _solve_translation_and_levers(target - rotated, frames, has_lever, groups, count, weight,
                                                   sigma2 / lever_prior_m ** 2)
-        lever_points = (frames * levers[:, groups][:, :, None, :]).sum(axis=3)
+        lever_points = (frames @ levers[:, groups][..., None])[..., 0]
         R, t = _weighted_kabsch(source, target - lever_points, weight, with_scale)
         fitted = source @ np.swapaxes(R, 1, 2) + t[:, None] + lever_points
     residual = np.linalg.norm(fitted - target, axis=2)

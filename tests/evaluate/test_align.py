@@ -259,8 +259,8 @@ def test_batched_rigid_residuals_match_umeyama_per_candidate():
     for c in range(4):
         used = weight[c] > 0
         fit = umeyama(source[used], targets[c, used])
-        np.testing.assert_allclose(residual[c, used], np.linalg.norm(fit.apply(source[used]) - targets[c, used], axis=1),
-                                   atol=1e-9)
+        # every pair's distance under the fit of the weighted ones: the trimming chooses among all
+        np.testing.assert_allclose(residual[c], np.linalg.norm(fit.apply(source) - targets[c], axis=1), atol=1e-9)
     # trimmed: gross outliers among the pairs do not enter the score; too few pairs -> NaN
     broken = targets.copy()
     broken[:, :5] += 1.0
