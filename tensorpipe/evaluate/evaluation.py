@@ -3,12 +3,15 @@
 Steps (each documented where it is implemented):
 
 1. read ``OUT/trajectory_<hand>.csv`` (:mod:`.trajectory`) and the ground truth (:mod:`.truth`);
-2. clock: time offset by a rigid registration at every candidate offset
+2. clock: time offset by a rigid registration at every candidate offset, the truth's position
+   marker modelled as a point on the hand a constant lever from ours where the truth has an
+   orientation, refined below the candidate spacing on the same cost
    (:func:`.align.estimate_time_offset_by_registration`; ``clock.method: speed``: from the speed
-   profiles, :func:`.align.estimate_time_offset`) or given;
+   profiles, :func:`.align.estimate_time_offset`, then polished by minimising the registered RMSE)
+   or given;
 3. ground truth resampled onto our timestamps shifted by the offset (gaps stay gaps);
 4. frame: one similarity camera -> Vicon for all hands (one camera), Umeyama on the paired
-   samples, or a known transform; the offset is then polished by minimising the registered RMSE;
+   samples, or a known transform;
 5. metrics per hand (:mod:`.metrics`): thesis Table 7 figures, RMSE/p95, orientation error,
    coverage, DTW; leather-surface orientation (:mod:`.leather`) when its markers exist;
 6. ``OUT/evaluation/metrics.json``, ``table.md``, the leather trajectory CSVs and the plots.
@@ -143,7 +146,8 @@ def _orientation(series_R_ours: np.ndarray, truth_R: np.ndarray, remove_offset: 
 
 
 def _estimate_clock(pairs: list, config: EvaluateConfig, warnings: list[str], with_scale: bool = False) -> tuple[float, dict]:
-    """Coarse clock offset (before the RMSE polish) and its report; ambiguity goes to ``warnings``."""
+    """Clock offset (for ``speed``: before the RMSE polish) and its report; ambiguity goes to
+    ``warnings``. ``pairs``: ``(t_ours, p_ours, t_truth, p_truth, R_truth or None)`` per hand."""
     clock_cfg = config.clock
     if clock_cfg.method == "registration":
         found = estimate_time_offset_by_registration(pairs, clock_cfg.rate_hz, clock_cfg.max_offset_s,

@@ -59,12 +59,14 @@ def write_our_trajectory(path: Path, t: np.ndarray, p_cam: np.ndarray, R_cam: np
 
 def make_case(folder: Path, truth: Truth, hands=("left", "right"), our_rate_hz=15.0, duration_s=14.0,
               vicon_rate_hz=60.0, lead_after_s=1.5, noise_m=0.0, gap_rows=(), invalid_rows=(), segments=True,
-              hand_markers=False, leather=None, seed=0) -> tuple[Path, Path]:
+              hand_markers=False, leather=None, seed=0, marker_lever_m=None) -> tuple[Path, Path]:
     """Write ``folder/out`` (our trajectories, camera frame) and ``folder/vicon.csv``.
 
     Our clock runs from 0 to ``duration_s``; Vicon time (from its first exported frame) is
     ``t_vicon = t_ours + truth.offset_s``; the motion at our time ``t`` is ``hand_position(t)``.
-    ``leather(motion_times) -> {marker: (N, 3) mm}`` adds surface markers.
+    ``leather(motion_times) -> {marker: (N, 3) mm}`` adds surface markers. ``marker_lever_m``:
+    the position markers (RFIN/LFIN) sit this far from the tracked point, ``(3,)`` in the hand
+    frame (a marker on the back of the hand); None: on the point itself.
 
     Returns ``(out_dir, vicon_path)``.
     """
@@ -79,7 +81,8 @@ def make_case(folder: Path, truth: Truth, hands=("left", "right"), our_rate_hz=1
         p_vicon = hand_position(motion_t, hand)
         R_vicon = hand_rotation(motion_t, hand)
         side = "R" if hand == "right" else "L"
-        xyz = p_vicon * 1000.0
+        marker = p_vicon if marker_lever_m is None else p_vicon + R_vicon @ np.asarray(marker_lever_m, float)
+        xyz = marker * 1000.0
         xyz[list(gap_rows)] = np.nan
         markers[f"{side}FIN"] = xyz
         if hand_markers:  # back-of-hand markers whose frame (origin WRB, z to FIN, plane WRA) is R_vicon

@@ -217,3 +217,21 @@ def test_unreliable_clock_is_reported_not_hidden(tmp_path):
     assert report["clock"]["method"].startswith("rigid registration over candidate offsets")
     assert report["clock"]["offset_s"] == pytest.approx(1.737, abs=0.02)
     assert report["clock"]["margin"] > 0.1
+
+
+@pytest.mark.parametrize("offset", [1.737, 0.6071])
+def test_clock_offset_with_the_marker_on_the_back_of_the_hand(tmp_path, offset):
+    """The position markers sit 2.3 cm from the point we track (fixed on the hand); the Nexus
+    segments give the hand's orientation, so the lever is estimated with the registration and the
+    offset (no multiple of the 1/60 s candidate spacing) is found to a few milliseconds."""
+    from handtraj.tensorpipe.evaluate.config import load_evaluate_config
+
+    out, vicon = make_case(tmp_path, truth(offset=offset), marker_lever_m=(0.0, 0.012, 0.02), noise_m=0.001)
+    report = evaluate_output(out, vicon, plots_dir=False, write=False)
+    assert report["clock"]["method"].endswith("marker lever on the hand")
+    assert report["clock"]["offset_s"] == pytest.approx(offset, abs=2e-3)
+    plain = evaluate_output(out, vicon, plots_dir=False, write=False,
+                            config=load_evaluate_config(overrides={"clock": {"lever": False}}))
+    # without the lever the rigid fit trades the marker's turn against the clock (~5 ms here; this
+    # motion is fast, slow traction loses hundreds: tests/evaluate/test_align.py)
+    assert abs(plain["clock"]["offset_s"] - offset) > 3e-3
