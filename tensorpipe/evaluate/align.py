@@ -7,6 +7,9 @@ our clock to read the ground truth, ``t_truth = t_ours + offset``. Two estimator
   by how well ONE rigid transform maps all our 3D positions (both hands, all axes) onto the truth
   at that offset. Inspection movements are near-periodic, so the speed profiles repeat every
   period; the positions under a single rigid transform do not (sway, drift, the other hand).
+  Where the truth has an orientation, its position marker is modelled as a point on the hand a
+  constant lever from the joint we track (a marker on the skin of the back of the hand); the best
+  candidate is refined on a finer grid of the same cost.
 - :func:`estimate_time_offset`: the lag that maximises the normalised cross-correlation of the
   two speed profiles (speed does not depend on the frame either trajectory is expressed in).
   Reliable on long recordings of non-periodic movement, ambiguous by a period otherwise.
@@ -296,7 +299,8 @@ class RegisteredOffsetEstimate:
     """Result of :func:`estimate_time_offset_by_registration`.
 
     Attributes:
-        offset_s: ``t_truth = t_ours + offset_s`` at the best (smallest) score, sub-sample.
+        offset_s: ``t_truth = t_ours + offset_s`` at the best (smallest) score, refined below the
+            candidate spacing (finer grid of the same cost, then a parabola).
         score: the score there: trimmed RMS residual of the rigid registration divided by the RMS
             spread of the truth it pairs (the fraction of the movement left unexplained), or in
             metres when not normalised.
@@ -612,8 +616,9 @@ def estimate_time_offset_by_registration(
                 shape = (len(block), len(t_src))
                 if use_lever:
                     if quaternions is not None:
-                        R, ok_R = resample_rotations_nlerp(t_truth, quaternions, query)
-                        ok &= ok_R
+                        # where the truth's orientation is missing the sample stays paired, without
+                        # its lever (NaN -> 0 in the fit): a gappy segment must not cost positions
+                        R, _ = resample_rotations_nlerp(t_truth, quaternions, query)
                     else:
                         R = np.zeros((len(query), 3, 3))  # no lever for this point
                     frames.append(R.reshape(*shape, 3, 3))

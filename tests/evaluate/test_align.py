@@ -393,3 +393,21 @@ def test_rotation_nlerp_matches_slerp_between_dense_samples():
     np.testing.assert_array_equal(ok_fast, ok_slow)
     angle = Rotation.from_matrix(np.swapaxes(fast[ok_fast], 1, 2) @ slow[ok_slow]).magnitude()
     assert np.degrees(angle).max() < 1e-3
+
+
+def test_registration_keeps_samples_where_the_truth_orientation_is_missing():
+    """A segment missing for 20 % of the capture: those samples pair without their lever (none
+    is dropped, so the overlap rule still holds), the rest carry it, and the offset is found
+    within a few milliseconds (the lever-free fit is ~80 ms off on this movement)."""
+    from handtraj.tensorpipe.evaluate.align import estimate_time_offset_by_registration
+
+    offset = 1.234
+    pairs = _turning_pull_session(offset, np.random.default_rng(21))
+    gappy = []
+    for t_ours, ours, t_truth, marker, rotation in pairs:
+        rotation = rotation.copy()
+        rotation[(np.arange(len(t_truth)) // 30) % 10 < 2] = np.nan  # 1 s gaps, 20 % of the time
+        gappy.append((t_ours, ours, t_truth, marker, rotation))
+    found = estimate_time_offset_by_registration(gappy, 60.0, max_offset_s=6.0)
+    assert found.offset_s == pytest.approx(offset, abs=0.01)
+    assert found.pairs.max() == sum(np.isfinite(p[1]).all(axis=1).sum() for p in pairs)  # nothing dropped
