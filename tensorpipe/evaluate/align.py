@@ -352,7 +352,7 @@ class RegisteredOffsetEstimate:
         return 1.0 - best[0][1] / best[1][1]
 
 
-#: alternations of the lever fit from zero levers (the levers are small against the movement)
+#: alternations of a standalone lever fit from zero levers (the levers are small against the movement)
 LEVER_ITERATIONS = 4
 
 
@@ -457,25 +457,29 @@ def batched_rigid_residuals(source: np.ndarray, target: np.ndarray, weight: np.n
         ``(C, N)`` distances ``|R_c source_n + t_c (+ Q_cn d_c) - target_cn|`` (target units), NaN
         where the candidate has fewer than 3 weighted pairs.
     """
+    target, frames = _finite(target, frames)
     return _fit_residuals(source, target, weight, frames, groups, lever_prior_m, iterations, with_scale)[0]
+
+
+def _finite(target: np.ndarray, frames: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Unpaired entries (NaN) to 0: every paired sample then gets its true residual, weighted or
+    not (the trimming picks the kept pairs from them), and a missing orientation is no lever."""
+    return np.nan_to_num(target), None if frames is None else np.nan_to_num(frames)
 
 
 def _fit_residuals(source: np.ndarray, target: np.ndarray, weight: np.ndarray, frames: np.ndarray | None,
                    groups: np.ndarray | None, lever_prior_m: float, iterations: int, with_scale: bool,
                    levers: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """:func:`batched_rigid_residuals`, started from ``levers`` ``(C, G, 3)`` (None: no lever);
-    also returns the levers it ends with (None without ``frames``)."""
+    """:func:`batched_rigid_residuals` on finite ``target`` and ``frames`` (:func:`_finite`), started
+    from ``levers`` ``(C, G, 3)`` (None: zero); also returns the levers it ends with (None without
+    ``frames``)."""
     total = weight.sum(axis=1)
-    # unpaired entries (NaN) to 0; every paired sample gets its true residual, weighted or not
-    # (the trimming picks the kept pairs from them)
-    target = np.nan_to_num(target)
     if frames is None:
         R, t = _weighted_kabsch(source, target, weight, with_scale)
         residual = np.linalg.norm(source @ np.swapaxes(R, 1, 2) + t[:, None] - target, axis=2)
         return np.where((total >= 3)[:, None], residual, np.nan), None
     groups = np.zeros(len(source), dtype=int) if groups is None else np.asarray(groups)
     count = int(groups.max()) + 1 if len(groups) else 1
-    frames = np.nan_to_num(frames)
     has_lever = frames[..., 0, 0] ** 2 + frames[..., 1, 0] ** 2 + frames[..., 2, 0] ** 2 > 0.5  # unit columns or 0
     safe = np.maximum(total, 1e-300)
     levers = np.zeros((len(target), count, 3)) if levers is None else levers
@@ -518,14 +522,17 @@ def trimmed_rigid_residual(source: np.ndarray, target: np.ndarray, paired: np.nd
     keep = int(min(max(keep, 3), source.shape[0]))
     enough = paired.sum(axis=1) >= keep
     weight = paired.astype(float)
+    target_finite, frames = _finite(target, frames)
     model = (frames, groups, lever_prior_m)
-    residual, levers = _fit_residuals(source, target, weight, *model, LEVER_ITERATIONS, with_scale)
+    # one lever alternation per fit, each refit starting from the last levers: the trimming and
+    # the lever fit converge together (4 alternations from zero per fit gave the same offsets on
+    # the benchmark at 1.35x the time)
+    residual, levers = _fit_residuals(source, target_finite, weight, *model, 1, with_scale)
     for _ in range(iterations):
         masked = np.where(paired & np.isfinite(residual), residual, np.inf)
         threshold = np.partition(masked, keep - 1, axis=1)[:, keep - 1]
         weight = (paired & (masked <= threshold[:, None])).astype(float)
-        # the kept pairs change little between refits: one alternation from the last levers
-        residual, levers = _fit_residuals(source, target, weight, *model, 1, with_scale, levers)
+        residual, levers = _fit_residuals(source, target_finite, weight, *model, 1, with_scale, levers)
     kept = np.maximum(weight.sum(axis=1), 1.0)
     y = np.where(weight[..., None] > 0, target, 0.0)
     mean = np.einsum("cn,cnk->ck", weight, y) / kept[:, None]
