@@ -42,19 +42,22 @@ SUCCESS_S = 0.05
 
 
 def make_session(work: Path, motion: str, seed: int, hands: int, duration: float,
-                 clock_offset: float) -> tuple[Path, Path, float]:
-    """Simulate and process one setting (reused when ``work`` already holds it)."""
+                 clock_offset: float, process_config: Path | None = None) -> tuple[Path, Path, float]:
+    """Simulate and process one setting (reused when ``work`` already holds it); with
+    ``process_config`` (a processing YAML over the defaults) the output goes to ``out_<stem>``."""
     from handtraj.tensorpipe.process.pipeline import run_process
     from handtraj.tensorpipe.simulate.config import load_simulation_config
     from handtraj.tensorpipe.simulate.simulator import simulate_session
 
     name = f"{motion}_s{seed}_h{hands}_{duration:g}s_off{clock_offset:g}"
-    session, out = work / name / "session", work / name / "out"
+    session = work / name / "session"
+    out = work / name / ("out" if process_config is None else f"out_{process_config.stem}")
     if not (out / "trajectory_right.csv").is_file():
         config = load_simulation_config(overrides={"motion": motion, "seed": seed, "hands": hands, "duration_s": duration,
                                                    "vicon": {"clock_offset_s": clock_offset}})
-        simulate_session(session, config)
-        run_process(session, out, keypoints=session / "openpose_json")
+        if not session.is_dir():
+            simulate_session(session, config)
+        run_process(session, out, keypoints=session / "openpose_json", config=process_config)
     true_offset = float(np.load(session / "ground_truth" / "truth.npz")["clock_offset_s"])
     return out, session / "ground_truth" / "vicon.csv", true_offset
 
@@ -127,6 +130,8 @@ def main() -> None:
     parser.add_argument("--offsets", nargs="+", type=float, default=[1.737, 0.6, 4.3],
                         help="true clock offsets (Vicon minus camera, s), one per seed in turn")
     parser.add_argument("--work", type=Path, default=None, help="keep (and reuse) the sessions here")
+    parser.add_argument("--process-config", type=Path, default=None,
+                        help="processing YAML laid over the defaults (output cached as out_<stem>)")
     parser.add_argument("--set", dest="settings", nargs="+", default=[], metavar="KEY=VALUE",
                         help="evaluate settings for the new estimator, e.g. clock.lever=false clock.refine_step_s=null")
     args = parser.parse_args()
@@ -146,7 +151,7 @@ def main() -> None:
     for index, (motion, seed, hands) in enumerate(settings):
         duration = args.durations[index % len(args.durations)]
         clock_offset = args.offsets[args.seeds.index(seed) % len(args.offsets)]
-        out, vicon, true_offset = make_session(work, motion, seed, hands, duration, clock_offset)
+        out, vicon, true_offset = make_session(work, motion, seed, hands, duration, clock_offset, args.process_config)
         row = {}
         for method in ("speed", "registration"):
             offset, warnings, seconds = estimate(out, vicon, method, overrides if method == "registration" else None)
