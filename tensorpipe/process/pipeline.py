@@ -145,10 +145,10 @@ class TrajectoryStages:
     raw_position: Tensor  # (F, 2, 3)
     raw_rotation: Tensor  # (F, 2, 3, 3)
     raw_valid: Tensor  # (F, 2)
+    orientation_outliers: Tensor  # (F, 2) frames dropped as orientation outliers (not in raw_valid)
     uniform: Trajectories
     filtered: Trajectories
     output: Trajectories
-    orientation_outliers: Tensor | None = None  # (F, 2) frames dropped as orientation outliers
 
 
 @dataclass
@@ -489,7 +489,7 @@ def trajectories_from_keypoints(
         quaternion_o = quaternion_multiply(quaternion_t, quaternion_o)
         frame = cfg.output.frame_name
     output = _finish(out_clock, position_o, quaternion_o, valid_o, interp_o, frame, out_rate)
-    return TrajectoryStages(raw_position, raw_rotation, raw_valid, uniform, filtered, output, outliers)
+    return TrajectoryStages(raw_position, raw_rotation, raw_valid, outliers, uniform, filtered, output)
 
 
 # ---------------------------------------------------------------------------- whole command
@@ -625,7 +625,7 @@ def _counts(stages: TrajectoryStages, keypoints2d: Tensor, lifted: LiftedKeypoin
             "frames_detected": int(present[:, h].sum()),
             "frames_valid": int(stages.raw_valid[:, h].sum()),
             "frames_invalid": int((~stages.raw_valid[:, h]).sum()),
-            "frames_orientation_outliers": 0 if stages.orientation_outliers is None else int(stages.orientation_outliers[:, h].sum()),
+            "frames_orientation_outliers": int(stages.orientation_outliers[:, h].sum()),
             "samples": int(valid.numel()),
             "samples_valid": int(valid.sum()),
             "samples_interpolated": int(interp.sum()),
