@@ -30,8 +30,12 @@ keypoints3d.npz (``F`` = session frames in time order, hands ``(left, right)``):
 ``measured_depth``  ``(F, 2, 21)``       joint-centre depth sampled at each keypoint, metres, NaN
 ``raw_position``    ``(F, 2, 3)``        unfiltered position keypoint, metres, camera frame, NaN
 ``raw_rotation``    ``(F, 2, 3, 3)``     unfiltered hand frame ``[x y z]``, camera frame, NaN
-``raw_valid``       ``(F, 2)`` bool      position and orientation both defined
+``raw_valid``       ``(F, 2)`` bool      position and orientation both defined (and the
+                                         orientation no outlier)
 ==================  ===================  ==================================================
+
+Written too, not required by the readers: ``orientation_outlier`` ``(F, 2)`` bool (frames whose
+orientation disagreed with their neighbours and were dropped), ``frame_index``, ``gap_filled``.
 """
 
 from __future__ import annotations

@@ -650,6 +650,7 @@ def _npz_arrays(timestamps, positions, keypoints2d, lifted: LiftedKeypoints, sta
         "raw_position": as_np(stages.raw_position).astype(np.float64),
         "raw_rotation": as_np(stages.raw_rotation).astype(np.float64),
         "raw_valid": as_np(stages.raw_valid).astype(bool),
+        "orientation_outlier": as_np(stages.orientation_outliers).astype(bool),
     }
 
 

@@ -360,6 +360,9 @@ def test_dropped_joints_are_filled_in_2d_and_their_chain_survives(session_dir, t
     filled = arrays["gap_filled"]
     assert filled[10:12, 0, 7].all() and filled.sum() == 2
     assert result.metadata["counts"]["keypoints_gap_filled"] == 2
+    # the clean scene turns smoothly: no frame is dropped as an orientation outlier
+    assert arrays["orientation_outlier"].shape == filled.shape[:2] and not arrays["orientation_outlier"].any()
+    assert result.metadata["counts"]["left"]["frames_orientation_outliers"] == 0
     lifted = result.keypoints
     error = np.linalg.norm(lifted.points.numpy() - scene.points, axis=-1)
     # the filled pixel is a chord of the motion, its depth sampled there: centimetre-level
