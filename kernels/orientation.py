@@ -271,10 +271,10 @@ def rotation_outliers(
     if t.shape != (frames,):
         raise ValueError(f"t must have shape ({frames},), got {tuple(t.shape)}")
     valid = valid.to(torch.bool)
-    compared = torch.zeros(valid.shape, dtype=torch.int64, device=R.device)
-    broken = torch.zeros_like(compared)
     if frames < 2 or window_s <= 0:
         return torch.zeros_like(valid)
+    compared = torch.zeros(valid.shape, dtype=torch.int64, device=R.device)  # comparable neighbours
+    broken = torch.zeros_like(compared)  # ... that break the turn-rate bound
     # the largest k with frames i and i + k within the window, for any i
     reach = torch.searchsorted(t, t + window_s, right=True) - torch.arange(frames, device=t.device) - 1
     offsets = int(reach.max())
