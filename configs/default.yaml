@@ -44,8 +44,32 @@ hand:
     ring:   [[0, 100], [0, 115], [0, 95]]    # onto the positive side)
     little: [[0, 100], [0, 115], [0, 95]]
 
+lifting:
+  method: fit               # fit: the hand model fitted to all frames at once (kernels/handfit.py) |
+                            # itp: thesis ITP, exact constraint solve | itp-sweep: thesis, 5 mm sweep |
+                            # naive: the depth under every keypoint
+
+fit:                        # hand-model fit (lifting.method: fit); noise scales in physical units
+  pixel_sigma_px: 2.0       # 2D keypoint noise (detectors: 1-3 px in the 512x424 frame)
+  depth_sigma_m: 0.01       # a surface that is the joint's own: ToF noise + skin-to-centre spread
+  occluder_sigmas: 3.0      # a surface this many sigmas in front of the joint is an occluder
+  background_sigmas: 5.0    # ... this many behind it is the background past a thin finger
+  bone_sigma_m: 0.004       # slack of a bone's length (detectors do not hit joint centres exactly)
+  length_log_sigma: 0.15    # per-bone freedom around table x scale (real hands: 0.69-1.38 x table)
+  scale_log_sigma: 0.15     # person's overall hand size (adult hand length 0.16-0.22 m)
+  angle_sigma_deg: 5.0      # softness of hand.joint_limits_deg
+  hyperextension_deg: 20.0  # fingers flex towards the palm; bends backwards beyond this are penalised
+  acceleration_sigma_m_s2: 5.0   # scale of a Cauchy prior: inspection moves reach 1-5 m/s^2, its tail
+                            # lets bursts through (a 5 Hz clap of 3 cm: 30 m/s^2)
+  min_keypoints: 5          # a hand is fitted in a frame with this many 2D keypoints
+  min_depths: 2             # ... and this many measured depths among them
+  iterations: 60            # L-BFGS iterations at the real depth scale
+  anneal_iterations: 30     # ... before them, with the depth scale widened anneal_factor times
+  anneal_factor: 4.0
+  chunk_frames: 1024        # frames solved at once; longer sessions in overlapping chunks
+  chunk_overlap: 16
+
 itp:
-  mode: exact               # exact | sweep (thesis, 5 mm) | naive (depth under every keypoint)
   sweep_step_m: 0.005
   angle_margin_deg: 5.0
   min_confidence: 0.1

@@ -267,11 +267,82 @@ class HandConfig:
             require(finger in self.joint_limits_deg, f"joint_limits_deg.{finger} is missing")
 
 
+#: ``lifting.method`` names (also ``tensorpipe process --lifting``) -> the ``kernels.itp`` mode they use
+LIFTING_METHODS = {"fit": None, "itp": "exact", "itp-sweep": "sweep", "naive": "naive"}
+
+
+@dataclass(frozen=True)
+class LiftingConfig:
+    """Which estimator lifts the 2D keypoints to 3D."""
+
+    #: fit: the hand model fitted to all frames (kernels/handfit.py); itp: the thesis' ITP with the
+    #: exact constraint solve; itp-sweep: the thesis' 5 mm sweep; naive: the depth under every keypoint
+    method: str = "fit"
+
+    def __post_init__(self) -> None:
+        require(self.method in LIFTING_METHODS,
+                f"lifting.method must be one of {', '.join(LIFTING_METHODS)}, got {self.method!r}")
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Noise scales and solver of the hand-model fit (``kernels.handfit``), physical units."""
+
+    #: 2D keypoint noise, pixels of the image the keypoints refer to (hand detectors: 1-3 px at 512x424)
+    pixel_sigma_px: float = 2.0
+    #: depth noise of a surface that is the joint's own: ToF noise (1-2 mm at 1 m) plus the skin to
+    #: centre offset's spread over joints and people (finger radius 7-11 mm, knuckles more)
+    depth_sigma_m: float = 0.01
+    #: a measured surface this many depth sigmas in front of the joint is an occluder (it only says
+    #: the joint lies behind it)
+    occluder_sigmas: float = 3.0
+    #: ... this many behind the joint is the background past a thin finger (a missed pixel)
+    background_sigmas: float = 5.0
+    #: joint centres are not exactly where detectors put them: slack of a bone's length, metres
+    bone_sigma_m: float = 0.004
+    #: per-bone freedom around the table times one scale, log units (real hands: 0.69-1.38 x the table)
+    length_log_sigma: float = 0.15
+    #: freedom of a person's overall hand size, log units (adult hand lengths 0.16-0.22 m)
+    scale_log_sigma: float = 0.15
+    #: softness of the joint-angle limits (hand.joint_limits_deg), degrees
+    angle_sigma_deg: float = 5.0
+    #: fingers flex towards the palm; bends the other way beyond this are penalised (MCP joints
+    #: hyperextend 20-30 deg passively, PIP a few, DIP 10-20 when pressing)
+    hyperextension_deg: float = 20.0
+    #: scale of the joints' Cauchy acceleration prior: inspection moves reach 1-5 m/s^2, the heavy
+    #: tail lets bursts through (a 5 Hz clap of 3 cm reaches (2 pi 5)^2 0.03 = 30 m/s^2)
+    acceleration_sigma_m_s2: float = 5.0
+    #: a hand is fitted in a frame with at least this many 2D keypoints ...
+    min_keypoints: int = 5
+    #: ... and this many measured depths among them (the hand's distance)
+    min_depths: int = 2
+    #: L-BFGS iterations at the real depth scale, and before that with the scale widened
+    iterations: int = 60
+    anneal_iterations: int = 30
+    anneal_factor: float = 4.0
+    #: frames solved at once (memory); longer sessions in chunks overlapping by chunk_overlap
+    chunk_frames: int = 1024
+    chunk_overlap: int = 16
+
+    def __post_init__(self) -> None:
+        for name in ("pixel_sigma_px", "depth_sigma_m", "bone_sigma_m", "length_log_sigma", "scale_log_sigma",
+                     "angle_sigma_deg", "hyperextension_deg", "acceleration_sigma_m_s2", "anneal_factor", "occluder_sigmas",
+                     "background_sigmas"):
+            value = getattr(self, name)
+            require(math.isfinite(value) and value > 0, f"fit.{name} must be a positive number, got {value!r}")
+        require(self.anneal_factor >= 1, "fit.anneal_factor must be >= 1")
+        require(1 <= self.min_keypoints <= 21, "fit.min_keypoints must be within 1..21")
+        require(1 <= self.min_depths <= 21, "fit.min_depths must be within 1..21")
+        require(0 <= self.iterations <= 10000 and 0 <= self.anneal_iterations <= 10000,
+                "fit.iterations and fit.anneal_iterations must be within 0..10000")
+        require(16 <= self.chunk_frames <= 1_000_000, "fit.chunk_frames must be within 16..1000000")
+        require(0 <= self.chunk_overlap < self.chunk_frames // 2, "fit.chunk_overlap must be below chunk_frames / 2")
+
+
 @dataclass(frozen=True)
 class ItpConfig:
     """Iterative pose estimation (thesis 4.3.1) and its fallbacks."""
 
-    mode: str = "exact"  #: exact | sweep | naive
     sweep_step_m: float = 0.005  #: thesis: 5 mm candidate spacing
     angle_margin_deg: float = 5.0  #: tolerance added to both ends of every joint range
     min_confidence: float = 0.1  #: keypoints below this detector confidence are treated as missing
@@ -350,7 +421,6 @@ class ItpConfig:
     inside_weight: float = 0.5
 
     def __post_init__(self) -> None:
-        require(self.mode in ("exact", "sweep", "naive"), f"itp.mode must be exact, sweep or naive, got {self.mode!r}")
         require(0 < self.sweep_step_m <= 0.05, f"sweep_step_m must be in (0, 0.05] metres, got {self.sweep_step_m}")
         require(0 <= self.angle_margin_deg <= 45, "angle_margin_deg must be within 0..45")
         require(0 <= self.min_confidence <= 1, "min_confidence must be within 0..1")
@@ -472,6 +542,8 @@ class ProcessingConfig:
 
     depth: DepthConfig = field(default_factory=DepthConfig)
     hand: HandConfig = field(default_factory=lambda: from_mapping(HandConfig, bundled_config("default.yaml")["hand"], "hand"))
+    lifting: LiftingConfig = field(default_factory=LiftingConfig)
+    fit: FitConfig = field(default_factory=FitConfig)
     itp: ItpConfig = field(default_factory=ItpConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     resample: ResampleConfig = field(default_factory=ResampleConfig)

@@ -25,7 +25,8 @@ from handtraj.tensorpipe.config import (
 def test_defaults_load_and_match_the_dataclass_defaults():
     config = load_processing_config()
     assert isinstance(config, ProcessingConfig)
-    assert config.itp.mode == "exact" and config.itp.sweep_step_m == 0.005
+    assert config.lifting.method == "fit" and config.itp.sweep_step_m == 0.005
+    assert config.fit == ProcessingConfig().fit
     assert config.depth == ProcessingConfig().depth  # YAML and dataclass defaults agree
     assert config.itp == ProcessingConfig().itp
     assert config.trajectory.position_keypoint == 5  # thesis
@@ -39,7 +40,7 @@ def test_every_bundled_preset_loads(preset):
 
 def test_thesis_grasp_preset_is_the_thesis():
     config = load_processing_config(preset="thesis_grasp")
-    assert config.itp.mode == "sweep" and config.filter.zero_phase is False
+    assert config.lifting.method == "itp-sweep" and config.filter.zero_phase is False
     for finger, limits in config.hand.joint_limits_deg.items():
         assert limits == [[0, 90], [-10, 10], [-10, 10]], finger  # thesis eq. 4.9
     # a preset only overrides: the bone lengths stay the defaults
@@ -56,7 +57,8 @@ def test_round_trip_through_plain_mappings():
     [
         ({"itp": {"modee": "exact"}}, "config.itp", ["unknown key", "modee"]),
         ({"depht": {}}, "config", ["unknown key", "depht"]),
-        pytest.param({"itp": {"mode": "magic"}}, "config.itp", ["exact, sweep or naive"]),
+        pytest.param({"lifting": {"method": "magic"}}, "config.lifting", ["fit, itp, itp-sweep, naive"]),
+        pytest.param({"fit": {"depth_sigma_m": -1}}, "config.fit", ["positive"]),
         ({"itp": {"sweep_step_m": "5mm"}}, "config.itp.sweep_step_m", ["expected a number"]),
         pytest.param({"depth": {"window_px": 4}}, "config.depth", ["odd"]),
         ({"depth": {"window_px": 7.0}}, "config.depth.window_px", ["integer"]),
@@ -99,9 +101,9 @@ def test_user_file_errors_name_the_file(tmp_path):
 
 def test_user_file_overrides_defaults(tmp_path):
     user = tmp_path / "mine.yaml"
-    user.write_text("itp:\n  mode: naive\ndepth:\n  window_px: 9\n")
+    user.write_text("lifting:\n  method: naive\ndepth:\n  window_px: 9\n")
     config = load_processing_config(path=user, overrides={"itp": {"min_confidence": 0.3}})
-    assert (config.itp.mode, config.depth.window_px, config.itp.min_confidence) == ("naive", 9, 0.3)
+    assert (config.lifting.method, config.depth.window_px, config.itp.min_confidence) == ("naive", 9, 0.3)
     assert config.itp.sweep_step_m == 0.005  # untouched keys keep the defaults
 
 

@@ -7,7 +7,7 @@ hand:
     middle: [[0, 90], [-10, 10], [-10, 10]]
     ring:   [[0, 90], [-10, 10], [-10, 10]]
     little: [[0, 90], [-10, 10], [-10, 10]]
-itp:
-  mode: sweep
+lifting:
+  method: itp-sweep
 filter:
   zero_phase: false

@@ -20,15 +20,16 @@ from .pipeline import LIFTING_MODES, ProcessWarning, run_process, summary_lines
               help="Output folder (new, empty, or a previous process output).")
 @click.option("--keypoints", type=click.Path(path_type=Path), default=None,
               help="Keypoint store (.npz) or folder of OpenPose *_keypoints.json; default: the session's newest store.")
-@click.option("--lifting", type=click.Choice(sorted(LIFTING_MODES)), default="itp", show_default=True,
-              help="itp = exact ITP, itp-sweep = the thesis' 5 mm sweep, naive = depth under every keypoint.")
+@click.option("--lifting", type=click.Choice(LIFTING_MODES), default=None,
+              help="fit = the hand model fitted to all frames (default, lifting.method), itp = the thesis' ITP with "
+                   "the exact solve, itp-sweep = the thesis' 5 mm sweep, naive = depth under every keypoint.")
 @click.option("--config", "config_file", type=click.Path(path_type=Path), default=None,
               help="YAML file with settings laid over configs/default.yaml.")
 @click.option("--preset", default=None, help="Bundled preset under the config file (e.g. thesis_grasp).")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
 @click.option("--force", is_flag=True, help="Write into a non-empty folder that is not a previous process output.")
 @click.option("--progress/--no-progress", default=None, help="Progress bar (default: when stderr is a terminal).")
-def process(session: Path, out_dir: Path, keypoints: Path | None, lifting: str, config_file: Path | None,
+def process(session: Path, out_dir: Path, keypoints: Path | None, lifting: str | None, config_file: Path | None,
             preset: str | None, device: str, force: bool, progress: bool | None) -> None:
     """Session + keypoints to filtered, resampled 6-DoF hand trajectories."""
     from handtraj.tensorpipe.config import ConfigError

@@ -45,10 +45,8 @@ import torch
 from torch import Tensor
 
 from handtraj.kernels.camera import PinholeCamera
-from handtraj.kernels.depth import extract_windows
 from handtraj.kernels.filters import lowpass_masked, smooth_quaternions
-from handtraj.kernels.hand_model import FINGER_CHAINS, FINGER_NAMES, HAND_NAMES, KEYPOINT_NAMES, NUM_KEYPOINTS, PARENT
-from handtraj.kernels.itp import SOURCE_NAMES, estimate_bone_lengths, estimate_hand_scale
+from handtraj.kernels.hand_model import FINGER_CHAINS, FINGER_NAMES, HAND_NAMES, KEYPOINT_NAMES, NUM_KEYPOINTS
 from handtraj.kernels.orientation import (
     frames_from_keypoints,
     quaternion_multiply,
@@ -60,17 +58,16 @@ from handtraj.kernels.orientation import (
 )
 from handtraj.kernels.resample import bracket, resample_positions, resample_rotations, segments, uniform_clock
 from handtraj.tensorpipe import __version__
-from handtraj.tensorpipe.config import ConfigError, ProcessingConfig, load_processing_config, to_mapping
-from handtraj.tensorpipe.hand import bone_lengths_tensor, fill_short_gaps, keypoint_depths, lift_from_config, neighbour_depths
+from handtraj.tensorpipe.config import LIFTING_METHODS, ConfigError, ProcessingConfig, load_processing_config, to_mapping
+from handtraj.tensorpipe.hand import fill_short_gaps
 
 from . import outputs
+from .lifting import LiftedKeypoints, lift_keypoints, lift_measured, measure_session_depths  # noqa: F401 (API)
 
 log = logging.getLogger(__name__)
 
-#: plausible person / model hand size (adult hand length 0.16-0.22 m against the model's 0.19 m, with margin)
-HAND_SCALE_RANGE = (0.8, 1.25)
-#: ``--lifting`` choice -> ``itp.mode``
-LIFTING_MODES = {"itp": "exact", "itp-sweep": "sweep", "naive": "naive"}
+#: ``--lifting`` choices (``lifting.method``)
+LIFTING_MODES = tuple(LIFTING_METHODS)
 
 
 class ProcessError(ValueError):
@@ -82,33 +79,6 @@ class ProcessWarning(UserWarning):
 
 
 # ---------------------------------------------------------------------------- results
-@dataclass
-class LiftedKeypoints:
-    """3D keypoints of both hands over frames.
-
-    Attributes:
-        points: ``(F, 2, 21, 3)`` metres, camera frame (OpenCV), NaN where invalid.
-        valid: ``(F, 2, 21)`` bool.
-        source: ``(F, 2, 21)`` int8, ``kernels.itp`` SOURCE_* codes.
-        measured_depth: ``(F, 2, 21)`` joint-centre depth measured at each keypoint, metres, NaN.
-        bone_lengths: ``(21,)`` metres used (entry ``j`` = bone ``PARENT[j] -> j``, entry 0 NaN).
-        bone_length_samples: ``(21,)`` int64 frames that measured each bone (0 when not estimated).
-        bone_lengths_estimated: ``(21,)`` bool, True where the bone's measurement was used (as its
-            own length with ``per_bone``, as a vote for the hand scale with ``scaled_prior``).
-        bone_length_scale: the person's hand size relative to the configured model
-            (``scaled_prior``), None when not estimated.
-    """
-
-    points: Tensor
-    valid: Tensor
-    source: Tensor
-    measured_depth: Tensor
-    bone_lengths: Tensor
-    bone_length_samples: Tensor
-    bone_lengths_estimated: Tensor
-    bone_length_scale: float | None = None
-
-
 @dataclass
 class Trajectories:
     """Both hands' 6-DoF trajectories on one clock (time first, then hands ``(left, right)``).
@@ -197,13 +167,13 @@ def resolve_config(
         ConfigError: unknown keys, impossible values, unknown preset or lifting name.
     """
     if lifting is not None and lifting not in LIFTING_MODES:
-        raise ConfigError(f"lifting must be one of {sorted(LIFTING_MODES)}, got {lifting!r}")
-    overrides = {"itp": {"mode": LIFTING_MODES[lifting]}} if lifting is not None else None
+        raise ConfigError(f"lifting must be one of {', '.join(LIFTING_MODES)}, got {lifting!r}")
+    overrides = {"lifting": {"method": lifting}} if lifting is not None else None
     if isinstance(config, ProcessingConfig):
         if preset is not None:
             raise ConfigError("give either a ProcessingConfig object or a preset, not both")
         if overrides:
-            config = replace(config, itp=replace(config.itp, mode=LIFTING_MODES[lifting]))
+            config = replace(config, lifting=replace(config.lifting, method=lifting))
         return config
     return load_processing_config(config, preset=preset, overrides=overrides)
 
@@ -220,153 +190,6 @@ def check_rates(config: ProcessingConfig, resample_rate_hz: float) -> None:
             f"{resample_rate_hz / 2:g} Hz of the {resample_rate_hz:g} Hz resampling clock "
             "(resample.rate_hz, or the session's nominal rate); lower the cut-off or raise the rate"
         )
-
-
-def _check_keypoints2d(keypoints: Tensor) -> None:
-    if keypoints.dim() != 4 or keypoints.shape[1:] != (2, NUM_KEYPOINTS, 3):
-        raise ValueError(f"keypoints must have shape (F, 2, 21, 3) (x, y, confidence), got {tuple(keypoints.shape)}")
-
-
-# ---------------------------------------------------------------------------- lifting
-def _estimate_person(
-    uv: Tensor, measured: Tensor, confidence: Tensor, camera: PinholeCamera, config: ProcessingConfig
-) -> tuple[Tensor, Tensor, Tensor, float | None]:
-    """Bone lengths of this person from the measured (naive) joints: ``lengths (21,)``, ``counts
-    (21,)`` samples of the bones that were used, ``used (21,)`` and the hand scale (None unless
-    ``itp.bone_length_model`` is ``scaled_prior`` and estimation is on)."""
-    configured = bone_lengths_tensor(config.hand, torch.float64, uv.device)
-    if not config.itp.estimate_bone_lengths:
-        return configured, torch.zeros(NUM_KEYPOINTS, dtype=torch.int64), torch.zeros(NUM_KEYPOINTS, dtype=torch.bool), None
-    step = config.batch_frames
-    naive = [lift_from_config(uv[i:i + step], measured[i:i + step], confidence[i:i + step], camera, config, mode="naive")
-             for i in range(0, uv.shape[0], step)]
-    points = torch.cat([n.points for n in naive]).double() if naive else uv.new_zeros((0, 2, NUM_KEYPOINTS, 3)).double()
-    measured_valid = torch.cat([n.valid for n in naive]) if naive else torch.zeros((0, 2, NUM_KEYPOINTS), dtype=torch.bool)
-    if config.itp.bone_length_model == "per_bone":
-        estimated, counts = estimate_bone_lengths(points, measured_valid, prior=configured)
-        use = torch.isfinite(estimated)
-        return torch.where(use, estimated, configured), counts.cpu(), use.cpu(), None
-    # one factor of the anthropometric prior, voted on by the long bones (kernels.itp.estimate_hand_scale:
-    # per-bone estimates from surface depths are biased bone by bone, their median ratio is not,
-    # and short bones are biased up by the joints' noise). A joint whose measured depth differs
-    # from the wrist's by more than the largest hand's chain between them cannot be that joint
-    # (an occluder in front, the background behind): its bones do not vote.
-    reach = torch.zeros(NUM_KEYPOINTS, dtype=torch.float64, device=uv.device)
-    for joint in range(1, NUM_KEYPOINTS):  # parents come first in keypoint order
-        reach[joint] = reach[PARENT[joint]] + configured[joint]
-    largest = HAND_SCALE_RANGE[1] * reach.to(points.dtype)
-    wrist_z = points[..., :1, 2]
-    measured_valid = measured_valid & measured_valid[..., :1] & ((points[..., 2] - wrist_z).abs() <= largest)
-    estimated, counts = estimate_bone_lengths(points, measured_valid, prior=configured)
-    scale, used = estimate_hand_scale(estimated, counts, configured, scale_range=HAND_SCALE_RANGE)
-    counts = torch.where(used, counts, torch.zeros_like(counts))
-    return configured * scale, counts.cpu(), used.cpu(), float(scale)
-
-
-def lift_measured(
-    uv: Tensor,
-    measured_depth: Tensor,
-    confidence: Tensor,
-    camera: PinholeCamera,
-    config: ProcessingConfig,
-    bone_lengths: Tensor | None = None,
-    batch_frames: int | None = None,
-    progress: Callable[[int], None] | None = None,
-) -> LiftedKeypoints:
-    """Lift 2D keypoints whose joint depths are already measured (stages 2 and 3).
-
-    Args:
-        uv: ``(F, 2, 21, 2)`` pixels (column, row), NaN where missing.
-        measured_depth: ``(F, 2, 21)`` joint-centre depth in metres, NaN where not measured.
-        confidence: ``(F, 2, 21)`` detector confidence.
-        camera: the registered frame's intrinsics.
-        config: the processing settings (``itp.mode`` selects the lifting).
-        bone_lengths: ``(21,)`` metres to use as they are; None = estimate (or the configured ones
-            when ``itp.estimate_bone_lengths`` is off).
-        batch_frames: frames lifted at a time (default ``config.batch_frames``).
-        progress: called with the number of frames done after every chunk.
-
-    Returns:
-        :class:`LiftedKeypoints` on ``uv``'s device and dtype.
-    """
-    if bone_lengths is None:
-        lengths, counts, estimated, scale = _estimate_person(uv, measured_depth, confidence, camera, config)
-    else:
-        lengths = torch.as_tensor(bone_lengths, dtype=torch.float64, device=uv.device)
-        if lengths.shape != (NUM_KEYPOINTS,):
-            raise ValueError(f"bone_lengths must have shape (21,), got {tuple(lengths.shape)}")
-        bad = torch.isfinite(lengths[1:]) & (lengths[1:] <= 0)
-        if bool(bad.any()):
-            raise ValueError(f"bone lengths must be positive metres, got {lengths.tolist()}")
-        counts = torch.zeros(NUM_KEYPOINTS, dtype=torch.int64)
-        estimated = torch.zeros(NUM_KEYPOINTS, dtype=torch.bool)
-        scale = None
-    step = int(batch_frames or config.batch_frames)
-    window = config.itp.temporal_window_frames
-    temporal = config.itp.mode == "exact" and window > 0 and uv.shape[0] > 1
-
-    # the wrist's measured depth in the neighbouring frames: a steady wrist is not an outlier
-    wrist = measured_depth[..., :1]
-    wrist_prior = neighbour_depths(wrist, torch.isfinite(wrist), max(window, 2))[..., 0] if uv.shape[0] > 1 else None
-
-    def lift_all(expected: Tensor | None, report: Callable[[int], None] | None):
-        pieces = []
-        for start in range(0, uv.shape[0], step):
-            stop = start + step
-            pieces.append(lift_from_config(
-                uv[start:stop], measured_depth[start:stop], confidence[start:stop], camera, config,
-                bone_lengths=lengths.to(uv.dtype), expected_depth=None if expected is None else expected[start:stop],
-                wrist_prior_depth=None if wrist_prior is None else wrist_prior[start:stop],
-            ))
-            if report is not None:
-                report(pieces[-1].points.shape[0])
-        if not pieces:
-            return (uv.new_zeros((0, 2, NUM_KEYPOINTS, 3)), torch.zeros((0, 2, NUM_KEYPOINTS), dtype=torch.bool, device=uv.device),
-                    torch.zeros((0, 2, NUM_KEYPOINTS), dtype=torch.int8, device=uv.device))
-        return tuple(torch.cat([getattr(p, name) for p in pieces]) for name in ("points", "valid", "source"))
-
-    points, valid, source = lift_all(None, None if temporal else progress)
-    if temporal:
-        # second pass: where no measured depth decides between two admissible roots, the root
-        # nearer the joint's depth in the neighbouring frames' first-pass solutions wins
-        expected = neighbour_depths(points[..., 2], valid, window)
-        points, valid, source = lift_all(expected, progress)
-    return LiftedKeypoints(points, valid, source, measured_depth, lengths.cpu(), counts, estimated, scale)
-
-
-def lift_keypoints(
-    keypoints: Tensor,
-    depth: Tensor,
-    camera: PinholeCamera,
-    config: ProcessingConfig | str | Path | None = None,
-    lifting: str | None = None,
-    bone_lengths: Tensor | None = None,
-) -> LiftedKeypoints:
-    """2D hand keypoints + depth maps to 3D keypoints (the Python API for learning users).
-
-    Args:
-        keypoints: ``(F, 2, 21, 3)`` x (column), y (row) in pixels of the depth image and detector
-            confidence; hands ``(left, right)``; NaN (confidence 0) where missing.
-        depth: ``(F, H, W)`` depth in metres (z), 0 or NaN where invalid, aligned with the pixels.
-        camera: intrinsics of the depth image.
-        config: settings (object, YAML path or None for the defaults).
-        lifting: ``itp`` (default of the config), ``itp-sweep`` or ``naive``.
-        bone_lengths: ``(21,)`` metres; None = estimate from these frames.
-
-    Returns:
-        :class:`LiftedKeypoints` (``points (F, 2, 21, 3)`` metres, camera frame) on the inputs' device.
-    """
-    _check_keypoints2d(keypoints)
-    if depth.dim() != 3 or depth.shape[0] != keypoints.shape[0]:
-        raise ValueError(f"depth must have shape (F={keypoints.shape[0]}, H, W), got {tuple(depth.shape)}")
-    cfg = resolve_config(config, lifting)
-    F = keypoints.shape[0]
-    uv = keypoints[..., :2]
-    depth = torch.nan_to_num(depth.to(keypoints.device), nan=0.0)
-    windows = extract_windows(depth, uv.reshape(F, 2 * NUM_KEYPOINTS, 2), cfg.depth.window_px)
-    windows = windows.reshape(F, 2, NUM_KEYPOINTS, cfg.depth.window_px, cfg.depth.window_px)
-    measured, _ = keypoint_depths(windows.to(keypoints.dtype), uv, camera, cfg.depth)
-    return lift_measured(uv, measured, keypoints[..., 2], camera, cfg, bone_lengths)
 
 
 # ---------------------------------------------------------------------------- trajectories
@@ -546,62 +369,25 @@ def _gather_keypoints(keypoint_set, session_len: int, order: np.ndarray, source:
     return full[torch.from_numpy(order)]
 
 
-def measure_session_depths(
-    session,
-    positions: np.ndarray,
-    keypoints: Tensor,
-    config: ProcessingConfig,
-    device: torch.device,
-    dtype: torch.dtype,
-    progress: Callable[[int], None] | None = None,
-) -> tuple[Tensor, np.ndarray]:
-    """Joint-centre depth at every keypoint (stage 1), ``batch_frames`` frames at a time.
-
-    Only frames with at least one keypoint are read, and of those only the windows around the
-    keypoints (``Session.depth_windows`` memory-maps the ``.npy`` files).
-
-    Args:
-        session: an open ``Session``. positions: ``(F,)`` session positions in time order.
-        keypoints: ``(F, 2, 21, 3)`` their 2D keypoints. device, dtype: of the result.
-        progress: called with the number of frames done after every chunk.
-
-    Returns:
-        ``measured (F, 2, 21)`` metres (NaN where no surface) and ``frame_ok (F,)`` bool (False
-        where the depth file could not be read).
-    """
-    F = positions.shape[0]
-    size = config.depth.window_px
-    measured = torch.full((F, 2, NUM_KEYPOINTS), float("nan"), dtype=dtype, device=device)
-    frame_ok = np.ones(F, dtype=bool)
-    present = (torch.isfinite(keypoints[..., :2]).all(-1) & (keypoints[..., 2] > 0)).any(-1).any(-1).numpy()
-    todo = np.flatnonzero(present)
-    step = config.batch_frames
-    for start in range(0, todo.size, step):
-        rows = todo[start:start + step]
-        uv = keypoints[rows][..., :2].to(torch.float64)
-        windows, ok = session.depth_windows(positions[rows], uv.reshape(rows.size, 2 * NUM_KEYPOINTS, 2), size)
-        windows = windows.reshape(rows.size, 2, NUM_KEYPOINTS, size, size).to(device=device, dtype=dtype)
-        depth, _ = keypoint_depths(windows, uv.to(device=device, dtype=dtype), session.camera, config.depth)
-        measured[torch.from_numpy(rows).to(device)] = depth
-        frame_ok[rows] = ok.cpu().numpy()
-        if progress is not None:
-            progress(rows.size)
-    if progress is not None and F > todo.size:
-        progress(F - todo.size)
-    return measured, frame_ok
-
-
 def _bone_metadata(lifted: LiftedKeypoints, config: ProcessingConfig) -> dict[str, Any]:
     lengths = lifted.bone_lengths.tolist()
     by_finger = {finger: [lengths[j] for j in chain] for finger, chain in zip(FINGER_NAMES, FINGER_CHAINS)}
     estimated = lifted.bone_lengths_estimated.tolist()
-    if lifted.bone_length_scale is not None:
+    if lifted.method == "fit":
+        source = "fitted per hand" if any(estimated) else "config"
+    elif lifted.bone_length_scale is not None:
         source = "estimated scale x config" if any(estimated) else "config"
     else:
         source = "config" if not any(estimated) else ("estimated" if all(estimated[1:]) else "estimated+config")
+    per_hand = {}
+    if lifted.hand_bone_lengths is not None:
+        for h, name in enumerate(HAND_NAMES):
+            row = lifted.hand_bone_lengths[h].tolist()
+            per_hand[name] = {finger: [row[j] for j in chain] for finger, chain in zip(FINGER_NAMES, FINGER_CHAINS)}
     return {
         "source": source,
-        "model": config.itp.bone_length_model,
+        "model": "per_hand_fit" if lifted.method == "fit" else config.itp.bone_length_model,
+        "per_hand_by_finger_m": per_hand,
         "scale": lifted.bone_length_scale,
         "estimation_enabled": config.itp.estimate_bone_lengths,
         "by_finger_m": by_finger,
@@ -620,7 +406,8 @@ def _counts(stages: TrajectoryStages, keypoints2d: Tensor, lifted: LiftedKeypoin
     for h, name in enumerate(HAND_NAMES):
         valid = out.valid[:, h]
         interp = out.interpolated[:, h]
-        source_counts = {SOURCE_NAMES[code]: int((lifted.source[:, h] == code).sum()) for code in SOURCE_NAMES}
+        names = lifted.source_names or {}
+        source_counts = {name: int((lifted.source[:, h] == code).sum()) for code, name in names.items()}
         counts[name] = {
             "frames_detected": int(present[:, h].sum()),
             "frames_valid": int(stages.raw_valid[:, h].sum()),
@@ -639,7 +426,7 @@ def _counts(stages: TrajectoryStages, keypoints2d: Tensor, lifted: LiftedKeypoin
 
 def _npz_arrays(timestamps, positions, keypoints2d, lifted: LiftedKeypoints, stages: TrajectoryStages) -> dict[str, np.ndarray]:
     as_np = lambda x: x.detach().cpu().numpy()  # noqa: E731
-    return {
+    arrays = {
         "t": np.asarray(timestamps, dtype=np.float64),
         "positions": np.asarray(positions, dtype=np.int64),
         "keypoints": as_np(lifted.points).astype(np.float32),
@@ -652,6 +439,11 @@ def _npz_arrays(timestamps, positions, keypoints2d, lifted: LiftedKeypoints, sta
         "raw_valid": as_np(stages.raw_valid).astype(bool),
         "orientation_outlier": as_np(stages.orientation_outliers).astype(bool),
     }
+    for name in ("residual_px", "residual_depth_m", "sigma_m"):
+        value = getattr(lifted, name)
+        if value is not None:
+            arrays[f"joint_{name}"] = as_np(value).astype(np.float32)
+    return arrays
 
 
 def write_outputs(out_dir: Path, trajectories: Trajectories, arrays: dict[str, np.ndarray], metadata: dict[str, Any]) -> None:
@@ -677,7 +469,7 @@ def run_process(
     session_dir: str | Path,
     out_dir: str | Path | None,
     keypoints: str | Path | Any | None = None,
-    lifting: str = "itp",
+    lifting: str | None = None,
     config: ProcessingConfig | str | Path | None = None,
     device: str | torch.device = "cpu",
     *,
@@ -694,7 +486,8 @@ def run_process(
         out_dir: where to write (see :func:`outputs.prepare_output_folder`); None = write nothing.
         keypoints: a keypoint store file, a folder of OpenPose JSON files, a ``KeypointSet``, or
             None for the session's newest store.
-        lifting: ``itp`` (exact ITP), ``itp-sweep`` (thesis) or ``naive``; overrides ``itp.mode``.
+        lifting: ``fit`` (the hand-model fit), ``itp`` (thesis ITP, exact solve), ``itp-sweep``
+            (thesis) or ``naive``; overrides ``lifting.method``; None = the config's.
         config: a ``ProcessingConfig``, a YAML file (over the defaults) or None.
         device: where the tensor stages run (``cpu`` / ``cuda``); filtering runs on CPU.
         preset: a bundled preset under the user file (``thesis_grasp``).
@@ -766,8 +559,8 @@ def run_process(
     tick = time.perf_counter()
     uv = keypoints_used[..., :2].to(device=device, dtype=dtype)
     confidence = keypoints_used[..., 2].to(device=device, dtype=dtype)
-    with _progress_bar(order.size, progress, f"lifting ({lifting})") as bar:
-        lifted = lift_measured(uv, measured, confidence, session.camera, cfg, progress=bar.update)
+    with _progress_bar(order.size, progress, f"lifting ({cfg.lifting.method})") as bar:
+        lifted = lift_measured(uv, measured, confidence, session.camera, cfg, timestamps, progress=bar.update)
     timing["lift_s"] = time.perf_counter() - tick
 
     tick = time.perf_counter()
@@ -808,7 +601,8 @@ def run_process(
             "settings": keypoint_set.settings,
             "frames": len(keypoint_set),
         },
-        "lifting": lifting,
+        "lifting": cfg.lifting.method,
+        "source_codes": {str(code): name for code, name in (lifted.source_names or {}).items()},
         "device": str(device),
         "dtype": str(dtype).replace("torch.", ""),
         "settings": to_mapping(cfg),

@@ -14,7 +14,7 @@ def test_process_command_writes_and_summarises(session_dir, tmp_path):
     assert result.exit_code == 0, result.output
     assert "left" in result.output and "valid" in result.output and "bone lengths" in result.output
     meta = outputs.read_metadata(out)
-    assert meta["lifting"] == "itp-sweep" and meta["settings"]["itp"]["mode"] == "sweep"
+    assert meta["lifting"] == "itp-sweep" and meta["settings"]["lifting"]["method"] == "itp-sweep"
 
 
 def test_process_command_preset_and_config(session_dir, tmp_path):

@@ -53,7 +53,7 @@ def test_end_to_end_files_and_accuracy(processed, scene):
     result = outputs.read_process_output(out)
     assert result.frame == "camera"
     meta = result.metadata
-    assert meta["lifting"] == "itp" and meta["settings"]["itp"]["mode"] == "exact"
+    assert meta["lifting"] == "fit" and meta["settings"]["lifting"]["method"] == "fit"
     assert meta["bone_lengths"]["source"].startswith("estimated")
     assert meta["counts"]["left"]["frames_detected"] == 45 and meta["counts"]["right"]["valid_fraction"] > 0.95
     # 3D keypoints: exact ITP within a few mm of the joint centres on this scene
@@ -379,9 +379,12 @@ def test_hand_scale_is_estimated_from_the_long_bones(tmp_path):
     big.points[:] = centre + 1.08 * (big.points - centre)
     big.uv[:] = project(torch.from_numpy(big.points), PinholeCamera.thesis_kinect_v2()).numpy()
     session = write_scene_session(tmp_path / "big", big)
-    result = run_process(session, None)
+    result = run_process(session, None, lifting="itp")
     bones = result.metadata["bone_lengths"]
     assert abs(bones["scale"] / 1.08 - 1) < 0.03
     voted = [name for name, used in bones["estimated"].items() if used]
     assert 3 <= len(voted) <= 10 and all(bones["samples"][name] >= 10 for name in voted)
     assert bones["source"] == "estimated scale x config" and bones["model"] == "scaled_prior"
+    # the fit's own per-hand lengths: every bone, the same overall size
+    fitted = run_process(session, None).metadata["bone_lengths"]
+    assert fitted["model"] == "per_hand_fit" and abs(fitted["scale"] / 1.08 - 1) < 0.05

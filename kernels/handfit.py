@@ -1,0 +1,737 @@
+"""Hand-model fit: every frame, hand and joint of a session lifted to 3D as one robust least-squares problem.
+
+ITP (``kernels.itp``) solves a hand outwards from the wrist and trusts every bone of a table hand;
+a real hand differs from the table bone by bone, so the chain drifts and each joint inherits its
+ancestors' errors. Here the whole hand is fitted to all the evidence at once:
+
+unknowns
+    per frame and hand, each joint's viewing ray (normalised image coordinates, in pixel units)
+    and its depth ``z``; per hand, the lengths of the 20 bones and of the palm's knuckle spans
+    (``PALM_SPANS``), shared by all frames.
+data
+    * the 2D keypoint: Cauchy loss on the ray's offset from the detection, scale ``pixel_sigma_px``,
+      weighted by the detector's confidence;
+    * the depth measured at the keypoint (already moved from skin to joint centre): a mixture of
+      "this surface is the joint" (Gaussian, ``depth_sigma_m``) and "something else":
+      a surface well in front of the joint is an occluder and only says the joint lies behind it,
+      a surface well behind it is the background past a thin finger. The loss is
+      ``-log(exp(-r^2/2) + eps)`` with ``r`` the residual in sigmas and ``eps`` such that the two
+      meet at ``occluder_sigmas`` (joint behind the surface) or ``background_sigmas`` (in front);
+      a missing depth says nothing.
+priors
+    * bones and palm spans: ``|p_a - p_b| = length`` with ``bone_sigma_m``;
+    * lengths: log-normal around the table times one free scale, ``length_log_sigma`` per edge
+      (real hands differ from the table by 0.7-1.4 per bone);
+    * joint angles: the eq. 4.7 angle between consecutive bones inside its range, a squared hinge
+      with ``angle_sigma_rad``; fingers flex towards the palm, not backwards beyond
+      ``hyperextension_rad`` (needs the hands' handedness);
+    * time: the joints' acceleration on the real timestamps, ``acceleration_sigma_m_s2``.
+
+Solved by L-BFGS with a strong-Wolfe line search over all unknowns at once (autograd gives the
+gradient; every term is a batched tensor expression, no loop over frames), in two rounds of
+graduated non-convexity: first with the depth scale widened ``anneal_factor`` times (every measured
+surface pulls, which places the hand), then at its real scale (occluders and background let go).
+Long sessions are solved in overlapping chunks with the lengths fitted once on frames spread over
+the session and then frozen.
+
+Shapes: ``F`` frames (time order), ``H`` hands, 21 keypoints (``kernels.hand_model``), ``E`` edges
+(``EDGES``: the 20 bones, indexed like ``PARENT``, then the palm spans). Metres, seconds, radians,
+pixels; OpenCV camera frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from .camera import PinholeCamera, pixel_rays
+from .hand_model import NUM_KEYPOINTS, PARENT
+
+#: knuckle-to-knuckle spans that make the palm a rigid fan (index-middle, middle-ring, ring-little,
+#: index-little); not bones, but a person's palm keeps them
+PALM_SPANS = ((5, 9), (9, 13), (13, 17), (5, 17))
+#: ``(E, 2)`` keypoint pairs: bone ``j - 1`` joins ``PARENT[j]`` and ``j`` for j = 1..20, then the palm spans
+EDGES = tuple((PARENT[j], j) for j in range(1, NUM_KEYPOINTS)) + PALM_SPANS
+NUM_EDGES = len(EDGES)
+#: joints with a grandparent: the eq. 4.7 angle at ``PARENT[j]`` between bone ``PARENT[j]`` and bone ``j``
+ANGLE_JOINTS = tuple(j for j in range(1, NUM_KEYPOINTS) if PARENT[PARENT[j]] >= 0)
+
+EVIDENCE_NONE = 0
+EVIDENCE_MEASURED = 1
+EVIDENCE_OCCLUDED = 2
+EVIDENCE_UNMEASURED = 3
+EVIDENCE_BACKGROUND = 4
+#: per-joint evidence codes of a fitted joint (``HandFit.evidence``)
+EVIDENCE_NAMES = {
+    EVIDENCE_NONE: "none",  # not lifted: no 2D keypoint, or the hand is not fitted in this frame
+    EVIDENCE_MEASURED: "measured",  # its measured depth is its own surface (residual within the mixture's core)
+    EVIDENCE_OCCLUDED: "occluded",  # the measured surface lies in front: an occluder; placed by the model
+    EVIDENCE_UNMEASURED: "unmeasured",  # 2D only, no depth at the keypoint; placed by the model
+    EVIDENCE_BACKGROUND: "background",  # the measured surface lies behind: the background past the joint
+}
+
+
+@dataclass(frozen=True)
+class FitWeights:
+    """Noise scales and solver settings of :func:`fit_hands` (physical units; see the module docstring)."""
+
+    pixel_sigma_px: float = 2.0
+    depth_sigma_m: float = 0.01
+    occluder_sigmas: float = 3.0
+    background_sigmas: float = 5.0
+    bone_sigma_m: float = 0.004
+    length_log_sigma: float = 0.15
+    scale_log_sigma: float = 0.15
+    angle_sigma_rad: float = math.radians(5.0)
+    hyperextension_rad: float = math.radians(20.0)
+    acceleration_sigma_m_s2: float = 5.0
+    min_confidence: float = 0.1
+    min_keypoints: int = 5
+    min_depths: int = 2
+    iterations: int = 60
+    anneal_iterations: int = 30
+    anneal_factor: float = 4.0
+    chunk_frames: int = 1024
+    chunk_overlap: int = 16
+
+
+class HandFit(NamedTuple):
+    """Result of :func:`fit_hands`.
+
+    Attributes:
+        points: ``(F, H, 21, 3)`` metres, NaN where not ``valid``.
+        valid: ``(F, H, 21)`` bool: fitted hand and the joint had a 2D keypoint.
+        evidence: ``(F, H, 21)`` int8 ``EVIDENCE_*`` codes.
+        residual_px: ``(F, H, 21)`` distance of the fitted joint's projection from the detection, pixels (NaN: none).
+        residual_depth_m: ``(F, H, 21)`` fitted minus measured joint depth, metres (NaN: no depth).
+        sigma_m: ``(F, H, 21)`` a 1-sigma position uncertainty per joint from its evidence, metres (NaN invalid).
+        lengths: ``(H, E)`` fitted edge lengths, metres (``EDGES`` order).
+        fitted: ``(F, H)`` bool, hand-frames that had enough evidence to be fitted.
+    """
+
+    points: Tensor
+    valid: Tensor
+    evidence: Tensor
+    residual_px: Tensor
+    residual_depth_m: Tensor
+    sigma_m: Tensor
+    lengths: Tensor
+    fitted: Tensor
+
+
+def edge_lengths_from_bones(bone_lengths: Tensor, palm_spans: Tensor) -> Tensor:
+    """``(*, 21)`` bone lengths (entry 0 unused) and ``(*, 4)`` palm spans -> ``(*, E)`` edge lengths."""
+    return torch.cat((bone_lengths[..., 1:], palm_spans), dim=-1)
+
+
+def table_palm_spans(bone_lengths: Tensor, lateral_m: tuple[float, float, float, float] = (-0.021, 0.0, 0.018, 0.034)) -> Tensor:
+    """Knuckle spans of a flat palm from the wrist->MCP bones and the knuckles' lateral offsets.
+
+    Args:
+        bone_lengths: ``(*, 21)`` metres; entries 5, 9, 13, 17 are the wrist->MCP distances.
+        lateral_m: each MCP's offset across the hand from the middle finger's axis (index, middle,
+            ring, little; the hand model's source, ``configs/default.yaml``).
+
+    Returns:
+        ``(*, 4)`` metres, ``PALM_SPANS`` order.
+    """
+    lateral = torch.tensor(lateral_m, dtype=bone_lengths.dtype, device=bone_lengths.device)
+    radial = bone_lengths[..., [5, 9, 13, 17]]
+    along = torch.sqrt((radial ** 2 - lateral ** 2).clamp(min=1e-8))
+    mcp = torch.stack((lateral.expand_as(along), along), dim=-1)  # (*, 4, 2) in the palm plane
+    pairs = [(0, 1), (1, 2), (2, 3), (0, 3)]
+    return torch.stack([torch.linalg.vector_norm(mcp[..., a, :] - mcp[..., b, :], dim=-1) for a, b in pairs], dim=-1)
+
+
+# ---------------------------------------------------------------------------- energy terms
+# Each term returns per-element energies (halved squared residuals in sigmas, or a robust
+# version of them), so they can be inspected, summed with masks and gradient-checked one by one.
+
+def reprojection_energy(ray_px: Tensor, observed_px: Tensor, weight: Tensor, sigma_px: float) -> Tensor:
+    """Cauchy loss of the joints' rays against the detections.
+
+    Args:
+        ray_px: ``(*, 21, 2)`` fitted normalised image coordinates times the focal lengths (pixels).
+        observed_px: ``(*, 21, 2)`` the detections in the same units (finite where ``weight > 0``).
+        weight: ``(*, 21)`` confidence weights, 0 where not observed.
+        sigma_px: noise scale.
+
+    Returns:
+        ``(*, 21)`` energies ``weight * log(1 + e^2 / (2 sigma^2))``.
+    """
+    squared = ((ray_px - observed_px) ** 2).sum(-1) / (sigma_px ** 2)
+    return weight * torch.log1p(0.5 * squared)
+
+
+def depth_energy(z: Tensor, measured: Tensor, has_depth: Tensor, sigma_m: float,
+                 occluder_sigmas: float, background_sigmas: float) -> Tensor:
+    """Visibility-aware depth loss: the measured surface is the joint, an occluder, or the background.
+
+    Args:
+        z: ``(*, 21)`` fitted joint depths, metres.
+        measured: ``(*, 21)`` measured joint-centre depths, metres (finite where ``has_depth``).
+        has_depth: ``(*, 21)`` bool.
+        sigma_m: depth noise of a surface that is the joint.
+        occluder_sigmas: residual (joint behind the surface) at which "occluder" becomes likelier.
+        background_sigmas: residual (joint in front of the surface) at which "background" does.
+
+    Returns:
+        ``(*, 21)`` energies, 0 at a perfect match and where there is no depth, bounded by
+        ``k^2 / 2 + log 2`` on each side (robust: a far surface stops pulling).
+    """
+    r = (z - measured) / sigma_m
+    k = torch.where(r > 0, torch.as_tensor(occluder_sigmas, dtype=z.dtype), torch.as_tensor(background_sigmas, dtype=z.dtype))
+    eps = torch.exp(-0.5 * k * k)
+    energy = -torch.log(torch.exp(-0.5 * r * r) + eps) + torch.log1p(eps)
+    return torch.where(has_depth, energy, torch.zeros_like(energy))
+
+
+def edge_energy(points: Tensor, lengths: Tensor, sigma_m: float) -> Tensor:
+    """``(*, 21, 3)`` joints and ``(*, E)`` lengths -> ``(*, E)`` energies ``(|p_a - p_b| - l)^2 / (2 sigma^2)``."""
+    a = points[..., [e[0] for e in EDGES], :]
+    b = points[..., [e[1] for e in EDGES], :]
+    distance = torch.sqrt(((a - b) ** 2).sum(-1) + 1e-12)
+    return 0.5 * ((distance - lengths) / sigma_m) ** 2
+
+
+def length_prior_energy(log_lengths: Tensor, log_prior: Tensor, log_scale: Tensor, sigma: float, scale_sigma: float) -> Tensor:
+    """Per-person lengths near the table times one scale.
+
+    Args:
+        log_lengths: ``(H, E)`` log metres. log_prior: ``(E,)`` log metres of the table hand.
+        log_scale: ``(H,)`` the person's overall size relative to the table (log).
+        sigma: per-edge freedom (log). scale_sigma: freedom of the overall scale (log).
+
+    Returns:
+        ``(H, E + 1)`` energies (the last column is the scale's).
+    """
+    per_edge = 0.5 * ((log_lengths - log_prior - log_scale[..., None]) / sigma) ** 2
+    return torch.cat((per_edge, 0.5 * (log_scale[..., None] / scale_sigma) ** 2), dim=-1)
+
+
+def joint_angles(points: Tensor) -> Tensor:
+    """``(*, 21, 3)`` joints -> ``(*, len(ANGLE_JOINTS))`` eq. 4.7 angles at ``PARENT[j]``, radians in [0, pi].
+
+    Uses ``atan2(|a x b|, a . b)`` with a smoothed norm so the gradient exists at a straight finger.
+    """
+    j = list(ANGLE_JOINTS)
+    p = [PARENT[i] for i in j]
+    g = [PARENT[i] for i in p]
+    previous = points[..., p, :] - points[..., g, :]
+    link = points[..., j, :] - points[..., p, :]
+    cross = torch.linalg.cross(previous, link, dim=-1)
+    sine = torch.sqrt((cross ** 2).sum(-1) + 1e-14)
+    return torch.atan2(sine, (previous * link).sum(-1))
+
+
+def angle_energy(points: Tensor, limits: Tensor, sigma_rad: float) -> Tensor:
+    """Squared hinge outside each joint's range.
+
+    Args:
+        points: ``(*, 21, 3)``. limits: ``(21, 2)`` radians (row ``j``: the angle tested when placing
+            ``j``, NaN rows untested; ``tensorpipe.hand.angle_limits_tensor``).
+
+    Returns:
+        ``(*, len(ANGLE_JOINTS))`` energies.
+    """
+    theta = joint_angles(points)
+    rows = limits[list(ANGLE_JOINTS)].to(theta)
+    low = torch.nan_to_num(rows[:, 0], nan=-math.inf)
+    high = torch.nan_to_num(rows[:, 1], nan=math.inf)
+    excess = torch.relu(theta - high) + torch.relu(low - theta)
+    return 0.5 * (excess / sigma_rad) ** 2
+
+
+#: finger joints (index to little) whose bend is a flexion about the palm's lateral axis: the
+#: MCP (placing the proximal phalanx), PIP and DIP
+FLEXION_JOINTS = tuple(j for j in ANGLE_JOINTS if j >= 6)
+#: a relaxed hand's finger joints flex by about 20 deg; the pull towards it is wide (45 deg)
+REST_FLEXION_RAD = math.radians(20.0)
+REST_SIGMA_RAD = math.radians(45.0)
+
+
+def palm_side_bend(points: Tensor, handedness: Tensor) -> Tensor:
+    """Sine of each finger joint's bend towards the palm side (negative = hyperextension).
+
+    The palm normal ``(p5 - p0) x (p17 - p0)`` points out of the palm of a right hand and out of
+    the back of a left one (a mirror image), so ``handedness`` (+1 right, -1 left) orients it.
+
+    Args:
+        points: ``(..., H, 21, 3)``. handedness: ``(H,)`` +1 right hand, -1 left hand.
+
+    Returns:
+        ``(..., H, len(FLEXION_JOINTS))``: the component of each bone across its parent bone,
+        along the palm-side normal, over the bone's length.
+    """
+    normal = torch.linalg.cross(points[..., 5, :] - points[..., 0, :], points[..., 17, :] - points[..., 0, :], dim=-1)
+    normal = normal * handedness.to(points).unsqueeze(-1) / torch.sqrt((normal ** 2).sum(-1, keepdim=True) + 1e-12)
+    j = list(FLEXION_JOINTS)
+    p = [PARENT[i] for i in j]
+    g = [PARENT[i] for i in p]
+    previous = points[..., p, :] - points[..., g, :]
+    link = points[..., j, :] - points[..., p, :]
+    along = previous / torch.sqrt((previous ** 2).sum(-1, keepdim=True) + 1e-12)
+    across = link - (link * along).sum(-1, keepdim=True) * along
+    return (across * normal.unsqueeze(-2)).sum(-1) / torch.sqrt((link ** 2).sum(-1) + 1e-12)
+
+
+def flexion_energy(points: Tensor, handedness: Tensor, hyperextension_rad: float, sigma_rad: float) -> Tensor:
+    """Fingers flex towards the palm: a squared hinge on bends beyond ``hyperextension_rad`` the other way.
+
+    The eq. 4.7 angle is unsigned, so a finger bent towards the palm and the same finger bent as
+    far backwards pass the same range test; with only the 2D keypoints (an occluded or unmeasured
+    finger) the two are mirror solutions along the viewing ray. Anatomy breaks the tie.
+
+    Args:
+        points: ``(..., H, 21, 3)``. handedness: ``(H,)`` +1 right, -1 left.
+
+    Returns:
+        ``(..., H, len(FLEXION_JOINTS))`` energies.
+    """
+    bend = palm_side_bend(points, handedness)
+    excess = torch.relu(-bend - math.sin(hyperextension_rad))
+    # and a weak pull towards a relaxed hand's flexion (REST_FLEXION_RAD, wide): where nothing
+    # else decides (a finger without depth starts in the palm's plane) it tips the finger palm-wards
+    rest = (bend - math.sin(REST_FLEXION_RAD)) / math.sin(REST_SIGMA_RAD)
+    return 0.5 * (excess / math.sin(sigma_rad)) ** 2 + 0.5 * rest ** 2
+
+
+def acceleration_energy(points: Tensor, timestamps: Tensor, active: Tensor, sigma_m_s2: float) -> Tensor:
+    """Smooth motion on the real clock: Cauchy loss on the joints' second differences over time.
+
+    Args:
+        points: ``(F, H, 21, 3)`` frames first, time order. timestamps: ``(F,)`` seconds, increasing.
+        active: ``(F, H)`` bool, frames where the hand is fitted (a term needs three active frames).
+        sigma_m_s2: acceleration scale.
+
+    Returns:
+        ``(F - 2, H, 21)`` energies (frame ``i`` of the result is centred on frame ``i + 1``).
+    """
+    if points.shape[0] < 3:
+        return points.new_zeros((0,) + points.shape[1:-1])
+    dt0 = (timestamps[1:-1] - timestamps[:-2]).to(points)
+    dt1 = (timestamps[2:] - timestamps[1:-1]).to(points)
+    shape = (-1,) + (1,) * (points.dim() - 1)
+    v0 = (points[1:-1] - points[:-2]) / dt0.view(shape)
+    v1 = (points[2:] - points[1:-1]) / dt1.view(shape)
+    acceleration = 2 * (v1 - v0) / (dt0 + dt1).view(shape)
+    # Cauchy: most of a hand's motion is smooth, with heavy-tailed bursts (a clap, a flick)
+    energy = torch.log1p(0.5 * (acceleration ** 2).sum(-1) / sigma_m_s2 ** 2)
+    both = (active[:-2] & active[1:-1] & active[2:]).unsqueeze(-1)
+    return torch.where(both, energy, torch.zeros_like(energy))
+
+
+# ---------------------------------------------------------------------------- problem
+@dataclass
+class _Problem:
+    """Fixed data of one solve (one chunk), all ``(F, H, 21, ...)`` unless noted."""
+
+    observed_px: Tensor  # (F, H, 21, 2) detections as normalised coordinates x focal lengths
+    weight: Tensor  # (F, H, 21) confidence weights, 0 unobserved
+    measured: Tensor  # (F, H, 21) joint-centre depth, 0 where none
+    has_depth: Tensor  # (F, H, 21)
+    timestamps: Tensor  # (F,)
+    active: Tensor  # (F, H)
+    focal: Tensor  # (2,) fx, fy
+    z_unit: float  # metres per unit of the depth parameter (about one pixel sideways)
+    limits: Tensor  # (21, 2)
+    log_prior: Tensor  # (E,)
+    handedness: Tensor | None  # (H,) +1 right, -1 left; None: no flexion-side prior
+
+
+def _points(rays_px: Tensor, depth_units: Tensor, problem: _Problem) -> Tensor:
+    z = depth_units * problem.z_unit
+    xy = rays_px / problem.focal * z.unsqueeze(-1)
+    return torch.cat((xy, z.unsqueeze(-1)), dim=-1)
+
+
+def _energy(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, log_scale: Tensor, problem: _Problem,
+            w: FitWeights, depth_sigma_m: float, free_lengths: bool) -> Tensor:
+    points = _points(rays_px, depth_units, problem)
+    active = problem.active.unsqueeze(-1)
+    lengths = torch.exp(log_lengths)  # (H, E)
+    total = reprojection_energy(rays_px, problem.observed_px, problem.weight, w.pixel_sigma_px).sum()
+    total = total + depth_energy(points[..., 2], problem.measured, problem.has_depth, depth_sigma_m,
+                                 w.occluder_sigmas, w.background_sigmas).sum()
+    total = total + torch.where(active, edge_energy(points, lengths, w.bone_sigma_m), 0.0).sum()
+    total = total + torch.where(active, angle_energy(points, problem.limits, w.angle_sigma_rad), 0.0).sum()
+    if problem.handedness is not None:
+        flexion = flexion_energy(points, problem.handedness, w.hyperextension_rad, w.angle_sigma_rad)
+        total = total + torch.where(active, flexion, 0.0).sum()
+    total = total + acceleration_energy(points, problem.timestamps, problem.active, w.acceleration_sigma_m_s2).sum()
+    if free_lengths:
+        total = total + length_prior_energy(log_lengths, problem.log_prior, log_scale, w.length_log_sigma,
+                                            w.scale_log_sigma).sum()
+    return total
+
+
+def _minimise(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, w: FitWeights,
+              free_lengths: bool) -> tuple[Tensor, Tensor, Tensor]:
+    """Two L-BFGS rounds (widened depth scale, then the real one) from the given start."""
+    rays_px = rays_px.detach().clone().requires_grad_(True)
+    depth_units = depth_units.detach().clone().requires_grad_(True)
+    log_lengths = log_lengths.detach().clone().requires_grad_(free_lengths)
+    log_scale = (log_lengths.detach() - problem.log_prior).mean(-1).clone().requires_grad_(free_lengths)
+    variables = [rays_px, depth_units] + ([log_lengths, log_scale] if free_lengths else [])
+    rounds = ((w.depth_sigma_m * w.anneal_factor, w.anneal_iterations), (w.depth_sigma_m, w.iterations))
+    for sigma, iterations in rounds:
+        if iterations <= 0:
+            continue
+        optimiser = torch.optim.LBFGS(variables, lr=1.0, max_iter=iterations, history_size=20,
+                                      line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
+
+        def closure(sigma: float = sigma) -> Tensor:
+            optimiser.zero_grad()
+            energy = _energy(rays_px, depth_units, log_lengths, log_scale, problem, w, sigma, free_lengths)
+            energy.backward()
+            return energy
+
+        optimiser.step(closure)
+    return rays_px.detach(), depth_units.detach(), log_lengths.detach()
+
+
+# ---------------------------------------------------------------------------- entry point
+def _check(uv: Tensor, confidence: Tensor, measured_depth: Tensor, timestamps: Tensor, init_depth: Tensor | None) -> None:
+    if uv.dim() < 3 or uv.shape[-2:] != (NUM_KEYPOINTS, 2):
+        raise ValueError(f"uv must have shape (F, H, 21, 2), got {tuple(uv.shape)}")
+    if uv.dim() != 4:
+        raise ValueError(f"uv must have shape (F, H, 21, 2) (frames, hands), got {tuple(uv.shape)}")
+    for name, value in (("confidence", confidence), ("measured_depth", measured_depth), ("init_depth", init_depth)):
+        if value is not None and value.shape != uv.shape[:-1]:
+            raise ValueError(f"{name} must have shape {tuple(uv.shape[:-1])}, got {tuple(value.shape)}")
+    if timestamps.shape != uv.shape[:1]:
+        raise ValueError(f"timestamps must have shape ({uv.shape[0]},), got {tuple(timestamps.shape)}")
+
+
+def _initial_depth(measured: Tensor, has_depth: Tensor, init_depth: Tensor | None, reach_m: float) -> Tensor:
+    """Start depth per joint: its measurement where it lies within the hand's reach of the hand's
+    median measured depth, else the given start (e.g. exact ITP), else that median."""
+    nan = torch.full_like(measured, float("nan"))
+    median = torch.nanmedian(torch.where(has_depth, measured, nan), dim=-1, keepdim=True).values
+    near = has_depth & ((measured - median).abs() <= reach_m)
+    start = torch.where(near, measured, nan)
+    if init_depth is not None:
+        usable = torch.isfinite(init_depth) & ((init_depth - median).abs() <= reach_m)
+        start = torch.where(torch.isfinite(start), start, torch.where(usable, init_depth, nan))
+    return torch.where(torch.isfinite(start), start, median.expand_as(start))
+
+
+def _initial_rays(observed_px: Tensor, observed: Tensor) -> Tensor:
+    """Start ray per joint: the detection, else the parent's start (a joint without 2D sits on its
+    parent until the bones and angles move it)."""
+    rays = observed_px.clone()
+    for j in range(1, NUM_KEYPOINTS):  # parents first (keypoint order)
+        rays[..., j, :] = torch.where(observed[..., j, None], rays[..., j, :], rays[..., PARENT[j], :])
+    return rays
+
+
+def _chunks(frames: int, size: int, overlap: int) -> list[tuple[int, int]]:
+    if frames <= size:
+        return [(0, frames)]
+    step = max(size - overlap, 1)
+    starts = list(range(0, max(frames - overlap, 1), step))
+    return [(s, min(s + size, frames)) for s in starts if s < frames]
+
+
+def _calibration_frames(active: Tensor, size: int) -> Tensor:
+    """Up to ``size`` frame indices spread evenly over the frames where any hand is fitted."""
+    candidates = torch.nonzero(active.any(-1)).flatten()
+    if candidates.numel() <= size:
+        return candidates
+    pick = torch.linspace(0, candidates.numel() - 1, size, device=candidates.device).round().long()
+    return candidates[pick]
+
+
+def _chain_start(rays_px: Tensor, depth_units: Tensor, replace_joint: Tensor, problem: _Problem,
+                 lengths: Tensor) -> Tensor:
+    """New start depths for the joints the data do not place (occluded or unmeasured).
+
+    Walks each finger from its first joint outwards, as ITP does: the joint lies on its ray at its
+    bone length from its parent, a quadratic in ``z`` with two mirror roots. A finger takes the
+    root that bends it towards the palm (the larger :func:`palm_side_bend`), the thumb the root
+    nearer its current depth; a ray that misses the bone's sphere takes its closest point.
+
+    Args:
+        rays_px, depth_units: ``(F, H, 21, 2)`` and ``(F, H, 21)`` the current solution.
+        replace_joint: ``(F, H, 21)`` bool, joints to re-place.
+        lengths: ``(H, E)`` metres.
+
+    Returns:
+        ``(F, H, 21)`` depth units.
+    """
+    depth_units = depth_units.clone()
+    rays = torch.cat((rays_px / problem.focal, torch.ones_like(rays_px[..., :1])), dim=-1)  # z = 1 rays
+    for step in (1, 2, 3):
+        joints = [1 + 4 * finger + step for finger in range(5)]
+        parents = [PARENT[j] for j in joints]
+        z = depth_units * problem.z_unit
+        points = rays * z.unsqueeze(-1)
+        ray = rays[..., joints, :]
+        parent = points[..., parents, :]
+        bone = lengths[:, [j - 1 for j in joints]]  # (H, 5)
+        a = (ray ** 2).sum(-1)
+        b = (ray * parent).sum(-1)
+        c = (parent ** 2).sum(-1) - bone ** 2
+        root = torch.sqrt((b * b - a * c).clamp(min=0))
+        candidates = torch.stack(((b - root) / a, (b + root) / a), dim=0)  # (2, F, H, 5)
+        bends = []
+        for candidate in candidates:
+            trial = points.clone()
+            trial[..., joints, :] = ray * candidate.unsqueeze(-1)
+            bend = palm_side_bend(trial, problem.handedness) if problem.handedness is not None else None
+            bends.append(None if bend is None else bend[..., [FLEXION_JOINTS.index(j) for j in joints[1:]]])
+        nearer_second = (candidates[1] - z[..., joints]).abs() < (candidates[0] - z[..., joints]).abs()
+        pick_second = nearer_second.clone()
+        if bends[0] is not None:
+            pick_second[..., 1:] = bends[1] > bends[0]
+        chosen = torch.where(pick_second, candidates[1], candidates[0])
+        chosen = torch.where(chosen > 0.05, chosen, z[..., joints])
+        new = torch.where(replace_joint[..., joints], chosen / problem.z_unit, depth_units[..., joints])
+        depth_units[..., joints] = new
+    return depth_units
+
+
+def _unplaced(points: Tensor, problem: _Problem, w: FitWeights) -> Tensor:
+    """``(F, H, 21)`` joints whose measured depth is not their own surface (occluded, missing, background)."""
+    residual = (points[..., 2] - problem.measured) / w.depth_sigma_m
+    own = problem.has_depth & (residual <= w.occluder_sigmas) & (residual >= -w.background_sigmas)
+    return ~own
+
+
+def _residual_noise(rays_px: Tensor, points: Tensor, problem: _Problem, w: FitWeights) -> tuple[float, float]:
+    """Robust noise scales from a fit's residuals: 2D (Rayleigh: median radius = 1.177 sigma) and
+    depth (1.4826 x MAD) over the joints whose measured depth is their own surface."""
+    active = problem.active.unsqueeze(-1)
+    observed = (problem.weight > 0) & active
+    radius = torch.linalg.vector_norm(rays_px - problem.observed_px, dim=-1)[observed]
+    sigma_px = float(radius.median()) / 1.177 if radius.numel() >= 20 else w.pixel_sigma_px
+    residual = (points[..., 2] - problem.measured) / w.depth_sigma_m
+    own = problem.has_depth & active & (residual <= w.occluder_sigmas) & (residual >= -w.background_sigmas)
+    values = (points[..., 2] - problem.measured)[own]
+    if values.numel() >= 20:
+        sigma_m = 1.4826 * float((values - values.median()).abs().median())
+    else:
+        sigma_m = w.depth_sigma_m
+    return sigma_px, sigma_m
+
+
+def _moment_lengths(problem: _Problem, sigma_m: float, fitted_points: Tensor, fitted_log: Tensor,
+                    w: FitWeights) -> tuple[Tensor, Tensor]:
+    """Per-hand edge lengths ``(H, E)`` (log metres) from the measured joints, noise removed.
+
+    For every edge whose two ends were detected and whose measured depths are their own surfaces
+    (per the first fit), the squared distance of the measured points is its square length plus
+    the trace of the noise covariance of both ends: 2D noise across the ray (``sigma_px`` at the
+    joint's depth) and depth noise along it (``sigma_m``). Averaged over frames (the 10 % largest
+    left out: detector outliers), the noise is removed. The 2D noise is not known (a detector's
+    error depends on the hand's size in the image; the fit's residuals understate it): it is
+    chosen as the value that makes the hand most like a table hand (short bones, inflated most
+    by noise, fall in line with long ones), on a grid of 0-8 px, per hand. The result is weighed
+    against the table prior times the hand's scale (median over the long edges) by the spread of
+    the samples; edges with too few samples keep the prior.
+
+    Returns:
+        ``log_lengths (H, E)`` and the chosen 2D noise ``sigma_px (H,)``.
+    """
+    z = problem.measured
+    rays = torch.cat((problem.observed_px / problem.focal, torch.ones_like(z).unsqueeze(-1)), dim=-1)
+    measured_points = rays * z.unsqueeze(-1)
+    residual = (fitted_points[..., 2] - problem.measured) / w.depth_sigma_m
+    own = (problem.weight > 0) & problem.has_depth & problem.active.unsqueeze(-1)
+    own = own & (residual <= w.occluder_sigmas) & (residual >= -w.background_sigmas)
+    lateral = 2 * (z / problem.focal.mean()) ** 2  # one end's lateral variance per px^2 of 2D noise
+    along = sigma_m ** 2 * (rays ** 2).sum(-1)  # one end's variance from depth noise
+    a = [e[0] for e in EDGES]
+    b = [e[1] for e in EDGES]
+    both = own[..., a] & own[..., b]  # (F, H, E)
+    squared = ((measured_points[..., a, :] - measured_points[..., b, :]) ** 2).sum(-1)
+    per_px = lateral[..., a] + lateral[..., b]
+    fixed = along[..., a] + along[..., b]
+    # trimmed means over frames: the largest 10 % of each edge's squared distances left out
+    count = both.sum(0)  # (H, E)
+    order = torch.sort(torch.where(both, squared, float("inf")), dim=0).indices
+    keep = (0.9 * count.to(squared.dtype)).floor().long().clamp(min=1)
+    kept = torch.arange(squared.shape[0], device=squared.device).view(-1, 1, 1) < keep
+
+    def trimmed_mean(value: Tensor) -> Tensor:
+        ranked = torch.gather(value, 0, order)
+        return torch.where(kept, ranked, 0.0).sum(0) / keep
+
+    mean_sq, mean_px, mean_fixed = trimmed_mean(squared), trimmed_mean(per_px), trimmed_mean(fixed)
+    spread = trimmed_mean((squared - mean_sq) ** 2)
+    table = torch.exp(problem.log_prior)
+    enough = count >= 10
+    long_edges = table >= 0.04
+    grid = torch.linspace(0.0, 8.0, 33, dtype=squared.dtype, device=squared.device)  # 0.25 px steps
+    length_sq = mean_sq - grid.view(-1, 1, 1) ** 2 * mean_px - mean_fixed  # (G, H, E)
+    usable = enough & (length_sq > (0.5 * table) ** 2)
+    log_ratio = 0.5 * torch.log(length_sq.clamp(min=1e-10)) - problem.log_prior
+    ratio = torch.where(usable & long_edges, log_ratio, float("nan"))
+    scale = torch.nanmedian(ratio, dim=-1).values  # (G, H)
+    deviation = torch.where(usable, (log_ratio - scale.unsqueeze(-1)) ** 2, 0.0)
+    # an edge a noise level cannot explain (its square length would be below a quarter of the
+    # table's) counts as a large deviation, so the noise is not pushed past the shortest bones
+    deviation = torch.where(enough & ~usable, 1.0, deviation)
+    cost = torch.where(torch.isfinite(scale), deviation.sum(-1), float("inf"))  # (G, H)
+    best = cost.argmin(0)  # (H,)
+    hands = torch.arange(best.numel(), device=best.device)
+    sigma_px = grid[best]
+    chosen_sq = length_sq[best, hands]  # (H, E)
+    chosen_usable = usable[best, hands]
+    log_moment = 0.5 * torch.log(chosen_sq.clamp(min=1e-10))
+    log_scale = scale[best, hands]
+    log_scale = torch.where(torch.isfinite(log_scale), log_scale, (fitted_log - problem.log_prior).median(-1).values)
+    prior = problem.log_prior + log_scale.unsqueeze(-1)
+    # var(log L) = var(L^2) / (4 L^4 n)
+    var_log = (spread / (4 * chosen_sq.clamp(min=1e-10) ** 2 * keep)).clamp(min=1e-8)
+    prior_var = w.length_log_sigma ** 2
+    combined = (log_moment / var_log + prior / prior_var) / (1 / var_log + 1 / prior_var)
+    return torch.where(chosen_usable, combined, prior), sigma_px
+
+
+def fit_hands(
+    uv: Tensor,
+    confidence: Tensor,
+    measured_depth: Tensor,
+    timestamps: Tensor,
+    camera: PinholeCamera,
+    prior_lengths: Tensor,
+    angle_limits: Tensor,
+    weights: FitWeights = FitWeights(),
+    init_depth: Tensor | None = None,
+    lengths: Tensor | None = None,
+    handedness: Tensor | None = None,
+) -> HandFit:
+    """Fit the hand model to every frame and hand at once (see the module docstring).
+
+    Args:
+        uv: ``(F, H, 21, 2)`` detected pixels (column, row), NaN where missing; frames in time order.
+        confidence: ``(F, H, 21)`` detector confidence; below ``weights.min_confidence`` = missing.
+        measured_depth: ``(F, H, 21)`` joint-centre depth at each keypoint, metres, NaN where none
+            (``tensorpipe.hand.keypoint_depths``).
+        timestamps: ``(F,)`` seconds, increasing.
+        camera: intrinsics of the image ``uv`` refers to (distortion handled through its rays).
+        prior_lengths: ``(E,)`` table edge lengths, metres (:func:`edge_lengths_from_bones`).
+        angle_limits: ``(21, 2)`` radians, per joint (``tensorpipe.hand.angle_limits_tensor``).
+        weights: noise scales and solver settings.
+        init_depth: ``(F, H, 21)`` optional start depths (e.g. exact ITP), NaN where none.
+        lengths: ``(H, E)`` metres to use as they are (frozen); None = fit them.
+        handedness: ``(H,)`` +1 for a right hand, -1 for a left one: fingers then flex towards
+            the palm (:func:`flexion_energy`); None = no such prior (mirror solutions stay open).
+
+    Returns:
+        :class:`HandFit` in ``uv``'s dtype and device.
+    """
+    timestamps = torch.as_tensor(timestamps, device=uv.device)
+    _check(uv, confidence, measured_depth, timestamps, init_depth)
+    F, H = uv.shape[:2]
+    dtype, device = uv.dtype, uv.device
+    observed = torch.isfinite(uv).all(-1) & (confidence >= weights.min_confidence)
+    rays = pixel_rays(torch.where(observed.unsqueeze(-1), uv, torch.zeros_like(uv)), camera).to(dtype)
+    focal = torch.tensor([camera.fx, camera.fy], dtype=dtype, device=device)
+    observed_px = torch.where(observed.unsqueeze(-1), rays[..., :2] / rays[..., 2:] * focal, 0.0)
+    weight = torch.where(observed, confidence.clamp(0, 1), 0.0).to(dtype)
+    has_depth = observed & torch.isfinite(measured_depth) & (measured_depth > 0)
+    measured = torch.where(has_depth, measured_depth, 0.0).to(dtype)
+    active = (observed.sum(-1) >= weights.min_keypoints) & (has_depth.sum(-1) >= weights.min_depths)
+
+    reach = 1.3 * float(prior_lengths[:NUM_KEYPOINTS - 1].max() + prior_lengths[1:4].sum())
+    start_z = _initial_depth(torch.where(has_depth, measured, float("nan")), has_depth, init_depth, reach)
+    start_z = torch.where(active.unsqueeze(-1), start_z, torch.ones_like(start_z))
+    typical_z = float(torch.nanmedian(start_z[active])) if bool(active.any()) else 1.0
+    z_unit = typical_z / float(camera.fx)
+    start_rays = _initial_rays(observed_px, observed)
+    log_prior = torch.log(prior_lengths.to(dtype=dtype, device=device))
+    limits = angle_limits.to(dtype=dtype, device=device)
+    hands = None
+    if handedness is not None:
+        hands = torch.as_tensor(handedness, dtype=dtype, device=device)
+        if hands.shape != (H,):
+            raise ValueError(f"handedness must have shape ({H},) (+1 right, -1 left), got {tuple(hands.shape)}")
+
+    def problem(rows: Tensor) -> _Problem:
+        return _Problem(observed_px[rows], weight[rows], measured[rows], has_depth[rows], timestamps[rows],
+                        active[rows], focal, z_unit, limits, log_prior, hands)
+
+    rays_out = start_rays.clone()
+    depth_out = start_z / z_unit
+    chunks = _chunks(F, weights.chunk_frames, weights.chunk_overlap)
+    first_pass_done = False
+    if lengths is not None:
+        log_lengths = torch.log(torch.as_tensor(lengths, dtype=dtype, device=device).expand(H, -1))
+    else:
+        # 1. a first fit with the lengths free tells which measured depths are the joints' own
+        #    surfaces and how noisy the detections and depths are (its residuals); on frames spread
+        #    over the session when it is longer than one chunk
+        log_lengths = log_prior.expand(H, -1).clone()
+        rows = _calibration_frames(active, weights.chunk_frames) if len(chunks) > 1 else torch.arange(F, device=device)
+        if rows.numel() > 0:
+            r, d, fitted_log = _minimise(problem(rows), start_rays[rows], depth_out[rows], log_lengths, weights, True)
+            if len(chunks) == 1:
+                rays_out, depth_out, first_pass_done = r, d, True
+            # 2. the lengths themselves by the method of moments, which the joint fit cannot give:
+            #    a length fitted to noisy endpoints comes out long by about the noise (|d + n|^2 =
+            #    |d|^2 + tr cov n on average), most of all for the 2-3 cm finger-tip bones
+            calibration = problem(rows)
+            points = _points(r, d, calibration)
+            _, sigma_m = _residual_noise(r, points, calibration, weights)
+            log_lengths, _ = _moment_lengths(calibration, sigma_m, points, fitted_log, weights)
+    lengths_m = torch.exp(log_lengths)
+
+    previous_stop = 0
+    for start, stop in chunks:
+        rows = torch.arange(start, stop, device=device)
+        if not bool(active[rows].any()):
+            previous_stop = stop
+            continue
+        chunk = problem(rows)
+        r, d = rays_out[rows], depth_out[rows]
+        if not first_pass_done:
+            r, d, _ = _minimise(chunk, r, d, log_lengths, weights, False)
+        # 3. the joints the data did not place start again from their chains (a first fit can
+        #    settle on a finger's mirror solution, which no small step leaves), then the final fit
+        d = _chain_start(r, d, _unplaced(_points(r, d, chunk), chunk, weights), chunk, lengths_m)
+        r, d, _ = _minimise(chunk, r, d, log_lengths, weights, False)
+        # the overlap with the previous chunk: blend linearly so the two solutions meet without a step
+        overlap = max(previous_stop - start, 0)
+        if overlap > 0:
+            blend = torch.linspace(0, 1, overlap + 2, dtype=dtype, device=device)[1:-1].view(-1, 1, 1)
+            r[:overlap] = (1 - blend.unsqueeze(-1)) * rays_out[start:start + overlap] + blend.unsqueeze(-1) * r[:overlap]
+            d[:overlap] = (1 - blend) * depth_out[start:start + overlap] + blend * d[:overlap]
+        rays_out[rows], depth_out[rows] = r, d
+        previous_stop = stop
+
+    base = _Problem(observed_px, weight, measured, has_depth, timestamps, active, focal, z_unit, limits, log_prior, hands)
+    points = _points(rays_out, depth_out, base)
+    return _summarise(points, rays_out, base, observed, torch.exp(log_lengths), weights)
+
+
+def _summarise(points: Tensor, rays_px: Tensor, problem: _Problem, observed: Tensor, lengths: Tensor, w: FitWeights) -> HandFit:
+    nan = float("nan")
+    valid = observed & problem.active.unsqueeze(-1)
+    residual_px = torch.linalg.vector_norm(rays_px - problem.observed_px, dim=-1)
+    residual_depth = points[..., 2] - problem.measured
+    r = residual_depth / w.depth_sigma_m
+    evidence = torch.full(valid.shape, EVIDENCE_UNMEASURED, dtype=torch.int8, device=points.device)
+    evidence = torch.where(problem.has_depth & (r > w.occluder_sigmas), EVIDENCE_OCCLUDED, evidence)
+    evidence = torch.where(problem.has_depth & (r < -w.background_sigmas), EVIDENCE_BACKGROUND, evidence)
+    core = problem.has_depth & (r <= w.occluder_sigmas) & (r >= -w.background_sigmas)
+    evidence = torch.where(core, EVIDENCE_MEASURED, evidence).to(torch.int8)
+    evidence = torch.where(valid, evidence, torch.zeros_like(evidence))
+    # a joint on its own surface is known to the depth noise; one placed by the model carries the
+    # bones' freedom as well (a bone's length scale, about one finger segment's 15 %, ~ 5 mm per link)
+    sigma = torch.where(evidence == EVIDENCE_MEASURED, w.depth_sigma_m, 2.5 * w.depth_sigma_m).to(points.dtype)
+    return HandFit(
+        points=torch.where(valid.unsqueeze(-1), points, nan),
+        valid=valid,
+        evidence=evidence,
+        residual_px=torch.where(valid, residual_px, nan),
+        residual_depth_m=torch.where(valid & problem.has_depth, residual_depth, nan),
+        sigma_m=torch.where(valid, sigma, nan),
+        lengths=lengths,
+        fitted=problem.active,
+    )

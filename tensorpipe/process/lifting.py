@@ -1,0 +1,353 @@
+"""The lifting stage: 2D keypoints and the depth at them to 3D joints, by the configured method.
+
+Methods (``lifting.method``, ``tensorpipe process --lifting``):
+
+``fit`` (default)
+    the hand model fitted to all frames of the session at once (:mod:`kernels.handfit`): per-person
+    bone lengths, 2D reprojection, depth with a visibility model (own surface, occluder,
+    background) and joint-angle and motion priors, solved as one robust least-squares problem.
+    ``source`` holds ``kernels.handfit.EVIDENCE_*`` codes; the residuals and a per-joint sigma
+    come with it.
+``itp`` / ``itp-sweep``
+    the thesis' iterative pose estimation (section 4.3.1) with the exact constraint solve or the
+    5 mm sweep, as the thesis describes it plus its documented fallbacks (:mod:`kernels.itp`);
+    bone lengths are the table hand times one per-person scale (:func:`estimate_person`).
+    ``source`` holds ``kernels.itp.SOURCE_*`` codes.
+``naive``
+    the measured depth under every keypoint, deprojected.
+
+Depth at the keypoints (:func:`measure_session_depths`, :func:`keypoint_depths`) comes first for
+every method: the nearest consistent surface in a small window, moved from skin to joint centre.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from handtraj.kernels.camera import PinholeCamera
+from handtraj.kernels.depth import extract_windows
+from handtraj.kernels.handfit import EVIDENCE_NAMES, PALM_SPANS, FitWeights, edge_lengths_from_bones, fit_hands, table_palm_spans
+from handtraj.kernels.hand_model import NUM_KEYPOINTS, PARENT
+from handtraj.kernels.itp import SOURCE_NAMES, estimate_bone_lengths, estimate_hand_scale, lift_hands
+from handtraj.tensorpipe.config import LIFTING_METHODS, ProcessingConfig
+from handtraj.tensorpipe.hand import angle_limits_tensor, bone_lengths_tensor, keypoint_depths
+
+#: hands are ordered (left, right): the fit's handedness signs (kernels.handfit.palm_side_bend)
+HANDEDNESS = torch.tensor([-1.0, 1.0])
+#: plausible person / model hand size (adult hand length 0.16-0.22 m against the model's 0.19 m, with margin)
+HAND_SCALE_RANGE = (0.8, 1.25)
+
+
+@dataclass
+class LiftedKeypoints:
+    """3D keypoints of both hands over frames.
+
+    Attributes:
+        points: ``(F, 2, 21, 3)`` metres, camera frame (OpenCV), NaN where invalid.
+        valid: ``(F, 2, 21)`` bool.
+        source: ``(F, 2, 21)`` int8 per-joint codes, named by ``source_names`` (the fit's evidence,
+            or ``kernels.itp`` SOURCE_* codes).
+        measured_depth: ``(F, 2, 21)`` joint-centre depth measured at each keypoint, metres, NaN.
+        bone_lengths: ``(21,)`` metres used, both hands' mean (entry ``j`` = bone ``PARENT[j] -> j``, entry 0 NaN).
+        bone_length_samples: ``(21,)`` int64 frames that measured each bone (0 when not estimated).
+        bone_lengths_estimated: ``(21,)`` bool, True where the bone was estimated from the session.
+        bone_length_scale: the person's hand size relative to the configured model, None when not estimated.
+        method: the ``lifting.method`` that produced them.
+        source_names: code -> name of ``source``.
+        hand_bone_lengths: ``(2, 21)`` metres per hand (the fit's own; both rows equal otherwise).
+        residual_px: ``(F, 2, 21)`` fit only: pixels between the fitted joint's projection and its detection.
+        residual_depth_m: ``(F, 2, 21)`` fit only: fitted minus measured depth, metres.
+        sigma_m: ``(F, 2, 21)`` a 1-sigma position uncertainty per joint, metres (NaN invalid);
+            for the ITP methods from their source (measured or constrained).
+    """
+
+    points: Tensor
+    valid: Tensor
+    source: Tensor
+    measured_depth: Tensor
+    bone_lengths: Tensor
+    bone_length_samples: Tensor
+    bone_lengths_estimated: Tensor
+    bone_length_scale: float | None = None
+    method: str = "fit"
+    source_names: dict[int, str] | None = None
+    hand_bone_lengths: Tensor | None = None
+    residual_px: Tensor | None = None
+    residual_depth_m: Tensor | None = None
+    sigma_m: Tensor | None = None
+
+
+def fit_weights(config: ProcessingConfig) -> FitWeights:
+    """The kernel's :class:`~kernels.handfit.FitWeights` from ``config.fit``."""
+    f = config.fit
+    return FitWeights(
+        pixel_sigma_px=f.pixel_sigma_px, depth_sigma_m=f.depth_sigma_m, occluder_sigmas=f.occluder_sigmas,
+        background_sigmas=f.background_sigmas, bone_sigma_m=f.bone_sigma_m, length_log_sigma=f.length_log_sigma,
+        scale_log_sigma=f.scale_log_sigma, angle_sigma_rad=math.radians(f.angle_sigma_deg),
+        acceleration_sigma_m_s2=f.acceleration_sigma_m_s2, hyperextension_rad=math.radians(f.hyperextension_deg), min_confidence=config.itp.min_confidence,
+        min_keypoints=f.min_keypoints, min_depths=f.min_depths, iterations=f.iterations,
+        anneal_iterations=f.anneal_iterations, anneal_factor=f.anneal_factor, chunk_frames=f.chunk_frames,
+        chunk_overlap=f.chunk_overlap,
+    )
+
+
+def itp_lift(uv: Tensor, measured_depth: Tensor, confidence: Tensor, camera: PinholeCamera, config: ProcessingConfig,
+             method: str, bone_lengths: Tensor | None = None):
+    """:func:`kernels.itp.lift_hands` (thesis rule set) with the config's hand model; ``method`` is
+    ``itp``, ``itp-sweep`` or ``naive``. Shapes as :func:`kernels.itp.lift_hands` (``(*, 21, ...)``)."""
+    dtype, device = uv.dtype, uv.device
+    lengths = bone_lengths_tensor(config.hand, dtype, device)
+    if bone_lengths is not None:
+        given = torch.as_tensor(bone_lengths, dtype=dtype, device=device)
+        lengths = torch.where(torch.isfinite(given), given, lengths)
+    itp = config.itp
+    return lift_hands(
+        uv, measured_depth, confidence, camera, lengths, angle_limits_tensor(config.hand, 0.0, dtype, device),
+        mode=LIFTING_METHODS[method], sweep_step_m=itp.sweep_step_m, angle_margin_rad=math.radians(itp.angle_margin_deg),
+        min_confidence=itp.min_confidence, depth_agreement_m=itp.depth_agreement_m,
+    )
+
+
+def estimate_person(uv: Tensor, measured: Tensor, confidence: Tensor, camera: PinholeCamera, config: ProcessingConfig
+                    ) -> tuple[Tensor, Tensor, Tensor, float | None]:
+    """Bone lengths of this person for the ITP methods, from the naive joints.
+
+    One factor of the table hand, voted on by the long bones (:func:`kernels.itp.estimate_hand_scale`:
+    per-bone estimates from surface depths are biased bone by bone, their median ratio is not), or
+    every bone's own median with ``itp.bone_length_model: per_bone``.
+
+    Returns:
+        ``lengths (21,)`` metres, ``counts (21,)`` samples per bone used, ``used (21,)`` bool and the
+        hand scale (None unless ``scaled_prior`` with estimation on).
+    """
+    configured = bone_lengths_tensor(config.hand, torch.float64, uv.device)
+    none = torch.zeros(NUM_KEYPOINTS, dtype=torch.int64), torch.zeros(NUM_KEYPOINTS, dtype=torch.bool)
+    if not config.itp.estimate_bone_lengths:
+        return configured, none[0], none[1], None
+    step = config.batch_frames
+    naive = [itp_lift(uv[i:i + step], measured[i:i + step], confidence[i:i + step], camera, config, "naive")
+             for i in range(0, uv.shape[0], step)]
+    if not naive:
+        return configured, none[0], none[1], None
+    points = torch.cat([n.points for n in naive]).double()
+    measured_valid = torch.cat([n.valid for n in naive])
+    if config.itp.bone_length_model == "per_bone":
+        estimated, counts = estimate_bone_lengths(points, measured_valid, prior=configured)
+        use = torch.isfinite(estimated)
+        return torch.where(use, estimated, configured), counts.cpu(), use.cpu(), None
+    # a joint whose measured depth differs from the wrist's by more than the largest hand's chain
+    # between them cannot be that joint (an occluder in front, the background behind): no vote
+    reach = torch.zeros(NUM_KEYPOINTS, dtype=torch.float64, device=uv.device)
+    for joint in range(1, NUM_KEYPOINTS):  # parents come first in keypoint order
+        reach[joint] = reach[PARENT[joint]] + configured[joint]
+    largest = HAND_SCALE_RANGE[1] * reach.to(points.dtype)
+    wrist_z = points[..., :1, 2]
+    measured_valid = measured_valid & measured_valid[..., :1] & ((points[..., 2] - wrist_z).abs() <= largest)
+    estimated, counts = estimate_bone_lengths(points, measured_valid, prior=configured)
+    scale, used = estimate_hand_scale(estimated, counts, configured, scale_range=HAND_SCALE_RANGE)
+    counts = torch.where(used, counts, torch.zeros_like(counts))
+    return configured * scale, counts.cpu(), used.cpu(), float(scale)
+
+
+def _itp_sigma(source: Tensor, valid: Tensor, config: ProcessingConfig, dtype: torch.dtype) -> Tensor:
+    """Per-joint sigma for the ITP methods: a measured joint the depth noise, a chained one more."""
+    measured = source == 1  # kernels.itp.SOURCE_MEASURED
+    sigma = torch.where(measured, config.fit.depth_sigma_m, 2.5 * config.fit.depth_sigma_m).to(dtype)
+    return torch.where(valid, sigma, float("nan"))
+
+
+def _lift_fit(uv: Tensor, measured_depth: Tensor, confidence: Tensor, timestamps: Tensor, camera: PinholeCamera,
+              config: ProcessingConfig, bone_lengths: Tensor | None) -> LiftedKeypoints:
+    dtype, device = uv.dtype, uv.device
+    table = bone_lengths_tensor(config.hand, dtype, device)
+    prior = edge_lengths_from_bones(table, table_palm_spans(table))
+    frozen = None
+    if bone_lengths is not None:
+        given = torch.as_tensor(bone_lengths, dtype=dtype, device=device)
+        given = torch.where(torch.isfinite(given), given, table)
+        frozen = edge_lengths_from_bones(given, table_palm_spans(given)).expand(uv.shape[1], -1)
+    # exact ITP of the thesis gives the start where a joint's own depth is implausible (an occluder)
+    start = itp_lift(uv, measured_depth, confidence, camera, config, "itp", bone_lengths)
+    init_depth = torch.where(start.valid, start.points[..., 2], float("nan"))
+    result = fit_hands(uv, confidence, measured_depth, timestamps, camera, prior,
+                       angle_limits_tensor(config.hand, config.itp.angle_margin_deg, dtype, device),
+                       fit_weights(config), init_depth=init_depth, lengths=frozen, handedness=HANDEDNESS.to(dtype))
+    lengths = result.lengths  # (H, E): bones first, indexed j - 1
+    per_hand = torch.cat((torch.full_like(lengths[:, :1], float("nan")), lengths[:, :NUM_KEYPOINTS - 1]), dim=-1)
+    fitted = result.fitted.any(0).to(dtype)  # hands fitted anywhere weigh the mean
+    weights = fitted / fitted.sum() if bool(fitted.any()) else torch.full_like(fitted, 1 / len(fitted))
+    mean = (per_hand * weights[:, None]).sum(0)
+    counts = (result.valid[..., 1:] & result.fitted[..., None]).sum(dim=(0, 1)).cpu().long()
+    counts = torch.cat((torch.zeros(1, dtype=torch.int64), counts))
+    estimated = torch.zeros(NUM_KEYPOINTS, dtype=torch.bool)
+    if bone_lengths is None and bool(fitted.any()):
+        estimated[1:] = True
+    scale = None
+    if bone_lengths is None and bool(fitted.any()):
+        scale = float(torch.exp(torch.nanmean(torch.log(mean[1:] / table[1:]))))
+    return LiftedKeypoints(
+        result.points, result.valid, result.evidence, measured_depth, mean.cpu(), counts, estimated, scale,
+        method="fit", source_names=dict(EVIDENCE_NAMES), hand_bone_lengths=per_hand.cpu(),
+        residual_px=result.residual_px, residual_depth_m=result.residual_depth_m, sigma_m=result.sigma_m,
+    )
+
+
+def lift_measured(
+    uv: Tensor,
+    measured_depth: Tensor,
+    confidence: Tensor,
+    camera: PinholeCamera,
+    config: ProcessingConfig,
+    timestamps: Tensor | np.ndarray | None = None,
+    bone_lengths: Tensor | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> LiftedKeypoints:
+    """Lift 2D keypoints whose joint depths are already measured, by ``config.lifting.method``.
+
+    Args:
+        uv: ``(F, 2, 21, 2)`` pixels (column, row), NaN where missing; frames in time order.
+        measured_depth: ``(F, 2, 21)`` joint-centre depth in metres, NaN where not measured.
+        confidence: ``(F, 2, 21)`` detector confidence.
+        camera: the registered frame's intrinsics.
+        config: the processing settings.
+        timestamps: ``(F,)`` seconds (the fit's motion prior); None = frames 1/15 s apart.
+        bone_lengths: ``(21,)`` metres to use as they are; None = estimate from these frames.
+        progress: called with the number of frames done.
+
+    Returns:
+        :class:`LiftedKeypoints` on ``uv``'s device and dtype.
+    """
+    method = config.lifting.method
+    F = uv.shape[0]
+    if bone_lengths is not None:
+        lengths = torch.as_tensor(bone_lengths, dtype=torch.float64, device=uv.device)
+        if lengths.shape != (NUM_KEYPOINTS,):
+            raise ValueError(f"bone_lengths must have shape (21,), got {tuple(lengths.shape)}")
+        if bool((torch.isfinite(lengths[1:]) & (lengths[1:] <= 0)).any()):
+            raise ValueError(f"bone lengths must be positive metres, got {lengths.tolist()}")
+    if method == "fit":
+        if timestamps is None:
+            timestamps = torch.arange(F, dtype=torch.float64) / 15.0
+        t = torch.as_tensor(np.asarray(timestamps, dtype=np.float64), device=uv.device)
+        lifted = _lift_fit(uv, measured_depth, confidence, t, camera, config, bone_lengths)
+        if progress is not None:
+            progress(F)
+        return lifted
+    if bone_lengths is None:
+        lengths, counts, estimated, scale = estimate_person(uv, measured_depth, confidence, camera, config)
+    else:
+        counts = torch.zeros(NUM_KEYPOINTS, dtype=torch.int64)
+        estimated = torch.zeros(NUM_KEYPOINTS, dtype=torch.bool)
+        scale = None
+    pieces = []
+    for start in range(0, F, config.batch_frames):
+        stop = start + config.batch_frames
+        pieces.append(itp_lift(uv[start:stop], measured_depth[start:stop], confidence[start:stop], camera, config,
+                               method, lengths.to(uv.dtype)))
+        if progress is not None:
+            progress(pieces[-1].points.shape[0])
+    if pieces:
+        points, valid, source = (torch.cat([getattr(p, name) for p in pieces]) for name in ("points", "valid", "source"))
+    else:
+        points = uv.new_zeros((0, 2, NUM_KEYPOINTS, 3))
+        valid = torch.zeros((0, 2, NUM_KEYPOINTS), dtype=torch.bool, device=uv.device)
+        source = torch.zeros((0, 2, NUM_KEYPOINTS), dtype=torch.int8, device=uv.device)
+    return LiftedKeypoints(points, valid, source, measured_depth, lengths.cpu(), counts, estimated, scale,
+                           method=method, source_names=dict(SOURCE_NAMES),
+                           hand_bone_lengths=lengths.cpu().expand(2, -1).clone(),
+                           sigma_m=_itp_sigma(source, valid, config, uv.dtype))
+
+
+def lift_keypoints(
+    keypoints: Tensor,
+    depth: Tensor,
+    camera: PinholeCamera,
+    config: ProcessingConfig | None = None,
+    timestamps: Tensor | np.ndarray | None = None,
+    bone_lengths: Tensor | None = None,
+) -> LiftedKeypoints:
+    """2D hand keypoints + depth maps to 3D keypoints (the Python API for learning users).
+
+    Args:
+        keypoints: ``(F, 2, 21, 3)`` x (column), y (row) in pixels of the depth image and detector
+            confidence; hands ``(left, right)``; NaN (confidence 0) where missing.
+        depth: ``(F, H, W)`` depth in metres (z), 0 or NaN where invalid, aligned with the pixels.
+        camera: intrinsics of the depth image.
+        config: settings (None = the defaults; ``config.lifting.method`` picks the method).
+        timestamps: ``(F,)`` seconds; None = 15 frames/s.
+        bone_lengths: ``(21,)`` metres; None = estimate from these frames.
+
+    Returns:
+        :class:`LiftedKeypoints` (``points (F, 2, 21, 3)`` metres, camera frame) on the inputs' device.
+    """
+    from handtraj.tensorpipe.config import load_processing_config
+
+    if keypoints.dim() != 4 or keypoints.shape[1:] != (2, NUM_KEYPOINTS, 3):
+        raise ValueError(f"keypoints must have shape (F, 2, 21, 3) (x, y, confidence), got {tuple(keypoints.shape)}")
+    if depth.dim() != 3 or depth.shape[0] != keypoints.shape[0]:
+        raise ValueError(f"depth must have shape (F={keypoints.shape[0]}, H, W), got {tuple(depth.shape)}")
+    cfg = config if config is not None else load_processing_config()
+    F = keypoints.shape[0]
+    uv = keypoints[..., :2]
+    depth = torch.nan_to_num(depth.to(keypoints.device), nan=0.0)
+    windows = extract_windows(depth, uv.reshape(F, 2 * NUM_KEYPOINTS, 2), cfg.depth.window_px)
+    windows = windows.reshape(F, 2, NUM_KEYPOINTS, cfg.depth.window_px, cfg.depth.window_px)
+    measured, _ = keypoint_depths(windows.to(keypoints.dtype), uv, camera, cfg.depth)
+    return lift_measured(uv, measured, keypoints[..., 2], camera, cfg, timestamps, bone_lengths)
+
+
+def measure_session_depths(
+    session,
+    positions: np.ndarray,
+    keypoints: Tensor,
+    config: ProcessingConfig,
+    device: torch.device,
+    dtype: torch.dtype,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[Tensor, np.ndarray]:
+    """Joint-centre depth at every keypoint, ``batch_frames`` frames at a time.
+
+    Only frames with at least one keypoint are read, and of those only the windows around the
+    keypoints (``Session.depth_windows`` memory-maps the ``.npy`` files).
+
+    Args:
+        session: an open ``Session``. positions: ``(F,)`` session positions in time order.
+        keypoints: ``(F, 2, 21, 3)`` their 2D keypoints. device, dtype: of the result.
+        progress: called with the number of frames done after every chunk.
+
+    Returns:
+        ``measured (F, 2, 21)`` metres (NaN where no surface) and ``frame_ok (F,)`` bool (False
+        where the depth file could not be read).
+    """
+    F = positions.shape[0]
+    size = config.depth.window_px
+    measured = torch.full((F, 2, NUM_KEYPOINTS), float("nan"), dtype=dtype, device=device)
+    frame_ok = np.ones(F, dtype=bool)
+    present = (torch.isfinite(keypoints[..., :2]).all(-1) & (keypoints[..., 2] > 0)).any(-1).any(-1).numpy()
+    todo = np.flatnonzero(present)
+    step = config.batch_frames
+    for start in range(0, todo.size, step):
+        rows = todo[start:start + step]
+        uv = keypoints[rows][..., :2].to(torch.float64)
+        windows, ok = session.depth_windows(positions[rows], uv.reshape(rows.size, 2 * NUM_KEYPOINTS, 2), size)
+        windows = windows.reshape(rows.size, 2, NUM_KEYPOINTS, size, size).to(device=device, dtype=dtype)
+        depth, _ = keypoint_depths(windows, uv.to(device=device, dtype=dtype), session.camera, config.depth)
+        measured[torch.from_numpy(rows).to(device)] = depth
+        frame_ok[rows] = ok.cpu().numpy()
+        if progress is not None:
+            progress(rows.size)
+    if progress is not None and F > todo.size:
+        progress(F - todo.size)
+    return measured, frame_ok
+
+
+__all__ = [
+    "HAND_SCALE_RANGE", "LiftedKeypoints", "PALM_SPANS", "estimate_person", "fit_weights", "itp_lift", "lift_keypoints",
+    "lift_measured", "measure_session_depths",
+]

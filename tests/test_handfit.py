@@ -1,0 +1,213 @@
+"""The hand-model fit (kernels/handfit.py) on exact synthetic hands with a known optimum."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from handtraj.kernels.camera import PinholeCamera, project
+from handtraj.kernels.handfit import (
+    ANGLE_JOINTS,
+    EDGES,
+    EVIDENCE_MEASURED,
+    EVIDENCE_OCCLUDED,
+    EVIDENCE_UNMEASURED,
+    NUM_EDGES,
+    FitWeights,
+    acceleration_energy,
+    angle_energy,
+    depth_energy,
+    edge_energy,
+    edge_lengths_from_bones,
+    fit_hands,
+    joint_angles,
+    length_prior_energy,
+    reprojection_energy,
+    table_palm_spans,
+)
+from handtraj.kernels.hand_model import NUM_KEYPOINTS, PARENT
+from handtraj.tensorpipe.config import load_processing_config
+from handtraj.tensorpipe.hand import angle_limits_tensor, bone_lengths_tensor
+
+from .itp_reference import rotation_matrix, synthetic_hand
+
+CAMERA = PinholeCamera.thesis_kinect_v2()
+CONFIG = load_processing_config()
+TABLE = bone_lengths_tensor(CONFIG.hand).numpy()
+FLEXION = [[20, 25, 15], [30, 35, 20], [25, 30, 15], [20, 30, 20], [15, 25, 10]]
+#: exact inputs: the fit is told the noise is tiny
+EXACT = FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, bone_sigma_m=0.001, iterations=200, anneal_iterations=40)
+
+
+def edges_of(bones: np.ndarray) -> torch.Tensor:
+    lengths = torch.as_tensor(bones, dtype=torch.float64)
+    return edge_lengths_from_bones(lengths, table_palm_spans(lengths))
+
+
+def moving_hand(bones: np.ndarray, frames: int, seed: int = 0) -> np.ndarray:
+    """``(F, 21, 3)`` one hand drifting and turning slowly in front of the camera (15 frames/s)."""
+    rng = np.random.default_rng(seed)
+    base = rotation_matrix([0, 0, 1], 0.3) @ rotation_matrix([1, 0, 0], 0.2)
+    out = []
+    for f in range(frames):
+        turn = rotation_matrix([0, 1, 0], 0.15 * math.sin(f / 6)) @ base
+        wrist = np.array([0.05 * math.sin(f / 9), 0.03 * math.cos(f / 7), 0.9 + 0.03 * math.sin(f / 11)])
+        out.append(synthetic_hand(rng, bones, FLEXION, wrist=wrist, palm_rotation=turn))
+    return np.stack(out)
+
+
+def observations(points: np.ndarray, dtype=torch.float64, device="cpu"):
+    """Exact 2D and joint-centre depth of ``(F, 21, 3)`` joints as ``(F, 1, 21, ...)`` inputs."""
+    p = torch.as_tensor(points, dtype=dtype, device=device).unsqueeze(1)
+    uv = project(p, CAMERA)
+    return uv, torch.ones(p.shape[:-1], dtype=dtype, device=device), p[..., 2].clone()
+
+
+def run_fit(uv, confidence, depth, frames, weights=EXACT, lengths=None, prior=None):
+    t = torch.arange(frames, dtype=torch.float64, device=uv.device) / 15.0
+    prior = edges_of(TABLE) if prior is None else prior
+    limits = angle_limits_tensor(CONFIG.hand, 5.0)
+    # the synthetic hands of itp_reference are right hands
+    return fit_hands(uv, confidence, depth, t, CAMERA, prior.to(uv), limits.to(uv), weights,
+                     lengths=None if lengths is None else lengths.to(uv), handedness=torch.ones(1))
+
+
+# ---------------------------------------------------------------------------- energy terms
+def test_edges_are_the_bones_then_the_palm_spans():
+    assert len(EDGES) == NUM_EDGES == 24
+    assert EDGES[:20] == tuple((PARENT[j], j) for j in range(1, 21))
+    assert all(PARENT[PARENT[j]] >= 0 for j in ANGLE_JOINTS) and 5 not in ANGLE_JOINTS
+
+
+def test_table_palm_spans_are_the_knuckle_spacing():
+    spans = table_palm_spans(torch.as_tensor(TABLE))
+    # index-middle about 21 mm, middle-ring 18 mm, ring-little 16 mm apart across the hand
+    assert torch.allclose(spans[:3], torch.tensor([0.021, 0.018, 0.016], dtype=spans.dtype), atol=0.006)
+
+
+def test_gradients_of_every_energy_term():
+    torch.manual_seed(0)
+    d = dict(dtype=torch.float64)
+    points = (torch.randn(3, 21, 3, **d) * 0.03 + torch.tensor([0, 0, 0.9], **d)).requires_grad_()
+    rays = torch.randn(3, 21, 2, **d).requires_grad_()
+    observed = torch.randn(3, 21, 2, **d)
+    weight = torch.rand(3, 21, **d)
+    z = (0.9 + 0.02 * torch.randn(3, 21, **d)).requires_grad_()
+    measured = 0.9 + 0.02 * torch.randn(3, 21, **d)
+    has = torch.rand(3, 21) > 0.3
+    lengths = (0.03 + 0.01 * torch.rand(3, NUM_EDGES, **d)).requires_grad_()
+    log_lengths = torch.log(0.03 + 0.01 * torch.rand(2, NUM_EDGES, **d)).requires_grad_()
+    log_scale = (0.1 * torch.randn(2, **d)).requires_grad_()
+    log_prior = torch.log(torch.full((NUM_EDGES,), 0.035, **d))
+    limits = angle_limits_tensor(CONFIG.hand, 0.0)
+    t = torch.tensor([0.0, 0.07, 0.13], **d)
+    active = torch.ones(3, 1, dtype=torch.bool)
+    checks = [
+        (lambda r: reprojection_energy(r, observed, weight, 2.0), (rays,)),
+        (lambda zz: depth_energy(zz, measured, has, 0.01, 3.0, 5.0), (z,)),
+        (lambda p, l: edge_energy(p, l, 0.004), (points, lengths)),
+        (lambda ll, ls: length_prior_energy(ll, log_prior, ls, 0.15, 0.15), (log_lengths, log_scale)),
+        (lambda p: angle_energy(p, limits, 0.05), (points,)),
+        (lambda p: acceleration_energy(p.unsqueeze(1), t, active, 5.0), (points,)),
+    ]
+    for function, inputs in checks:
+        assert torch.autograd.gradcheck(function, inputs, eps=1e-7, atol=1e-5)
+
+
+def test_depth_energy_is_one_sided_for_occluders():
+    z = torch.tensor([1.0, 1.0, 1.0, 1.0], dtype=torch.float64)
+    measured = torch.tensor([1.0, 0.95, 1.05, 0.5], dtype=torch.float64)  # own surface, occluder 5 cm in front, 5 cm behind, far in front
+    energy = depth_energy(z, measured.double(), torch.ones(4, dtype=torch.bool), 0.01, 3.0, 5.0)
+    assert abs(float(energy[0])) < 1e-12
+    # an occluder in front costs at most its bounded plateau; a surface behind the joint
+    # (the joint would stand in front of what the camera saw) costs more at the same distance
+    assert energy[1] < energy[2]
+    assert torch.isclose(energy[1], energy[3], atol=1e-3)
+
+
+def test_joint_angles_are_eq_4_7():
+    bones = TABLE.copy()
+    points = torch.as_tensor(synthetic_hand(np.random.default_rng(1), bones, FLEXION))
+    theta = joint_angles(points)
+    expected = []
+    for j in ANGLE_JOINTS:
+        finger, position = (j - 1) // 4, (j - 1) % 4
+        expected.append(math.radians(FLEXION[finger][position - 1]))
+    assert torch.allclose(theta, torch.tensor(expected, dtype=theta.dtype), atol=1e-6)
+
+
+# ---------------------------------------------------------------------------- fits with a known optimum
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_all_joints_visible_gives_the_measured_points(dtype, device):
+    truth = moving_hand(TABLE, 12)
+    uv, confidence, depth = observations(truth, dtype, device)
+    result = run_fit(uv, confidence, depth, 12, lengths=edges_of(TABLE).expand(1, -1))
+    error = (result.points[:, 0] - torch.as_tensor(truth, dtype=dtype, device=device)).norm(dim=-1)
+    assert bool(result.valid.all()) and bool((result.evidence == EVIDENCE_MEASURED).all())
+    assert float(error.max()) < 1e-3
+    assert result.points.dtype == dtype and result.points.device.type == torch.device(device).type
+
+
+def test_a_hidden_finger_is_recovered_from_its_bones():
+    truth = moving_hand(TABLE, 15, seed=2)
+    uv, confidence, depth = observations(truth)
+    # the index finger under the leather: its measured surface is an occluder 7 cm in front
+    depth[:, 0, 6:9] -= 0.07
+    result = run_fit(uv, confidence, depth, 15, lengths=edges_of(TABLE).expand(1, -1))
+    error = (result.points[:, 0] - torch.as_tensor(truth)).norm(dim=-1)
+    assert bool((result.evidence[:, 0, 6:9] == EVIDENCE_OCCLUDED).all())
+    assert float(error[:, 6:9].max()) < 2e-3
+
+
+def test_a_finger_without_depth_is_placed_by_the_model():
+    truth = moving_hand(TABLE, 15, seed=3)
+    uv, confidence, depth = observations(truth)
+    depth[:, 0, 10:13] = float("nan")
+    result = run_fit(uv, confidence, depth, 15, lengths=edges_of(TABLE).expand(1, -1))
+    assert bool((result.evidence[:, 0, 10:13] == EVIDENCE_UNMEASURED).all())
+    error = (result.points[:, 0] - torch.as_tensor(truth)).norm(dim=-1)
+    assert float(error[:, 10:13].max()) < 2e-3
+
+
+def test_a_wrong_bone_prior_is_corrected_from_the_frames():
+    rng = np.random.default_rng(4)
+    person = TABLE.copy()
+    person[1:] *= 1.1 * np.exp(rng.normal(0, 0.12, 20))  # a larger hand, bone by bone off the table
+    truth = moving_hand(person, 40, seed=5)
+    uv, confidence, depth = observations(truth)
+    result = run_fit(uv, confidence, depth, 40)
+    fitted = result.lengths[0, :20].numpy()
+    ratio = fitted / person[1:]
+    table_ratio = TABLE[1:] / person[1:]
+    assert np.abs(ratio - 1).max() < 0.05
+    assert np.abs(table_ratio - 1).max() > 0.15  # the prior alone was far off
+
+
+def test_missing_hand_frames_are_not_fitted():
+    truth = moving_hand(TABLE, 6)
+    uv, confidence, depth = observations(truth)
+    uv[2] = float("nan")
+    confidence[2] = 0
+    result = run_fit(uv, confidence, depth, 6, lengths=edges_of(TABLE).expand(1, -1))
+    assert not bool(result.fitted[2].any()) and not bool(result.valid[2].any())
+    assert bool(torch.isnan(result.points[2]).all()) and bool(result.valid[[0, 1, 3, 4, 5]].all())
+
+
+def test_long_sessions_are_solved_in_chunks_that_meet():
+    truth = moving_hand(TABLE, 70, seed=6)
+    uv, confidence, depth = observations(truth)
+    weights = FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, bone_sigma_m=0.001, iterations=150,
+                         anneal_iterations=30, chunk_frames=32, chunk_overlap=8)
+    result = run_fit(uv, confidence, depth, 70, weights=weights)
+    error = (result.points[:, 0] - torch.as_tensor(truth)).norm(dim=-1)
+    assert float(error.max()) < 3e-3
+
+
+def test_bad_shapes_are_refused():
+    uv = torch.zeros(4, 21, 2)
+    with pytest.raises(ValueError, match=r"\(F, H, 21, 2\)"):
+        fit_hands(uv, torch.ones(4, 21), torch.ones(4, 21), torch.arange(4.0), CAMERA, edges_of(TABLE),
+                  angle_limits_tensor(CONFIG.hand))
