@@ -69,7 +69,7 @@ fit:                        # hand-model fit (lifting.method: fit); noise scales
   chunk_frames: 1024        # frames solved at once; longer sessions in overlapping chunks
   chunk_overlap: 16
 
-itp:
+itp:                        # the thesis' ITP (lifting.method itp / itp-sweep)
   sweep_step_m: 0.005
   angle_margin_deg: 5.0
   min_confidence: 0.1
@@ -78,43 +78,9 @@ itp:
   bone_length_model: scaled_prior  # scaled_prior: the hand model x one per-person factor (median ratio
                             # of the measured bones to the model; surface depths bias bones one by
                             # one, the median ratio is robust) | per_bone: each bone's own median
-  wrist_palm_tolerance_m: 0.03  # reject a measured wrist further than bone + this from most measured
-                            # MCPs (background behind the wrist); null = always trust it (thesis)
-  wrist_jump_m: 0.06        # ... unless within this of the wrist's depth in the neighbouring frames
-                            # (occluded MCPs, steady wrist); hands move <= 0.3 m/s: < 6 cm in 0.2 s
   gap_fill_max_s: 0.25      # fill a keypoint's 2D gap (linear in time) when the detections around it
                             # are <= this apart: chord error a w^2 dt^2 / 8 = 4 mm for an 8 cm, 2.6 s swing
   gap_fill_confidence_scale: 0.5  # filled keypoints: this x the lower neighbouring confidence
-  temporal_window_frames: 2 # exact: 2nd pass, a root choice without depth evidence prefers the
-                            # median depth of the joint in the +-2 neighbouring frames (0 = off)
-  bridge_gaps: true         # exact: a joint after a missing one is placed from the last placed
-                            # ancestor when its measured depth is within reach (summed bones
-                            # + surface_slack_m)
-  surface_bound: true       # exact: a joint solved > depth_agreement_m in front of its measured
-                            # surface is moved onto it (the camera would have seen it there)
-  surface_slack_m: 0.05     # ... when the measurement is within bone + this of the parent (chain error;
-                            # also the reach of bridge_gaps and miss_measured);
-                            # further is the background past the hand (body >= 30 cm behind)
-  keypoint_sigma_px: 1.5    # exact: 2D keypoint noise; the measured depth agrees with a root within
-                            # depth_agreement_m widened by the root's own depth uncertainty (<= 5 cm)
-  fusion_weight: 0.8        # exact: a fused joint moves 0.8 of the way from the root to its measured
-                            # depth (inverse variances: chain ~1 cm, measured centre ~5 mm)
-  miss_measured: true       # exact: the ray misses the bone sphere around the parent (the parent or the
-                            # keypoint is off, or a bone across the ray looks longer through pixel noise):
-                            # the closest point on the ray is a guess carrying the chain's error; the
-                            # joint's own measured depth, when within bone + surface_slack_m of the
-                            # parent, is combined with it like a fused root (fusion_weight of the way)
-                            # and the children are placed from there (re-anchored on the joint's surface);
-                            # off where fusion_weight is 0
-  inside_weight: 0.5        # exact: a measured depth between the two roots (inside the bone sphere),
-                            # agreeing with neither, is the joint's surface with the chain drifted or an
-                            # occluder just in front: the root moves this fraction of the way to it
-                            # (source "inside"; 0.5 weighs the two equally; 0 = off)
-  max_miss_m: 0.015         # exact: a joint still on the closest point after that (own depth out of reach
-                            # or missing) whose ray passes further than bone + this from the parent is
-                            # supported by neither chain nor depth: no point (source "rejected"), children
-                            # bridged from the last placed ancestor; a smaller miss (bone across the ray,
-                            # pixel noise) keeps its closest point; null keeps every closest point
 
 trajectory:
   position_keypoint: 5                # index MCP, rarely occluded (thesis)

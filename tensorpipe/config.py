@@ -353,14 +353,6 @@ class ItpConfig:
     #: depths and to the noise bias of short bones);
     #: per_bone: every bone's own robust median (trust the depths bone by bone)
     bone_length_model: str = "scaled_prior"
-    #: a measured wrist depth further than (bone length + this) from a majority of the measured palm
-    #: MCPs is rejected (background / other hand behind the wrist) and the wrist recovered from the
-    #: palm; the slack covers the MCPs' own depth error (knuckle skin, palm thickness: 1-2 cm).
-    #: null: always trust the wrist (thesis)
-    wrist_palm_tolerance_m: Optional[float] = 0.03
-    #: ... unless it is within this of the measured wrist depth of the neighbouring frames (then the
-    #: MCPs were occluded, not the wrist): hands move <= 0.3 m/s, i.e. < 6 cm over +-0.2 s
-    wrist_jump_m: float = 0.06
     #: 2D gaps of a keypoint are filled by linear interpolation in time when the detections around
     #: them are at most this far apart, before depth sampling (detectors drop single joints for a
     #: frame or two: 2 frames at 15 Hz). A chord of a smooth motion of amplitude a and angular rate
@@ -369,56 +361,6 @@ class ItpConfig:
     gap_fill_max_s: float = 0.25
     #: filled keypoints get this fraction of the lower neighbouring confidence (they stay marked)
     gap_fill_confidence_scale: float = 0.5
-    #: exact ITP: when the measured depth agrees with neither root, a second pass prefers the root
-    #: nearer the first pass's median depth of the joint over this many frames on either side
-    #: (hands move continuously; a wrong root jumps by centimetres). 0 = single pass
-    temporal_window_frames: int = 2
-    #: exact ITP: a joint whose parent is missing (dropped by the detector, often under occlusion)
-    #: is placed from its last placed ancestor when its measured depth is within reach (the summed
-    #: bone lengths plus surface_slack_m): source "bridged". false: a missing joint makes its
-    #: descendants missing
-    bridge_gaps: bool = True
-    #: exact ITP: a joint solved in front of its measured surface (impossible: the ToF camera sees
-    #: the first surface) is moved back onto it; the chain has drifted there. false: thesis chain
-    surface_bound: bool = True
-    #: ... when the measurement is within the bone length plus this of the parent (the same reach
-    #: for bridge_gaps and miss_measured): the chain's own
-    #: error (a parent a few cm off) is allowed for, a measurement further away is the background
-    #: past the hand (the body is >= 30 cm behind the hands in an inspection)
-    surface_slack_m: float = 0.05
-    #: exact ITP: a fused joint (its measured depth agrees with a root) moves this fraction of the
-    #: way from the root to the measurement: the inverse-variance weight of the two estimates,
-    #: sd(chain root) ~ 1 cm after a link or two vs sd(measured centre) ~ 5 mm (ToF noise
-    #: ~1.5 mm at 1.4 m, skin offset and knuckle shape a few mm): 1/(1 + 0.25) = 0.8
-    fusion_weight: float = 0.8
-    #: exact ITP: 2D keypoint noise (pixels of the registered 512x424 frame; hand detectors are off
-    #: by 1-3 px there): a root's depth is uncertain by that noise times |lateral|/|along| of its
-    #: bone, and the measured depth may agree with it within that much more (up to 5 cm)
-    keypoint_sigma_px: float = 1.5
-    #: exact ITP: where the viewing ray misses the sphere of bone length around the placed parent
-    #: (the parent or the 2D keypoint is off), the joint's own measured depth, when within the bone
-    #: plus surface_slack_m of the parent, is combined with the closest point on the ray like a
-    #: fused root (fusion_weight of the way to the measurement; source "miss_measured") and the
-    #: rest of the chain goes on from there (off where fusion_weight is 0). false: the closest
-    #: point on the ray (source "closest_point")
-    miss_measured: bool = True
-    #: exact ITP: a joint still on the closest point of its ray after that (its own measured depth
-    #: out of reach or missing) whose ray passes further than its bone length plus this from the
-    #: parent is supported by neither its chain nor its depth: no point (source "rejected"), and its
-    #: children are bridged from the last placed ancestor. A smaller miss is a bone across the ray
-    #: seen through pixel noise or a slightly short bone model (its closest point is mm from the
-    #: truth). The same tolerance as depth_agreement_m: a wrong point is silent downstream, a
-    #: missing one is flagged and bridged (at 0.05 the heavy-noise simulations keep their
-    #: outliers, docs/benchmarks.md). null keeps every closest point
-    max_miss_m: Optional[float] = 0.015
-    #: exact ITP: a valid measured depth that lies between the two roots (inside the bone's
-    #: sphere around the parent) and agrees with neither is the joint's own surface with the chain
-    #: drifted (parent or bone length off) or an occluder just in front of the joint; one frame
-    #: cannot tell them apart, so the constrained root moves this fraction of the way to it
-    #: (source "inside"; 0.5: the two weighed equally). Not on the wrist->MCP links (palm-long
-    #: bones: the folded fingers in front of the knuckles lie inside their sphere). 0: the root
-    #: stands (source "constrained")
-    inside_weight: float = 0.5
 
     def __post_init__(self) -> None:
         require(0 < self.sweep_step_m <= 0.05, f"sweep_step_m must be in (0, 0.05] metres, got {self.sweep_step_m}")
@@ -427,17 +369,8 @@ class ItpConfig:
         require(self.depth_agreement_m > 0, "depth_agreement_m must be positive")
         require(self.bone_length_model in ("scaled_prior", "per_bone"),
                 f"bone_length_model must be scaled_prior or per_bone, got {self.bone_length_model!r}")
-        require(self.wrist_palm_tolerance_m is None or self.wrist_palm_tolerance_m >= 0,
-                "wrist_palm_tolerance_m must be >= 0 metres or null")
-        require(0 <= self.keypoint_sigma_px <= 20, "keypoint_sigma_px must be within 0..20 pixels")
-        require(self.surface_slack_m >= 0, "surface_slack_m must be >= 0 metres")
-        require(self.max_miss_m is None or self.max_miss_m >= 0, "max_miss_m must be >= 0 metres or null")
-        require(0 <= self.fusion_weight <= 1, "fusion_weight must be within 0..1")
-        require(0 <= self.inside_weight <= 1, "inside_weight must be within 0..1")
-        require(self.wrist_jump_m > 0, "wrist_jump_m must be positive metres")
         require(0 <= self.gap_fill_max_s <= 2, "gap_fill_max_s must be within 0..2 seconds")
         require(0 < self.gap_fill_confidence_scale <= 1, "gap_fill_confidence_scale must be in (0, 1]")
-        require(0 <= self.temporal_window_frames <= 30, "temporal_window_frames must be within 0..30")
 
 
 @dataclass(frozen=True)

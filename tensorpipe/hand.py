@@ -1,9 +1,10 @@
-"""The hand model as tensors, and the depth -> ITP chain driven by the processing config.
+"""The hand model as tensors, and the depth at keypoints driven by the processing config.
 
 ``HandConfig`` (YAML, per finger, degrees) becomes the ``(21,)`` / ``(21, 2)`` arrays the kernels
 use (per keypoint, radians, bones indexed by their child keypoint); ``DepthConfig`` gives the skin
-to joint-centre offset of every keypoint. :func:`keypoint_depths` and :func:`lift_from_config`
-chain :mod:`kernels.depth` and :mod:`kernels.itp` with those settings.
+to joint-centre offset of every keypoint. :func:`keypoint_depths` chains :mod:`kernels.depth` with
+those settings; :func:`fill_short_gaps` fills short 2D gaps before it. The lifting itself is
+``tensorpipe.process.lifting``.
 """
 
 from __future__ import annotations
@@ -16,8 +17,7 @@ from torch import Tensor
 from handtraj.kernels.camera import PinholeCamera, pixel_rays
 from handtraj.kernels.depth import sample_surface_depth, surface_to_centre
 from handtraj.kernels.hand_model import FINGER_CHAINS, FINGER_NAMES, NUM_KEYPOINTS
-from handtraj.kernels.itp import LiftResult, lift_hands
-from handtraj.tensorpipe.config import DepthConfig, HandConfig, ProcessingConfig
+from handtraj.tensorpipe.config import DepthConfig, HandConfig
 
 
 def bone_lengths_tensor(
@@ -42,8 +42,8 @@ def angle_limits_tensor(
     ``joint_limits_deg[finger][i]`` is the angle at the chain's keypoint ``i`` (0 = the first
     joint after the wrist), tested when placing keypoint ``i + 1``. Rows of the wrist and of the
     first joint of every chain are NaN (the thesis tests no angle on the wrist->first link).
-    ``margin_deg`` widens every range on both sides; :func:`lift_from_config` leaves it 0 and
-    passes the margin to :func:`kernels.itp.lift_hands` instead (don't apply it twice).
+    ``margin_deg`` widens every range on both sides; the ITP leaves it 0 and passes the margin to
+    :func:`kernels.itp.lift_hands` instead (don't apply it twice).
     """
     limits = [[float("nan"), float("nan")] for _ in range(NUM_KEYPOINTS)]
     for finger, chain in zip(FINGER_NAMES, FINGER_CHAINS):
@@ -102,92 +102,6 @@ def keypoint_depths(
     valid = valid & finite.squeeze(-1)
     centre = surface_to_centre(surface, rays, offsets)
     return torch.where(valid, centre, torch.full_like(centre, float("nan"))), valid
-
-
-def lift_from_config(
-    uv: Tensor,
-    measured_depth: Tensor,
-    confidence: Tensor,
-    camera: PinholeCamera,
-    config: ProcessingConfig,
-    bone_lengths: Tensor | None = None,
-    mode: str | None = None,
-    expected_depth: Tensor | None = None,
-    wrist_prior_depth: Tensor | None = None,
-) -> LiftResult:
-    """:func:`kernels.itp.lift_hands` with the hand model and ITP settings of ``config``.
-
-    Args:
-        uv: ``(*, 21, 2)`` pixels; measured_depth: ``(*, 21)`` joint-centre z in metres (NaN
-            invalid, e.g. from :func:`keypoint_depths`); confidence: ``(*, 21)``.
-        bone_lengths: ``(21,)`` or ``(*, 21)`` metres replacing the configured ones (e.g. the
-            person's, from :func:`kernels.itp.estimate_bone_lengths`; NaN entries fall back to
-            the configured lengths).
-        mode: overrides ``config.itp.mode``.
-        expected_depth: ``(*, 21)`` metres, ``exact`` only: temporal prior for the root choice
-            (:func:`neighbour_depths`); None = none.
-        wrist_prior_depth: ``(*,)`` metres, the measured wrist depth of the neighbouring frames
-            (keeps a steady wrist whose MCPs are occluded); None = none.
-
-    ``exact`` mode also rejects wrist depths inconsistent with the palm
-    (``itp.wrist_palm_tolerance_m``); ``sweep`` stays the thesis' rule set.
-    """
-    dtype, device = uv.dtype, uv.device
-    lengths = bone_lengths_tensor(config.hand, dtype, device)
-    if bone_lengths is not None:
-        given = torch.as_tensor(bone_lengths, dtype=dtype, device=device)
-        lengths = torch.where(torch.isfinite(given), given, lengths)
-    itp = config.itp
-    mode = mode or itp.mode
-    exact = mode == "exact"
-    return lift_hands(
-        uv, measured_depth, confidence, camera, lengths, angle_limits_tensor(config.hand, 0.0, dtype, device),
-        mode=mode,
-        wrist_palm_tolerance_m=itp.wrist_palm_tolerance_m if exact else None,
-        expected_depth=expected_depth if exact else None,
-        bridge_gaps=itp.bridge_gaps and exact,
-        surface_bound=itp.surface_bound and exact,
-        wrist_prior_depth=wrist_prior_depth if exact else None,
-        wrist_jump_m=itp.wrist_jump_m,
-        fusion_weight=itp.fusion_weight if exact else 0.0,
-        surface_slack_m=itp.surface_slack_m,
-        pixel_sigma_px=itp.keypoint_sigma_px if exact else 0.0,
-        miss_measured_weight=itp.fusion_weight if itp.miss_measured and exact else 0.0,
-        max_miss_m=itp.max_miss_m if exact else None,
-        inside_weight=itp.inside_weight if exact else 0.0,
-        sweep_step_m=itp.sweep_step_m,
-        angle_margin_rad=math.radians(itp.angle_margin_deg),
-        min_confidence=itp.min_confidence,
-        depth_agreement_m=itp.depth_agreement_m,
-    )
-
-
-def neighbour_depths(depth: Tensor, valid: Tensor, window: int, min_neighbours: int = 2) -> Tensor:
-    """Median depth of every joint over the ``window`` frames on either side, the frame itself left out.
-
-    The temporal prior of the second exact-ITP pass: a hand moves continuously, so a joint's depth
-    is close to its neighbours' while a wrongly chosen root jumps by centimetres. Leaving the
-    frame out keeps a first-pass mistake from voting for itself. Frames are taken in index order
-    (the session's time order).
-
-    Args:
-        depth: ``(F, *, 21)`` metres (frames first), anything where not ``valid``.
-        valid: ``(F, *, 21)`` bool.
-        window: frames on each side (>= 1).
-        min_neighbours: fewer valid neighbours than this: no prior (NaN).
-
-    Returns:
-        ``(F, *, 21)`` metres, NaN where there is no prior.
-    """
-    if window < 1:
-        raise ValueError(f"window must be >= 1 frame, got {window}")
-    nan = torch.full_like(depth[:1], float("nan")).expand(window, *depth.shape[1:])
-    padded = torch.cat((nan, torch.where(valid, depth, float("nan")), nan), dim=0)
-    frames = padded.unfold(0, 2 * window + 1, 1)  # (F, *, 21, 2 window + 1)
-    neighbours = torch.cat((frames[..., :window], frames[..., window + 1:]), dim=-1)
-    enough = torch.isfinite(neighbours).sum(-1) >= min_neighbours
-    median = torch.nanmedian(neighbours, dim=-1).values
-    return torch.where(enough, median, float("nan"))
 
 
 def fill_short_gaps(

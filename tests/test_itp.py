@@ -37,8 +37,6 @@ from handtraj.tensorpipe.hand import (
     angle_limits_tensor,
     bone_lengths_tensor,
     fill_short_gaps,
-    lift_from_config,
-    neighbour_depths,
     surface_offsets_tensor,
 )
 from .itp_reference import reference_exact, reference_sweep, rotation_matrix, synthetic_hand
@@ -460,19 +458,21 @@ def test_default_bone_lengths_match_a_real_hand_length():
     assert "Buchholz" in DEFAULT.hand.source
 
 
-def test_lift_from_config_uses_the_config_and_person_lengths():
+def test_itp_lift_uses_the_config_and_person_lengths():
+    from handtraj.tensorpipe.process.lifting import itp_lift
+
     truth, measured = occluded_hands(3, seed=3)
     points, uv, depth, confidence = as_inputs(truth, measured)
-    assert THESIS.itp.mode == "sweep"
-    assert lift_from_config(uv, depth, confidence, CAMERA, THESIS).source.max() == SOURCE_FUSED  # sweep: no closest point
-    result = lift_from_config(uv, depth, confidence, CAMERA, THESIS, mode="exact")
+    assert THESIS.lifting.method == "itp-sweep"
+    assert itp_lift(uv, depth, confidence, CAMERA, THESIS, "itp-sweep").source.max() == SOURCE_FUSED  # no closest point
+    result = itp_lift(uv, depth, confidence, CAMERA, THESIS, "itp")
     assert torch.linalg.vector_norm(result.points - points, dim=-1).max() < 1e-6
     person = torch.full((21,), float("nan"), dtype=torch.float64)
     person[8] = LENGTHS[8] * 1.5  # one measured bone replaces the model's, NaN keeps the model
-    longer = lift_from_config(uv, depth, confidence, CAMERA, THESIS, bone_lengths=person, mode="exact")
+    longer = itp_lift(uv, depth, confidence, CAMERA, THESIS, "itp", bone_lengths=person)
     assert torch.allclose(longer.points[:, :8], result.points[:, :8])
     assert not torch.allclose(longer.points[:, 8], result.points[:, 8])
-    assert lift_from_config(uv, depth, confidence, CAMERA, THESIS, mode="naive").source.max() == SOURCE_MEASURED
+    assert itp_lift(uv, depth, confidence, CAMERA, THESIS, "naive").source.max() == SOURCE_MEASURED
 
 
 # ---------------------------------------------------------------------------- exact-mode evidence (pipeline defaults)
@@ -650,19 +650,6 @@ def test_expected_depth_decides_between_admissible_roots(dtype, device):
     decided = temporal.source == SOURCE_TEMPORAL
     assert error(temporal)[decided].median() < 1e-3
     assert error(temporal).mean() < 0.5 * error(plain).mean()
-
-
-def test_neighbour_depths_leave_the_frame_out(dtype, device):
-    depth = torch.arange(10, dtype=dtype, device=device).reshape(10, 1).expand(10, 21).contiguous()
-    valid = torch.ones(10, 21, dtype=torch.bool, device=device)
-    valid[4] = False
-    depth[5] = 100.0  # a first-pass mistake does not vote for itself
-    prior = neighbour_depths(depth, valid, window=2)
-    assert torch.isnan(prior[0]).sum() == 0 and float(prior[0, 0]) == 1.0  # neighbours 1, 2 -> lower median
-    assert float(prior[5, 0]) == 6.0  # neighbours 3, 6, 7 (4 invalid): median 6, not 100
-    assert prior.shape == depth.shape and prior.dtype == dtype and prior.device == depth.device
-    single = neighbour_depths(depth[:1], valid[:1], window=2)
-    assert torch.isnan(single).all()
 
 
 def test_fill_short_gaps_interpolates_only_short_gaps(dtype, device):
