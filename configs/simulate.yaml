@@ -20,7 +20,9 @@ scene:
 
 hand:
   bone_scale: 1.0           # whole-hand size relative to configs/default.yaml `hand:`
-  person_bone_sd: 0.05      # per-bone relative deviation of this person from the generic model
+  person_scale_sd: 0.07     # this person's overall hand size: log-normal factor around bone_scale
+  person_bone_sd: 0.12      # then every bone on its own: log-normal sd (real hands: ratios 0.69-1.38)
+  bone_ratio_limits: [0.6, 1.5]  # anatomically possible bone / scaled-table ratios
   # grasp of thesis Figure 37: fingers nearly straight, flexed at the knuckles, thumb opposing
   mcp_flexion_deg: [40.0, 45.0, 48.0, 52.0]   # index, middle, ring, little
   pip_flexion_deg: [14.0, 16.0, 18.0, 20.0]
@@ -82,6 +84,9 @@ detector:
   pixel_sigma_px: 1.6       # white keypoint noise
   correlated_sigma_px: 1.4  # slowly varying keypoint bias (AR(1))
   correlation: 0.85
+  finger_sigma_px: 1.8      # one offset per finger shared by its joints (0.4..1 of it base..tip), AR(1)
+  finger_correlation: 0.93  # frame-to-frame correlation of that offset (a finger drifts as a whole)
+  finger_swap: 0.004        # per hand and frame: two neighbouring fingers' joints exchanged
   occluded_sigma_factor: 2.2
   drop_visible: 0.02
   drop_occluded: 0.12

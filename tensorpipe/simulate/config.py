@@ -8,7 +8,11 @@ from typing import Any, Mapping, Optional
 
 from handtraj.tensorpipe.config import load_settings, require
 
-MOTIONS = ("traction", "periodic", "torsion")
+#: the thesis' inspection movements (leather held between the hands, Figure 56)
+GRASP_MOTIONS = ("traction", "periodic", "torsion")
+#: fast movements of free hands (no leather): wrist flaps, grabs, claps, shakes (content to 3-5 Hz)
+FREE_MOTIONS = ("flap", "grab", "clap", "shake")
+MOTIONS = GRASP_MOTIONS + FREE_MOTIONS
 
 
 @dataclass(frozen=True)
@@ -34,7 +38,9 @@ class SceneConfig:
 @dataclass(frozen=True)
 class SimHandConfig:
     bone_scale: float = 1.0
-    person_bone_sd: float = 0.05
+    person_scale_sd: float = 0.07
+    person_bone_sd: float = 0.12
+    bone_ratio_limits: tuple[float, float] = (0.6, 1.5)
     mcp_flexion_deg: tuple[float, float, float, float] = (40.0, 45.0, 48.0, 52.0)
     pip_flexion_deg: tuple[float, float, float, float] = (14.0, 16.0, 18.0, 20.0)
     dip_flexion_deg: tuple[float, float, float, float] = (8.0, 9.0, 10.0, 12.0)
@@ -52,7 +58,10 @@ class SimHandConfig:
 
     def __post_init__(self) -> None:
         require(0.6 <= self.bone_scale <= 1.5, f"hand.bone_scale must be within 0.6..1.5, got {self.bone_scale}")
-        require(0 <= self.person_bone_sd <= 0.2, "hand.person_bone_sd must be within 0..0.2")
+        require(0 <= self.person_bone_sd <= 0.4, "hand.person_bone_sd must be within 0..0.4 (log-normal sd)")
+        require(0 <= self.person_scale_sd <= 0.3, "hand.person_scale_sd must be within 0..0.3 (log-normal sd)")
+        require(0.3 <= self.bone_ratio_limits[0] <= 1.0 <= self.bone_ratio_limits[1] <= 2.0,
+                 "hand.bone_ratio_limits must be [low, high] with 0.3 <= low <= 1 <= high <= 2")
         require(self.metacarpal_splay_deg[1] == 0.0, "hand.metacarpal_splay_deg: the middle finger defines the hand axis (0)")
         radii = (self.radius_proximal_m, self.radius_middle_m, self.radius_distal_m, self.radius_metacarpal_m,
                  self.radius_carpal_m, self.radius_forearm_m, self.radius_upper_arm_m, *self.radius_thumb_m)
@@ -141,6 +150,9 @@ class DetectorSimConfig:
     pixel_sigma_px: float = 1.6
     correlated_sigma_px: float = 1.4
     correlation: float = 0.85
+    finger_sigma_px: float = 1.8
+    finger_correlation: float = 0.93
+    finger_swap: float = 0.004
     occluded_sigma_factor: float = 2.2
     drop_visible: float = 0.02
     drop_occluded: float = 0.12
@@ -152,7 +164,9 @@ class DetectorSimConfig:
     def __post_init__(self) -> None:
         require(self.pixel_sigma_px >= 0 and self.correlated_sigma_px >= 0, "detector sigmas must be >= 0")
         require(0 <= self.correlation < 1, "detector.correlation must be within 0..1")
-        for name in ("drop_visible", "drop_occluded", "hand_drop", "swap", "outlier"):
+        require(self.finger_sigma_px >= 0, "detector.finger_sigma_px must be >= 0")
+        require(0 <= self.finger_correlation < 1, "detector.finger_correlation must be within 0..1")
+        for name in ("finger_swap", "drop_visible", "drop_occluded", "hand_drop", "swap", "outlier"):
             require(0 <= getattr(self, name) <= 1, f"detector.{name} must be a probability")
         require(0 <= self.outlier_px[0] <= self.outlier_px[1], "detector.outlier_px must be [low, high]")
 

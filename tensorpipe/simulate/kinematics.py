@@ -27,14 +27,22 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 def person_bone_lengths(model: HandConfig, sim: SimHandConfig, rng: np.random.Generator) -> np.ndarray:
-    """This simulated person's bones: the generic model scaled, each bone off by ``person_bone_sd``.
+    """This simulated person's bones: the generic table, one overall scale, then every bone on its own.
+
+    Real hands differ from an anthropometric table bone by bone, not by one factor (measured on
+    real annotated hands: true / table ratios per bone of 0.69-1.38 after scaling). So the
+    person's size is a log-normal factor (``person_scale_sd``) times ``bone_scale``, and each bone
+    is a further log-normal factor of ``person_bone_sd``, clipped to ``bone_ratio_limits`` (what
+    is anatomically possible for a bone relative to the scaled table).
 
     Returns:
         ``(5, 4)`` metres, fingers in FINGER_NAMES order, bones from the wrist outwards.
     """
     generic = np.array([model.bone_lengths_m[f] for f in FINGER_NAMES], dtype=np.float64)
-    factors = np.clip(1.0 + sim.person_bone_sd * rng.standard_normal(generic.shape), 0.8, 1.2)
-    return generic * sim.bone_scale * factors
+    scale = sim.bone_scale * np.exp(sim.person_scale_sd * rng.standard_normal())
+    low, high = sim.bone_ratio_limits
+    factors = np.clip(np.exp(sim.person_bone_sd * rng.standard_normal(generic.shape)), low, high)
+    return generic * scale * factors
 
 
 @dataclass
@@ -116,6 +124,35 @@ def _thumb_chain(cmc: np.ndarray, target: np.ndarray, lengths: np.ndarray, knuck
     return cmc[:, None] + np.cumsum(lengths[None, :, None] * dirs, axis=1)
 
 
+#: the palm arches: the outer metacarpals lie slightly palmar of the middle one (index..little)
+PALM_ARCH = np.array([0.06, 0.0, 0.07, 0.16])
+
+
+def _fingers(keypoints: np.ndarray, bones: np.ndarray, angles: GraspAngles, sim: SimHandConfig, hand: int) -> None:
+    """Fill the four fingers' keypoints (5..20) of ``(T, 21, 3)`` local ``keypoints`` in place.
+
+    Each metacarpal leaves the wrist at its splay angle; flexion at MCP, PIP and DIP turns the
+    finger from the metacarpal direction towards the palm (local +z), in one plane per finger.
+    """
+    T = keypoints.shape[0]
+    x, _, z = np.eye(3)
+    y = np.array([0.0, 1.0 if hand == LEFT else -1.0, 0.0])  # radial
+    splay = np.radians(np.asarray(sim.metacarpal_splay_deg, dtype=np.float64))
+    for k, chain in enumerate(FINGER_CHAINS[1:]):
+        lengths = bones[k + 1]
+        meta = _unit(np.cos(splay[k]) * x + np.sin(splay[k]) * y + PALM_ARCH[k] * z)
+        side = _unit(z - (z @ meta) * meta)
+        mcp = lengths[0] * meta
+        keypoints[:, chain[0]] = mcp
+        total = np.zeros(T)
+        position = np.broadcast_to(mcp, (T, 3)).copy()
+        for step, flex in enumerate((angles.mcp[:, k], angles.pip[:, k], angles.dip[:, k])):
+            total = total + flex
+            direction = np.cos(total)[:, None] * meta + np.sin(total)[:, None] * side
+            position = position + lengths[step + 1] * direction
+            keypoints[:, chain[step + 1]] = position
+
+
 @dataclass
 class LocalHand:
     """A hand in its local frame (see the module docstring), all ``(T, ...)`` metres.
@@ -150,23 +187,7 @@ def local_hand(
     y = np.array([0.0, radial, 0.0])  # radial direction
     z = np.array([0.0, 0.0, 1.0])  # palmar
     keypoints = np.zeros((T, NUM_KEYPOINTS, 3))
-    splay = np.radians(np.asarray(sim.metacarpal_splay_deg, dtype=np.float64))
-    # the palm arches: the outer metacarpals lie slightly palmar of the middle one
-    arch = np.array([0.06, 0.0, 0.07, 0.16])
-    for k, chain in enumerate(FINGER_CHAINS[1:]):
-        lengths = bones[k + 1]
-        meta = _unit(np.cos(splay[k]) * x + np.sin(splay[k]) * y + arch[k] * z)
-        # flexion turns the finger from the metacarpal direction towards the palm
-        side = _unit(z - (z @ meta) * meta)
-        mcp = lengths[0] * meta
-        keypoints[:, chain[0]] = mcp
-        total = np.zeros(T)
-        position = np.broadcast_to(mcp, (T, 3)).copy()
-        for step, flex in enumerate((angles.mcp[:, k], angles.pip[:, k], angles.dip[:, k])):
-            total = total + flex
-            direction = np.cos(total)[:, None] * meta + np.sin(total)[:, None] * side
-            position = position + lengths[step + 1] * direction
-            keypoints[:, chain[step + 1]] = position
+    _fingers(keypoints, bones, angles, sim, hand)
     # pinch frame on the index middle phalanx (keypoints 6 -> 7)
     pip, dip = keypoints[:, 6], keypoints[:, 7]
     finger = _unit(dip - pip)
@@ -246,3 +267,64 @@ def incident_bones(joint: int) -> tuple[int, ...]:
     """Bones (by child keypoint) that touch ``joint``: its own bone and the ones leaving it."""
     own = (joint,) if joint > 0 else ()
     return own + tuple(j for j in range(1, NUM_KEYPOINTS) if PARENT[j] == joint)
+
+
+@dataclass
+class FreeAngles:
+    """Pose of a free (not grasping) hand over ``T`` frames, radians.
+
+    Attributes:
+        fingers: :class:`GraspAngles` of the four fingers (flexion, >= 0).
+        thumb: ``(T, 3)`` thumb flexion at CMC (opposition towards the palm), MCP and IP.
+        wrist_flexion: ``(T,)`` palmar flexion (+) / extension (-) of the hand against the forearm.
+    """
+
+    fingers: GraspAngles
+    thumb: np.ndarray
+    wrist_flexion: np.ndarray
+
+
+def _rotate(v: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rodrigues: ``v`` ``(T, ..., 3)`` about the unit ``axis`` ``(3,)`` by ``angle`` ``(T,)``."""
+    c = np.cos(angle).reshape(angle.shape + (1,) * (v.ndim - 1))
+    s = np.sin(angle).reshape(angle.shape + (1,) * (v.ndim - 1))
+    return v * c + np.cross(axis, v) * s + axis * (v @ axis)[..., None] * (1 - c)
+
+
+def free_hand(bones: np.ndarray, angles: FreeAngles, sim: SimHandConfig, hand: int) -> np.ndarray:
+    """Joint centres of a free hand in its forearm frame (wrist at the origin, forearm along -x).
+
+    The fingers flex in their planes (as in the grasp); the thumb leaves its CMC radially and
+    distally and flexes at all three joints towards the palm and the little finger (opposition);
+    the wrist flexion turns the whole hand about the wrist's radio-ulnar axis, palm-wards for
+    positive angles, while the forearm keeps the local -x direction.
+
+    Args:
+        bones: ``(5, 4)`` metres.
+        hand: LEFT or RIGHT (local +y is radial for the left hand, ulnar for the right).
+
+    Returns:
+        ``(T, 21, 3)`` metres.
+    """
+    T = angles.thumb.shape[0]
+    radial = np.array([0.0, 1.0 if hand == LEFT else -1.0, 0.0])
+    x, _, z = np.eye(3)
+    keypoints = np.zeros((T, NUM_KEYPOINTS, 3))
+    _fingers(keypoints, bones, angles.fingers, sim, hand)
+    thumb = bones[0]
+    cmc_dir = _unit(0.62 * x + 0.62 * radial + 0.30 * z)
+    keypoints[:, 1] = thumb[0] * cmc_dir
+    # at rest the thumb points radially-distally; flexion turns it towards the palm and ulnarly
+    rest = _unit(0.72 * x + 0.62 * radial + 0.30 * z)
+    towards = _unit(z - 0.5 * radial)
+    bend_axis = _unit(np.cross(rest, towards))
+    total = np.zeros(T)
+    position = keypoints[:, 1].copy()
+    for step in range(3):
+        total = total + angles.thumb[:, step]
+        direction = _rotate(np.broadcast_to(rest, (T, 3)), bend_axis, total)
+        position = position + thumb[step + 1] * direction
+        keypoints[:, 2 + step] = position
+    flex_axis = _unit(np.cross(x, z))  # turns distal (x) towards palmar (z)
+    return _rotate(keypoints, flex_axis, angles.wrist_flexion)
+

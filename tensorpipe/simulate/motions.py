@@ -12,7 +12,7 @@ pointing inwards, so the leather covers the fingers beyond the knuckles (thesis 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -21,8 +21,9 @@ from scipy.spatial.transform import Rotation
 from handtraj.kernels.hand_model import LEFT, RIGHT
 from handtraj.tensorpipe.config import HandConfig
 
-from .config import SimulationConfig
-from .kinematics import GripWobble, bone_radii, grasp_angles, local_hand, person_bone_lengths, place_hand, thesis_frame
+from .config import FREE_MOTIONS, SimulationConfig
+from .kinematics import (FreeAngles, GraspAngles, GripWobble, _rotate, bone_radii, free_hand, grasp_angles, local_hand,
+                         person_bone_lengths, place_hand, thesis_frame)
 
 #: side of each hand along the camera x axis (left hand on the image's right)
 SIDE = {LEFT: 1.0, RIGHT: -1.0}
@@ -48,9 +49,13 @@ class SceneState:
         palmar: ``(T, 2, 3)`` unit palmar normal of each hand (local z), for the markers.
         radial: ``(T, 2, 3)`` unit radial direction of each hand.
         elbow, shoulder: ``(T, 2, 3)`` arm joints.
-        sheet: ``(T, R, C, 3)`` leather mid-surface on a coarse grid.
-        sheet_normal: ``(T, R, C, 3)`` unit normal towards the camera side (thumbs).
+        sheet: ``(T, R, C, 3)`` leather mid-surface on a coarse grid; None without leather.
+        sheet_normal: ``(T, R, C, 3)`` unit normal towards the camera side (thumbs); None without leather.
         moving: ``(2,)`` bool, which hands perform the movement.
+        palm_rotation: ``(T, 2, 3, 3)`` the hand's own frame, independent of the keypoints' thesis
+            frame: columns x distal (wrist towards the middle MCP), y = z x x, z palmar.
+        present: ``(2,)`` bool, hands in the scene (a one-hand recording leaves the other out;
+            its arrays are NaN).
     """
 
     keypoints: np.ndarray
@@ -59,9 +64,11 @@ class SceneState:
     radial: np.ndarray
     elbow: np.ndarray
     shoulder: np.ndarray
-    sheet: np.ndarray
-    sheet_normal: np.ndarray
+    sheet: np.ndarray | None
+    sheet_normal: np.ndarray | None
     moving: np.ndarray
+    palm_rotation: np.ndarray | None = None
+    present: np.ndarray = field(default_factory=lambda: np.ones(2, dtype=bool))
 
 
 class Performance:
@@ -78,6 +85,7 @@ class Performance:
         self.tremor_frequency = rng.uniform(0.8, 3.0, size=(2, 3, 3))
         self.tremor_phase = rng.uniform(0, 2 * np.pi, size=(2, 3, 3))
         self.moving = np.array([config.hands == 2, True])
+        self.free = {h: FreeMotion.draw(config.motion, rng) for h in (LEFT, RIGHT)} if config.motion in FREE_MOTIONS else None
 
     # ------------------------------------------------------------------ pinch frames
     def _pinch_frames(self, times: np.ndarray, hand: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -125,10 +133,13 @@ class Performance:
         """
         times = np.asarray(times, dtype=np.float64)
         cfg = self.config
+        if self.free is not None:
+            return self._free_state(times)
         T = len(times)
         keypoints = np.zeros((T, 2, 21, 3))
         palmar = np.zeros((T, 2, 3))
         radial = np.zeros((T, 2, 3))
+        palm_rotation = np.zeros((T, 2, 3, 3))
         pinch = {}
         for hand in (LEFT, RIGHT):
             angles = grasp_angles(cfg.hand, times, self.wobble[hand])
@@ -137,6 +148,7 @@ class Performance:
             keypoints[:, hand], rotation, _ = place_hand(local, hand, finger, normal, origin)
             palmar[:, hand] = rotation[:, :, 2]
             radial[:, hand] = rotation[:, :, 1] * (1.0 if hand == LEFT else -1.0)
+            palm_rotation[:, hand] = rotation  # the local frame is the palm frame (kinematics module)
             pinch[hand] = (origin, finger, normal, rotation)
         elbow, shoulder = self._arms(keypoints)
         sheet, sheet_normal = self._sheet(pinch)
@@ -146,6 +158,69 @@ class Performance:
         return SceneState(
             keypoints=keypoints, hand_rotation=thesis_frame(keypoints), palmar=palmar, radial=radial,
             elbow=elbow, shoulder=shoulder, sheet=sheet, sheet_normal=sheet_normal, moving=self.moving.copy(),
+            palm_rotation=palm_rotation,
+        )
+
+    # ------------------------------------------------------------------ free hands
+    def _slow(self, times: np.ndarray, hand: int) -> tuple[np.ndarray, np.ndarray]:
+        """Body sway (shared) and tremor (per hand): ``(T, 3)`` each, smooth sums of sinusoids."""
+        sway = (np.sin(2 * np.pi * self.sway_frequency[None] * times[:, None, None] + self.sway_phase[None])).sum(1) / 3.0
+        tremor = (np.sin(2 * np.pi * self.tremor_frequency[hand][None] * times[:, None, None]
+                         + self.tremor_phase[hand][None])).sum(1) / 3.0
+        return sway, tremor
+
+    def _free_state(self, times: np.ndarray) -> SceneState:
+        """Flaps, grabs, claps and shakes: hands in free space in front of the body, no leather."""
+        cfg, scene, sim = self.config, self.config.scene, self.config.hand
+        T = len(times)
+        keypoints = np.zeros((T, 2, 21, 3))
+        palm_rotation = np.zeros((T, 2, 3, 3))
+        elbow = np.zeros((T, 2, 3))
+        shoulder = np.zeros((T, 2, 3))
+        for hand in (LEFT, RIGHT):
+            side = SIDE[hand]
+            medial = -side
+            motion = self.free[hand]
+            moving = bool(self.moving[hand])
+            phase, envelope = motion.phase(times) if moving else (np.zeros(T), np.zeros(T))
+            angles = motion.angles(phase, envelope, T, cfg.motion if moving else "rest")
+            local = free_hand(self.bones[hand], angles, sim, hand)
+            # forearm frame in the camera: fingers up and towards the camera, palm towards the
+            # camera and inwards (clap: palms facing each other across the midline)
+            if cfg.motion == "clap":
+                distal, palmar = np.array([0.0, -0.78, -0.55]), np.array([medial, 0.0, 0.0])
+            else:
+                distal, palmar = np.array([medial * 0.25, -0.8, -0.45]), np.array([medial * 0.45, 0.15, -0.9])
+            distal = _unit(distal)
+            palmar = _unit(palmar - (palmar @ distal) * distal)
+            base = np.stack((distal, np.cross(palmar, distal), palmar), axis=-1)  # columns x, y, z
+            sway, tremor = self._slow(times, hand)
+            twist = np.radians(3.0) * tremor[:, ::-1]
+            offset = np.zeros((T, 3))
+            separation = np.full(T, scene.hand_separation_m)
+            if moving and cfg.motion == "shake":
+                offset[:, 0] = motion.amplitude_m * envelope * np.sin(phase)
+                twist = twist + np.outer(motion.amplitude_rad * envelope * np.sin(phase + 0.4), distal)
+            elif moving and cfg.motion == "clap":
+                # the hands meet at the midline once per cycle: |sin| gives the sharp contact
+                separation = CLAP_CONTACT_M + (scene.hand_separation_m - CLAP_CONTACT_M) * np.abs(np.sin(0.5 * phase)) ** 0.8
+            rotation = Rotation.from_rotvec(twist).as_matrix() @ base
+            wrist = np.stack((side * separation / 2 + scene.lateral_offset_m, np.full(T, scene.height_m + 0.08),
+                              np.full(T, scene.distance_m + 0.05)), -1)
+            wrist = wrist + offset + scene.sway_m * sway + 0.0015 * tremor
+            keypoints[:, hand] = np.einsum("tij,tkj->tki", rotation, local) + wrist[:, None]
+            flex_axis = _unit(np.cross([1.0, 0.0, 0.0], [0.0, 0.0, 1.0]))
+            local_frame = _rotate(np.broadcast_to(np.eye(3).T, (T, 3, 3)).copy(), flex_axis, angles.wrist_flexion)
+            palm_rotation[:, hand] = rotation @ np.swapaxes(local_frame, -1, -2)
+            elbow[:, hand] = wrist - sim.forearm_length_m * rotation[:, :, 0]
+            shoulder[:, hand] = [side * 0.19 + scene.lateral_offset_m, scene.height_m - 0.30,
+                                 scene.distance_m + scene.body_behind_grasp_m + 0.08]
+        palmar_dir = palm_rotation[..., 2]
+        radial = palm_rotation[..., 1] * np.array([1.0, -1.0])[None, :, None]
+        return SceneState(
+            keypoints=keypoints, hand_rotation=thesis_frame(keypoints), palmar=palmar_dir, radial=radial,
+            elbow=elbow, shoulder=shoulder, sheet=None, sheet_normal=None, moving=self.moving.copy(),
+            palm_rotation=palm_rotation,
         )
 
     def _arms(self, keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -203,6 +278,71 @@ class Performance:
         normal = _unit(np.cross(d_col, d_row))
         flip = (normal * towards[:, None, None]).sum(-1, keepdims=True) < 0
         return np.where(flip, -normal, normal)
+
+
+#: palm-to-palm distance of the joint planes when the hands meet in a clap (two palm half-thicknesses)
+CLAP_CONTACT_M = 0.03
+
+
+@dataclass(frozen=True)
+class FreeMotion:
+    """Random parameters of one hand's fast movement (drawn once, evaluated at any times).
+
+    Real fast hand motion is not a pure tone: the rate drifts and the amplitude breathes, so the
+    phase carries a slow frequency modulation and an envelope scales the amplitude.
+    """
+
+    frequency_hz: float
+    amplitude_rad: float
+    amplitude_m: float
+    modulation: tuple[float, float, float]  #: (depth rad, rate Hz, phase rad) of the frequency drift
+    envelope: tuple[float, float, float]  #: (depth, rate Hz, phase rad) of the amplitude
+    start_phase: float
+    finger_lag: np.ndarray  #: (4,) rad, the little finger leads a grab
+    rest_flexion_deg: np.ndarray  #: (3, 4) MCP, PIP, DIP at rest
+
+    @classmethod
+    def draw(cls, motion: str, rng: np.random.Generator) -> "FreeMotion":
+        """Rates and sizes by movement, from what people do (flaps and shakes 2.5-5 Hz, grabs and claps 1.5-3 Hz)."""
+        low, high = FREE_RATES_HZ[motion]
+        amplitude_deg = {"flap": (25.0, 40.0), "shake": (10.0, 20.0)}.get(motion, (0.0, 0.0))
+        return cls(
+            frequency_hz=float(rng.uniform(low, high)), amplitude_rad=float(np.radians(rng.uniform(*amplitude_deg))),
+            amplitude_m=float(rng.uniform(0.02, 0.04)),
+            modulation=(float(rng.uniform(0.3, 0.8)), float(rng.uniform(0.08, 0.2)), float(rng.uniform(0, 2 * np.pi))),
+            envelope=(float(rng.uniform(0.1, 0.25)), float(rng.uniform(0.1, 0.3)), float(rng.uniform(0, 2 * np.pi))),
+            start_phase=float(rng.uniform(0, 2 * np.pi)), finger_lag=np.sort(rng.uniform(0.0, 0.5, 4)),
+            rest_flexion_deg=rng.uniform([[10.0], [8.0], [4.0]], [[25.0], [20.0], [12.0]], (3, 4)),
+        )
+
+    def phase(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(T,)`` phase (rad) and amplitude envelope (about 1)."""
+        depth, rate, offset = self.modulation
+        phase = 2 * np.pi * self.frequency_hz * times + depth * np.sin(2 * np.pi * rate * times + offset) + self.start_phase
+        e_depth, e_rate, e_offset = self.envelope
+        return phase, 1.0 + e_depth * np.sin(2 * np.pi * e_rate * times + e_offset)
+
+    def angles(self, phase: np.ndarray, envelope: np.ndarray, T: int, motion: str) -> FreeAngles:
+        """Joint angles of the movement (``rest`` = a relaxed, slightly flexed hand)."""
+        rest = np.radians(self.rest_flexion_deg)
+        flex = np.broadcast_to(rest[:, None, :], (3, T, 4)).copy()
+        thumb = np.tile(np.radians([10.0, 10.0, 8.0]), (T, 1))
+        wrist = np.zeros(T)
+        if motion == "flap":
+            wrist = self.amplitude_rad * envelope * np.sin(phase)
+        elif motion == "grab":
+            # closing fraction 0 (open) .. 1 (fist), the little finger slightly ahead
+            close = np.clip(0.5 - 0.5 * envelope[:, None] * np.cos(phase[:, None] + self.finger_lag[::-1][None]), 0, 1)
+            flex = rest[:, None, :] * (1 - close)[None] + np.radians([75.0, 95.0, 60.0])[:, None, None] * close[None]
+            c = close.mean(-1, keepdims=True)
+            thumb = np.radians([10.0, 10.0, 8.0]) * (1 - c) + np.radians([40.0, 45.0, 55.0]) * c
+        elif motion == "clap":
+            wrist = np.radians(10.0) * np.sin(phase)  # the hands swing in from the wrists too
+        return FreeAngles(fingers=GraspAngles(*flex), thumb=thumb, wrist_flexion=wrist)
+
+
+#: cycles per second of the fast movements (low, high)
+FREE_RATES_HZ = {"flap": (2.5, 4.0), "grab": (1.5, 3.0), "clap": (1.5, 2.5), "shake": (3.5, 5.0)}
 
 
 def sample_grid(grid: np.ndarray, rows: np.ndarray, columns: np.ndarray) -> np.ndarray:

@@ -142,10 +142,12 @@ class Capsules:
 
 
 def hand_capsules(state: SceneState, radii_bones: np.ndarray, sim_hand, dtype=torch.float32) -> Capsules:
-    """Both hands, forearms and upper arms as capsules."""
+    """Both hands (those ``state.present``), forearms and upper arms as capsules."""
     kp = state.keypoints
     a_list, b_list, r_list, l_list = [], [], [], []
     for hand in (0, 1):
+        if not state.present[hand]:
+            continue
         k = kp[:, hand]
         for j in range(1, NUM_KEYPOINTS):
             a_list.append(k[:, PARENT[j]]), b_list.append(k[:, j]), r_list.append(radii_bones[j]), l_list.append(hand_label(hand, j))
@@ -250,12 +252,14 @@ class SceneRenderer:
         """Yield ``(start, stop, RenderResult)`` chunk by chunk (bounded memory)."""
         T = state.keypoints.shape[0]
         capsules = hand_capsules(state, self.radii_bones, self.config.hand)
-        sheet = torch.as_tensor(state.sheet, dtype=torch.float32)
-        sheet_normal = torch.as_tensor(state.sheet_normal, dtype=torch.float32)
+        has_sheet = state.sheet is not None
+        sheet = torch.as_tensor(state.sheet, dtype=torch.float32) if has_sheet else None
+        sheet_normal = torch.as_tensor(state.sheet_normal, dtype=torch.float32) if has_sheet else None
         for start in range(0, T, self.chunk):
             stop = min(T, start + self.chunk)
             chunk_caps = Capsules(capsules.a[start:stop], capsules.b[start:stop], capsules.radius, capsules.label)
-            d, l, c, region = self._render_chunk(chunk_caps, sheet[start:stop], sheet_normal[start:stop])
+            d, l, c, region = self._render_chunk(chunk_caps, sheet[start:stop] if has_sheet else None,
+                                                 sheet_normal[start:stop] if has_sheet else None)
             yield start, stop, RenderResult(depth=d, label=l, cos_incidence=c, region=region)
 
     def render(self, state: SceneState) -> RenderResult:
@@ -272,7 +276,7 @@ class SceneRenderer:
         return RenderResult(depth=self.static_depth[None], label=self.static_label[None],
                             cos_incidence=self.static_cos.reshape(1, H, W), region=None)
 
-    def _render_chunk(self, caps: Capsules, sheet: torch.Tensor, sheet_normal: torch.Tensor):
+    def _render_chunk(self, caps: Capsules, sheet: torch.Tensor | None, sheet_normal: torch.Tensor | None):
         Tc = caps.a.shape[0]
         H, W = self.camera.height, self.camera.width
         HW = H * W
@@ -309,8 +313,13 @@ class SceneRenderer:
             index.append(torch.stack((frame, pixel[hit]), 0))
             keys.append(self._keys(t_hit * self.ray_z[pixel[hit]], caps.label[c]))
             coss.append((-(normal * ray_hit).sum(-1)).clamp(0, 1))
-        k, i, cs = self._splat_sheet(sheet, sheet_normal, frame_base)
-        keys.append(k), index.append(i), coss.append(cs)
+        if sheet is not None:
+            k, i, cs = self._splat_sheet(sheet, sheet_normal, frame_base)
+            keys.append(k), index.append(i), coss.append(cs)
+        if not keys:  # nothing that moves is in view: the static scene
+            H, W = self.camera.height, self.camera.width
+            return (self.static_depth.expand(Tc, H, W).clone(), self.static_label.expand(Tc, H, W).clone(),
+                    self.static_cos.reshape(H, W).expand(Tc, H, W).clone(), (0, 1, 0, 1))
         keys_all = torch.cat(keys)
         frame_pixel = torch.cat(index, 1)
         cos_all = torch.cat(coss)

@@ -148,6 +148,8 @@ def vicon_markers(state: SceneState, config: SimulationConfig) -> dict[str, np.n
         markers[prefix + "FIN"] = k[:, 5] + dorsal * (sim.radius_metacarpal_m + lift)
         markers[prefix + "WRA"] = k[:, 0] + radial * 0.024 + dorsal * (0.012 + lift)
         markers[prefix + "WRB"] = k[:, 0] - radial * 0.024 + dorsal * (0.012 + lift)
+    if state.sheet is None:  # free hands: no leather, no leather markers
+        return markers
     grasp_row = leather.top_margin_m / leather.height_m
     rows = np.array([grasp_row, min(0.95, grasp_row + 0.55)])
     edge = min(0.45, (leather.side_margin_m + 0.02) / leather.width_m)
@@ -194,6 +196,8 @@ def write_ground_truth_vicon(path: Path, perf: Performance, config: SimulationCo
     hand_rotation_world = np.einsum("ij,thjk->thik", rotation, state.hand_rotation)
     segments = {}
     for hand, name in ((LEFT, "LHand"), (RIGHT, "RHand")):
+        if not state.present[hand]:
+            continue
         rotvec_deg = np.degrees(Rotation.from_matrix(hand_rotation_world[:, hand]).as_rotvec())
         segments[name] = (rotvec_deg, to_world(state.keypoints[:, hand, 0]) * 1000.0)
     write_nexus_csv(path, vicon.rate_hz, markers_mm, subject=VICON_SUBJECT, segments=segments, first_frame=1)
@@ -312,6 +316,8 @@ def _simulate(out, config: SimulationConfig, camera, hand_model, progress: bool)
         seen_label=seen,
         position=state.keypoints[:, :, 5],
         rotation=state.hand_rotation,
+        palm_rotation=state.palm_rotation,
+        present=state.present,
         moving=state.moving,
         bone_lengths=np.stack([_bone_table(perf.bones[h]) for h in (LEFT, RIGHT)]),
         detections=detections.keypoints,
