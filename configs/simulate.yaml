@@ -3,7 +3,7 @@
 # are an error. The values describe a plausible recording, not one the pipeline does well on:
 # they were chosen from sensor/anatomy literature and the thesis, never tuned to the results.
 
-motion: periodic            # traction | periodic | torsion (thesis Figure 56)
+motion: periodic            # traction | periodic | torsion (thesis Figure 56) | flap | grab | clap | shake (free hands)
 hands: 2                    # moving hands: 1 = the right hand moves, the left holds still; 2 = both
 duration_s: 15.0
 seed: 0
@@ -106,3 +106,10 @@ vicon:
   # stands and the world point its optical axis passes through (metres, Vicon frame)
   camera_position_m: [0.32, 2.75, 1.22]
   camera_look_at_m: [0.02, 1.0, 1.08]
+
+leap:                       # `tensorpipe simulate --leap FILE`: a real Leap Motion recording as the scene
+  distance_m: 1.2           # Kinect to the hand's mean palm position
+  elevation_deg: 35.0       # the Kinect stands across the desk, raised: looks down at the hand by this much
+  azimuth_deg: 0.0          # turned about the vertical (+: towards the person's right)
+  start_s: 0.0              # use the recording from here ...
+  duration_s: null          # ... for this long (null: to its end)

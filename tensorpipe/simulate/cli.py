@@ -8,7 +8,7 @@ import click
 
 from handtraj.tensorpipe.config import ConfigError
 
-from .config import MOTIONS, load_simulation_config
+from .config import MOTIONS, NOISE_LEVELS, load_simulation_config, merge_overrides
 
 
 def _overrides(**flags) -> dict:
@@ -23,6 +23,8 @@ def _overrides(**flags) -> dict:
         "store_time": ("timing", "store_time_mean_s"), "stall_probability": ("timing", "stall_probability"),
         "leather_height": ("leather", "height_m"), "clock_offset": ("vicon", "clock_offset_s"),
         "calibration": ("camera", "calibration"),
+        "leap_distance": ("leap", "distance_m"), "leap_elevation": ("leap", "elevation_deg"),
+        "leap_azimuth": ("leap", "azimuth_deg"),
     }
     out: dict = {}
     for flag, value in flags.items():
@@ -37,10 +39,19 @@ def _overrides(**flags) -> dict:
 
 
 @click.command(name="simulate", help="Simulate an inspection session with ground truth.")
-@click.option("--motion", type=click.Choice(MOTIONS), default=None, help="Inspection movement (thesis Figure 56). [periodic]")
+@click.option("--motion", type=click.Choice(MOTIONS), default=None,
+              help="Inspection movement (thesis Figure 56: traction, periodic, torsion) or a fast free-hand one "
+                   "(flap, grab, clap, shake). [periodic]")
+@click.option("--leap", "leap", type=click.Path(path_type=Path, dir_okay=False, exists=True), default=None,
+              help="A Leap Motion recording (*.json.lz) as the scene: its real hand motion instead of --motion.")
+@click.option("--leap-distance", type=float, default=None, help="Kinect to the recorded hand, metres. [1.2]")
+@click.option("--leap-elevation", type=float, default=None, help="The Kinect looks down at the recorded hand by this much, deg. [35]")
+@click.option("--leap-azimuth", type=float, default=None, help="The Kinect turned about the vertical, deg. [0]")
+@click.option("--noise", "noise", type=click.Choice(sorted(NOISE_LEVELS)), default=None,
+              help="Named noise level laid over the settings before the other flags. [nominal]")
 @click.option("--hands", type=click.IntRange(1, 2), default=None, help="Moving hands: 1 (right) or 2. [2]")
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Session folder to create.")
-@click.option("--duration", type=float, default=None, help="Seconds. [15]")
+@click.option("--duration", type=float, default=None, help="Seconds (with --leap: at most this much of the recording). [15]")
 @click.option("--seed", type=click.IntRange(min=0), default=None, help="Random seed (everything is deterministic from it). [0]")
 @click.option("--config", "config_path", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="YAML over configs/simulate.yaml.")
@@ -60,7 +71,7 @@ def _overrides(**flags) -> dict:
 @click.option("--clock-offset", type=float, default=None, help="Vicon clock minus camera clock, s.")
 @click.option("--calibration", type=click.Path(path_type=Path, dir_okay=False, exists=True), default=None,
               help="OpenCV YAML camera calibration (iai_kinect2 calib_ir.yaml) instead of the thesis intrinsics.")
-def simulate(out: Path, config_path: Path | None, **flags) -> None:
+def simulate(out: Path, config_path: Path | None, leap: Path | None, noise: str | None, **flags) -> None:
     from handtraj.kernels.camera import PinholeCamera
 
     from .simulator import simulate_session
@@ -68,7 +79,10 @@ def simulate(out: Path, config_path: Path | None, **flags) -> None:
     if flags.get("calibration") is not None:
         flags["calibration"] = str(flags["calibration"])
     try:
-        config = load_simulation_config(config_path, _overrides(**flags))
+        overrides = _overrides(**flags)
+        if leap is not None and "duration_s" in overrides:  # with --leap, --duration cuts the recording
+            overrides.setdefault("leap", {})["duration_s"] = overrides.pop("duration_s")
+        config = load_simulation_config(config_path, merge_overrides(NOISE_LEVELS[noise or "nominal"], overrides))
     except ConfigError as exc:
         raise click.ClickException(str(exc)) from None
     camera = None
@@ -80,11 +94,12 @@ def simulate(out: Path, config_path: Path | None, **flags) -> None:
     from handtraj.tensorpipe.session import SessionError
 
     try:
-        result = simulate_session(out, config, camera=camera)
-    except (SessionError, FileExistsError) as exc:
+        result = simulate_session(out, config, camera=camera, leap=leap)
+    except (SessionError, FileExistsError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
-    click.echo(f"simulated {config.motion} ({config.hands} moving hand{'s' if config.hands == 2 else ''}), "
-               f"{result.frames} of {result.offered} device frames stored, in {result.seconds:.1f} s")
+    what = (f"Leap recording {leap.name}" if leap is not None else
+            f"{config.motion} ({config.hands} moving hand{'s' if config.hands == 2 else ''})")
+    click.echo(f"simulated {what}, {result.frames} of {result.offered} device frames stored, in {result.seconds:.1f} s")
     click.echo(f"session:      {result.session}")
     click.echo(f"openpose:     {result.openpose_dir}")
     click.echo(f"ground truth: {result.vicon_csv} (Vicon Nexus CSV), {result.truth}")

@@ -191,6 +191,24 @@ class ViconSimConfig:
 
 
 @dataclass(frozen=True)
+class LeapConfig:
+    """Where a Leap Motion recording's hand is placed in front of the simulated Kinect (``--leap``)."""
+
+    distance_m: float = 1.2
+    elevation_deg: float = 35.0
+    azimuth_deg: float = 0.0
+    start_s: float = 0.0
+    duration_s: Optional[float] = None
+
+    def __post_init__(self) -> None:
+        require(self.start_s >= 0, "leap.start_s must be >= 0")
+        require(self.duration_s is None or self.duration_s >= 0.2, "leap.duration_s must be null or >= 0.2 s")
+        require(0.5 <= self.distance_m <= 4.0, f"leap.distance_m must be within 0.5..4.0 m, got {self.distance_m}")
+        require(-80.0 <= self.elevation_deg <= 80.0, "leap.elevation_deg must be within -80..80")
+        require(-180.0 <= self.azimuth_deg <= 180.0, "leap.azimuth_deg must be within -180..180")
+
+
+@dataclass(frozen=True)
 class SimulationConfig:
     """Everything ``tensorpipe simulate`` uses; defaults in ``configs/simulate.yaml``."""
 
@@ -207,12 +225,37 @@ class SimulationConfig:
     depth: DepthSimConfig = field(default_factory=DepthSimConfig)
     detector: DetectorSimConfig = field(default_factory=DetectorSimConfig)
     vicon: ViconSimConfig = field(default_factory=ViconSimConfig)
+    leap: LeapConfig = field(default_factory=LeapConfig)
 
     def __post_init__(self) -> None:
         require(self.motion in MOTIONS, f"motion must be one of {MOTIONS}, got {self.motion!r}")
         require(self.hands in (1, 2), f"hands must be 1 or 2, got {self.hands}")
         require(0.2 <= self.duration_s <= 3600, f"duration_s must be within 0.2..3600 s, got {self.duration_s}")
         require(self.seed >= 0, "seed must be >= 0")
+
+
+#: named noise levels: overrides of ``configs/simulate.yaml`` (``nominal`` = the file itself).
+#: ``low`` / ``high`` are the levels scripts/bench_accuracy.py has always used; ``independent`` is
+#: the nominal level without the finger-correlated errors (every keypoint's error on its own).
+NOISE_LEVELS: dict[str, dict] = {
+    "low": {"detector": {"pixel_sigma_px": 0.8, "correlated_sigma_px": 0.6, "finger_sigma_px": 0.8, "outlier": 0.003,
+                         "swap": 0.0, "finger_swap": 0.001, "drop_visible": 0.01, "drop_occluded": 0.05, "hand_drop": 0.01},
+            "depth": {"noise_at_1m_m": 0.0006, "flying_pixel_probability": 0.5}},
+    "nominal": {},
+    "high": {"detector": {"pixel_sigma_px": 3.0, "correlated_sigma_px": 2.5, "finger_sigma_px": 3.0, "outlier": 0.03,
+                          "swap": 0.03, "finger_swap": 0.01, "drop_visible": 0.05, "drop_occluded": 0.25, "hand_drop": 0.06},
+             "depth": {"noise_at_1m_m": 0.0025, "flying_pixel_probability": 0.8, "edge_invalid_probability": 0.15,
+                       "invalid_fraction": 0.02}},
+    "independent": {"detector": {"finger_sigma_px": 0.0, "finger_swap": 0.0}},
+}
+
+
+def merge_overrides(base: Mapping[str, Any], extra: Mapping[str, Any]) -> dict:
+    """Nested dict ``base`` with ``extra`` laid over it (``extra`` wins)."""
+    out = dict(base)
+    for key, value in extra.items():
+        out[key] = merge_overrides(out[key], value) if isinstance(value, Mapping) and isinstance(out.get(key), Mapping) else value
+    return out
 
 
 def load_simulation_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> SimulationConfig:

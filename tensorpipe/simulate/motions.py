@@ -86,6 +86,8 @@ class Performance:
         self.tremor_phase = rng.uniform(0, 2 * np.pi, size=(2, 3, 3))
         self.moving = np.array([config.hands == 2, True])
         self.free = {h: FreeMotion.draw(config.motion, rng) for h in (LEFT, RIGHT)} if config.motion in FREE_MOTIONS else None
+        if config.motion == "clap":  # both hands keep one beat
+            self.free[LEFT] = self.free[RIGHT]
 
     # ------------------------------------------------------------------ pinch frames
     def _pinch_frames(self, times: np.ndarray, hand: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -205,7 +207,10 @@ class Performance:
                 # the hands meet at the midline once per cycle: |sin| gives the sharp contact
                 separation = CLAP_CONTACT_M + (scene.hand_separation_m - CLAP_CONTACT_M) * np.abs(np.sin(0.5 * phase)) ** 0.8
             rotation = Rotation.from_rotvec(twist).as_matrix() @ base
-            wrist = np.stack((side * separation / 2 + scene.lateral_offset_m, np.full(T, scene.height_m + 0.08),
+            across = side * separation / 2
+            if cfg.motion == "clap" and moving and not self.moving[1 - hand]:  # one hand claps onto the still one
+                across = -side * (scene.hand_separation_m / 2 - separation)
+            wrist = np.stack((across + scene.lateral_offset_m, np.full(T, scene.height_m + 0.08),
                               np.full(T, scene.distance_m + 0.05)), -1)
             wrist = wrist + offset + scene.sway_m * sway + 0.0015 * tremor
             keypoints[:, hand] = np.einsum("tij,tkj->tki", rotation, local) + wrist[:, None]

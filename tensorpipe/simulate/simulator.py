@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -222,22 +222,28 @@ def simulate_session(
     camera: PinholeCamera | None = None,
     hand_model: HandConfig | None = None,
     progress: bool = False,
+    leap: str | Path | None = None,
 ) -> SimulationResult:
     """Simulate one inspection recording into the session folder ``out`` (must not exist / be empty).
 
     Deterministic given ``config`` (including ``config.seed``) and the camera.
+
+    Args:
+        leap: a Leap Motion recording (``*.json.lz``, see :mod:`.leap`) whose real hand motion
+            replaces ``config.motion``; it is placed by ``config.leap`` and lasts as long as the
+            recording (``config.duration_s`` is ignored).
     """
     # The tensors here are mid-sized and many; torch's intra-op threads cost more than they give
     # (measured: 9 s vs 69 s CPU for 264 frames on a busy 2-core machine), so run single-threaded.
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _simulate(out, config, camera, hand_model, progress)
+        return _simulate(out, config, camera, hand_model, progress, leap)
     finally:
         torch.set_num_threads(threads)
 
 
-def _simulate(out, config: SimulationConfig, camera, hand_model, progress: bool) -> SimulationResult:
+def _simulate(out, config: SimulationConfig, camera, hand_model, progress: bool, leap=None) -> SimulationResult:
     from handtraj.tensorpipe.keypoints.openpose_json import write_openpose_json
     from handtraj.tensorpipe.session import SessionWriter
 
@@ -245,8 +251,22 @@ def _simulate(out, config: SimulationConfig, camera, hand_model, progress: bool)
     camera = camera or PinholeCamera.thesis_kinect_v2()
     hand_model = hand_model or load_processing_config().hand
     rngs = _seeds(config.seed)
+    if leap is not None:
+        from .leap import LeapPerformance, load_leap
+
+        recording = load_leap(leap, hand_model)
+        left = recording.duration_s - config.leap.start_s
+        if left < 0.2:
+            raise ValueError(f"{leap}: leap.start_s = {config.leap.start_s} s leaves {max(left, 0):.2f} s of a "
+                             f"{recording.duration_s:.2f} s recording (needs >= 0.2 s)")
+        duration = left if config.leap.duration_s is None else min(left, config.leap.duration_s)
+        # the static scene (body, wall) stands behind the hand at the recording's distance
+        config = replace(config, duration_s=duration,
+                         scene=replace(config.scene, distance_m=config.leap.distance_m))
+        perf = LeapPerformance(recording, config)
+    else:
+        perf = Performance(config, hand_model, rngs["performance"])
     timing = frame_timing(config.timing, config.duration_s, rngs["timing"])
-    perf = Performance(config, hand_model, rngs["performance"])
     state = perf.state(timing.timestamps)
     uv = joint_truth(state, camera)
     renderer = SceneRenderer(camera, config)
@@ -264,6 +284,7 @@ def _simulate(out, config: SimulationConfig, camera, hand_model, progress: bool)
         "simulated": True,
         "openpose_coordinates": "registered",
         "simulation": to_mapping(config),
+        "scene": f"leap recording {Path(leap).name}" if leap is not None else f"motion {config.motion}",
         "ground_truth": f"{TRUTH_FOLDER}/vicon.csv",
         "openpose_json": OPENPOSE_FOLDER,
     }
@@ -323,6 +344,7 @@ def _simulate(out, config: SimulationConfig, camera, hand_model, progress: bool)
         detections=detections.keypoints,
         detection_swapped=detections.swapped,
         detection_outlier=detections.outlier,
+        detection_finger_swapped=detections.finger_swapped,
         world_from_camera=transform,
         clock_offset_s=np.float64(config.vicon.clock_offset_s),
         vicon_rate_hz=np.float64(config.vicon.rate_hz),
