@@ -86,6 +86,7 @@ detector:
   correlation: 0.85
   finger_sigma_px: 1.8      # one offset per finger shared by its joints (0.4..1 of it base..tip), AR(1)
   finger_correlation: 0.93  # frame-to-frame correlation of that offset (a finger drifts as a whole)
+  finger_across_ratio: 0.5  # the offset across the finger is this fraction of the one along it
   finger_swap: 0.004        # per hand and frame: two neighbouring fingers' joints exchanged
   occluded_sigma_factor: 2.2
   drop_visible: 0.02

@@ -152,6 +152,7 @@ class DetectorSimConfig:
     correlation: float = 0.85
     finger_sigma_px: float = 1.8
     finger_correlation: float = 0.93
+    finger_across_ratio: float = 0.5
     finger_swap: float = 0.004
     occluded_sigma_factor: float = 2.2
     drop_visible: float = 0.02
@@ -166,6 +167,7 @@ class DetectorSimConfig:
         require(0 <= self.correlation < 1, "detector.correlation must be within 0..1")
         require(self.finger_sigma_px >= 0, "detector.finger_sigma_px must be >= 0")
         require(0 <= self.finger_correlation < 1, "detector.finger_correlation must be within 0..1")
+        require(0 <= self.finger_across_ratio <= 1, "detector.finger_across_ratio must be within 0..1")
         for name in ("finger_swap", "drop_visible", "drop_occluded", "hand_drop", "swap", "outlier"):
             require(0 <= getattr(self, name) <= 1, f"detector.{name} must be a probability")
         require(0 <= self.outlier_px[0] <= self.outlier_px[1], "detector.outlier_px must be [low, high]")

@@ -1,8 +1,9 @@
 """2D keypoints as a detector (OpenPose) would report them for the simulated frames.
 
 Ground-truth projection plus: white pixel noise and a slowly varying bias (AR(1) over frames),
-larger for occluded joints; a per-finger offset shared by the finger's joints (growing towards
-the tip, AR(1) over frames: a finger drifts as a whole, as real detectors' errors do); now and
+larger for occluded joints; a per-finger offset shared by the finger's joints (mostly along the
+finger, growing towards the tip, AR(1) over frames: a finger drifts as a whole, as real
+detectors' errors do); now and
 then two neighbouring fingers' joints exchanged (the detector confuses the fingers); keypoints dropped (more often when occluded); whole hands missed;
 occasional left/right swaps; outliers thrown several pixels away with a plausible confidence;
 confidences that are lower for occluded and displaced keypoints. Points outside the image are
@@ -46,15 +47,27 @@ def _ar1(shape: tuple[int, ...], sigma: float, rho: float, rng: np.random.Genera
     return lfilter([1.0], [1.0, -rho], drive, axis=0)
 
 
-def finger_offsets(frames: int, hands: int, config: DetectorSimConfig, rng: np.random.Generator) -> np.ndarray:
+def finger_offsets(uv: np.ndarray, config: DetectorSimConfig, rng: np.random.Generator) -> np.ndarray:
     """``(F, H, 21, 2)`` pixels: one slowly drifting offset per finger, shared by its joints.
 
+    A detector places a finger's joints on the finger it sees, so the shared offset is mostly
+    along the finger (``finger_sigma_px``) and less across it (``finger_across_ratio`` of that).
     The wrist gets none; a finger's joints take ``FINGER_OFFSET_WEIGHT`` of it from base to tip.
+
+    Args:
+        uv: ``(F, H, 21, 2)`` true projections (their finger directions orient the offsets).
     """
-    shared = _ar1((frames, hands, len(FINGER_CHAINS), 2), config.finger_sigma_px, config.finger_correlation, rng)
+    frames, hands = uv.shape[:2]
+    sigma = config.finger_sigma_px * np.array([1.0, config.finger_across_ratio])
+    shared = _ar1((frames, hands, len(FINGER_CHAINS), 2), 1.0, config.finger_correlation, rng) * sigma
     out = np.zeros((frames, hands, 21, 2))
     for finger, chain in enumerate(FINGER_CHAINS):
-        out[:, :, list(chain)] = shared[:, :, finger, None] * FINGER_OFFSET_WEIGHT[None, None, :, None]
+        along = uv[:, :, chain[-1]] - uv[:, :, chain[0]]
+        length = np.linalg.norm(along, axis=-1, keepdims=True)
+        along = np.where(np.isfinite(length) & (length > 1e-6), along / np.where(length > 1e-6, length, 1.0), [1.0, 0.0])
+        across = np.stack((-along[..., 1], along[..., 0]), -1)
+        offset = shared[:, :, finger, :1] * along + shared[:, :, finger, 1:] * across  # (F, H, 2)
+        out[:, :, list(chain)] = offset[:, :, None] * FINGER_OFFSET_WEIGHT[None, None, :, None]
     return out
 
 
@@ -95,7 +108,7 @@ def detect(uv: np.ndarray, occluded: np.ndarray, width: int, height: int, config
     bias = _ar1((F_, H_, K_, 2), config.correlated_sigma_px, config.correlation, rng)
     # separate stream: the per-joint noise stays the same draw whatever the finger settings are
     finger_rng = np.random.default_rng(rng.integers(2**63))
-    noise = factor * (white + bias) + finger_offsets(F_, H_, config, finger_rng)
+    noise = factor * (white + bias) + finger_offsets(uv, config, finger_rng)
     points = uv + noise
     points, finger_swapped = swap_fingers(points, config.finger_swap, finger_rng)
     error = np.linalg.norm(points - uv, axis=-1)
