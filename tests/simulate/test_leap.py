@@ -78,22 +78,33 @@ def test_placement_in_front_of_the_kinect(recording_path):
 
 
 def test_leap_session_opens_and_processes(tmp_path, recording_path):
+    """``tensorpipe simulate --leap`` writes a normal session that ``process`` runs on unchanged."""
+    import json
+
+    from click.testing import CliRunner
+
+    from handtraj.tensorpipe.cli import cli
     from handtraj.tensorpipe.process import run_process
     from handtraj.tensorpipe.session import Session
 
-    config = load_simulation_config(overrides={"leap": {"duration_s": 0.7, "start_s": 0.5}, "seed": 2})
-    result = simulate_session(tmp_path / "leap", config, leap=recording_path)
-    session = Session.open(result.session)
-    truth = dict(np.load(result.truth))
-    assert len(session) == result.frames == len(truth["timestamps"]) >= 5
+    out = CliRunner().invoke(cli, ["simulate", "--leap", str(recording_path), "--duration", "0.7", "--noise", "independent",
+                                   "--seed", "2", "--out", str(tmp_path / "leap")])
+    assert out.exit_code == 0, out.output
+    assert "Leap recording HandSplay-110fps.json.lz" in out.output
+    session = Session.open(tmp_path / "leap")
+    sim = json.loads((tmp_path / "leap" / "session.json").read_text())["extra"]["simulation"]
+    assert sim["leap"]["duration_s"] == 0.7 and sim["detector"]["finger_sigma_px"] == 0.0
+    truth = dict(np.load(tmp_path / "leap" / "ground_truth" / "truth.npz"))
+    frames = len(truth["timestamps"])
+    assert len(session) == frames >= 5 and truth["timestamps"][-1] <= 0.7
     assert truth["present"].tolist() == [False, True]
-    assert truth["palm_rotation"].shape == (result.frames, 2, 3, 3)
+    assert truth["palm_rotation"].shape == (frames, 2, 3, 3)
     bones = truth["bone_lengths"][1, 1:]
     assert np.all((bones > 0.012) & (bones < 0.10))
     assert np.isfinite(truth["keypoints3d"][:, 1]).all()
     assert 0.9 < np.median(truth["keypoints3d"][:, 1, :, 2]) < 1.5
     assert session.manifest["extra"]["scene"] == "leap recording HandSplay-110fps.json.lz"
-    out = run_process(result.session, None, keypoints=result.openpose_dir, lifting="naive")
+    out = run_process(tmp_path / "leap", None, keypoints=tmp_path / "leap" / "openpose_json", lifting="naive")
     points = out.keypoints.points.numpy()[:, 1]
     valid = out.keypoints.valid.numpy()[:, 1]
     assert valid.mean() > 0.5
