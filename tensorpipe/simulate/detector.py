@@ -110,8 +110,9 @@ def detect(uv: np.ndarray, occluded: np.ndarray, width: int, height: int, config
     finger_rng = np.random.default_rng(rng.integers(2**63))
     noise = factor * (white + bias) + finger_offsets(uv, config, finger_rng)
     points = uv + noise
+    # a confused finger comes with the confidence of a good detection (the detector is sure of it)
+    error = np.linalg.norm(noise, axis=-1)
     points, finger_swapped = swap_fingers(points, config.finger_swap, finger_rng)
-    error = np.linalg.norm(points - uv, axis=-1)
     confidence = np.where(occluded, rng.normal(0.38, 0.14, (F_, H_, K_)), rng.normal(0.74, 0.12, (F_, H_, K_)))
     confidence = confidence - 0.03 * error
     outlier = rng.random((F_, H_, K_)) < config.outlier
