@@ -236,7 +236,8 @@ def main(argv=None) -> int:
             "the true keypoint 5 next to the lifting's own per-frame error of keypoint 5, orientation against the "
             "truth's palm frame with each hand's constant offset removed. Synthetic scenes: 2 moving hands, "
             f"{args.duration:g} s, nominal noise, each its own person (per-bone proportions); `leap-*`: real Leap "
-            "Motion recordings (one real hand) at 1.2 m. See the script's docstring for the scene list.\n\n"
+            "Motion recordings (one real hand) at 1.2 m, the Kinect 35 deg above the hand (`leap:` in configs/simulate.yaml). "
+            "See the script's docstring for the scene list.\n\n"
             f"Machine: {machine} (shared with other jobs while measured; times are indicative).\n\n"
             f"    {command}\n\n" + text)
     return 0

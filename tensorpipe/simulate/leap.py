@@ -92,13 +92,10 @@ def read_leap_json(path: str | Path) -> dict:
         raise LeapError(f"{path}: cannot read ({exc})") from None
     if not text.startswith("{"):
         try:
-            from lzstring import LZString
+            import lzstring
         except ImportError:  # pragma: no cover - an extra
             raise LeapError(f"{path}: compressed recordings need the 'lzstring' package (pip install 'handtraj[sim]')") from None
-        try:
-            decoded = LZString().decompressFromBase64(text)
-        except (KeyError, ValueError, TypeError, IndexError):  # characters outside the base64 alphabet
-            decoded = None
+        decoded = _decompress_base64(lzstring, text)
         if not decoded:
             raise LeapError(f"{path}: not LZString base64 data")
         text = decoded
@@ -109,6 +106,23 @@ def read_leap_json(path: str | Path) -> dict:
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
         raise LeapError(f"{path}: no 'frames' list (not a leapjs-playback recording)")
     return data
+
+
+def _decompress_base64(lzstring, text: str) -> str | None:
+    """``LZString.decompressFromBase64``, None for text outside the base64 alphabet.
+
+    lzstring 1.0.4's public call rebuilds its 65-entry reverse alphabet for every character
+    (4x the time of the decoding itself), so the characters are looked up here and handed to its
+    decoder; the public call is the fallback should that internal function move.
+    """
+    table = {c: i for i, c in enumerate(lzstring.keyStrBase64)} if hasattr(lzstring, "keyStrBase64") else None
+    try:
+        if table is None or not hasattr(lzstring, "_decompress"):
+            return lzstring.LZString().decompressFromBase64(text)
+        values = [table[c] for c in text]
+        return lzstring._decompress(len(values), 32, values.__getitem__)
+    except (KeyError, ValueError, TypeError, IndexError):
+        return None
 
 
 def _frame_dicts(path: Path, frames: list) -> list[tuple[int, dict]]:

@@ -108,7 +108,7 @@ def joint_visibility(uv: np.ndarray, label: torch.Tensor, depth: torch.Tensor,
         the rendered depth there ``(T, 2, 21)`` metres (0 = nothing / outside), and the label.
     """
     T, H, W = label.shape
-    pixel = np.rint(uv).astype(np.int64)
+    pixel = np.rint(np.nan_to_num(uv, nan=-1e6)).astype(np.int64)  # an absent hand (NaN) lies outside
     inside = (pixel[..., 0] >= 0) & (pixel[..., 0] < W) & (pixel[..., 1] >= 0) & (pixel[..., 1] < H)
     u = np.clip(pixel[..., 0], 0, W - 1)
     v = np.clip(pixel[..., 1], 0, H - 1)

@@ -14,17 +14,50 @@ pytest.importorskip("lzstring")
 from handtraj.tensorpipe.simulate.leap import LeapError, LeapPerformance, bone_lengths, load_leap  # noqa: E402
 
 
-@pytest.fixture
-def recording_path(shared_data):
-    path = shared_data / "leap-recordings" / "HandSplay-110fps.json.lz"
+@pytest.fixture(scope="module")
+def recording_path():
+    from tests.conftest import SHARED_DATA  # where the shared_data fixture looks
+
+    path = SHARED_DATA / "leap-recordings" / "HandSplay-110fps.json.lz"
     if not path.exists():
         pytest.skip(f"Leap recording not found at {path}")
     return path
 
 
-def test_loader_gives_openpose_keypoints_in_metres(recording_path):
-    hand_model = load_processing_config().hand
-    rec = load_leap(recording_path, hand_model)
+@pytest.fixture(scope="module")
+def decoded(recording_path, tmp_path_factory):
+    """The real recording decoded once (LZString in Python is slow), also as a plain JSON file."""
+    import json
+
+    from handtraj.tensorpipe.simulate.leap import read_leap_json
+
+    data = read_leap_json(recording_path)
+    path = tmp_path_factory.mktemp("leap") / "HandSplay-110fps.json"
+    path.write_text(json.dumps(data))
+    return data, path
+
+
+@pytest.fixture(scope="module")
+def recording(decoded):
+    return load_leap(decoded[1], load_processing_config().hand)
+
+
+@pytest.fixture(scope="module")
+def short_recording(decoded, tmp_path_factory):
+    """The first 0.8 s of the real recording as plain JSON."""
+    import json
+
+    data = dict(decoded[0])
+    frames = [f for f in data["frames"] if isinstance(f, dict)]
+    start = frames[0]["timestamp"]
+    data["frames"] = [f for f in frames if f["timestamp"] - start <= 0.8e6]
+    path = tmp_path_factory.mktemp("leap") / "HandSplay-short.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_loader_gives_openpose_keypoints_in_metres(recording):
+    rec = recording
     assert set(rec.hands) == {RIGHT}
     hand = rec.hands[RIGHT]
     N = len(hand.times)
@@ -62,9 +95,9 @@ def test_loader_errors_name_the_file(tmp_path):
         load_leap(empty, hand_model)
 
 
-def test_placement_in_front_of_the_kinect(recording_path):
+def test_placement_in_front_of_the_kinect(recording):
     config = load_simulation_config(overrides={"leap": {"distance_m": 0.9}})
-    rec = load_leap(recording_path, load_processing_config().hand)
+    rec = recording
     perf = LeapPerformance(rec, config)
     state = perf.state(np.linspace(0, rec.duration_s, 30))
     assert state.present.tolist() == [False, True] and np.isnan(state.keypoints[:, 0]).all()
@@ -77,7 +110,7 @@ def test_placement_in_front_of_the_kinect(recording_path):
     np.testing.assert_allclose(np.linalg.det(state.palm_rotation[:, 1]), 1.0, atol=1e-9)
 
 
-def test_leap_session_opens_and_processes(tmp_path, recording_path):
+def test_leap_session_opens_and_processes(tmp_path, short_recording):
     """``tensorpipe simulate --leap`` writes a normal session that ``process`` runs on unchanged."""
     import json
 
@@ -87,10 +120,10 @@ def test_leap_session_opens_and_processes(tmp_path, recording_path):
     from handtraj.tensorpipe.process import run_process
     from handtraj.tensorpipe.session import Session
 
-    out = CliRunner().invoke(cli, ["simulate", "--leap", str(recording_path), "--duration", "0.7", "--noise", "independent",
+    out = CliRunner().invoke(cli, ["simulate", "--leap", str(short_recording), "--duration", "0.7", "--noise", "independent",
                                    "--seed", "2", "--out", str(tmp_path / "leap")])
     assert out.exit_code == 0, out.output
-    assert "Leap recording HandSplay-110fps.json.lz" in out.output
+    assert "Leap recording HandSplay-short.json" in out.output
     session = Session.open(tmp_path / "leap")
     sim = json.loads((tmp_path / "leap" / "session.json").read_text())["extra"]["simulation"]
     assert sim["leap"]["duration_s"] == 0.7 and sim["detector"]["finger_sigma_px"] == 0.0
@@ -103,7 +136,7 @@ def test_leap_session_opens_and_processes(tmp_path, recording_path):
     assert np.all((bones > 0.012) & (bones < 0.10))
     assert np.isfinite(truth["keypoints3d"][:, 1]).all()
     assert 0.9 < np.median(truth["keypoints3d"][:, 1, :, 2]) < 1.5
-    assert session.manifest["extra"]["scene"] == "leap recording HandSplay-110fps.json.lz"
+    assert session.manifest["extra"]["scene"] == "leap recording HandSplay-short.json"
     out = run_process(tmp_path / "leap", None, keypoints=tmp_path / "leap" / "openpose_json", lifting="naive")
     points = out.keypoints.points.numpy()[:, 1]
     valid = out.keypoints.valid.numpy()[:, 1]
