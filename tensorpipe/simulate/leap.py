@@ -29,6 +29,7 @@ orthogonal to the normal), z = ``palmNormal`` (out of the palm), y = z x x.
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +40,8 @@ from handtraj.kernels.hand_model import FINGER_CHAINS, FINGER_NAMES, LEFT, NUM_K
 from handtraj.tensorpipe.config import HandConfig
 
 from .config import LeapConfig, SimulationConfig
+
+log = logging.getLogger(__name__)
 
 #: pointable fields in chain order (base .. tip)
 JOINT_FIELDS = ("mcpPosition", "pipPosition", "dipPosition", "tipPosition")
@@ -146,7 +149,7 @@ def load_leap(path: str | Path, hand_model: HandConfig) -> LeapRecording:
     """Read a recording into 21-keypoint hands (module docstring), skipping broken frames.
 
     A frame without a usable hand (missing fields, non-finite values) is left out for that hand
-    and reported in the error only if no frame is left.
+    and logged as a warning naming the file and frames; no usable frame at all is an error.
 
     Args:
         hand_model: the bone table the wrist placement scales (``hand.bone_lengths_m``).
@@ -190,6 +193,9 @@ def load_leap(path: str | Path, hand_model: HandConfig) -> LeapRecording:
         times = np.array([e[0] for e in entries])
         keep = np.concatenate(([True], np.diff(times) > 0))  # repeated timestamps: the first one
         times = times[keep]
+        if len(times) < 2:
+            problems.append(f"the {('left', 'right')[side]} hand is tracked in only one frame")
+            continue
         joints = np.stack([e[1] for e in entries])[keep]  # (N, 5, 4, 3)
         palm = np.stack([e[2] for e in entries])[keep]
         keypoints = np.zeros((len(times), NUM_KEYPOINTS, 3))
@@ -208,6 +214,9 @@ def load_leap(path: str | Path, hand_model: HandConfig) -> LeapRecording:
     if not hands:
         detail = "; ".join(problems[:3]) or "no frames"
         raise LeapError(f"{path}: no usable hand in any frame ({detail})")
+    if problems:
+        log.warning("%s: %d hand-frames left out (%s%s)", path, len(problems), "; ".join(problems[:3]),
+                    ", ..." if len(problems) > 3 else "")
     duration = max(h.times[-1] for h in hands.values())
     if duration <= 0.2:
         raise LeapError(f"{path}: only {duration:.2f} s of hand motion (needs > 0.2 s)")

@@ -143,3 +143,20 @@ def test_leap_session_opens_and_processes(tmp_path, short_recording):
     assert valid.mean() > 0.5
     error = np.linalg.norm(points[valid] - truth["keypoints3d"][np.asarray(out.positions)][:, 1][valid], axis=-1)
     assert np.median(error) < 0.03  # the depth under a joint lies near it: the scene is where the truth says
+
+
+def test_broken_frames_are_left_out_and_named(decoded, tmp_path, caplog):
+    import json
+    import logging
+
+    data = dict(decoded[0])
+    frames = [dict(f) for f in data["frames"] if isinstance(f, dict)][:40]
+    frames[5] = dict(frames[5], hands=[dict(frames[5]["hands"][0], palmNormal=[float("nan")] * 3)])
+    frames[7] = dict(frames[7], pointables=frames[7]["pointables"][:3])
+    data["frames"] = frames
+    path = tmp_path / "broken.json"
+    path.write_text(json.dumps(data))
+    with caplog.at_level(logging.WARNING):
+        rec = load_leap(path, load_processing_config().hand)
+    assert len(rec.hands[RIGHT].times) == 38
+    assert "broken.json" in caplog.text and "frame 5" in caplog.text and "frame 7" in caplog.text
