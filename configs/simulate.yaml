@@ -3,7 +3,7 @@
 # are an error. The values describe a plausible recording, not one the pipeline does well on:
 # they were chosen from sensor/anatomy literature and the thesis, never tuned to the results.
 
-motion: periodic            # traction | periodic | torsion (thesis Figure 56)
+motion: periodic            # traction | periodic | torsion (thesis Figure 56) | flap | grab | clap | shake (free hands)
 hands: 2                    # moving hands: 1 = the right hand moves, the left holds still; 2 = both
 duration_s: 15.0
 seed: 0
@@ -20,7 +20,9 @@ scene:
 
 hand:
   bone_scale: 1.0           # whole-hand size relative to configs/default.yaml `hand:`
-  person_bone_sd: 0.05      # per-bone relative deviation of this person from the generic model
+  person_scale_sd: 0.07     # this person's overall hand size: log-normal factor around bone_scale
+  person_bone_sd: 0.12      # then every bone on its own: log-normal sd (real hands: ratios 0.69-1.38)
+  bone_ratio_limits: [0.6, 1.5]  # anatomically possible bone / scaled-table ratios
   # grasp of thesis Figure 37: fingers nearly straight, flexed at the knuckles, thumb opposing
   mcp_flexion_deg: [40.0, 45.0, 48.0, 52.0]   # index, middle, ring, little
   pip_flexion_deg: [14.0, 16.0, 18.0, 20.0]
@@ -82,6 +84,10 @@ detector:
   pixel_sigma_px: 1.6       # white keypoint noise
   correlated_sigma_px: 1.4  # slowly varying keypoint bias (AR(1))
   correlation: 0.85
+  finger_sigma_px: 1.8      # one offset per finger shared by its joints (0.4..1 of it base..tip), AR(1)
+  finger_correlation: 0.93  # frame-to-frame correlation of that offset (a finger drifts as a whole)
+  finger_across_ratio: 0.5  # the offset across the finger is this fraction of the one along it
+  finger_swap: 0.004        # per hand and frame: two neighbouring fingers' joints exchanged
   occluded_sigma_factor: 2.2
   drop_visible: 0.02
   drop_occluded: 0.12
@@ -101,3 +107,10 @@ vicon:
   # stands and the world point its optical axis passes through (metres, Vicon frame)
   camera_position_m: [0.32, 2.75, 1.22]
   camera_look_at_m: [0.02, 1.0, 1.08]
+
+leap:                       # `tensorpipe simulate --leap FILE`: a real Leap Motion recording as the scene
+  distance_m: 1.2           # Kinect to the hand's mean palm position
+  elevation_deg: 35.0       # the Kinect stands across the desk, raised: looks down at the hand by this much
+  azimuth_deg: 0.0          # turned about the vertical (+: towards the person's right)
+  start_s: 0.0              # use the recording from here ...
+  duration_s: null          # ... for this long (null: to its end)

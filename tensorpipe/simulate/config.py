@@ -8,7 +8,11 @@ from typing import Any, Mapping, Optional
 
 from handtraj.tensorpipe.config import load_settings, require
 
-MOTIONS = ("traction", "periodic", "torsion")
+#: the thesis' inspection movements (leather held between the hands, Figure 56)
+GRASP_MOTIONS = ("traction", "periodic", "torsion")
+#: fast movements of free hands (no leather): wrist flaps, grabs, claps, shakes (content to 3-5 Hz)
+FREE_MOTIONS = ("flap", "grab", "clap", "shake")
+MOTIONS = GRASP_MOTIONS + FREE_MOTIONS
 
 
 @dataclass(frozen=True)
@@ -34,7 +38,9 @@ class SceneConfig:
 @dataclass(frozen=True)
 class SimHandConfig:
     bone_scale: float = 1.0
-    person_bone_sd: float = 0.05
+    person_scale_sd: float = 0.07
+    person_bone_sd: float = 0.12
+    bone_ratio_limits: tuple[float, float] = (0.6, 1.5)
     mcp_flexion_deg: tuple[float, float, float, float] = (40.0, 45.0, 48.0, 52.0)
     pip_flexion_deg: tuple[float, float, float, float] = (14.0, 16.0, 18.0, 20.0)
     dip_flexion_deg: tuple[float, float, float, float] = (8.0, 9.0, 10.0, 12.0)
@@ -52,7 +58,10 @@ class SimHandConfig:
 
     def __post_init__(self) -> None:
         require(0.6 <= self.bone_scale <= 1.5, f"hand.bone_scale must be within 0.6..1.5, got {self.bone_scale}")
-        require(0 <= self.person_bone_sd <= 0.2, "hand.person_bone_sd must be within 0..0.2")
+        require(0 <= self.person_bone_sd <= 0.4, "hand.person_bone_sd must be within 0..0.4 (log-normal sd)")
+        require(0 <= self.person_scale_sd <= 0.3, "hand.person_scale_sd must be within 0..0.3 (log-normal sd)")
+        require(0.3 <= self.bone_ratio_limits[0] <= 1.0 <= self.bone_ratio_limits[1] <= 2.0,
+                 "hand.bone_ratio_limits must be [low, high] with 0.3 <= low <= 1 <= high <= 2")
         require(self.metacarpal_splay_deg[1] == 0.0, "hand.metacarpal_splay_deg: the middle finger defines the hand axis (0)")
         radii = (self.radius_proximal_m, self.radius_middle_m, self.radius_distal_m, self.radius_metacarpal_m,
                  self.radius_carpal_m, self.radius_forearm_m, self.radius_upper_arm_m, *self.radius_thumb_m)
@@ -141,6 +150,10 @@ class DetectorSimConfig:
     pixel_sigma_px: float = 1.6
     correlated_sigma_px: float = 1.4
     correlation: float = 0.85
+    finger_sigma_px: float = 1.8
+    finger_correlation: float = 0.93
+    finger_across_ratio: float = 0.5
+    finger_swap: float = 0.004
     occluded_sigma_factor: float = 2.2
     drop_visible: float = 0.02
     drop_occluded: float = 0.12
@@ -152,7 +165,10 @@ class DetectorSimConfig:
     def __post_init__(self) -> None:
         require(self.pixel_sigma_px >= 0 and self.correlated_sigma_px >= 0, "detector sigmas must be >= 0")
         require(0 <= self.correlation < 1, "detector.correlation must be within 0..1")
-        for name in ("drop_visible", "drop_occluded", "hand_drop", "swap", "outlier"):
+        require(self.finger_sigma_px >= 0, "detector.finger_sigma_px must be >= 0")
+        require(0 <= self.finger_correlation < 1, "detector.finger_correlation must be within 0..1")
+        require(0 <= self.finger_across_ratio <= 1, "detector.finger_across_ratio must be within 0..1")
+        for name in ("finger_swap", "drop_visible", "drop_occluded", "hand_drop", "swap", "outlier"):
             require(0 <= getattr(self, name) <= 1, f"detector.{name} must be a probability")
         require(0 <= self.outlier_px[0] <= self.outlier_px[1], "detector.outlier_px must be [low, high]")
 
@@ -177,6 +193,24 @@ class ViconSimConfig:
 
 
 @dataclass(frozen=True)
+class LeapConfig:
+    """Where a Leap Motion recording's hand is placed in front of the simulated Kinect (``--leap``)."""
+
+    distance_m: float = 1.2
+    elevation_deg: float = 35.0
+    azimuth_deg: float = 0.0
+    start_s: float = 0.0
+    duration_s: Optional[float] = None
+
+    def __post_init__(self) -> None:
+        require(self.start_s >= 0, "leap.start_s must be >= 0")
+        require(self.duration_s is None or self.duration_s >= 0.2, "leap.duration_s must be null or >= 0.2 s")
+        require(0.5 <= self.distance_m <= 4.0, f"leap.distance_m must be within 0.5..4.0 m, got {self.distance_m}")
+        require(-80.0 <= self.elevation_deg <= 80.0, "leap.elevation_deg must be within -80..80")
+        require(-180.0 <= self.azimuth_deg <= 180.0, "leap.azimuth_deg must be within -180..180")
+
+
+@dataclass(frozen=True)
 class SimulationConfig:
     """Everything ``tensorpipe simulate`` uses; defaults in ``configs/simulate.yaml``."""
 
@@ -193,12 +227,37 @@ class SimulationConfig:
     depth: DepthSimConfig = field(default_factory=DepthSimConfig)
     detector: DetectorSimConfig = field(default_factory=DetectorSimConfig)
     vicon: ViconSimConfig = field(default_factory=ViconSimConfig)
+    leap: LeapConfig = field(default_factory=LeapConfig)
 
     def __post_init__(self) -> None:
         require(self.motion in MOTIONS, f"motion must be one of {MOTIONS}, got {self.motion!r}")
         require(self.hands in (1, 2), f"hands must be 1 or 2, got {self.hands}")
         require(0.2 <= self.duration_s <= 3600, f"duration_s must be within 0.2..3600 s, got {self.duration_s}")
         require(self.seed >= 0, "seed must be >= 0")
+
+
+#: named noise levels: overrides of ``configs/simulate.yaml`` (``nominal`` = the file itself).
+#: ``low`` / ``high`` are the levels scripts/bench_accuracy.py has always used; ``independent`` is
+#: the nominal level without the finger-correlated errors (every keypoint's error on its own).
+NOISE_LEVELS: dict[str, dict] = {
+    "low": {"detector": {"pixel_sigma_px": 0.8, "correlated_sigma_px": 0.6, "finger_sigma_px": 0.8, "outlier": 0.003,
+                         "swap": 0.0, "finger_swap": 0.001, "drop_visible": 0.01, "drop_occluded": 0.05, "hand_drop": 0.01},
+            "depth": {"noise_at_1m_m": 0.0006, "flying_pixel_probability": 0.5}},
+    "nominal": {},
+    "high": {"detector": {"pixel_sigma_px": 3.0, "correlated_sigma_px": 2.5, "finger_sigma_px": 3.0, "outlier": 0.03,
+                          "swap": 0.03, "finger_swap": 0.01, "drop_visible": 0.05, "drop_occluded": 0.25, "hand_drop": 0.06},
+             "depth": {"noise_at_1m_m": 0.0025, "flying_pixel_probability": 0.8, "edge_invalid_probability": 0.15,
+                       "invalid_fraction": 0.02}},
+    "independent": {"detector": {"finger_sigma_px": 0.0, "finger_swap": 0.0}},
+}
+
+
+def merge_overrides(base: Mapping[str, Any], extra: Mapping[str, Any]) -> dict:
+    """Nested dict ``base`` with ``extra`` laid over it (``extra`` wins)."""
+    out = dict(base)
+    for key, value in extra.items():
+        out[key] = merge_overrides(out[key], value) if isinstance(value, Mapping) and isinstance(out.get(key), Mapping) else value
+    return out
 
 
 def load_simulation_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> SimulationConfig:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -108,7 +108,7 @@ def joint_visibility(uv: np.ndarray, label: torch.Tensor, depth: torch.Tensor,
         the rendered depth there ``(T, 2, 21)`` metres (0 = nothing / outside), and the label.
     """
     T, H, W = label.shape
-    pixel = np.rint(uv).astype(np.int64)
+    pixel = np.rint(np.nan_to_num(uv, nan=-1e6)).astype(np.int64)  # an absent hand (NaN) lies outside
     inside = (pixel[..., 0] >= 0) & (pixel[..., 0] < W) & (pixel[..., 1] >= 0) & (pixel[..., 1] < H)
     u = np.clip(pixel[..., 0], 0, W - 1)
     v = np.clip(pixel[..., 1], 0, H - 1)
@@ -148,6 +148,8 @@ def vicon_markers(state: SceneState, config: SimulationConfig) -> dict[str, np.n
         markers[prefix + "FIN"] = k[:, 5] + dorsal * (sim.radius_metacarpal_m + lift)
         markers[prefix + "WRA"] = k[:, 0] + radial * 0.024 + dorsal * (0.012 + lift)
         markers[prefix + "WRB"] = k[:, 0] - radial * 0.024 + dorsal * (0.012 + lift)
+    if state.sheet is None:  # free hands: no leather, no leather markers
+        return markers
     grasp_row = leather.top_margin_m / leather.height_m
     rows = np.array([grasp_row, min(0.95, grasp_row + 0.55)])
     edge = min(0.45, (leather.side_margin_m + 0.02) / leather.width_m)
@@ -194,6 +196,8 @@ def write_ground_truth_vicon(path: Path, perf: Performance, config: SimulationCo
     hand_rotation_world = np.einsum("ij,thjk->thik", rotation, state.hand_rotation)
     segments = {}
     for hand, name in ((LEFT, "LHand"), (RIGHT, "RHand")):
+        if not state.present[hand]:
+            continue
         rotvec_deg = np.degrees(Rotation.from_matrix(hand_rotation_world[:, hand]).as_rotvec())
         segments[name] = (rotvec_deg, to_world(state.keypoints[:, hand, 0]) * 1000.0)
     write_nexus_csv(path, vicon.rate_hz, markers_mm, subject=VICON_SUBJECT, segments=segments, first_frame=1)
@@ -218,22 +222,28 @@ def simulate_session(
     camera: PinholeCamera | None = None,
     hand_model: HandConfig | None = None,
     progress: bool = False,
+    leap: str | Path | None = None,
 ) -> SimulationResult:
     """Simulate one inspection recording into the session folder ``out`` (must not exist / be empty).
 
     Deterministic given ``config`` (including ``config.seed``) and the camera.
+
+    Args:
+        leap: a Leap Motion recording (``*.json.lz``, see :mod:`.leap`) whose real hand motion
+            replaces ``config.motion``; it is placed by ``config.leap`` and lasts as long as the
+            recording (``config.duration_s`` is ignored).
     """
     # The tensors here are mid-sized and many; torch's intra-op threads cost more than they give
     # (measured: 9 s vs 69 s CPU for 264 frames on a busy 2-core machine), so run single-threaded.
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _simulate(out, config, camera, hand_model, progress)
+        return _simulate(out, config, camera, hand_model, progress, leap)
     finally:
         torch.set_num_threads(threads)
 
 
-def _simulate(out, config: SimulationConfig, camera, hand_model, progress: bool) -> SimulationResult:
+def _simulate(out, config: SimulationConfig, camera, hand_model, progress: bool, leap=None) -> SimulationResult:
     from handtraj.tensorpipe.keypoints.openpose_json import write_openpose_json
     from handtraj.tensorpipe.session import SessionWriter
 
@@ -241,8 +251,22 @@ def _simulate(out, config: SimulationConfig, camera, hand_model, progress: bool)
     camera = camera or PinholeCamera.thesis_kinect_v2()
     hand_model = hand_model or load_processing_config().hand
     rngs = _seeds(config.seed)
+    if leap is not None:
+        from .leap import LeapPerformance, load_leap
+
+        recording = load_leap(leap, hand_model)
+        left = recording.duration_s - config.leap.start_s
+        if left < 0.2:
+            raise ValueError(f"{leap}: leap.start_s = {config.leap.start_s} s leaves {max(left, 0):.2f} s of a "
+                             f"{recording.duration_s:.2f} s recording (needs >= 0.2 s)")
+        duration = left if config.leap.duration_s is None else min(left, config.leap.duration_s)
+        # the static scene (body, wall) stands behind the hand at the recording's distance
+        config = replace(config, duration_s=duration,
+                         scene=replace(config.scene, distance_m=config.leap.distance_m))
+        perf = LeapPerformance(recording, config)
+    else:
+        perf = Performance(config, hand_model, rngs["performance"])
     timing = frame_timing(config.timing, config.duration_s, rngs["timing"])
-    perf = Performance(config, hand_model, rngs["performance"])
     state = perf.state(timing.timestamps)
     uv = joint_truth(state, camera)
     renderer = SceneRenderer(camera, config)
@@ -260,6 +284,7 @@ def _simulate(out, config: SimulationConfig, camera, hand_model, progress: bool)
         "simulated": True,
         "openpose_coordinates": "registered",
         "simulation": to_mapping(config),
+        "scene": f"leap recording {Path(leap).name}" if leap is not None else f"motion {config.motion}",
         "ground_truth": f"{TRUTH_FOLDER}/vicon.csv",
         "openpose_json": OPENPOSE_FOLDER,
     }
@@ -312,11 +337,14 @@ def _simulate(out, config: SimulationConfig, camera, hand_model, progress: bool)
         seen_label=seen,
         position=state.keypoints[:, :, 5],
         rotation=state.hand_rotation,
+        palm_rotation=state.palm_rotation,
+        present=state.present,
         moving=state.moving,
         bone_lengths=np.stack([_bone_table(perf.bones[h]) for h in (LEFT, RIGHT)]),
         detections=detections.keypoints,
         detection_swapped=detections.swapped,
         detection_outlier=detections.outlier,
+        detection_finger_swapped=detections.finger_swapped,
         world_from_camera=transform,
         clock_offset_s=np.float64(config.vicon.clock_offset_s),
         vicon_rate_hz=np.float64(config.vicon.rate_hz),
