@@ -21,15 +21,15 @@ without them gives NaN with a False mask, and :attr:`Episode.has_aperture` says 
 
 from __future__ import annotations
 
+import csv
 import logging
+import math
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.csv as pacsv
 
 from handtraj.kernels.hand_model import HAND_NAMES
 
@@ -85,37 +85,56 @@ class HandColumns:
 def read_hand_csv(path: Path) -> HandColumns:
     """Read a trajectory CSV whose header starts with :data:`BASE_COLUMNS`, gripper columns optional.
 
+    Empty cells are NaN; a row is valid only when ``valid`` is 1 and its pose cells are numbers.
+
     Raises:
-        OutputError: missing file, unexpected header, or a cell that is not a number.
+        OutputError: missing file, unexpected header, or a cell that is not a number (names the line).
     """
-    if not path.exists():
-        raise OutputError(f"{path} does not exist")
     try:
-        table = pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(
-            column_types={name: pa.float64() for name in BASE_COLUMNS + GRIPPER_COLUMNS}))
-    except (pa.ArrowInvalid, OSError) as exc:
-        raise OutputError(f"{path}: not a readable trajectory CSV ({exc})") from None
-    header = tuple(table.column_names)
+        with open(path, encoding="utf-8", newline="") as handle:
+            rows = list(csv.reader(handle))
+    except FileNotFoundError:
+        raise OutputError(f"{path} does not exist") from None
+    except OSError as exc:
+        raise OutputError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if not rows:
+        raise OutputError(f"{path}: empty file")
+    header = tuple(cell.strip() for cell in rows[0])
     if header[:12] != BASE_COLUMNS:
         raise OutputError(f"{path}: header must start with {','.join(BASE_COLUMNS)}, got {','.join(header)}")
+    body = [row for row in rows[1:] if row]
+    try:
+        data = np.array([[float(c) if c.strip() else math.nan for c in row] for row in body], dtype=np.float64)
+    except ValueError:
+        line = next(i for i, row in enumerate(rows[1:], start=2) if row and not _numbers(row))
+        raise OutputError(f"{path}, line {line}: not a number in {rows[line - 1]}") from None
+    data = data.reshape(-1, len(header))
     has_gripper = all(name in header for name in GRIPPER_COLUMNS)
 
     def column(name: str) -> np.ndarray:
-        return table.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
+        return data[:, header.index(name)]
 
     t = column("t")
     if not np.isfinite(t).all():
         raise OutputError(f"{path}: a row has no time")
-    values = np.stack([column(name) for name in BASE_COLUMNS[1:11]], axis=1)
+    values = data[:, 1:11].copy()
     valid = (column("valid") == 1.0) & np.isfinite(values).all(axis=1)
     values[~valid] = np.nan
     nan = np.full(t.shape, np.nan)
     return HandColumns(
         t=t, pose=values[:, :7], rpy=values[:, 7:10], valid=valid,
-        aperture=column("aperture") if has_gripper else nan,
-        grasp=column("grasp") if has_gripper else nan.copy(),
+        aperture=column("aperture").copy() if has_gripper else nan,
+        grasp=column("grasp").copy() if has_gripper else nan.copy(),
         has_gripper=has_gripper,
     )
+
+
+def _numbers(row: list[str]) -> bool:
+    try:
+        [float(c) for c in row if c.strip()]
+        return True
+    except ValueError:
+        return False
 
 
 @dataclass
@@ -198,10 +217,11 @@ def _read_joints(out_dir: Path, hand: str, t: np.ndarray, notes: list[str]) -> n
     if not path.exists():
         return None
     try:
-        table = pacsv.read_csv(path)
-        joint_t = table.column("t").to_numpy(zero_copy_only=False).astype(np.float64)
-        q = np.stack([table.column(n).to_numpy(zero_copy_only=False).astype(np.float64) for n in JOINT_FIELDS], 1)
-    except (pa.ArrowInvalid, KeyError, OSError) as exc:
+        table = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64)
+        table = np.atleast_1d(table)
+        joint_t = np.asarray(table["t"], dtype=np.float64)
+        q = np.stack([np.asarray(table[n], dtype=np.float64) for n in JOINT_FIELDS], 1)
+    except (ValueError, KeyError, OSError) as exc:
         notes.append(f"{path}: unreadable, joint targets left out ({exc})")
         return None
     result = np.full((t.shape[0], 7), np.nan)
