@@ -96,11 +96,15 @@ def test_lerobot_dataset_loads_the_export(tmp_path, gripper_out):
     assert main(["export", str(out), "--format", "lerobot", "--out", str(target), "--fps", "100"]) == 0
     dataset = lerobot_dataset.LeRobotDataset("local/handtraj", root=target)
     t_csv, state_csv, mask_csv = _csv_state(out)
-    assert dataset.fps == 100 and dataset.num_episodes == 1
-    row = dataset.hf_dataset[3]
-    rows = _rows_of(np.array([float(r) for r in dataset.hf_dataset["observation.session_time"]]), t_csv)
-    mask = np.asarray(row["observation.state_mask"])
-    np.testing.assert_array_equal(np.asarray(row["observation.state"])[mask], state_csv[rows[3]][mask].astype(np.float32))
+    rows = _rows_of(load_episode(out, fps=100).t, t_csv)
+    assert dataset.fps == 100 and dataset.num_episodes == 1 and dataset.num_frames == len(rows)
+    assert dataset.meta.get_task_index("human hand demonstration") == 0
+    for i in range(len(rows)):
+        row = dataset.hf_dataset[i]  # through LeRobot's features and its torch transform
+        mask = row["observation.state_mask"].numpy()
+        assert int(row["frame_index"]) == i
+        np.testing.assert_array_equal(mask, mask_csv[rows[i]])
+        np.testing.assert_array_equal(row["observation.state"].numpy()[mask], state_csv[rows[i]][mask].astype(np.float32))
 
 
 def test_hdf5_round_trip_robomimic_layout(tmp_path, gripper_out):
