@@ -208,3 +208,34 @@ def test_export_rate_is_a_divisor_of_the_trajectory_rate(processed_out):
         from handtraj.tensorpipe.export.hdf5 import write_hdf5
 
         write_hdf5([], "/nonexistent/x.hdf5")
+
+
+def test_several_sessions_become_consecutive_episodes(tmp_path, gripper_out, processed_out):
+    out, _ = gripper_out
+    target = tmp_path / "dataset"
+    assert main(["export", str(out), str(processed_out), "--format", "lerobot", "--out", str(target)]) == 0
+    info = json.loads((target / "meta" / "info.json").read_text())
+    episodes = pq.read_table(target / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    assert info["total_episodes"] == 2 and [e["episode_index"] for e in episodes] == [0, 1]
+    assert episodes[1]["dataset_from_index"] == episodes[0]["dataset_to_index"]
+    assert episodes[1]["dataset_to_index"] == info["total_frames"]
+    second = pq.read_table(target / info["data_path"].format(chunk_index=0, file_index=1))
+    np.testing.assert_array_equal(_column(second, "index"),
+                                  np.arange(episodes[1]["dataset_from_index"], episodes[1]["dataset_to_index"]))
+    assert (_column(second, "episode_index") == 1).all()
+    assert (target / info["video_path"].format(video_key="observation.images.rgb", chunk_index=0, file_index=1)).exists()
+
+
+def test_hdf5_depth_is_the_nearest_session_frame(tmp_path, processed_out):
+    from handtraj.tensorpipe.session import Session
+
+    target = tmp_path / "depth.hdf5"
+    assert main(["export", str(processed_out), "--format", "hdf5", "--out", str(target), "--depth"]) == 0
+    episode = load_episode(processed_out)
+    session = Session.open(episode.session_dir)
+    with h5py.File(target, "r") as handle:
+        depth = handle["data/demo_0/obs/depth"]
+        assert depth.shape[0] == len(episode) and depth.attrs["unit"].startswith("m")
+        for k in (0, len(episode) // 2, len(episode) - 1):
+            position = int(np.argmin(np.abs(session.timestamps - episode.t[k])))
+            np.testing.assert_array_equal(depth[k][..., 0], session.depth(position))
