@@ -8,17 +8,20 @@ from pathlib import Path
 import pytest
 
 from ..process.synthetic import make_scene, write_scene_session
-from .gripper import append_gripper_columns
+from .gripper import append_gripper_columns, strip_gripper_columns
 
 
 @pytest.fixture(scope="session")
 def processed_out(tmp_path_factory) -> Path:
-    """``tensorpipe process`` output of a small exact synthetic session (CSV without gripper columns)."""
+    """``tensorpipe process`` output of a small exact synthetic session, its CSVs without gripper columns
+    (the layout before them, which the export must still take)."""
     from handtraj.tensorpipe.process.pipeline import run_process
 
     root = tmp_path_factory.mktemp("export_source")
     session = write_scene_session(root / "session", make_scene(frames=30, seed=1))
-    return run_process(session, root / "out").out_dir
+    out = run_process(session, root / "out").out_dir
+    strip_gripper_columns(out)
+    return out
 
 
 @pytest.fixture()

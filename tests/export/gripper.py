@@ -16,6 +16,7 @@ def append_gripper_columns(out_dir: Path) -> dict[str, np.ndarray]:
     trajectory stage writes them: empty on invalid rows, and also on every 7th valid row (aperture
     not measurable while the pose is). Returns the aperture each hand's CSV now holds (NaN empty)."""
     written = {}
+    strip_gripper_columns(out_dir)
     for number, hand in enumerate(HAND_NAMES):
         path = trajectory_path(out_dir, hand)
         rows = list(csv.reader(path.open(newline="")))
@@ -32,3 +33,15 @@ def append_gripper_columns(out_dir: Path) -> dict[str, np.ndarray]:
         path.write_text("\n".join(lines) + "\n", encoding="utf-8")
         written[hand] = values
     return written
+
+
+def strip_gripper_columns(out_dir: Path) -> None:
+    """Remove ``aperture`` / ``grasp`` from both CSVs where the trajectory stage wrote them (a CSV of
+    the layout before the gripper columns, ending in ``valid``)."""
+    for hand in HAND_NAMES:
+        path = trajectory_path(out_dir, hand)
+        rows = list(csv.reader(path.open(newline="")))
+        keep = [i for i, name in enumerate(rows[0]) if name.strip() not in ("aperture", "grasp")]
+        if len(keep) == len(rows[0]):
+            continue
+        path.write_text("\n".join(",".join(row[i] for i in keep) for row in rows if row) + "\n", encoding="utf-8")

@@ -11,7 +11,7 @@ from torch.utils.data import DataLoader
 
 from handtraj.tensorpipe.process.dataset import ProcessedSessionDataset, collate, load_statistics
 
-from ..export.gripper import append_gripper_columns
+from ..export.gripper import append_gripper_columns, strip_gripper_columns
 
 
 def test_trajectory_windows(processed):
@@ -34,7 +34,6 @@ def test_masks_instead_of_nan(processed):
         assert not torch.isnan(item[key]).any(), key
     assert torch.isnan(kept["position"][~kept["valid"]]).all()
     assert (item["position"][~item["valid"]] == 0).all()
-    assert not item["aperture_valid"].any(), "this CSV has no gripper columns"
 
 
 def test_gripper_columns_are_read(tmp_path, processed):
@@ -84,7 +83,10 @@ def test_images_and_hand_crops(processed, session_dir):
 
 
 def test_statistics_saved_and_applied(tmp_path, processed):
-    dataset = ProcessedSessionDataset([processed.out_dir], window=None)
+    out = tmp_path / "out"
+    shutil.copytree(processed.out_dir, out, ignore=shutil.ignore_patterns("evaluation", "robot"))
+    strip_gripper_columns(out)
+    dataset = ProcessedSessionDataset([out], window=None)
     path = dataset.save_statistics(tmp_path / "normalisation.json")
     stats = load_statistics(path)
     valid = dataset[0]["valid"]
@@ -92,7 +94,7 @@ def test_statistics_saved_and_applied(tmp_path, processed):
     np.testing.assert_allclose(stats["position"]["mean"], position.mean(dim=0).numpy(), rtol=1e-9)
     np.testing.assert_allclose(stats["position"]["std"], position.std(dim=0, unbiased=False).numpy(), rtol=1e-6)
     assert stats["aperture"]["count"] == [0] and stats["aperture"]["std"] == [1.0]
-    normalised = ProcessedSessionDataset([processed.out_dir], window=None, normalise=path)[0]
+    normalised = ProcessedSessionDataset([out], window=None, normalise=path)[0]
     z = normalised["position"][valid].double()
     np.testing.assert_allclose(z.mean(dim=0).numpy(), 0.0, atol=1e-5)
     np.testing.assert_allclose(z.std(dim=0, unbiased=False).numpy(), 1.0, atol=1e-5)
