@@ -149,6 +149,7 @@ class Episode:
         grasp ``(N, 2)`` 0/1, NaN missing. image_positions ``(N,)`` int64: the session frame
         nearest in time to each step (-1 when the session is unknown).
         has_aperture / has_joints: the optional inputs were there. notes: what was left out and why.
+        first_row / step: step ``k`` is CSV row ``first_row + k * step``.
     """
 
     name: str
@@ -168,6 +169,9 @@ class Episode:
     has_aperture: bool
     has_joints: bool
     notes: list[str] = field(default_factory=list)
+    #: step k is row ``first_row + k * step`` of the trajectory CSVs (0-based, header not counted)
+    first_row: int = 0
+    step: int = 1
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -323,6 +327,7 @@ def load_episode(out_dir: str | Path, fps: int | None = None, session_dir: str |
         grasp=np.stack([hand.grasp[rows] for hand in hands], axis=1),
         image_positions=_session_positions(session, t, notes),
         has_aperture=all(hand.has_gripper for hand in hands), has_joints=has_joints, notes=notes,
+        first_row=int(first), step=step,
     )
 
 

@@ -104,7 +104,8 @@ def write_hdf5(
     record = export_record(
         software_version=__version__, format="hdf5", layout="robomimic", fps=fps, dtype=dtype,
         episodes=[{"demo": f"demo_{i}", "out_dir": str(e.out_dir), "session": str(e.session_dir or ""),
-                   "steps": len(e), "has_aperture": e.has_aperture, "has_joints": e.has_joints, "notes": e.notes}
+                   "steps": len(e), "csv_first_row": e.first_row, "csv_step": e.step,
+                       "has_aperture": e.has_aperture, "has_joints": e.has_joints, "notes": e.notes}
                   for i, e in enumerate(episodes)],
         skipped=skipped,
     )

@@ -20,6 +20,10 @@ video, and LeRobot's own ``timestamp`` (``frame_index / fps``, float32), ``frame
 are over the values the masks keep (a column never observed gets mean 0, std 1, min = max = 0 so a
 normaliser stays finite; meta/handtraj.json lists such columns).
 
+``observation.session_time`` is float64 in the parquet; LeRobot's torch transform hands scalar
+columns out as float32, so map a step back to its CSV row by ``frame_index`` (CSV row =
+``csv_first_row + frame_index * csv_step``, both in meta/handtraj.json) or read the parquet directly.
+
 Depth is not exported here: LeRobot stores images only as lossy video; use ``--format hdf5
 --depth`` for depth.
 """
@@ -320,7 +324,8 @@ def write_lerobot(
             missing="NaN in observation.state / action where the masks are False",
             never_observed={k: sorted(v) for k, v in unseen_report.items()},
             episodes=[{"episode_index": i, "out_dir": str(e.out_dir), "session": str(e.session_dir or ""),
-                       "steps": len(e), "has_aperture": e.has_aperture, "has_joints": e.has_joints, "notes": e.notes}
+                       "steps": len(e), "csv_first_row": e.first_row, "csv_step": e.step,
+                       "has_aperture": e.has_aperture, "has_joints": e.has_joints, "notes": e.notes}
                       for i, e in enumerate(episodes)],
             skipped=skipped, image_problems=problems,
         )

@@ -85,6 +85,8 @@ def test_lerobot_round_trip_reproduces_every_pose_and_aperture(tmp_path, gripper
     assert info["features"]["observation.images.rgb"]["info"]["video.fps"] == 100
     record = json.loads((target / "meta" / "handtraj.json").read_text())
     assert record["episodes"][0]["has_aperture"] and record["tool"] == "tensorpipe export"
+    first, step = record["episodes"][0]["csv_first_row"], record["episodes"][0]["csv_step"]
+    np.testing.assert_array_equal(rows, first + step * np.arange(len(rows)))
 
 
 def test_lerobot_dataset_loads_the_export(tmp_path, gripper_out):
