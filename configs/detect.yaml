@@ -24,19 +24,19 @@ openpose:                   # the thesis' flags (section 4.2)
   net_resolution: "-1x368"
   extra_flags: {}
 
-mediapipe:
+mediapipe:                  # tracked as MediaPipe's video mode does (tensorpipe/keypoints/mediapipe_backend.py)
   image: auto               # auto: the 1920x1080 colour frame when stored (and calibrated) | registered | color
-  model_complexity: 1
-  min_detection_confidence: 0.5
+  model_complexity: 1       # 0 lite | 1 full (palm detector and landmark model)
+  min_detection_confidence: 0.5   # palm detector score
+  min_tracking_confidence: 0.5    # landmark model's hand presence; below it a tracked hand is lost
   camera_mirrored: false    # MediaPipe assumes selfie (mirrored) images; the Kinect as recorded is not
-  track_crops: true         # search each hand near its last position first
-  crop_size_px: 256
-  crop_margin: 4.0          # crop side = margin x the last keypoint box (context for the landmark model; bench_detect.py)
-  min_crop_px: 64
-  search_tiles: 2           # lost hand, not found in the whole image: n x n overlapping tiles
-  tile_overlap: 0.3
   max_num_hands: 2
-  lost_search_every: 1       # one hand tracked: look for the other every n-th frame
+  predict_motion: true      # move each tracked square by the hand's last displacement
+  duplicate_iou: 0.5        # two squares overlapping more than this are one hand
+  lost_crop_margin: 2.0     # a hand just lost: palm detector on a square this many times its last square
+  search_tiles: 2           # a missing hand not found in the whole image: n x n overlapping tiles
+  tile_overlap: 0.3
+  lost_search_every: 2      # a hand that stays missing is searched for every n-th frame
 
 tracking:                   # left/right consistency pass
   enabled: true

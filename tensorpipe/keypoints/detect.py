@@ -131,6 +131,9 @@ def run_detector(
             log.warning("frame %d: %s failed: %s", position, detector.name, exc)
             skip(position, "detector_error", f"{detector.name} failed on this frame: {exc}")
             continue
+        for text in getattr(detector, "frame_reasons", ()):  # why the detector found no hand
+            reasons.setdefault(position, []).append(text)
+            counts["not_detected"] += 1
         height, width = frame.shape[:2]
         for h, name in enumerate(HAND_NAMES):
             if not (hands[h, :, 2] > 0).any():

@@ -1,40 +1,56 @@
 """MediaPipe Hands: the embedded CPU detector (no GPU, no network, models inside the wheel).
 
 MediaPipe 0.10.14's wheel ships the palm detector and the hand-landmark model
-(``mediapipe/modules/{palm_detection,hand_landmark}/*.tflite``) and runs them through the legacy
-``mediapipe.solutions.hands`` graph; the Tasks API (``HandLandmarker``) would need a
-``hand_landmarker.task`` bundle that the wheel does not contain, and nothing here downloads one.
+(``mediapipe/modules/{palm_detection,hand_landmark}/*.tflite``) and registers the graphs that run
+them (``PalmDetectionCpu``, ``HandLandmarkCpu``, ``HandLandmarkLandmarksToRoi``, ...). The Tasks
+API (``HandLandmarker``) needs a ``hand_landmarker.task`` bundle that the wheel does not contain;
+``scripts/bench_detect.py`` zips one from the same two models to compare against.
 
-Small hands. The palm detector sees the whole image shrunk to 192x192; a hand of ~40 px in a
-512x424 frame becomes ~15 px there and is often missed (the thesis saw MediaPipe fail at working
-distance). So, per frame:
+Tracking, as MediaPipe's own video mode does it, but driven from here so that each step can be
+counted and the search for a lost hand can look closer:
 
-1. each hand found in the previous frame is searched in a square crop around its last box
-   (``crop_margin`` times the box, at least ``min_crop_px``), resampled to ``crop_size_px``, so the
-   hand fills a good part of the detector's input;
-2. only a hand that is lost gets a whole-image search, first the full image, then (if a hand is
-   still missing) an ``search_tiles`` x ``search_tiles`` grid of overlapping tiles.
+1. each hand of the previous frame is looked for with the landmark model alone, on the rotated
+   square that MediaPipe derives from its landmarks (``HandLandmarkLandmarksToRoi``: twice the
+   palm, turned upright), moved by the hand's last displacement (``predict_motion``). The model
+   resamples that square from the full-resolution image to 224x224, so a 60 px hand is enlarged
+   about 3.7 times; the palm detector is not run;
+2. two tracked squares on one hand (``duplicate_iou``) keep the higher-scoring one;
+3. only when a hand is missing does the palm detector run: first on a square around where a hand
+   was just lost (``lost_crop_margin`` times its last square, so the palm detector's 192x192 input
+   sees it large), then on the whole image, then on ``search_tiles`` x ``search_tiles``
+   overlapping tiles (a 60 px hand in 512x424 is ~22 px in the whole-image input, too small for
+   the palm detector; in a 2x2 tile it is ~30 px). A hand just lost is searched at once; one that
+   stays missing every ``lost_search_every`` frames. Each palm found gets the landmark model on
+   its square.
 
 Handedness. MediaPipe labels hands as if the image were mirrored (a selfie camera); for a camera
 that is not mirrored (``camera_mirrored: false``, the Kinect as stored by our recorder) its
-"Left" is the person's right hand. Keypoints are stored under the person's real left/right.
+"Left" is the person's right hand. Keypoints are stored under the person's real left/right; a
+tracked hand keeps its identity from frame to frame, a newly found one takes it from the label.
 
 Coordinates. MediaPipe returns x, y normalised to the image edges (0 = left edge of the first
 pixel); the project's pixels have their origin at the centre of the top-left pixel, so
 ``u = x * width - 0.5``. Confidence: MediaPipe's per-hand handedness score, the same for all 21
 points (the landmark model gives no per-point confidence).
+
+Native chatter (glog, TFLite's "Created TensorFlow Lite XNNPACK delegate", absl's pre-init
+warning) goes to this module's logger at DEBUG level, not to the terminal.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import tempfile
+import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any, Iterator, Optional
 
 import numpy as np
 
+from handtraj.kernels.hand_model import HAND_NAMES, LEFT, NUM_KEYPOINTS, RIGHT
 from handtraj.tensorpipe.config import require
-from handtraj.kernels.hand_model import LEFT, NUM_KEYPOINTS, RIGHT
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +58,8 @@ INSTALL_HINT = (
     "the mediapipe backend needs MediaPipe 0.10.14 (its wheel contains the hand models): "
     "pip install 'handtraj[detect]' (see README, 'Detectors'), or use --backend openpose-json"
 )
+
+PALM_INPUT_PX = 192  #: the palm detector's input side (both model complexities)
 
 
 @dataclass(frozen=True)
@@ -51,47 +69,48 @@ class MediaPipeConfig:
     Attributes:
         image: ``auto`` (full colour frame when the session stores one and its calibration is
             known, else the registered frame), ``registered`` or ``color``.
-        model_complexity: 0 (lite) or 1 (full) hand-landmark model.
-        min_detection_confidence: palm detector / hand score threshold, 0..1.
+        model_complexity: 0 (lite) or 1 (full) palm and hand-landmark models.
+        min_detection_confidence: palm detector score threshold, 0..1.
+        min_tracking_confidence: hand-presence score of the landmark model below which a tracked
+            hand counts as lost, 0..1 (MediaPipe's default 0.5).
         camera_mirrored: True if the images are mirrored like a selfie camera (MediaPipe's default
             assumption); False for a camera that shows the scene as it is.
-        track_crops: search each hand near its last position first.
-        crop_size_px: side of the resampled crop given to MediaPipe.
-        crop_margin: crop side = this times the larger side of the hand's last keypoint box. The box
-            leaves out the arm and the landmark model wants context around the palm: with 2.2 a
-            50 px hand was tracked in 34 % of frames, with 4.0 in 84 % (scripts/bench_detect.py runs).
-        min_crop_px: smallest crop side in image pixels.
-        search_tiles: when a hand is lost and the whole image finds nothing for it, search an
-            n x n grid of tiles (overlap ``tile_overlap``); 1 = whole image only.
+        max_num_hands: hands tracked at once (1 or 2).
+        predict_motion: move each tracked square by the hand's displacement over the last frame.
+        duplicate_iou: two hands whose squares overlap more than this (intersection over union)
+            are one hand.
+        lost_crop_margin: palm search around a hand just lost: a square this many times its last
+            tracked square; 0 = no such search.
+        search_tiles: a missing hand not found in the whole image: palm search on an n x n grid of
+            overlapping tiles; 1 = whole image only.
         tile_overlap: fraction of a tile shared with its neighbour.
-        max_num_hands: hands looked for in a whole-image search.
-        lost_search_every: while one hand is tracked, look for the other (whole image, tiles) only
-            every n-th frame; with no hand tracked, every frame is searched.
+        lost_search_every: a hand that stays missing is searched for every n-th frame (one just
+            lost is searched at once).
     """
 
     image: str = "auto"
     model_complexity: int = 1
     min_detection_confidence: float = 0.5
+    min_tracking_confidence: float = 0.5
     camera_mirrored: bool = False
-    track_crops: bool = True
-    crop_size_px: int = 256
-    crop_margin: float = 4.0
-    min_crop_px: int = 64
+    max_num_hands: int = 2
+    predict_motion: bool = True
+    duplicate_iou: float = 0.5
+    lost_crop_margin: float = 2.0
     search_tiles: int = 2
     tile_overlap: float = 0.3
-    max_num_hands: int = 2
-    lost_search_every: int = 1
+    lost_search_every: int = 2
 
     def __post_init__(self) -> None:
         require(self.image in ("auto", "registered", "color"), f"image must be auto, registered or color, got {self.image!r}")
         require(self.model_complexity in (0, 1), f"model_complexity must be 0 or 1, got {self.model_complexity}")
         require(0 < self.min_detection_confidence <= 1, "min_detection_confidence must be in (0, 1]")
-        require(self.crop_size_px >= 64, "crop_size_px must be >= 64")
-        require(self.crop_margin >= 1.0, "crop_margin must be >= 1")
-        require(self.min_crop_px >= 16, "min_crop_px must be >= 16")
+        require(0 < self.min_tracking_confidence <= 1, "min_tracking_confidence must be in (0, 1]")
+        require(self.max_num_hands in (1, 2), "max_num_hands must be 1 or 2")
+        require(0 < self.duplicate_iou <= 1, "duplicate_iou must be in (0, 1]")
+        require(self.lost_crop_margin == 0 or self.lost_crop_margin >= 1, "lost_crop_margin must be 0 or >= 1")
         require(self.search_tiles >= 1, "search_tiles must be >= 1")
         require(0 <= self.tile_overlap < 1, "tile_overlap must be in [0, 1)")
-        require(self.max_num_hands in (1, 2), "max_num_hands must be 1 or 2")
         require(self.lost_search_every >= 1, "lost_search_every must be >= 1")
 
 
@@ -108,42 +127,232 @@ def real_hand(mediapipe_label: str, camera_mirrored: bool) -> int:
     return said if camera_mirrored else 1 - said
 
 
-def region_transform(x0: float, y0: float, side_x: float, side_y: float, out_w: int, out_h: int) -> np.ndarray:
-    """``(2, 3)`` affine map, image pixel centres -> pixel centres of a resampled region.
+# ---------------------------------------------------------------------- native log output
+def quiet_native_logs() -> None:
+    """Ask glog / TensorFlow not to print INFO and WARNING lines; must run before mediapipe loads."""
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    # protobuf's deprecation warning, raised inside mediapipe each time results are read
+    warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype\(\) is deprecated")
 
-    The region's top-left corner is ``(x0, y0)`` in edge coordinates (image left edge = 0, i.e.
-    pixel centre + 0.5) and it is ``side_x`` x ``side_y`` image pixels; it becomes an
-    ``out_w`` x ``out_h`` image, edges onto edges: ``c' = s (c + 0.5 - x0) - 0.5`` with
-    ``s = out_w / side_x`` (the matrix ``cv2.warpAffine`` takes).
+
+@contextmanager
+def stderr_to_log(what: str) -> Iterator[None]:
+    """Send everything written to file descriptor 2 meanwhile (native libraries print there, not
+    through Python) to this module's logger at DEBUG level."""
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            for line in sink.read().decode("utf-8", "replace").splitlines():
+                if line.strip():
+                    log.debug("%s: %s", what, line)
+
+
+def import_mediapipe() -> Any:
+    """``mediapipe``, imported with its native logging quietened."""
+    quiet_native_logs()
+    try:
+        with stderr_to_log("import mediapipe"):
+            import mediapipe as mp  # lazy: optional dependency, heavy import
+    except ImportError as exc:
+        raise ImportError(f"{INSTALL_HINT} ({exc})") from None
+    return mp
+
+
+# ---------------------------------------------------------------------- squares (regions of interest)
+def roi_box(roi: np.ndarray) -> np.ndarray:
+    """Axis-aligned ``(x0, y0, x1, y1)`` around the rotated ``roi`` ``(cx, cy, w, h, rotation)``.
+
+    ``roi``: centre and size in image pixels, *edge* coordinates (0 = left edge of the image),
+    rotation in radians (MediaPipe's sense).
     """
-    sx, sy = out_w / side_x, out_h / side_y
-    return np.array([[sx, 0.0, sx * (0.5 - x0) - 0.5], [0.0, sy, sy * (0.5 - y0) - 0.5]])
+    cx, cy, w, h, angle = roi
+    c, s = abs(np.cos(angle)), abs(np.sin(angle))
+    half = np.array([w * c + h * s, w * s + h * c]) / 2
+    return np.concatenate([np.array([cx, cy]) - half, np.array([cx, cy]) + half])
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two ``(x0, y0, x1, y1)`` boxes."""
+    inter = float(np.clip(np.minimum(a[2:], b[2:]) - np.maximum(a[:2], b[:2]), 0, None).prod())
+    union = float(np.prod(a[2:] - a[:2]) + np.prod(b[2:] - b[:2])) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def roi_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Overlap of two squares (axis-aligned, as MediaPipe's own association of hand squares)."""
+    return box_iou(roi_box(a), roi_box(b))
 
 
 @dataclass
-class Detection:
-    """One hand: ``points`` ``(21, 2)`` pixels of the searched image, ``hand`` 0/1, ``score``."""
+class Hand:
+    """One hand found: ``points`` ``(21, 2)`` image pixels (centre origin), real ``label`` 0/1 from
+    the handedness, ``score``, and ``roi`` ``(5,)``: the square to look in on the next frame."""
 
     points: np.ndarray
-    hand: int
+    label: int
     score: float
-
-    def box(self) -> np.ndarray:
-        return np.concatenate([self.points.min(axis=0), self.points.max(axis=0)])
+    roi: np.ndarray
 
 
-def _overlap(a: np.ndarray, b: np.ndarray) -> float:
-    """Intersection of two ``(x0, y0, x1, y1)`` boxes over the smaller one's area (1: one inside the other).
+# ---------------------------------------------------------------------- the two MediaPipe graphs
+_LANDMARK_GRAPH = """
+input_stream: "IMAGE:image"
+input_stream: "ROI:roi"
+input_side_packet: "MODEL_COMPLEXITY:model_complexity"
+output_stream: "LANDMARKS:landmarks"
+output_stream: "HANDEDNESS:handedness"
+output_stream: "NEXT_ROI:next_roi"
+node { calculator: "HandLandmarkCpu" input_stream: "IMAGE:image" input_stream: "ROI:roi"
+       input_side_packet: "MODEL_COMPLEXITY:model_complexity"
+       output_stream: "LANDMARKS:landmarks" output_stream: "HANDEDNESS:handedness" }
+node { calculator: "ImagePropertiesCalculator" input_stream: "IMAGE_CPU:image" output_stream: "SIZE:image_size" }
+node { calculator: "HandLandmarkLandmarksToRoi" input_stream: "IMAGE_SIZE:image_size"
+       input_stream: "LANDMARKS:landmarks" output_stream: "ROI:next_roi" }
+"""
 
-    Not IoU: a hand cut by a tile border is found as a small box inside the full hand's box.
+_PALM_GRAPH = """
+input_stream: "IMAGE:image"
+input_side_packet: "MODEL_COMPLEXITY:model_complexity"
+output_stream: "DETECTIONS:detections"
+output_stream: "ROIS:rois"
+node { calculator: "PalmDetectionCpu" input_stream: "IMAGE:image"
+       input_side_packet: "MODEL_COMPLEXITY:model_complexity" output_stream: "DETECTIONS:detections" }
+node { calculator: "ImagePropertiesCalculator" input_stream: "IMAGE_CPU:image" output_stream: "SIZE:size" }
+node { calculator: "BeginLoopDetectionCalculator" input_stream: "ITERABLE:detections" input_stream: "CLONE:size"
+       output_stream: "ITEM:detection" output_stream: "CLONE:item_size" output_stream: "BATCH_END:end" }
+node { calculator: "PalmDetectionDetectionToRoi" input_stream: "DETECTION:detection"
+       input_stream: "IMAGE_SIZE:item_size" output_stream: "ROI:roi" }
+node { calculator: "EndLoopNormalizedRectCalculator" input_stream: "ITEM:roi" input_stream: "BATCH_END:end"
+       output_stream: "ITERABLE:rois" }
+"""
+
+
+class MediaPipeGraphs:
+    """The palm detector and the landmark model as two MediaPipe graphs built from the wheel's
+    registered subgraphs, each called on a cut-out of the image.
+
+    Raises:
+        ImportError: with :data:`INSTALL_HINT` when mediapipe is not installed.
     """
-    inter = np.clip(np.minimum(a[2:], b[2:]) - np.maximum(a[:2], b[:2]), 0, None).prod()
-    smaller = min(np.prod(a[2:] - a[:2]), np.prod(b[2:] - b[:2]))
-    return float(inter / smaller) if smaller > 0 else 0.0
+
+    def __init__(self, model_complexity: int = 1, min_detection_confidence: float = 0.5,
+                 min_tracking_confidence: float = 0.5):
+        mp = import_mediapipe()
+        from google.protobuf import text_format
+        from mediapipe.framework import calculator_pb2
+        from mediapipe.framework.formats import rect_pb2
+        from mediapipe.python.solution_base import SolutionBase
+
+        self.version = getattr(mp, "__version__", "unknown")
+        self._rect = rect_pb2.NormalizedRect
+        side = {"model_complexity": model_complexity}
+        # the graphs open their models on worker threads after start: warm both up inside the
+        # redirection so that TFLite's and absl's start-up lines land in the log
+        with stderr_to_log("mediapipe graph setup"):
+            self._landmark = SolutionBase(
+                graph_config=text_format.Parse(_LANDMARK_GRAPH, calculator_pb2.CalculatorGraphConfig()),
+                side_inputs=side,
+                calculator_params={"handlandmarkcpu__ThresholdingCalculator.threshold": min_tracking_confidence})
+            self._palm = SolutionBase(
+                graph_config=text_format.Parse(_PALM_GRAPH, calculator_pb2.CalculatorGraphConfig()),
+                side_inputs=side,
+                calculator_params={"palmdetectioncpu__TensorsToDetectionsCalculator.min_score_thresh":
+                                   min_detection_confidence})
+            blank = np.zeros((64, 64, 3), np.uint8)
+            self._palm.process({"image": blank})
+            self._landmark.process({"image": blank, "roi": self._rect(x_center=0.5, y_center=0.5, width=1.0,
+                                                                      height=1.0, rotation=0.0)})
+        self.calls = {"landmark": 0, "palm": 0}
+
+    def close(self) -> None:
+        self._landmark.close()
+        self._palm.close()
+
+    def _process(self, which: str, inputs: dict) -> Any:
+        self.calls[which] += 1
+        return (self._landmark if which == "landmark" else self._palm).process(inputs)
+
+    @staticmethod
+    def _cut(image_bgr: np.ndarray, box: np.ndarray) -> Optional[tuple[np.ndarray, int, int]]:
+        """RGB copy of the pixels inside ``box`` (edge coordinates, clipped to the image) and its
+        top-left pixel; None when the box misses the image."""
+        import cv2
+
+        height, width = image_bgr.shape[:2]
+        x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
+        x1, y1 = min(width, int(np.ceil(box[2]))), min(height, int(np.ceil(box[3])))
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return None
+        return cv2.cvtColor(image_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2RGB), x0, y0
+
+    def landmarks(self, image_bgr: np.ndarray, roi: np.ndarray, camera_mirrored: bool) -> Optional[Hand]:
+        """The landmark model on the square ``roi`` (see :func:`roi_box`); None if no hand is there.
+
+        Only the square's bounding box is handed to MediaPipe, which resamples the rotated square
+        from it at full resolution: the same result as on the whole image, without copying it.
+        """
+        cut = self._cut(image_bgr, roi_box(roi))
+        if cut is None:
+            return None
+        rgb, x0, y0 = cut
+        ch, cw = rgb.shape[:2]
+        cx, cy, w, h, angle = (float(v) for v in roi)
+        rect = self._rect(x_center=(cx - x0) / cw, y_center=(cy - y0) / ch, width=w / cw, height=h / ch, rotation=angle)
+        out = self._process("landmark", {"image": rgb, "roi": rect})
+        if out.landmarks is None or out.handedness is None or out.next_roi is None:
+            return None
+        points = np.array([(p.x * cw + x0 - 0.5, p.y * ch + y0 - 0.5) for p in out.landmarks.landmark])
+        label = out.handedness.classification[0]
+        nxt = out.next_roi
+        next_roi = np.array([nxt.x_center * cw + x0, nxt.y_center * ch + y0, nxt.width * cw, nxt.height * ch,
+                             nxt.rotation])
+        return Hand(points, real_hand(label.label, camera_mirrored), float(label.score), next_roi)
+
+    def palms(self, image_bgr: np.ndarray, box: Optional[np.ndarray] = None) -> list[tuple[np.ndarray, float]]:
+        """Palm detector on ``box`` (``(x0, y0, x1, y1)`` edge coordinates; None: the whole image).
+
+        Returns:
+            ``(roi, score)`` per palm, best first; ``roi`` ``(5,)`` is the square in which the
+            landmark model looks for that hand (image pixels, edge coordinates).
+        """
+        import cv2
+
+        height, width = image_bgr.shape[:2]
+        cut = self._cut(image_bgr, np.array([0, 0, width, height]) if box is None else box)
+        if cut is None:
+            return []
+        rgb, x0, y0 = cut
+        ch, cw = rgb.shape[:2]
+        shrink = 2 * PALM_INPUT_PX / max(ch, cw)
+        if shrink < 1:  # area averaging first: the graph's own bilinear resize would alias a big frame
+            rgb = cv2.resize(rgb, (max(1, round(cw * shrink)), max(1, round(ch * shrink))), interpolation=cv2.INTER_AREA)
+        out = self._process("palm", {"image": rgb})
+        found = []
+        for rect, detection in zip(out.rois or [], out.detections or []):
+            roi = np.array([rect.x_center * cw + x0, rect.y_center * ch + y0, rect.width * cw, rect.height * ch,
+                            rect.rotation])
+            found.append((roi, float(detection.score[0]) if detection.score else 0.0))
+        return sorted(found, key=lambda item: -item[1])
 
 
+# ---------------------------------------------------------------------- the tracker
 class MediaPipeHandDetector:
-    """Frame-by-frame MediaPipe hand detection with crop tracking; call :meth:`detect` in order.
+    """Frame-by-frame MediaPipe hand tracking; call :meth:`detect` on the frames in order.
+
+    After each :meth:`detect`, :attr:`frame_reasons` says why a hand is missing in that frame, and
+    :attr:`counts` adds up what was run (``palm_searches``: palm-detector calls; ``tracked``: hands
+    found again by the landmark model alone; ``lost``: tracked hands not found again).
 
     Raises:
         ImportError: with :data:`INSTALL_HINT` when mediapipe is not installed.
@@ -152,87 +361,72 @@ class MediaPipeHandDetector:
     name = "mediapipe"
 
     def __init__(self, config: MediaPipeConfig = MediaPipeConfig()):
-        try:
-            import mediapipe as mp  # lazy: optional dependency, heavy import
-        except ImportError as exc:
-            raise ImportError(f"{INSTALL_HINT} ({exc})") from None
         self.config = config
-        self.version = getattr(mp, "__version__", "unknown")
-        hands = mp.solutions.hands
-        common = dict(static_image_mode=True, model_complexity=config.model_complexity,
-                      min_detection_confidence=config.min_detection_confidence)
-        self._whole = hands.Hands(max_num_hands=config.max_num_hands, **common)
-        self._crop = hands.Hands(max_num_hands=1, **common)
-        self._last_box: list[Optional[np.ndarray]] = [None, None]
-        self._since_search = 0
-        self.counts = {"crop_hits": 0, "whole_searches": 0, "tile_searches": 0}
+        self.graphs = MediaPipeGraphs(config.model_complexity, config.min_detection_confidence,
+                                      config.min_tracking_confidence)
+        self.version = self.graphs.version
+        self.counts = {"tracked": 0, "lost": 0, "duplicates": 0, "palm_searches": 0, "found_by_search": 0}
+        self.frame_reasons: list[str] = []
+        self.reset()
 
     def close(self) -> None:
-        self._whole.close()
-        self._crop.close()
+        self.graphs.close()
 
     def reset(self) -> None:
         """Forget the tracked hands (a new sequence, or after an unreadable frame)."""
-        self._last_box = [None, None]
+        self._roi: list[Optional[np.ndarray]] = [None, None]  # square to look in, per real hand
+        self._motion: list[np.ndarray] = [np.zeros(2), np.zeros(2)]  # centre displacement per frame
+        self._since_search = self.config.lost_search_every  # search on the first frame
 
-    # ------------------------------------------------------------------ one image region
-    def _run(self, graph: Any, image_bgr: np.ndarray, transform: np.ndarray) -> list[Detection]:
-        """Detections in ``image_bgr`` mapped back through ``transform`` (2x3: region px -> image px)."""
-        import cv2
+    def _predicted(self, hand: int) -> np.ndarray:
+        roi = self._roi[hand].copy()
+        if self.config.predict_motion:
+            roi[:2] += self._motion[hand]
+        return roi
 
+    def _palm_search(self, image_bgr: np.ndarray, box: Optional[np.ndarray]) -> list[tuple[np.ndarray, float]]:
+        self.counts["palm_searches"] += 1
+        return self.graphs.palms(image_bgr, box)
+
+    def _tiles(self, width: int, height: int) -> list[np.ndarray]:
+        n, overlap = self.config.search_tiles, self.config.tile_overlap
+        tile_w, tile_h = width / (n - (n - 1) * overlap), height / (n - (n - 1) * overlap)
+        return [np.array([c * tile_w * (1 - overlap), r * tile_h * (1 - overlap),
+                          c * tile_w * (1 - overlap) + tile_w, r * tile_h * (1 - overlap) + tile_h])
+                for r in range(n) for c in range(n)]
+
+    def _search(self, image_bgr: np.ndarray, found: dict[int, Hand], lost: list[int]) -> None:
+        """Palm detector, nearest first (around hands just lost, whole image, tiles), until
+        ``max_num_hands`` are found or the search is done; adds the hands to ``found``."""
         height, width = image_bgr.shape[:2]
-        result = graph.process(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2RGB))
-        if not result.multi_hand_landmarks:
-            return []
-        found = []
-        for landmarks, handedness in zip(result.multi_hand_landmarks, result.multi_handedness):
-            local = np.array([(p.x * width - 0.5, p.y * height - 0.5) for p in landmarks.landmark], dtype=np.float64)
-            points = local @ transform[:, :2].T + transform[:, 2]
-            label = handedness.classification[0]
-            found.append(Detection(points, real_hand(label.label, self.config.camera_mirrored), float(label.score)))
-        return found
-
-    def _region(self, graph: Any, image_bgr: np.ndarray, x0: float, y0: float, side_x: float, side_y: float,
-                out_w: int, out_h: int) -> list[Detection]:
-        """Search a region resampled to ``out_w`` x ``out_h``.
-
-        ``(x0, y0)`` is the region's top-left corner in *edge* coordinates (0 = left edge of the
-        image, i.e. pixel centre + 0.5), ``side_x`` x ``side_y`` its size in image pixels.
-        """
-        import cv2
-
-        forward = region_transform(x0, y0, side_x, side_y, out_w, out_h)
-        crop = cv2.warpAffine(image_bgr, forward, (out_w, out_h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        inverse = cv2.invertAffineTransform(forward)
-        return self._run(graph, crop, inverse)
-
-    def _crop_search(self, image_bgr: np.ndarray, box: np.ndarray) -> list[Detection]:
-        centre = (box[:2] + box[2:]) / 2
-        side = max(self.config.min_crop_px, self.config.crop_margin * float((box[2:] - box[:2]).max()))
-        x0, y0 = centre - side / 2 + 0.5
-        size = self.config.crop_size_px
-        return self._region(self._crop, image_bgr, x0, y0, side, side, size, size)
-
-    def _tile_search(self, image_bgr: np.ndarray) -> list[Detection]:
-        n = self.config.search_tiles
-        height, width = image_bgr.shape[:2]
-        tile_w = width / (n - (n - 1) * self.config.tile_overlap)
-        tile_h = height / (n - (n - 1) * self.config.tile_overlap)
-        found = []
-        for row in range(n):
-            for col in range(n):
-                x0 = col * tile_w * (1 - self.config.tile_overlap)
-                y0 = row * tile_h * (1 - self.config.tile_overlap)
-                scale = max(1.0, self.config.crop_size_px / max(tile_w, tile_h))
-                hits = self._region(self._whole, image_bgr, x0, y0, tile_w, tile_h,
-                                    int(round(tile_w * scale)), int(round(tile_h * scale)))
-                # a hand cut by an inner tile border is found better (whole) in the neighbouring tile
-                border = 0.02 * max(tile_w, tile_h)
-                low = np.array([x0 + border if col > 0 else -np.inf, y0 + border if row > 0 else -np.inf])
-                high = np.array([x0 + tile_w - border if col < n - 1 else np.inf,
-                                 y0 + tile_h - border if row < n - 1 else np.inf])
-                found += [d for d in hits if (d.points >= low - 0.5).all() and (d.points <= high - 0.5).all()]
-        return found
+        stages: list[tuple[Optional[int], Optional[np.ndarray]]] = []
+        if self.config.lost_crop_margin > 0:
+            for hand in lost:
+                roi = self._predicted(hand)
+                half = self.config.lost_crop_margin * max(roi[2], roi[3]) / 2
+                stages.append((hand, np.array([roi[0] - half, roi[1] - half, roi[0] + half, roi[1] + half])))
+        stages.append((None, None))
+        if self.config.search_tiles > 1:
+            stages += [(None, tile) for tile in self._tiles(width, height)]
+        for slot_hint, box in stages:
+            if len(found) >= self.config.max_num_hands:
+                return
+            if slot_hint is not None and slot_hint in found:
+                continue
+            for roi, _ in self._palm_search(image_bgr, box):
+                if len(found) >= self.config.max_num_hands:
+                    return
+                if any(roi_iou(roi, other.roi) > self.config.duplicate_iou for other in found.values()):
+                    continue  # a hand already found
+                hand = self.graphs.landmarks(image_bgr, roi, self.config.camera_mirrored)
+                if hand is None or any(roi_iou(hand.roi, o.roi) > self.config.duplicate_iou for o in found.values()):
+                    continue
+                # identity: continuity for a hand found where one was just lost, else the label
+                slot = slot_hint if slot_hint is not None else hand.label
+                if slot in found:
+                    slot = 1 - slot
+                found[slot] = hand
+                self.counts["found_by_search"] += 1
 
     # ------------------------------------------------------------------ one frame
     def detect(self, image_bgr: np.ndarray) -> np.ndarray:
@@ -247,51 +441,57 @@ class MediaPipeHandDetector:
         """
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise ValueError(f"image must be (H, W, 3) uint8 BGR, got {image_bgr.shape} {image_bgr.dtype}")
-        found: dict[int, Detection] = {}
-        if self.config.track_crops:
-            for hand, box in enumerate(self._last_box):
-                if box is None:
-                    continue
-                candidates = self._crop_search(image_bgr, box)
-                if candidates:
-                    centre = (box[:2] + box[2:]) / 2
-                    best = min(candidates, key=lambda d: np.linalg.norm(d.points.mean(axis=0) - centre))
-                    found[hand] = Detection(best.points, hand, best.score)  # identity from tracking
-                    self.counts["crop_hits"] += 1
+        why: dict[int, str] = {}
+        found: dict[int, Hand] = {}
+        lost: list[int] = []
+        for hand in (LEFT, RIGHT):
+            if self._roi[hand] is None:
+                continue
+            tracked = self.graphs.landmarks(image_bgr, self._predicted(hand), self.config.camera_mirrored)
+            if tracked is None:
+                lost.append(hand)
+                self.counts["lost"] += 1
+                why[hand] = "lost by the tracker (landmark model: no hand in the predicted square)"
+            else:
+                found[hand] = tracked  # identity from tracking, not from the label
+                self.counts["tracked"] += 1
+        if len(found) == 2 and roi_iou(found[LEFT].roi, found[RIGHT].roi) > self.config.duplicate_iou:
+            drop = LEFT if found[LEFT].score < found[RIGHT].score else RIGHT  # both squares on one hand
+            del found[drop]
+            lost.append(drop)
+            self.counts["duplicates"] += 1
+            why[drop] = f"its square had moved onto the {HAND_NAMES[1 - drop]} hand"
         self._since_search += 1
-        due = not found or self._since_search >= self.config.lost_search_every
-        if len(found) < self.config.max_num_hands and due:
-            self._since_search = 0
-            self.counts["whole_searches"] += 1
-            candidates = self._run(self._whole, image_bgr, np.array([[1.0, 0, 0], [0, 1.0, 0]]))
-            self._assign(found, candidates)
-            if len(found) < self.config.max_num_hands and self.config.search_tiles > 1:
-                self.counts["tile_searches"] += 1
-                self._assign(found, self._tile_search(image_bgr))
+        searched = ""
+        if len(found) < self.config.max_num_hands:
+            if lost or self._since_search >= self.config.lost_search_every:
+                self._since_search = 0
+                self._search(image_bgr, found, lost)
+                searched = "and the palm detector found none"
+            else:
+                searched = f"(palm detector run every {self.config.lost_search_every} frames while a hand is missing)"
         out = np.full((2, NUM_KEYPOINTS, 3), np.nan, dtype=np.float32)
         out[..., 2] = 0.0
+        self.frame_reasons = []
         for hand in (LEFT, RIGHT):
             detection = found.get(hand)
-            self._last_box[hand] = detection.box() if detection is not None else None
-            if detection is not None:
-                out[hand, :, :2] = detection.points
-                out[hand, :, 2] = detection.score
-        return out
-
-    @staticmethod
-    def _assign(found: dict[int, Detection], candidates: list[Detection]) -> None:
-        """Add new hands from a search: skip ones overlapping a hand already found; a second hand
-        with the same label goes into the free slot (tracking.py settles identities over time)."""
-        for candidate in sorted(candidates, key=lambda d: -d.score):
-            if len(found) == 2:
-                return
-            if any(_overlap(candidate.box(), other.box()) > 0.3 for other in found.values()):
+            if detection is None:
+                if self.config.max_num_hands == 2 or not found:
+                    self.frame_reasons.append(f"{HAND_NAMES[hand]}: not detected, "
+                                              f"{why.get(hand, 'not tracked')} {searched}".rstrip())
+                self._roi[hand] = None
+                self._motion[hand] = np.zeros(2)
                 continue
-            slot = candidate.hand if candidate.hand not in found else 1 - candidate.hand
-            found[slot] = Detection(candidate.points, slot, candidate.score)
+            previous = self._roi[hand]
+            self._motion[hand] = detection.roi[:2] - previous[:2] if previous is not None else np.zeros(2)
+            self._roi[hand] = detection.roi
+            out[hand, :, :2] = detection.points
+            out[hand, :, 2] = detection.score
+        return out
 
     def settings(self) -> dict[str, Any]:
         from handtraj.tensorpipe.config import to_mapping
 
-        return {"mediapipe_version": self.version, "api": "mediapipe.solutions.hands (models in the wheel)",
+        return {"mediapipe_version": self.version,
+                "api": "MediaPipe's PalmDetectionCpu and HandLandmarkCpu graphs (models in the wheel), tracked here",
                 **to_mapping(self.config)}
