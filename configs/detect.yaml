@@ -32,7 +32,7 @@ mediapipe:                  # tracked as MediaPipe's video mode does (tensorpipe
   camera_mirrored: false    # MediaPipe assumes selfie (mirrored) images; the Kinect as recorded is not
   max_num_hands: 2
   predict_motion: true      # move each tracked square by the hand's last displacement
-  duplicate_iou: 0.5        # two squares overlapping more than this are one hand
+  duplicate_overlap: 0.5    # two hands whose keypoint boxes overlap more (of the smaller) are one
   lost_crop_margin: 2.0     # a hand just lost: palm detector on a square this many times its last square
   search_tiles: 2           # a missing hand not found in the whole image: n x n overlapping tiles
   tile_overlap: 0.3

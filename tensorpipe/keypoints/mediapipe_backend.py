@@ -14,7 +14,8 @@ counted and the search for a lost hand can look closer:
    palm, turned upright), moved by the hand's last displacement (``predict_motion``). The model
    resamples that square from the full-resolution image to 224x224, so a 60 px hand is enlarged
    about 3.7 times; the palm detector is not run;
-2. two tracked squares on one hand (``duplicate_iou``) keep the higher-scoring one;
+2. two tracked hands that are one (keypoint boxes overlapping, ``duplicate_overlap``) keep the
+   higher-scoring one;
 3. only when a hand is missing does the palm detector run: first on a square around where a hand
    was just lost (``lost_crop_margin`` times its last square, so the palm detector's 192x192 input
    sees it large), then on the whole image, then on ``search_tiles`` x ``search_tiles``
@@ -77,8 +78,8 @@ class MediaPipeConfig:
             assumption); False for a camera that shows the scene as it is.
         max_num_hands: hands tracked at once (1 or 2).
         predict_motion: move each tracked square by the hand's displacement over the last frame.
-        duplicate_iou: two hands whose squares overlap more than this (intersection over union)
-            are one hand.
+        duplicate_overlap: two hands whose keypoint boxes overlap by more than this fraction of the
+            smaller box are one hand.
         lost_crop_margin: palm search around a hand just lost: a square this many times its last
             tracked square; 0 = no such search.
         search_tiles: a missing hand not found in the whole image: palm search on an n x n grid of
@@ -95,7 +96,7 @@ class MediaPipeConfig:
     camera_mirrored: bool = False
     max_num_hands: int = 2
     predict_motion: bool = True
-    duplicate_iou: float = 0.5
+    duplicate_overlap: float = 0.5
     lost_crop_margin: float = 2.0
     search_tiles: int = 2
     tile_overlap: float = 0.3
@@ -107,7 +108,7 @@ class MediaPipeConfig:
         require(0 < self.min_detection_confidence <= 1, "min_detection_confidence must be in (0, 1]")
         require(0 < self.min_tracking_confidence <= 1, "min_tracking_confidence must be in (0, 1]")
         require(self.max_num_hands in (1, 2), "max_num_hands must be 1 or 2")
-        require(0 < self.duplicate_iou <= 1, "duplicate_iou must be in (0, 1]")
+        require(0 < self.duplicate_overlap <= 1, "duplicate_overlap must be in (0, 1]")
         require(self.lost_crop_margin == 0 or self.lost_crop_margin >= 1, "lost_crop_margin must be 0 or >= 1")
         require(self.search_tiles >= 1, "search_tiles must be >= 1")
         require(0 <= self.tile_overlap < 1, "tile_overlap must be in [0, 1)")
@@ -132,8 +133,6 @@ def quiet_native_logs() -> None:
     """Ask glog / TensorFlow not to print INFO and WARNING lines; must run before mediapipe loads."""
     os.environ.setdefault("GLOG_minloglevel", "2")
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    # protobuf's deprecation warning, raised inside mediapipe each time results are read
-    warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype\(\) is deprecated")
 
 
 @contextmanager
@@ -182,16 +181,13 @@ def roi_box(roi: np.ndarray) -> np.ndarray:
     return np.concatenate([np.array([cx, cy]) - half, np.array([cx, cy]) + half])
 
 
-def box_iou(a: np.ndarray, b: np.ndarray) -> float:
-    """Intersection over union of two ``(x0, y0, x1, y1)`` boxes."""
+def overlap(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection of two ``(x0, y0, x1, y1)`` boxes over the smaller one's area (1: one inside
+    the other). Not IoU: a hand found again from a palm cut by a tile border has a smaller box
+    inside the whole hand's."""
     inter = float(np.clip(np.minimum(a[2:], b[2:]) - np.maximum(a[:2], b[:2]), 0, None).prod())
-    union = float(np.prod(a[2:] - a[:2]) + np.prod(b[2:] - b[:2])) - inter
-    return inter / union if union > 0 else 0.0
-
-
-def roi_iou(a: np.ndarray, b: np.ndarray) -> float:
-    """Overlap of two squares (axis-aligned, as MediaPipe's own association of hand squares)."""
-    return box_iou(roi_box(a), roi_box(b))
+    smaller = min(float(np.prod(a[2:] - a[:2])), float(np.prod(b[2:] - b[:2])))
+    return inter / smaller if smaller > 0 else 0.0
 
 
 @dataclass
@@ -203,6 +199,15 @@ class Hand:
     label: int
     score: float
     roi: np.ndarray
+
+    def box(self) -> np.ndarray:
+        """``(x0, y0, x1, y1)`` around the keypoints."""
+        return np.concatenate([self.points.min(axis=0), self.points.max(axis=0)])
+
+    def holds(self, xy: np.ndarray) -> bool:
+        """Whether the point ``xy`` (edge coordinates) lies inside the keypoint box."""
+        box = self.box() + 0.5
+        return bool((xy >= box[:2]).all() and (xy <= box[2:]).all())
 
 
 # ---------------------------------------------------------------------- the two MediaPipe graphs
@@ -281,7 +286,9 @@ class MediaPipeGraphs:
 
     def _process(self, which: str, inputs: dict) -> Any:
         self.calls[which] += 1
-        return (self._landmark if which == "landmark" else self._palm).process(inputs)
+        with warnings.catch_warnings():  # protobuf's deprecation warning, raised as results are read
+            warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype\(\) is deprecated")
+            return (self._landmark if which == "landmark" else self._palm).process(inputs)
 
     @staticmethod
     def _cut(image_bgr: np.ndarray, box: np.ndarray) -> Optional[tuple[np.ndarray, int, int]]:
@@ -416,10 +423,11 @@ class MediaPipeHandDetector:
             for roi, _ in self._palm_search(image_bgr, box):
                 if len(found) >= self.config.max_num_hands:
                     return
-                if any(roi_iou(roi, other.roi) > self.config.duplicate_iou for other in found.values()):
-                    continue  # a hand already found
+                if any(other.holds(roi[:2]) for other in found.values()):
+                    continue  # the palm of a hand already found
                 hand = self.graphs.landmarks(image_bgr, roi, self.config.camera_mirrored)
-                if hand is None or any(roi_iou(hand.roi, o.roi) > self.config.duplicate_iou for o in found.values()):
+                limit = self.config.duplicate_overlap
+                if hand is None or any(overlap(hand.box(), other.box()) > limit for other in found.values()):
                     continue
                 # identity: continuity for a hand found where one was just lost, else the label
                 slot = slot_hint if slot_hint is not None else hand.label
@@ -455,7 +463,7 @@ class MediaPipeHandDetector:
             else:
                 found[hand] = tracked  # identity from tracking, not from the label
                 self.counts["tracked"] += 1
-        if len(found) == 2 and roi_iou(found[LEFT].roi, found[RIGHT].roi) > self.config.duplicate_iou:
+        if len(found) == 2 and overlap(found[LEFT].box(), found[RIGHT].box()) > self.config.duplicate_overlap:
             drop = LEFT if found[LEFT].score < found[RIGHT].score else RIGHT  # both squares on one hand
             del found[drop]
             lost.append(drop)

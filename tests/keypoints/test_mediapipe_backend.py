@@ -1,4 +1,5 @@
-"""MediaPipe backend on drawn hands (no freely licensed hand photo ships with our dependencies).
+"""MediaPipe backend on drawn hands (no annotated real hand photo ships with a registry package we
+could find: see docs/benchmarks.md, MediaPipe detector).
 
 The drawing (tensorpipe/keypoints/render.py) shows the back of the hand (nails visible) with the
 thumb towards the image's left: the person's right hand for a camera that is not mirrored.
@@ -65,12 +66,54 @@ def test_mirrored_drawing_is_the_left_hand(detector):
     assert np.median(np.linalg.norm(hands[LEFT, :, :2] - truth, axis=1)) < 0.06 * 170
 
 
+def two_hands(frame: int, size: float = 90.0, left: bool = True, right: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """A frame of two drawn hands moving towards each other (left hand drawn mirrored)."""
+    hands = []
+    if left:
+        hands.append({"centre": (150 + 4 * frame, 220), "size": size, "flip": True})
+    if right:
+        hands.append({"centre": (360 - 4 * frame, 230), "size": size})
+    image, truth = render_hand(hands=hands, seed=frame)
+    return image, truth
+
+
+def test_tracking_runs_the_palm_detector_only_when_a_hand_is_missing(detector):
+    detector.reset()
+    calls = dict(detector.graphs.calls)
+    for frame in range(5):
+        image, truth = two_hands(frame)
+        hands = detector.detect(image)
+        assert np.isfinite(hands[..., 0]).all(), f"frame {frame}: {detector.frame_reasons}"
+        for h, t in zip((LEFT, RIGHT), truth):
+            assert np.median(np.linalg.norm(hands[h, :, :2] - t, axis=1)) < 0.06 * 90
+        assert detector.frame_reasons == []
+    assert detector.graphs.calls["palm"] - calls["palm"] == 1  # the first frame only
+    assert detector.graphs.calls["landmark"] - calls["landmark"] == 2 + 2 * 4  # palms found, then tracking
+    # the right hand leaves: lost at once -> palm search (near it, whole image, 4 tiles)
+    palm = detector.graphs.calls["palm"]
+    image, _ = two_hands(5, right=False)
+    hands = detector.detect(image)
+    assert np.isfinite(hands[LEFT, :, 0]).all() and np.isnan(hands[RIGHT, :, 0]).all()
+    assert detector.graphs.calls["palm"] - palm == 1 + 1 + 4
+    assert detector.frame_reasons == ["right: not detected, lost by the tracker (landmark model: no hand in "
+                                      "the predicted square) and the palm detector found none"]
+    # still missing: searched every lost_search_every (2) frames, the left hand stays tracked
+    palm = detector.graphs.calls["palm"]
+    image, _ = two_hands(6, right=False)
+    detector.detect(image)
+    assert detector.graphs.calls["palm"] == palm and "every 2 frames" in detector.frame_reasons[0]
+    image, _ = two_hands(7)
+    hands = detector.detect(image)
+    assert np.isfinite(hands[..., 0]).all()  # back, found by the search, in its own slot
+    assert detector.graphs.calls["palm"] > palm
+
+
 def test_crop_tracking_follows_a_small_hand(detector):
-    # a 70 px hand (about 1.2 m away in the 512x424 frame) moving across the image
-    # (at this size MediaPipe's handedness is a guess; what matters here is that the tracked crop
+    # a 70 px hand (about 1 m away in the 512x424 frame) moving across the image
+    # (at this size MediaPipe's handedness is a guess; what matters here is that the tracker
     # keeps finding the hand and keeps its identity)
     detector.reset()
-    hits_before = detector.counts["crop_hits"]
+    tracked_before, palm_before = detector.counts["tracked"], detector.graphs.calls["palm"]
     errors, slots = [], []
     for i in range(4):
         image, (truth,) = render_hand(hands=[{"centre": (180 + 25 * i, 240), "size": 70}], seed=10 + i)
@@ -81,25 +124,49 @@ def test_crop_tracking_follows_a_small_hand(detector):
         errors.append(np.median(np.linalg.norm(hands[found[0], :, :2] - truth, axis=1)))
     assert max(errors) < 0.1 * 70
     assert len(set(slots)) == 1
-    assert detector.counts["crop_hits"] - hits_before == 3  # frames after the first: found in the tracked crop
+    assert detector.counts["tracked"] - tracked_before == 3  # frames after the first: the landmark model alone
+    # the other hand is missing all along: searched for on the first frame and every 2nd after
+    assert detector.graphs.calls["palm"] - palm_before <= 3 * 6
 
 
-def test_no_hand_gives_nan(detector):
+def test_native_chatter_goes_to_the_log_not_the_terminal():
+    """TFLite, absl and glog print to file descriptor 2 from C++; none of it may reach the user's
+    terminal. A fresh interpreter, so that the import-time lines are seen too."""
+    pytest.importorskip("mediapipe")
+    import subprocess
+    import sys
+
+    code = ("import logging, numpy as np\n"
+            "logging.basicConfig(level=logging.DEBUG, format='LOG %(name)s %(message)s', "
+            "stream=__import__('sys').stdout)\n"
+            "from handtraj.tensorpipe.keypoints.mediapipe_backend import MediaPipeHandDetector\n"
+            "d = MediaPipeHandDetector()\n"
+            "d.detect(np.full((424, 512, 3), 90, np.uint8))\n"
+            "d.close()\n")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stderr == ""
+    assert "XNNPACK" in run.stdout  # it was said, to the log
+
+
+def test_no_hand_gives_nan_and_a_reason_per_hand(detector):
     detector.reset()
     hands = detector.detect(np.full((424, 512, 3), 100, np.uint8))
     assert np.isnan(hands[..., :2]).all() and (hands[..., 2] == 0).all()
+    assert [r.split(":")[0] for r in detector.frame_reasons] == ["left", "right"]
+    assert all("palm detector found none" in r for r in detector.frame_reasons)
 
 
 @pytest.mark.parametrize("seed, size", [(1, 42), (6, 36)])
 def test_thesis_whole_frame_mediapipe_misses_small_hands(seed, size):
     """The thesis found MediaPipe missing hands at working distance: its palm detector sees the
     frame shrunk to 192x192. A 36-42 px hand in 512x424 (about 1.6-1.9 m away) is not found by plain
-    whole-frame MediaPipe; the backend's tiled search (and then crop tracking) finds it."""
+    whole-frame MediaPipe; the backend's tiled search (and then tracking) finds it."""
     pytest.importorskip("mediapipe")
     from handtraj.tensorpipe.keypoints.mediapipe_backend import MediaPipeHandDetector
 
     image, (truth,) = render_hand(hands=[{"centre": (150 + 30 * seed, 250), "size": size}], seed=seed)
-    plain = MediaPipeHandDetector(MediaPipeConfig(track_crops=False, search_tiles=1))
+    plain = MediaPipeHandDetector(MediaPipeConfig(search_tiles=1))
     ours = MediaPipeHandDetector(MediaPipeConfig())
     try:
         assert np.isnan(plain.detect(image)[..., 0]).all()
@@ -110,23 +177,3 @@ def test_thesis_whole_frame_mediapipe_misses_small_hands(seed, size):
     found = [h for h in (LEFT, RIGHT) if np.isfinite(hands[h, :, 0]).all()]
     assert len(found) == 1  # one hand, not a second copy from an overlapping tile
     assert np.median(np.linalg.norm(hands[found[0], :, :2] - truth, axis=1)) < 0.1 * size
-
-
-def test_region_transform_maps_edges_to_edges_and_matches_warp_affine():
-    import cv2
-
-    from handtraj.tensorpipe.keypoints.mediapipe_backend import region_transform
-
-    forward = region_transform(100.0, 50.0, 64.0, 32.0, 256, 128)
-    left_top_edge = np.array([100.0 - 0.5, 50.0 - 0.5, 1.0])  # pixel-centre coordinates of the corner
-    np.testing.assert_allclose(forward @ left_top_edge, (-0.5, -0.5))
-    right_bottom_edge = np.array([164.0 - 0.5, 82.0 - 0.5, 1.0])
-    np.testing.assert_allclose(forward @ right_bottom_edge, (255.5, 127.5))
-    # warpAffine of a linear ramp is exact: crop pixel c' holds the image value at inverse(c')
-    cols, rows = np.meshgrid(np.arange(320, dtype=np.float32), np.arange(240, dtype=np.float32))
-    crop_x = cv2.warpAffine(cols, forward, (256, 128), flags=cv2.INTER_LINEAR)
-    crop_y = cv2.warpAffine(rows, forward, (256, 128), flags=cv2.INTER_LINEAR)
-    inverse = cv2.invertAffineTransform(forward)
-    for u, v in [(0, 0), (37, 90), (255, 127)]:
-        expected = inverse @ np.array([u, v, 1.0])
-        np.testing.assert_allclose((crop_x[v, u], crop_y[v, u]), expected, atol=0.02)
