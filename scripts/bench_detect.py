@@ -1,128 +1,315 @@
-"""MediaPipe backend: detection rate against hand size, and frames/s, on 512x424 frames.
+"""MediaPipe backend against raw MediaPipe, in one run: frames/s and keypoint error on real photos.
 
-Frames are drawn hands (tensorpipe/keypoints/render.py: exact keypoints, random position, angle,
-skin tone and background) in 512x424 images, as the registered Kinect v2 frame. A hand counts as
-detected when it is found with a median keypoint error below 10 % of its size. Compared in the
-same run:
+Images: the four real hand photos in ``tests/keypoints/data/real_hands`` (from Debian's opencv-doc;
+see the README there). They have no annotations, so the reference keypoints are plain MediaPipe's
+(``mediapipe.solutions.hands``, static images) on each full-size photo, carried through every
+transform below with the same affine map. Errors are in pixels of the image the detector saw.
 
-- ``plain``: MediaPipe Hands on the whole frame, every frame on its own (the reference);
-- ``tiles``: plain, plus the 2x2 tile search when the whole frame finds nothing (a lost hand);
-- ``tracked``: the backend as configured, over short sequences of a moving hand (crop tracking).
+- ``large``: each photo turned (+-40 deg), mirrored half of the time (the other hand), into a
+  256x256 picture where the hand spans 150-200 px;
+- ``shrunk``: the same, the hand 55-90 px wide in a 512x424 frame (working distance in the
+  registered Kinect frame); ``large err. at that scale`` is the large-size error times the shrink;
+- ``sessions``: two hands (two photos, one mirrored) drifting and turning over 512x424 frames, and
+  the same scene at 1920x1080 (the colour stream, 3.75 times larger).
 
-Handedness (in brackets) is scored against the drawing; a small drawn hand shows no nails, so
-MediaPipe cannot tell its back from its palm and the handedness of small sizes says little about
-real hands (the consistency pass and the tracker keep identities by position instead).
+Detectors, each on the same frames:
 
-Usage: ``python scripts/bench_detect.py [--trials 12] [--sizes 30,40,...] [--frames 12]``
+- ``raw static``: ``mediapipe.solutions.hands.Hands(static_image_mode=True, max_num_hands=2)``, called
+  plainly per image (the reference);
+- ``raw video``: the same with ``static_image_mode=False`` (MediaPipe's own tracking);
+- ``raw tasks``: ``HandLandmarker`` in VIDEO mode, its ``.task`` bundle zipped here from the
+  wheel's two models (the wheel ships no bundle);
+- ``ours``: ``tensorpipe detect``'s backend (configs/detect.yaml defaults). On single photos:
+  ``ours, 1st look`` (palm search, nothing tracked) and ``ours, tracked`` (the same photo again: the
+  landmark model on the square from the first look's landmarks, what a still hand gets in a video).
+
+A hand counts as found when a detector returns one whose keypoint box overlaps the reference's by
+more than half of the smaller box; errors are over found hands (mean of the 21 points).
+
+Usage: ``python scripts/bench_detect.py [--per-photo 30] [--frames 60] [--write-docs]``
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import tempfile
 import time
+import zipfile
+from pathlib import Path
 
 import numpy as np
-from handtraj.tensorpipe.machine import describe_machine
+
+REPO = Path(__file__).resolve().parents[1]
+PHOTOS = REPO / "tests" / "keypoints" / "data" / "real_hands"
+DOCS = REPO / "docs" / "benchmarks.md"
+BEGIN, END = "<!-- detect:begin -->", "<!-- detect:end -->"
 
 
+# ---------------------------------------------------------------------- raw MediaPipe
+class RawSolutions:
+    """``mediapipe.solutions.hands`` called plainly: BGR in, ``(2, 21, 2)`` pixels out (slot = order)."""
+
+    def __init__(self, static: bool):
+        import mediapipe as mp
+
+        self.name = "raw static" if static else "raw video"
+        self._hands = mp.solutions.hands.Hands(static_image_mode=static, max_num_hands=2)
+
+    def reset(self) -> None:
+        pass
+
+    def detect(self, image_bgr: np.ndarray) -> np.ndarray:
+        import cv2
+
+        height, width = image_bgr.shape[:2]
+        result = self._hands.process(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2RGB))
+        out = np.full((2, 21, 2), np.nan)
+        for slot, hand in enumerate((result.multi_hand_landmarks or [])[:2]):
+            out[slot] = [(p.x * width - 0.5, p.y * height - 0.5) for p in hand.landmark]
+        return out
 
 
-def scene(rng: np.random.Generator, size: float, centre=None, angle=None, seed=0, flip=None):
-    from handtraj.tensorpipe.keypoints.render import render_hand
+class RawTasks:
+    """``HandLandmarker`` (Tasks API, VIDEO mode) with a bundle zipped from the wheel's models."""
 
-    margin = size * 0.7
+    name = "raw tasks"
+
+    def __init__(self, folder: Path):
+        import mediapipe as mp
+        from mediapipe.tasks.python import BaseOptions, vision
+
+        modules = Path(mp.__file__).parent / "modules"
+        bundle = folder / "hand_landmarker.task"
+        with zipfile.ZipFile(bundle, "w") as archive:
+            archive.write(modules / "palm_detection" / "palm_detection_full.tflite", "hand_detector.tflite")
+            archive.write(modules / "hand_landmark" / "hand_landmark_full.tflite", "hand_landmarks_detector.tflite")
+        options = vision.HandLandmarkerOptions(base_options=BaseOptions(model_asset_path=str(bundle)),
+                                               running_mode=vision.RunningMode.VIDEO, num_hands=2)
+        self._mp = mp
+        self._task = vision.HandLandmarker.create_from_options(options)
+        self._time_ms = 0
+
+    def reset(self) -> None:
+        pass
+
+    def detect(self, image_bgr: np.ndarray) -> np.ndarray:
+        import cv2
+
+        height, width = image_bgr.shape[:2]
+        rgb = np.ascontiguousarray(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2RGB))
+        self._time_ms += 33
+        result = self._task.detect_for_video(self._mp.Image(image_format=self._mp.ImageFormat.SRGB, data=rgb),
+                                             self._time_ms)
+        out = np.full((2, 21, 2), np.nan)
+        for slot, hand in enumerate(result.hand_landmarks[:2]):
+            out[slot] = [(p.x * width - 0.5, p.y * height - 0.5) for p in hand]
+        return out
+
+
+class Ours:
+    def __init__(self):
+        from handtraj.tensorpipe.keypoints.detect import load_detect_config
+        from handtraj.tensorpipe.keypoints.mediapipe_backend import MediaPipeHandDetector
+
+        self.name = "ours"
+        self.detector = MediaPipeHandDetector(load_detect_config().mediapipe)
+
+    def reset(self) -> None:
+        self.detector.reset()
+
+    def detect(self, image_bgr: np.ndarray) -> np.ndarray:
+        return self.detector.detect(image_bgr)[..., :2].astype(np.float64)
+
+
+# ---------------------------------------------------------------------- real photos, transformed
+def load_photos(raw: RawSolutions) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """``(name, image, reference (21, 2))`` for every photo plain MediaPipe finds a hand in."""
+    import cv2
+
+    photos = []
+    for path in sorted(PHOTOS.glob("*.jpg")):
+        image = cv2.imread(str(path))
+        found = raw.detect(image)
+        if np.isfinite(found[0]).all():
+            photos.append((path.name, image, found[0]))
+        else:
+            print(f"  {path.name}: plain MediaPipe finds no hand, left out")
+    return photos
+
+
+def place(image: np.ndarray, reference: np.ndarray, rng: np.random.Generator, out_w: int, out_h: int,
+          hand_px: tuple[float, float], mirror: bool, centre=None, angle=None) -> tuple[np.ndarray, np.ndarray, float]:
+    """The photo turned, maybe mirrored and scaled so that the hand's larger keypoint-box side is
+    ``hand_px`` (uniform), on an ``out_w`` x ``out_h`` frame. Returns image, keypoints, scale."""
+    import cv2
+
+    size = float((reference.max(0) - reference.min(0)).max())
+    scale = rng.uniform(*hand_px) / size
+    angle = rng.uniform(-40, 40) if angle is None else angle
+    middle = (reference.min(0) + reference.max(0)) / 2
     if centre is None:
-        centre = (rng.uniform(margin, 512 - margin), rng.uniform(margin, 424 - margin * 0.6))
-    skin = tuple(int(c) for c in rng.uniform([70, 100, 150], [150, 175, 225]))
-    hand = {"centre": centre, "size": size, "angle": rng.uniform(-30, 30) if angle is None else angle,
-            "flip": bool(rng.integers(2)) if flip is None else flip}
-    image, (truth,) = render_hand(hands=[hand], seed=seed, skin_bgr=skin)
-    return image, truth, hand["flip"]
+        margin = 0.6 * scale * size
+        centre = (rng.uniform(margin, out_w - margin), rng.uniform(margin, out_h - margin))
+    matrix = cv2.getRotationMatrix2D((float(middle[0]), float(middle[1])), angle, scale)
+    if mirror:  # flip about the hand's middle first: the other hand
+        flip = np.array([[-1.0, 0, 2 * middle[0]], [0, 1.0, 0], [0, 0, 1.0]])
+        matrix = matrix @ flip
+    matrix[:, 2] += np.asarray(centre) - middle
+    # pixel centres map as points; INTER_AREA-like smoothing before a strong shrink
+    source = image
+    if scale < 0.5:
+        k = int(round(0.5 / scale)) | 1
+        source = cv2.GaussianBlur(image, (k, k), 0.35 * k)
+    out = cv2.warpAffine(source, matrix, (out_w, out_h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    points = reference @ matrix[:, :2].T + matrix[:, 2]
+    return out, points, scale
 
 
-def score(hands: np.ndarray, truth: np.ndarray, flip: bool, size: float) -> tuple[bool, bool]:
-    """(localised, right slot): found anywhere with median error < 10 % of size; in the true slot."""
+def match(found: np.ndarray, truth: np.ndarray) -> float | None:
+    """Mean keypoint error of the found hand that overlaps ``truth`` best; None if none does."""
+    from handtraj.tensorpipe.keypoints.mediapipe_backend import overlap
+
+    box = np.concatenate([truth.min(0), truth.max(0)])
     best = None
-    for slot in (0, 1):
-        if np.isfinite(hands[slot, :, 0]).all():
-            error = np.median(np.linalg.norm(hands[slot, :, :2] - truth, axis=1))
-            if error < 0.1 * size and (best is None or error < best[1]):
-                best = (slot, error)
-    if best is None:
-        return False, False
-    return True, best[0] == (0 if flip else 1)
+    for hand in found:
+        if not np.isfinite(hand).all():
+            continue
+        if overlap(np.concatenate([hand.min(0), hand.max(0)]), box) > 0.5:
+            error = float(np.linalg.norm(hand - truth, axis=1).mean())
+            best = error if best is None else min(best, error)
+    return best
 
 
+def summary(errors: list[float | None]) -> tuple[float, float, float]:
+    hits = [e for e in errors if e is not None]
+    found = 100.0 * len(hits) / max(len(errors), 1)
+    return found, float(np.mean(hits)) if hits else float("nan"), float(np.median(hits)) if hits else float("nan")
+
+
+# ---------------------------------------------------------------------- sessions of two moving hands
+def session_frames(photos, rng, frames: int, scale_up: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Two real hands (two photos, the second mirrored) drifting and turning; ``(image, truth (2, 21, 2))``."""
+    import cv2
+
+    (_, image_a, ref_a), (_, image_b, ref_b) = photos[0], photos[-1]
+    width, height = int(512 * scale_up), int(424 * scale_up)
+    out = []
+    size_a, size_b = (rng.uniform(60, 85) * scale_up for _ in range(2))
+    for f in range(frames):
+        t = f / max(frames - 1, 1)
+        centre_a = np.array([150 + 60 * t, 210 + 20 * np.sin(6 * t)]) * scale_up
+        centre_b = np.array([370 - 60 * t, 220 - 20 * np.sin(5 * t)]) * scale_up
+        left, truth_a, _ = place(image_a, ref_a, rng, width, height, (size_a, size_a), False, centre_a, 15 * np.sin(4 * t))
+        right, truth_b, _ = place(image_b, ref_b, rng, width, height, (size_b, size_b), True, centre_b, -15 * t)
+        # each hand on its half of the frame, split halfway between them
+        split = int(round((centre_a[0] + centre_b[0]) / 2))
+        frame = np.concatenate([left[:, :split], right[:, split:]], axis=1)
+        frame = cv2.GaussianBlur(frame, (3, 3), 0) if scale_up == 1 else frame
+        out.append((frame, np.stack([truth_a, truth_b])))
+    return out
+
+
+def run_session(detector, frames) -> tuple[float, float, float, float]:
+    """frames/s (after one warm-up frame), found %, mean and median error over both hands."""
+    detector.reset()
+    detector.detect(frames[0][0])
+    detector.reset()
+    errors = []
+    start = time.perf_counter()
+    results = [detector.detect(image) for image, _ in frames]
+    rate = len(frames) / (time.perf_counter() - start)
+    for found, (_, truth) in zip(results, frames):
+        errors += [match(found, truth[h]) for h in (0, 1)]
+    return (rate, *summary(errors))
+
+
+# ---------------------------------------------------------------------- main
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--trials", type=int, default=12, help="random single frames per size")
-    parser.add_argument("--frames", type=int, default=12, help="frames per tracked sequence")
-    parser.add_argument("--sizes", default="25,32,40,50,60,80,110,150,200", help="hand sizes, px (wrist to middle tip)")
+    parser.add_argument("--per-photo", type=int, default=30, help="transformed copies of each photo per size")
+    parser.add_argument("--frames", type=int, default=60, help="frames per two-hand session")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--write-docs", action="store_true", help="put the tables into docs/benchmarks.md")
     args = parser.parse_args()
-    sizes = [float(s) for s in args.sizes.split(",")]
 
-    import mediapipe
+    from handtraj.tensorpipe.keypoints.mediapipe_backend import import_mediapipe
+    from handtraj.tensorpipe.machine import describe_machine
 
-    from handtraj.tensorpipe.keypoints.mediapipe_backend import MediaPipeConfig, MediaPipeHandDetector
-
-    print(f"machine: {describe_machine()}; mediapipe {mediapipe.__version__}")
-    plain = MediaPipeHandDetector(MediaPipeConfig(track_crops=False, search_tiles=1))
-    tiles = MediaPipeHandDetector(MediaPipeConfig(track_crops=False, search_tiles=2))
-    tracked = MediaPipeHandDetector(MediaPipeConfig())
+    mp = import_mediapipe()
     rng = np.random.default_rng(args.seed)
+    lines = [f"`.venv/bin/python scripts/bench_detect.py --per-photo {args.per_photo} --frames {args.frames}`",
+             "", f"Machine: {describe_machine()}; load average before the run "
+             f"{' / '.join(f'{v:.1f}' for v in os.getloadavg())} (1/5/15 min); mediapipe {mp.__version__}."]
+    raw = RawSolutions(static=True)
+    photos = load_photos(raw)
+    print(f"{len(photos)} real photos: {', '.join(p[0] for p in photos)}")
+    ours = Ours()
 
-    print("\nDetection rate on 512x424 frames (found with median error < 10 % of size; handedness in brackets)")
-    print(f"{'size px':>8} {'plain':>14} {'tiles':>14} {'tracked seq':>14}")
-    for size in sizes:
-        rates = {"plain": [0, 0], "tiles": [0, 0], "tracked": [0, 0]}
-        for trial in range(args.trials):
-            image, truth, flip = scene(rng, size, seed=trial)
-            for name, det in (("plain", plain), ("tiles", tiles)):
-                det.reset()
-                found, slot = score(det.detect(image), truth, flip, size)
-                rates[name][0] += found
-                rates[name][1] += slot
-        frames = 0
-        for sequence in range(max(1, args.trials // 4)):
-            tracked.reset()
-            start = np.array([rng.uniform(size, 512 - size), rng.uniform(size, 424 - size * 0.6)])
-            velocity = rng.uniform(-4, 4, 2)
-            side = bool(rng.integers(2))  # one hand per sequence
-            for f in range(args.frames):
-                centre = np.clip(start + velocity * f, size * 0.7, [512 - size * 0.7, 424 - size * 0.5])
-                image, truth, flip = scene(rng, size, centre=tuple(centre), angle=0.0, seed=100 * sequence + f,
-                                           flip=side)
-                found, slot = score(tracked.detect(image), truth, flip, size)
-                rates["tracked"][0] += found
-                rates["tracked"][1] += slot
-                frames += 1
-        cells = []
-        for name, total in (("plain", args.trials), ("tiles", args.trials), ("tracked", frames)):
-            found, slot = rates[name]
-            cells.append(f"{100 * found / total:5.0f}% ({100 * slot / max(found, 1):3.0f}%)")
-        print(f"{size:8.0f} " + " ".join(f"{c:>14}" for c in cells))
+    # single photos, large and shrunk
+    rows = {}
+    for kind, out_w, out_h, hand_px in (("large", 256, 256, (150, 200)), ("shrunk", 512, 424, (55, 90))):
+        errors = {"raw static": [], "ours, 1st look": [], "ours, tracked": []}
+        scales = []
+        timing = {name: 0.0 for name in errors}
+        for _, image, reference in photos:
+            for copy in range(args.per_photo):
+                frame, truth, scale = place(image, reference, rng, out_w, out_h, hand_px, mirror=bool(copy % 2))
+                scales.append(scale)
+                start = time.perf_counter()
+                errors["raw static"].append(match(raw.detect(frame), truth))
+                timing["raw static"] += time.perf_counter() - start
+                ours.reset()
+                start = time.perf_counter()
+                errors["ours, 1st look"].append(match(ours.detect(frame), truth))
+                timing["ours, 1st look"] += time.perf_counter() - start
+                start = time.perf_counter()
+                errors["ours, tracked"].append(match(ours.detect(frame), truth))
+                timing["ours, tracked"] += time.perf_counter() - start
+        count = len(scales)
+        rows[kind] = {name: (*summary(e), count / timing[name]) for name, e in errors.items()}
+        rows[kind]["_count"] = count
+        rows[kind]["_scale"] = float(np.mean(scales))
+    lines += ["", "Real photos (4 photos x {} turned/mirrored copies per size; reference: plain MediaPipe on the "
+              "full-size photo):".format(args.per_photo), "",
+              "| size | detector | found | mean err. px | median err. px | images/s |", "|---|---|---|---|---|---|"]
+    for kind, label in (("large", "large (hand 150-200 px, 256x256)"), ("shrunk", "shrunk (hand 55-90 px, 512x424)")):
+        for name in ("raw static", "ours, 1st look", "ours, tracked"):
+            found, mean, median, rate = rows[kind][name]
+            lines.append(f"| {label} | {name} | {found:.1f}% | {mean:.2f} | {median:.2f} | {rate:.1f} |")
+    large_at_scale = {name: rows["large"][name][1] * rows["shrunk"]["_scale"] / rows["large"]["_scale"]
+                      for name in ("raw static", "ours, tracked")}
+    lines += ["", "Large-size error at the shrunk scale (x{:.3f}): raw static {:.2f} px, ours tracked {:.2f} px.".format(
+        rows["shrunk"]["_scale"] / rows["large"]["_scale"], large_at_scale["raw static"], large_at_scale["ours, tracked"])]
 
-    print("\nFrames/s, 512x424, two hands of 90 px moving (mean over the run)")
-    results = {}
-    for name, det in (("plain", plain), ("tracked", tracked)):
-        det.reset()
-        images = []
-        for f in range(30):
-            from handtraj.tensorpipe.keypoints.render import render_hand
-
-            image, _ = render_hand(hands=[{"centre": (150 + 2 * f, 220), "size": 90, "flip": True},
-                                          {"centre": (360 - 2 * f, 230), "size": 90}], seed=f)
-            images.append(image)
-        det.detect(images[0])  # warm-up
-        start = time.perf_counter()
-        for image in images:
-            det.detect(image)
-        results[name] = len(images) / (time.perf_counter() - start)
-        print(f"  {name:8s} {results[name]:6.1f} frames/s")
-    print(f"  tracked / plain speed ratio: {results['tracked'] / results['plain']:.2f}")
-    for det in (plain, tiles, tracked):
-        det.close()
+    # two-hand sessions: registered frame and colour stream
+    with tempfile.TemporaryDirectory() as folder:
+        detectors = [raw, RawSolutions(static=False), RawTasks(Path(folder)), ours]
+        lines += ["", "Two real hands moving (60-85 px in 512x424; x3.75 on the 1920x1080 colour frame), "
+                  f"{args.frames} frames each:", "",
+                  "| stream | detector | frames/s | vs raw static | found | mean err. px | median err. px |",
+                  "|---|---|---|---|---|---|---|"]
+        for stream, scale_up in (("512x424", 1.0), ("1920x1080", 3.75)):
+            frames = session_frames(photos, np.random.default_rng(args.seed + 1), args.frames, scale_up)
+            results = {d.name: run_session(d, frames) for d in detectors}
+            base = results["raw static"][0]
+            for name, (rate, found, mean, median) in results.items():
+                lines.append(f"| {stream} | {name} | {rate:.1f} | {rate / base:.2f} | {found:.1f}% | {mean:.2f} | {median:.2f} |")
+    counts = ours.detector.counts
+    lines += ["", f"Ours over the whole run: {counts['tracked']} hands tracked by the landmark model alone, "
+              f"{counts['lost']} lost, {counts['palm_searches']} palm-detector calls, "
+              f"{counts['found_by_search']} hands found by a search.",
+              f"Load average after the run: {' / '.join(f'{v:.1f}' for v in os.getloadavg())}."]
+    text = "\n".join(lines)
+    print(text)
+    if args.write_docs:
+        docs = DOCS.read_text()
+        if BEGIN not in docs or END not in docs:
+            raise SystemExit(f"{DOCS}: markers {BEGIN} / {END} not found")
+        head, rest = docs.split(BEGIN, 1)
+        _, tail = rest.split(END, 1)
+        DOCS.write_text(f"{head}{BEGIN}\n{text}\n{END}{tail}")
+        print(f"tables written to {DOCS}")
 
 
 if __name__ == "__main__":

@@ -20,9 +20,9 @@ counted and the search for a lost hand can look closer:
    was just lost (``lost_crop_margin`` times its last square, so the palm detector's 192x192 input
    sees it large), then on the whole image, then on ``search_tiles`` x ``search_tiles``
    overlapping tiles (a 60 px hand in 512x424 is ~22 px in the whole-image input, too small for
-   the palm detector; in a 2x2 tile it is ~30 px). A hand just lost is searched at once; one that
-   stays missing every ``lost_search_every`` frames. Each palm found gets the landmark model on
-   its square.
+   the palm detector; in a 2x2 tile it is ~30 px): all tiles while nothing has been found yet,
+   then one tile per search in turn. A hand just lost is searched at once; one that stays missing
+   every ``lost_search_every`` frames. Each palm found gets the landmark model on its square.
 
 Handedness. MediaPipe labels hands as if the image were mirrored (a selfie camera); for a camera
 that is not mirrored (``camera_mirrored: false``, the Kinect as stored by our recorder) its
@@ -82,8 +82,10 @@ class MediaPipeConfig:
             smaller box are one hand.
         lost_crop_margin: palm search around a hand just lost: a square this many times its last
             tracked square; 0 = no such search.
-        search_tiles: a missing hand not found in the whole image: palm search on an n x n grid of
-            overlapping tiles; 1 = whole image only.
+        search_tiles: a missing hand not found in the whole image: palm search on tiles of an
+            n x n grid of overlapping tiles; 1 = whole image only. With nothing tracked yet (first
+            frame, after a reset) all tiles are searched, afterwards one tile per search in turn,
+            so that a hand missing for long costs at most three palm-detector calls per search.
         tile_overlap: fraction of a tile shared with its neighbour.
         lost_search_every: a hand that stays missing is searched for every n-th frame (one just
             lost is searched at once).
@@ -155,6 +157,14 @@ def stderr_to_log(what: str) -> Iterator[None]:
             for line in sink.read().decode("utf-8", "replace").splitlines():
                 if line.strip():
                     log.debug("%s: %s", what, line)
+
+
+@contextmanager
+def no_protobuf_warning() -> Iterator[None]:
+    """Silence protobuf's deprecation warning, which mediapipe raises each time results are read."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype\(\) is deprecated")
+        yield
 
 
 def import_mediapipe() -> Any:
@@ -243,6 +253,12 @@ node { calculator: "EndLoopNormalizedRectCalculator" input_stream: "ITEM:roi" in
 """
 
 
+def _SRGB() -> Any:
+    from mediapipe.python._framework_bindings import image_frame
+
+    return image_frame.ImageFormat.SRGB
+
+
 class MediaPipeGraphs:
     """The palm detector and the landmark model as two MediaPipe graphs built from the wheel's
     registered subgraphs, each called on a cut-out of the image.
@@ -262,13 +278,15 @@ class MediaPipeGraphs:
         self.version = getattr(mp, "__version__", "unknown")
         self._rect = rect_pb2.NormalizedRect
         side = {"model_complexity": model_complexity}
-        # the graphs open their models on worker threads after start: warm both up inside the
+        landmark_config = text_format.Parse(_LANDMARK_GRAPH, calculator_pb2.CalculatorGraphConfig())
+        # the graphs open their models on worker threads after start: warm them up inside the
         # redirection so that TFLite's and absl's start-up lines land in the log
         with stderr_to_log("mediapipe graph setup"):
-            self._landmark = SolutionBase(
-                graph_config=text_format.Parse(_LANDMARK_GRAPH, calculator_pb2.CalculatorGraphConfig()),
-                side_inputs=side,
+            # one landmark graph per hand: the two hands of a frame run at the same time
+            self._landmark = [SolutionBase(
+                graph_config=landmark_config, side_inputs=side,
                 calculator_params={"handlandmarkcpu__ThresholdingCalculator.threshold": min_tracking_confidence})
+                for _ in range(2)]
             self._palm = SolutionBase(
                 graph_config=text_format.Parse(_PALM_GRAPH, calculator_pb2.CalculatorGraphConfig()),
                 side_inputs=side,
@@ -276,19 +294,15 @@ class MediaPipeGraphs:
                                    min_detection_confidence})
             blank = np.zeros((64, 64, 3), np.uint8)
             self._palm.process({"image": blank})
-            self._landmark.process({"image": blank, "roi": self._rect(x_center=0.5, y_center=0.5, width=1.0,
-                                                                      height=1.0, rotation=0.0)})
+            whole = self._rect(x_center=0.5, y_center=0.5, width=1.0, height=1.0, rotation=0.0)
+            for graph in self._landmark:
+                graph.process({"image": blank, "roi": whole})
         self.calls = {"landmark": 0, "palm": 0}
 
     def close(self) -> None:
-        self._landmark.close()
+        for graph in self._landmark:
+            graph.close()
         self._palm.close()
-
-    def _process(self, which: str, inputs: dict) -> Any:
-        self.calls[which] += 1
-        with warnings.catch_warnings():  # protobuf's deprecation warning, raised as results are read
-            warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype\(\) is deprecated")
-            return (self._landmark if which == "landmark" else self._palm).process(inputs)
 
     @staticmethod
     def _cut(image_bgr: np.ndarray, box: np.ndarray) -> Optional[tuple[np.ndarray, int, int]]:
@@ -304,27 +318,59 @@ class MediaPipeGraphs:
         return cv2.cvtColor(image_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2RGB), x0, y0
 
     def landmarks(self, image_bgr: np.ndarray, roi: np.ndarray, camera_mirrored: bool) -> Optional[Hand]:
-        """The landmark model on the square ``roi`` (see :func:`roi_box`); None if no hand is there.
+        """The landmark model on the square ``roi`` (see :func:`roi_box`); None if no hand is there."""
+        return self.landmarks_many(image_bgr, [roi], camera_mirrored)[0]
 
-        Only the square's bounding box is handed to MediaPipe, which resamples the rotated square
+    def landmarks_many(self, image_bgr: np.ndarray, rois: list[np.ndarray], camera_mirrored: bool) -> list[Optional[Hand]]:
+        """The landmark model on up to two squares of one image at once (one graph each).
+
+        Only a square's bounding box is handed to MediaPipe, which resamples the rotated square
         from it at full resolution: the same result as on the whole image, without copying it.
+        Calls ``SolutionBase``'s graph directly (its ``process`` waits for each call to finish).
         """
-        cut = self._cut(image_bgr, roi_box(roi))
-        if cut is None:
-            return None
-        rgb, x0, y0 = cut
-        ch, cw = rgb.shape[:2]
-        cx, cy, w, h, angle = (float(v) for v in roi)
-        rect = self._rect(x_center=(cx - x0) / cw, y_center=(cy - y0) / ch, width=w / cw, height=h / ch, rotation=angle)
-        out = self._process("landmark", {"image": rgb, "roi": rect})
-        if out.landmarks is None or out.handedness is None or out.next_roi is None:
-            return None
-        points = np.array([(p.x * cw + x0 - 0.5, p.y * ch + y0 - 0.5) for p in out.landmarks.landmark])
-        label = out.handedness.classification[0]
-        nxt = out.next_roi
-        next_roi = np.array([nxt.x_center * cw + x0, nxt.y_center * ch + y0, nxt.width * cw, nxt.height * ch,
-                             nxt.rotation])
-        return Hand(points, real_hand(label.label, camera_mirrored), float(label.score), next_roi)
+        from mediapipe.python import packet_creator, packet_getter
+
+        if len(rois) > len(self._landmark):
+            raise ValueError(f"at most {len(self._landmark)} squares at once, got {len(rois)}")
+        pending = []
+        for graph, roi in zip(self._landmark, rois):
+            cut = self._cut(image_bgr, roi_box(roi))
+            if cut is None:
+                pending.append(None)
+                continue
+            rgb, x0, y0 = cut
+            ch, cw = rgb.shape[:2]
+            cx, cy, w, h, angle = (float(v) for v in roi)
+            rect = self._rect(x_center=(cx - x0) / cw, y_center=(cy - y0) / ch, width=w / cw, height=h / ch,
+                              rotation=angle)
+            graph._graph_outputs.clear()
+            graph._simulated_timestamp += 33333
+            stamp = graph._simulated_timestamp
+            graph._graph.add_packet_to_input_stream(
+                stream="image", packet=packet_creator.create_image_frame(data=rgb, image_format=_SRGB()).at(stamp))
+            graph._graph.add_packet_to_input_stream(stream="roi", packet=packet_creator.create_proto(rect).at(stamp))
+            self.calls["landmark"] += 1
+            pending.append((graph, x0, y0, cw, ch))
+        hands: list[Optional[Hand]] = []
+        with no_protobuf_warning():
+            for item in pending:
+                if item is None:
+                    hands.append(None)
+                    continue
+                graph, x0, y0, cw, ch = item
+                graph._graph.wait_until_idle()
+                outputs = graph._graph_outputs
+                if not all(k in outputs and not outputs[k].is_empty() for k in ("landmarks", "handedness", "next_roi")):
+                    hands.append(None)
+                    continue
+                landmarks = packet_getter.get_proto(outputs["landmarks"])
+                label = packet_getter.get_proto(outputs["handedness"]).classification[0]
+                nxt = packet_getter.get_proto(outputs["next_roi"])
+                points = np.array([(p.x * cw + x0 - 0.5, p.y * ch + y0 - 0.5) for p in landmarks.landmark])
+                next_roi = np.array([nxt.x_center * cw + x0, nxt.y_center * ch + y0, nxt.width * cw,
+                                     nxt.height * ch, nxt.rotation])
+                hands.append(Hand(points, real_hand(label.label, camera_mirrored), float(label.score), next_roi))
+        return hands
 
     def palms(self, image_bgr: np.ndarray, box: Optional[np.ndarray] = None) -> list[tuple[np.ndarray, float]]:
         """Palm detector on ``box`` (``(x0, y0, x1, y1)`` edge coordinates; None: the whole image).
@@ -344,7 +390,9 @@ class MediaPipeGraphs:
         shrink = 2 * PALM_INPUT_PX / max(ch, cw)
         if shrink < 1:  # area averaging first: the graph's own bilinear resize would alias a big frame
             rgb = cv2.resize(rgb, (max(1, round(cw * shrink)), max(1, round(ch * shrink))), interpolation=cv2.INTER_AREA)
-        out = self._process("palm", {"image": rgb})
+        self.calls["palm"] += 1
+        with no_protobuf_warning():
+            out = self._palm.process({"image": rgb})
         found = []
         for rect, detection in zip(out.rois or [], out.detections or []):
             roi = np.array([rect.x_center * cw + x0, rect.y_center * ch + y0, rect.width * cw, rect.height * ch,
@@ -384,6 +432,8 @@ class MediaPipeHandDetector:
         self._roi: list[Optional[np.ndarray]] = [None, None]  # square to look in, per real hand
         self._motion: list[np.ndarray] = [np.zeros(2), np.zeros(2)]  # centre displacement per frame
         self._since_search = self.config.lost_search_every  # search on the first frame
+        self._fresh = True  # nothing tracked since the reset: search every tile
+        self._next_tile = -1
 
     def _predicted(self, hand: int) -> np.ndarray:
         roi = self._roi[hand].copy()
@@ -414,7 +464,12 @@ class MediaPipeHandDetector:
                 stages.append((hand, np.array([roi[0] - half, roi[1] - half, roi[0] + half, roi[1] + half])))
         stages.append((None, None))
         if self.config.search_tiles > 1:
-            stages += [(None, tile) for tile in self._tiles(width, height)]
+            tiles = self._tiles(width, height)
+            if self._fresh:
+                stages += [(None, tile) for tile in tiles]
+            else:
+                self._next_tile = (self._next_tile + 1) % len(tiles)
+                stages.append((None, tiles[self._next_tile]))
         for slot_hint, box in stages:
             if len(found) >= self.config.max_num_hands:
                 return
@@ -452,10 +507,10 @@ class MediaPipeHandDetector:
         why: dict[int, str] = {}
         found: dict[int, Hand] = {}
         lost: list[int] = []
-        for hand in (LEFT, RIGHT):
-            if self._roi[hand] is None:
-                continue
-            tracked = self.graphs.landmarks(image_bgr, self._predicted(hand), self.config.camera_mirrored)
+        tracked_slots = [hand for hand in (LEFT, RIGHT) if self._roi[hand] is not None]
+        results = self.graphs.landmarks_many(image_bgr, [self._predicted(h) for h in tracked_slots],
+                                             self.config.camera_mirrored)
+        for hand, tracked in zip(tracked_slots, results):
             if tracked is None:
                 lost.append(hand)
                 self.counts["lost"] += 1
@@ -493,6 +548,7 @@ class MediaPipeHandDetector:
             previous = self._roi[hand]
             self._motion[hand] = detection.roi[:2] - previous[:2] if previous is not None else np.zeros(2)
             self._roi[hand] = detection.roi
+            self._fresh = False
             out[hand, :, :2] = detection.points
             out[hand, :, 2] = detection.score
         return out

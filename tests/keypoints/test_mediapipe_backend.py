@@ -89,12 +89,12 @@ def test_tracking_runs_the_palm_detector_only_when_a_hand_is_missing(detector):
         assert detector.frame_reasons == []
     assert detector.graphs.calls["palm"] - calls["palm"] == 1  # the first frame only
     assert detector.graphs.calls["landmark"] - calls["landmark"] == 2 + 2 * 4  # palms found, then tracking
-    # the right hand leaves: lost at once -> palm search (near it, whole image, 4 tiles)
+    # the right hand leaves: lost at once -> palm search (near it, whole image, one tile of 4)
     palm = detector.graphs.calls["palm"]
     image, _ = two_hands(5, right=False)
     hands = detector.detect(image)
     assert np.isfinite(hands[LEFT, :, 0]).all() and np.isnan(hands[RIGHT, :, 0]).all()
-    assert detector.graphs.calls["palm"] - palm == 1 + 1 + 4
+    assert detector.graphs.calls["palm"] - palm == 1 + 1 + 1
     assert detector.frame_reasons == ["right: not detected, lost by the tracker (landmark model: no hand in "
                                       "the predicted square) and the palm detector found none"]
     # still missing: searched every lost_search_every (2) frames, the left hand stays tracked
