@@ -19,7 +19,8 @@ Detectors, each on the same frames:
 - ``raw video``: the same with ``static_image_mode=False`` (MediaPipe's own tracking);
 - ``raw tasks``: ``HandLandmarker`` in VIDEO mode, its ``.task`` bundle zipped here from the
   wheel's two models (the wheel ships no bundle);
-- ``ours``: ``tensorpipe detect``'s backend (configs/detect.yaml defaults). On single photos:
+- ``ours``: ``tensorpipe detect``'s backend (configs/detect.yaml defaults; in the sessions also
+  with the lite models, ``model_complexity 0``). On single photos:
   ``ours, 1st look`` (palm search, nothing tracked) and ``ours, tracked`` (the same photo again: the
   landmark model on the square from the first look's landmarks, what a still hand gets in a video).
 
@@ -108,12 +109,12 @@ class RawTasks:
 
 
 class Ours:
-    def __init__(self):
+    def __init__(self, **overrides):
         from handtraj.tensorpipe.keypoints.detect import load_detect_config
         from handtraj.tensorpipe.keypoints.mediapipe_backend import MediaPipeHandDetector
 
-        self.name = "ours"
-        self.detector = MediaPipeHandDetector(load_detect_config().mediapipe)
+        self.name = "ours" + "".join(f", {k} {v}" for k, v in overrides.items())
+        self.detector = MediaPipeHandDetector(load_detect_config(overrides={"mediapipe": overrides}).mediapipe)
 
     def reset(self) -> None:
         self.detector.reset()
@@ -284,7 +285,7 @@ def main() -> None:
 
     # two-hand sessions: registered frame and colour stream
     with tempfile.TemporaryDirectory() as folder:
-        detectors = [raw, RawSolutions(static=False), RawTasks(Path(folder)), ours]
+        detectors = [raw, RawSolutions(static=False), RawTasks(Path(folder)), ours, Ours(model_complexity=0)]
         lines += ["", "Two real hands moving (60-85 px in 512x424; x3.75 on the 1920x1080 colour frame), "
                   f"{args.frames} frames each:", "",
                   "| stream | detector | frames/s | vs raw static | found | mean err. px | median err. px |",

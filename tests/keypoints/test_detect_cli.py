@@ -120,14 +120,19 @@ def test_runner_survives_a_detector_failure_and_a_corrupt_frame(tmp_path, make_s
 
 def test_mediapipe_backend_end_to_end(tmp_path, make_session):
     pytest.importorskip("mediapipe")
-    session = make_session(tmp_path / "s", frames=3,
-                           hands=lambda i: [{"centre": (170 + 10 * i, 230), "size": 150},
-                                            {"centre": (370 - 10 * i, 230), "size": 150, "flip": True}])
+    # the left hand (drawn mirrored) leaves in the last frame
+    session = make_session(tmp_path / "s", frames=4,
+                           hands=lambda i: [{"centre": (170 + 10 * i, 230), "size": 150}]
+                           + ([{"centre": (370 - 10 * i, 230), "size": 150, "flip": True}] if i < 3 else []))
     result = CliRunner().invoke(cli, ["detect", str(session), "--backend", "mediapipe"])
     assert result.exit_code == 0, result.output
+    assert "missing (not detected): 1" in result.output
     store = load_keypoints(session)
     assert store.backend == "mediapipe" and store.settings["image"] == "registered"
-    assert store.hand_present.all()
+    assert store.hand_present[:3].all() and store.hand_present[3].tolist() == [False, True]
+    meta = json.loads((session / "keypoints" / "mediapipe.json").read_text())
+    assert list(meta["reasons"]) == ["3"] and meta["reasons"]["3"][0].startswith("left: not detected, lost by the tracker")
+    assert meta["settings"]["search_counts"]["palm_searches"] == 1 + 3  # first frame; the lost hand
 
 
 def test_mediapipe_on_the_stored_colour_frame_maps_onto_the_registered_frame(tmp_path, shared_data):

@@ -177,3 +177,36 @@ def test_thesis_whole_frame_mediapipe_misses_small_hands(seed, size):
     found = [h for h in (LEFT, RIGHT) if np.isfinite(hands[h, :, 0]).all()]
     assert len(found) == 1  # one hand, not a second copy from an overlapping tile
     assert np.median(np.linalg.norm(hands[found[0], :, :2] - truth, axis=1)) < 0.1 * size
+
+
+REAL_HANDS = __import__("pathlib").Path(__file__).parent / "data" / "real_hands"
+
+
+@pytest.mark.parametrize("name", ["Histogram_Comparison_Source_0.jpg", "handDst.jpg"])
+def test_real_photo_at_working_distance_and_mirrored(detector, name):
+    """A real hand photo (tests/keypoints/data/real_hands, no annotations): the keypoints found on
+    the full-size photo, shrunk with it until the hand is 70 px wide in a 512x424 frame, are found
+    again there; the mirrored photo is the other hand."""
+    import cv2
+
+    photo = cv2.imread(str(REAL_HANDS / name))
+    detector.reset()
+    big = detector.detect(photo)
+    slots = [h for h in (LEFT, RIGHT) if np.isfinite(big[h, :, 0]).all()]
+    assert len(slots) == 1
+    reference = big[slots[0], :, :2].astype(np.float64)
+    scale = 70.0 / float((reference.max(0) - reference.min(0)).max())
+    matrix = np.array([[scale, 0.0, 256.0], [0.0, scale, 212.0]])
+    matrix[:, 2] -= scale * (reference.min(0) + reference.max(0)) / 2
+    small = cv2.warpAffine(cv2.GaussianBlur(photo, (5, 5), 0), matrix, (512, 424), flags=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+    truth = reference @ matrix[:, :2].T + matrix[:, 2]
+    detector.reset()
+    for look in range(2):  # palm search, then tracked on the square from the first landmarks
+        hands = detector.detect(small)
+        assert np.isfinite(hands[slots[0], :, 0]).all(), detector.frame_reasons
+        error = np.linalg.norm(hands[slots[0], :, :2] - truth, axis=1).mean()
+        assert error < 3.0, f"look {look}: mean error {error:.2f} px"
+    detector.reset()
+    mirrored = detector.detect(np.ascontiguousarray(photo[:, ::-1]))
+    assert np.isfinite(mirrored[1 - slots[0], :, 0]).all() and np.isnan(mirrored[slots[0], :, 0]).all()
