@@ -24,10 +24,13 @@ Detectors, each on the same frames:
   ``ours, 1st look`` (palm search, nothing tracked) and ``ours, tracked`` (the same photo again: the
   landmark model on the square from the first look's landmarks, what a still hand gets in a video).
 
+``CPU ms/frame`` is the processor time of all the process's threads per frame: less sensitive than
+frames/s to other programs on a shared machine (though spin-waiting worker threads count too).
+
 A hand counts as found when a detector returns one whose keypoint box overlaps the reference's by
 more than half of the smaller box; errors are over found hands (mean of the 21 points).
 
-Usage: ``python scripts/bench_detect.py [--per-photo 30] [--frames 60] [--write-docs]``
+Usage: ``python scripts/bench_detect.py [--per-photo 20] [--frames 60] [--write-docs]``
 """
 
 from __future__ import annotations
@@ -211,24 +214,26 @@ def session_frames(photos, rng, frames: int, scale_up: float) -> list[tuple[np.n
     return out
 
 
-def run_session(detector, frames) -> tuple[float, float, float, float]:
-    """frames/s (after one warm-up frame), found %, mean and median error over both hands."""
+def run_session(detector, frames) -> tuple[float, float, float, float, float]:
+    """frames/s (after one warm-up frame), CPU ms per frame (all threads of this process), found %,
+    mean and median error over both hands."""
     detector.reset()
     detector.detect(frames[0][0])
     detector.reset()
     errors = []
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     results = [detector.detect(image) for image, _ in frames]
     rate = len(frames) / (time.perf_counter() - start)
+    cpu_ms = 1000 * (time.process_time() - cpu) / len(frames)
     for found, (_, truth) in zip(results, frames):
         errors += [match(found, truth[h]) for h in (0, 1)]
-    return (rate, *summary(errors))
+    return (rate, cpu_ms, *summary(errors))
 
 
 # ---------------------------------------------------------------------- main
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--per-photo", type=int, default=30, help="transformed copies of each photo per size")
+    parser.add_argument("--per-photo", type=int, default=20, help="transformed copies of each photo per size")
     parser.add_argument("--frames", type=int, default=60, help="frames per two-hand session")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--write-docs", action="store_true", help="put the tables into docs/benchmarks.md")
@@ -288,14 +293,15 @@ def main() -> None:
         detectors = [raw, RawSolutions(static=False), RawTasks(Path(folder)), ours, Ours(model_complexity=0)]
         lines += ["", "Two real hands moving (60-85 px in 512x424; x3.75 on the 1920x1080 colour frame), "
                   f"{args.frames} frames each:", "",
-                  "| stream | detector | frames/s | vs raw static | found | mean err. px | median err. px |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| stream | detector | frames/s | vs raw static | CPU ms/frame | found | mean err. px | median err. px |",
+                  "|---|---|---|---|---|---|---|---|"]
         for stream, scale_up in (("512x424", 1.0), ("1920x1080", 3.75)):
             frames = session_frames(photos, np.random.default_rng(args.seed + 1), args.frames, scale_up)
             results = {d.name: run_session(d, frames) for d in detectors}
             base = results["raw static"][0]
-            for name, (rate, found, mean, median) in results.items():
-                lines.append(f"| {stream} | {name} | {rate:.1f} | {rate / base:.2f} | {found:.1f}% | {mean:.2f} | {median:.2f} |")
+            for name, (rate, cpu_ms, found, mean, median) in results.items():
+                lines.append(f"| {stream} | {name} | {rate:.1f} | {rate / base:.2f} | {cpu_ms:.0f} | {found:.1f}% "
+                             f"| {mean:.2f} | {median:.2f} |")
     counts = ours.detector.counts
     lines += ["", f"Ours over the whole run: {counts['tracked']} hands tracked by the landmark model alone, "
               f"{counts['lost']} lost, {counts['palm_searches']} palm-detector calls, "
