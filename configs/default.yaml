@@ -63,9 +63,7 @@ fit:                        # hand-model fit (lifting.method: fit); noise scales
                             # lets bursts through (a 5 Hz clap of 3 cm: 30 m/s^2)
   min_keypoints: 5          # a hand is fitted in a frame with this many 2D keypoints
   min_depths: 2             # ... and this many measured depths among them
-  iterations: 60            # L-BFGS iterations at the real depth scale
-  anneal_iterations: 30     # ... before them, with the depth scale widened anneal_factor times
-  anneal_factor: 4.0
+  iterations: 40            # L-BFGS iterations per solve
   chunk_frames: 1024        # frames solved at once; longer sessions in overlapping chunks
   chunk_overlap: 16
 

@@ -28,11 +28,17 @@ priors
     * time: the joints' acceleration on the real timestamps, ``acceleration_sigma_m_s2``.
 
 Solved by L-BFGS with a strong-Wolfe line search over all unknowns at once (autograd gives the
-gradient; every term is a batched tensor expression, no loop over frames), in two rounds of
-graduated non-convexity: first with the depth scale widened ``anneal_factor`` times (every measured
-surface pulls, which places the hand), then at its real scale (occluders and background let go).
-Long sessions are solved in overlapping chunks with the lengths fitted once on frames spread over
-the session and then frozen.
+gradient; every term is a batched tensor expression, no loop over frames), starting from each
+joint's measured depth (or exact ITP's where that depth is implausible):
+
+1. a first fit with the lengths free classifies every measured depth (own surface, occluder,
+   background) and gives the depth noise;
+2. the lengths are estimated by the method of moments from the joints on their own surfaces (the
+   fit itself would make short bones long by the noise, :func:`_moment_lengths`) and frozen;
+3. the joints the data do not place restart from their finger chains with the anatomical root
+   (:func:`_chain_start`), and the final fit runs.
+
+Long sessions are solved in overlapping chunks, with steps 1-2 on frames spread over the session.
 
 Shapes: ``F`` frames (time order), ``H`` hands, 21 keypoints (``kernels.hand_model``), ``E`` edges
 (``EDGES``: the 20 bones, indexed like ``PARENT``, then the palm spans). Metres, seconds, radians,
@@ -92,9 +98,7 @@ class FitWeights:
     min_confidence: float = 0.1
     min_keypoints: int = 5
     min_depths: int = 2
-    iterations: int = 60
-    anneal_iterations: int = 30
-    anneal_factor: float = 4.0
+    iterations: int = 40
     chunk_frames: int = 1024
     chunk_overlap: int = 16
 
@@ -147,6 +151,23 @@ def table_palm_spans(bone_lengths: Tensor, lateral_m: tuple[float, float, float,
     return torch.stack([torch.linalg.vector_norm(mcp[..., a, :] - mcp[..., b, :], dim=-1) for a, b in pairs], dim=-1)
 
 
+_INDEX = {
+    "edge_a": [e[0] for e in EDGES], "edge_b": [e[1] for e in EDGES],
+    "angle_j": list(ANGLE_JOINTS), "angle_p": [PARENT[j] for j in ANGLE_JOINTS],
+    "angle_g": [PARENT[PARENT[j]] for j in ANGLE_JOINTS],
+}
+_INDEX_CACHE: dict[tuple[str, torch.device], Tensor] = {}
+
+
+def _take(points: Tensor, name: str) -> Tensor:
+    """``points[..., _INDEX[name], :]`` by ``index_select`` (much cheaper than list indexing, and its
+    gradient an ``index_add``)."""
+    key = (name, points.device)
+    if key not in _INDEX_CACHE:
+        _INDEX_CACHE[key] = torch.tensor(_INDEX[name], dtype=torch.long, device=points.device)
+    return points.index_select(-2, _INDEX_CACHE[key])
+
+
 # ---------------------------------------------------------------------------- energy terms
 # Each term returns per-element energies (halved squared residuals in sigmas, or a robust
 # version of them), so they can be inspected, summed with masks and gradient-checked one by one.
@@ -192,8 +213,8 @@ def depth_energy(z: Tensor, measured: Tensor, has_depth: Tensor, sigma_m: float,
 
 def edge_energy(points: Tensor, lengths: Tensor, sigma_m: float) -> Tensor:
     """``(*, 21, 3)`` joints and ``(*, E)`` lengths -> ``(*, E)`` energies ``(|p_a - p_b| - l)^2 / (2 sigma^2)``."""
-    a = points[..., [e[0] for e in EDGES], :]
-    b = points[..., [e[1] for e in EDGES], :]
+    a = _take(points, "edge_a")
+    b = _take(points, "edge_b")
     distance = torch.sqrt(((a - b) ** 2).sum(-1) + 1e-12)
     return 0.5 * ((distance - lengths) / sigma_m) ** 2
 
@@ -218,11 +239,9 @@ def joint_angles(points: Tensor) -> Tensor:
 
     Uses ``atan2(|a x b|, a . b)`` with a smoothed norm so the gradient exists at a straight finger.
     """
-    j = list(ANGLE_JOINTS)
-    p = [PARENT[i] for i in j]
-    g = [PARENT[i] for i in p]
-    previous = points[..., p, :] - points[..., g, :]
-    link = points[..., j, :] - points[..., p, :]
+    parent = _take(points, "angle_p")
+    previous = parent - _take(points, "angle_g")
+    link = _take(points, "angle_j") - parent
     cross = torch.linalg.cross(previous, link, dim=-1)
     sine = torch.sqrt((cross ** 2).sum(-1) + 1e-14)
     return torch.atan2(sine, (previous * link).sum(-1))
@@ -252,6 +271,8 @@ FLEXION_JOINTS = tuple(j for j in ANGLE_JOINTS if j >= 6)
 #: a relaxed hand's finger joints flex by about 20 deg; the pull towards it is wide (45 deg)
 REST_FLEXION_RAD = math.radians(20.0)
 REST_SIGMA_RAD = math.radians(45.0)
+_INDEX.update(flex_j=list(FLEXION_JOINTS), flex_p=[PARENT[j] for j in FLEXION_JOINTS],
+              flex_g=[PARENT[PARENT[j]] for j in FLEXION_JOINTS])
 
 
 def palm_side_bend(points: Tensor, handedness: Tensor) -> Tensor:
@@ -269,11 +290,9 @@ def palm_side_bend(points: Tensor, handedness: Tensor) -> Tensor:
     """
     normal = torch.linalg.cross(points[..., 5, :] - points[..., 0, :], points[..., 17, :] - points[..., 0, :], dim=-1)
     normal = normal * handedness.to(points).unsqueeze(-1) / torch.sqrt((normal ** 2).sum(-1, keepdim=True) + 1e-12)
-    j = list(FLEXION_JOINTS)
-    p = [PARENT[i] for i in j]
-    g = [PARENT[i] for i in p]
-    previous = points[..., p, :] - points[..., g, :]
-    link = points[..., j, :] - points[..., p, :]
+    parent = _take(points, "flex_p")
+    previous = parent - _take(points, "flex_g")
+    link = _take(points, "flex_j") - parent
     along = previous / torch.sqrt((previous ** 2).sum(-1, keepdim=True) + 1e-12)
     across = link - (link * along).sum(-1, keepdim=True) * along
     return (across * normal.unsqueeze(-2)).sum(-1) / torch.sqrt((link ** 2).sum(-1) + 1e-12)
@@ -371,27 +390,30 @@ def _energy(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, log_scale
 
 def _minimise(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, w: FitWeights,
               free_lengths: bool) -> tuple[Tensor, Tensor, Tensor]:
-    """Two L-BFGS rounds (widened depth scale, then the real one) from the given start."""
-    rays_px = rays_px.detach().clone().requires_grad_(True)
-    depth_units = depth_units.detach().clone().requires_grad_(True)
-    log_lengths = log_lengths.detach().clone().requires_grad_(free_lengths)
-    log_scale = (log_lengths.detach() - problem.log_prior).mean(-1).clone().requires_grad_(free_lengths)
+    """L-BFGS from the given start.
+
+    The optimiser's variables and history are float64 (its line search extrapolates steps that
+    overflow float32); the energy is evaluated in the problem's dtype.
+    """
+    work = problem.observed_px.dtype
+    rays_px = rays_px.detach().double().clone().requires_grad_(True)
+    depth_units = depth_units.detach().double().clone().requires_grad_(True)
+    log_lengths = log_lengths.detach().double().clone().requires_grad_(free_lengths)
+    log_scale = (log_lengths.detach() - problem.log_prior.double()).mean(-1).clone().requires_grad_(free_lengths)
     variables = [rays_px, depth_units] + ([log_lengths, log_scale] if free_lengths else [])
-    rounds = ((w.depth_sigma_m * w.anneal_factor, w.anneal_iterations), (w.depth_sigma_m, w.iterations))
-    for sigma, iterations in rounds:
-        if iterations <= 0:
-            continue
-        optimiser = torch.optim.LBFGS(variables, lr=1.0, max_iter=iterations, history_size=20,
+    if w.iterations > 0:
+        optimiser = torch.optim.LBFGS(variables, lr=1.0, max_iter=w.iterations, history_size=20,
                                       line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
 
-        def closure(sigma: float = sigma) -> Tensor:
+        def closure() -> Tensor:
             optimiser.zero_grad()
-            energy = _energy(rays_px, depth_units, log_lengths, log_scale, problem, w, sigma, free_lengths)
+            energy = _energy(rays_px.to(work), depth_units.to(work), log_lengths.to(work), log_scale.to(work),
+                             problem, w, w.depth_sigma_m, free_lengths)
             energy.backward()
             return energy
 
         optimiser.step(closure)
-    return rays_px.detach(), depth_units.detach(), log_lengths.detach()
+    return rays_px.detach().to(work), depth_units.detach().to(work), log_lengths.detach().to(work)
 
 
 # ---------------------------------------------------------------------------- entry point
@@ -629,9 +651,15 @@ def fit_hands(
     timestamps = torch.as_tensor(timestamps, device=uv.device)
     _check(uv, confidence, measured_depth, timestamps, init_depth)
     F, H = uv.shape[:2]
-    dtype, device = uv.dtype, uv.device
+    # solved in float32 whatever the inputs (0.1 um at 1 m; twice the speed of float64), returned
+    # in the inputs' dtype
+    out_dtype, dtype, device = uv.dtype, torch.float32, uv.device
+    timestamps = timestamps.to(torch.float64)
+    if init_depth is not None:
+        init_depth = init_depth.to(dtype)
     observed = torch.isfinite(uv).all(-1) & (confidence >= weights.min_confidence)
     rays = pixel_rays(torch.where(observed.unsqueeze(-1), uv, torch.zeros_like(uv)), camera).to(dtype)
+    confidence, measured_depth = confidence.to(dtype), measured_depth.to(dtype)
     focal = torch.tensor([camera.fx, camera.fy], dtype=dtype, device=device)
     observed_px = torch.where(observed.unsqueeze(-1), rays[..., :2] / rays[..., 2:] * focal, 0.0)
     weight = torch.where(observed, confidence.clamp(0, 1), 0.0).to(dtype)
@@ -707,7 +735,9 @@ def fit_hands(
 
     base = _Problem(observed_px, weight, measured, has_depth, timestamps, active, focal, z_unit, limits, log_prior, hands)
     points = _points(rays_out, depth_out, base)
-    return _summarise(points, rays_out, base, observed, torch.exp(log_lengths), weights)
+    result = _summarise(points, rays_out, base, observed, torch.exp(log_lengths), weights)
+    return result._replace(**{name: getattr(result, name).to(out_dtype) for name in
+                              ("points", "residual_px", "residual_depth_m", "sigma_m", "lengths")})
 
 
 def _summarise(points: Tensor, rays_px: Tensor, problem: _Problem, observed: Tensor, lengths: Tensor, w: FitWeights) -> HandFit:

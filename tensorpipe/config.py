@@ -316,25 +316,21 @@ class FitConfig:
     min_keypoints: int = 5
     #: ... and this many measured depths among them (the hand's distance)
     min_depths: int = 2
-    #: L-BFGS iterations at the real depth scale, and before that with the scale widened
-    iterations: int = 60
-    anneal_iterations: int = 30
-    anneal_factor: float = 4.0
+    #: L-BFGS iterations per solve (three solves: lengths, then the fit, then after the restart)
+    iterations: int = 40
     #: frames solved at once (memory); longer sessions in chunks overlapping by chunk_overlap
     chunk_frames: int = 1024
     chunk_overlap: int = 16
 
     def __post_init__(self) -> None:
         for name in ("pixel_sigma_px", "depth_sigma_m", "bone_sigma_m", "length_log_sigma", "scale_log_sigma",
-                     "angle_sigma_deg", "hyperextension_deg", "acceleration_sigma_m_s2", "anneal_factor", "occluder_sigmas",
+                     "angle_sigma_deg", "hyperextension_deg", "acceleration_sigma_m_s2", "occluder_sigmas",
                      "background_sigmas"):
             value = getattr(self, name)
             require(math.isfinite(value) and value > 0, f"fit.{name} must be a positive number, got {value!r}")
-        require(self.anneal_factor >= 1, "fit.anneal_factor must be >= 1")
         require(1 <= self.min_keypoints <= 21, "fit.min_keypoints must be within 1..21")
         require(1 <= self.min_depths <= 21, "fit.min_depths must be within 1..21")
-        require(0 <= self.iterations <= 10000 and 0 <= self.anneal_iterations <= 10000,
-                "fit.iterations and fit.anneal_iterations must be within 0..10000")
+        require(0 <= self.iterations <= 10000, "fit.iterations must be within 0..10000")
         require(16 <= self.chunk_frames <= 1_000_000, "fit.chunk_frames must be within 16..1000000")
         require(0 <= self.chunk_overlap < self.chunk_frames // 2, "fit.chunk_overlap must be below chunk_frames / 2")
 

@@ -39,7 +39,7 @@ CONFIG = load_processing_config()
 TABLE = bone_lengths_tensor(CONFIG.hand).numpy()
 FLEXION = [[20, 25, 15], [30, 35, 20], [25, 30, 15], [20, 30, 20], [15, 25, 10]]
 #: exact inputs: the fit is told the noise is tiny
-EXACT = FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, bone_sigma_m=0.001, iterations=200, anneal_iterations=40)
+EXACT = FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, bone_sigma_m=0.001, iterations=150)
 
 
 def edges_of(bones: np.ndarray) -> torch.Tensor:
@@ -200,7 +200,7 @@ def test_long_sessions_are_solved_in_chunks_that_meet():
     truth = moving_hand(TABLE, 70, seed=6)
     uv, confidence, depth = observations(truth)
     weights = FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, bone_sigma_m=0.001, iterations=150,
-                         anneal_iterations=30, chunk_frames=32, chunk_overlap=8)
+                         chunk_frames=32, chunk_overlap=8)
     result = run_fit(uv, confidence, depth, 70, weights=weights)
     error = (result.points[:, 0] - torch.as_tensor(truth)).norm(dim=-1)
     assert float(error.max()) < 3e-3

@@ -91,8 +91,7 @@ def fit_weights(config: ProcessingConfig) -> FitWeights:
         background_sigmas=f.background_sigmas, bone_sigma_m=f.bone_sigma_m, length_log_sigma=f.length_log_sigma,
         scale_log_sigma=f.scale_log_sigma, angle_sigma_rad=math.radians(f.angle_sigma_deg),
         acceleration_sigma_m_s2=f.acceleration_sigma_m_s2, hyperextension_rad=math.radians(f.hyperextension_deg), min_confidence=config.itp.min_confidence,
-        min_keypoints=f.min_keypoints, min_depths=f.min_depths, iterations=f.iterations,
-        anneal_iterations=f.anneal_iterations, anneal_factor=f.anneal_factor, chunk_frames=f.chunk_frames,
+        min_keypoints=f.min_keypoints, min_depths=f.min_depths, iterations=f.iterations, chunk_frames=f.chunk_frames,
         chunk_overlap=f.chunk_overlap,
     )
 
