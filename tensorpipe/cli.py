@@ -28,6 +28,7 @@ COMMANDS = {
     "render": "handtraj.tensorpipe.viz.cli:render",
     "report": "handtraj.tensorpipe.viz.cli:report",
     "demo": "handtraj.tensorpipe.demo:demo",
+    "batch": "handtraj.tensorpipe.batch.cli:batch",
 }
 
 HELP = {
@@ -43,6 +44,7 @@ HELP = {
     "render": "Write an MP4 / PNG stills of the 2D and 3D skeletons.",
     "report": "Write a self-contained HTML report.",
     "demo": "Simulate, process and evaluate a two-hand inspection in one go.",
+    "batch": "Process many sessions (resumable) on a local process pool or a Ray cluster; one combined table.",
 }
 
 
