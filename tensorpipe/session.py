@@ -42,7 +42,6 @@ from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
-import torch
 
 from handtraj.kernels.camera import PinholeCamera
 from handtraj.tensorpipe import __version__
@@ -738,6 +737,8 @@ class Session:
         Raises:
             FrameError: the first unreadable frame.
         """
+        import torch  # here, not at the top: `tensorpipe check` and the recorder never need it
+
         positions = _as_positions(positions)
         out = np.empty((len(positions), *self._shape), dtype=np.float32)
         for row, position in enumerate(positions):
@@ -762,6 +763,8 @@ class Session:
                 depth and unreadable frames. On ``uv``'s device when it is a tensor.
             frame_ok: ``(B,)`` bool, False where the frame's depth file could not be read.
         """
+        import torch
+
         positions = _as_positions(positions)
         out_device = uv.device if isinstance(uv, torch.Tensor) else torch.device("cpu")
         uv_np = uv.detach().cpu().double().numpy() if isinstance(uv, torch.Tensor) else np.asarray(uv, dtype=np.float64)
@@ -797,6 +800,8 @@ class Session:
 
 
 def _as_positions(positions: Sequence[int] | np.ndarray | torch.Tensor) -> np.ndarray:
+    import torch
+
     if isinstance(positions, torch.Tensor):
         positions = positions.detach().cpu().numpy()
     array = np.asarray(positions)
