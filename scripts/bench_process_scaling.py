@@ -1,0 +1,139 @@
+"""``tensorpipe process`` on simulated sessions of different lengths against the plain read pass.
+
+For each session (``--sessions``, or simulated here with ``tensorpipe simulate --duration S``
+for every ``--durations`` value, cached under ``--work``), three child processes so each one's
+peak memory (max RSS) is its own:
+
+1. the read pass: ``np.load`` of every depth ``.npy`` listed in ``frames.csv`` (run twice, the
+   first to warm the page cache; the second is timed), the least any processing must do;
+2. ``run_process`` (default settings, exact ITP, CPU), timed inside the child, so interpreter and
+   torch import are left out; its stage timings come from ``metadata.json``;
+3. with ``--profile``: the same under cProfile, printing the functions with the most cumulative
+   and own time.
+
+Printed per session: frames, read s, process s, process / read, peak RSS of each, and the ratio
+of the longest session's peak RSS to the shortest's.
+
+    .venv/bin/python scripts/bench_process_scaling.py --durations 60 600 --profile
+    .venv/bin/python scripts/bench_process_scaling.py --sessions /tmp/sim60 /tmp/sim600 --profile
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def child_read(session: Path) -> dict:
+    import numpy as np
+
+    lines = (session / "frames.csv").read_text().splitlines()[1:]
+    column = (session / "frames.csv").read_text().splitlines()[0].split(",").index("depth")
+    files = [session / line.split(",")[column] for line in lines if line.strip()]
+    for f in files:  # warm the page cache: both passes below then read from memory
+        np.load(f, allow_pickle=False)
+    tick = time.perf_counter()
+    total = 0
+    for f in files:
+        total += int(np.load(f, allow_pickle=False).size)
+    return {"frames": len(files), "read_s": time.perf_counter() - tick, "rss_mb": peak_rss_mb(), "pixels": total}
+
+
+def child_process(session: Path, profile: int) -> dict:
+    import warnings
+
+    from handtraj.tensorpipe.process.pipeline import ProcessWarning, run_process
+
+    warnings.simplefilter("ignore", ProcessWarning)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "out"
+        if profile:
+            import cProfile
+            import pstats
+
+            profiler = cProfile.Profile()
+            profiler.enable()
+        tick = time.perf_counter()
+        result = run_process(session, out)
+        seconds = time.perf_counter() - tick
+        report = {"process_s": seconds, "rss_mb": peak_rss_mb(), "timing_s": result.metadata["timing_s"]}
+        if profile:
+            profiler.disable()
+            stats = pstats.Stats(profiler)
+            rows = []
+            for (filename, line, name), (_, calls, own, cumulative, _) in stats.stats.items():
+                where = f"{Path(filename).parent.name}/{Path(filename).name}:{line}({name})"
+                rows.append((where, calls, own, cumulative))
+            report["top_cumulative"] = sorted(rows, key=lambda r: -r[3])[:profile]
+            report["top_own"] = sorted(rows, key=lambda r: -r[2])[:profile]
+    return report
+
+
+def run_child(kind: str, session: Path, profile: int = 0) -> dict:
+    done = subprocess.run([sys.executable, __file__, "--child", kind, str(session), str(profile)],
+                          capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise SystemExit(f"{kind} on {session} failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def simulated(work: Path, duration: float) -> Path:
+    path = work / f"sim_{duration:g}s"
+    if not (path / "session.json").is_file():
+        subprocess.run([sys.executable, "-m", "handtraj.tensorpipe.cli", "simulate", "--out", str(path),
+                        "--duration", f"{duration:g}", "--hands", "2", "--seed", "0"], check=True)
+    return path
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "--child":
+        kind, session, profile = sys.argv[2], Path(sys.argv[3]), int(sys.argv[4])
+        print(json.dumps(child_read(session) if kind == "read" else child_process(session, profile)))
+        return
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sessions", nargs="*", type=Path, default=None)
+    parser.add_argument("--durations", nargs="*", type=float, default=[60.0, 600.0])
+    parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "handtraj_bench_scaling")
+    parser.add_argument("--profile", nargs="?", type=int, const=25, default=0,
+                        help="cProfile the process run of the longest session; show N functions (25)")
+    args = parser.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    sessions = args.sessions or [simulated(args.work, d) for d in args.durations]
+    print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} (shared machine: ratios within this run)")
+    print(f"{'session':28s} {'frames':>7s} {'read s':>8s} {'process s':>10s} {'x read':>7s} "
+          f"{'read MB':>8s} {'proc MB':>8s}  stages (s)")
+    rows = []
+    for session in sessions:
+        read = run_child("read", session)
+        proc = run_child("process", session)
+        stages = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in proc["timing_s"].items() if k != "total_s")
+        print(f"{session.name:28s} {read['frames']:7d} {read['read_s']:8.2f} {proc['process_s']:10.2f} "
+              f"{proc['process_s'] / read['read_s']:7.1f} {read['rss_mb']:8.0f} {proc['rss_mb']:8.0f}  {stages}")
+        rows.append((session, read, proc))
+    if len(rows) > 1:
+        print(f"peak RSS of process, longest / shortest session: {rows[-1][2]['rss_mb'] / rows[0][2]['rss_mb']:.2f}x; "
+              f"process time per frame, longest / shortest: "
+              f"{(rows[-1][2]['process_s'] / rows[-1][1]['frames']) / (rows[0][2]['process_s'] / rows[0][1]['frames']):.2f}x")
+    if args.profile:
+        session = rows[-1][0]
+        proc = run_child("process", session, args.profile)
+        print(f"\ncProfile of run_process on {session.name} ({proc['process_s']:.1f} s under the profiler)")
+        for title, key in (("cumulative", "top_cumulative"), ("own time", "top_own")):
+            print(f"  by {title}:   calls      own s   cumul s")
+            for where, calls, own, cumulative in proc[key]:
+                print(f"    {where[:80]:80s} {calls:8d} {own:8.2f} {cumulative:8.2f}")
+
+
+if __name__ == "__main__":
+    main()
