@@ -124,7 +124,8 @@ def run_batch(sources: Iterable[str | Path], out: str | Path, settings: Settings
 @click.option("--keypoints", default=None,
               help="Keypoint store or OpenPose JSON folder, relative to each session (default: its newest store).")
 @click.option("--detect", "detect", type=click.Choice(["mediapipe", "openpose", "openpose-json"]), default=None,
-              help="Run the detector first (writes SESSION/keypoints/) and process its store.")
+              help="Run the detector first (writes SESSION/keypoints/) and process its store; "
+                   "openpose-json reads the folder --keypoints names.")
 @click.option("--detect-config", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="YAML laid over configs/detect.yaml.")
 @click.option("--lifting", type=click.Choice(["itp", "itp-sweep", "naive"]), default="itp", show_default=True)

@@ -112,7 +112,9 @@ def _run(job: Job, session: Path, settings: dict[str, Any], force: bool, started
         from handtraj.tensorpipe.keypoints.detect import detect_session, load_detect_config
 
         config = load_detect_config(settings.get("detect_config"), {"backend": settings["detect"]})
-        summary = detect_session(session, config, show_progress=False)
+        # openpose-json reads the folder --keypoints names into a store, as `detect --json` does
+        json_folder = keypoints if settings["detect"] == "openpose-json" else None
+        summary = detect_session(session, config, json_folder=json_folder, show_progress=False)
         keypoints = summary.store
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ProcessWarning)  # listed in metadata.json's warnings

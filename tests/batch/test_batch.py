@@ -139,8 +139,13 @@ def test_evaluated_sessions_have_their_errors_in_the_table(tmp_path):
     config = load_simulation_config(overrides={"motion": "periodic", "hands": 2, "duration_s": 2.0, "seed": 3})
     simulation = simulate_session(tmp_path / "sim", config)
     out = tmp_path / "out"
-    results, csv_path, _ = run_batch([tmp_path / "sim"], out, Settings(evaluate=True), workers=1)
-    assert results[0]["evaluated"]
+    settings = Settings(evaluate=True, detect="openpose-json", keypoints="openpose_json")
+    results, csv_path, _ = run_batch([tmp_path / "sim"], out, settings, workers=1)
+    assert results[0]["evaluated"], results
+    assert (tmp_path / "sim" / "keypoints" / "openpose-json.npz").is_file()  # the detect step's store
+    assert json.loads((out / "sim" / "metadata.json").read_text())["keypoints"]["backend"] == "openpose-json"
+    # the store the detector wrote into the session does not make the session look changed
+    assert run_batch([tmp_path / "sim"], out, settings, workers=1)[0][0]["run"] == "unchanged"
     metrics = json.loads((out / "sim" / "evaluation" / "metrics.json").read_text())
     for row in _table(csv_path):
         hand = metrics["hands"][row["hand"]]
