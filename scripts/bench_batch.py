@@ -19,6 +19,7 @@ import csv
 import importlib.util
 import io
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -53,15 +54,22 @@ def csv_bytes(out: Path) -> dict[str, bytes]:
     return files
 
 
-def timed(argv: list[str]) -> tuple[float, float, float]:
-    """(wall s, load before, load after) of one run of ``argv``."""
+def timed(argv: list[str]) -> tuple[float, float, float, float]:
+    """(wall s, CPU s of the run and its workers, load before, load after) of one run of ``argv``.
+
+    The CPU seconds (user + system of every process the run waited for) count a local Ray
+    instance's daemons only partly: they outlive the task processes that report to it.
+    """
     before = os.getloadavg()[0]
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     tick = time.perf_counter()
     done = subprocess.run(argv, capture_output=True, text=True, check=False)
     seconds = time.perf_counter() - tick
+    after_usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after_usage.ru_utime - usage.ru_utime) + (after_usage.ru_stime - usage.ru_stime)
     if done.returncode != 0:
         raise SystemExit(f"{' '.join(argv[:6])} ... failed ({done.returncode}):\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
-    return seconds, before, os.getloadavg()[0]
+    return seconds, cpu, before, os.getloadavg()[0]
 
 
 def main() -> None:
@@ -86,9 +94,9 @@ def main() -> None:
         out = args.work / ("out_" + flags[1] + ("_ray" if "--ray" in flags else ""))
         shutil.rmtree(out, ignore_errors=True)
         # the sessions as arguments, then the flags: --ray takes no address here
-        seconds, before, after = timed([*CLI, *map(str, sessions), "--out", str(out), "--no-progress", *flags])
+        seconds, cpu, before, after = timed([*CLI, *map(str, sessions), "--out", str(out), "--no-progress", *flags])
         results[label] = (seconds, csv_bytes(out))
-        print(f"  {label:36s} {seconds:7.1f} s  load {before:.1f} -> {after:.1f}")
+        print(f"  {label:36s} {seconds:7.1f} s wall  {cpu:7.1f} s CPU  load {before:.1f} -> {after:.1f}")
     (serial_s, serial_csv), *_ = results.values()
     for label, (seconds, files) in list(results.items())[1:]:
         same = files == serial_csv
