@@ -29,6 +29,7 @@ COMMANDS = {
     "report": "handtraj.tensorpipe.viz.cli:report",
     "demo": "handtraj.tensorpipe.demo:demo",
     "export": "handtraj.tensorpipe.export.cli:export",
+    "batch": "handtraj.tensorpipe.batch.cli:batch",
 }
 
 HELP = {
@@ -45,6 +46,7 @@ HELP = {
     "report": "Write a self-contained HTML report.",
     "demo": "Simulate, process and evaluate a two-hand inspection in one go.",
     "export": "Export processed sessions as a LeRobot dataset or a robomimic-style HDF5 file.",
+    "batch": "Process many sessions (resumable) on a local process pool or a Ray cluster; one combined table.",
 }
 
 
