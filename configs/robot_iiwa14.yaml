@@ -83,6 +83,11 @@ singularity:
 
 time_scaling:
   enabled: true
+  # toppra: time-optimal path parametrisation (TOPP-RA, `toppra` package) under the joint speed and
+  # acceleration limits, never faster than the demonstration; the stretch below then removes any
+  # sample the finite-difference check still finds over a limit. stretch: only the local stretch.
+  # Without the toppra package the stretch runs alone (feasibility.json says which ran).
+  method: toppra
   max_iterations: 50               # passes; each stretch also changes its neighbours' accelerations (the demo's right arm needs 22)
   smoothing_samples: 5             # spread each local slow-down over this many samples
 
@@ -99,3 +104,20 @@ collision:
   link_radius_m: 0.075             # iiwa link housings are ~150 mm across
   tool_radius_m: 0.05              # RG2 body
   time_tolerance_s: 0.005          # left/right samples closer than this are simultaneous
+
+export:
+  # header.frame_id of the ROS JointTrajectory: the arm's base link (root link of the URDF); the
+  # Cartesian CSV is in this frame too
+  frame_id: base_link
+  # joint_a: joint_a1..joint_a7 (ROS-Industrial kuka_experimental, the URDF used here);
+  # iiwa_joint: iiwa_joint_1..iiwa_joint_7 (iiwa_stack, lbr_fri_ros2_stack)
+  joint_names: joint_a
+  # Exported when the trajectory CSV has an `aperture` column (thumb tip to index tip, metres):
+  # one finger joint of a two-finger gripper, linear in the aperture between these two points.
+  # Defaults: the OnRobot RG2's finger opening in metres (0 to 110 mm stroke, data sheet).
+  gripper:
+    joint_name: finger_width
+    aperture_closed_m: 0.02      # hand aperture at or below this: fingers closed
+    aperture_open_m: 0.10        # at or above this: fingers fully open
+    position_closed: 0.0
+    position_open: 0.11

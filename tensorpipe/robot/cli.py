@@ -9,8 +9,8 @@ import click
 
 from handtraj.tensorpipe.config import ConfigError
 
-from .config import ARMS, load_robot_config
-from .export import EXPORTS, export_report
+from .config import ARMS, JOINT_NAMES, load_robot_config
+from .export import EXPORTS, export_report, feasible_segments, refused_hands
 from .trajectory import TrajectoryError, read_processing_output
 
 
@@ -41,7 +41,10 @@ def _describe(report) -> list[str]:
             lines.append(f"  ... {len(s['segments']) - 8} more segments in feasibility.json")
         if s["scaled_duration_s"] is not None:
             state = "succeeded" if s["time_scaling_succeeded"] else "did not reach the limits"
-            lines.append(f"  time scaling {state}: {s['duration_s']:.2f} s -> {s['scaled_duration_s']:.2f} s")
+            lines.append(f"  time scaling ({s['time_scaling_method']}) {state}: "
+                         f"{s['duration_s']:.2f} s -> {s['scaled_duration_s']:.2f} s")
+            if s.get("time_scaling_method_note"):
+                lines.append(f"  note: {s['time_scaling_method_note']}")
     if report.collision is not None:
         c = report.collision
         if c.get("checked"):
@@ -69,20 +72,29 @@ def _describe(report) -> list[str]:
 @click.option("--export", "exports", type=click.Choice(EXPORTS), multiple=True, help="Export format (repeatable).")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), help="Where to write (default OUT/robot).")
 @click.option("--place/--no-place", default=None, help="Search a translation of the demonstration that makes it feasible.")
-def robot(out: Path, arm: str, config_path, base_file, tcp_file, exports, out_dir, place) -> None:
+@click.option("--allow-infeasible", is_flag=True,
+              help="Export a hand whose verdict is NOT feasible too (only its segments that passed, the verdict in each file).")
+@click.option("--joint-names", type=click.Choice(sorted(JOINT_NAMES)), default=None,
+              help="Joint names in the exports: joint_a (joint_a1..a7, ROS-Industrial; default) or iiwa_joint (iiwa_joint_1..7).")
+def robot(out: Path, arm: str, config_path, base_file, tcp_file, exports, out_dir, place, allow_infeasible,
+          joint_names) -> None:
     from .feasibility import FeasibilityError, check_feasibility
 
+    overrides = {"arm": {"model": arm}}
+    if joint_names:
+        overrides["export"] = {"joint_names": joint_names}
     try:
-        config = load_robot_config(config_path, base_file=base_file, tcp_file=tcp_file,
-                                   overrides={"arm": {"model": arm}})
+        config = load_robot_config(config_path, base_file=base_file, tcp_file=tcp_file, overrides=overrides)
         trajectories = read_processing_output(out)
     except (ConfigError, TrajectoryError) as exc:
         raise click.ClickException(str(exc)) from None
     for trajectory in trajectories.values():
         if trajectory.bad_rows:
             click.echo(f"warning: trajectory_{trajectory.hand}.csv rows {trajectory.bad_rows[:10]} unreadable, skipped", err=True)
+    samples = ", ".join(f"{h} {int(tr.valid.sum())}" for h, tr in trajectories.items())
+    click.echo(f"checking {samples} valid samples against the {arm} (inverse kinematics per sample) ...", err=True)
     try:
-        report = check_feasibility(trajectories, config, place=place)
+        report = check_feasibility(trajectories, config, place=place, progress=True)
     except FeasibilityError as exc:
         raise click.ClickException(f"{out}: {exc}") from None
     except ImportError as exc:
@@ -91,9 +103,20 @@ def robot(out: Path, arm: str, config_path, base_file, tcp_file, exports, out_di
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "feasibility.json").write_text(json.dumps(report.to_json(), indent=1), encoding="utf-8")
-        files = export_report(report, trajectories, out_dir, exports) if exports else []
+        files = export_report(report, trajectories, out_dir, exports, allow_infeasible) if exports else []
     except OSError as exc:
         raise click.ClickException(f"cannot write to {out_dir}: {exc}") from None
     for line in _describe(report):
         click.echo(line)
     click.echo(f"wrote {out_dir / 'feasibility.json'}" + "".join(f", {f.name}" for f in files))
+    if exports:
+        for hand, check in report.arms.items():
+            pieces = feasible_segments(check)
+            if len(pieces) > 1:
+                click.echo(f"{hand}: exported as {len(pieces)} separate segments (segments_{hand}.json); "
+                           "never join them: the samples between did not pass")
+        refused = refused_hands(report, allow_infeasible)
+        if refused:
+            raise click.ClickException(
+                f"{', '.join(refused)} hand: verdict NOT feasible, nothing exported for it "
+                "(--allow-infeasible exports the segments that passed, with the verdict in each file)")

@@ -147,13 +147,18 @@ class SingularityConfig:
         require(self.manipulability_min >= 0, "manipulability_min must not be negative")
 
 
+TIME_SCALING_METHODS = ("toppra", "stretch")
+
+
 @dataclass(frozen=True)
 class TimeScalingConfig:
     enabled: bool = True
+    method: str = "toppra"
     max_iterations: int = 50
     smoothing_samples: int = 5
 
     def __post_init__(self) -> None:
+        require(self.method in TIME_SCALING_METHODS, f"method must be one of {list(TIME_SCALING_METHODS)}, got {self.method!r}")
         require(self.max_iterations >= 1, "max_iterations must be >= 1")
         require(self.smoothing_samples >= 1, "smoothing_samples must be >= 1")
 
@@ -184,6 +189,52 @@ class CollisionConfig:
         require(self.link_radius_m >= 0 and self.tool_radius_m >= 0, "capsule radii must not be negative")
 
 
+#: joint names per naming scheme: ROS-Industrial's kuka_experimental URDF (the model used here)
+#: and the iiwa_stack / lbr_fri_ros2_stack descriptions
+JOINT_NAMES = {
+    "joint_a": tuple(f"joint_a{i}" for i in range(1, 8)),
+    "iiwa_joint": tuple(f"iiwa_joint_{i}" for i in range(1, 8)),
+}
+
+
+@dataclass(frozen=True)
+class GripperConfig:
+    """A two-finger gripper's finger joint, commanded from the hand's aperture (thumb tip to
+    index tip, metres): apertures at or below ``aperture_closed_m`` give ``position_closed``, at or
+    above ``aperture_open_m`` give ``position_open``, linear in between."""
+
+    joint_name: str = "finger_width"
+    aperture_closed_m: float = 0.02
+    aperture_open_m: float = 0.10
+    position_closed: float = 0.0
+    position_open: float = 0.11
+
+    def __post_init__(self) -> None:
+        require(bool(self.joint_name), "gripper.joint_name must not be empty")
+        require(self.aperture_open_m > self.aperture_closed_m >= 0,
+                "gripper: need 0 <= aperture_closed_m < aperture_open_m")
+
+    def position(self, aperture_m: np.ndarray) -> np.ndarray:
+        """``(N,)`` metres of hand aperture -> ``(N,)`` finger joint positions (NaN stays NaN)."""
+        span = self.aperture_open_m - self.aperture_closed_m
+        opening = np.clip((np.asarray(aperture_m, dtype=float) - self.aperture_closed_m) / span, 0.0, 1.0)
+        return self.position_closed + opening * (self.position_open - self.position_closed)
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    frame_id: str = "base_link"
+    joint_names: str = "joint_a"
+    gripper: GripperConfig = field(default_factory=GripperConfig)
+
+    def __post_init__(self) -> None:
+        require(self.joint_names in JOINT_NAMES, f"joint_names must be one of {list(JOINT_NAMES)}, got {self.joint_names!r}")
+
+    @property
+    def names(self) -> list[str]:
+        return list(JOINT_NAMES[self.joint_names])
+
+
 @dataclass(frozen=True)
 class RobotConfig:
     arm: ArmConfig
@@ -194,6 +245,7 @@ class RobotConfig:
     time_scaling: TimeScalingConfig = field(default_factory=TimeScalingConfig)
     placement: PlacementConfig = field(default_factory=PlacementConfig)
     collision: CollisionConfig = field(default_factory=CollisionConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
 
     def with_(self, **sections: Any) -> "RobotConfig":
         """A copy with whole sections replaced (``config.with_(placement=...)``)."""

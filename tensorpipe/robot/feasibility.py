@@ -167,6 +167,9 @@ class ArmCheck:
             result["scaled_duration_s"] = float(scaled[-1] - scaled[0]) if len(scaled) else 0.0
             result["time_scaling_succeeded"] = self.timing.succeeded
             result["time_scaling_note"] = self.timing_note
+            result["time_scaling_method"] = self.timing.method
+            if self.timing.note:
+                result["time_scaling_method_note"] = self.timing.note
         return result
 
     def per_sample(self) -> dict:
@@ -196,12 +199,14 @@ def tcp_targets(trajectory: Trajectory, config: RobotConfig, offset_m=(0.0, 0.0,
 
 
 def check_arm(trajectory: Trajectory, arm: Arm, config: RobotConfig, offset_m=(0.0, 0.0, 0.0),
-              ask: np.ndarray | None = None, time_scaling: bool = True) -> ArmCheck:
-    """Check one arm along one trajectory (``ask`` restricts the samples, e.g. a subsample)."""
+              ask: np.ndarray | None = None, time_scaling: bool = True, progress: bool = False) -> ArmCheck:
+    """Check one arm along one trajectory (``ask`` restricts the samples, e.g. a subsample;
+    ``progress``: a progress bar on a terminal)."""
     checked = trajectory.valid.copy() if ask is None else (trajectory.valid & ask)
     t = trajectory.t
     n = len(t)
-    ik = arm.ik(tcp_targets(trajectory, config, offset_m), ask=checked, t=trajectory.t)
+    ik = arm.ik(tcp_targets(trajectory, config, offset_m), ask=checked, t=trajectory.t,
+                progress=f"IK {trajectory.hand} hand" if progress else None)
     flags = np.zeros(n, dtype=np.int64)
     flags[ik.status == IK_UNREACHABLE] |= BIT["unreachable"]
     flags[ik.status == IK_JOINT_LIMIT] |= BIT["joint_limit"]
@@ -251,7 +256,7 @@ def check_arm(trajectory: Trajectory, arm: Arm, config: RobotConfig, offset_m=(0
     timing = None
     if time_scaling and config.time_scaling.enabled and np.any(flags & TIMING_REASONS):
         timing = scale_time(q_path, t, smooth, v_max, a_max, config.time_scaling.max_iterations,
-                            config.time_scaling.smoothing_samples, half_window)
+                            config.time_scaling.smoothing_samples, half_window, config.time_scaling.method)
     return ArmCheck(trajectory.hand, arm.base, t, checked, flags, ik, manipulability, speed, accel,
                     step, smooth, timing, np.asarray(offset_m, dtype=float), q_path=q_path,
                     target_rotation_deg=target_rotation, target_distance_m=target_distance)
@@ -301,7 +306,8 @@ def synchronise_time_scaling(left: ArmCheck, right: ArmCheck, config: RobotConfi
     settings = config.time_scaling
     left.timing, right.timing = scale_time_together(qs, left.t, [left.connected, right.connected], v_max, a_max,
                                                     settings.max_iterations, settings.smoothing_samples,
-                                                    window_samples(left.t, config.arm.acceleration_window_s))
+                                                    window_samples(left.t, config.arm.acceleration_window_s),
+                                                    settings.method)
     return "time scaling synchronised: both arms use the larger stretch of every interval"
 
 
@@ -399,6 +405,7 @@ def check_feasibility(
     *,
     place: bool | None = None,
     bases: Mapping[str, np.ndarray] | None = None,
+    progress: bool = False,
 ) -> FeasibilityReport:
     """Check whether the arm(s) can follow the trajectories.
 
@@ -409,6 +416,7 @@ def check_feasibility(
         place: search a translation of the whole demonstration that makes it feasible
             (default: ``config.placement.enabled``).
         bases: ``(4, 4)`` base pose per hand in the trajectory frame, instead of the config's.
+        progress: progress bars on stderr while IK runs (shown on a terminal only).
 
     Raises:
         FeasibilityError: the trajectory frame differs from the frame the base poses are given in,
@@ -438,7 +446,7 @@ def check_feasibility(
         placement = search_placement({h: trajectories[h] for h in arms}, arms, config)
         offset = np.asarray(placement["offset_m"] if placement["found"] else np.zeros(3))
 
-    checks = {hand: check_arm(trajectories[hand], arm, config, offset) for hand, arm in arms.items()}
+    checks = {hand: check_arm(trajectories[hand], arm, config, offset, progress=progress) for hand, arm in arms.items()}
     collision = None
     if len(checks) == 2:
         note = synchronise_time_scaling(checks["left"], checks["right"], config)

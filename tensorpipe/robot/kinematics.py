@@ -12,6 +12,7 @@ the robot's base_link; ``flange`` is the URDF's ``tool0``; ``tcp`` is the grippe
 
 from __future__ import annotations
 
+import atexit
 import logging
 import time
 import warnings
@@ -40,7 +41,44 @@ def _load_model(model: str):
         raise ValueError(f"unknown arm model {model!r}; known: iiwa14")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return rtb.models.URDF.LBR()
+        model = rtb.models.URDF.LBR()
+    atexit.register(_release_models)
+    return model
+
+
+def _release_models() -> None:
+    """Free the loaded models before the interpreter shuts down.
+
+    roboticstoolbox caches some robot methods with ``functools.lru_cache`` on the class
+    (``BaseRobot.get_path``, ``ets``, ``_getlink``, ``_get_limit_links``), so those caches hold every
+    robot ever used, with its nanobind ``_ETSObj`` / ``spatialgeometry`` ``_Node`` objects. When
+    torch is imported too, the interpreter's teardown leaves them alive until nanobind's own exit
+    check runs, which then prints ``nanobind: leaked ...`` (about 70 lines) on every run. An
+    ``atexit`` handler runs before that teardown: clearing the caches there frees the objects. One
+    more ``_ETSObj`` is the default argument ``ets=ETS()`` of ``BaseLink.__init__`` / ``Link.__init__``;
+    no link is made after this handler, so that default is dropped too.
+    """
+    import importlib
+
+    try:
+        link_module = importlib.import_module("roboticstoolbox.robot.Link")  # the package re-exports a class of that name
+        from roboticstoolbox.ets._ETS import BaseETS
+        from roboticstoolbox.robot.BaseRobot import BaseRobot
+    except ImportError:
+        return
+    for attribute in vars(BaseRobot).values():
+        cached = getattr(attribute, "fget", attribute)
+        if hasattr(cached, "cache_clear"):
+            cached.cache_clear()
+    for cls in vars(link_module).values():
+        init = getattr(cls, "__init__", None) if isinstance(cls, type) else None
+        defaults = getattr(init, "__defaults__", None)
+        if defaults and any(isinstance(d, BaseETS) for d in defaults):
+            init.__defaults__ = tuple(None if isinstance(d, BaseETS) else d for d in defaults)
+    _load_model.cache_clear()
+    import gc
+
+    gc.collect()
 
 
 def rotation_angle(r_a: np.ndarray, r_b: np.ndarray) -> np.ndarray:
@@ -89,7 +127,6 @@ class Arm:
         self.flange_to_tcp = config.tool.flange_to_tcp
         self.tcp_to_flange = np.linalg.inv(self.flange_to_tcp)
         self.limits = config.arm.joint_limits_rad  # (7, 2)
-        self._rng = np.random.default_rng(config.ik.seed)
         # the solver enforces the URDF's ranges; _accept() then checks the configured ones
         # (identical for the iiwa 14, see tests/robot/test_config.py)
 
@@ -226,14 +263,22 @@ class Arm:
         if previous is not None:
             starts.insert(0, previous)
         found = []
+        rng = self._restart_rng(target)
         for attempt in range(settings.searches):
-            q0 = starts[attempt] if attempt < len(starts) else self._rng.uniform(self.limits[:, 0], self.limits[:, 1])
+            q0 = starts[attempt] if attempt < len(starts) else rng.uniform(self.limits[:, 0], self.limits[:, 1])
             q = self._accept(self._solve(target, q0, True, 1), target, True)
             if q is not None:
                 found.append(self._refine(q, target))
                 if len(found) >= settings.candidates:
                     break
         return found
+
+    def _restart_rng(self, target: np.ndarray) -> np.random.Generator:
+        """Random starts for ``target`` (``(4, 4)``) drawn from ``ik.seed`` and the target itself,
+        so the answers at a sample do not depend on which samples were solved before it (a
+        placement search, a subsample, the other hand): the same input gives the same verdicts."""
+        key = np.frombuffer(np.round(np.asarray(target, dtype=np.float64), 9).tobytes(), dtype=np.uint32)
+        return np.random.default_rng([int(self.config.ik.seed), *key.tolist()])
 
     def _global(self, target: np.ndarray, previous: np.ndarray | None) -> np.ndarray | None:
         """Best of several IK answers from different starts: a redundant arm reaches most poses
@@ -291,11 +336,13 @@ class Arm:
                 break
         return best
 
-    def _forward(self, targets: np.ndarray, rows: np.ndarray, previous: np.ndarray | None) -> list:
+    def _forward(self, targets: np.ndarray, rows: np.ndarray, previous: np.ndarray | None, bar=None) -> list:
         """The warm-started track over ``rows`` (indices into ``targets``): per row an answer or
         None; until a row is solved (without ``previous``) each row starts from :meth:`_first_answer`."""
         track = []
         for position, i in enumerate(rows):
+            if bar is not None:
+                bar.update()
             if previous is None:
                 q = self._first_answer(targets, rows[position:])
                 track.append(q)
@@ -380,7 +427,7 @@ class Arm:
         return chosen
 
     def ik(self, tcp_world: np.ndarray, q_start: np.ndarray | None = None, ask: np.ndarray | None = None,
-           t: np.ndarray | None = None) -> IkResult:
+           t: np.ndarray | None = None, progress: str | None = None) -> IkResult:
         """Joint angles for ``(N, 4, 4)`` TCP poses (world) that the arm can move through continuously.
 
         Args:
@@ -389,6 +436,7 @@ class Arm:
             ask: ``(N,)`` bool, samples to solve (others get status -1 and NaN).
             t: ``(N,)`` seconds; where given, the repaired sequence is the quickest to follow at
                 the joints' speed limits rather than the one with the least joint motion.
+            progress: label of a progress bar on stderr (tqdm, shown on a terminal only); None: none.
 
         rtb's IK is one pose per call (its C++ Levenberg-Marquardt solver). First a track
         warm-started from each previous answer (the least joint motion), started from the first
@@ -410,12 +458,19 @@ class Arm:
         angle_error = np.full(n, np.nan)
         started = time.perf_counter()
         rows = np.flatnonzero(ask)
-        forward = self._forward(targets, rows, None if q_start is None else np.asarray(q_start, dtype=float))
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(rows), desc=progress, unit="sample", leave=False, disable=None if progress else True)
+        forward = self._forward(targets, rows, None if q_start is None else np.asarray(q_start, dtype=float), bar)
+        bar.close()
         candidates = [[q] if q is not None else [] for q in forward]
         settings = self.config.ik
         breaks = 0
         last = None  # position of the previous solved row
+        bar = tqdm(total=len(rows), desc=f"{progress} (repairs)" if progress else None, unit="sample", leave=False,
+                   disable=None if progress else True)
         for position, q in enumerate(forward):
+            bar.update()
             if q is None:
                 continue
             jumped = last is not None and self._step_deg(
@@ -433,6 +488,7 @@ class Arm:
                 for p, answer in enumerate(self._branch_tracks(targets, rows, position, seed, candidates)):
                     if answer is not None and not any(np.allclose(answer, c, atol=1e-6) for c in candidates[p]):
                         candidates[p].append(answer)
+        bar.close()
         chosen = self._choose(rows, candidates, None if t is None else np.asarray(t, dtype=float))
         for i, q in zip(rows, chosen):
             target = targets[i]

@@ -1,14 +1,26 @@
-"""Joint velocities and accelerations along a solved trajectory, and local time scaling.
+"""Joint velocities and accelerations along a solved trajectory, and time scaling.
 
-Time scaling keeps the path (the joint samples) and stretches the time between samples where
-the joints would exceed their speed or acceleration limits: an interval whose fastest joint
-runs ``k`` times too fast is stretched by ``k``, one whose acceleration is ``k`` times too high by
-``sqrt(k)`` (acceleration scales with the square of the time), spread over a few neighbouring
-samples so the slow-down has no step, and repeated until every limit holds.
+Time scaling keeps the path (the joint samples) and changes only the times between them:
+
+- ``toppra`` (default where the ``toppra`` package is installed): TOPP-RA (Pham & Pham 2018,
+  time-optimal path parametrisation by reachability analysis) along a cubic spline through each
+  connected run of samples, under the joint speed and acceleration limits and one more bound,
+  ``ds/dt <= 1`` with the path parameter ``s`` the demonstration's own time: the arm is slowed where
+  it has to be and never runs faster than the person did. Each run starts and ends at rest.
+- ``stretch``: an interval whose fastest joint runs ``k`` times too fast is stretched by ``k``, one
+  whose acceleration is ``k`` times too high by ``sqrt(k)`` (acceleration scales with the square of
+  the time), spread over a few neighbouring samples so the slow-down has no step, and repeated
+  until every limit holds.
+
+Either way the result is checked with the same finite differences the feasibility check uses
+(:func:`joint_rates`), and the stretch runs on top of TOPP-RA's times until that check passes (the
+spline TOPP-RA follows is not the piecewise-linear path between the samples), so ``succeeded``
+means every connected sample is within its limits.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,13 +85,17 @@ class TimeScaling:
         t: ``(N,)`` new sample times in seconds (same first time).
         factor: ``(N - 1,)`` how much each interval was stretched (1 = unchanged).
         succeeded: every connected interval within the limits after scaling.
-        iterations: passes made.
+        iterations: passes of the stretch made.
+        method: what ran: ``toppra``, ``toppra+stretch`` (the stretch had to finish the job) or
+            ``stretch``; ``note`` says why TOPP-RA did not run where it was asked for.
     """
 
     t: np.ndarray
     factor: np.ndarray
     succeeded: bool
     iterations: int
+    method: str = "stretch"
+    note: str = ""
 
     @property
     def duration_s(self) -> float:
@@ -103,19 +119,66 @@ def _need(q, new_t, connected, v_max, a_max, half_window: int) -> np.ndarray:
     return np.fmax(np.nan_to_num(speed, nan=0.0), np.sqrt(np.nan_to_num(accel, nan=0.0)))
 
 
+def runs(connected: np.ndarray) -> list[tuple[int, int]]:
+    """``(N - 1,)`` bool per interval -> ``(first, last)`` sample indices of every run of connected
+    intervals (``last`` inclusive)."""
+    edges = np.diff(np.concatenate([[0], np.asarray(connected, dtype=np.int8), [0]]))
+    return [(int(a), int(b)) for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1))]
+
+
+def toppra_factor(q, t, connected, v_max, a_max) -> np.ndarray:
+    """``(N - 1,)`` stretch of each interval that TOPP-RA's time-optimal parametrisation gives,
+    run by run (1 outside the connected runs). Arguments as :func:`scale_time`.
+
+    Raises:
+        ImportError: the ``toppra`` package is not installed.
+        RuntimeError: TOPP-RA found no parametrisation for a run.
+    """
+    import toppra
+    import toppra.algorithm
+    import toppra.constraint
+
+    logging.getLogger("toppra").setLevel(logging.ERROR)  # it logs every solver step at INFO
+    t = np.asarray(t, dtype=float)
+    q = np.asarray(q, dtype=float)
+    factor = np.ones(len(t) - 1)
+    # one more path dimension equal to s (the demonstration's time) with speed limit 1: ds/dt <= 1
+    v_limits = np.r_[np.asarray(v_max, dtype=float), 1.0]
+    a_limits = np.r_[np.asarray(a_max, dtype=float), 1e9]
+    constraints = [
+        toppra.constraint.JointVelocityConstraint(np.c_[-v_limits, v_limits]),
+        toppra.constraint.JointAccelerationConstraint(
+            np.c_[-a_limits, a_limits], discretization_scheme=toppra.constraint.DiscretizationType.Interpolation),
+    ]
+    for first, last in runs(connected):
+        s = t[first:last + 1] - t[first]
+        if len(s) < 3:
+            continue  # a spline needs three knots; the stretch handles single intervals
+        path = toppra.SplineInterpolator(s, np.c_[q[first:last + 1], s])
+        solver = toppra.algorithm.TOPPRA(constraints, path, gridpoints=s, parametrizer="ParametrizeConstAccel")
+        sd = solver.compute_parameterization(0.0, 0.0)[1]
+        if sd is None or not np.all(np.isfinite(sd)):
+            raise RuntimeError(f"TOPP-RA found no parametrisation for t {t[first]:.2f}-{t[last]:.2f} s")
+        mean_rate = np.maximum(0.5 * (sd[1:] + sd[:-1]), 1e-9)  # constant acceleration: dt = ds / mean(ds/dt)
+        factor[first:last] = np.maximum(1.0 / mean_rate, 1.0)
+    return factor
+
+
 def scale_time(q, t, connected, v_max, a_max, max_iterations: int = 20, smoothing_samples: int = 5,
-               half_window: int = 1) -> TimeScaling:
-    """Stretch the intervals of ``q(t)`` until joint speeds and accelerations hold.
+               half_window: int = 1, method: str = "stretch") -> TimeScaling:
+    """Slow ``q(t)`` down until joint speeds and accelerations hold.
 
     Args:
         q: ``(N, J)`` radians; t: ``(N,)`` seconds; connected: ``(N - 1,)`` bool (see
-            :func:`joint_rates`); v_max, a_max: ``(J,)`` rad/s and rad/s^2.
+            :func:`joint_rates`); v_max, a_max: ``(J,)`` rad/s and rad/s^2; method: ``toppra``
+            or ``stretch`` (module docstring).
     """
-    return scale_time_together([q], t, [connected], v_max, a_max, max_iterations, smoothing_samples, half_window)[0]
+    return scale_time_together([q], t, [connected], v_max, a_max, max_iterations, smoothing_samples,
+                               half_window, method)[0]
 
 
 def scale_time_together(qs, t, connecteds, v_max, a_max, max_iterations: int = 20,
-                        smoothing_samples: int = 5, half_window: int = 1) -> list[TimeScaling]:
+                        smoothing_samples: int = 5, half_window: int = 1, method: str = "stretch") -> list[TimeScaling]:
     """One time base for several arms on the same samples ``t`` (two hands holding one piece):
     each interval is stretched by what the most demanding arm needs. Arguments as
     :func:`scale_time`, with lists ``qs`` and ``connecteds``, one entry per arm."""
@@ -123,6 +186,15 @@ def scale_time_together(qs, t, connecteds, v_max, a_max, max_iterations: int = 2
     dt = np.diff(t)
     factor = np.ones_like(dt)
     any_connected = np.any(np.stack(connecteds), axis=0)
+    ran, note = "stretch", ""
+    if method == "toppra":
+        try:
+            factor = np.max([toppra_factor(q, t, c, v_max, a_max) for q, c in zip(qs, connecteds)], axis=0)
+            ran = "toppra"
+        except ImportError:
+            note = "toppra is not installed (pip install 'handtraj[robot]'): the stretch ran alone"
+        except (RuntimeError, ValueError) as exc:
+            note = f"TOPP-RA failed ({exc}): the stretch ran alone"
     iteration = 0
     for iteration in range(1, max_iterations + 1):
         new_t = np.concatenate([[t[0]], t[0] + np.cumsum(dt * factor)])
@@ -132,4 +204,9 @@ def scale_time_together(qs, t, connecteds, v_max, a_max, max_iterations: int = 2
         stretch = np.maximum(need, 1.0) * np.where(need > 1.0, 1.02, 1.0)  # 2 % headroom converges faster
         stretch = maximum_filter1d(stretch, size=smoothing_samples, mode="nearest")
         factor = factor * np.where(any_connected, stretch, 1.0)
-    return [apply_factor(q, t, c, factor, v_max, a_max, iteration, half_window) for q, c in zip(qs, connecteds)]
+        if ran == "toppra":
+            ran = "toppra+stretch"
+    results = [apply_factor(q, t, c, factor, v_max, a_max, iteration, half_window) for q, c in zip(qs, connecteds)]
+    for result in results:
+        result.method, result.note = ran, note
+    return results

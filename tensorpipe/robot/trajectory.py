@@ -2,20 +2,25 @@
 
 ``OUT/trajectory_left.csv`` / ``trajectory_right.csv``: header ``t,x,y,z,qw,qx,qy,qz,roll,pitch,yaw,valid``
 (seconds, metres, unit quaternion w first, radians, 0/1), in the frame named by
-``OUT/metadata.json`` (``frame``).
+``OUT/metadata.json`` (``frame``), optionally followed by ``aperture`` (metres, thumb tip to index
+tip) and ``grasp`` (0/1), which the exports turn into a gripper joint.
 """
 
 from __future__ import annotations
 
+import csv
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 HANDS = ("left", "right")
 COLUMNS = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw", "valid")
+#: optional columns after ``valid``
+GRIPPER_COLUMNS = ("aperture", "grasp")
 
 
 class TrajectoryError(ValueError):
@@ -42,6 +47,8 @@ class Trajectory:
     frame: str = "camera"
     hand: str = "right"
     bad_rows: list = field(default_factory=list)  # 1-based CSV rows that could not be parsed
+    aperture: Optional[np.ndarray] = None  # (N,) metres, thumb tip to index tip (NaN unknown)
+    grasp: Optional[np.ndarray] = None  # (N,) 0/1 (NaN unknown)
 
     def __post_init__(self) -> None:
         n = len(self.t)
@@ -86,8 +93,9 @@ def read_trajectory_csv(path: str | Path, frame: str = "camera", hand: str | Non
 
     path = Path(path)
     hand = hand or path.stem.replace("trajectory_", "")
+    extra = _gripper_columns(path)
     try:
-        table = read_table(path, lenient=True)  # bad rows stay out; the rest is still checked
+        table = _read_with_gripper(path, extra) if extra else read_table(path, lenient=True)  # bad rows stay out
     except OutputError as exc:
         raise TrajectoryError(str(exc)) from None
     t = table.t
@@ -101,7 +109,55 @@ def read_trajectory_csv(path: str | Path, frame: str = "camera", hand: str | Non
         row = int(np.flatnonzero(table.valid & ~unit)[0]) + 2
         raise TrajectoryError(f"{path}: row {row}: quaternion (qw,qx,qy,qz) is not unit length")
     quaternion = np.where(table.valid[:, None], quaternion / np.where(norm > 0, norm, 1.0), np.nan)
-    return Trajectory(t, table.position, quaternion, table.valid.copy(), frame, hand, table.bad_rows)
+    return Trajectory(t, table.position, quaternion, table.valid.copy(), frame, hand, table.bad_rows,
+                      getattr(table, "aperture", None), getattr(table, "grasp", None))
+
+
+def _gripper_columns(path: Path) -> tuple[str, ...]:
+    """The optional gripper columns the header names after ``valid`` (empty if none)."""
+    try:
+        with open(path, encoding="utf-8", newline="") as handle:
+            header = tuple(h.strip() for h in next(csv.reader(handle), []))
+    except (OSError, UnicodeDecodeError):
+        return ()  # the table reader reports it
+    extra = header[len(COLUMNS):]
+    if header[:len(COLUMNS)] == COLUMNS and extra and set(extra) <= set(GRIPPER_COLUMNS) and len(set(extra)) == len(extra):
+        return extra
+    return ()
+
+
+def _read_with_gripper(path: Path, extra: tuple[str, ...]):
+    """A trajectory table whose header has gripper columns after ``valid``: the contract's columns
+    are parsed by the processing stage's row reader (same checks), the gripper columns beside them."""
+    from types import SimpleNamespace
+
+    from handtraj.tensorpipe.process.outputs import OutputError, _trajectory_row
+
+    rows, gripper, bad_rows = [], [], []
+    with open(path, encoding="utf-8", newline="") as handle:
+        reader = csv.reader(handle)
+        next(reader)
+        for line, row in enumerate(reader, start=2):
+            if not row:
+                continue
+            try:
+                if len(row) != len(COLUMNS) + len(extra):
+                    raise OutputError(f"{path}, line {line}: expected {len(COLUMNS) + len(extra)} cells, got {len(row)}")
+                values = _trajectory_row(path, line, row[:len(COLUMNS)])
+                cells = [float(c) if c.strip() else np.nan for c in row[len(COLUMNS):]]
+            except (OutputError, ValueError):
+                bad_rows.append(line)
+                continue
+            rows.append(values)
+            gripper.append(cells)
+    if not rows:
+        raise OutputError(f"{path}: no readable row" + (f" (first bad line {bad_rows[0]})" if bad_rows else ""))
+    data = np.array(rows, dtype=np.float64)
+    valid = (data[:, -1] == 1.0) & np.isfinite(data[:, 1:-1]).all(axis=1)
+    values = np.where(valid[:, None], data[:, 1:-1], np.nan)
+    columns = dict(zip(extra, np.array(gripper, dtype=np.float64).T))
+    return SimpleNamespace(t=data[:, 0], position=values[:, 0:3], quaternion=values[:, 3:7], valid=valid,
+                           bad_rows=bad_rows, aperture=columns.get("aperture"), grasp=columns.get("grasp"))
 
 
 def read_processing_output(out_dir: str | Path) -> dict[str, Trajectory]:

@@ -23,9 +23,9 @@ def test_robot_command_writes_feasibility_and_exports(tmp_path):
     for name in ("joints", "cartesian"):
         for hand in ("left", "right"):
             assert (out / "robot" / f"{name}_{hand}.csv").exists()
-    assert (out / "robot" / "joint_trajectory_right.yaml").exists()
-    cartesian = np.loadtxt(out / "robot" / "cartesian_right.csv", delimiter=",", skiprows=1)
-    assert cartesian.shape == (12, 7) and np.all(np.abs(cartesian[:, 1:4]) < 1500)  # mm
+    assert (out / "robot" / "joint_trajectory_right_0.yaml").exists()
+    cartesian = np.loadtxt(out / "robot" / "cartesian_right.csv", delimiter=",", comments="#", skiprows=3)
+    assert cartesian.shape == (12, 8) and np.all(np.abs(cartesian[:, 2:5]) < 1500)  # mm
 
 
 def test_robot_command_on_a_target_frame_asks_for_a_base_file(tmp_path):
@@ -77,3 +77,18 @@ def test_robot_command_points_to_placement_when_reach_fails(tmp_path):
     assert "hint: right fails on reach or joint ranges; `--place`" in result.output
     near = write_output_folder(tmp_path / "near", {"right": gentle_trajectory(centre=(-0.25, 0.1, 1.2))})
     assert "hint:" not in CliRunner().invoke(cli, ["robot", str(near)]).output
+
+
+def test_robot_command_prints_no_nanobind_leak_report_at_exit(tmp_path):
+    """roboticstoolbox's class-level caches kept its nanobind objects alive past nanobind's exit
+    check when torch is imported too (kinematics._release_models frees them)."""
+    import subprocess
+    import sys
+
+    out = write_output_folder(tmp_path / "out", {"right": gentle_trajectory(n=6)})
+    code = ("import torch, sys; from handtraj.tensorpipe.cli import main; "
+            f"sys.argv = ['tensorpipe', 'robot', {str(out)!r}]; main()")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "FEASIBLE" in result.stdout
+    assert "nanobind" not in result.stderr, result.stderr[-2000:]

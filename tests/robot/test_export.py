@@ -31,32 +31,34 @@ def test_kuka_frames_are_in_millimetres():
     np.testing.assert_allclose(kuka_frames(pose[None])[0], [500, -250, 125, 0, 0, 0], atol=1e-9)
 
 
-def test_joint_csv_has_header_t_q1_to_q7(tmp_path):
+def test_joint_csv_has_header_segment_t_and_the_joint_names(tmp_path):
     t = np.array([0.0, 0.1])
-    q = np.array([np.arange(7) * 0.1, [np.nan] * 7])
-    path = write_joint_csv(tmp_path / "joints.csv", t, q)
+    q = np.array([np.arange(7) * 0.1, np.arange(7) * 0.2])
+    path = write_joint_csv(tmp_path / "joints.csv", t, q, comments=["hand right; verdict: feasible"])
     rows = list(csv.reader(path.open()))
-    assert rows[0] == ["t", "q1", "q2", "q3", "q4", "q5", "q6", "q7"]
-    np.testing.assert_allclose([float(v) for v in rows[1]], [0.0, *np.arange(7) * 0.1])
-    assert rows[2][1] == "nan"
+    assert rows[0] == ["# hand right; verdict: feasible"]
+    assert rows[1] == ["segment", "t", *JOINT_NAMES]
+    np.testing.assert_allclose([float(v) for v in rows[2]], [0.0, 0.0, *np.arange(7) * 0.1])
 
 
 def test_ros_joint_trajectory_yaml(tmp_path):
     t = np.array([1.0, 1.5, 2.25])
     q = np.repeat(0.8 * (t - 1.0)[:, None], 7, axis=1)  # 0.8 rad/s on every joint
-    path = write_ros_yaml(tmp_path / "trajectory.yaml", t, q)
+    path = write_ros_yaml(tmp_path / "trajectory.yaml", t, q, frame_id="iiwa_base", comments=["segment 0"])
+    assert path.read_text().startswith("# segment 0\n")
     message = yaml.safe_load(path.read_text())
     assert set(message) == {"header", "joint_names", "points"}
-    assert message["joint_names"] == JOINT_NAMES
+    assert message["joint_names"] == JOINT_NAMES and message["header"]["frame_id"] == "iiwa_base"
     assert [p["time_from_start"] for p in message["points"]] == [
         {"sec": 0, "nanosec": 0}, {"sec": 0, "nanosec": 500_000_000}, {"sec": 1, "nanosec": 250_000_000}]
     assert message["points"][1]["positions"] == pytest.approx([0.4] * 7)
     for point in message["points"]:
         assert point["velocities"] == pytest.approx([0.8] * 7)
-    for point in message["points"]:
+        assert point["accelerations"] == pytest.approx([0.0] * 7, abs=1e-9)
         assert set(point) == {"positions", "velocities", "accelerations", "effort", "time_from_start"}
 
 
-def test_ros_message_leaves_out_unsolved_samples():
+def test_ros_message_refuses_a_segment_with_a_hole():
     q = np.stack([np.zeros(7), np.full(7, np.nan), np.ones(7)])
-    assert len(joint_trajectory_message(np.array([0.0, 1.0, 2.0]), q)["points"]) == 2
+    with pytest.raises(ValueError, match="finite"):
+        joint_trajectory_message(np.array([0.0, 1.0, 2.0]), q)
