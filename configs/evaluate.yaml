@@ -34,6 +34,9 @@ clock:
   candidate_separation_s: 0.5   # residual minima closer than this are one candidate (noise wiggles)
   interval_tolerance: 0.02  # report the interval of offsets scoring within 2 % of the best ...
   max_interval_s: 0.5       # ... and warn when it is wider than this (slow movement, noisy trajectory)
+  # warn when the best offset leaves more than this fraction of what the median offset tried leaves
+  # unexplained (a flat cost curve: a wrong offset explains the movement about as well)
+  max_best_to_median: 0.5
   lever: true               # registration: where the truth has an orientation (segment or hand
                             # markers), its position marker is a point on the back of the hand a
                             # constant lever (estimated, hand frame) from the joint we track; without

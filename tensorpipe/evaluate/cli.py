@@ -43,7 +43,7 @@ def evaluate(out: Path, truth: Path, hand: str | None, marker: str | None, time_
         report = evaluate_output(out, truth, hands=[hand] if hand else None, marker=marker, time_offset_s=time_offset,
                                  transform_path=transform, estimate_scale=scale,
                                  plots_dir=False if no_plots else plots_dir, config_path=config_path,
-                                 strict=not lenient)
+                                 strict=not lenient, say=lambda text: click.echo(text, err=True))
     except (ValueError, KeyError, OSError, ConfigError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
         raise click.ClickException(str(message)) from None

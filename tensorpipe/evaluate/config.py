@@ -25,6 +25,7 @@ class ClockConfig:
     candidate_separation_s: float = 0.5  #: registration minima closer than this are one candidate
     interval_tolerance: float = 0.02  #: registration: report the offsets scoring within this of the best
     max_interval_s: float = 0.5  #: ... and warn when that interval is wider (the offset is poorly pinned)
+    max_best_to_median: float = 0.5  #: registration: warn when the best offset's residual is not below this fraction of the median offset's
     lever: bool = True  #: registration: model the marker as a point on the hand a constant lever from ours
     lever_prior_m: float = 0.03  #: registration: prior SD of each lever component (marker on the skin)
     refine_step_s: float | None = 0.002  #: registration: sub-sample refinement spacing (null: parabola only)

@@ -163,13 +163,21 @@ def _estimate_clock(pairs: list, config: EvaluateConfig, warnings: list[str], wi
                  "peak_unexplained_fractions": [c[1] for c in candidates], "margin": margin}
         low, high = found.interval(clock_cfg.interval_tolerance)
         clock["offset_interval_s"] = [low, high]
+        clock.update(clock_confidence(found.lags_s, found.scores, candidates))
+        problems = []
         if high - low > clock_cfg.max_interval_s:
-            warnings.append(f"clock offset poorly determined: offsets from {low:.3f} to {high:.3f} s fit within "
-                            f"{clock_cfg.interval_tolerance:.0%} of the best; pass --time-offset if it is known")
+            problems.append(f"offsets from {low:.3f} to {high:.3f} s fit within {clock_cfg.interval_tolerance:.0%} of the best")
         if len(candidates) > 1 and margin < clock_cfg.registration_margin:
-            warnings.append(f"clock offset ambiguous: registration leaves {candidates[0][1]:.1%} of the movement "
-                            f"unexplained at {candidates[0][0]:.3f} s and {candidates[1][1]:.1%} at {candidates[1][0]:.3f} s "
-                            f"(margin {margin:.0%}); check the plots or pass --time-offset")
+            problems.append(f"{candidates[0][1]:.1%} of the movement unexplained at {candidates[0][0]:.3f} s vs "
+                            f"{candidates[1][1]:.1%} at {candidates[1][0]:.3f} s (margin {margin:.0%})")
+        median = clock["cost_curve"]["median_unexplained_fraction"]
+        if median and found.score > clock_cfg.max_best_to_median * median:
+            problems.append(f"flat cost curve: the best offset leaves {found.score:.1%} of the movement unexplained, "
+                            f"the median offset {median:.1%}")
+        clock["confidence"] = "ambiguous" if problems else "clear"
+        if problems:  # one line: the user has to act on it, not read an essay
+            warnings.append(f"clock offset {found.offset_s:.3f} s ambiguous: " + "; ".join(problems)
+                            + "; check the plots or pass --time-offset")
         return found.offset_s, clock
     estimate = estimate_time_offset([pair[:4] for pair in pairs], clock_cfg.rate_hz, clock_cfg.max_offset_s, clock_cfg.min_overlap,
                                     clock_cfg.smoothing_s, clock_cfg.ranks)
@@ -187,11 +195,45 @@ def _estimate_clock(pairs: list, config: EvaluateConfig, warnings: list[str], wi
     return estimate.offset_s, clock
 
 
+def clock_confidence(offsets_s: np.ndarray, scores: np.ndarray, candidates: list[tuple[float, float]],
+                     points: int = 61) -> dict:
+    """How sure the offset is: the second-best candidate and a summary of the cost curve.
+
+    Args:
+        offsets_s: ``(L,)`` offsets tried (s); scores: ``(L,)`` unexplained fraction of the
+            movement at each (lower is better, NaN where too few samples overlap);
+        candidates: ``(offset_s, score)`` of the separated minima, best first.
+
+    Returns:
+        ``second_best_offset_s`` / ``second_best_unexplained_fraction`` (None with one minimum),
+        ``second_to_best_ratio``, and ``cost_curve``: the range and step of the offsets, the
+        curve's best / median / worst score and up to ``points`` evenly spaced samples of it.
+    """
+    offsets_s, scores = np.asarray(offsets_s, dtype=float), np.asarray(scores, dtype=float)
+    finite = np.isfinite(scores)
+    second = candidates[1] if len(candidates) > 1 else (None, None)
+    pick = np.unique(np.linspace(0, len(offsets_s) - 1, min(points, len(offsets_s))).round().astype(int))
+    curve = {
+        "offsets_from_s": float(offsets_s[0]) if len(offsets_s) else None,
+        "offsets_to_s": float(offsets_s[-1]) if len(offsets_s) else None,
+        "offset_step_s": float(np.median(np.diff(offsets_s))) if len(offsets_s) > 1 else None,
+        "best_unexplained_fraction": float(np.min(scores[finite])) if finite.any() else None,
+        "median_unexplained_fraction": float(np.median(scores[finite])) if finite.any() else None,
+        "worst_unexplained_fraction": float(np.max(scores[finite])) if finite.any() else None,
+        "sampled_offsets_s": [round(float(v), 4) for v in offsets_s[pick]],
+        "sampled_unexplained_fraction": [None if not np.isfinite(v) else round(float(v), 5) for v in scores[pick]],
+    }
+    ratio = (second[1] / candidates[0][1]) if second[1] is not None and candidates[0][1] > 0 else None
+    return {"second_best_offset_s": second[0], "second_best_unexplained_fraction": second[1],
+            "second_to_best_ratio": ratio, "cost_curve": curve}
+
+
 def evaluate_output(out_dir: str | Path, truth_path: str | Path, *, hands: list[str] | None = None,
                     marker: str | None = None, time_offset_s: float | None = None,
                     transform_path: str | Path | None = None, estimate_scale: bool | None = None,
                     plots_dir: str | Path | None | bool = None, config: EvaluateConfig | None = None,
-                    config_path: str | Path | None = None, write: bool = True, strict: bool = True) -> dict:
+                    config_path: str | Path | None = None, write: bool = True, strict: bool = True,
+                    say=None) -> dict:
     """Compare ``OUT/trajectory_<hand>.csv`` with ground truth and write ``OUT/evaluation/``.
 
     Args:
@@ -206,11 +248,13 @@ def evaluate_output(out_dir: str | Path, truth_path: str | Path, *, hands: list[
         config / config_path: settings (default ``configs/evaluate.yaml``).
         write: write metrics.json, table.md, leather CSVs and plots.
         strict: malformed Nexus rows raise (False: read as missing, listed under ``problems``).
+        say: called with a one-line description as each stage starts (progress; None: silent).
 
     Returns:
         The metrics as written to ``metrics.json`` (JSON-serialisable).
     """
     out_dir = Path(out_dir)
+    say = say or (lambda text: None)
     config = config or load_evaluate_config(config_path)
     with_scale = config.estimate_scale if estimate_scale is None else estimate_scale
     our, metadata = read_output(out_dir)
@@ -227,6 +271,7 @@ def evaluate_output(out_dir: str | Path, truth_path: str | Path, *, hands: list[
             raise ValueError(f"{out_dir}: no trajectory_{missing[0]}.csv")
     if marker is not None and len(hands) != 1:
         raise ValueError("--marker names one hand's marker; give --hand too")
+    say(f"reading the ground truth {truth_path} ...")
     tracks, capture = load_truth(truth_path, config, hands, marker, strict=strict)
     skipped = [h for h in hands if h not in tracks]
 
@@ -236,6 +281,7 @@ def evaluate_output(out_dir: str | Path, truth_path: str | Path, *, hands: list[
         # the truth's orientation (when it has one) lets the registration model the marker's lever
         pairs = [(our[h].times, our[h].positions, tracks[h].times, tracks[h].positions, tracks[h].rotations)
                  for h in tracks]
+        say(f"estimating the clock offset (registration at every offset within +-{config.clock.max_offset_s:g} s) ...")
         offset, clock = _estimate_clock(pairs, config, warnings, with_scale and transform_path is None)
     else:
         offset, clock = float(time_offset_s), {"method": "given"}
@@ -251,6 +297,7 @@ def evaluate_output(out_dir: str | Path, truth_path: str | Path, *, hands: list[
         offset = refine_time_offset(offset, config.clock.refine_window_s, rmse_at)
         clock["refined"] = True
     clock["offset_s"] = offset
+    say(f"registering the frames and computing the metrics at offset {offset:.3f} s ...")
     transform, pair_count, pooled_rmse, inlier_fraction = _register(our, tracks, offset, with_scale, known, config)
     method = "given" if known is not None else ("umeyama (with scale)" if with_scale else "kabsch (rigid)")
     if known is None and config.registration.robust:

@@ -235,3 +235,27 @@ def test_clock_offset_with_the_marker_on_the_back_of_the_hand(tmp_path, offset):
     # without the lever the rigid fit trades the marker's turn against the clock (~5 ms here; this
     # motion is fast, slow traction loses hundreds: tests/evaluate/test_align.py)
     assert abs(plain["clock"]["offset_s"] - offset) > 3e-3
+
+
+def test_clock_confidence_reports_the_runner_up_and_the_cost_curve(tmp_path):
+    out, vicon = make_case(tmp_path, truth(), hands=("right",), noise_m=0.002)
+    report = evaluate_output(out, vicon, plots_dir=False, write=False)
+    clock = report["clock"]
+    assert clock["confidence"] == "clear"
+    assert not any("clock offset" in w for w in report["warnings"])
+    assert clock["second_best_offset_s"] is not None and abs(clock["second_best_offset_s"] - clock["offset_s"]) >= 0.5
+    assert clock["second_to_best_ratio"] > 1.0
+    curve = clock["cost_curve"]
+    assert curve["offsets_from_s"] < clock["offset_s"] < curve["offsets_to_s"]
+    assert curve["best_unexplained_fraction"] <= curve["median_unexplained_fraction"] <= curve["worst_unexplained_fraction"]
+    assert 2 <= len(curve["sampled_offsets_s"]) == len(curve["sampled_unexplained_fraction"]) <= 61
+    json.dumps(clock)  # metrics.json takes it as it is
+
+
+def test_clock_offset_of_an_unrelated_trajectory_is_flagged_in_one_line(tmp_path):
+    """Noise far larger than the movement: no offset fits clearly better than the others."""
+    out, vicon = make_case(tmp_path, truth(), hands=("right",), noise_m=0.4)
+    report = evaluate_output(out, vicon, plots_dir=False, write=False)
+    assert report["clock"]["confidence"] == "ambiguous"
+    lines = [w for w in report["warnings"] if w.startswith("clock offset")]
+    assert len(lines) == 1 and "ambiguous" in lines[0] and "\n" not in lines[0]
