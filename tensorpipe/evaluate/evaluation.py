@@ -383,6 +383,8 @@ def evaluate_output(out_dir: str | Path, truth_path: str | Path, *, hands: list[
         evaluation_dir.mkdir(parents=True, exist_ok=True)
         (evaluation_dir / "metrics.json").write_text(json.dumps(report, indent=2), encoding="utf-8")
         (evaluation_dir / "table.md").write_text(format_table(report), encoding="utf-8")
+        report["tum"] = [str(p) for p in _write_tum_files(evaluation_dir / "tum", our, tracks, offset)]
+        (evaluation_dir / "metrics.json").write_text(json.dumps(report, indent=2), encoding="utf-8")
         if plots_dir is not False and (plots_dir is not None or config.plots):
             from .plots import write_plots
 
@@ -390,6 +392,26 @@ def evaluate_output(out_dir: str | Path, truth_path: str | Path, *, hands: list[
             report["plots"] = [str(p) for p in write_plots(folder, series, {h: tracks[h] for h in series}, offset)]
             (evaluation_dir / "metrics.json").write_text(json.dumps(report, indent=2), encoding="utf-8")
     return report
+
+
+def _write_tum_files(folder: Path, our: dict[str, HandTrajectory], tracks: dict[str, TruthTrack],
+                     offset_s: float) -> list[Path]:
+    """``ours_<hand>.tum`` (our trajectory, our frame and clock) and ``truth_<hand>.tum`` (the
+    ground truth as evaluated: the marker or segment position, its frame, **our** clock:
+    ``t_truth - offset``), so ``evo_ape tum truth_right.tum ours_right.tum -a`` pairs them by time."""
+    from .tum import export_tum, rotation_to_quaternion_wxyz
+
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for hand, track in tracks.items():
+        mine = our[hand]
+        written.append(export_tum(folder / f"ours_{hand}.tum", mine.times, mine.positions, mine.quaternions_wxyz,
+                                  "our trajectory (trajectory_%s.csv): our frame and clock" % hand))
+        quaternions = None if track.rotations is None else rotation_to_quaternion_wxyz(track.rotations)
+        note = (f"ground truth {track.source}, orientation {track.orientation_source or 'none (identity written)'}; "
+                f"ground-truth frame, times on our clock (t_truth - {offset_s:.6f} s)")
+        written.append(export_tum(folder / f"truth_{hand}.tum", track.times - offset_s, track.positions, quaternions, note))
+    return written
 
 
 def _json_safe(value: Any) -> Any:

@@ -143,3 +143,38 @@ def write_tum(path: str | Path, times: np.ndarray, positions: np.ndarray, quater
         header += " qx qy qz qw"
     np.savetxt(path, np.concatenate(columns, axis=1), fmt="%.9g", header=header[2:], comments="# ")
     return path
+
+
+def rotation_to_quaternion_wxyz(rotations: np.ndarray) -> np.ndarray:
+    """``(N, 3, 3)`` rotation matrices (NaN rows allowed) -> ``(N, 4)`` unit quaternions w first
+    (NaN where the matrix is NaN)."""
+    from scipy.spatial.transform import Rotation
+
+    rotations = np.asarray(rotations, dtype=np.float64)
+    out = np.full((len(rotations), 4), np.nan)
+    ok = np.isfinite(rotations).all(axis=(1, 2))
+    if ok.any():
+        out[ok] = Rotation.from_matrix(rotations[ok]).as_quat()[:, [3, 0, 1, 2]]
+    return out
+
+
+def export_tum(path: str | Path, times: np.ndarray, positions: np.ndarray, quaternions_wxyz: np.ndarray | None,
+               comment: str = "") -> Path:
+    """A TUM file that ``evo`` reads (``timestamp tx ty tz qx qy qz qw``, 8 columns on every line):
+    rows with a missing position are left out (evo has no notion of a gap); a missing orientation
+    (none in the truth, or NaN) is written as the identity and ``comment`` should say so, since
+    only evo's translation error (``evo_ape -r trans_part``, the default) is then meaningful.
+
+    Args:
+        times: ``(N,)`` seconds; positions: ``(N, 3)`` metres; quaternions_wxyz: ``(N, 4)`` or None.
+    """
+    path = Path(path)
+    times = np.asarray(times, dtype=np.float64)
+    positions = np.asarray(positions, dtype=np.float64)
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (len(times), 1)) if quaternions_wxyz is None else np.array(quaternions_wxyz, dtype=np.float64)
+    q[~np.isfinite(q).all(axis=1)] = [1.0, 0.0, 0.0, 0.0]
+    keep = np.isfinite(positions).all(axis=1) & np.isfinite(times)
+    table = np.c_[times[keep], positions[keep], q[keep][:, [1, 2, 3, 0]]]
+    header = "timestamp tx ty tz qx qy qz qw" + (f"\n{comment}" if comment else "")
+    np.savetxt(path, table, fmt="%.9f", header=header, comments="# ")
+    return path

@@ -51,3 +51,37 @@ def test_errors_name_the_line(tmp_path, text, line):
     path.write_text(text)
     with pytest.raises(TumFormatError, match=f"line {line}"):
         read_tum(path)
+
+
+def test_evaluate_writes_tum_files_that_evo_ape_reads(tmp_path):
+    """evaluate's TUM exports (ours + truth on our clock) go straight into evo_ape; with no marker
+    lever and one hand, evo's rigid alignment and evaluate's registration agree."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from handtraj.tensorpipe.evaluate.evaluation import evaluate_output
+
+    from .synthetic_truth import Truth, make_case
+
+    known = Truth(offset_s=1.3, rotation=Rotation.from_rotvec([0.2, -1.0, 0.4]).as_matrix(),
+                  translation=np.array([0.3, 2.5, 1.1]), scale=1.0)
+    out, vicon = make_case(tmp_path, known, hands=("right",), noise_m=0.004)
+    report = evaluate_output(out, vicon, plots_dir=False)
+    folder = out / "evaluation" / "tum"
+    ours, truth = read_tum(folder / "ours_right.tum"), read_tum(folder / "truth_right.tum")
+    assert ours.has_orientation and truth.has_orientation
+    assert np.isfinite(ours.positions).all() and np.isfinite(truth.positions).all()  # gaps left out for evo
+    lines = [line.split() for line in (folder / "truth_right.tum").read_text().splitlines() if not line.startswith("#")]
+    assert {len(cells) for cells in lines} == {8}
+    evo = shutil.which("evo_ape") or str(Path(sys.executable).with_name("evo_ape"))
+    if not Path(evo).exists():
+        pytest.skip("evo is not installed (dev extra)")
+    result = subprocess.run([evo, "tum", str(folder / "truth_right.tum"), str(folder / "ours_right.tum"), "-a"],
+                            capture_output=True, text=True, timeout=120, env={"MPLBACKEND": "Agg", "PATH": "/usr/bin:/bin",
+                                                                              "HOME": str(tmp_path)})
+    assert result.returncode == 0, result.stderr
+    rmse_m = float(next(line.split()[1] for line in result.stdout.splitlines() if line.strip().startswith("rmse")))
+    assert rmse_m * 1000 == pytest.approx(report["hands"]["right"]["position"]["rmse_mm"], rel=0.25)
+    assert rmse_m < 0.02
