@@ -8,8 +8,9 @@ axis_length_m: 0.05           # drawn length of each hand's orientation axes (x 
 
 render:
   scale: 2                    # 512x424 registered frame -> 1024x848 video (legible labels)
-  fps: null                   # null: the session's nominal rate
-  fourcc: mp4v                # MPEG-4 Part 2, available in every OpenCV wheel
+  fps: null                   # null: every frame at its own timestamp (real time); a number: constant rate
+  codec: libx264              # H.264 through PyAV (`av`, viz extra), which browsers play
+  fourcc: mp4v                # only without PyAV: OpenCV's MPEG-4 Part 2 (browsers do not play it)
   joint_radius_px: 3
   bone_thickness_px: 2
   min_confidence: 0.1         # 2D keypoints below this are drawn hollow (not trusted)

@@ -38,6 +38,7 @@ class RenderConfig:
 
     scale: int = 2
     fps: Optional[float] = None
+    codec: str = "libx264"
     fourcc: str = "mp4v"
     joint_radius_px: int = 3
     bone_thickness_px: int = 2
@@ -49,6 +50,7 @@ class RenderConfig:
     def __post_init__(self) -> None:
         require(1 <= self.scale <= 8, f"render.scale must be 1..8, got {self.scale}")
         require(self.fps is None or self.fps > 0, f"render.fps must be positive, got {self.fps}")
+        require(bool(self.codec), "render.codec must name an FFmpeg encoder (libx264)")
         require(len(self.fourcc) == 4, f"render.fourcc must be 4 characters, got {self.fourcc!r}")
         require(self.joint_radius_px >= 1 and self.bone_thickness_px >= 1, "render joint radius and bone thickness must be >= 1 px")
         require(0 <= self.min_confidence <= 1, "render.min_confidence must be within 0..1")

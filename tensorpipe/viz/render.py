@@ -1,8 +1,11 @@
 """``tensorpipe render OUT``: an MP4 of the registered RGB with the 2D skeletons, each hand's
 orientation frame and a small inset of the 3D skeletons, plus PNG stills of chosen frames.
 
-The video has one frame per processed session frame, at the session's nominal rate (the timestamps
-are written on each frame, since the recording rate is irregular).
+The video has one frame per processed session frame, each shown at its own timestamp (the
+recording rate is irregular: a session stored at about 13 Hz plays in real time, not at the nominal
+30 fps), encoded as H.264 in MP4 (what browsers play) by PyAV, which carries its own FFmpeg
+(``av``, in the ``viz`` extra). ``render.fps`` set: a constant rate instead. Without PyAV,
+OpenCV's ``render.fourcc`` (mp4v, which browsers do not play) at the mean rate of the timestamps.
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ class RenderResult:
     frames_written: int = 0
     #: "position N: why" for every frame drawn without its RGB
     problems: list[str] = field(default_factory=list)
+    codec: str | None = None
+    rate_hz: float | None = None  #: mean frame rate of the video
 
 
 class OverlayRenderer:
@@ -161,6 +166,68 @@ def _atomic_imwrite(path: Path, image: np.ndarray) -> None:
     os.replace(temporary, path)
 
 
+class _AvWriter:
+    """H.264 MP4 through PyAV: frames at the given times (millisecond time base), yuv420p,
+    ``+faststart`` so a browser starts playing before the whole file has loaded."""
+
+    def __init__(self, path: Path, size: tuple[int, int], codec: str, rate_hz: float):
+        import av
+        from fractions import Fraction
+
+        self._av = av
+        self.base = Fraction(1, 1000)
+        self.container = av.open(str(path), "w", format="mp4", options={"movflags": "+faststart"})
+        self.stream = self.container.add_stream(codec, rate=Fraction(rate_hz).limit_denominator(1000))
+        self.stream.width, self.stream.height = size[0] - size[0] % 2, size[1] - size[1] % 2  # yuv420p: even sizes
+        self.stream.pix_fmt = "yuv420p"
+        self.stream.time_base = self.base
+        self.stream.codec_context.time_base = self.base
+        self.stream.options = {"crf": "23", "preset": "veryfast"}
+        self.last_pts = -1
+
+    def write(self, image: np.ndarray, t_s: float) -> None:
+        height, width = self.stream.height, self.stream.width
+        frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(image[:height, :width]), format="bgr24")
+        frame.pts = max(int(round(t_s * 1000)), self.last_pts + 1)  # strictly increasing
+        frame.time_base = self.base
+        self.last_pts = frame.pts
+        for packet in self.stream.encode(frame):
+            self.container.mux(packet)
+
+    def release(self) -> None:
+        for packet in self.stream.encode():
+            self.container.mux(packet)
+        self.container.close()
+
+
+class _CvWriter:
+    """OpenCV's writer at a constant rate (no PyAV)."""
+
+    def __init__(self, path: Path, size: tuple[int, int], fourcc: str, rate_hz: float):
+        self.writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), rate_hz, size)
+        if not self.writer.isOpened():
+            raise VizInputError(f"OpenCV cannot write {fourcc!r} video to {path} (try render.fourcc: mp4v)")
+
+    def write(self, image: np.ndarray, t_s: float) -> None:
+        self.writer.write(image)
+
+    def release(self) -> None:
+        self.writer.release()
+
+
+def video_times(t: np.ndarray, rows: Sequence[int], fps: float | None) -> tuple[np.ndarray, float]:
+    """Presentation times (s from the first frame) of the video frames drawn from ``rows`` of the
+    frame times ``t`` ``(F,)``, and their mean rate (Hz): the timestamps themselves, or a constant
+    ``fps`` where given."""
+    rows = np.asarray(rows, dtype=int)
+    if fps:
+        return np.arange(len(rows)) / float(fps), float(fps)
+    times = np.asarray(t, dtype=float)[rows]
+    times = times - times[0] if len(times) else times
+    span = float(times[-1]) if len(times) > 1 else 0.0
+    return times, ((len(times) - 1) / span if span > 0 else 30.0)
+
+
 def render_video(out_dir: str | Path, video_path: str | Path | None = None, *, still_positions: Sequence[int] | None = None,
                  video: bool = True, every: int = 1, config: VizConfig | None = None,
                  progress: bool = True) -> RenderResult:
@@ -199,18 +266,24 @@ def render_video(out_dir: str | Path, video_path: str | Path | None = None, *, s
     if video:
         video_path = Path(video_path) if video_path is not None else render_dir / "overlay.mp4"
         video_path.parent.mkdir(parents=True, exist_ok=True)
-        fps = config.render.fps or float(session.nominal_rate_hz) / every
+        rows = range(0, len(renderer.keypoints), every)
+        times, rate = video_times(renderer.keypoints.t, rows, config.render.fps)
         temporary = video_path.with_name(f".{video_path.stem}.partial{video_path.suffix or '.mp4'}")
-        writer = cv2.VideoWriter(str(temporary), cv2.VideoWriter_fourcc(*config.render.fourcc), fps, renderer.video_size)
-        if not writer.isOpened():
-            raise VizInputError(f"OpenCV cannot write {config.render.fourcc!r} video to {video_path} (try render.fourcc: mp4v)")
         try:
-            rows = range(0, len(renderer.keypoints), every)
-            for row in tqdm(rows, desc="render", unit="frame", disable=not progress):
+            writer = _AvWriter(temporary, renderer.video_size, config.render.codec, rate)
+            result.codec = config.render.codec
+        except ImportError:
+            log.warning("render: PyAV (pip install av) is not installed: writing %s with OpenCV at a constant "
+                        "%.2f fps; browsers do not play it", config.render.fourcc, rate)
+            writer = _CvWriter(temporary, renderer.video_size, config.render.fourcc, rate)
+            result.codec = config.render.fourcc
+        result.rate_hz = rate
+        try:
+            for row, t_s in tqdm(list(zip(rows, times)), desc="render", unit="frame", disable=not progress):
                 image, problem = renderer.frame(row)
                 if problem:
                     result.problems.append(problem)
-                writer.write(image)
+                writer.write(image, float(t_s))
                 result.frames_written += 1
         finally:
             writer.release()

@@ -29,6 +29,30 @@ def test_video_has_every_frame_at_the_scaled_size(processed):
     assert all(cv2.imread(str(p)) is not None for p in result.stills)
 
 
+def test_video_is_h264_at_the_frames_own_times(processed):
+    """Each video frame is shown at its session frame's timestamp (not at a nominal rate), in
+    H.264, which browsers play."""
+    av = pytest.importorskip("av")
+    result = render_video(processed, progress=False)
+    run = load_run(processed)
+    expected = run.keypoints.t - run.keypoints.t[0]
+    with av.open(str(result.video)) as container:
+        stream = container.streams.video[0]
+        assert stream.codec_context.name == "h264" and stream.codec_context.pix_fmt == "yuv420p"
+        shown = np.array([float(frame.pts * frame.time_base) for frame in container.decode(stream)])
+    np.testing.assert_allclose(np.sort(shown), expected, atol=1e-3)
+    assert result.rate_hz == pytest.approx((len(expected) - 1) / expected[-1])
+
+
+def test_video_at_a_constant_rate_when_asked(processed):
+    av = pytest.importorskip("av")
+    config = load_viz_config(overrides={"render": {"fps": 5.0}})
+    result = render_video(processed, progress=False, config=config)
+    with av.open(str(result.video)) as container:
+        shown = np.sort([float(f.pts * f.time_base) for f in container.decode(container.streams.video[0])])
+    np.testing.assert_allclose(np.diff(shown), 0.2, atol=1e-3)
+
+
 def test_chosen_stills_only(processed):
     result = render_video(processed, still_positions=[2, 9], video=False, progress=False)
     assert result.video is None and not (processed / "render" / "overlay.mp4").exists()
