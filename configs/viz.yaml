@@ -27,3 +27,4 @@ report:
   stills: 3                   # overlay stills embedded in the report when the session is readable
   max_json_rows: 200          # rows shown per generic JSON table (evaluation, robot)
   max_plots: 12               # evaluation plots (OUT/evaluation/plots/*.png) embedded at most
+  max_video_mb: 40            # OUT/render/overlay.mp4 embedded up to this size, linked when larger

@@ -78,6 +78,7 @@ class ReportConfig:
     stills: int = 3
     max_json_rows: int = 200
     max_plots: int = 12
+    max_video_mb: float = 40.0
 
     def __post_init__(self) -> None:
         require(30 <= self.dpi <= 300, f"report.dpi must be 30..300, got {self.dpi}")

@@ -50,6 +50,10 @@ pre { background: #1d2330; color: #e6e9ef; padding: 12px 14px; border-radius: 4p
 .badge { display: inline-block; padding: 3px 10px; border-radius: 12px; font-weight: 600; font-size: 13px; }
 .ok { background: #d5f2dc; color: #14532d; } .bad { background: #fbd9d9; color: #7f1d1d; } .none { background: #e9ecf2; color: #394150; }
 .note { color: #5b6475; font-size: 13px; } ul.warn li { color: #8a4b08; font-size: 13px; }
+nav.toc { background: white; border: 1px solid #d6dae2; padding: 8px 14px; margin: 0 0 16px; font-size: 14px; }
+nav.toc ol { margin: 4px 0; padding-left: 20px; } video.overlay { max-width: 100%; background: black; }
+table.matrix { margin: 0; font-size: 12px; } table.matrix td { border-color: #eceff4; padding: 1px 5px; }
+td.unit { color: #5b6475; font-size: 12px; }
 details { margin: 8px 0; } summary { cursor: pointer; font-size: 14px; margin: 4px 0; }
 """
 
@@ -79,15 +83,67 @@ def _format(value: Any) -> str:
                 return f"{len(value)} values, {_format(float(min(numbers)))} .. {_format(float(max(numbers)))}"
             return ", ".join(_format(v) for v in value[:LONG_LIST]) + f", … ({len(value) - LONG_LIST} more)"
         return ", ".join(_format(v) for v in value)
-    if isinstance(value, (dict, list)):
-        text = json.dumps(value)
+    if isinstance(value, dict):  # readable "key value; ..." rather than JSON
+        text = "; ".join(f"{k} {_format(v)}" for k, v in value.items())
         return text if len(text) <= 300 else text[:300] + " …"
+    if isinstance(value, list):  # a list of lists or mappings that is no small matrix
+        return f"{len(value)} items (in the JSON file)"
     return str(value)
 
 
 def _cell(value: Any) -> str:
     numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if _is_matrix(value):
+        return f"<td>{_matrix(value)}</td>"
     return f'<td class="num">{_e(_format(value))}</td>' if numeric else f"<td>{_e(_format(value))}</td>"
+
+
+def _is_matrix(value: Any) -> bool:
+    """A short list of equally long lists of numbers (a pose, a 3-vector per hand, ...)."""
+    return (isinstance(value, list) and 0 < len(value) <= 8 and all(isinstance(r, list) for r in value)
+            and len({len(r) for r in value}) == 1 and 0 < len(value[0]) <= 8
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) or v is None for r in value for v in r))
+
+
+def _matrix(value: list[list[Any]]) -> str:
+    rows = "".join("<tr>" + "".join(f'<td class="num">{_e(_format(v))}</td>' for v in row) + "</tr>" for row in value)
+    return f"<table class='matrix'><tbody>{rows}</tbody></table>"
+
+
+#: unit of a metric from the end of its key (the stages name their numbers ``<what>_<unit>``)
+UNIT_SUFFIXES = (
+    ("_mm", "mm"), ("_m", "m"), ("_m_s", "m/s"), ("_s", "s"), ("_ms", "ms"), ("_deg", "deg"), ("_deg_s", "deg/s"),
+    ("_rad", "rad"), ("_hz", "Hz"), ("_px", "px"), ("_fraction", "fraction 0..1"), ("_fractions", "fraction 0..1"),
+    ("_ratio", "ratio"), ("_percent", "%"), ("_mb", "MB"), ("_bytes", "bytes"),
+)
+#: units of numbers whose key has no unit suffix
+UNIT_NAMES = {
+    "mse": "(m/δt)²", "mse_x": "(m/δt)²", "mse_y": "(m/δt)²", "mse_z": "(m/δt)²", "max_gradient": "m/δt",
+    "normalised_mse": "1 (normalised)", "scale": "1 (ratio)", "coverage": "fraction 0..1",
+    "coverage_within_our_span": "fraction 0..1", "margin": "fraction 0..1", "inlier_fraction": "fraction 0..1",
+    "correlation": "1 (correlation)", "min_manipulability": "1 (Yoshikawa)", "manipulability": "1 (Yoshikawa)",
+    "worst": "see reason", "peaks_s": "s", "offset_interval_s": "s", "peak_unexplained_fractions": "fraction 0..1",
+    "format_version": "version", "software_version": "version", "base_in_frame": "4x4, m", "flange_to_tcp": "4x4, m",
+    "rotation": "3x3", "translation": "m", "offset_m": "m",
+}
+
+
+def unit_of(key: str, value: Any) -> str:
+    """The unit of the number(s) at dotted ``key`` ("count" for integers with no unit named, "" for
+    text and flags)."""
+    leaf = key.split(".")[-1].split("]")[-1].lower()
+    if leaf in UNIT_NAMES:
+        return UNIT_NAMES[leaf]
+    for suffix, unit in sorted(UNIT_SUFFIXES, key=lambda su: -len(su[0])):
+        if leaf.endswith(suffix):
+            return unit
+    numbers = value if isinstance(value, list) else [value]
+    flat = [v for v in numbers if not isinstance(v, list)] + [x for v in numbers if isinstance(v, list) for x in v]
+    if flat and all(isinstance(v, int) and not isinstance(v, bool) for v in flat):
+        return "count"
+    if flat and all(isinstance(v, (int, float)) and not isinstance(v, bool) or v is None for v in flat) and any(v is not None for v in flat):
+        return "1"
+    return ""
 
 
 def _table(header: Iterable[str] | None, rows: Iterable[Iterable[Any]]) -> str:
@@ -97,8 +153,9 @@ def _table(header: Iterable[str] | None, rows: Iterable[Iterable[Any]]) -> str:
 
 
 def _key_value_table(rows: Iterable[tuple[str, Any]]) -> str:
-    body = "".join(f"<tr><th>{_e(key)}</th>{_cell(value)}</tr>" for key, value in rows)
-    return f"<table><tbody>{body}</tbody></table>"
+    body = "".join(f"<tr><th>{_e(key)}</th>{_cell(value)}<td class='unit'>{_e(unit_of(key, value))}</td></tr>"
+                   for key, value in rows)
+    return f"<table><thead><tr><th>item</th><th>value</th><th>unit</th></tr></thead><tbody>{body}</tbody></table>"
 
 
 def _image(png: bytes, alt: str, css_class: str = "plot") -> str:
@@ -158,7 +215,11 @@ FOLD_RECORDS = 10
 
 def _records_table(title: str, items: list[dict[str, Any]], max_rows: int) -> str:
     columns = list(dict.fromkeys(c for item in items for c in item))
-    table = _table(columns, ([item.get(c, "") for c in columns] for item in items[:max_rows]))
+    header = []
+    for c in columns:
+        unit = unit_of(c, next((item[c] for item in items if c in item), None))
+        header.append(f"{c} ({unit})" if unit and unit not in ("count",) else c)
+    table = _table(header, ([item.get(c, "") for c in columns] for item in items[:max_rows]))
     if len(items) > max_rows:
         table += f'<p class="note">{len(items) - max_rows} more not shown.</p>'
     if len(items) > FOLD_RECORDS:
@@ -190,7 +251,9 @@ def json_section(data: dict[str, Any], max_rows: int) -> str:
             flat[name] = dict(_flatten(scalars))
             records.extend((f"{name}: {path}", items) for path, items in found)
         keys = list(dict.fromkeys(key for name in names for key in flat[name]))
-        parts.append(_table(["metric"] + names, ([key] + [flat[name].get(key, "—") for name in names] for key in keys[:max_rows])))
+        parts.append(_table(["metric", "unit"] + names,
+                            ([key, unit_of(key, next((flat[n][key] for n in names if key in flat[n]), None))]
+                             + [flat[name].get(key, "—") for name in names] for key in keys[:max_rows])))
         if len(keys) > max_rows:
             parts.append(f'<p class="note">{len(keys) - max_rows} more rows not shown.</p>')
     scalars, found = _split_records(rest)
@@ -495,6 +558,7 @@ def build_report_html(run: ProcessedRun, config: VizConfig | None = None, progre
         steps.update()
     steps.update()
     body.append(stills_section(run, session, config))
+    body.append(video_section(run, config))
     steps.update()
     body.append("<h2>Evaluation against ground truth</h2>")
     body.append(evaluation_section(run, config))
@@ -509,9 +573,47 @@ def build_report_html(run: ProcessedRun, config: VizConfig | None = None, progre
     steps.update()
     steps.close()
     title = _e(f"handtraj report — {run.out_dir.name}")
+    page = _with_contents("".join(body))
     return (f"<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'><title>{title}</title>"
             f"<meta name='viewport' content='width=device-width, initial-scale=1'><style>{CSS}</style></head>"
-            f"<body><main>{''.join(body)}</main></body></html>\n")
+            f"<body><main>{page}</main></body></html>\n")
+
+
+def _with_contents(body: str) -> str:
+    """Give every ``<h2>`` an id and put a table of contents after the title block."""
+    import re
+
+    entries = []
+
+    def anchor(match: "re.Match[str]") -> str:
+        text = match.group(1)
+        ident = f"s{len(entries) + 1}-" + re.sub(r"[^a-z0-9]+", "-", html.unescape(re.sub("<[^>]+>", "", text)).lower()).strip("-")
+        entries.append((ident, text))
+        return f"<h2 id='{ident}'>{text}</h2>"
+
+    body = re.sub(r"<h2>(.*?)</h2>", anchor, body)
+    toc = ("<nav class='toc'><b>Contents</b><ol>" + "".join(f"<li><a href='#{i}'>{t}</a></li>" for i, t in entries)
+           + "</ol></nav>")
+    cut = body.find("</div>") + len("</div>") if "<div class='sub'>" in body else 0
+    return body[:cut] + toc + body[cut:]
+
+
+def video_section(run: ProcessedRun, config: VizConfig) -> str:
+    """``OUT/render/overlay.mp4`` (``tensorpipe render``) playable in the page: embedded when it is
+    at most ``report.max_video_mb``, else linked (relative to the report)."""
+    path = run.out_dir / "render" / "overlay.mp4"
+    if not path.is_file():
+        return ("<h2>Video</h2><p><span class='badge none'>not rendered</span> <span class='note'>run "
+                "<code>tensorpipe render</code> first to have the overlay video here.</span></p>")
+    size_mb = path.stat().st_size / 1e6
+    if size_mb <= config.report.max_video_mb:
+        source = "data:video/mp4;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+        where = f"embedded ({size_mb:.1f} MB)"
+    else:
+        source = "render/overlay.mp4"
+        where = f"linked, {size_mb:.1f} MB is over report.max_video_mb = {config.report.max_video_mb:g} MB"
+    return (f"<h2>Video</h2><video class='overlay' controls preload='metadata' src='{_e(source)}'></video>"
+            f"<p class='note'>Overlay video from <code>tensorpipe render</code>, each frame at its recorded time; {_e(where)}.</p>")
 
 
 def write_report(out_dir: str | Path, path: str | Path | None = None, *, config: VizConfig | None = None,

@@ -12,13 +12,23 @@ import pytest
 from handtraj.tensorpipe.viz.report import json_section, write_report
 
 
+def _h2(heading: str) -> str:
+    """Pattern of a section heading (each has an id for the table of contents)."""
+    return r"<h2 id='[^']+'>" + re.escape(heading) + "</h2>"
+
+
+def _section(page: str, heading: str) -> str:
+    return re.split(_h2(heading), page)[1].split("<h2")[0]
+
+
 def test_report_has_every_section(processed):
     path = write_report(processed, progress=False)
     assert path == processed / "report.html"
     page = path.read_text()
     for heading in ("Session", "Validity", "Trajectories", "Orientation", "Frames", "Evaluation against ground truth",
                     "Robot feasibility", "How this was produced"):
-        assert f"<h2>{heading}</h2>" in page, heading
+        assert re.search(_h2(heading), page), heading
+        assert re.search(r"<nav class='toc'>.*<a href='#[^']+'>" + re.escape(heading) + "</a>", page), heading
     # the command, rebuilt from metadata.json, and the complete settings
     assert f"tensorpipe process {processed.parent / 'session'} --out {processed}" in page
     assert "--lifting itp" in page and "orientation_keypoints: [0, 9, 12]" in page
@@ -26,7 +36,7 @@ def test_report_has_every_section(processed):
     assert "<b>Normalised MSE</b>" in page and "14.3" in page  # evaluate's own table
     assert "thesis.normalised_mse" in page  # every metric, per hand
     assert "extra_key.anything" in page  # keys the report does not know are shown, not dropped
-    assert "per_sample" not in page.split("<h2>Robot feasibility</h2>")[1].split("<h2>")[0]  # no per-sample dump
+    assert "per_sample" not in _section(page, "Robot feasibility")  # no per-sample dump
     assert "processing: the right hand is lost for 2 frames" in page
     # validity, positions, paths, orientation, evaluate's plot, robot verdicts + 3 stills
     assert page.count("data:image/png;base64,") == 6 + 3
@@ -34,7 +44,7 @@ def test_report_has_every_section(processed):
 
 def test_report_is_self_contained(processed):
     page = write_report(processed, progress=False).read_text()
-    assert not re.search(r"""(src|href)=["'](?!data:)""", page)
+    assert not re.search(r"""(src|href)=["'](?!data:|#)""", page)
     assert "<link" not in page and "<script" not in page
 
 
@@ -42,8 +52,8 @@ def test_report_without_evaluation_robot_or_session(processed_bare):
     shutil.rmtree(processed_bare.parent / "session")
     page = write_report(processed_bare, progress=False).read_text()
     assert "not evaluated" in page and "not computed" in page
-    assert "<h2>Frames</h2>" not in page and "does not exist" in page  # the missing session is said, not hidden
-    assert "<h2>Trajectories</h2>" in page
+    assert not re.search(_h2("Frames"), page) and "does not exist" in page  # the missing session is said, not hidden
+    assert re.search(_h2("Trajectories"), page)
 
 
 def test_report_never_touches_the_inputs(processed):
@@ -56,7 +66,7 @@ def test_report_never_touches_the_inputs(processed):
 def test_json_section_shapes():
     """Per-hand results become a metric x hand table; lists of records their own table; all escaped."""
     html = json_section({"left": {"a": 1.0}, "right": {"a": 2.0, "b": {"c": "<x>"}}, "events": [{"t": 1, "what": "w"}]}, 50)
-    assert "<th>left</th><th>right</th>" in html and "b.c" in html and "&lt;x&gt;" in html and "<x>" not in html
+    assert "<th>unit</th><th>left</th><th>right</th>" in html and "b.c" in html and "&lt;x&gt;" in html and "<x>" not in html
     assert "<h3>events (1)</h3>" in html
     many = json_section({"values": {str(i): i for i in range(30)}}, 10)
     assert "20 more rows not shown" in many
@@ -89,3 +99,27 @@ def test_report_renders_in_headless_chromium(processed, tmp_path):
     assert image.std() > 20
     top = image[:200]
     assert (top.mean(axis=2) < 80).sum() > 500  # dark heading text at the top
+
+
+def test_every_number_has_a_unit_and_no_raw_json(processed):
+    page = write_report(processed, progress=False).read_text()
+    for heading in ("Evaluation against ground truth", "Robot feasibility"):
+        section = _section(page, heading)
+        # key/value tables: item | value | unit; per-hand tables: metric | unit | left | right
+        for row in re.findall(r"<tr><th>[^<]*</th><td class=\"num\">[^<]*</td><td class='unit'>([^<]*)</td>", section):
+            assert row.strip(), heading
+        for table in re.findall(r"<table><thead><tr><th>metric</th><th>unit</th>.*?</table>", section, re.S):
+            for cells in re.findall(r"<tr><td>([^<]*)</td><td>([^<]*)</td>((?:<td class=\"num\">.*?</td>)+)</tr>", table):
+                assert cells[1].strip(), cells[0]
+        assert not re.search(r"[{\[]&quot;|\{\"", section)  # no JSON text
+    assert "<nav class='toc'>" in page
+
+
+def test_rendered_video_plays_inside_the_report(processed):
+    pytest.importorskip("av")
+    from handtraj.tensorpipe.viz.render import render_video
+
+    render_video(processed, progress=False)
+    page = write_report(processed, progress=False).read_text()
+    assert re.search(r"<video class='overlay' controls preload='metadata' src='data:video/mp4;base64,", page)
+    assert re.search(_h2("Video"), page)
