@@ -2,7 +2,8 @@
 
 Checks: the manifest is readable; every frame's files are present and decode (JPG through
 OpenCV, ``.npy`` through numpy, with the camera's size and the manifest's depth unit); timestamps
-strictly increase; gaps (intervals above ``gap_factor`` nominal periods) and the effective rate;
+strictly increase; gaps (intervals above ``gap_factor`` median intervals) and the effective rate
+(frames - 1 over the duration: the mean rate, the same number the report shows);
 the fraction of invalid depth pixels; the recorder's counters; whether the recording ended
 cleanly (a partial last row, leftover temporary files, a stale manifest).
 
@@ -124,13 +125,17 @@ def check_session(path: str | Path, gap_factor: float = 1.5, max_listed_gaps: in
         report.non_increasing = [int(p) + 1 for p in np.flatnonzero(dt <= 0)]
         if report.non_increasing:
             damaged.append(f"timestamps not increasing at {len(report.non_increasing)} position(s): {report.non_increasing[:10]}")
-        period = 1.0 / session.nominal_rate_hz
-        for p in np.flatnonzero(dt > gap_factor * period)[:max_listed_gaps]:
+        # A gap is measured against the recording's own typical interval (the median), not the
+        # nominal rate: a Kinect offers 30 fps but a session stores what the writer keeps up with
+        # (the thesis stored ~15 fps), and every interval of such a session is not a gap.
+        period = float(np.median(dt[dt > 0])) if np.any(dt > 0) else 1.0 / session.nominal_rate_hz
+        long = np.flatnonzero(dt > gap_factor * period)
+        for p in long[:max_listed_gaps]:
             report.gaps.append({"position": int(p) + 1, "index": int(session.frame_indices[p + 1]),
                                 "interval_s": float(dt[p]), "missing_frames": int(round(dt[p] / period)) - 1})
-        n_gaps = int(np.count_nonzero(dt > gap_factor * period))
-        if n_gaps:
-            report.notes.append(f"{n_gaps} gap(s) longer than {gap_factor:g} frame periods")
+        if len(long):
+            report.notes.append(f"{len(long)} gap(s) longer than {gap_factor:g} median intervals "
+                                f"({gap_factor * period * 1e3:.0f} ms)")
     if len(session):
         idx = session.frame_indices
         report.index_gaps = int(idx[-1] - idx[0] + 1 - len(idx))

@@ -354,7 +354,11 @@ def summary_section(run: ProcessedRun, manifest: dict[str, Any] | None, session)
         rows.append(("frames", len(session)))
         if len(stamps) > 1:
             gaps = np.diff(stamps)
-            rows += [("duration (s)", float(stamps[-1] - stamps[0])), ("effective rate (Hz)", float(1 / np.median(gaps))),
+            duration = float(stamps[-1] - stamps[0])
+            # the mean rate, as `tensorpipe check` reports it; the median interval beside it
+            rows += [("duration (s)", duration),
+                     ("effective rate (Hz)", float((len(stamps) - 1) / duration) if duration > 0 else float("nan")),
+                     ("median interval between frames (ms)", float(np.median(gaps) * 1e3)),
                      ("longest gap between frames (s)", float(gaps.max()))]
     metadata = run.metadata
     source = metadata.get("keypoints", metadata.get("keypoint_source"))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from handtraj.tensorpipe.record.checker import DAMAGED, INCOMPLETE, OK, check_session
@@ -72,3 +73,23 @@ def test_cut_off_only_is_incomplete(tmp_path):
 def test_not_a_session(tmp_path):
     result = CliRunner().invoke(check, [str(tmp_path)])
     assert result.exit_code == DAMAGED and "session.json does not exist" in result.output
+
+
+def test_a_session_stored_below_its_nominal_rate_has_no_gaps_but_its_real_holes(tmp_path):
+    """A 30 fps device whose frames are stored at ~13 Hz (what `simulate` and the thesis' recorder
+    write): the regular intervals are not gaps, a frame lost in between is; the effective rate is
+    the mean rate, frames - 1 over the duration."""
+    from handtraj.tensorpipe.session import SessionWriter
+
+    from .helpers import CAMERA, frame_arrays
+
+    rng = np.random.default_rng(0)
+    intervals = rng.uniform(0.066, 0.1, 19)
+    intervals[10] = 0.4  # a hole
+    times = 10.0 + np.concatenate([[0.0], np.cumsum(intervals)])
+    with SessionWriter(tmp_path / "s", CAMERA, nominal_rate_hz=30.0, frames_per_folder=50) as writer:
+        for k, t in enumerate(times):
+            writer.write_frame(*frame_arrays(k), float(t))
+    report = check_session(tmp_path / "s")
+    assert [g["position"] for g in report.gaps] == [11]
+    assert report.effective_rate_hz == pytest.approx(19 / (times[-1] - times[0]))
