@@ -94,3 +94,5 @@ def demo(out: Path, motion: str, duration: float, seed: int, lifting: str, repor
     click.echo(f"plots:         {trajectories_dir / 'evaluation' / 'plots'}")
     if report_path is not None:
         click.echo(f"report:        {report_path}")
+    click.echo(f"next:          tensorpipe robot {trajectories_dir} --export joint --export ros   "
+               "(can a KUKA iiwa follow them?)")

@@ -40,6 +40,10 @@ class _Progress:
 
     def __call__(self, counters: dict[str, int], queued: int) -> None:
         self.bar.n = counters["written"]
+        if self.bar.total is not None and self.bar.n > self.bar.total:
+            # the total is an estimate (duration x nominal rate); a device delivering a frame
+            # early or a little faster goes past it, and the bar must not read 92/90
+            self.bar.total = self.bar.n
         self.bar.set_postfix(offered=counters["offered"], dropped=counters["dropped"], queue=queued, refresh=False)
         self.bar.refresh()
 
@@ -201,7 +205,7 @@ def import_session(source: Path, destination: Path, camera_path: Path | None, in
     manifest says so. The source files are hard-linked or copied, never moved or changed.
     """
     from handtraj.kernels.camera import PinholeCamera
-    from handtraj.tensorpipe.session import SessionError
+    from handtraj.tensorpipe.session import SessionError, SessionExistsError
 
     from .importer import camera_from_file, import_folder
 
@@ -228,6 +232,10 @@ def import_session(source: Path, destination: Path, camera_path: Path | None, in
     try:
         result = import_folder(source, destination, camera=camera, camera_source=camera_source, rate_hz=rate,
                                link=not copy_files, source_depth_unit=depth_unit, frames_per_folder=frames_per_folder)
+    except SessionExistsError:
+        # the session's own message offers resuming, which only `record --resume` does
+        raise click.ClickException(f"{destination} already holds data; refusing to overwrite it: "
+                                   "import into a new folder") from None
     except SessionError as exc:
         raise click.ClickException(str(exc)) from None
     click.echo(f"{result.session}: {result.frames} frames imported ({result.linked} hard-linked, {result.copied} copied, "
@@ -241,7 +249,7 @@ def import_session(source: Path, destination: Path, camera_path: Path | None, in
 @click.argument("session", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @click.option("--gap-factor", type=float, default=1.5, show_default=True,
-              help="An interval longer than this many nominal periods is a gap.")
+              help="An interval longer than this many median intervals is a gap.")
 def check(session: Path, as_json: bool, gap_factor: float) -> None:
     """Validate a session: files, timestamps, gaps, depth statistics.
 

@@ -505,8 +505,8 @@ def evaluation_section(run: ProcessedRun, config: VizConfig) -> str:
     """``evaluate``'s own table (table.md) and plots, then every metric of metrics.json."""
     folder = run.out_dir / "evaluation"
     if run.evaluation is None:
-        return ("<p><span class='badge none'>not evaluated</span> <span class='note'>run <code>tensorpipe evaluate</code> "
-                "when ground truth exists.</span></p>")
+        return ("<p><span class='badge none'>not evaluated</span> <span class='note'>run "
+                f"<code>tensorpipe evaluate {_e(run.out_dir)} --truth TRUTH.csv</code> when ground truth exists.</span></p>")
     parts = [f"<p class='note'>From {_e(folder / 'metrics.json')}.</p>"]
     table = folder / "table.md"
     if table.is_file():
@@ -529,7 +529,8 @@ def evaluation_section(run: ProcessedRun, config: VizConfig) -> str:
 
 def robot_section(run: ProcessedRun, config: VizConfig) -> str:
     if run.robot is None:
-        return "<p><span class='badge none'>not computed</span> <span class='note'>run <code>tensorpipe robot</code>.</span></p>"
+        return ("<p><span class='badge none'>not computed</span> <span class='note'>run "
+                f"<code>tensorpipe robot {_e(run.out_dir)}</code> (the folder with trajectory_*.csv).</span></p>")
     parts = [_verdict(run.robot), f"<p class='note'>From {_e(run.out_dir / 'robot' / 'feasibility.json')}.</p>"]
     png = plots.robot_figure(run.robot, config)
     if png is not None:

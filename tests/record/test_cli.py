@@ -63,3 +63,14 @@ def test_bad_flags(tmp_path):
     assert "--rate applies to the fake device" in run(str(tmp_path / "s"), "--device", "kinect", "--rate", "60").output
     result = run(str(tmp_path / "s"), *FAKE, "--frames", "3", "--writers", "0")
     assert result.exit_code == 1 and "writers" in result.output
+
+
+def test_progress_bar_never_counts_past_its_total():
+    from handtraj.tensorpipe.record.cli import _Progress
+
+    bar = _Progress(90, enabled=False)
+    for written in (10, 90, 92):
+        bar({"written": written, "offered": written, "dropped": 0}, 0)
+        assert bar.bar.n <= bar.bar.total
+    assert bar.bar.total == 92
+    bar.close()

@@ -122,3 +122,4 @@ def test_cli_import_with_intrinsics(tmp_path):
     assert manifest["nominal_rate_hz"] == 15.0 and manifest["camera"]["fx"] == 100.0
     again = CliRunner().invoke(import_session, [str(source), str(tmp_path / "s"), "--intrinsics", "100,100,31.5,23.5,64,48"])
     assert again.exit_code != 0 and "refusing to overwrite" in again.output and "Traceback" not in again.output
+    assert "resume" not in again.output  # import has no --resume; only record does

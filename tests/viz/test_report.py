@@ -52,6 +52,7 @@ def test_report_without_evaluation_robot_or_session(processed_bare):
     shutil.rmtree(processed_bare.parent / "session")
     page = write_report(processed_bare, progress=False).read_text()
     assert "not evaluated" in page and "not computed" in page
+    assert f"tensorpipe robot {processed_bare}</code>" in page  # the folder to run it on, not "."
     assert not re.search(_h2("Frames"), page) and "does not exist" in page  # the missing session is said, not hidden
     assert re.search(_h2("Trajectories"), page)
 
