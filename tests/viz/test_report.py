@@ -124,3 +124,27 @@ def test_rendered_video_plays_inside_the_report(processed):
     page = write_report(processed, progress=False).read_text()
     assert re.search(r"<video class='overlay' controls preload='metadata' src='data:video/mp4;base64,", page)
     assert re.search(_h2("Video"), page)
+
+
+@pytest.mark.skipif(_chromium() is None, reason="Chromium not installed (Debian: apt-get install chromium)")
+def test_rendered_video_decodes_in_headless_chromium(processed, tmp_path):
+    """The MP4 `render` writes (H.264, yuv420p) is one Chromium decodes; mp4v was not."""
+    pytest.importorskip("av")
+    from handtraj.tensorpipe.viz.render import render_video
+
+    video = render_video(processed, progress=False).video
+    probe = video.parent / "probe.html"
+    probe.write_text(
+        "<html><body><video id='v' src='overlay.mp4' muted></video><div id='out'>pending</div><script>"
+        "const v = document.getElementById('v'); const out = document.getElementById('out');"
+        "v.addEventListener('loadeddata', () => { out.textContent = 'decoded ' + v.videoWidth + 'x' + v.videoHeight; });"
+        "v.addEventListener('error', () => { out.textContent = 'error ' + (v.error && v.error.code); });"
+        "</script></body></html>")
+    with tempfile.TemporaryDirectory() as profile:
+        result = subprocess.run([_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+                                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                                 "--allow-file-access-from-files", "--virtual-time-budget=10000",
+                                 f"--user-data-dir={profile}", "--dump-dom", probe.resolve().as_uri()],
+                                capture_output=True, text=True, timeout=120)
+    status = re.search(r"<div id=\"out\">([^<]*)</div>", result.stdout)
+    assert status and status.group(1).startswith("decoded "), (status and status.group(1), result.stderr[-500:])
