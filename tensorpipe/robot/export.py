@@ -221,6 +221,8 @@ def export_report(report: FeasibilityReport, trajectories: dict[str, Trajectory]
     kinds = tuple(kinds)
     skip = refused_hands(report, allow_infeasible)
     infeasible = [hand for hand, check in report.arms.items() if not check.feasible_after_time_scaling]
+    for hand in skip:
+        remove_stale_exports(out_dir, hand, keep=())  # an earlier run's files must not outlive this verdict
     if len(skip) == len(report.arms):
         return []
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -284,7 +286,42 @@ def export_report(report: FeasibilityReport, trajectories: dict[str, Trajectory]
         path = out_dir / f"segments_{hand}.json"
         path.write_text(json.dumps(manifest, indent=1), encoding="utf-8")
         written.append(path)
+        remove_stale_exports(out_dir, hand, keep=[p.name for p in written])
     return written
+
+
+def remove_stale_exports(out_dir: Path, hand: str, keep: Iterable[str]) -> list[Path]:
+    """Delete the export files of ``hand`` in ``out_dir`` that an earlier run wrote and this one did
+    not (a segment that no longer exists, a hand now refused): a controller must never be handed an
+    old segment. Only files this module writes are touched: those whose first line is its
+    ``# hand <hand>; verdict:`` header, and ``segments_<hand>.json`` naming the hand."""
+    keep = set(keep)
+    removed = []
+    if not out_dir.is_dir():
+        return removed
+    patterns = [f"joint_trajectory_{hand}_*.yaml", f"joints_{hand}.csv", f"cartesian_{hand}.csv"]
+    candidates = [p for pattern in patterns for p in out_dir.glob(pattern)]
+    for path in candidates:
+        if path.name in keep or not path.is_file():
+            continue
+        try:
+            with open(path, encoding="utf-8") as handle:
+                ours = handle.readline().startswith(f"# hand {hand}; verdict:")
+        except (OSError, UnicodeDecodeError):
+            ours = False
+        if ours:
+            path.unlink()
+            removed.append(path)
+    manifest = out_dir / f"segments_{hand}.json"
+    if manifest.name not in keep and manifest.is_file():
+        try:
+            ours = json.loads(manifest.read_text(encoding="utf-8")).get("hand") == hand
+        except (OSError, ValueError, AttributeError):
+            ours = False
+        if ours:
+            manifest.unlink()
+            removed.append(manifest)
+    return removed
 
 
 def _fill(values: np.ndarray) -> np.ndarray:

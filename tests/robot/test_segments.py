@@ -139,3 +139,19 @@ def test_verdicts_are_the_same_on_every_run_and_after_other_solves(robot_config)
         np.testing.assert_array_equal(first.arms["right"].flags, other.flags)
         np.testing.assert_array_equal(first.arms["right"].q, other.q)
         assert first.arms["right"].verdicts() == other.verdicts()
+
+
+def test_a_later_run_leaves_no_stale_segment_behind(tmp_path, robot_config):
+    trajectories = {"right": _holed()}
+    report = check_feasibility(trajectories, robot_config)
+    export_report(report, trajectories, tmp_path, ("ros", "joint"))
+    assert (tmp_path / "joint_trajectory_right_1.yaml").exists()
+    (tmp_path / "notes.yaml").write_text("mine\n")  # not ours: never touched
+    whole = {"right": gentle_trajectory(n=16, centre=(-0.25, 0.1, 1.2))}  # no hole: one segment
+    export_report(check_feasibility(whole, robot_config), whole, tmp_path, ("ros", "joint"))
+    assert not (tmp_path / "joint_trajectory_right_1.yaml").exists()
+    assert (tmp_path / "joint_trajectory_right_0.yaml").exists() and (tmp_path / "notes.yaml").exists()
+    # now the verdict is NOT feasible: every earlier export of that hand goes
+    far = {"right": gentle_trajectory(centre=(0.0, 0.1, 4.0))}
+    assert export_report(check_feasibility(far, robot_config), far, tmp_path, ("ros", "joint")) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.yaml"]
