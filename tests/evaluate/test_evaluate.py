@@ -167,7 +167,7 @@ def test_cli_table_json_and_errors(tmp_path):
     assert "MSE x" in result.output and "Position RMSE" in result.output
     result = runner.invoke(evaluate, [str(out), "--truth", str(vicon), "--marker", "LFIN", "--json", "--no-plots"])
     assert result.exit_code == 0, result.output
-    assert list(json.loads(result.output)["hands"]) == ["left"]
+    assert list(json.loads(result.stdout)["hands"]) == ["left"]
     result = runner.invoke(evaluate, [str(out), "--truth", str(tmp_path / "missing.csv")])
     assert result.exit_code == 1 and "missing.csv" in result.output and "Traceback" not in result.output
     result = runner.invoke(evaluate, [str(out), "--truth", str(vicon), "--marker", "HEAD", "--hand", "right"])
