@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import numpy as np
 import pytest
 
@@ -33,7 +34,7 @@ def test_report_render_and_view_on_a_real_process_output(real_output):
     assert run.session_path() == (real_output.parent / "session").resolve()
     assert set(run.trajectories) == {"left", "right"} and run.frame_name == "camera"
     page = write_report(real_output, progress=False).read_text()
-    assert "<h2>Frames</h2>" in page and "--lifting" in page
+    assert re.search(r"<h2 id='[^']+'>Frames</h2>", page) and "--lifting" in page
     result = render_video(real_output, still_positions=[0, FRAMES - 1], video=False, progress=False)
     assert len(result.stills) == 2 and result.problems == []
     rerun_log = pytest.importorskip("handtraj.tensorpipe.viz.rerun_log")
