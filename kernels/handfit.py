@@ -39,6 +39,8 @@ joint's measured depth (or exact ITP's where that depth is implausible):
    (:func:`_chain_start`), and the final fit runs.
 
 Long sessions are solved in overlapping chunks, with steps 1-2 on frames spread over the session.
+:class:`OnlineHandFit` is the same fit frame by frame for live use (a short window warm-started
+from the previous frame, lengths calibrated once and frozen).
 
 Shapes: ``F`` frames (time order), ``H`` hands, 21 keypoints (``kernels.hand_model``), ``E`` edges
 (``EDGES``: the 20 bones, indexed like ``PARENT``, then the palm spans). Metres, seconds, radians,
@@ -765,3 +767,73 @@ def _summarise(points: Tensor, rays_px: Tensor, problem: _Problem, observed: Ten
         lengths=lengths,
         fitted=problem.active,
     )
+
+
+class OnlineHandFit:
+    """The fit frame by frame, for live use: bone lengths calibrated once, then frozen.
+
+    Every new frame is solved together with the ``window - 1`` frames before it (their detections
+    and depths are kept; the motion prior needs them), starting from the previous solution, with
+    ``weights.iterations`` L-BFGS iterations; only the newest frame is returned, so nothing waits
+    for the future. Until ``calibration_frames`` frames with a fitted hand have been seen the
+    table lengths are used; then the lengths are fitted once on those frames (as
+    :func:`fit_hands` does offline) and frozen.
+
+    Args:
+        camera, prior_lengths, angle_limits, handedness: as :func:`fit_hands` (``H`` hands).
+        weights: noise scales; ``iterations`` per frame (default 10 here: a warm start needs few).
+        window: frames solved together (>= 3 for the motion prior).
+        calibration_frames: frames kept for the one-off length fit.
+    """
+
+    def __init__(self, camera: PinholeCamera, prior_lengths: Tensor, angle_limits: Tensor,
+                 weights: FitWeights = FitWeights(iterations=10), handedness: Tensor | None = None,
+                 window: int = 6, calibration_frames: int = 150) -> None:
+        if window < 3:
+            raise ValueError(f"window must be >= 3 frames, got {window}")
+        self.camera, self.prior_lengths, self.angle_limits = camera, prior_lengths, angle_limits
+        self.weights, self.handedness, self.window = weights, handedness, window
+        self.calibration_frames = calibration_frames
+        self.lengths: Tensor | None = None  # (H, E) once calibrated
+        self._recent: list[tuple[Tensor, Tensor, Tensor, float, Tensor | None]] = []
+        self._calibration: list[tuple[Tensor, Tensor, Tensor, float]] = []
+
+    @property
+    def calibrated(self) -> bool:
+        return self.lengths is not None
+
+    def step(self, uv: Tensor, confidence: Tensor, measured_depth: Tensor, timestamp: float) -> HandFit:
+        """One frame: ``uv (H, 21, 2)``, ``confidence (H, 21)``, ``measured_depth (H, 21)`` metres, its time in seconds.
+
+        Returns:
+            :class:`HandFit` of this frame alone (``points (1, H, 21, 3)`` ...).
+        """
+        if uv.dim() != 3 or uv.shape[-2:] != (NUM_KEYPOINTS, 2):
+            raise ValueError(f"uv must have shape (H, 21, 2), got {tuple(uv.shape)}")
+        previous_depth = self._recent[-1][4] if self._recent else None
+        self._recent.append((uv, confidence, measured_depth, float(timestamp), previous_depth))
+        self._recent = self._recent[-self.window:]
+        if not self.calibrated:
+            self._calibration.append((uv, confidence, measured_depth, float(timestamp)))
+        stack = lambda i: torch.stack([frame[i] for frame in self._recent])  # noqa: E731
+        times = torch.tensor([frame[3] for frame in self._recent], dtype=torch.float64)
+        start = torch.stack([frame[4] if frame[4] is not None else torch.full_like(frame[2], float("nan"))
+                             for frame in self._recent])
+        lengths = self.lengths if self.calibrated else self.prior_lengths.expand(uv.shape[0], -1)
+        result = fit_hands(stack(0), stack(1), stack(2), times, self.camera, self.prior_lengths, self.angle_limits,
+                           self.weights, init_depth=start, lengths=lengths, handedness=self.handedness)
+        newest = result.points[-1, ..., 2]
+        self._recent[-1] = self._recent[-1][:4] + (torch.where(result.valid[-1], newest, float("nan")),)
+        fitted = int(sum(bool(frame[1].gt(0).any()) for frame in self._calibration))
+        if not self.calibrated and fitted >= self.calibration_frames:
+            self._calibrate()
+        return HandFit(*(x[-1:] if x.dim() > 0 and x.shape[0] == len(self._recent) else x for x in result))
+
+    def _calibrate(self) -> None:
+        frames = self._calibration
+        stack = lambda i: torch.stack([frame[i] for frame in frames])  # noqa: E731
+        times = torch.tensor([frame[3] for frame in frames], dtype=torch.float64)
+        offline = fit_hands(stack(0), stack(1), stack(2), times, self.camera, self.prior_lengths, self.angle_limits,
+                            replace(self.weights, iterations=FitWeights().iterations), handedness=self.handedness)
+        self.lengths = offline.lengths
+        self._calibration = []

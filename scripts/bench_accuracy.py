@@ -42,7 +42,7 @@ from handtraj.tensorpipe.evaluate.metrics import geodesic_angles_deg, thesis_gra
 from handtraj.tensorpipe.process import run_process  # noqa: E402
 from handtraj.tensorpipe.simulate import load_simulation_config, simulate_session  # noqa: E402
 
-METHODS = ("naive", "itp-sweep", "itp")
+METHODS = ("naive", "itp-sweep", "itp", "fit")
 #: overrides of configs/simulate.yaml per noise level ("nominal" = the defaults)
 NOISE_LEVELS = {
     "low": {"detector": {"pixel_sigma_px": 0.8, "correlated_sigma_px": 0.6, "outlier": 0.003, "swap": 0.0,

@@ -211,3 +211,20 @@ def test_bad_shapes_are_refused():
     with pytest.raises(ValueError, match=r"\(F, H, 21, 2\)"):
         fit_hands(uv, torch.ones(4, 21), torch.ones(4, 21), torch.arange(4.0), CAMERA, edges_of(TABLE),
                   angle_limits_tensor(CONFIG.hand))
+
+
+def test_online_fit_follows_the_offline_fit_and_freezes_the_lengths():
+    from handtraj.kernels.handfit import OnlineHandFit
+
+    truth = moving_hand(TABLE, 20, seed=7)
+    uv, confidence, depth = observations(truth)
+    online = OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0),
+                           FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, bone_sigma_m=0.001, iterations=30),
+                           handedness=torch.ones(1), window=4, calibration_frames=12)
+    errors = []
+    for f in range(20):
+        frame = online.step(uv[f], confidence[f], depth[f], f / 15.0)
+        assert frame.points.shape == (1, 1, 21, 3)
+        errors.append(float((frame.points[0, 0] - torch.as_tensor(truth[f])).norm(dim=-1).max()))
+        assert online.calibrated == (f >= 11)
+    assert max(errors) < 3e-3
