@@ -2,6 +2,8 @@
 
 - :mod:`.pipeline`: the stages, :func:`run_process`, and the tensor API
   (:func:`lift_keypoints`, :func:`trajectories_from_keypoints`).
+- :mod:`.trajectory`: stages 4-8, 3D keypoints over time to :class:`Trajectories`
+  (:func:`trajectories_from_keypoints`; re-exported by :mod:`.pipeline`).
 - :mod:`.outputs`: the OUT/ files (trajectory CSVs, keypoints3d.npz, metadata.json), writers and readers.
 - :mod:`.dataset`: a torch ``Dataset`` over processed sessions.
 - :mod:`.cli`: the click command.
