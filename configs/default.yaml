@@ -101,20 +101,53 @@ trajectory:
   max_turn_rate_deg_s: 360.0          # ... disagree: differ by more than noise + this rate x dt (a brisk
                                       # wrist turn; generous for an inspection)
   orientation_noise_deg: 60.0         # ... two good per-frame estimates differ by less (errors ~15-25 deg each)
+  orientation_method: palm            # palm: the person's palm template (0, 1, 5, 9, 13, 17) fitted per frame by
+                                      # weighted Kabsch; frame z wrist->middle MCP, y palmar normal, x = y x z
+                                      # | triple: the frame of orientation_keypoints (thesis)
+  position: keypoint                  # keypoint: position_keypoint | palm_centre: centre of the fitted palm
 
 resample:                   # uniform clock from the real frame timestamps (not an assumed 15 Hz)
   rate_hz: null             # null: the session's nominal rate
   max_gap_s: 0.3            # gaps up to this are interpolated; longer ones stay invalid and split segments
 
-filter:                     # Butterworth low-pass in second-order sections, per segment
+filter:
   enabled: true
-  order: 6                  # thesis
-  cutoff_hz: 1.0            # thesis; must stay below half the resampling rate
-  zero_phase: true          # offline default; false = the thesis' causal lfilter (~0.6 s lag at 15 Hz)
+  method: rts               # rts: Kalman filter + Rauch-Tung-Striebel smoother on the real frame times
+                            # (kernels/kalman.py) | butterworth: low-pass on the uniform clock | none
+  zero_phase: true          # offline default (RTS smoother / forward-backward Butterworth); false = causal:
+                            # the forward Kalman filter alone, or the thesis' lfilter (~0.6 s lag at 1 Hz)
+  # rts: process noise from the physics of hand motion, not from any recording. A white-noise
+  # process of RMS a and correlation time tau has PSD 2 a^2 tau. Brisk hand motion: acceleration
+  # RMS ~5 m/s^2 (5 cm at 2 Hz peaks at 8 m/s^2) over tau ~ 1 / (2 pi 2 Hz) = 80 ms -> 4 m^2/s^3;
+  # jerk RMS ~ a 2 pi f = 63 m/s^3 -> 600 m^2/s^5. Wrist turns: 60 deg at 1 Hz, angular
+  # acceleration RMS ~30 rad/s^2 over tau ~ 0.1 s -> 150 rad^2/s^3; jerk ~270 rad/s^3 -> 15000.
+  model: cv                 # cv: constant velocity (white acceleration) | ca: constant acceleration (white jerk)
+  acceleration_psd: 4.0     # m^2/s^3 (cv; positions and aperture)
+  jerk_psd: 600.0           # m^2/s^5 (ca)
+  angular_acceleration_psd: 150.0  # rad^2/s^3 (cv; orientation, error state on SO(3))
+  angular_jerk_psd: 15000.0 # rad^2/s^5 (ca)
+  source_sigma_m:           # measurement sigma of a joint by how the lifting placed it (kernels/itp.py
+    measured: 0.006         # sources), used where the lifting gives no per-joint joint_sigma_m:
+    fused: 0.006            # Kinect v2 depth 2-3 mm at 1-1.5 m + keypoint 1.5 px (~4 mm laterally)
+    surface: 0.008          # + skin-to-centre offset ~3 mm; a chain-solved joint carries the bone
+    miss_measured: 0.008    # length and parent errors (~1 cm, itp.fusion_weight); fallbacks more
+    inside: 0.008
+    constrained: 0.010
+    temporal: 0.012
+    wrist_from_palm: 0.015
+    bridged: 0.015
+    closest_point: 0.02
+    no_angle: 0.02
+  order: 6                  # butterworth (thesis)
+  cutoff_hz: 1.0            # butterworth (thesis); must stay below half the resampling rate
 
 upsample:
   rate_hz: 100.0            # output clock of the trajectory CSVs
   position_method: linear   # linear (thesis) | cubic; rotations always by slerp
+
+gripper:                    # thumb-tip (4) to index-tip (8) aperture -> grasp state with hysteresis
+  close_m: 0.035            # pinching a leather sheet: fingertip keypoints ~1-3 cm apart (finger pads)
+  open_m: 0.05              # released: open again only above this (no chatter around one threshold)
 
 output:
   camera_to_target: null    # 4x4 rigid transform camera -> target (e.g. a hand-eye calibration), metres

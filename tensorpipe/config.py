@@ -388,9 +388,18 @@ class TrajectoryConfig:
     #: ... and the largest difference of two good per-frame estimates of one orientation (their
     #: errors are ~15-25 deg each, docs/benchmarks.md)
     orientation_noise_deg: float = 60.0
+    #: palm = weighted Kabsch fit of the person's palm template (kernels/palm.py) | triple = the
+    #: frame of orientation_keypoints (thesis eq. 4.1-4.5)
+    orientation_method: str = "palm"
+    #: keypoint = position_keypoint | palm_centre = centre of the fitted palm (wrist and finger MCPs)
+    position: str = "keypoint"
 
     def __post_init__(self) -> None:
         require(0 <= self.position_keypoint < 21, f"position_keypoint must be 0..20, got {self.position_keypoint}")
+        require(self.orientation_method in ("palm", "triple"),
+                f"trajectory.orientation_method must be palm or triple, got {self.orientation_method!r}")
+        require(self.position in ("keypoint", "palm_centre"),
+                f"trajectory.position must be keypoint or palm_centre, got {self.position!r}")
         require(len(set(self.orientation_keypoints)) == 3 and all(0 <= k < 21 for k in self.orientation_keypoints),
                  f"orientation_keypoints must be 3 different keypoints 0..20, got {self.orientation_keypoints}")
         require(0 <= self.orientation_outlier_window_s <= 5, "orientation_outlier_window_s must be within 0..5 seconds")
@@ -410,18 +419,61 @@ class ResampleConfig:
         require(self.max_gap_s >= 0, "resample.max_gap_s must be >= 0")
 
 
+#: filter.method choices
+FILTER_METHODS = ("rts", "butterworth", "none")
+#: lifting sources (kernels.itp SOURCE_NAMES) that need a measurement sigma
+#: (configs/default.yaml explains the values)
+DEFAULT_SOURCE_SIGMA_M = {
+    "measured": 0.006, "fused": 0.006, "surface": 0.008, "miss_measured": 0.008, "inside": 0.008,
+    "constrained": 0.010, "temporal": 0.012, "wrist_from_palm": 0.015, "bridged": 0.015,
+    "closest_point": 0.02, "no_angle": 0.02,
+}
+_SIGMA_SOURCES = tuple(DEFAULT_SOURCE_SIGMA_M)
+
+
 @dataclass(frozen=True)
 class FilterConfig:
-    """Butterworth low-pass (thesis: order 6, 1 Hz at 15 Hz)."""
+    """Trajectory filter: Kalman / RTS smoother (default) or the thesis' Butterworth (order 6, 1 Hz)."""
 
     order: int = 6
     cutoff_hz: float = 1.0
-    zero_phase: bool = True  #: forward-backward (offline); false = causal like the thesis' lfilter
+    zero_phase: bool = True  #: offline (RTS smoother / forward-backward); false = causal (forward filter / lfilter)
     enabled: bool = True
+    method: str = "rts"  #: rts | butterworth | none
+    model: str = "cv"  #: rts motion model: cv (constant velocity) | ca (constant acceleration)
+    acceleration_psd: float = 4.0  #: m^2/s^3, cv position and aperture
+    jerk_psd: float = 600.0  #: m^2/s^5, ca position and aperture
+    angular_acceleration_psd: float = 150.0  #: rad^2/s^3, cv orientation
+    angular_jerk_psd: float = 15000.0  #: rad^2/s^5, ca orientation
+    #: per-joint position sigma (m) by lifting source, where the lifting gives no joint_sigma_m
+    source_sigma_m: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_SOURCE_SIGMA_M))
 
     def __post_init__(self) -> None:
         require(1 <= self.order <= 12, f"filter.order must be 1..12, got {self.order}")
         require(self.cutoff_hz > 0, f"filter.cutoff_hz must be positive, got {self.cutoff_hz}")
+        require(self.method in FILTER_METHODS, f"filter.method must be one of {list(FILTER_METHODS)}, got {self.method!r}")
+        require(self.model in ("cv", "ca"), f"filter.model must be cv or ca, got {self.model!r}")
+        for name in ("acceleration_psd", "jerk_psd", "angular_acceleration_psd", "angular_jerk_psd"):
+            require(getattr(self, name) > 0, f"filter.{name} must be positive, got {getattr(self, name)}")
+        unknown = sorted(set(self.source_sigma_m) - set(_SIGMA_SOURCES))
+        require(not unknown, f"filter.source_sigma_m: unknown sources {unknown}; known: {list(_SIGMA_SOURCES)}")
+        require(all(v > 0 for v in self.source_sigma_m.values()), "filter.source_sigma_m values must be positive metres")
+
+    @property
+    def active(self) -> str:
+        """The method in effect (``none`` when ``enabled`` is false)."""
+        return self.method if self.enabled else "none"
+
+
+@dataclass(frozen=True)
+class GripperConfig:
+    """Thumb-index aperture and grasp state (kernels/gripper.py)."""
+
+    close_m: float = 0.035  #: aperture below this: grasp
+    open_m: float = 0.05  #: aperture above this: open again (hysteresis band in between)
+
+    def __post_init__(self) -> None:
+        require(0 < self.close_m < self.open_m, f"gripper needs 0 < close_m < open_m, got {self.close_m}, {self.open_m}")
 
 
 @dataclass(frozen=True)
@@ -477,6 +529,7 @@ class ProcessingConfig:
     resample: ResampleConfig = field(default_factory=ResampleConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
     upsample: UpsampleConfig = field(default_factory=UpsampleConfig)
+    gripper: GripperConfig = field(default_factory=GripperConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     batch_frames: int = 2048  #: frames loaded and lifted at a time (bounded memory)
 

@@ -1,7 +1,26 @@
 """The trajectory stage of ``tensorpipe process``: 3D keypoints over time to 6-DoF hand trajectories.
 
-Stages 4-8 of :mod:`.pipeline` (position and orientation per frame, uniform clock, filter,
-upsampling, output frame). :func:`trajectories_from_keypoints` is the tensor API.
+Stages 4-8 of :mod:`.pipeline`, :func:`trajectories_from_keypoints` is the tensor API:
+
+4. **Per frame** (camera frame): position = ``trajectory.position`` (keypoint
+   ``position_keypoint``, or the fitted palm's centre); orientation = the person's palm template
+   fitted by weighted Kabsch (``trajectory.orientation_method: palm``, kernels/palm.py) or the
+   thesis triple; thumb-index aperture (kernels/gripper.py). Each gets a measurement variance
+   from the lifting's evidence: the per-joint ``joint_sigma_m`` when the lifting gives one, else a
+   sigma per joint ``source`` (``filter.source_sigma_m``).
+5. **Filter** (``filter.method``):
+   ``rts`` (default) runs on the *raw frames at their real timestamps*, before any resampling: the
+   per-frame variances belong to those samples, a frame missing is a missing measurement (not an
+   interpolated one that the filter would trust), and irregular spacing is part of the model.
+   Positions and aperture by a constant-velocity (or -acceleration) Kalman filter and RTS
+   smoother, orientations by its error-state form on SO(3) (kernels/kalman.py); the forward filter
+   alone with ``filter.zero_phase: false`` (online use).
+   ``butterworth`` filters on the uniform clock (after stage 6), zero-phase or the thesis' lfilter.
+6. **Resample** onto a uniform clock from the real timestamps; gaps up to ``resample.max_gap_s``
+   are interpolated, longer ones split the trajectory.
+7. **Upsample** to ``upsample.rate_hz``: positions linear or cubic, rotations by slerp; the grasp
+   state (hysteresis, ``gripper``) on that clock.
+8. **Frame**: ``output.camera_to_target`` applied to positions and orientations.
 """
 
 from __future__ import annotations
@@ -15,7 +34,12 @@ import torch
 from torch import Tensor
 
 from handtraj.kernels.filters import lowpass_masked, smooth_quaternions
+from handtraj.kernels.gripper import aperture as hand_aperture
+from handtraj.kernels.gripper import grasp_state
 from handtraj.kernels.hand_model import NUM_KEYPOINTS
+from handtraj.kernels.itp import SOURCE_NAMES
+from handtraj.kernels.kalman import rotation_smoother, smooth_channels
+from handtraj.kernels.palm import PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palmar_sign, rotation_variance
 from handtraj.kernels.orientation import (
     frames_from_keypoints,
     quaternion_multiply,
@@ -37,6 +61,24 @@ def _resolve_config(config: ProcessingConfig | str | Path | None = None) -> Proc
 
 
 
+#: the hand frames' axes in words (README, metadata.json["frame"]["hand_axes"])
+HAND_FRAME_AXES = {
+    "palm": {
+        "origin": "the position point (trajectory.position)",
+        "z": "distal: wrist (0) towards the middle-finger MCP (9)",
+        "y": "palmar: normal of the palm plane (0, 5, 17) out of the palm, orthogonal to z",
+        "x": "y x z: across the palm, towards the little finger (right hand) / the thumb (left hand)",
+        "fit": "per-person template of keypoints 0, 1, 5, 9, 13, 17 fitted by weighted Kabsch",
+    },
+    "triple": {
+        "origin": "the position point (trajectory.position)",
+        "z": "v(o, b): keypoint o towards keypoint b of trajectory.orientation_keypoints",
+        "x": "v(o, c) x v(o, b): normal of the plane through the three keypoints",
+        "y": "z x x (thesis eq. 4.1-4.5); with (0, 9, 12) and the middle finger flexed: palmar",
+    },
+}
+
+
 @dataclass
 class Trajectories:
     """Both hands' 6-DoF trajectories on one clock (time first, then hands ``(left, right)``).
@@ -49,6 +91,8 @@ class Trajectories:
         valid: ``(N, 2)`` bool. interpolated: ``(N, 2)`` bool, valid samples that bridge a short gap.
         frame: name of the frame of reference (``camera`` = OpenCV camera frame).
         rate_hz: the clock's rate.
+        aperture: ``(N, 2)`` thumb-tip to index-tip distance, metres; NaN where unknown or not ``valid``.
+        grasp: ``(N, 2)`` bool grasp state (hysteresis, ``gripper``); meaningful where ``aperture`` is finite.
     """
 
     t: Tensor
@@ -60,6 +104,8 @@ class Trajectories:
     interpolated: Tensor
     frame: str
     rate_hz: float
+    aperture: Tensor | None = None
+    grasp: Tensor | None = None
 
 
 @dataclass
@@ -77,15 +123,21 @@ class TrajectoryStages:
     uniform: Trajectories
     filtered: Trajectories
     output: Trajectories
+    raw_aperture: Tensor | None = None  # (F, 2) metres, NaN
+    raw_position_sigma: Tensor | None = None  # (F, 2) metres, measurement sigma per axis
+    raw_rotation_sigma: Tensor | None = None  # (F, 2) radians, measurement sigma per axis
+    palm_template: Tensor | None = None  # (2, 6, 3) metres, centred (NaN: not estimated)
+    palm_template_frames: Tensor | None = None  # (2,) complete frames the template was built from
+    orientation_method: tuple[str, str] = ("triple", "triple")  # per hand, as used (palm falls back to triple)
 
 
 def check_rates(config: ProcessingConfig, resample_rate_hz: float) -> None:
     """Refuse a filter that cannot run at the resampling rate, naming the keys.
 
     Raises:
-        ConfigError: ``filter.cutoff_hz`` at or above Nyquist of the resampling clock.
+        ConfigError: ``filter.cutoff_hz`` at or above Nyquist of the resampling clock (Butterworth).
     """
-    if config.filter.enabled and config.filter.cutoff_hz >= resample_rate_hz / 2:
+    if config.filter.active == "butterworth" and config.filter.cutoff_hz >= resample_rate_hz / 2:
         raise ConfigError(
             f"filter.cutoff_hz {config.filter.cutoff_hz:g} Hz is at or above the Nyquist frequency "
             f"{resample_rate_hz / 2:g} Hz of the {resample_rate_hz:g} Hz resampling clock "
@@ -103,7 +155,8 @@ def _transform(config: ProcessingConfig, dtype: torch.dtype) -> tuple[Tensor, Te
 
 
 def _finish(
-    t: Tensor, position: Tensor, quaternion: Tensor, valid: Tensor, interpolated: Tensor, frame: str, rate: float
+    t: Tensor, position: Tensor, quaternion: Tensor, valid: Tensor, interpolated: Tensor, frame: str, rate: float,
+    aperture: Tensor | None = None, grasp: Tensor | None = None,
 ) -> Trajectories:
     """Assemble a :class:`Trajectories` from ``(2, N, *)`` hand-first tensors."""
     nan = float("nan")
@@ -111,11 +164,102 @@ def _finish(
     quaternion = torch.where(valid.unsqueeze(-1), quaternion, nan)
     rotation = quaternion_to_rotation(quaternion)
     rpy = rotation_to_rpy(rotation)
+    if aperture is not None:
+        aperture = torch.where(valid, aperture, nan).movedim(0, 1)
+        grasp = None if grasp is None else grasp.movedim(0, 1)
     return Trajectories(
         t=t, position=position.movedim(0, 1), quaternion=quaternion.movedim(0, 1), rotation=rotation.movedim(0, 1),
         rpy=rpy.movedim(0, 1), valid=valid.movedim(0, 1), interpolated=interpolated.movedim(0, 1),
-        frame=frame, rate_hz=float(rate),
+        frame=frame, rate_hz=float(rate), aperture=aperture, grasp=grasp,
     )
+
+
+def joint_variance(
+    valid: Tensor, config: ProcessingConfig, source: Tensor | None = None, joint_sigma_m: Tensor | None = None
+) -> Tensor:
+    """Measurement variance of every 3D joint, from the lifting's evidence.
+
+    Args:
+        valid: ``(F, 2, 21)`` bool.
+        config: ``filter.source_sigma_m`` gives the sigma per lifting source.
+        source: ``(F, 2, 21)`` ``kernels.itp`` SOURCE_* codes; None = every valid joint ``measured``.
+        joint_sigma_m: ``(F, 2, 21)`` metres, the lifting's own per-joint sigma (a fit residual);
+            used where finite and positive, the source table elsewhere.
+
+    Returns:
+        ``(F, 2, 21)`` m^2, inf where the joint is not valid.
+    """
+    table = config.filter.source_sigma_m
+    fallback = max(table.values()) if table else 0.02
+    if source is None:
+        sigma = torch.full(valid.shape, table.get("measured", fallback), dtype=torch.float64, device=valid.device)
+    else:
+        lookup = torch.full((max(SOURCE_NAMES) + 1,), fallback, dtype=torch.float64)
+        for code, name in SOURCE_NAMES.items():
+            lookup[code] = table.get(name, fallback)
+        sigma = lookup.to(valid.device)[source.long().clamp(0, max(SOURCE_NAMES))]
+    if joint_sigma_m is not None:
+        given = joint_sigma_m.to(device=valid.device, dtype=torch.float64)
+        if given.shape != valid.shape:
+            raise ValueError(f"joint_sigma_m must have shape {tuple(valid.shape)}, got {tuple(given.shape)}")
+        sigma = torch.where(torch.isfinite(given) & (given > 0), given, sigma)
+    return torch.where(valid, sigma ** 2, float("inf"))
+
+
+def _psd(config: ProcessingConfig) -> tuple[int, float, float]:
+    f = config.filter
+    if f.model == "ca":
+        return 3, f.jerk_psd, f.angular_jerk_psd
+    return 2, f.acceleration_psd, f.angular_acceleration_psd
+
+
+def _per_frame(points: Tensor, valid: Tensor, variance: Tensor, cfg: ProcessingConfig):
+    """Stage 4: position, orientation, aperture and their variances per frame, hands first.
+
+    Returns a dict of ``(2, F, ...)`` tensors (position, position_var, rotation, rotation_var,
+    rotation_valid, aperture, aperture_var), the palm template, its frame count and the method used per hand.
+    """
+    traj = cfg.trajectory
+    P = points.movedim(0, 1)  # (2, F, 21, 3)
+    V = valid.movedim(0, 1)
+    var = variance.movedim(0, 1).to(points.dtype)
+    palm_idx = list(PALM_KEYPOINTS)
+    template, frames = estimate_palm_template(P[:, :, palm_idx], V[:, :, palm_idx])
+    sign = palmar_sign(P, V, torch.tensor(PALMAR_SIGN, dtype=points.dtype, device=points.device))
+    axes, axes_ok = palm_axes(template, sign)
+    have_palm = axes_ok & torch.isfinite(template).all(-1).all(-1)  # (2,)
+    fit_rotation, centre, fit_var, fit_ok = fit_palm(
+        P[:, :, palm_idx], var[:, :, palm_idx], torch.nan_to_num(template).unsqueeze(1), torch.nan_to_num(axes).unsqueeze(1))
+    fit_ok = fit_ok & have_palm.unsqueeze(-1)
+
+    triple_rotation, triple_ok = frames_from_keypoints(P, traj.orientation_keypoints)
+    tri = list(traj.orientation_keypoints)
+    tri_points = P[:, :, tri]
+    tri_var = rotation_variance(tri_points - tri_points.mean(-2, keepdim=True), var[:, :, tri])
+
+    want_palm = traj.orientation_method == "palm" or traj.position == "palm_centre"
+    use_palm = have_palm if want_palm else torch.zeros_like(have_palm)
+    method = tuple("palm" if (traj.orientation_method == "palm" and bool(use_palm[h])) else "triple" for h in range(2))
+    palm_rows = torch.tensor([m == "palm" for m in method], device=points.device)[:, None]
+    rotation = torch.where(palm_rows[..., None, None], fit_rotation, triple_rotation)
+    rotation_ok = torch.where(palm_rows, fit_ok, triple_ok)
+    rotation_var = torch.where(palm_rows, fit_var, tri_var)
+
+    if traj.position == "palm_centre":
+        palm_var = var[:, :, [palm_idx[r] for r in (0, 2, 3, 4, 5)]]
+        centre_var = 1.0 / torch.where(torch.isfinite(palm_var), 1.0 / palm_var, 0.0).sum(-1)
+        use = use_palm[:, None] & fit_ok
+        position = torch.where(use[..., None], centre, float("nan"))
+        position_var = torch.where(use, centre_var, float("inf"))
+    else:
+        k = traj.position_keypoint
+        position = torch.where(V[:, :, k, None], P[:, :, k], float("nan"))
+        position_var = var[:, :, k]
+    ap, ap_ok = hand_aperture(P, V)
+    ap_var = torch.where(ap_ok, var[:, :, 4] + var[:, :, 8], float("inf"))
+    values = dict(position=position, position_var=position_var, rotation=rotation, rotation_var=rotation_var,
+                  rotation_ok=rotation_ok & torch.isfinite(rotation_var), aperture=ap, aperture_var=ap_var)
+    return values, template, frames, method
 
 
 def trajectories_from_keypoints(
@@ -124,8 +268,10 @@ def trajectories_from_keypoints(
     timestamps: Tensor | np.ndarray,
     config: ProcessingConfig | str | Path | None = None,
     resample_rate_hz: float | None = None,
+    source: Tensor | None = None,
+    joint_sigma_m: Tensor | None = None,
 ) -> TrajectoryStages:
-    """3D keypoints over time to both hands' 6-DoF trajectories (stages 4-8).
+    """3D keypoints over time to both hands' 6-DoF trajectories and gripper aperture (stages 4-8).
 
     Args:
         points: ``(F, 2, 21, 3)`` metres, camera frame, NaN where invalid.
@@ -134,6 +280,8 @@ def trajectories_from_keypoints(
         config: settings (object, YAML path or None for the defaults).
         resample_rate_hz: the uniform clock's rate when ``config.resample.rate_hz`` is None
             (``run_process`` passes the session's nominal rate); default: the median frame rate.
+        source: ``(F, 2, 21)`` the lifting's ``kernels.itp`` SOURCE_* codes (measurement noise).
+        joint_sigma_m: ``(F, 2, 21)`` the lifting's per-joint sigma in metres, when it has one.
 
     Returns:
         :class:`TrajectoryStages`; ``.output`` is the final :class:`Trajectories` (``(N, 2, ...)``).
@@ -144,6 +292,8 @@ def trajectories_from_keypoints(
     cfg = _resolve_config(config)
     if points.dim() != 4 or points.shape[1:] != (2, NUM_KEYPOINTS, 3) or valid.shape != points.shape[:-1]:
         raise ValueError(f"points must be (F, 2, 21, 3) with valid (F, 2, 21), got {tuple(points.shape)} / {tuple(valid.shape)}")
+    if source is not None and source.shape != valid.shape:
+        raise ValueError(f"source must have shape {tuple(valid.shape)}, got {tuple(source.shape)}")
     if isinstance(timestamps, Tensor):
         timestamps = timestamps.detach().cpu().numpy()
     t_src = torch.from_numpy(np.array(timestamps, dtype=np.float64).reshape(-1))
@@ -159,41 +309,69 @@ def trajectories_from_keypoints(
         rate = 1.0 / float(torch.median(torch.diff(t_src))) if F > 1 else 15.0
     check_rates(cfg, rate)
     dtype, device = points.dtype, points.device
+    valid = valid & torch.isfinite(points).all(-1)
     points = torch.where(valid.unsqueeze(-1), points, float("nan"))
+    variance = joint_variance(valid, cfg, source, joint_sigma_m)
 
-    # stage 4: position and orientation per frame (camera frame)
-    k = cfg.trajectory.position_keypoint
-    raw_position = points[:, :, k]
-    raw_rotation, rotation_valid = frames_from_keypoints(points, cfg.trajectory.orientation_keypoints)
-    outliers = torch.zeros_like(rotation_valid)
+    # stage 4: position, orientation and aperture per frame (camera frame), hands first (2, F, ...)
+    per_frame, template, template_frames, method = _per_frame(points, valid, variance, cfg)
+    raw_rotation_h, rotation_valid_h = per_frame["rotation"], per_frame["rotation_ok"]
+    outliers_h = torch.zeros_like(rotation_valid_h)
     if cfg.trajectory.orientation_outlier_window_s > 0:
         # a flipped frame (one wrong keypoint turns the frame by 150-180 deg) would be filtered into a swing
-        outliers = rotation_outliers(
-            raw_rotation.movedim(0, 1), rotation_valid.movedim(0, 1), t_src.to(dtype=dtype, device=device),
+        outliers_h = rotation_outliers(
+            raw_rotation_h, rotation_valid_h, t_src.to(dtype=dtype, device=device),
             window_s=cfg.trajectory.orientation_outlier_window_s,
             max_rate_rad_s=math.radians(cfg.trajectory.max_turn_rate_deg_s),
             noise_rad=math.radians(cfg.trajectory.orientation_noise_deg),
-        ).movedim(0, 1)
-    raw_valid = valid[:, :, k] & rotation_valid & ~outliers & torch.isfinite(raw_position).all(-1)
+        )
+    position_h = per_frame["position"]
+    position_ok = torch.isfinite(position_h).all(-1) & torch.isfinite(per_frame["position_var"])
+    hand_valid = position_ok & rotation_valid_h & ~outliers_h  # (2, F)
     # sign-continuous before anything interpolates or filters them (q and -q are one rotation)
-    raw_quaternion = quaternion_sign_continuity(rotation_to_quaternion(raw_rotation), raw_valid, dim=0)
+    raw_quaternion_h = quaternion_sign_continuity(rotation_to_quaternion(raw_rotation_h), hand_valid, dim=-2)
+    aperture_h, aperture_ok = per_frame["aperture"], torch.isfinite(per_frame["aperture"])
 
-    # stage 5: uniform clock from the real timestamps (hands first: (2, F, C))
+    # stage 5 (rts): smoothing on the raw frames at their real times, before resampling
+    method_in_effect = cfg.filter.active
+    causal = not cfg.filter.zero_phase
+    order, psd_position, psd_rotation = _psd(cfg)
+    position_s, quaternion_s, aperture_s = position_h, raw_quaternion_h, aperture_h
+    if method_in_effect == "rts" and F > 1:
+        t_cpu = t_src
+        z = position_h.detach().cpu().double().movedim(-1, 1)  # (2, 3, F)
+        pos_var = torch.where(position_ok, per_frame["position_var"], float("inf")).detach().cpu().double()
+        smoothed, _ = smooth_channels(z, pos_var.unsqueeze(1).expand_as(z), t_cpu, psd_position, order, causal)
+        position_s = smoothed.movedim(1, -1).to(dtype=dtype, device=device)
+        rot_var = torch.where(hand_valid, per_frame["rotation_var"], float("inf")).detach().cpu().double()
+        q_meas = torch.where(hand_valid.unsqueeze(-1), raw_quaternion_h, float("nan")).detach().cpu().double()
+        quaternion_s = rotation_smoother(q_meas, rot_var, t_cpu, psd_rotation, order, causal).quaternion.to(dtype=dtype, device=device)
+        ap_var = torch.where(aperture_ok, per_frame["aperture_var"], float("inf")).detach().cpu().double()
+        ap_s, _ = smooth_channels(aperture_h.detach().cpu().double(), ap_var, t_cpu, psd_position, order, causal)
+        aperture_s = ap_s.to(dtype=dtype, device=device)
+
+    # stage 6: uniform clock from the real timestamps
     clock = uniform_clock(float(t_src[0]), float(t_src[-1]), rate)
-    hand_valid = raw_valid.movedim(0, 1)
     gap = cfg.resample.max_gap_s
-    position_u, valid_u, interp_u = resample_positions(t_src, raw_position.movedim(0, 1), hand_valid, clock, gap, "linear")
-    quaternion_u, _, _ = resample_rotations(t_src, raw_quaternion.movedim(0, 1), hand_valid, clock, gap)
-    uniform = _finish(clock, position_u, quaternion_u, valid_u, interp_u, "camera", rate)
+    position_u, valid_u, interp_u = resample_positions(t_src, position_h, hand_valid, clock, gap, "linear")
+    quaternion_u, _, _ = resample_rotations(t_src, raw_quaternion_h, hand_valid, clock, gap)
+    aperture_u, ap_valid_u, _ = resample_positions(t_src, aperture_h.unsqueeze(-1), aperture_ok, clock, gap, "linear")
+    uniform = _finish(clock, position_u, quaternion_u, valid_u, interp_u, "camera", rate, aperture_u[..., 0])
 
-    # stage 6: low-pass per segment; rotations on the rotation group
-    if cfg.filter.enabled:
+    if method_in_effect == "rts":
+        position_f, _, _ = resample_positions(t_src, position_s, hand_valid, clock, gap, "linear")
+        quaternion_f, _, _ = resample_rotations(t_src, quaternion_sign_continuity(quaternion_s, hand_valid, dim=-2),
+                                                hand_valid, clock, gap)
+        aperture_f, _, _ = resample_positions(t_src, aperture_s.unsqueeze(-1), aperture_ok, clock, gap, "linear")
+    elif method_in_effect == "butterworth":
         f = cfg.filter
         position_f = lowpass_masked(position_u, valid_u, rate, f.cutoff_hz, f.order, f.zero_phase)
         quaternion_f = smooth_quaternions(quaternion_u, valid_u, rate, f.cutoff_hz, f.order, f.zero_phase)
+        aperture_f = lowpass_masked(aperture_u, ap_valid_u, rate, f.cutoff_hz, f.order, f.zero_phase)
     else:
-        position_f, quaternion_f = position_u, quaternion_u
-    filtered = _finish(clock, position_f, quaternion_f, valid_u, interp_u, "camera", rate)
+        position_f, quaternion_f, aperture_f = position_u, quaternion_u, aperture_u
+    aperture_f = torch.where(ap_valid_u.unsqueeze(-1), aperture_f, float("nan"))
+    filtered = _finish(clock, position_f, quaternion_f, valid_u, interp_u, "camera", rate, aperture_f[..., 0])
 
     # stage 7: upsample for the robot; only neighbouring samples of the uniform clock are joined
     out_rate = cfg.upsample.rate_hz
@@ -203,6 +381,9 @@ def trajectories_from_keypoints(
     quaternion_o, _, _ = resample_rotations(clock, quaternion_f, valid_u, out_clock, step_gap)
     b = bracket(clock, valid_u, out_clock, step_gap)
     interp_o = valid_o & (torch.gather(interp_u, -1, b.before) | torch.gather(interp_u, -1, b.after))
+    aperture_o, ap_valid_o, _ = resample_positions(clock, aperture_f, ap_valid_u, out_clock, step_gap, "linear")
+    aperture_o = aperture_o[..., 0]
+    grasp_o = grasp_state(aperture_o, ap_valid_o, cfg.gripper.close_m, cfg.gripper.open_m)
 
     # stage 8: camera -> target frame
     frame = "camera"
@@ -212,5 +393,15 @@ def trajectories_from_keypoints(
         position_o = position_o @ rotation_t.T + translation_t
         quaternion_o = quaternion_multiply(quaternion_t, quaternion_o)
         frame = cfg.output.frame_name
-    output = _finish(out_clock, position_o, quaternion_o, valid_o, interp_o, frame, out_rate)
-    return TrajectoryStages(raw_position, raw_rotation, raw_valid, outliers, uniform, filtered, output)
+    output = _finish(out_clock, position_o, quaternion_o, valid_o, interp_o, frame, out_rate, aperture_o, grasp_o)
+    nan = float("nan")
+    return TrajectoryStages(
+        raw_position=torch.where(hand_valid.unsqueeze(-1), position_h, nan).movedim(0, 1),
+        raw_rotation=torch.where(hand_valid[..., None, None], raw_rotation_h, nan).movedim(0, 1),
+        raw_valid=hand_valid.movedim(0, 1), orientation_outliers=outliers_h.movedim(0, 1),
+        uniform=uniform, filtered=filtered, output=output,
+        raw_aperture=aperture_h.movedim(0, 1),
+        raw_position_sigma=per_frame["position_var"].sqrt().movedim(0, 1),
+        raw_rotation_sigma=per_frame["rotation_var"].sqrt().movedim(0, 1),
+        palm_template=template, palm_template_frames=template_frames, orientation_method=method,
+    )

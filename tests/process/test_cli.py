@@ -30,7 +30,7 @@ def test_process_command_preset_and_config(session_dir, tmp_path):
 
 def test_process_command_user_errors_are_messages(session_dir, tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
-    bad.write_text("filter:\n  cutoff_hz: 9\n")
+    bad.write_text("filter:\n  method: butterworth\n  cutoff_hz: 9\n")
     code = main(["process", str(session_dir), "--out", str(tmp_path / "o"), "--config", str(bad)])
     err = capsys.readouterr().err
     assert code == 1 and "Nyquist" in err and "Traceback" not in err

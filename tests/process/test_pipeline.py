@@ -157,8 +157,10 @@ def test_flipped_orientation_frame_is_dropped_before_filtering(scene):
     along = wrist + axis * torch.dot(tip - wrist, axis)
     points[f, 0, 12] = 2 * along - tip  # the tip mirrored through the 0-9 axis
     valid = torch.ones(points.shape[:-1], dtype=torch.bool)
-    kept_cfg = load_processing_config(overrides={"trajectory": {"orientation_outlier_window_s": 0.0}})
-    stages = trajectories_from_keypoints(points, valid, scene.t)
+    triple = {"orientation_method": "triple"}
+    cfg = load_processing_config(overrides={"trajectory": triple})
+    kept_cfg = load_processing_config(overrides={"trajectory": {**triple, "orientation_outlier_window_s": 0.0}})
+    stages = trajectories_from_keypoints(points, valid, scene.t, cfg)
     kept = trajectories_from_keypoints(points, valid, scene.t, kept_cfg)
     assert stages.orientation_outliers.nonzero().tolist() == [[f, 0]]
     assert not stages.raw_valid[f, 0] and kept.raw_valid[f, 0]
@@ -168,6 +170,10 @@ def test_flipped_orientation_frame_is_dropped_before_filtering(scene):
     error_kept = rotation_angle_between(kept.output.rotation[inner, 0], truth.rotation[inner, 0])
     assert float(error.max()) < math.radians(3)
     assert float(error_kept.max()) > math.radians(10)
+    # the palm frame does not use the fingertip: nothing to drop, still on the true motion
+    palm = trajectories_from_keypoints(points, valid, scene.t)
+    assert not palm.orientation_outliers.any() and palm.orientation_method == ("palm", "palm")
+    assert float(rotation_angle_between(palm.output.rotation[inner, 0], truth.rotation[inner, 0]).max()) < math.radians(3)
 
 
 def test_thesis_fixed_rate_assumption(scene):
@@ -253,7 +259,7 @@ def test_bad_config_values(tmp_path, session_dir):
     bad.write_text("filter:\n  cutof_hz: 2\n")
     with pytest.raises(ConfigError, match="unknown key"):
         run_process(session_dir, None, config=bad)
-    bad.write_text("filter:\n  cutoff_hz: 8\n")
+    bad.write_text("filter:\n  method: butterworth\n  cutoff_hz: 8\n")
     with pytest.raises(ConfigError, match="Nyquist"):
         run_process(session_dir, None, config=bad)
     bad.write_text("hand:\n  bone_lengths_m:\n    index: [-0.09, 0.04, 0.02, 0.02]\n")

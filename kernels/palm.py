@@ -1,0 +1,217 @@
+"""Hand orientation from the whole palm: a per-person rigid palm template fitted by weighted Kabsch.
+
+The palm's rigid points are the wrist (0), the thumb CMC (1) and the four finger MCPs (5, 9, 13,
+17): unlike a fingertip they do not move with finger flexion. A template of those six points is
+estimated once per person and hand from the session (:func:`estimate_palm_template`), and every
+frame's orientation is the rotation that carries the template onto that frame's lifted points
+(:func:`weighted_kabsch`), each point weighted by its inverse measurement variance (0 where the
+point is missing), so one occluded knuckle leaves a well-defined fit.
+
+**Palm frame** (:func:`palm_axes`; columns of ``R = [x y z]``, right-handed for both hands):
+
+- ``z`` distal: wrist (0) towards the middle-finger MCP (9), the thesis' z;
+- ``y`` palmar: the palm normal pointing out of the palm (the side that grasps), orthogonalised
+  against ``z``; from the palm plane through 0, 5 and 17, its side from where the fingers flex
+  (:func:`palmar_sign`);
+- ``x = y x z``: across the palm, towards the little finger on the right hand and towards the
+  thumb on the left hand;
+- origin: the trajectory's position point (``trajectory.position``).
+
+This is the thesis triple (0, 9, 12)'s frame whenever the middle finger is flexed towards the palm
+(``x = v(0,12) x v(0,9)`` is then the flexion plane's normal, ``y = z x x`` the palmar
+direction), without its dependence on the fingertip: a straight finger makes the triple
+degenerate, a curling one turns it.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+#: the palm's rigid keypoints (wrist, thumb CMC, index/middle/ring/little MCP)
+PALM_KEYPOINTS = (0, 1, 5, 9, 13, 17)
+#: template rows of the points that define the axes, and of the palm centre's points
+_WRIST, _INDEX_MCP, _MIDDLE_MCP, _LITTLE_MCP = 0, 2, 3, 5
+#: palm centre: mean of the wrist and the four finger MCPs (the thumb CMC lies off the palm plane)
+PALM_CENTRE_ROWS = (0, 2, 3, 4, 5)
+#: sign of ``v(0,5) x v(0,17)`` as the palmar normal of an anatomical (left, right) hand (mirror
+#: images); used only where the fingers' flexion does not decide (:func:`palmar_sign`)
+PALMAR_SIGN = (-1.0, 1.0)
+#: finger joints past the MCPs (PIP, DIP, tip of index..little): they flex towards the palm
+_FLEXING = (6, 7, 8, 10, 11, 12, 14, 15, 16, 18, 19, 20)
+
+
+def palmar_sign(points: Tensor, valid: Tensor, default: Tensor | float, min_offset_m: float = 0.005) -> Tensor:
+    """Which side of the palm plane the palm faces, from where the fingers flex over a session.
+
+    Fingers flex towards the palm, so over a session the finger joints past the MCPs lie on the
+    palmar side of the plane through the wrist and the index and little MCPs. Deciding from the
+    data keeps the frame right when a detector swaps or mirrors the hand labels.
+
+    Args:
+        points: ``(*, F, 21, 3)`` keypoints, metres. valid: ``(*, F, 21)`` bool.
+        default: the sign to use where the median offset is below ``min_offset_m`` (straight
+            fingers all session), e.g. :data:`PALMAR_SIGN`, broadcastable to ``(*,)``.
+
+    Returns:
+        ``(*,)`` +1 or -1: the palmar normal is ``sign * v(0,5) x v(0,17)``.
+    """
+    normal = torch.linalg.cross(points[..., 5, :] - points[..., 0, :], points[..., 17, :] - points[..., 0, :], dim=-1)
+    normal = normal / torch.linalg.vector_norm(normal, dim=-1, keepdim=True)
+    flexing = list(_FLEXING)
+    offset = ((points[..., flexing, :] - points[..., :1, :]) * normal.unsqueeze(-2)).sum(-1)  # (*, F, 12)
+    ok = valid[..., flexing] & valid[..., [0]] & valid[..., [5]] & valid[..., [17]] & torch.isfinite(offset)
+    median = torch.nanmedian(torch.where(ok, offset, float("nan")).flatten(-2), dim=-1).values
+    default = torch.as_tensor(default, dtype=points.dtype, device=points.device).expand(median.shape)
+    decided = torch.isfinite(median) & (median.abs() >= min_offset_m)
+    return torch.where(decided, torch.sign(median), default)
+
+
+def weighted_kabsch(source: Tensor, target: Tensor, weights: Tensor, rank_tolerance: float = 1e-3):
+    """Rotation and translation that best carry ``source`` onto ``target`` (weighted least squares).
+
+    Minimises ``sum_j w_j |R s_j + t - p_j|^2`` (Kabsch 1976; the determinant fix keeps ``R`` a
+    rotation, never a reflection).
+
+    Args:
+        source: ``(*, K, 3)`` points (e.g. a template), finite.
+        target: ``(*, K, 3)`` points, NaN where missing (give those weight 0).
+        weights: ``(*, K)`` >= 0; missing points must have 0.
+        rank_tolerance: the fit is invalid when the weighted point cloud is (nearly) a line: the
+            second singular value of the cross-covariance below this fraction of the first.
+
+    Returns:
+        ``R (*, 3, 3)``, ``t (*, 3)`` (``p ~ R s + t``), ``valid (*,)`` bool (at least three points
+        with weight and not collinear); ``R`` and ``t`` are NaN where not valid.
+    """
+    if source.shape[-1] != 3 or target.shape[-1] != 3 or weights.shape != target.shape[:-1]:
+        raise ValueError(f"source/target must be (*, K, 3) with weights (*, K), got {tuple(source.shape)}, "
+                         f"{tuple(target.shape)}, {tuple(weights.shape)}")
+    finite = torch.isfinite(target).all(-1) & torch.isfinite(weights)
+    w = torch.where(finite, weights, 0.0).clamp_min(0.0)
+    target = torch.where(finite.unsqueeze(-1), target, 0.0)
+    source = source.expand_as(target)
+    total = w.sum(-1, keepdim=True)
+    safe = total.clamp_min(torch.finfo(w.dtype).tiny)
+    centre_s = (w.unsqueeze(-1) * source).sum(-2) / safe
+    centre_t = (w.unsqueeze(-1) * target).sum(-2) / safe
+    a = source - centre_s.unsqueeze(-2)
+    b = target - centre_t.unsqueeze(-2)
+    H = torch.nan_to_num((w.unsqueeze(-1) * a).transpose(-1, -2) @ b)  # (*, 3, 3) cross-covariance
+    U, S, Vh = torch.linalg.svd(H)
+    d = torch.sign(torch.linalg.det(Vh.transpose(-1, -2) @ U.transpose(-1, -2)))
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    D = torch.diag_embed(torch.stack((torch.ones_like(d), torch.ones_like(d), d), -1))
+    R = Vh.transpose(-1, -2) @ D @ U.transpose(-1, -2)
+    t = centre_t - (R @ centre_s.unsqueeze(-1)).squeeze(-1)
+    count = (w > 0).sum(-1)
+    valid = (count >= 3) & (S[..., 1] > rank_tolerance * S[..., 0]) & (S[..., 0] > 0)
+    nan = float("nan")
+    return torch.where(valid[..., None, None], R, nan), torch.where(valid[..., None], t, nan), valid
+
+
+def estimate_palm_template(points: Tensor, valid: Tensor, iterations: int = 3, min_frames: int = 5):
+    """A person's palm shape from a session: the median of all complete frames after aligning them.
+
+    Generalised Procrustes: the complete frames (all six palm points valid) are centred and
+    rotated onto the current template by Kabsch, and the template becomes their coordinate-wise
+    median (robust to frames with a wrong point), ``iterations`` times, starting from the first
+    complete frame.
+
+    Args:
+        points: ``(*, F, 6, 3)`` the palm points (:data:`PALM_KEYPOINTS`) over frames, metres.
+        valid: ``(*, F, 6)`` bool.
+        iterations: Procrustes rounds.
+        min_frames: fewer complete frames give no template.
+
+    Returns:
+        ``template (*, 6, 3)`` centred on its centroid (NaN where not estimated) and
+        ``frames (*,)`` int64, the complete frames used.
+    """
+    if points.shape[-2:] != (len(PALM_KEYPOINTS), 3) or valid.shape != points.shape[:-1]:
+        raise ValueError(f"points must be (*, F, 6, 3) with valid (*, F, 6), got {tuple(points.shape)} / {tuple(valid.shape)}")
+    complete = valid.all(-1) & torch.isfinite(points).all(-1).all(-1)  # (*, F)
+    frames = complete.sum(-1)
+    centred = points - points.mean(-2, keepdim=True)
+    first = torch.argmax(complete.to(torch.int8), dim=-1)
+    index = first[..., None, None, None].expand(*first.shape, 1, *points.shape[-2:])
+    template = torch.gather(torch.nan_to_num(centred), -3, index)[..., 0, :, :]
+    weights = complete.unsqueeze(-1).to(points.dtype).expand(valid.shape)
+    for _ in range(iterations):
+        # rotate every frame onto the template: inverse of the template -> frame fit
+        R, _, ok = weighted_kabsch(template.unsqueeze(-3), centred, weights)
+        aligned = (torch.nan_to_num(centred) @ torch.nan_to_num(R)).masked_fill(~(ok & complete)[..., None, None], float("nan"))
+        template = torch.nan_to_num(torch.nanmedian(aligned.movedim(-3, -1), dim=-1).values)  # 0 where no frame
+        template = template - template.mean(-2, keepdim=True)
+    enough = frames >= min_frames
+    return torch.where(enough[..., None, None], template, float("nan")), frames
+
+
+def palm_axes(template: Tensor, palmar_sign: Tensor | float) -> tuple[Tensor, Tensor]:
+    """The palm frame of a template (module notes): ``R (*, 3, 3)`` columns ``[x y z]``, and valid.
+
+    Args:
+        template: ``(*, 6, 3)`` palm points in :data:`PALM_KEYPOINTS` order.
+        palmar_sign: +1 for a right hand, -1 for a left (:data:`PALMAR_SIGN`), broadcastable to ``(*,)``.
+    """
+    wrist = template[..., _WRIST, :]
+    z = template[..., _MIDDLE_MCP, :] - wrist
+    normal = torch.linalg.cross(template[..., _INDEX_MCP, :] - wrist, template[..., _LITTLE_MCP, :] - wrist, dim=-1)
+    normal = normal * torch.as_tensor(palmar_sign, dtype=template.dtype, device=template.device).unsqueeze(-1)
+    z = z / torch.linalg.vector_norm(z, dim=-1, keepdim=True)
+    y = normal - (normal * z).sum(-1, keepdim=True) * z
+    y_norm = torch.linalg.vector_norm(y, dim=-1, keepdim=True)
+    y = y / y_norm
+    x = torch.linalg.cross(y, z, dim=-1)
+    R = torch.stack((x, y, z), dim=-1)
+    valid = torch.isfinite(R).all(-1).all(-1) & (y_norm[..., 0] > 1e-9)
+    return R, valid
+
+
+def rotation_variance(offsets: Tensor, variance: Tensor) -> Tensor:
+    """Per-axis variance (rad^2) of a rotation fitted to points with isotropic noise.
+
+    For points at ``d_j`` from the fit's centre with variances ``s_j^2`` the rotation's information
+    matrix is ``sum_j (|d_j|^2 I - d_j d_j^T) / s_j^2``, whose trace is ``2 sum_j |d_j|^2 / s_j^2``;
+    the variance per axis of the isotropic equivalent is 3 / trace.
+
+    Args:
+        offsets: ``(*, K, 3)`` point positions relative to the fit's centre, metres.
+        variance: ``(*, K)`` point variances (m^2); inf / NaN where missing.
+
+    Returns:
+        ``(*,)`` rad^2 (inf where no point counts).
+    """
+    information = torch.where(torch.isfinite(variance) & (variance > 0),
+                              (offsets ** 2).sum(-1) / variance, 0.0).sum(-1)
+    return 3.0 / (2.0 * information)
+
+
+def fit_palm(points: Tensor, variance: Tensor, template: Tensor, axes: Tensor):
+    """Per-frame palm frame: the template fitted onto each frame's palm points.
+
+    Args:
+        points: ``(*, 6, 3)`` palm points (:data:`PALM_KEYPOINTS`), metres, NaN where missing.
+        variance: ``(*, 6)`` their measurement variances (m^2), inf where missing.
+        template: ``(*, 6, 3)`` (broadcast) centred template. axes: ``(*, 3, 3)`` its palm frame.
+
+    Returns:
+        ``rotation (*, 3, 3)`` palm frame in the points' frame, ``centre (*, 3)`` the palm centre
+        (:data:`PALM_CENTRE_ROWS`), ``rotation_variance (*,)`` rad^2 (fit residual included),
+        ``valid (*,)`` bool.
+    """
+    ok = torch.isfinite(points).all(-1) & torch.isfinite(variance) & (variance > 0)
+    weights = torch.where(ok, 1.0 / torch.where(ok, variance, 1.0), 0.0)
+    R, t, valid = weighted_kabsch(template, points, weights)
+    fitted = (template @ R.transpose(-1, -2)) + t.unsqueeze(-2)  # (*, 6, 3)
+    centre = fitted[..., list(PALM_CENTRE_ROWS), :].mean(-2)
+    # the palm is not perfectly rigid and the template not perfect: the fit's own residual is
+    # added to every point's variance (3K - 6 degrees of freedom of K points)
+    residual = torch.where(ok, ((fitted - torch.nan_to_num(points)) ** 2).sum(-1), 0.0).sum(-1)
+    dof = (3 * ok.sum(-1) - 6).clamp_min(1)
+    misfit = residual / dof  # per coordinate (m^2)
+    offsets = fitted - (weights.unsqueeze(-1) * fitted).sum(-2, keepdim=True) / weights.sum(-1, keepdim=True)[..., None]
+    var_rot = rotation_variance(offsets, torch.where(ok, variance + misfit.unsqueeze(-1), float("inf")))
+    rotation = R @ axes
+    nan = float("nan")
+    return (rotation, torch.where(valid[..., None], centre, nan), torch.where(valid, var_rot, nan), valid)
