@@ -7,16 +7,19 @@ Layout (docs/architecture.md, "Processing outputs")::
     OUT/keypoints3d.npz        per session frame: 3D keypoints, masks, raw position / rotation
     OUT/metadata.json          what was run on what, with which settings; counts; frame of reference
 
-Trajectory CSV. Header ``t,x,y,z,qw,qx,qy,qz,roll,pitch,yaw,valid``: ``t`` seconds on the session's
-clock (the ``timestamp_s`` of frames.csv), ``x y z`` metres, ``qw qx qy qz`` a unit quaternion w
-first, ``roll pitch yaw`` radians by thesis eq. 3.6 (``R = Rz(yaw) Ry(pitch) Rx(roll)``), ``valid``
-0/1. The numbers are in the frame that ``metadata.json["frame"]`` names (``camera``: OpenCV camera
+Trajectory CSV. Header ``t,x,y,z,qw,qx,qy,qz,roll,pitch,yaw,valid,aperture,grasp``: ``t`` seconds on
+the session's clock (the ``timestamp_s`` of frames.csv), ``x y z`` metres, ``qw qx qy qz`` a unit
+quaternion w first, ``roll pitch yaw`` radians by thesis eq. 3.6 (``R = Rz(yaw) Ry(pitch)
+Rx(roll)``), ``valid`` 0/1, ``aperture`` the thumb-tip to index-tip distance in metres (the
+gripper opening), ``grasp`` 0/1 the grasp state with hysteresis (``gripper`` settings); the two
+gripper cells are empty where the aperture is unknown (a tip not seen) even on a valid row. Files
+with the first twelve columns only (earlier versions) are still read, with no aperture. The numbers are in the frame that ``metadata.json["frame"]`` names (``camera``: OpenCV camera
 frame, x right, y down, z forward; otherwise the target of ``output.camera_to_target``).
 
 **Invalid rows** keep their ``t`` and ``valid = 0``, and leave every other cell *empty*: no NaN and
 no placeholder number is ever written, so a robot controller that ignores the flag fails loudly
 instead of driving to ``(0, 0, 0)``. :func:`read_trajectory_csv` (and ``pandas.read_csv``,
-``numpy.genfromtxt``) read empty cells as NaN. A row with ``valid = 1`` always has all cells.
+``numpy.genfromtxt``) read empty cells as NaN. A row with ``valid = 1`` always has all pose cells.
 
 keypoints3d.npz (``F`` = session frames in time order, hands ``(left, right)``):
 
@@ -35,7 +38,11 @@ keypoints3d.npz (``F`` = session frames in time order, hands ``(left, right)``):
 ==================  ===================  ==================================================
 
 Written too, not required by the readers: ``orientation_outlier`` ``(F, 2)`` bool (frames whose
-orientation disagreed with their neighbours and were dropped), ``frame_index``, ``gap_filled``.
+orientation disagreed with their neighbours and were dropped), ``frame_index``, ``gap_filled``,
+``raw_aperture`` ``(F, 2)`` metres (thumb-index tip distance per frame), ``raw_position_sigma`` /
+``raw_rotation_sigma`` ``(F, 2)`` the measurement sigmas the filter used (metres / radians per
+axis), ``palm_template`` ``(2, 6, 3)`` metres (the person's palm, keypoints 0, 1, 5, 9, 13, 17,
+centred; NaN where not estimated).
 """
 
 from __future__ import annotations
@@ -53,7 +60,10 @@ import numpy as np
 
 from handtraj.kernels.hand_model import HAND_NAMES
 
-TRAJECTORY_COLUMNS = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw", "valid")
+#: the pose columns, then the gripper columns appended after ``valid``
+POSE_COLUMNS = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw", "valid")
+GRIPPER_COLUMNS = ("aperture", "grasp")
+TRAJECTORY_COLUMNS = POSE_COLUMNS + GRIPPER_COLUMNS
 #: digits after the point: microseconds, micrometres, ~1e-8 rad
 _DECIMALS = {"t": 6, "x": 6, "y": 6, "z": 6, "qw": 8, "qx": 8, "qy": 8, "qz": 8, "roll": 8, "pitch": 8, "yaw": 8}
 METADATA_NAME = "metadata.json"
@@ -84,6 +94,8 @@ class TrajectoryTable:
     Attributes:
         t: ``(N,)`` seconds. position: ``(N, 3)`` metres. quaternion: ``(N, 4)`` w first.
         rpy: ``(N, 3)`` radians (roll, pitch, yaw). valid: ``(N,)`` bool.
+        aperture: ``(N,)`` metres, thumb-tip to index-tip, NaN where unknown (or an old file).
+        grasp: ``(N,)`` bool grasp state, False where ``aperture`` is NaN.
         path: the file read (None when built in memory).
         bad_rows: 1-based line numbers skipped by a lenient read (header = line 1).
     """
@@ -95,9 +107,22 @@ class TrajectoryTable:
     valid: np.ndarray
     path: Path | None = None
     bad_rows: list[int] = field(default_factory=list)
+    aperture: np.ndarray | None = None
+    grasp: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.aperture is None:
+            self.aperture = np.full(self.t.shape, np.nan)
+        if self.grasp is None:
+            self.grasp = np.zeros(self.t.shape, dtype=bool)
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
+
+    @property
+    def gripper_valid(self) -> np.ndarray:
+        """``(N,)`` bool: rows with an aperture and grasp state."""
+        return np.isfinite(self.aperture)
 
 
 def _atomic_text(path: Path, text: str) -> None:
@@ -107,13 +132,15 @@ def _atomic_text(path: Path, text: str) -> None:
 
 
 def format_trajectory_csv(
-    t: np.ndarray, position: np.ndarray, quaternion: np.ndarray, rpy: np.ndarray, valid: np.ndarray
+    t: np.ndarray, position: np.ndarray, quaternion: np.ndarray, rpy: np.ndarray, valid: np.ndarray,
+    aperture: np.ndarray | None = None, grasp: np.ndarray | None = None,
 ) -> str:
     """CSV text of one hand's trajectory; invalid rows get empty cells (see the module notes).
 
     Args:
         t: ``(N,)`` seconds; position ``(N, 3)`` m; quaternion ``(N, 4)`` w first; rpy ``(N, 3)``
         rad; valid ``(N,)`` bool. A row marked valid with a non-finite value is written invalid.
+        aperture: ``(N,)`` metres (NaN = unknown; None = unknown everywhere); grasp: ``(N,)`` bool.
     """
     t = np.asarray(t, dtype=np.float64)
     columns = np.concatenate(
@@ -124,20 +151,31 @@ def format_trajectory_csv(
     if not np.isfinite(t).all():
         raise ValueError("trajectory times must be finite")
     valid = np.asarray(valid, dtype=bool) & np.isfinite(columns).all(axis=1)
-    names = TRAJECTORY_COLUMNS[1:-1]
-    valid_row = ",".join(["%.6f"] + [f"%.{_DECIMALS[n]}f" for n in names] + ["1"])
-    invalid_row = "%.6f" + "," * len(names) + ",0"
+    aperture = np.full(t.shape, np.nan) if aperture is None else np.asarray(aperture, dtype=np.float64).reshape(-1)
+    grasp = np.zeros(t.shape, dtype=bool) if grasp is None else np.asarray(grasp, dtype=bool).reshape(-1)
+    if aperture.shape != t.shape or grasp.shape != t.shape:
+        raise ValueError(f"gripper arrays do not line up: t {t.shape}, aperture {aperture.shape}, grasp {grasp.shape}")
+    gripper = valid & np.isfinite(aperture)
+    names = POSE_COLUMNS[1:-1]
+    pose_row = ",".join(["%.6f"] + [f"%.{_DECIMALS[n]}f" for n in names] + ["1"])
+    gripper_row = pose_row + ",%.6f,%d"
+    pose_only_row = pose_row + ",,"
+    invalid_row = "%.6f" + "," * len(names) + ",0,,"
     # one %-format per row from plain Python floats: the hot loop of an hour-long recording
     times, values, flags = t.tolist(), columns.tolist(), valid.tolist()
+    openings, states, known = aperture.tolist(), grasp.astype(int).tolist(), gripper.tolist()
     lines = [",".join(TRAJECTORY_COLUMNS)]
-    lines.extend(valid_row % (time, *row) if ok else invalid_row % time for time, row, ok in zip(times, values, flags))
+    lines.extend(
+        (gripper_row % (time, *row, opening, state) if has else pose_only_row % (time, *row)) if ok else invalid_row % time
+        for time, row, ok, opening, state, has in zip(times, values, flags, openings, states, known)
+    )
     return "\n".join(lines) + "\n"
 
 
-def write_trajectory_csv(path: str | Path, t, position, quaternion, rpy, valid) -> Path:
+def write_trajectory_csv(path: str | Path, t, position, quaternion, rpy, valid, aperture=None, grasp=None) -> Path:
     """Write one hand's CSV atomically (temporary file + rename); arguments as :func:`format_trajectory_csv`."""
     path = Path(path)
-    _atomic_text(path, format_trajectory_csv(t, position, quaternion, rpy, valid))
+    _atomic_text(path, format_trajectory_csv(t, position, quaternion, rpy, valid, aperture, grasp))
     return path
 
 
@@ -163,41 +201,51 @@ def read_trajectory_csv(path: str | Path, *, lenient: bool = False) -> Trajector
     with handle:
         reader = csv.reader(handle)
         header = next(reader, None)
-        if header is None or tuple(h.strip() for h in header) != TRAJECTORY_COLUMNS:
+        names = None if header is None else tuple(h.strip() for h in header)
+        if names not in (TRAJECTORY_COLUMNS, POSE_COLUMNS):
             raise OutputError(f"{path}: header must be {','.join(TRAJECTORY_COLUMNS)}, got {header}")
         rows, bad_rows = [], []
         for line_number, row in enumerate(reader, start=2):
             if not row:
                 continue
             try:
-                rows.append(_trajectory_row(path, line_number, row))
+                rows.append(_trajectory_row(path, line_number, row, len(names)))
             except OutputError:
                 if not lenient:
                     raise
                 bad_rows.append(line_number)
     if lenient and bad_rows and not rows:
         raise OutputError(f"{path}: no readable row (first bad line {bad_rows[0]})")
-    data = np.array(rows, dtype=np.float64).reshape(-1, len(TRAJECTORY_COLUMNS))
-    valid = (data[:, -1] == 1.0) & np.isfinite(data[:, 1:-1]).all(axis=1)
-    values = np.where(valid[:, None], data[:, 1:-1], np.nan)
+    data = np.array(rows, dtype=np.float64).reshape(-1, len(names))
+    flag = len(POSE_COLUMNS) - 1
+    valid = (data[:, flag] == 1.0) & np.isfinite(data[:, 1:flag]).all(axis=1)
+    values = np.where(valid[:, None], data[:, 1:flag], np.nan)
+    aperture = grasp = None
+    if len(names) == len(TRAJECTORY_COLUMNS):
+        known = valid & np.isfinite(data[:, flag + 1:]).all(axis=1)
+        aperture = np.where(known, data[:, flag + 1], np.nan)
+        grasp = known & (data[:, flag + 2] == 1.0)
     return TrajectoryTable(
         t=data[:, 0], position=values[:, 0:3], quaternion=values[:, 3:7], rpy=values[:, 7:10], valid=valid, path=path,
-        bad_rows=bad_rows,
+        bad_rows=bad_rows, aperture=aperture, grasp=grasp,
     )
 
 
-def _trajectory_row(path: Path, line_number: int, row: list[str]) -> list[float]:
+def _trajectory_row(path: Path, line_number: int, row: list[str], width: int = len(TRAJECTORY_COLUMNS)) -> list[float]:
     """One CSV row as numbers (empty cells NaN); OutputError naming the line when malformed."""
-    if len(row) != len(TRAJECTORY_COLUMNS):
-        raise OutputError(f"{path}, line {line_number}: expected {len(TRAJECTORY_COLUMNS)} cells, got {len(row)}")
+    if len(row) != width:
+        raise OutputError(f"{path}, line {line_number}: expected {width} cells, got {len(row)}")
     try:
         values = [float(cell) if cell.strip() else math.nan for cell in row]
     except ValueError:
         raise OutputError(f"{path}, line {line_number}: not a number in {row}") from None
     if math.isnan(values[0]):
         raise OutputError(f"{path}, line {line_number}: empty time")
-    if values[-1] not in (0.0, 1.0):
-        raise OutputError(f"{path}, line {line_number}: valid must be 0 or 1, got {row[-1]!r}")
+    flag = len(POSE_COLUMNS) - 1
+    if values[flag] not in (0.0, 1.0):
+        raise OutputError(f"{path}, line {line_number}: valid must be 0 or 1, got {row[flag]!r}")
+    if width > len(POSE_COLUMNS) and not (math.isnan(values[-1]) or values[-1] in (0.0, 1.0)):
+        raise OutputError(f"{path}, line {line_number}: grasp must be 0, 1 or empty, got {row[-1]!r}")
     return values
 
 

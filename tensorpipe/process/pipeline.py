@@ -53,7 +53,13 @@ from handtraj.tensorpipe.config import ConfigError, ProcessingConfig, load_proce
 from handtraj.tensorpipe.hand import bone_lengths_tensor, fill_short_gaps, keypoint_depths, lift_from_config, neighbour_depths
 
 from . import outputs
-from .trajectory import Trajectories, TrajectoryStages, check_rates, trajectories_from_keypoints  # noqa: F401 (re-exported)
+from .trajectory import (  # noqa: F401 (re-exported)
+    Trajectories,
+    TrajectoryStages,
+    check_rates,
+    hand_frame_metadata,
+    trajectories_from_keypoints,
+)
 
 log = logging.getLogger(__name__)
 
@@ -462,6 +468,10 @@ def _npz_arrays(timestamps, positions, keypoints2d, lifted: LiftedKeypoints, sta
         "raw_rotation": as_np(stages.raw_rotation).astype(np.float64),
         "raw_valid": as_np(stages.raw_valid).astype(bool),
         "orientation_outlier": as_np(stages.orientation_outliers).astype(bool),
+        "raw_aperture": as_np(stages.raw_aperture).astype(np.float64),
+        "raw_position_sigma": as_np(stages.raw_position_sigma).astype(np.float32),
+        "raw_rotation_sigma": as_np(stages.raw_rotation_sigma).astype(np.float32),
+        "palm_template": as_np(stages.palm_template).astype(np.float64),
     }
 
 
@@ -473,6 +483,8 @@ def write_outputs(out_dir: Path, trajectories: Trajectories, arrays: dict[str, n
         outputs.write_trajectory_csv(
             outputs.trajectory_path(out_dir, name), as_np(trajectories.t), as_np(trajectories.position[:, h]),
             as_np(trajectories.quaternion[:, h]), as_np(trajectories.rpy[:, h]), trajectories.valid[:, h].cpu().numpy(),
+            None if trajectories.aperture is None else as_np(trajectories.aperture[:, h]),
+            None if trajectories.grasp is None else trajectories.grasp[:, h].cpu().numpy(),
         )
     outputs.write_keypoints3d(out_dir / outputs.KEYPOINTS_NAME, arrays)
     outputs.write_metadata(out_dir / outputs.METADATA_NAME, metadata)
@@ -582,7 +594,8 @@ def run_process(
     timing["lift_s"] = time.perf_counter() - tick
 
     tick = time.perf_counter()
-    stages = trajectories_from_keypoints(lifted.points, lifted.valid, timestamps, cfg, resample_rate)
+    stages = trajectories_from_keypoints(lifted.points, lifted.valid, timestamps, cfg, resample_rate,
+                                         source=lifted.source, joint_sigma_m=getattr(lifted, "sigma", None))
     timing["trajectory_s"] = time.perf_counter() - tick
     for h, name in enumerate(HAND_NAMES):
         if bool(present[:, h].any()) and not bool(stages.output.valid[:, h].any()):
@@ -590,6 +603,9 @@ def run_process(
                        f"{cfg.trajectory.position_keypoint} and orientation keypoints "
                        f"{list(cfg.trajectory.orientation_keypoints)} in 3D; its trajectory is all invalid")
 
+        if cfg.trajectory.orientation_method == "palm" and stages.orientation_method[h] != "palm" and bool(present[:, h].any()):
+            notes.warn(f"the {name} hand has too few frames with all six palm points (0, 1, 5, 9, 13, 17) for a palm "
+                       f"template; its orientation is the triple {list(cfg.trajectory.orientation_keypoints)}")
     counts = _counts(stages, keypoints2d, lifted, frame_ok)
     counts["keypoints_gap_filled"] = int(gap_filled.sum())
     timing["total_s"] = time.perf_counter() - started
@@ -598,6 +614,7 @@ def run_process(
         "camera_to_target": cfg.output.camera_to_target,
         "convention": "camera = OpenCV camera frame (x right, y down, z forward), metres",
         "keypoints3d_frame": "camera",
+        "hand_frame": hand_frame_metadata(stages, cfg),
     }
     metadata = {
         "tool": outputs.TOOL_NAME,

@@ -131,6 +131,20 @@ class TrajectoryStages:
     orientation_method: tuple[str, str] = ("triple", "triple")  # per hand, as used (palm falls back to triple)
 
 
+def hand_frame_metadata(stages: TrajectoryStages, config: ProcessingConfig) -> dict:
+    """What metadata.json["frame"]["hand_frame"] says about the hand axes of every export."""
+    methods = dict(zip(("left", "right"), stages.orientation_method))
+    names = {m: ("palm" if m == "palm" else f"triple {list(config.trajectory.orientation_keypoints)}") for m in methods.values()}
+    return {
+        "name": {hand: names[m] for hand, m in methods.items()},
+        "axes": {m: HAND_FRAME_AXES[m] for m in sorted(set(methods.values()))},
+        "position": ("palm_centre" if config.trajectory.position == "palm_centre"
+                     else f"keypoint {config.trajectory.position_keypoint}"),
+        "palm_template_frames": {hand: int(n) for hand, n in zip(("left", "right"), stages.palm_template_frames.tolist())},
+        "rotation": "R = [x y z], hand axes as columns in the output frame; quaternion w first",
+    }
+
+
 def check_rates(config: ProcessingConfig, resample_rate_hz: float) -> None:
     """Refuse a filter that cannot run at the resampling rate, naming the keys.
 

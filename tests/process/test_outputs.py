@@ -27,14 +27,36 @@ def test_csv_round_trip_and_no_nan_written(tmp_path):
     path = outputs.write_trajectory_csv(tmp_path / "trajectory_left.csv", t, position, quaternion, rpy, valid)
     text = path.read_text()
     lines = text.splitlines()
-    assert lines[0] == "t,x,y,z,qw,qx,qy,qz,roll,pitch,yaw,valid"
-    assert lines[3] == "0.020000,,,,,,,,,,,0"  # invalid: time kept, every value empty
+    assert lines[0] == "t,x,y,z,qw,qx,qy,qz,roll,pitch,yaw,valid,aperture,grasp"
+    assert lines[3] == "0.020000,,,,,,,,,,,0,,"  # invalid: time kept, every value empty
     assert "nan" not in text.lower()
     back = outputs.read_trajectory_csv(path)
     assert back.valid.tolist() == valid.tolist()
     np.testing.assert_allclose(back.position[valid], position[valid], atol=1e-6)
     assert np.isnan(back.position[2]).all() and np.isnan(back.quaternion[2]).all()
     np.testing.assert_allclose(back.t, t, atol=1e-6)
+
+
+def test_csv_gripper_columns_round_trip(tmp_path):
+    """aperture (m) and grasp (0/1) follow valid; empty where the aperture is unknown or the row invalid."""
+    t, position, quaternion, rpy, valid = table()
+    aperture = np.array([0.02, np.nan, 0.03, 0.08, 0.04])
+    grasp = np.array([True, True, True, False, True])
+    path = outputs.write_trajectory_csv(tmp_path / "g.csv", t, position, quaternion, rpy, valid, aperture, grasp)
+    lines = path.read_text().splitlines()
+    assert lines[1].endswith(",1,0.020000,1") and lines[2].endswith(",1,,") and lines[3].endswith(",0,,")
+    back = outputs.read_trajectory_csv(path)
+    np.testing.assert_allclose(back.aperture, [0.02, np.nan, np.nan, 0.08, 0.04], atol=1e-6)
+    assert back.grasp.tolist() == [True, False, False, False, True]
+    assert back.gripper_valid.tolist() == [True, False, False, True, True]
+
+
+def test_csv_pose_only_file_still_read(tmp_path):
+    """A file with the twelve pose columns only (earlier versions): no aperture, not an error."""
+    path = tmp_path / "old.csv"
+    path.write_text("t,x,y,z,qw,qx,qy,qz,roll,pitch,yaw,valid\n0,0,0,1,1,0,0,0,0,0,0,1\n0.01,,,,,,,,,,,0\n")
+    back = outputs.read_trajectory_csv(path)
+    assert back.valid.tolist() == [True, False] and np.isnan(back.aperture).all() and not back.grasp.any()
 
 
 def test_csv_valid_row_with_nan_is_written_invalid(tmp_path):
