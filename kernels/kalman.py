@@ -21,7 +21,8 @@ instead of being filled with made-up measurements.
 :func:`rts_smoother` the zero-phase offline form (Rauch, Tung & Striebel 1965).
 :func:`rotation_smoother` is the error-state ("multiplicative") form of the same filter on SO(3):
 the mean is a unit quaternion (w, x, y, z) with body-frame angular velocity (and acceleration),
-the error a rotation vector. The error-state transition is approximated to first order
+the error a rotation vector (exp / log maps written out here in a few torch calls each: they run
+once per sample inside the recursion). The error-state transition is approximated to first order
 (``exp(-w dt) ~ I``: ``|w dt|`` is ~0.1 rad for a 3 rad/s turn at 30 Hz), which makes the error
 covariance isotropic over the three axes, so rotations share the scalar covariance recursion.
 
@@ -36,7 +37,6 @@ import math
 from dataclasses import dataclass
 
 import torch
-from kornia.geometry.conversions import axis_angle_to_quaternion, quaternion_to_axis_angle
 from torch import Tensor
 
 #: supported model orders: 2 = constant velocity, 3 = constant acceleration
@@ -161,25 +161,37 @@ def kalman_filter(
     else:
         x = initial_mean.detach().to(device=device, dtype=torch.float64).expand(*z.shape[:-1], order).clone()
         P = initial_covariance.detach().to(device=device, dtype=torch.float64).expand(*z.shape[:-1], order, order).clone()
-    T = z.shape[-1]
+    return _linear_forward(z64, var64, measured, F, Q, x, P, dtype)
+
+
+def _linear_forward(z64, var64, measured, F, Q, x, P, dtype) -> KalmanResult:
+    """The forward recursion; per-step tensors are sliced once up front (each torch call costs
+    tens of microseconds on a busy CPU, so the loop body keeps to ~15 of them)."""
+    T = z64.shape[-1]
+    mask = measured.to(torch.float64)
+    innovations_z = torch.where(measured, z64, 0.0).unbind(-1)
+    variances = torch.where(measured, var64, 1.0).unbind(-1)
+    masks = mask.unbind(-1)
+    Fs, Qs = F.unbind(-3), Q.unbind(-3)
+    FTs = F.transpose(-1, -2).unbind(-3)
+    x = x.unsqueeze(-1)  # (*, n, 1) column
     means, covs, pmeans, pcovs = [], [], [], []
-    zero = z64.new_zeros(())
     for k in range(T):
-        Fk = F[..., k, :, :]
-        xp = (Fk @ x.unsqueeze(-1)).squeeze(-1)
-        Pp = _symmetric(Fk @ P @ Fk.transpose(-1, -2) + Q[..., k, :, :])
-        m = measured[..., k]
-        S = Pp[..., 0, 0] + torch.where(m, var64[..., k], 1.0)
-        K = Pp[..., :, 0] / S.unsqueeze(-1)
-        innovation = torch.where(m, z64[..., k] - xp[..., 0], zero)
-        x = xp + K * innovation.unsqueeze(-1)
-        P = torch.where(m[..., None, None], _symmetric(Pp - K.unsqueeze(-1) * K.unsqueeze(-2) * S[..., None, None]), Pp)
+        xp = Fs[k] @ x
+        Pp = Fs[k] @ P @ FTs[k] + Qs[k]
+        S = (Pp[..., 0, 0] + variances[k])[..., None, None]
+        K = Pp[..., :, :1] / S
+        innovation = ((innovations_z[k] - xp[..., 0, 0]) * masks[k])[..., None, None]
+        x = xp + K * innovation
+        P = Pp - (K @ K.transpose(-1, -2)) * (S * masks[k][..., None, None])
         means.append(x)
         covs.append(P)
         pmeans.append(xp)
         pcovs.append(Pp)
-    cast = lambda items, dim: torch.stack(items, dim=dim).to(dtype)  # noqa: E731
-    return KalmanResult(cast(means, -2), cast(covs, -3), cast(pmeans, -2), cast(pcovs, -3), F.to(dtype))
+    stack = lambda items, dim: torch.stack(items, dim=dim).to(dtype)  # noqa: E731
+    covariance = _symmetric(torch.stack(covs, dim=-3)).to(dtype)
+    predicted = _symmetric(torch.stack(pcovs, dim=-3)).to(dtype)
+    return KalmanResult(stack(means, -3)[..., 0], covariance, stack(pmeans, -3)[..., 0], predicted, F.to(dtype))
 
 
 def _smoother_gains(filtered: KalmanResult) -> Tensor:
@@ -207,31 +219,34 @@ def rts_smoother(filtered: KalmanResult) -> KalmanResult:
         return KalmanResult(filtered.mean.clone(), filtered.covariance.clone(), transition=filtered.transition)
     xp, Pp = filtered.predicted_mean.double(), filtered.predicted_covariance.double()
     G = _smoother_gains(filtered)
-    xs, Ps = [xf[..., -1, :]], [Pf[..., -1, :, :]]
+    Gs, GTs = G.unbind(-3), G.transpose(-1, -2).unbind(-3)
+    xf_k, Pf_k = xf.unsqueeze(-1).unbind(-3), Pf.unbind(-3)
+    xp_k, Pp_k = xp.unsqueeze(-1).unbind(-3), Pp.unbind(-3)
+    xs, Ps = [xf_k[-1]], [Pf_k[-1]]
     for k in range(T - 2, -1, -1):
-        Gk = G[..., k, :, :]
-        x = xf[..., k, :] + (Gk @ (xs[-1] - xp[..., k + 1, :]).unsqueeze(-1)).squeeze(-1)
-        P = _symmetric(Pf[..., k, :, :] + Gk @ (Ps[-1] - Pp[..., k + 1, :, :]) @ Gk.transpose(-1, -2))
-        xs.append(x)
-        Ps.append(P)
+        xs.append(xf_k[k] + Gs[k] @ (xs[-1] - xp_k[k + 1]))
+        Ps.append(Pf_k[k] + Gs[k] @ (Ps[-1] - Pp_k[k + 1]) @ GTs[k])
     xs.reverse()
     Ps.reverse()
-    return KalmanResult(torch.stack(xs, -2).to(dtype), torch.stack(Ps, -3).to(dtype), transition=filtered.transition)
+    xs = [x[..., 0] for x in xs]
+    Ps = [_symmetric(torch.stack(Ps, -3))]
+    return KalmanResult(torch.stack(xs, -2).to(dtype), Ps[0].to(dtype), transition=filtered.transition)
 
 
 def smooth_channels(
-    z: Tensor, variance: Tensor, t: Tensor, psd: float | Tensor, order: int = 2, causal: bool = False
+    z: Tensor, variance: Tensor, t: Tensor, psd: float | Tensor, order: int = 2, causal: bool = False,
+    derivative_prior_std: tuple[float, ...] = (1.0, 10.0),
 ) -> tuple[Tensor, Tensor]:
     """Filter (``causal``) or smooth scalar channels; the value and its variance.
 
     Args:
-        z, variance, t, psd, order: as :func:`kalman_filter`.
+        z, variance, t, psd, order, derivative_prior_std: as :func:`kalman_filter`.
         causal: forward filter only (online use; lags) instead of the RTS smoother.
 
     Returns:
         ``value (*, T)`` (first state component) and ``value_variance (*, T)``.
     """
-    result = kalman_filter(z, variance, t, psd, order)
+    result = kalman_filter(z, variance, t, psd, order, derivative_prior_std=derivative_prior_std)
     if not causal:
         result = rts_smoother(result)
     return result.mean[..., 0], result.covariance[..., 0, 0]
@@ -239,34 +254,46 @@ def smooth_channels(
 
 # ---------------------------------------------------------------------------- rotations
 def _q_mul(a: Tensor, b: Tensor) -> Tensor:
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack((
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ), dim=-1)
+    """Hamilton product of ``(*, 4)`` quaternions (w, x, y, z), in few torch calls (hot loop)."""
+    wa, va = a[..., :1], a[..., 1:]
+    wb, vb = b[..., :1], b[..., 1:]
+    w = wa * wb - (va * vb).sum(-1, keepdim=True)
+    v = wa * vb + wb * va + torch.linalg.cross(va, vb, dim=-1)
+    return torch.cat((w, v), -1)
 
 
 def _q_conj(q: Tensor) -> Tensor:
     return q * q.new_tensor([1.0, -1.0, -1.0, -1.0])
 
 
+def _exp(rotvec: Tensor) -> Tensor:
+    # sin(a/2)/a = sinc(a / 2pi) / 2 with torch's normalised sinc: exact at a = 0
+    angle = torch.linalg.vector_norm(rotvec, dim=-1, keepdim=True)
+    return torch.cat((torch.cos(0.5 * angle), rotvec * (0.5 * torch.sinc(angle / (2 * math.pi)))), -1)
+
+
+def _log(q: Tensor) -> Tensor:
+    q = torch.where(q[..., :1] < 0, -q, q)  # the shorter arc
+    s = torch.linalg.vector_norm(q[..., 1:], dim=-1, keepdim=True)
+    w = q[..., :1]
+    # angle / s = 2 atan2(s, w) / s, -> 2 / w as s -> 0
+    ratio = torch.where(s > 1e-12, 2.0 * torch.atan2(s, w) / s.clamp_min(1e-12), 2.0 / w)
+    return q[..., 1:] * ratio
+
+
 def quaternion_exp(rotvec: Tensor) -> Tensor:
-    """``(*, 3)`` rotation vectors (radians) to ``(*, 4)`` unit quaternions (w, x, y, z) (kornia)."""
-    return axis_angle_to_quaternion(rotvec)
+    """``(*, 3)`` rotation vectors (radians) to ``(*, 4)`` unit quaternions (w, x, y, z)."""
+    return _exp(rotvec)
 
 
 def quaternion_log(q: Tensor) -> Tensor:
-    """``(*, 4)`` unit quaternions (w, x, y, z) to ``(*, 3)`` rotation vectors of angle <= pi (kornia)."""
-    q = torch.where(q[..., :1] < 0, -q, q)  # the shorter of the two arcs
-    return quaternion_to_axis_angle(q)
+    """``(*, 4)`` unit quaternions (w, x, y, z) to ``(*, 3)`` rotation vectors of angle <= pi."""
+    return _log(q)
 
 
 def rotation_difference(q_a: Tensor, q_b: Tensor) -> Tensor:
     """Body-frame rotation vector ``log(q_a^-1 q_b)``: ``(*, 4), (*, 4) -> (*, 3)`` radians."""
-    return quaternion_log(_q_mul(_q_conj(q_a), q_b))
+    return _log(_q_mul(_q_conj(q_a), q_b))
 
 
 @dataclass
@@ -332,44 +359,48 @@ def rotation_smoother(
     for i in range(1, n):
         P[..., i, i] = float(derivative_prior_std[i - 1]) ** 2
     T = shape[-1]
+    masks = measured.to(torch.float64).unbind(-1)
+    variances = torch.where(measured, var64, 1.0).unbind(-1)
+    targets = q64.unbind(-2)
+    Fs, Qs, FTs = F.unbind(-3), Q.unbind(-3), F.transpose(-1, -2).unbind(-3)
+    rate_steps = [Fk[..., 0, 1:].unsqueeze(-1) for Fk in Fs]  # integral weights of the rates over a step
+    rate_maps = [Fk[..., 1:, 1:] for Fk in Fs]
     f_rot, f_rates, f_cov, p_rot, p_rates, p_cov = [], [], [], [], [], []
     for k in range(T):
-        Fk = F[..., k, :, :]
-        step = (Fk[..., 0, 1:].unsqueeze(-1) * rates).sum(-2)  # integral of the rates over the step
-        rot_p = _q_mul(rot, quaternion_exp(step))
-        rates_p = Fk[..., 1:, 1:] @ rates
-        Pp = _symmetric(Fk @ P @ Fk.transpose(-1, -2) + Q[..., k, :, :])
-        m = measured[..., k]
-        S = Pp[..., 0, 0] + torch.where(m, var64[..., k], 1.0)
-        K = Pp[..., :, 0] / S.unsqueeze(-1)  # (*, n), the same on each axis
-        innovation = torch.where(m.unsqueeze(-1), rotation_difference(rot_p, q64[..., k, :]), 0.0)  # (*, 3)
-        rot = _q_mul(rot_p, quaternion_exp(K[..., :1] * innovation))
-        rot = rot / torch.linalg.vector_norm(rot, dim=-1, keepdim=True)
-        rates = rates_p + K[..., 1:, None] * innovation.unsqueeze(-2)
-        P = torch.where(m[..., None, None], _symmetric(Pp - K.unsqueeze(-1) * K.unsqueeze(-2) * S[..., None, None]), Pp)
+        rot_p = _q_mul(rot, _exp((rate_steps[k] * rates).sum(-2)))
+        rates_p = rate_maps[k] @ rates
+        Pp = Fs[k] @ P @ FTs[k] + Qs[k]
+        S = (Pp[..., 0, 0] + variances[k])[..., None, None]
+        K = Pp[..., :, :1] / S  # (*, n, 1), the same on each axis
+        innovation = rotation_difference(rot_p, targets[k]) * masks[k][..., None]  # (*, 3)
+        rot = _q_mul(rot_p, _exp(K[..., 0, :] * innovation))
+        rates = rates_p + K[..., 1:, :] * innovation.unsqueeze(-2)
+        P = Pp - (K @ K.transpose(-1, -2)) * (S * masks[k][..., None, None])
         f_rot.append(rot)
         f_rates.append(rates)
         f_cov.append(P)
         p_rot.append(rot_p)
         p_rates.append(rates_p)
         p_cov.append(Pp)
+    unit = lambda items: (lambda q: q / torch.linalg.vector_norm(q, dim=-1, keepdim=True))(torch.stack(items, -2))  # noqa: E731
     if causal or T < 2:
-        return RotationResult(torch.stack(f_rot, -2).to(dtype), torch.stack(f_rates, -3).to(dtype),
+        return RotationResult(unit(f_rot).to(dtype), torch.stack(f_rates, -3).to(dtype),
                               torch.stack(f_cov, -3)[..., 0, 0].to(dtype))
-    Pf, Pp_all = torch.stack(f_cov, -3), torch.stack(p_cov, -3)
+    Pf, Pp_all = _symmetric(torch.stack(f_cov, -3)), _symmetric(torch.stack(p_cov, -3))
     G = torch.linalg.solve(Pp_all[..., 1:, :, :], F[..., 1:, :, :] @ Pf[..., :-1, :, :]).transpose(-1, -2)
-    s_rot, s_rates, s_cov = [f_rot[-1]], [f_rates[-1]], [f_cov[-1]]
+    Gs, GTs = G.unbind(-3), G.transpose(-1, -2).unbind(-3)
+    Pf_k, Pp_k = Pf.unbind(-3), Pp_all.unbind(-3)
+    s_rot, s_rates, s_cov = [f_rot[-1]], [f_rates[-1]], [Pf_k[-1]]
     for k in range(T - 2, -1, -1):
-        Gk = G[..., k, :, :]
         # error of the smoothed next state against the prediction, as (n, 3): rotation vector, rates
         delta = torch.cat((rotation_difference(p_rot[k + 1], s_rot[-1]).unsqueeze(-2), s_rates[-1] - p_rates[k + 1]), -2)
-        correction = Gk @ delta  # (*, n, 3)
-        s_rot.append(_q_mul(f_rot[k], quaternion_exp(correction[..., 0, :])))
+        correction = Gs[k] @ delta  # (*, n, 3)
+        s_rot.append(_q_mul(f_rot[k], _exp(correction[..., 0, :])))
         s_rates.append(f_rates[k] + correction[..., 1:, :])
-        s_cov.append(_symmetric(Pf[..., k, :, :] + Gk @ (s_cov[-1] - Pp_all[..., k + 1, :, :]) @ Gk.transpose(-1, -2)))
+        s_cov.append(Pf_k[k] + Gs[k] @ (s_cov[-1] - Pp_k[k + 1]) @ GTs[k])
     for items in (s_rot, s_rates, s_cov):
         items.reverse()
-    return RotationResult(torch.stack(s_rot, -2).to(dtype), torch.stack(s_rates, -3).to(dtype),
+    return RotationResult(unit(s_rot).to(dtype), torch.stack(s_rates, -3).to(dtype),
                           torch.stack(s_cov, -3)[..., 0, 0].to(dtype))
 
 

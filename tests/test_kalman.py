@@ -1,0 +1,175 @@
+"""Kalman filter / RTS smoother (kernels/kalman.py): filterpy parity, noise below the input's,
+zero-phase and causal lag against theory, the error-state rotation smoother on SO(3)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from handtraj.kernels.orientation import quaternion_multiply
+from handtraj.kernels.kalman import (
+    kalman_filter,
+    motion_model,
+    quaternion_exp,
+    rotation_difference,
+    rotation_smoother,
+    rts_smoother,
+    smooth_channels,
+    steady_state_lag_s,
+)
+
+filterpy = pytest.importorskip("filterpy.kalman")
+
+
+def irregular_times(rng, n, rate_hz=30.0, jitter=0.3):
+    return np.concatenate(([0.0], np.cumsum((1 + jitter * rng.uniform(-1, 1, n - 1)) / rate_hz)))
+
+
+def phase_lag_s(t, signal, frequency_hz):
+    """Delay of ``signal`` behind ``sin(2 pi f t)``: least-squares fit of sin and cos."""
+    w = 2 * np.pi * frequency_hz
+    basis = np.stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)], axis=1)
+    (a, b, _), *_ = np.linalg.lstsq(basis, signal, rcond=None)
+    return -math.atan2(b, a) / w  # a sin + b cos = r sin(w t + phi), delay = -phi / w
+
+
+@pytest.mark.parametrize("order", [2, 3])
+def test_filterpy_parity_random_inputs(order):
+    """Forward filter and RTS smoother equal filterpy's KalmanFilter.batch_filter / rts_smoother
+    on random irregular times, per-sample variances and missing samples."""
+    rng = np.random.default_rng(order)
+    for trial in range(3):
+        T = 40
+        t = irregular_times(rng, T)
+        z = np.cumsum(rng.normal(0, 0.01, T)) + rng.normal(0, 0.005, T)
+        z[rng.choice(T, 5, replace=False)] = np.nan
+        r = rng.uniform(1e-5, 1e-4, T)
+        psd = float(rng.uniform(0.5, 20))
+        F, Q = motion_model(torch.from_numpy(np.diff(t, prepend=t[0])), order, psd)
+        x0 = np.zeros(order)
+        x0[0] = np.nanmean(z)
+        P0 = np.diag(rng.uniform(0.01, 1.0, order))
+        kf = filterpy.KalmanFilter(dim_x=order, dim_z=1)
+        kf.x, kf.P, kf.H = x0.copy(), P0.copy(), np.eye(1, order)
+        zs = [None if np.isnan(v) else np.array([v]) for v in z]
+        mu, cov, _, _ = kf.batch_filter(zs, Fs=list(F.numpy()), Qs=list(Q.numpy()), Rs=[np.array([[v]]) for v in r])
+        xs, Ps, _, _ = kf.rts_smoother(mu, cov, Fs=list(F.numpy()), Qs=list(Q.numpy()))
+        ours = kalman_filter(torch.from_numpy(z), torch.from_numpy(r), torch.from_numpy(t), psd, order,
+                             torch.from_numpy(x0), torch.from_numpy(P0))
+        smoothed = rts_smoother(ours)
+        np.testing.assert_allclose(ours.mean.numpy(), mu, atol=1e-10)
+        np.testing.assert_allclose(ours.covariance.numpy(), cov, atol=1e-12)
+        np.testing.assert_allclose(smoothed.mean.numpy(), xs, atol=1e-9)
+        np.testing.assert_allclose(smoothed.covariance.numpy(), Ps, atol=1e-11)
+
+
+def test_batched_equals_one_channel_at_a_time():
+    rng = np.random.default_rng(1)
+    t = torch.from_numpy(irregular_times(rng, 30))
+    z = torch.from_numpy(rng.normal(0, 0.01, (2, 3, 30)))
+    r = torch.from_numpy(rng.uniform(1e-5, 1e-4, (2, 3, 30)))
+    z[0, 1, 4:9] = float("nan")
+    value, variance = smooth_channels(z, r, t, 4.0)
+    for h, a in ((0, 1), (1, 2)):
+        if True:
+            v1, s1 = smooth_channels(z[h, a], r[h, a], t, 4.0)
+            torch.testing.assert_close(value[h, a], v1, rtol=0, atol=1e-12)
+            torch.testing.assert_close(variance[h, a], s1, rtol=0, atol=1e-14)
+    assert bool((variance[0, 1, 5:8] > variance[0, 0, 5:8]).all())  # a gap is trusted less
+
+
+def test_smoother_beats_noise_with_zero_phase(device, dtype):
+    """A known 1.5 Hz motion (3 cm) sampled irregularly at ~30 Hz with 6 mm noise: the RTS output
+    is closer to the truth than the measurements, and its phase lag is below one sample."""
+    rng = np.random.default_rng(7)
+    t = irregular_times(rng, 300)
+    f, sigma = 1.5, 0.006
+    truth = 0.03 * np.sin(2 * np.pi * f * t)
+    z = truth + rng.normal(0, sigma, t.shape)
+    as_t = lambda x: torch.as_tensor(x, dtype=dtype, device=device)  # noqa: E731
+    value, _ = smooth_channels(as_t(z), as_t(np.full_like(z, sigma ** 2)), as_t(t), 4.0)
+    assert value.dtype == dtype and value.device.type == device.type
+    out = value.double().cpu().numpy()
+    inner = slice(15, -15)
+    rms = lambda e: float(np.sqrt(np.mean(e[inner] ** 2)))  # noqa: E731
+    assert rms(out - truth) < 0.8 * rms(z - truth)
+    assert abs(phase_lag_s(t, out, f)) < 1 / 30 / 4  # well below one sample (33 ms)
+
+
+@pytest.mark.parametrize("frequency_hz", [0.5, 2.0, 4.0])
+def test_causal_lag_matches_theory(frequency_hz):
+    """The forward filter alone on a noiseless sinusoid: its measured delay equals the steady-state
+    filter's phase delay (transfer function of the converged gain)."""
+    rate, psd, variance = 30.0, 4.0, 0.006 ** 2
+    t = np.arange(900) / rate
+    z = np.sin(2 * np.pi * frequency_hz * t)
+    value, _ = smooth_channels(torch.from_numpy(z), torch.full((900,), variance, dtype=torch.float64),
+                               torch.from_numpy(t), psd, causal=True)
+    steady = slice(300, None)
+    measured = phase_lag_s(t[steady], value.numpy()[steady], frequency_hz)
+    theory = steady_state_lag_s(frequency_hz, rate, psd, variance)
+    assert measured == pytest.approx(theory, abs=2e-4)
+    assert 0 < theory < 0.05  # the project's online target: at most 50 ms
+
+
+def test_motion_model_known_values():
+    F, Q = motion_model(torch.tensor(0.1, dtype=torch.float64), 2, 3.0)
+    torch.testing.assert_close(F, torch.tensor([[1.0, 0.1], [0.0, 1.0]], dtype=torch.float64))
+    torch.testing.assert_close(Q, 3.0 * torch.tensor([[1e-3 / 3, 1e-2 / 2], [1e-2 / 2, 0.1]], dtype=torch.float64))
+    F, Q = motion_model(torch.tensor(0.0, dtype=torch.float64), 3, 3.0)
+    torch.testing.assert_close(F, torch.eye(3, dtype=torch.float64))
+    assert float(Q.abs().max()) == 0.0
+    with pytest.raises(ValueError, match="order"):
+        motion_model(torch.tensor(0.1), 4, 1.0)
+
+
+def test_rotation_smoother_about_one_axis_equals_linear_smoother():
+    """Rotations about one fixed axis commute: the error-state smoother on SO(3) must then give
+    exactly the linear smoother of the angle (its reference)."""
+    rng = np.random.default_rng(3)
+    t = irregular_times(rng, 80)
+    angle = 0.8 * np.sin(2 * np.pi * 0.7 * t) + rng.normal(0, 0.05, t.shape)
+    variance = rng.uniform(1e-3, 5e-3, t.shape)
+    angle[[10, 11, 40]] = np.nan
+    axis = np.array([0.3, -0.5, 0.81])
+    axis /= np.linalg.norm(axis)
+    q = quaternion_exp(torch.from_numpy(np.nan_to_num(angle)[:, None] * axis))
+    q[np.isnan(angle)] = float("nan")
+    q[::7] *= -1  # either sign is one rotation
+    for causal in (False, True):
+        result = rotation_smoother(q, torch.from_numpy(variance), torch.from_numpy(t), 150.0, causal=causal)
+        reference, ref_var = smooth_channels(torch.from_numpy(angle), torch.from_numpy(variance), torch.from_numpy(t),
+                                             150.0, causal=causal, derivative_prior_std=(5.0, 50.0))
+        rotvec = rotation_difference(torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).expand_as(result.quaternion),
+                                     result.quaternion)
+        torch.testing.assert_close(rotvec, reference[:, None] * torch.from_numpy(axis), rtol=0, atol=1e-9)
+        torch.testing.assert_close(result.variance, ref_var, rtol=0, atol=1e-12)
+        signs = (result.quaternion[1:] * result.quaternion[:-1]).sum(-1)
+        assert bool((signs > 0).all())  # sign-continuous
+
+
+@pytest.mark.parametrize("causal", [False, True])
+def test_rotation_smoother_beats_noise(causal, dtype):
+    """A turning hand (about a moving axis) with 5 deg noise per frame: output closer to the truth."""
+    rng = np.random.default_rng(5)
+    t = torch.from_numpy(irregular_times(rng, 240))
+    rates = torch.stack([0.6 * torch.sin(2 * math.pi * 0.5 * t), 1.0 * torch.cos(2 * math.pi * 0.3 * t), 0.3 + 0 * t], -1)
+    truth = [torch.tensor([1.0, 0, 0, 0], dtype=torch.float64)]
+    for k in range(1, len(t)):
+        step = quaternion_exp(rates[k] * (t[k] - t[k - 1]))
+        w1, x1, y1, z1 = truth[-1]
+        w2, x2, y2, z2 = step
+        truth.append(torch.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                                  w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2]))
+    truth = torch.stack(truth)
+    noise = quaternion_exp(torch.from_numpy(rng.normal(0, math.radians(5), (len(t), 3))))
+    measured = quaternion_multiply(truth, noise).to(dtype)
+    variance = torch.full((len(t),), math.radians(5) ** 2, dtype=dtype)
+    result = rotation_smoother(measured, variance, t.to(dtype), 150.0, causal=causal)
+    assert result.quaternion.dtype == dtype
+    error = rotation_difference(result.quaternion.double(), truth).norm(dim=-1)[10:-10]
+    raw = rotation_difference(measured.double(), truth).norm(dim=-1)[10:-10]
+    assert float(error.median()) < (0.9 if causal else 0.75) * float(raw.median())

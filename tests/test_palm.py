@@ -1,0 +1,144 @@
+"""Palm template and weighted Kabsch (kernels/palm.py): known rotations, the template from a
+session, the palm frame's convention, and its agreement with the thesis triple."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from handtraj.kernels.orientation import frames_from_keypoints, rotation_angle_between
+from handtraj.kernels.palm import (
+    PALM_KEYPOINTS,
+    PALMAR_SIGN,
+    estimate_palm_template,
+    fit_palm,
+    palm_axes,
+    palmar_sign,
+    weighted_kabsch,
+)
+
+def right_hand(flexion_deg: float = 30.0) -> np.ndarray:
+    """``(21, 3)`` an anatomical right hand: wrist at 0, z distal, thumb towards -x, palm facing +y."""
+    points = np.zeros((21, 3))
+    points[1] = [-0.025, 0.01, 0.025]  # thumb CMC: radial and a little palmar
+    mcp_x = {5: -0.021, 9: 0.0, 13: 0.018, 17: 0.034}
+    mcp_z = {5: 0.071, 9: 0.085, 13: 0.080, 17: 0.072}
+    bend = math.radians(flexion_deg)
+    for mcp in (5, 9, 13, 17):
+        base = np.array([mcp_x[mcp], 0.0, mcp_z[mcp]])
+        points[mcp] = base
+        heading, position = 0.0, base
+        for step, joint in enumerate((mcp + 1, mcp + 2, mcp + 3)):
+            heading += bend
+            position = position + 0.03 * np.array([0.0, math.sin(heading), math.cos(heading)])
+            points[joint] = position
+    for step, joint in enumerate((2, 3, 4)):  # thumb roughly towards the index
+        points[joint] = points[1] + (step + 1) * np.array([0.006, 0.012, 0.025])
+    return points
+
+
+def as_tensor(x, dtype, device):
+    return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+
+
+def test_kabsch_recovers_a_known_rotation_with_one_point_missing(dtype, device):
+    rng = np.random.default_rng(0)
+    template = right_hand()[list(PALM_KEYPOINTS)]
+    template = template - template.mean(0)
+    truth = Rotation.random(random_state=1)
+    target = truth.apply(template) + [0.1, -0.2, 1.1] + rng.normal(0, 0.0001, template.shape)
+    target[3] = np.nan  # the middle MCP is occluded
+    weights = np.where(np.isnan(target).any(-1), 0.0, 1.0)
+    R, t, valid = weighted_kabsch(as_tensor(template, dtype, device), as_tensor(target, dtype, device),
+                                  as_tensor(weights, dtype, device))
+    assert bool(valid) and R.dtype == dtype and R.device.type == device.type
+    angle = rotation_angle_between(R.double().cpu(), torch.from_numpy(truth.as_matrix()))
+    assert math.degrees(float(angle)) < 0.5
+    assert float(torch.linalg.det(R.double())) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_kabsch_matches_scipy_align_vectors_weighted():
+    """Reference: scipy's Rotation.align_vectors (Wahba's problem) on centred random clouds."""
+    rng = np.random.default_rng(2)
+    for trial in range(5):
+        source = rng.normal(0, 0.04, (6, 3))
+        weights = rng.uniform(0.1, 2.0, 6)
+        target = Rotation.random(random_state=trial).apply(source) + rng.normal(0, 0.003, (6, 3))
+        R, _, _ = weighted_kabsch(torch.from_numpy(source), torch.from_numpy(target), torch.from_numpy(weights))
+        cs = (weights[:, None] * source).sum(0) / weights.sum()
+        ct = (weights[:, None] * target).sum(0) / weights.sum()
+        reference, _ = Rotation.align_vectors(target - ct, source - cs, weights=weights)
+        np.testing.assert_allclose(R.numpy(), reference.as_matrix(), atol=1e-9)
+
+
+def test_kabsch_refuses_too_few_or_collinear_points_and_never_reflects():
+    template = torch.randn(6, 3, dtype=torch.float64)
+    _, _, valid = weighted_kabsch(template, template, torch.tensor([1.0, 1, 0, 0, 0, 0], dtype=torch.float64))
+    assert not bool(valid)
+    line = torch.linspace(0, 1, 6, dtype=torch.float64)[:, None] * torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    _, _, valid = weighted_kabsch(line, line, torch.ones(6, dtype=torch.float64))
+    assert not bool(valid)
+    mirrored = template * torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)
+    R, _, valid = weighted_kabsch(template, mirrored, torch.ones(6, dtype=torch.float64))
+    assert bool(valid) and float(torch.linalg.det(R)) == pytest.approx(1.0)
+
+
+def test_template_from_a_session_is_the_palm_shape_despite_bad_frames():
+    rng = np.random.default_rng(3)
+    palm = right_hand()[list(PALM_KEYPOINTS)]
+    F = 60
+    rotations = Rotation.random(F, random_state=4)
+    frames = np.stack([rotations[f].apply(palm) for f in range(F)]) + rng.normal(0, [0.1, 0.1, 1.0], (F, 1, 3))
+    frames += rng.normal(0, 0.001, frames.shape)
+    frames[::10, 2] += 0.03  # a wrong index MCP in one frame of ten
+    valid = np.ones((F, 6), bool)
+    valid[5::7, 4] = False
+    template, count = estimate_palm_template(torch.from_numpy(frames), torch.from_numpy(valid))
+    assert int(count) == F - len(range(5, F, 7))
+    R, _, _ = weighted_kabsch(template, torch.from_numpy(palm - palm.mean(0)), torch.ones(6, dtype=torch.float64))
+    aligned = template @ R.T
+    assert float(torch.linalg.vector_norm(aligned - torch.from_numpy(palm - palm.mean(0)), dim=-1).max()) < 0.002
+    none, zero = estimate_palm_template(torch.from_numpy(frames[:3]), torch.from_numpy(valid[:3]))
+    assert int(zero) == 3 and bool(torch.isnan(none).all())  # fewer than min_frames
+
+
+def test_convention_palm_frame_axes():
+    """z wrist -> middle MCP, y palmar (where the fingers flex), x = y x z (towards the little
+    finger on a right hand), right-handed; the mirrored left hand gets x towards its thumb."""
+    hand = right_hand()
+    for side, points in ((1, hand), (0, hand * [-1.0, 1.0, 1.0])):  # left = mirror image in x
+        palm = torch.from_numpy(points[list(PALM_KEYPOINTS)])
+        R, valid = palm_axes(palm, PALMAR_SIGN[side])
+        assert bool(valid)
+        np.testing.assert_allclose(R[:, 2].numpy(), [0.0, 0.0, 1.0], atol=1e-9)
+        assert float(R[1, 1]) > 0.99  # palmar = +y, the side the fingers flex to
+        assert float(torch.linalg.det(R)) == pytest.approx(1.0)
+        little_minus_index = points[17] - points[5]
+        assert (float(R[:, 0] @ torch.from_numpy(little_minus_index)) > 0) == (side == 1)
+        sign = palmar_sign(torch.from_numpy(points)[None], torch.ones(1, 21, dtype=torch.bool), -PALMAR_SIGN[side])
+        assert float(sign) == PALMAR_SIGN[side]  # decided by the flexion, not by the (wrong) default
+
+
+def test_palm_frame_is_the_thesis_triple_frame_for_a_flexed_middle_finger():
+    """With the middle finger flexed in its own plane the thesis frame (0, 9, 12) and the palm
+    frame agree; the palm frame does not turn when the finger curls further (the triple does)."""
+    hand = right_hand(30.0)
+    palm = torch.from_numpy(hand[list(PALM_KEYPOINTS)])
+    template = palm - palm.mean(0)
+    axes, _ = palm_axes(template, 1.0)
+    turn = Rotation.from_rotvec([0.3, -0.4, 0.9])
+    moved = torch.from_numpy(turn.apply(hand) + [0.0, 0.1, 0.9])
+    variance = torch.full((6,), 0.0003 ** 2, dtype=torch.float64)  # 0.3 mm: ~0.2 deg over a 4 cm palm
+    R_palm, centre, var_rot, ok = fit_palm(moved[list(PALM_KEYPOINTS)], variance, template, axes)
+    R_triple, _ = frames_from_keypoints(moved, (0, 9, 12))
+    assert bool(ok) and math.degrees(float(rotation_angle_between(R_palm, R_triple))) < 0.5
+    assert 0 < float(var_rot) < math.radians(1) ** 2
+    curled = torch.from_numpy(turn.apply(right_hand(60.0)) + [0.0, 0.1, 0.9])
+    R_palm2, _, _, _ = fit_palm(curled[list(PALM_KEYPOINTS)], variance, template, axes)
+    R_triple2, _ = frames_from_keypoints(curled, (0, 9, 12))
+    assert math.degrees(float(rotation_angle_between(R_palm2, R_palm))) < 1e-4
+    assert math.degrees(float(rotation_angle_between(R_triple2, R_triple))) > 5
