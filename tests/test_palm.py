@@ -125,7 +125,9 @@ def test_convention_palm_frame_axes():
 
 def test_palm_frame_is_the_thesis_triple_frame_for_a_flexed_middle_finger():
     """With the middle finger flexed in its own plane the thesis frame (0, 9, 12) and the palm
-    frame agree; the palm frame does not turn when the finger curls further (the triple does)."""
+    frame agree; when the fingertip moves sideways (abduction, a finger not flexing in the plane
+    of the wrist) the triple turns and the palm frame does not; a straight finger makes the
+    triple degenerate, not the palm."""
     hand = right_hand(30.0)
     palm = torch.from_numpy(hand[list(PALM_KEYPOINTS)])
     template = palm - palm.mean(0)
@@ -137,8 +139,14 @@ def test_palm_frame_is_the_thesis_triple_frame_for_a_flexed_middle_finger():
     R_triple, _ = frames_from_keypoints(moved, (0, 9, 12))
     assert bool(ok) and math.degrees(float(rotation_angle_between(R_palm, R_triple))) < 0.5
     assert 0 < float(var_rot) < math.radians(1) ** 2
-    curled = torch.from_numpy(turn.apply(right_hand(60.0)) + [0.0, 0.1, 0.9])
+    sideways = right_hand(30.0)
+    sideways[12] += [0.012, 0.0, 0.0]
+    curled = torch.from_numpy(turn.apply(sideways) + [0.0, 0.1, 0.9])
     R_palm2, _, _, _ = fit_palm(curled[list(PALM_KEYPOINTS)], variance, template, axes)
     R_triple2, _ = frames_from_keypoints(curled, (0, 9, 12))
     assert math.degrees(float(rotation_angle_between(R_palm2, R_palm))) < 1e-4
     assert math.degrees(float(rotation_angle_between(R_triple2, R_triple))) > 5
+    straight = torch.from_numpy(turn.apply(right_hand(0.0)))
+    _, triple_ok = frames_from_keypoints(straight, (0, 9, 12))
+    _, _, _, palm_ok = fit_palm(straight[list(PALM_KEYPOINTS)], variance, template, axes)
+    assert not bool(triple_ok) and bool(palm_ok)
