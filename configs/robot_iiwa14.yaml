@@ -28,8 +28,10 @@ tool:
   name: OnRobot RG2
   xyz_m: [0.0, 0.0, 0.200]
   rpy_deg: [0.0, 0.0, 0.0]
-  # rotation from the trajectory's hand frame (z along the fingers, x palm normal; SPEC
-  # "Orientation frame") to the TCP frame (z = approach direction between the fingers)
+  # rotation from the trajectory's hand frame to the TCP frame (z = approach direction between
+  # the fingers). The hand frame (README "Hand frame", metadata.json frame.hand_frame): z distal
+  # (wrist -> middle MCP), y palmar, x = y x z; the palm frame (default) and the thesis triple
+  # (0, 9, 12) share these axes, so one value serves both
   hand_to_tool_rpy_deg: [0.0, 0.0, 0.0]
 
 bases:
