@@ -84,6 +84,7 @@ class KalmanResult:
         predicted_mean, predicted_covariance: the forward filter's one-step predictions (before the
             sample's measurement); None for a smoother result.
         transition: ``(*, T, n, n)`` ``F`` from sample ``k-1`` to ``k`` (``F[..., 0]`` = I).
+        rejected: ``(*, T)`` measurements refused by the outlier gate (forward result only).
     """
 
     mean: Tensor
@@ -91,6 +92,7 @@ class KalmanResult:
     predicted_mean: Tensor | None = None
     predicted_covariance: Tensor | None = None
     transition: Tensor | None = None
+    rejected: Tensor | None = None
 
 
 def _times(t: Tensor, shape: torch.Size, device) -> Tensor:
@@ -131,6 +133,8 @@ def kalman_filter(
     initial_mean: Tensor | None = None,
     initial_covariance: Tensor | None = None,
     derivative_prior_std: tuple[float, ...] = (1.0, 10.0),
+    gate: float | None = None,
+    gate_dim: int | None = None,
 ) -> KalmanResult:
     """Causal Kalman filter of scalar channels under the integrator-chain model (module notes).
 
@@ -143,9 +147,16 @@ def kalman_filter(
         initial_mean, initial_covariance: ``(*, n)`` / ``(*, n, n)`` prior at ``t[0]``; default:
             the channel's first measurement with its variance, derivatives 0 with standard
             deviations ``derivative_prior_std`` (velocity, acceleration; units/s, units/s^2).
+        gate: outlier gate on the normalised innovation squared (chi-square): a measurement
+            whose ``innovation^2 / S`` (summed over ``gate_dim``) exceeds it is treated as missing
+            (a wrong keypoint is not pulled into the trajectory); None = off. The prediction's
+            variance grows while measurements are refused, so a real jump is taken up again.
+        gate_dim: the batch dimension whose channels form one vector measurement (e.g. x, y, z
+            of one point), pooled for the gate; None = every channel on its own.
 
     Returns:
-        :class:`KalmanResult` with ``(*, T, n)`` filtered means (each uses samples up to its own).
+        :class:`KalmanResult` with ``(*, T, n)`` filtered means (each uses samples up to its own);
+        ``rejected`` ``(*, T)`` marks the measurements the gate refused.
     """
     _check_order(order)
     if z.dim() < 1 or variance.shape != z.shape:
@@ -161,10 +172,12 @@ def kalman_filter(
     else:
         x = initial_mean.detach().to(device=device, dtype=torch.float64).expand(*z.shape[:-1], order).clone()
         P = initial_covariance.detach().to(device=device, dtype=torch.float64).expand(*z.shape[:-1], order, order).clone()
-    return _linear_forward(z64, var64, measured, F, Q, x, P, dtype)
+    if gate_dim is not None and gate_dim < 0:
+        gate_dim = z.dim() + gate_dim
+    return _linear_forward(z64, var64, measured, F, Q, x, P, dtype, gate, gate_dim)
 
 
-def _linear_forward(z64, var64, measured, F, Q, x, P, dtype) -> KalmanResult:
+def _linear_forward(z64, var64, measured, F, Q, x, P, dtype, gate=None, gate_dim=None) -> KalmanResult:
     """The forward recursion; per-step tensors are sliced once up front (each torch call costs
     tens of microseconds on a busy CPU, so the loop body keeps to ~15 of them)."""
     T = z64.shape[-1]
@@ -175,23 +188,32 @@ def _linear_forward(z64, var64, measured, F, Q, x, P, dtype) -> KalmanResult:
     Fs, Qs = F.unbind(-3), Q.unbind(-3)
     FTs = F.transpose(-1, -2).unbind(-3)
     x = x.unsqueeze(-1)  # (*, n, 1) column
-    means, covs, pmeans, pcovs = [], [], [], []
+    means, covs, pmeans, pcovs, accepted = [], [], [], [], []
     for k in range(T):
         xp = Fs[k] @ x
         Pp = Fs[k] @ P @ FTs[k] + Qs[k]
         S = (Pp[..., 0, 0] + variances[k])[..., None, None]
         K = Pp[..., :, :1] / S
-        innovation = ((innovations_z[k] - xp[..., 0, 0]) * masks[k])[..., None, None]
-        x = xp + K * innovation
-        P = Pp - (K @ K.transpose(-1, -2)) * (S * masks[k][..., None, None])
+        m = masks[k]
+        innovation = (innovations_z[k] - xp[..., 0, 0]) * m
+        if gate is not None:
+            nis = innovation ** 2 / S[..., 0, 0]
+            if gate_dim is not None:
+                nis = nis.sum(gate_dim, keepdim=True)
+            m = m * (nis <= gate)
+            innovation = innovation * m
+        x = xp + K * innovation[..., None, None]
+        P = Pp - (K @ K.transpose(-1, -2)) * (S * m[..., None, None])
         means.append(x)
         covs.append(P)
         pmeans.append(xp)
         pcovs.append(Pp)
+        accepted.append(m)
     stack = lambda items, dim: torch.stack(items, dim=dim).to(dtype)  # noqa: E731
     covariance = _symmetric(torch.stack(covs, dim=-3)).to(dtype)
     predicted = _symmetric(torch.stack(pcovs, dim=-3)).to(dtype)
-    return KalmanResult(stack(means, -3)[..., 0], covariance, stack(pmeans, -3)[..., 0], predicted, F.to(dtype))
+    rejected = measured & (torch.stack(accepted, -1) == 0)
+    return KalmanResult(stack(means, -3)[..., 0], covariance, stack(pmeans, -3)[..., 0], predicted, F.to(dtype), rejected)
 
 
 def _smoother_gains(filtered: KalmanResult) -> Tensor:
@@ -236,17 +258,19 @@ def rts_smoother(filtered: KalmanResult) -> KalmanResult:
 def smooth_channels(
     z: Tensor, variance: Tensor, t: Tensor, psd: float | Tensor, order: int = 2, causal: bool = False,
     derivative_prior_std: tuple[float, ...] = (1.0, 10.0),
+    gate: float | None = None,
+    gate_dim: int | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Filter (``causal``) or smooth scalar channels; the value and its variance.
 
     Args:
-        z, variance, t, psd, order, derivative_prior_std: as :func:`kalman_filter`.
+        z, variance, t, psd, order, derivative_prior_std, gate, gate_dim: as :func:`kalman_filter`.
         causal: forward filter only (online use; lags) instead of the RTS smoother.
 
     Returns:
         ``value (*, T)`` (first state component) and ``value_variance (*, T)``.
     """
-    result = kalman_filter(z, variance, t, psd, order, derivative_prior_std=derivative_prior_std)
+    result = kalman_filter(z, variance, t, psd, order, derivative_prior_std=derivative_prior_std, gate=gate, gate_dim=gate_dim)
     if not causal:
         result = rts_smoother(result)
     return result.mean[..., 0], result.covariance[..., 0, 0]
@@ -319,6 +343,7 @@ def rotation_smoother(
     order: int = 2,
     causal: bool = False,
     derivative_prior_std: tuple[float, ...] = (5.0, 50.0),
+    gate: float | None = None,
 ) -> RotationResult:
     """Error-state Kalman filter (``causal``) or RTS smoother of rotations on SO(3).
 
@@ -333,6 +358,8 @@ def rotation_smoother(
         causal: forward filter only.
         derivative_prior_std: prior standard deviations of angular velocity (rad/s) and
             acceleration (rad/s^2) at the first sample.
+        gate: outlier gate on ``|innovation|^2 / S`` (chi-square, 3 degrees of freedom), as
+            :func:`kalman_filter`; None = off.
 
     Returns:
         :class:`RotationResult` in ``q``'s dtype and device.
@@ -372,10 +399,14 @@ def rotation_smoother(
         Pp = Fs[k] @ P @ FTs[k] + Qs[k]
         S = (Pp[..., 0, 0] + variances[k])[..., None, None]
         K = Pp[..., :, :1] / S  # (*, n, 1), the same on each axis
-        innovation = rotation_difference(rot_p, targets[k]) * masks[k][..., None]  # (*, 3)
+        m = masks[k]
+        innovation = rotation_difference(rot_p, targets[k]) * m[..., None]  # (*, 3)
+        if gate is not None:
+            m = m * ((innovation ** 2).sum(-1) / S[..., 0, 0] <= gate)
+            innovation = innovation * m[..., None]
         rot = _q_mul(rot_p, _exp(K[..., 0, :] * innovation))
         rates = rates_p + K[..., 1:, :] * innovation.unsqueeze(-2)
-        P = Pp - (K @ K.transpose(-1, -2)) * (S * masks[k][..., None, None])
+        P = Pp - (K @ K.transpose(-1, -2)) * (S * m[..., None, None])
         f_rot.append(rot)
         f_rates.append(rates)
         f_cov.append(P)

@@ -447,6 +447,9 @@ class FilterConfig:
     angular_jerk_psd: float = 15000.0  #: rad^2/s^5, ca orientation
     #: per-joint position sigma (m) by lifting source, where the lifting gives no joint_sigma_m
     source_sigma_m: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_SOURCE_SIGMA_M))
+    #: rts: a position (aperture) measurement whose normalised innovation squared (chi-square, 3 dof;
+    #: 1 for the aperture) exceeds this is treated as missing; None = off
+    outlier_gate: Optional[float] = 16.3
 
     def __post_init__(self) -> None:
         require(1 <= self.order <= 12, f"filter.order must be 1..12, got {self.order}")
@@ -455,6 +458,7 @@ class FilterConfig:
         require(self.model in ("cv", "ca"), f"filter.model must be cv or ca, got {self.model!r}")
         for name in ("acceleration_psd", "jerk_psd", "angular_acceleration_psd", "angular_jerk_psd"):
             require(getattr(self, name) > 0, f"filter.{name} must be positive, got {getattr(self, name)}")
+        require(self.outlier_gate is None or self.outlier_gate > 0, f"filter.outlier_gate must be positive or null, got {self.outlier_gate}")
         unknown = sorted(set(self.source_sigma_m) - set(_SIGMA_SOURCES))
         require(not unknown, f"filter.source_sigma_m: unknown sources {unknown}; known: {list(_SIGMA_SOURCES)}")
         require(all(v > 0 for v in self.source_sigma_m.values()), "filter.source_sigma_m values must be positive metres")

@@ -355,13 +355,20 @@ def trajectories_from_keypoints(
         t_cpu = t_src
         z = position_h.detach().cpu().double().movedim(-1, 1)  # (2, 3, F)
         pos_var = torch.where(position_ok, per_frame["position_var"], float("inf")).detach().cpu().double()
-        smoothed, _ = smooth_channels(z, pos_var.unsqueeze(1).expand_as(z), t_cpu, psd_position, order, causal)
+        gate = cfg.filter.outlier_gate
+        smoothed, _ = smooth_channels(z, pos_var.unsqueeze(1).expand_as(z), t_cpu, psd_position, order, causal,
+                                      gate=gate, gate_dim=1)
         position_s = smoothed.movedim(1, -1).to(dtype=dtype, device=device)
         rot_var = torch.where(hand_valid, per_frame["rotation_var"], float("inf")).detach().cpu().double()
         q_meas = torch.where(hand_valid.unsqueeze(-1), raw_quaternion_h, float("nan")).detach().cpu().double()
+        # no gate on rotations: flipped frames are already dropped (rotation_outliers), and the
+        # per-frame rotation variance from the palm fit is a lower bound (palm joints err together)
         quaternion_s = rotation_smoother(q_meas, rot_var, t_cpu, psd_rotation, order, causal).quaternion.to(dtype=dtype, device=device)
         ap_var = torch.where(aperture_ok, per_frame["aperture_var"], float("inf")).detach().cpu().double()
-        ap_s, _ = smooth_channels(aperture_h.detach().cpu().double(), ap_var, t_cpu, psd_position, order, causal)
+        # one degree of freedom: the 3-dof gate's tail probability at 1 dof (p = 0.001 -> 10.8 of 16.3)
+        ap_gate = None if gate is None else gate * 10.83 / 16.27
+        ap_s, _ = smooth_channels(aperture_h.detach().cpu().double(), ap_var, t_cpu, psd_position, order, causal,
+                                  gate=ap_gate)
         aperture_s = ap_s.to(dtype=dtype, device=device)
 
     # stage 6: uniform clock from the real timestamps

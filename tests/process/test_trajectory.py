@@ -1,0 +1,89 @@
+"""The trajectory stage (process/trajectory.py): RTS on the real frame times beats its input,
+measurement noise from the lifting's evidence, the gripper columns, the thesis preset."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from handtraj.kernels.itp import SOURCE_BRIDGED, SOURCE_MEASURED, SOURCE_MISSING
+from handtraj.tensorpipe.config import load_processing_config
+from handtraj.tensorpipe.process.trajectory import joint_variance, trajectories_from_keypoints
+
+
+def output_at_frames(out, t, hand):
+    """Output positions of one hand interpolated (100 Hz, linear) at the frame times."""
+    times = out.t.numpy()
+    valid = out.valid[:, hand].numpy()
+    return np.stack([np.interp(t, times[valid], out.position[valid, hand, k].numpy()) for k in range(3)], -1)
+
+
+def test_rts_output_is_closer_to_the_truth_than_its_input(scene):
+    rng = np.random.default_rng(0)
+    truth = torch.from_numpy(scene.points)
+    noisy = truth + torch.from_numpy(rng.normal(0, 0.006, truth.shape))
+    valid = torch.ones(truth.shape[:-1], dtype=torch.bool)
+    source = torch.full(valid.shape, SOURCE_MEASURED, dtype=torch.int8)
+    stages = trajectories_from_keypoints(noisy, valid, scene.t, source=source)
+    inner = slice(3, -3)
+    for hand in (0, 1):
+        out = output_at_frames(stages.output, scene.t, hand)[inner]
+        true_p = scene.points[inner, hand, 5]
+        raw = np.linalg.norm(noisy.numpy()[inner, hand, 5] - true_p, axis=-1).mean()
+        assert np.linalg.norm(out - true_p, axis=-1).mean() < 0.8 * raw
+    assert stages.orientation_method == ("palm", "palm")
+    assert stages.raw_position_sigma[0, 0] == pytest.approx(0.006)
+
+
+def test_noise_follows_the_lifting_evidence():
+    cfg = load_processing_config()
+    valid = torch.ones(3, 2, 21, dtype=torch.bool)
+    valid[2, 1, 4] = False
+    source = torch.full((3, 2, 21), SOURCE_MEASURED, dtype=torch.int8)
+    source[1] = SOURCE_BRIDGED
+    source[2, 1, 4] = SOURCE_MISSING
+    variance = joint_variance(valid, cfg, source)
+    table = cfg.filter.source_sigma_m
+    assert float(variance[0, 0, 0]) == pytest.approx(table["measured"] ** 2)
+    assert float(variance[1, 0, 0]) == pytest.approx(table["bridged"] ** 2) and table["bridged"] > table["measured"]
+    assert variance[2, 1, 4] == float("inf")
+    given = torch.full((3, 2, 21), float("nan"), dtype=torch.float64)
+    given[0, 0, 0] = 0.002
+    variance = joint_variance(valid, cfg, source, given)
+    assert float(variance[0, 0, 0]) == pytest.approx(0.002 ** 2) and float(variance[0, 0, 1]) == pytest.approx(table["measured"] ** 2)
+
+
+def test_aperture_and_grasp_on_the_output_clock(scene):
+    points = torch.from_numpy(scene.points).clone()
+    F = points.shape[0]
+    # thumb tip closes on the index tip and opens again: 8 cm -> 2 cm -> 8 cm
+    opening = torch.from_numpy(0.05 + 0.03 * np.cos(2 * np.pi * (scene.t - scene.t[0]) / (scene.t[-1] - scene.t[0])))
+    direction = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+    points[:, :, 4] = points[:, :, 8] + opening[:, None, None] * direction
+    valid = torch.ones(points.shape[:-1], dtype=torch.bool)
+    stages = trajectories_from_keypoints(points, valid, scene.t)
+    np.testing.assert_allclose(stages.raw_aperture[:, 0].numpy(), opening.numpy(), atol=1e-12)  # exact per frame
+    out = stages.output
+    assert out.aperture.shape == out.valid.shape and out.grasp.dtype == torch.bool
+    ok = out.valid[:, 0] & torch.isfinite(out.aperture[:, 0])
+    expected = np.interp(out.t.numpy(), scene.t, opening.numpy())
+    assert np.abs(out.aperture[ok, 0].numpy() - expected[ok.numpy()]).max() < 0.002
+    grasp = out.grasp[ok, 0].numpy()
+    assert grasp.any() and not grasp[0] and not grasp[-1]  # closed in the middle only
+    assert np.count_nonzero(np.diff(grasp.astype(int))) == 2  # one close, one open: no chatter
+
+
+def test_thesis_preset_is_the_thesis_stage(scene):
+    """--preset thesis: the triple and the causal 1 Hz Butterworth, which lags a moving hand."""
+    points = torch.from_numpy(scene.points)
+    valid = torch.ones(points.shape[:-1], dtype=torch.bool)
+    thesis = trajectories_from_keypoints(points, valid, scene.t, load_processing_config(preset="thesis"))
+    ours = trajectories_from_keypoints(points, valid, scene.t)
+    assert thesis.orientation_method == ("triple", "triple")
+    inner = slice(5, -5)
+    error = {}
+    for name, stages in (("thesis", thesis), ("ours", ours)):
+        out = output_at_frames(stages.output, scene.t, 1)[inner]
+        error[name] = np.linalg.norm(out - scene.points[inner, 1, 5], axis=-1).mean()
+    assert error["ours"] < 0.001 < error["thesis"]
