@@ -173,3 +173,22 @@ def test_rotation_smoother_beats_noise(causal, dtype):
     error = rotation_difference(result.quaternion.double(), truth).norm(dim=-1)[10:-10]
     raw = rotation_difference(measured.double(), truth).norm(dim=-1)[10:-10]
     assert float(error.median()) < (0.9 if causal else 0.75) * float(raw.median())
+
+
+def test_outlier_gate_refuses_a_wrong_point_and_takes_up_a_real_jump():
+    """A 10 cm outlier in one frame is refused (and flagged); a lasting 10 cm jump is taken up again."""
+    rng = np.random.default_rng(11)
+    t = torch.from_numpy(irregular_times(rng, 90))
+    truth = torch.zeros(3, 90, dtype=torch.float64)
+    z = truth + torch.from_numpy(rng.normal(0, 0.004, (3, 90)))
+    z[:, 30] += torch.tensor([0.1, -0.05, 0.08], dtype=torch.float64)
+    variance = torch.full((3, 90), 0.004 ** 2, dtype=torch.float64)
+    gated = kalman_filter(z, variance, t, 4.0, gate=16.3, gate_dim=0)
+    assert gated.rejected[:, 30].all() and int(gated.rejected.sum()) <= 6
+    smoothed = rts_smoother(gated).mean[..., 0]
+    plain = rts_smoother(kalman_filter(z, variance, t, 4.0)).mean[..., 0]
+    assert float(smoothed[:, 30].abs().max()) < 0.01 < float(plain[:, 30].abs().max())
+    jump = z.clone()
+    jump[:, 60:] += 0.1
+    out = rts_smoother(kalman_filter(jump, variance, t, 4.0, gate=16.3, gate_dim=0)).mean[..., 0]
+    assert float((out[:, 70:] - 0.1).abs().max()) < 0.015
