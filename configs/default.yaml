@@ -140,8 +140,8 @@ filter:
     no_angle: 0.02
   outlier_gate: 16.3        # positions and aperture: a measurement this far from the prediction (normalised innovation squared,
                             # chi-square with 3 dof: p = 0.001 for a correct one) is a wrong joint, not
-                            # motion: treated as missing (the prediction widens, a real jump is taken up
-                            # again within a few frames); null = off
+                            # motion: down-weighted by (NIS / gate)^2 (a real jump is still taken up
+                            # within a few frames, no lock-out as with a hard reject); null = off
   order: 6                  # butterworth (thesis)
   cutoff_hz: 1.0            # butterworth (thesis); must stay below half the resampling rate
 

@@ -84,7 +84,7 @@ class KalmanResult:
         predicted_mean, predicted_covariance: the forward filter's one-step predictions (before the
             sample's measurement); None for a smoother result.
         transition: ``(*, T, n, n)`` ``F`` from sample ``k-1`` to ``k`` (``F[..., 0]`` = I).
-        rejected: ``(*, T)`` measurements refused by the outlier gate (forward result only).
+        rejected: ``(*, T)`` measurements down-weighted by the outlier gate (forward result only).
     """
 
     mean: Tensor
@@ -147,16 +147,16 @@ def kalman_filter(
         initial_mean, initial_covariance: ``(*, n)`` / ``(*, n, n)`` prior at ``t[0]``; default:
             the channel's first measurement with its variance, derivatives 0 with standard
             deviations ``derivative_prior_std`` (velocity, acceleration; units/s, units/s^2).
-        gate: outlier gate on the normalised innovation squared (chi-square): a measurement
-            whose ``innovation^2 / S`` (summed over ``gate_dim``) exceeds it is treated as missing
-            (a wrong keypoint is not pulled into the trajectory); None = off. The prediction's
-            variance grows while measurements are refused, so a real jump is taken up again.
+        gate: outlier gate on the normalised innovation squared ``NIS = innovation^2 / S``
+            (chi-square, summed over ``gate_dim``): beyond it the measurement's variance is
+            multiplied by ``(NIS / gate)^2``, so a wrong keypoint hardly moves the trajectory while a
+            lasting jump is still taken up; None = off.
         gate_dim: the batch dimension whose channels form one vector measurement (e.g. x, y, z
             of one point), pooled for the gate; None = every channel on its own.
 
     Returns:
         :class:`KalmanResult` with ``(*, T, n)`` filtered means (each uses samples up to its own);
-        ``rejected`` ``(*, T)`` marks the measurements the gate refused.
+        ``rejected`` ``(*, T)`` marks the measurements the gate down-weighted.
     """
     _check_order(order)
     if z.dim() < 1 or variance.shape != z.shape:
@@ -197,22 +197,26 @@ def _linear_forward(z64, var64, measured, F, Q, x, P, dtype, gate=None, gate_dim
         m = masks[k]
         innovation = (innovations_z[k] - xp[..., 0, 0]) * m
         if gate is not None:
+            # beyond the gate the measurement's variance grows with the square of its distance (a
+            # redescending weight): a wrong joint barely moves the state, yet the filter never
+            # locks out the real motion the way a hard reject can after a run of refused samples
             nis = innovation ** 2 / S[..., 0, 0]
             if gate_dim is not None:
                 nis = nis.sum(gate_dim, keepdim=True)
-            m = m * (nis <= gate)
-            innovation = innovation * m
+            inflate = (nis / gate).clamp_min(1.0) ** 2
+            S = (Pp[..., 0, 0] + variances[k] * inflate)[..., None, None]
+            K = Pp[..., :, :1] / S
+            accepted.append(inflate.expand_as(m) == 1.0)
         x = xp + K * innovation[..., None, None]
         P = Pp - (K @ K.transpose(-1, -2)) * (S * m[..., None, None])
         means.append(x)
         covs.append(P)
         pmeans.append(xp)
         pcovs.append(Pp)
-        accepted.append(m)
     stack = lambda items, dim: torch.stack(items, dim=dim).to(dtype)  # noqa: E731
     covariance = _symmetric(torch.stack(covs, dim=-3)).to(dtype)
     predicted = _symmetric(torch.stack(pcovs, dim=-3)).to(dtype)
-    rejected = measured & (torch.stack(accepted, -1) == 0)
+    rejected = measured & ~torch.stack(accepted, -1) if accepted else torch.zeros_like(measured)
     return KalmanResult(stack(means, -3)[..., 0], covariance, stack(pmeans, -3)[..., 0], predicted, F.to(dtype), rejected)
 
 

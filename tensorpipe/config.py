@@ -448,7 +448,7 @@ class FilterConfig:
     #: per-joint position sigma (m) by lifting source, where the lifting gives no joint_sigma_m
     source_sigma_m: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_SOURCE_SIGMA_M))
     #: rts: a position (aperture) measurement whose normalised innovation squared (chi-square, 3 dof;
-    #: 1 for the aperture) exceeds this is treated as missing; None = off
+    #: 1 for the aperture) exceeds this is down-weighted by (NIS / gate)^2; None = off
     outlier_gate: Optional[float] = 16.3
 
     def __post_init__(self) -> None:
