@@ -31,7 +31,6 @@ Python API for tensors (no files): :func:`lift_keypoints` (``[F, 2, 21, 3]`` key
 from __future__ import annotations
 
 import logging
-import math
 import platform
 import time
 import warnings
@@ -45,24 +44,21 @@ import torch
 from torch import Tensor
 
 from handtraj.kernels.camera import PinholeCamera
-from handtraj.kernels.filters import lowpass_masked, smooth_quaternions
 from handtraj.kernels.hand_model import FINGER_CHAINS, FINGER_NAMES, HAND_NAMES, KEYPOINT_NAMES, NUM_KEYPOINTS
-from handtraj.kernels.orientation import (
-    frames_from_keypoints,
-    quaternion_multiply,
-    quaternion_sign_continuity,
-    quaternion_to_rotation,
-    rotation_to_quaternion,
-    rotation_outliers,
-    rotation_to_rpy,
-)
-from handtraj.kernels.resample import bracket, resample_positions, resample_rotations, segments, uniform_clock
+from handtraj.kernels.resample import segments
 from handtraj.tensorpipe import __version__
 from handtraj.tensorpipe.config import LIFTING_METHODS, ConfigError, ProcessingConfig, load_processing_config, to_mapping
 from handtraj.tensorpipe.hand import fill_short_gaps
 
 from . import outputs
 from .lifting import LiftedKeypoints, lift_keypoints, lift_measured, measure_session_depths  # noqa: F401 (API)
+from .trajectory import (  # noqa: F401 (re-exported)
+    Trajectories,
+    TrajectoryStages,
+    check_rates,
+    hand_frame_metadata,
+    trajectories_from_keypoints,
+)
 
 log = logging.getLogger(__name__)
 
@@ -80,45 +76,6 @@ class ProcessWarning(UserWarning):
 
 # ---------------------------------------------------------------------------- results
 @dataclass
-class Trajectories:
-    """Both hands' 6-DoF trajectories on one clock (time first, then hands ``(left, right)``).
-
-    Attributes:
-        t: ``(N,)`` float64 seconds (session clock).
-        position: ``(N, 2, 3)`` metres in ``frame``. quaternion: ``(N, 2, 4)`` unit, w first,
-            sign-continuous over time. rotation: ``(N, 2, 3, 3)`` hand axes ``[x y z]`` in ``frame``.
-        rpy: ``(N, 2, 3)`` radians (roll, pitch, yaw), thesis eq. 3.6. NaN everywhere invalid.
-        valid: ``(N, 2)`` bool. interpolated: ``(N, 2)`` bool, valid samples that bridge a short gap.
-        frame: name of the frame of reference (``camera`` = OpenCV camera frame).
-        rate_hz: the clock's rate.
-    """
-
-    t: Tensor
-    position: Tensor
-    quaternion: Tensor
-    rotation: Tensor
-    rpy: Tensor
-    valid: Tensor
-    interpolated: Tensor
-    frame: str
-    rate_hz: float
-
-
-@dataclass
-class TrajectoryStages:
-    """Everything :func:`trajectories_from_keypoints` computed on the way (for metadata and studies).
-
-    ``raw_*`` are per input frame (camera frame); ``uniform`` is the trajectory on the uniform
-    clock before filtering, ``filtered`` after; ``output`` is the upsampled, transformed result.
-    """
-
-    raw_position: Tensor  # (F, 2, 3)
-    raw_rotation: Tensor  # (F, 2, 3, 3)
-    raw_valid: Tensor  # (F, 2)
-    orientation_outliers: Tensor  # (F, 2) frames dropped as orientation outliers (not in raw_valid)
-    uniform: Trajectories
-    filtered: Trajectories
-    output: Trajectories
 
 
 @dataclass
@@ -178,141 +135,6 @@ def resolve_config(
     return load_processing_config(config, preset=preset, overrides=overrides)
 
 
-def check_rates(config: ProcessingConfig, resample_rate_hz: float) -> None:
-    """Refuse a filter that cannot run at the resampling rate, naming the keys.
-
-    Raises:
-        ConfigError: ``filter.cutoff_hz`` at or above Nyquist of the resampling clock.
-    """
-    if config.filter.enabled and config.filter.cutoff_hz >= resample_rate_hz / 2:
-        raise ConfigError(
-            f"filter.cutoff_hz {config.filter.cutoff_hz:g} Hz is at or above the Nyquist frequency "
-            f"{resample_rate_hz / 2:g} Hz of the {resample_rate_hz:g} Hz resampling clock "
-            "(resample.rate_hz, or the session's nominal rate); lower the cut-off or raise the rate"
-        )
-
-
-# ---------------------------------------------------------------------------- trajectories
-def _transform(config: ProcessingConfig, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor] | None:
-    if config.output.camera_to_target is None:
-        return None
-    matrix = torch.tensor(config.output.camera_to_target, dtype=torch.float64)
-    rotation, translation = matrix[:3, :3], matrix[:3, 3]
-    return rotation.to(dtype), translation.to(dtype), rotation_to_quaternion(rotation).to(dtype)
-
-
-def _finish(
-    t: Tensor, position: Tensor, quaternion: Tensor, valid: Tensor, interpolated: Tensor, frame: str, rate: float
-) -> Trajectories:
-    """Assemble a :class:`Trajectories` from ``(2, N, *)`` hand-first tensors."""
-    nan = float("nan")
-    position = torch.where(valid.unsqueeze(-1), position, nan)
-    quaternion = torch.where(valid.unsqueeze(-1), quaternion, nan)
-    rotation = quaternion_to_rotation(quaternion)
-    rpy = rotation_to_rpy(rotation)
-    return Trajectories(
-        t=t, position=position.movedim(0, 1), quaternion=quaternion.movedim(0, 1), rotation=rotation.movedim(0, 1),
-        rpy=rpy.movedim(0, 1), valid=valid.movedim(0, 1), interpolated=interpolated.movedim(0, 1),
-        frame=frame, rate_hz=float(rate),
-    )
-
-
-def trajectories_from_keypoints(
-    points: Tensor,
-    valid: Tensor,
-    timestamps: Tensor | np.ndarray,
-    config: ProcessingConfig | str | Path | None = None,
-    resample_rate_hz: float | None = None,
-) -> TrajectoryStages:
-    """3D keypoints over time to both hands' 6-DoF trajectories (stages 4-8).
-
-    Args:
-        points: ``(F, 2, 21, 3)`` metres, camera frame, NaN where invalid.
-        valid: ``(F, 2, 21)`` bool.
-        timestamps: ``(F,)`` seconds, strictly increasing (real frame times, not an assumed rate).
-        config: settings (object, YAML path or None for the defaults).
-        resample_rate_hz: the uniform clock's rate when ``config.resample.rate_hz`` is None
-            (``run_process`` passes the session's nominal rate); default: the median frame rate.
-
-    Returns:
-        :class:`TrajectoryStages`; ``.output`` is the final :class:`Trajectories` (``(N, 2, ...)``).
-
-    Raises:
-        ValueError: bad shapes or unordered timestamps. ConfigError: cut-off above Nyquist.
-    """
-    cfg = resolve_config(config)
-    if points.dim() != 4 or points.shape[1:] != (2, NUM_KEYPOINTS, 3) or valid.shape != points.shape[:-1]:
-        raise ValueError(f"points must be (F, 2, 21, 3) with valid (F, 2, 21), got {tuple(points.shape)} / {tuple(valid.shape)}")
-    if isinstance(timestamps, Tensor):
-        timestamps = timestamps.detach().cpu().numpy()
-    t_src = torch.from_numpy(np.array(timestamps, dtype=np.float64).reshape(-1))
-    F = points.shape[0]
-    if t_src.shape != (F,):
-        raise ValueError(f"timestamps must have shape ({F},), got {tuple(t_src.shape)}")
-    if F == 0:
-        raise ValueError("no frames to build trajectories from")
-    if not bool(torch.isfinite(t_src).all()) or (F > 1 and not bool((t_src[1:] > t_src[:-1]).all())):
-        raise ValueError("timestamps must be finite and strictly increasing")
-    rate = cfg.resample.rate_hz or resample_rate_hz
-    if rate is None:
-        rate = 1.0 / float(torch.median(torch.diff(t_src))) if F > 1 else 15.0
-    check_rates(cfg, rate)
-    dtype, device = points.dtype, points.device
-    points = torch.where(valid.unsqueeze(-1), points, float("nan"))
-
-    # stage 4: position and orientation per frame (camera frame)
-    k = cfg.trajectory.position_keypoint
-    raw_position = points[:, :, k]
-    raw_rotation, rotation_valid = frames_from_keypoints(points, cfg.trajectory.orientation_keypoints)
-    outliers = torch.zeros_like(rotation_valid)
-    if cfg.trajectory.orientation_outlier_window_s > 0:
-        # a flipped frame (one wrong keypoint turns the frame by 150-180 deg) would be filtered into a swing
-        outliers = rotation_outliers(
-            raw_rotation.movedim(0, 1), rotation_valid.movedim(0, 1), t_src.to(dtype=dtype, device=device),
-            window_s=cfg.trajectory.orientation_outlier_window_s,
-            max_rate_rad_s=math.radians(cfg.trajectory.max_turn_rate_deg_s),
-            noise_rad=math.radians(cfg.trajectory.orientation_noise_deg),
-        ).movedim(0, 1)
-    raw_valid = valid[:, :, k] & rotation_valid & ~outliers & torch.isfinite(raw_position).all(-1)
-    # sign-continuous before anything interpolates or filters them (q and -q are one rotation)
-    raw_quaternion = quaternion_sign_continuity(rotation_to_quaternion(raw_rotation), raw_valid, dim=0)
-
-    # stage 5: uniform clock from the real timestamps (hands first: (2, F, C))
-    clock = uniform_clock(float(t_src[0]), float(t_src[-1]), rate)
-    hand_valid = raw_valid.movedim(0, 1)
-    gap = cfg.resample.max_gap_s
-    position_u, valid_u, interp_u = resample_positions(t_src, raw_position.movedim(0, 1), hand_valid, clock, gap, "linear")
-    quaternion_u, _, _ = resample_rotations(t_src, raw_quaternion.movedim(0, 1), hand_valid, clock, gap)
-    uniform = _finish(clock, position_u, quaternion_u, valid_u, interp_u, "camera", rate)
-
-    # stage 6: low-pass per segment; rotations on the rotation group
-    if cfg.filter.enabled:
-        f = cfg.filter
-        position_f = lowpass_masked(position_u, valid_u, rate, f.cutoff_hz, f.order, f.zero_phase)
-        quaternion_f = smooth_quaternions(quaternion_u, valid_u, rate, f.cutoff_hz, f.order, f.zero_phase)
-    else:
-        position_f, quaternion_f = position_u, quaternion_u
-    filtered = _finish(clock, position_f, quaternion_f, valid_u, interp_u, "camera", rate)
-
-    # stage 7: upsample for the robot; only neighbouring samples of the uniform clock are joined
-    out_rate = cfg.upsample.rate_hz
-    out_clock = uniform_clock(float(clock[0]), float(clock[-1]), out_rate)
-    step_gap = 1.0 / rate + 1e-6
-    position_o, valid_o, _ = resample_positions(clock, position_f, valid_u, out_clock, step_gap, cfg.upsample.position_method)
-    quaternion_o, _, _ = resample_rotations(clock, quaternion_f, valid_u, out_clock, step_gap)
-    b = bracket(clock, valid_u, out_clock, step_gap)
-    interp_o = valid_o & (torch.gather(interp_u, -1, b.before) | torch.gather(interp_u, -1, b.after))
-
-    # stage 8: camera -> target frame
-    frame = "camera"
-    transform = _transform(cfg, dtype)
-    if transform is not None:
-        rotation_t, translation_t, quaternion_t = (x.to(device) for x in transform)
-        position_o = position_o @ rotation_t.T + translation_t
-        quaternion_o = quaternion_multiply(quaternion_t, quaternion_o)
-        frame = cfg.output.frame_name
-    output = _finish(out_clock, position_o, quaternion_o, valid_o, interp_o, frame, out_rate)
-    return TrajectoryStages(raw_position, raw_rotation, raw_valid, outliers, uniform, filtered, output)
 
 
 # ---------------------------------------------------------------------------- whole command
@@ -438,6 +260,10 @@ def _npz_arrays(timestamps, positions, keypoints2d, lifted: LiftedKeypoints, sta
         "raw_rotation": as_np(stages.raw_rotation).astype(np.float64),
         "raw_valid": as_np(stages.raw_valid).astype(bool),
         "orientation_outlier": as_np(stages.orientation_outliers).astype(bool),
+        "raw_aperture": as_np(stages.raw_aperture).astype(np.float64),
+        "raw_position_sigma": as_np(stages.raw_position_sigma).astype(np.float32),
+        "raw_rotation_sigma": as_np(stages.raw_rotation_sigma).astype(np.float32),
+        "palm_template": as_np(stages.palm_template).astype(np.float64),
     }
     for name in ("residual_px", "residual_depth_m", "sigma_m"):
         value = getattr(lifted, name)
@@ -454,6 +280,8 @@ def write_outputs(out_dir: Path, trajectories: Trajectories, arrays: dict[str, n
         outputs.write_trajectory_csv(
             outputs.trajectory_path(out_dir, name), as_np(trajectories.t), as_np(trajectories.position[:, h]),
             as_np(trajectories.quaternion[:, h]), as_np(trajectories.rpy[:, h]), trajectories.valid[:, h].cpu().numpy(),
+            None if trajectories.aperture is None else as_np(trajectories.aperture[:, h]),
+            None if trajectories.grasp is None else trajectories.grasp[:, h].cpu().numpy(),
         )
     outputs.write_keypoints3d(out_dir / outputs.KEYPOINTS_NAME, arrays)
     outputs.write_metadata(out_dir / outputs.METADATA_NAME, metadata)
@@ -564,7 +392,8 @@ def run_process(
     timing["lift_s"] = time.perf_counter() - tick
 
     tick = time.perf_counter()
-    stages = trajectories_from_keypoints(lifted.points, lifted.valid, timestamps, cfg, resample_rate)
+    stages = trajectories_from_keypoints(lifted.points, lifted.valid, timestamps, cfg, resample_rate,
+                                         source=lifted.source, joint_sigma_m=lifted.sigma_m)
     timing["trajectory_s"] = time.perf_counter() - tick
     for h, name in enumerate(HAND_NAMES):
         if bool(present[:, h].any()) and not bool(stages.output.valid[:, h].any()):
@@ -572,6 +401,9 @@ def run_process(
                        f"{cfg.trajectory.position_keypoint} and orientation keypoints "
                        f"{list(cfg.trajectory.orientation_keypoints)} in 3D; its trajectory is all invalid")
 
+        if cfg.trajectory.orientation_method == "palm" and stages.orientation_method[h] != "palm" and bool(present[:, h].any()):
+            notes.warn(f"the {name} hand has too few frames with all six palm points (0, 1, 5, 9, 13, 17) for a palm "
+                       f"template; its orientation is the triple {list(cfg.trajectory.orientation_keypoints)}")
     counts = _counts(stages, keypoints2d, lifted, frame_ok)
     counts["keypoints_gap_filled"] = int(gap_filled.sum())
     timing["total_s"] = time.perf_counter() - started
@@ -580,6 +412,7 @@ def run_process(
         "camera_to_target": cfg.output.camera_to_target,
         "convention": "camera = OpenCV camera frame (x right, y down, z forward), metres",
         "keypoints3d_frame": "camera",
+        "hand_frame": hand_frame_metadata(stages, cfg),
     }
     metadata = {
         "tool": outputs.TOOL_NAME,
