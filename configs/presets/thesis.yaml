@@ -12,3 +12,5 @@ filter:
   order: 6
   cutoff_hz: 1.0
   zero_phase: false
+lifting:
+  method: itp-sweep        # ITP with the 5 mm candidate sweep (thesis 4.3.1)

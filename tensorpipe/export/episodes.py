@@ -224,7 +224,12 @@ def _read_joints(out_dir: Path, hand: str, t: np.ndarray, notes: list[str]) -> n
         table = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64)
         table = np.atleast_1d(table)
         joint_t = np.asarray(table["t"], dtype=np.float64)
-        q = np.stack([np.asarray(table[n], dtype=np.float64) for n in JOINT_FIELDS], 1)
+        # the seven joint columns follow `t`, whatever they are named (joint_a1.., iiwa_joint_1..)
+        names = table.dtype.names
+        joints = names[names.index("t") + 1:names.index("t") + 8]
+        if len(joints) != 7:
+            raise ValueError(f"expected 7 joint columns after t, got {list(joints)}")
+        q = np.stack([np.asarray(table[n], dtype=np.float64) for n in joints], 1)
     except (ValueError, KeyError, OSError) as exc:
         notes.append(f"{path}: unreadable, joint targets left out ({exc})")
         return None
