@@ -543,6 +543,10 @@ def _residual_noise(rays_px: Tensor, points: Tensor, problem: _Problem, w: FitWe
     return sigma_px, sigma_m
 
 
+#: how well the grid search of :func:`_moment_lengths` knows the detector's 2D noise, pixels
+NOISE_LEVEL_UNCERTAINTY_PX = 1.0
+
+
 def _moment_lengths(problem: _Problem, sigma_m: float, fitted_points: Tensor, fitted_log: Tensor,
                     w: FitWeights) -> tuple[Tensor, Tensor]:
     """Per-hand edge lengths ``(H, E)`` (log metres) from the measured joints, noise removed.
@@ -610,8 +614,13 @@ def _moment_lengths(problem: _Problem, sigma_m: float, fitted_points: Tensor, fi
     log_scale = scale[best, hands]
     log_scale = torch.where(torch.isfinite(log_scale), log_scale, (fitted_log - problem.log_prior).median(-1).values)
     prior = problem.log_prior + log_scale.unsqueeze(-1)
-    # var(log L) = var(L^2) / (4 L^4 n)
-    var_log = (spread / (4 * chosen_sq.clamp(min=1e-10) ** 2 * keep)).clamp(min=1e-8)
+    # var(log L) = var(L^2) / (4 L^4 n), plus what the uncertain noise level does to it: the
+    # chosen 2D noise is known to about NOISE_LEVEL_UNCERTAINTY_PX, and d log L / d sigma^2 =
+    # -mean_px / (2 L^2) is largest for the short bones, which the noise inflates most
+    sampling = spread / (4 * chosen_sq.clamp(min=1e-10) ** 2 * keep)
+    sigma_sq_var = (2 * sigma_px.unsqueeze(-1) * NOISE_LEVEL_UNCERTAINTY_PX) ** 2 + NOISE_LEVEL_UNCERTAINTY_PX ** 4
+    level = (mean_px / (2 * chosen_sq.clamp(min=1e-10))) ** 2 * sigma_sq_var
+    var_log = (sampling + level).clamp(min=1e-8)
     prior_var = w.length_log_sigma ** 2
     combined = (log_moment / var_log + prior / prior_var) / (1 / var_log + 1 / prior_var)
     return torch.where(chosen_usable, combined, prior), sigma_px
