@@ -12,10 +12,12 @@ reads the file formats cameras come with.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+import numpy as np
 import torch
 from kornia.geometry.calibration import distort_points, undistort_points
 from kornia.geometry.camera import project_points, unproject_points
@@ -23,6 +25,15 @@ from torch import Tensor
 
 #: Thesis (section 4.3) Kinect v2 depth intrinsics: f = 364.26 px, principal point (255.89, 201.82).
 THESIS_KINECT_V2 = dict(fx=364.26, fy=364.26, cx=255.89, cy=201.82, width=512, height=424)
+
+
+#: the largest image side a camera may declare, in pixels
+MAX_IMAGE_SIDE = 65536
+
+
+def _is_real(value: Any) -> bool:
+    """A real number (Python or NumPy), not a boolean."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
 @dataclass(frozen=True)
@@ -46,23 +57,36 @@ class PinholeCamera:
     distortion: tuple[float, ...] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0))
 
     def __post_init__(self) -> None:
+        # Values come from manifests and YAML files: a boolean or a string of digits is refused, not
+        # coerced, and each value must be a plausible camera's (a focal length of 1e9 px would give
+        # positions of 1e8 m without any error downstream).
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if not (_is_real(value) and float(value).is_integer() and 1 <= value <= MAX_IMAGE_SIDE):
+                raise ValueError(f"camera {name} must be a whole number of pixels in [1, {MAX_IMAGE_SIDE}], got {value!r}")
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        side = max(self.width, self.height)
         for name in ("fx", "fy"):
             value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"camera {name} must be a positive number of pixels, got {value!r}")
-        for name in ("cx", "cy"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"camera {name} must be finite, got {getattr(self, name)!r}")
-        if int(self.width) <= 0 or int(self.height) <= 0:
-            raise ValueError(f"camera size must be positive, got {self.width}x{self.height}")
+            # 0.01..1000 image sides: fields of view from about 179 degrees down to 0.06 degrees.
+            if not (_is_real(value) and math.isfinite(value) and 0.01 * side <= value <= 1000.0 * side):
+                raise ValueError(f"camera {name} must be a number of pixels in [{0.01 * side:g}, {1000.0 * side:g}] "
+                                 f"for a {self.width}x{self.height} image, got {value!r}")
+        for name, size in (("cx", self.width), ("cy", self.height)):
+            value = getattr(self, name)
+            if not (_is_real(value) and math.isfinite(value) and -size <= value <= 2 * size):
+                raise ValueError(f"camera {name} must be a number of pixels in [{-size}, {2 * size}], got {value!r}")
+        for name in ("fx", "fy", "cx", "cy"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        if isinstance(self.distortion, (str, bytes)) or not all(_is_real(d) for d in self.distortion):
+            raise ValueError(f"distortion must be a list of numbers, got {self.distortion!r}")
         distortion = tuple(float(d) for d in self.distortion)
         if len(distortion) not in (4, 5, 8, 12, 14) or not all(math.isfinite(d) for d in distortion):
             raise ValueError(
                 f"distortion must be 4, 5, 8, 12 or 14 finite OpenCV coefficients, got {self.distortion!r}"
             )
         object.__setattr__(self, "distortion", distortion)
-        object.__setattr__(self, "width", int(self.width))
-        object.__setattr__(self, "height", int(self.height))
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -82,6 +106,8 @@ class PinholeCamera:
             raise ValueError(f"camera is missing {sorted(missing)}")
         kwargs = {k: data[k] for k in known if k in data and data[k] is not None}
         if "distortion" in kwargs:
+            if not isinstance(kwargs["distortion"], (list, tuple)):
+                raise ValueError(f"camera distortion must be a list of numbers, got {kwargs['distortion']!r}")
             kwargs["distortion"] = tuple(kwargs["distortion"])
         return cls(**kwargs)
 

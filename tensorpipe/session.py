@@ -22,6 +22,12 @@ of each part's rows offset so that they stay unique and increasing, and each par
 shifted onto the first part's clock using the parts' ``start_time`` (host clock at the first frame),
 because a device clock restarts with the device.
 
+Confinement. Every path a session file names (``frames.csv``'s rgb, depth and stream columns, the
+``parts/`` folders) must stay inside its session folder: absolute paths, ``..`` and symlinks that
+resolve outside are refused with one message naming the ``frames.csv`` row, the same message
+whether or not the target exists, and anything that is not a regular file (a named pipe, a device,
+a folder) is refused before it is opened, so a FIFO cannot make a reader hang.
+
 Depth. Stored as ``uint16`` millimetres (as the Kinect delivers it) or ``float32`` metres, stated in
 ``depth_unit``; the reader always returns ``float32`` metres with ``0`` where invalid (0, NaN, inf or
 negative on disk).
@@ -35,10 +41,12 @@ import json
 import logging
 import math
 import os
+import stat
 import threading
+import tokenize
 from dataclasses import dataclass
 from datetime import datetime, timezone
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
@@ -64,6 +72,8 @@ MANIFEST_KEYS = (
 #: extra per-frame streams a writer may add: name -> file suffix
 STREAM_SUFFIXES = {"color": ".color.jpg", "bigdepth": ".bigdepth.npy"}
 JPEG_QUALITY = 95
+#: the highest nominal rate a manifest may state (a Kinect v2 runs at 30 Hz)
+MAX_RATE_HZ = 10_000.0
 
 
 class SessionError(Exception):
@@ -98,6 +108,26 @@ def _parse_iso(text: str | None) -> float | None:
 
 def _tmp_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp")
+
+
+def read_regular_file(path: str | Path) -> bytes:
+    """The bytes of ``path``, refusing anything that is not a regular file before reading it.
+
+    Opened non-blocking and checked with ``fstat`` on the open descriptor, so a named pipe or a
+    device returns at once (and no race lets one be swapped in between a check and the open).
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist. OSError: unreadable, or not a regular file
+            (``errno`` EINVAL, ``strerror`` "not a regular file").
+    """
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OSError(22, "not a regular file (a named pipe, device or folder)", str(path))
+        with os.fdopen(fd, "rb", closefd=False) as fh:
+            return fh.read()
+    finally:
+        os.close(fd)
 
 
 def _write_atomic(path: Path, data: bytes, fsync: bool = False) -> None:
@@ -439,38 +469,44 @@ class _Part:
     indices: np.ndarray
     timestamps: np.ndarray
     files: list[dict[str, str]]
+    rows: list[int]  #: each frame's line number in frames.csv
     problems: list[str]
+
+
+def _is_number(value: Any) -> bool:
+    """A JSON number (int or float), not a boolean and not a string holding digits."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _read_manifest(folder: Path) -> dict:
     path = folder / MANIFEST_NAME
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_regular_file(path).decode("utf-8")
     except FileNotFoundError:
         raise SessionError(f"{path} does not exist: {folder} is not a session folder") from None
     except OSError as exc:
         raise SessionError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise SessionError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}); not a session manifest") from None
     try:
         manifest = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise SessionError(f"{path}: not valid JSON ({exc})") from None
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError; 5000-digit integers; arrays nested too deep
+        raise SessionError(f"{path}: not valid JSON ({str(exc)[:200]})") from None
     if not isinstance(manifest, dict):
         raise SessionError(f"{path}: the manifest must be a JSON object")
     missing = [k for k in ("format_version", "camera", "depth_unit", "nominal_rate_hz") if k not in manifest]
     if missing:
         raise SessionError(f"{path}: manifest lacks {missing}")
-    if manifest["format_version"] != FORMAT_VERSION:
-        raise SessionError(
-            f"{path}: format_version {manifest['format_version']!r} is not supported (this reader knows {FORMAT_VERSION})"
-        )
-    if manifest["depth_unit"] not in DEPTH_UNITS:
+    version = manifest["format_version"]
+    if not (type(version) is int and version == FORMAT_VERSION):
+        raise SessionError(f"{path}: format_version {version!r} is not supported (this reader knows {FORMAT_VERSION})")
+    if not (isinstance(manifest["depth_unit"], str) and manifest["depth_unit"] in DEPTH_UNITS):
         raise SessionError(f"{path}: depth_unit {manifest['depth_unit']!r} is not one of {DEPTH_UNITS}")
-    try:
-        rate = float(manifest["nominal_rate_hz"])
-    except (TypeError, ValueError):
-        rate = float("nan")
-    if not (math.isfinite(rate) and rate > 0):
-        raise SessionError(f"{path}: nominal_rate_hz must be a positive number, got {manifest['nominal_rate_hz']!r}")
+    rate = manifest["nominal_rate_hz"]
+    if not (_is_number(rate) and math.isfinite(rate) and 0 < rate <= MAX_RATE_HZ):
+        raise SessionError(f"{path}: nominal_rate_hz must be a number in (0, {MAX_RATE_HZ:g}] Hz, got {rate!r}")
+    if not isinstance(manifest["camera"], dict):
+        raise SessionError(f"{path}: camera must be an object of intrinsics, got {manifest['camera']!r}")
     try:
         PinholeCamera.from_dict(manifest["camera"])
     except (TypeError, ValueError) as exc:
@@ -478,14 +514,48 @@ def _read_manifest(folder: Path) -> dict:
     for key, default in (("frame_count", None), ("ended_cleanly", False), ("counters", {}), ("extra", {}),
                          ("device", {}), ("start_time", None), ("software_version", None)):
         manifest.setdefault(key, default)
+    _check_manifest_types(path, manifest)
     return manifest
 
 
-def _read_index(folder: Path) -> tuple[list[int], list[float], list[dict[str, str]], list[str]]:
-    """Rows of ``frames.csv``: every complete, well-formed row; problems in words for the rest."""
+def _check_manifest_types(path: Path, manifest: dict) -> None:
+    """Refuse optional keys whose type is not the documented one (``"no"`` is not ``false``)."""
+    def refuse(key: str, want: str) -> None:
+        raise SessionError(f"{path}: {key} must be {want}, got {manifest[key]!r}")
+
+    count = manifest["frame_count"]
+    if count is not None and not (type(count) is int and count >= 0):
+        refuse("frame_count", "a non-negative integer")
+    if not isinstance(manifest["ended_cleanly"], bool):
+        refuse("ended_cleanly", "true or false")
+    counters = manifest["counters"]
+    if not (isinstance(counters, dict) and all(type(v) is int and v >= 0 for v in counters.values())):
+        refuse("counters", "an object of non-negative integers")
+    for key in ("extra", "device"):
+        if not isinstance(manifest[key], dict):
+            refuse(key, "an object")
+    for key in ("start_time", "end_time", "software_version", "stop_reason"):
+        if manifest.get(key) is not None and not isinstance(manifest[key], str):
+            refuse(key, "text or null")
+    if manifest.get("start_time") is not None and _parse_iso(manifest["start_time"]) is None:
+        refuse("start_time", "an ISO 8601 time")
+    per_folder = manifest.get("frames_per_folder")
+    if per_folder is not None and not (type(per_folder) is int and per_folder >= 1):
+        refuse("frames_per_folder", "a positive integer")
+    streams = manifest.get("streams")
+    if streams is not None and not (isinstance(streams, list) and all(s in STREAM_SUFFIXES for s in streams)):
+        refuse("streams", f"a list of names from {sorted(STREAM_SUFFIXES)}")
+
+
+def _read_index(folder: Path) -> tuple[list[int], list[float], list[dict[str, str]], list[int], list[str]]:
+    """Rows of ``frames.csv``: every complete, well-formed row; problems in words for the rest.
+
+    Returns indices, timestamps, the files of each row (column -> path as written), each row's
+    line number in ``frames.csv`` (for messages) and the problems.
+    """
     path = folder / INDEX_NAME
     try:
-        raw = path.read_bytes()
+        raw = read_regular_file(path)
     except FileNotFoundError:
         raise SessionError(f"{path} does not exist") from None
     except OSError as exc:
@@ -499,23 +569,33 @@ def _read_index(folder: Path) -> tuple[list[int], list[float], list[dict[str, st
     lines = lines[:-1]
     if not lines:
         raise SessionError(f"{path}: no header line")
-    header = next(csv.reader([lines[0]]))
+    try:
+        header = next(csv.reader([lines[0]]), [])
+    except csv.Error as exc:
+        raise SessionError(f"{path}: header line unreadable ({exc}): {lines[0][:80]!r}") from None
     if tuple(header[:4]) != BASE_COLUMNS:
-        raise SessionError(f"{path}: header must start with {','.join(BASE_COLUMNS)}, got {lines[0]!r}")
-    indices, stamps, files = [], [], []
+        raise SessionError(f"{path}: header must start with {','.join(BASE_COLUMNS)}, got {lines[0][:80]!r}")
+    unknown = [c for c in header[4:] if c not in STREAM_SUFFIXES] + [c for c in header if header.count(c) > 1]
+    if unknown:
+        raise SessionError(f"{path}: header has unknown or repeated columns {sorted(set(unknown))}; "
+                           f"known streams are {sorted(STREAM_SUFFIXES)}")
+    indices, stamps, files, rows = [], [], [], []
     seen: set[int] = set()
     for number, line in enumerate(lines[1:], start=2):
         if not line.strip():
             continue
-        fields = next(csv.reader([line]))
         try:
+            # A carriage return or NUL inside a row is csv.Error; that row alone is refused.
+            fields = next(csv.reader([line]), [])
             if len(fields) != len(header):
                 raise ValueError(f"{len(fields)} fields, expected {len(header)}")
+            if len(fields[0]) > 18:
+                raise ValueError("index has more than 18 digits")
             index = int(fields[0])
             stamp = float(fields[1])
             if index < 0 or not math.isfinite(stamp):
                 raise ValueError("negative index or non-finite timestamp")
-        except ValueError as exc:
+        except (ValueError, csv.Error) as exc:
             problems.append(f"{path}:{number}: malformed row ignored ({exc}): {line[:80]!r}")
             continue
         if index in seen:
@@ -525,12 +605,13 @@ def _read_index(folder: Path) -> tuple[list[int], list[float], list[dict[str, st
         indices.append(index)
         stamps.append(stamp)
         files.append(dict(zip(header[2:], fields[2:])))
-    return indices, stamps, files, problems
+        rows.append(number)
+    return indices, stamps, files, rows, problems
 
 
 def _load_part(folder: Path) -> _Part:
     manifest = _read_manifest(folder)
-    indices, stamps, files, problems = _read_index(folder)
+    indices, stamps, files, rows, problems = _read_index(folder)
     order = np.argsort(np.asarray(indices, dtype=np.int64), kind="stable")
     count = manifest.get("frame_count")
     if manifest.get("ended_cleanly") and isinstance(count, int) and count != len(indices):
@@ -541,8 +622,29 @@ def _load_part(folder: Path) -> _Part:
         indices=np.asarray(indices, dtype=np.int64)[order],
         timestamps=np.asarray(stamps, dtype=np.float64)[order],
         files=[files[i] for i in order],
+        rows=[rows[i] for i in order],
         problems=problems,
     )
+
+
+def _outside_reason(name: str) -> str | None:
+    """Why a path written in ``frames.csv`` is refused without looking at the disk, or None.
+
+    One wording for every lexical refusal, decided from the text alone, so the message cannot tell
+    whether the target exists.
+    """
+    posix, windows = PurePosixPath(name), PureWindowsPath(name)
+    if (not name or "\x00" in name or posix.is_absolute() or windows.drive or windows.root
+            or ".." in posix.parts or ".." in windows.parts):
+        return "is not a relative path inside the session folder (absolute, '..' or empty); refused"
+    return None
+
+
+def _inside(root: str, path: str) -> bool:
+    try:
+        return os.path.commonpath([root, path]) == root
+    except ValueError:
+        return False
 
 
 class Session:
@@ -568,7 +670,7 @@ class Session:
         self.depth_unit = first.manifest["depth_unit"]
         self.parts = [p.folder for p in parts]
         self.problems = [msg for p in parts for msg in p.problems]
-        indices, stamps, self._files, self._folders, self._units = [], [], [], [], []
+        indices, stamps, self._files, self._folders, self._units, self._rows = [], [], [], [], [], []
         index_offset = 0
         start0 = _parse_iso(first.manifest.get("start_time"))
         t0 = first.timestamps[0] if len(first.timestamps) else 0.0
@@ -588,6 +690,7 @@ class Session:
             if len(part.indices):
                 index_offset += int(part.indices[-1]) + 1
             self._files.extend(part.files)
+            self._rows.extend(part.rows)
             self._folders.extend([part.folder] * len(part.files))
             self._units.extend([part.manifest["depth_unit"]] * len(part.files))
         self.frame_indices = np.concatenate(indices) if indices else np.zeros(0, np.int64)
@@ -606,10 +709,17 @@ class Session:
             raise SessionError(f"{path} is not a folder")
         parts = [_load_part(path)]
         parts_dir = path / PARTS_DIR
+        refused = []
         if parts_dir.is_dir():
-            for folder in sorted((p for p in parts_dir.iterdir() if p.name.isdigit() and p.is_dir()), key=lambda p: int(p.name)):
+            root = os.path.realpath(path)
+            for folder in sorted((p for p in parts_dir.iterdir() if p.name.isdigit() and len(p.name) < 10 and p.is_dir()),
+                                 key=lambda p: int(p.name)):
+                if not _inside(root, os.path.realpath(folder)):
+                    refused.append(f"{folder}: resolves outside the session folder (symlink); part refused")
+                    continue
                 parts.append(_load_part(folder))
         session = cls(path, parts)
+        session.problems = refused + session.problems
         for message in session.problems:
             log.warning("%s", message)
         return session
@@ -630,12 +740,40 @@ class Session:
         return position
 
     def file(self, i: int, stream: str = "rgb") -> Path:
-        """Absolute path of a frame's file (``stream``: rgb, depth, or an extra stream)."""
+        """Path of a frame's file (``stream``: rgb, depth, or an extra stream), confined to the session.
+
+        Raises:
+            KeyError: no such stream.
+            FrameError: the path ``frames.csv`` gives is absolute, climbs out with ``..`` or is a
+                symlink that resolves outside the session folder (the message names the row and
+                is the same whether or not the target exists).
+        """
         position = self._position(i)
         names = self._files[position]
         if stream not in names:
             raise KeyError(f"{self.path}: the session has no stream {stream!r}; it has {sorted(names)}")
-        return self._folders[position] / names[stream]
+        folder, name = self._folders[position], names[stream]
+        reason = _outside_reason(name)
+        if reason is None and not _inside(os.path.realpath(folder), os.path.realpath(folder / name)):
+            reason = "resolves outside the session folder (symlink); refused"
+        if reason is not None:
+            raise FrameError(int(self.frame_indices[position]), folder / INDEX_NAME,
+                             f"row {self._rows[position]}: {stream} path {name[:200]!r} {reason}")
+        return folder / name
+
+    def _regular_file(self, position: int, stream: str) -> Path:
+        """:meth:`file`, and refuse what is missing or not a regular file before anything opens it."""
+        path = self.file(position, stream)
+        index = int(self.frame_indices[position])
+        try:
+            mode = os.stat(path).st_mode
+        except FileNotFoundError:
+            raise FrameError(index, path, "file missing") from None
+        except OSError as exc:
+            raise FrameError(index, path, f"unreadable: {exc.strerror or exc}") from None
+        if not stat.S_ISREG(mode):
+            raise FrameError(index, path, "not a regular file (a named pipe, device or folder); refused")
+        return path
 
     @property
     def streams(self) -> list[str]:
@@ -657,15 +795,18 @@ class Session:
         import cv2
 
         position = self._position(i)
-        path = self.file(position, stream)
+        path = self._regular_file(position, stream)
         index = int(self.frame_indices[position])
         try:
-            data = np.fromfile(path, dtype=np.uint8)
+            data = np.frombuffer(read_regular_file(path), dtype=np.uint8)
         except FileNotFoundError:
             raise FrameError(index, path, "file missing") from None
         except OSError as exc:
             raise FrameError(index, path, f"unreadable: {exc.strerror or exc}") from None
-        image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+        try:
+            image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+        except cv2.error:  # OpenCV's own failures on damaged data
+            image = None
         if image is None:
             raise FrameError(index, path, "not a decodable image (corrupt or truncated JPG)")
         if shape is not None and image.shape[:2] != shape:
@@ -673,21 +814,32 @@ class Session:
         return image
 
     def _depth_array(self, position: int, mmap: bool, stream: str = "depth") -> np.ndarray:
-        path = self.file(position, stream)
+        path = self._regular_file(position, stream)
         index = int(self.frame_indices[position])
+        # Always map first: only the header is parsed before the shape and dtype are checked, so a
+        # header declaring a huge array costs nothing. A damaged header fails in numpy's header
+        # parser (ast/tokenize: SyntaxError, tokenize.TokenError) as well as with ValueError.
         try:
-            array = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+            array = np.load(path, mmap_mode="r", allow_pickle=False)
         except FileNotFoundError:
             raise FrameError(index, path, "file missing") from None
-        except (ValueError, OSError, EOFError) as exc:
-            raise FrameError(index, path, f"not a readable .npy file (truncated or corrupt): {exc}") from None
+        except (ValueError, OSError, EOFError, SyntaxError, tokenize.TokenError, OverflowError, TypeError,
+                MemoryError) as exc:
+            raise FrameError(index, path, f"not a readable .npy file (truncated or corrupt): {str(exc)[:200]}") from None
         if stream == "depth":
             want = np.uint16 if self._units[position] == "uint16_mm" else np.float32
             if array.shape != self._shape:
                 raise FrameError(index, path, f"depth is {array.shape}, the camera is {self._shape}")
             if array.dtype != want:
                 raise FrameError(index, path, f"depth is {array.dtype}, the manifest says {self._units[position]}")
-        return array
+        elif array.ndim != 2 or array.dtype.kind not in "fiu":
+            raise FrameError(index, path, f"{stream} must be a 2-D numeric array, got {array.shape} {array.dtype}")
+        if mmap:
+            return array
+        try:
+            return np.array(array)
+        except OSError as exc:
+            raise FrameError(index, path, f"unreadable: {exc.strerror or exc}") from None
 
     def _to_metres(self, array: np.ndarray, position: int) -> np.ndarray:
         if self._units[position] == "uint16_mm":

@@ -285,7 +285,7 @@ def test_depth_windows_read_through_memory_map(tmp_path, monkeypatch):
     monkeypatch.setattr(session_module.np, "load", spy)
     (path / "frames/000000/000001.npy").unlink()
     windows, ok = session.depth_windows([0, 1, 2], np.full((3, 2, 2), 10.0), 3)
-    assert calls == ["r", "r", "r"]  # never a whole-file read
+    assert calls == ["r", "r"]  # never a whole-file read; the missing file is refused before np.load
     assert ok.tolist() == [True, False, True]
     assert torch.all(windows[1] == 0) and torch.all(windows[0] > 0)
 
@@ -321,3 +321,189 @@ def test_index_write_failure_stops_appending(tmp_path):
     writer.close(clean=False)
     session = Session.open(tmp_path / "s")
     assert len(session) == 1 and session.manifest["ended_cleanly"] is False
+
+
+# ---------------------------------------------------------------------------- confinement (issue 16)
+def _rewrite_row(path, row, column, value):
+    """Replace ``column`` of data row ``row`` (0-based) in frames.csv."""
+    lines = (path / "frames.csv").read_text().split("\n")
+    header = lines[0].split(",")
+    fields = lines[1 + row].split(",")
+    fields[header.index(column)] = value
+    lines[1 + row] = ",".join(fields)
+    (path / "frames.csv").write_text("\n".join(lines))
+
+
+@pytest.mark.parametrize("stream", ["rgb", "depth"])
+def test_paths_outside_the_session_are_refused_with_one_message(tmp_path, stream):
+    outside = tmp_path / "X"
+    outside.mkdir()
+    secret = outside / ("secret.jpg" if stream == "rgb" else "secret.npy")
+    rgb, depth = frame_arrays(0)
+    secret.write_bytes(session_module.encode_jpg(rgb) if stream == "rgb" else session_module.encode_npy(depth))
+    path = make_session(tmp_path / "s", n=5)
+    targets = {1: f"../X/{secret.name}", 2: f"../X/absent{secret.suffix}", 3: str(secret), 4: f"/nonexistent/absent{secret.suffix}"}
+    for row, target in targets.items():
+        _rewrite_row(path, row, stream, target)
+    session = Session.open(path)
+    reasons = {}
+    for row in targets:
+        with pytest.raises(FrameError) as info:
+            session.rgb(row) if stream == "rgb" else session.depth(row)
+        assert info.value.file == path / "frames.csv" and f"row {row + 2}:" in str(info.value)
+        reasons[row] = info.value.why.split(" ", 3)[-1]  # after "row N: <stream> path"
+    # The wording does not depend on whether the target exists (no existence oracle).
+    assert len({why.split("' ", 1)[1] for why in reasons.values()}) == 1
+    # The rows inside the session still read.
+    assert session.depth(0).shape == (48, 64)
+
+
+def test_symlink_leaving_the_session_is_refused(tmp_path):
+    outside = tmp_path / "X"
+    outside.mkdir()
+    rgb, depth = frame_arrays(0)
+    (outside / "secret.npy").write_bytes(session_module.encode_npy(depth))
+    path = make_session(tmp_path / "s", n=3)
+    existing = path / "frames/000000/000001.npy"
+    existing.unlink()
+    existing.symlink_to(outside / "secret.npy")
+    dangling = path / "frames/000000/000002.npy"
+    dangling.unlink()
+    dangling.symlink_to(outside / "absent.npy")
+    session = Session.open(path)
+    messages = []
+    for position in (1, 2):
+        with pytest.raises(FrameError, match="resolves outside the session folder") as info:
+            session.depth(position)
+        messages.append(info.value.why.split("' ", 1)[1])
+    assert messages[0] == messages[1]
+    # A symlink that stays inside is followed.
+    inside = path / "frames/000000/000000.npy"
+    moved = path / "frames/000000/moved.npy"
+    inside.rename(moved)
+    inside.symlink_to(moved)
+    assert Session.open(path).depth(0).shape == (48, 64)
+    # depth_windows (the process path) skips the refused frame instead of reading it.
+    _, ok = session.depth_windows([0, 1], np.full((2, 1, 2), 10.0), 3)
+    assert ok.tolist() == [True, False]
+
+
+def test_a_part_symlinked_outside_is_refused(tmp_path):
+    path = make_session(tmp_path / "s", n=3)
+    other = make_session(tmp_path / "other", n=2)
+    (path / "parts").mkdir()
+    (path / "parts" / "001").symlink_to(other, target_is_directory=True)
+    session = Session.open(path)
+    assert len(session) == 3 and any("part refused" in p for p in session.problems)
+
+
+def test_non_regular_files_are_refused_without_blocking(tmp_path):
+    import signal
+
+    signal.alarm(60)  # a reader that opened the FIFO would block here forever
+    path = make_session(tmp_path / "s", n=3)
+    fifo = path / "frames/000000/000001.jpg"
+    fifo.unlink()
+    os.mkfifo(fifo)
+    folder = path / "frames/000000/000002.npy"
+    folder.unlink()
+    folder.mkdir()
+    session = Session.open(path)
+    with pytest.raises(FrameError, match="not a regular file"):
+        session.rgb(1)
+    with pytest.raises(FrameError, match="not a regular file"):
+        session.depth(2)
+    # A FIFO in place of the manifest or the index is refused, not waited on.
+    manifest = path / "session.json"
+    manifest.unlink()
+    os.mkfifo(manifest)
+    with pytest.raises(SessionError, match="not a regular file"):
+        Session.open(path)
+    signal.alarm(0)
+
+
+# ---------------------------------------------------------------------------- one bad file, one frame
+def test_damaged_npy_header_costs_one_frame(tmp_path):
+    path = make_session(tmp_path / "s", n=3)
+    npy = path / "frames/000000/000001.npy"
+    data = npy.read_bytes()
+    header_end = data.index(b"\n") + 1
+    # An unterminated string in the header dict: numpy's parser raises tokenize.TokenError.
+    npy.write_bytes(data[:10] + b"{'descr': '<u2, 'fortran_order': False, 'shape': (48, 64), }".ljust(header_end - 11) + b"\n" + data[header_end:])
+    session = Session.open(path)
+    with pytest.raises(FrameError, match="not a readable .npy"):
+        session.depth(1)
+    _, ok = session.depth_windows([0, 1, 2], np.full((3, 1, 2), 10.0), 3)
+    assert ok.tolist() == [True, False, True]
+
+
+def test_npy_header_declaring_a_huge_array_is_refused_cheaply(tmp_path):
+    path = make_session(tmp_path / "s", n=2)
+    npy = path / "frames/000000/000001.npy"
+    import io
+
+    buffer = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buffer, {"descr": "<u2", "fortran_order": False, "shape": (10**6, 10**6)})
+    npy.write_bytes(buffer.getvalue() + b"\0" * 64)
+    with pytest.raises(FrameError, match="not a readable .npy"):
+        Session.open(path).depth(1)
+
+
+def test_carriage_return_inside_a_row_costs_that_row(tmp_path):
+    path = make_session(tmp_path / "s", n=4)
+    _rewrite_row(path, 2, "rgb", "frames/000000/0000\r02.jpg")
+    session = Session.open(path)
+    assert len(session) == 3 and list(session.frame_indices) == [0, 1, 3]
+    assert any("frames.csv:4: malformed row" in p for p in session.problems)
+
+
+def test_crlf_line_endings_still_read(tmp_path):
+    path = make_session(tmp_path / "s", n=3)
+    index = path / "frames.csv"
+    index.write_bytes(index.read_bytes().replace(b"\n", b"\r\n"))
+    session = Session.open(path)
+    assert len(session) == 3 and session.depth(2).shape == (48, 64)
+
+
+def test_manifest_not_utf8_names_the_file(tmp_path):
+    path = make_session(tmp_path / "s", n=2)
+    manifest = path / "session.json"
+    manifest.write_bytes(manifest.read_bytes().replace(b'"test"', b'"t\xe9st"'))
+    with pytest.raises(SessionError, match=r"session\.json: not UTF-8"):
+        Session.open(path)
+
+
+@pytest.mark.parametrize("key, value, match", [
+    ("ended_cleanly", "no", "ended_cleanly must be true or false"),
+    ("frame_count", "2", "frame_count must be a non-negative integer"),
+    ("frame_count", True, "frame_count must be a non-negative integer"),
+    ("nominal_rate_hz", "30", "nominal_rate_hz must be a number"),
+    ("nominal_rate_hz", True, "nominal_rate_hz must be a number"),
+    ("nominal_rate_hz", 1e300, "nominal_rate_hz must be a number"),
+    ("format_version", True, "format_version True is not supported"),
+    ("depth_unit", ["uint16_mm"], "depth_unit"),
+    ("counters", {"written": "2"}, "counters must be"),
+    ("start_time", 5, "start_time must be text"),
+    ("streams", ["depth2"], "streams must be"),
+    ("camera", "512", "camera must be an object"),
+])
+def test_manifest_values_of_the_wrong_type_are_refused(tmp_path, key, value, match):
+    path = make_session(tmp_path / "s", n=2)
+    manifest = json.loads((path / "session.json").read_text())
+    manifest[key] = value
+    (path / "session.json").write_text(json.dumps(manifest))
+    with pytest.raises(SessionError, match=match):
+        Session.open(path)
+
+
+@pytest.mark.parametrize("key, value", [
+    ("fx", 1e-6), ("fx", 1e9), ("fy", 1e9), ("cx", 1e9), ("cy", -1e9), ("cx", True), ("fx", "364.26"),
+    ("width", "512"), ("width", 512.5), ("height", True), ("width", 10**7),
+])
+def test_camera_values_out_of_range_or_of_the_wrong_type_are_refused(tmp_path, key, value):
+    path = make_session(tmp_path / "s", n=2)
+    manifest = json.loads((path / "session.json").read_text())
+    manifest["camera"][key] = value
+    (path / "session.json").write_text(json.dumps(manifest))
+    with pytest.raises(SessionError, match=rf"session\.json: camera: .*{key}"):
+        Session.open(path)

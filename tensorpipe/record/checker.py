@@ -1,7 +1,10 @@
 """``tensorpipe check``: validate a session folder and say what is missing or damaged.
 
-Checks: the manifest is readable; every frame's files are present and decode (JPG through
-OpenCV, ``.npy`` through numpy, with the camera's size and the manifest's depth unit); timestamps
+Checks: the manifest is readable; every frame's files lie inside the session, are regular files
+and decode (JPG through OpenCV, then strictly through libjpeg-turbo via simplejpeg, which turns the
+corrupt-data warnings OpenCV only prints into errors; ``.npy`` through numpy, with the camera's size and the
+manifest's depth unit); a depth frame has at least one valid pixel (all zero or all NaN is
+flagged); timestamps
 strictly increase; gaps (intervals above ``gap_factor`` nominal periods) and the effective rate;
 the fraction of invalid depth pixels; the recorder's counters; whether the recording ended
 cleanly (a partial last row, leftover temporary files, a stale manifest).
@@ -17,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handtraj.tensorpipe.session import FrameError, Session, SessionError
+from handtraj.tensorpipe.session import FrameError, Session, SessionError, read_regular_file
 
 OK, DAMAGED, INCOMPLETE = 0, 1, 2
 
@@ -58,6 +61,27 @@ class CheckReport:
         return asdict(self)
 
 
+def jpeg_damage(data: bytes) -> str | None:
+    """What libjpeg reports about a JPG that OpenCV decoded anyway, or None when it is intact.
+
+    OpenCV decodes a JPG with corrupt entropy-coded data and only prints libjpeg's "Corrupt JPEG
+    data" warning to stderr, returning an image with grey or smeared blocks. simplejpeg decodes
+    with libjpeg-turbo's stop-on-warning flag (``strict=True``), so every such warning is an
+    error here. The end-of-image marker is checked first (a cut-off file).
+    """
+    import simplejpeg
+
+    if not data.startswith(b"\xff\xd8"):
+        return "not a JPG (no start-of-image marker)"
+    if not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
+        return "JPG truncated (no end-of-image marker)"
+    try:
+        simplejpeg.decode_jpeg(data, colorspace="BGR", strict=True)
+    except (ValueError, RuntimeError) as exc:
+        return f"libjpeg reports corrupt JPG data: {str(exc)[:200]}"
+    return None
+
+
 def check_session(path: str | Path, gap_factor: float = 1.5, max_listed_gaps: int = 50) -> CheckReport:
     import cv2
 
@@ -94,17 +118,27 @@ def check_session(path: str | Path, gap_factor: float = 1.5, max_listed_gaps: in
     for position in range(len(session)):
         index = int(session.frame_indices[position])
         for stream in session.streams:
-            file = session.file(position, stream)
+            file = "?"
             try:
+                file = session.file(position, stream)
                 if stream in ("rgb", "color"):
                     session.rgb(position) if stream == "rgb" else session.color(position)
+                    damage = jpeg_damage(read_regular_file(file))
+                    if damage:
+                        raise FrameError(index, file, damage)
                 elif stream == "depth":
                     depth = session.depth(position)
                     invalid.append(float(np.mean(depth == 0)))
+                    if invalid[-1] == 1.0:
+                        raise FrameError(index, file, "depth has no valid pixel (all zero, NaN or negative)")
                 else:
-                    session.bigdepth(position)
+                    bigdepth = session.bigdepth(position)
+                    if not np.any(bigdepth > 0):
+                        raise FrameError(index, file, "bigdepth has no valid pixel (all zero, NaN or negative)")
             except FrameError as exc:
-                report.bad_frames.append(BadFrame(position, index, str(file), exc.why))
+                report.bad_frames.append(BadFrame(position, index, str(exc.file), exc.why))
+            except OSError as exc:
+                report.bad_frames.append(BadFrame(position, index, str(file), f"unreadable: {exc.strerror or exc}"))
             except cv2.error as exc:  # OpenCV's own failures on damaged data
                 report.bad_frames.append(BadFrame(position, index, str(file), f"OpenCV: {exc}"))
     if report.bad_frames:

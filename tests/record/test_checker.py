@@ -72,3 +72,79 @@ def test_cut_off_only_is_incomplete(tmp_path):
 def test_not_a_session(tmp_path):
     result = CliRunner().invoke(check, [str(tmp_path)])
     assert result.exit_code == DAMAGED and "session.json does not exist" in result.output
+
+
+# ---------------------------------------------------------------------------- issue 16
+def _corrupt_middle(data: bytes) -> bytes:
+    """Flip bytes in the entropy-coded data: OpenCV still decodes it, libjpeg warns."""
+    corrupt = bytearray(data)
+    start = len(data) // 2
+    for k in range(start, start + 40):
+        corrupt[k] ^= 0x55
+    return bytes(corrupt)
+
+
+def test_jpg_libjpeg_reports_corrupt_is_flagged(tmp_path):
+    import cv2
+
+    path = make_session(tmp_path / "s", n=3)
+    jpg = path / "frames/000000/000001.jpg"
+    rng = np.random.default_rng(0)
+    noisy = cv2.GaussianBlur((rng.random((48, 64, 3)) * 255).astype(np.uint8), (5, 5), 1)
+    ok, buffer = cv2.imencode(".jpg", noisy, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    damaged = _corrupt_middle(buffer.tobytes())
+    assert cv2.imdecode(np.frombuffer(damaged, np.uint8), cv2.IMREAD_COLOR) is not None  # OpenCV accepts it
+    jpg.write_bytes(damaged)
+    cut = path / "frames/000000/000002.jpg"
+    cut.write_bytes(cut.read_bytes()[:-2])  # no end-of-image marker
+    report = check_session(path)
+    bad = {b.index: b.why for b in report.bad_frames}
+    assert report.status == DAMAGED and set(bad) == {1, 2}
+    assert "libjpeg reports corrupt" in bad[1] and "extraneous bytes" in bad[1]
+    assert "decodable" in bad[2] or "end-of-image" in bad[2]
+
+
+def test_all_zero_and_all_nan_depth_are_flagged(tmp_path):
+    from handtraj.tensorpipe.session import SessionWriter
+
+    from .helpers import CAMERA, frame_arrays
+
+    path = tmp_path / "s"
+    with SessionWriter(path, CAMERA, nominal_rate_hz=30, depth_unit="float32_m") as writer:
+        for k in range(3):
+            rgb, depth = frame_arrays(k)
+            depth = depth.astype(np.float32) / 1000
+            if k == 1:
+                depth[:] = 0
+            if k == 2:
+                depth[:] = np.nan
+            writer.write_frame(rgb, depth, k / 30)
+    report = check_session(path)
+    assert report.status == DAMAGED
+    assert {b.index: "no valid pixel" in b.why for b in report.bad_frames} == {1: True, 2: True}
+
+
+def test_paths_leaving_the_session_are_bad_frames_not_reads(tmp_path):
+    path = make_session(tmp_path / "s", n=3)
+    (tmp_path / "X").mkdir()
+    (tmp_path / "X" / "secret.npy").write_bytes((path / "frames/000000/000000.npy").read_bytes())
+    text = (path / "frames.csv").read_text().replace("frames/000000/000001.npy", "../X/secret.npy")
+    (path / "frames.csv").write_text(text.replace("frames/000000/000002.npy", "../X/absent.npy"))
+    report = check_session(path)
+    bad = {b.index: (b.file, b.why) for b in report.bad_frames}
+    assert set(bad) == {1, 2} and all(f.endswith("frames.csv") for f, _ in bad.values())
+    assert bad[1][1].replace("secret", "absent").replace("row 3", "row 4") == bad[2][1]
+
+
+def test_fifo_frame_does_not_hang_check(tmp_path):
+    import os
+    import signal
+
+    signal.alarm(60)
+    path = make_session(tmp_path / "s", n=2)
+    fifo = path / "frames/000000/000001.npy"
+    fifo.unlink()
+    os.mkfifo(fifo)
+    report = check_session(path)
+    signal.alarm(0)
+    assert [(b.index, "not a regular file" in b.why) for b in report.bad_frames] == [(1, True)]
