@@ -209,7 +209,21 @@ def evaluate_output(out_dir: str | Path, truth_path: str | Path, *, hands: list[
 
     Returns:
         The metrics as written to ``metrics.json`` (JSON-serialisable).
+
+    Raises:
+        ValueError: unusable inputs; numpy's "SVD did not converge" and other linear-algebra
+            failures come out as ValueError naming the output folder and the truth file.
     """
+    try:
+        return _evaluate_output(out_dir, truth_path, hands=hands, marker=marker, time_offset_s=time_offset_s,
+                                transform_path=transform_path, estimate_scale=estimate_scale, plots_dir=plots_dir,
+                                config=config, config_path=config_path, write=write, strict=strict)
+    except np.linalg.LinAlgError as exc:
+        raise ValueError(f"{out_dir} against {truth_path}: {exc} (the paired samples are degenerate or not finite)") from None
+
+
+def _evaluate_output(out_dir, truth_path, *, hands, marker, time_offset_s, transform_path, estimate_scale,
+                     plots_dir, config, config_path, write, strict) -> dict:
     out_dir = Path(out_dir)
     config = config or load_evaluate_config(config_path)
     with_scale = config.estimate_scale if estimate_scale is None else estimate_scale

@@ -37,12 +37,17 @@ class TruthTrack:
     orientation_source: str | None
 
 
+def _first_line(path: Path) -> str | None:
+    """The first non-blank line (None for an empty file); a named pipe is refused, not read."""
+    from handtraj.tensorpipe.session import read_regular_file
+
+    text = read_regular_file(path)[:65536].decode("utf-8-sig", errors="replace")
+    return next((line for line in text.splitlines() if line.strip()), None)
+
+
 def is_nexus_csv(path: Path) -> bool:
-    with path.open(encoding="utf-8-sig", errors="replace") as handle:
-        for line in handle:
-            if line.strip():
-                return line.replace(";", ",").split(",")[0].strip() in NEXUS_TITLES
-    return False
+    line = _first_line(path)
+    return line is not None and line.replace(";", ",").split(",")[0].strip() in NEXUS_TITLES
 
 
 def load_truth(path: str | Path, config: EvaluateConfig, hands: list[str], marker: str | None = None,
@@ -61,6 +66,9 @@ def load_truth(path: str | Path, config: EvaluateConfig, hands: list[str], marke
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"ground truth {path} does not exist")
+    if _first_line(path) is None:
+        raise ValueError(f"{path}: the ground-truth file is empty; expected a Vicon Nexus CSV export or a "
+                         "'t x y z [qx qy qz qw]' file")
     if not is_nexus_csv(path):
         if len(hands) != 1:
             raise ValueError(f"{path} holds one trajectory; choose the hand it belongs to (--hand left/right)")

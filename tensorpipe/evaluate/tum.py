@@ -60,9 +60,15 @@ def read_tum(path: str | Path) -> PoseTrack:
         TumFormatError: wrong column count, text where a number belongs, times not increasing;
             the message names the file and the 1-based line.
     """
+    from handtraj.tensorpipe.session import read_regular_file
+
     path = Path(path)
     try:
-        lines = path.read_text(encoding="utf-8-sig").splitlines()
+        lines = read_regular_file(path).decode("utf-8-sig").splitlines()
+    except FileNotFoundError:
+        raise
+    except OSError as exc:
+        raise TumFormatError(f"{path}: cannot read it ({exc.strerror or exc})") from None
     except UnicodeDecodeError as exc:
         raise TumFormatError(f"{path}: not a text file ({exc})") from None
     rows: list[tuple[int, list[float]]] = []
@@ -72,6 +78,8 @@ def read_tum(path: str | Path) -> PoseTrack:
         if not stripped or stripped.startswith("#"):
             continue
         cells = _cells(stripped)
+        if not cells:
+            raise TumFormatError(f"{path}, line {number}: only separators in {stripped[:80]!r}")
         if not rows and width is None and not _is_number(cells[0]):
             width = len(cells)  # header row
             if width not in (4, 8):
@@ -84,9 +92,9 @@ def read_tum(path: str | Path) -> PoseTrack:
         if len(cells) != width:
             raise TumFormatError(f"{path}, line {number}: {len(cells)} columns, expected {width}")
         try:
-            values = [math.nan if c == "" else float(c) for c in cells]
+            values = [math.nan if c == "" else _number(c) for c in cells]
         except ValueError:
-            raise TumFormatError(f"{path}, line {number}: non-numeric value in {stripped!r}") from None
+            raise TumFormatError(f"{path}, line {number}: non-numeric or infinite value in {stripped[:200]!r}") from None
         if not math.isfinite(values[0]):
             raise TumFormatError(f"{path}, line {number}: the time must be a number")
         rows.append((number, values))
@@ -111,9 +119,17 @@ def read_tum(path: str | Path) -> PoseTrack:
     return PoseTrack(path, data[:, 0], positions, quaternions)
 
 
+def _number(cell: str) -> float:
+    """A cell as a float: ``nan`` marks a missing value; ``inf`` and ``1_000`` are refused."""
+    value = float(cell)
+    if math.isinf(value) or "_" in cell:
+        raise ValueError(f"{cell!r} is not a finite number")
+    return value
+
+
 def _is_number(cell: str) -> bool:
     try:
-        float(cell)
+        _number(cell)
         return True
     except ValueError:
         return cell == ""

@@ -182,10 +182,18 @@ def _blank(row: list[str]) -> bool:
 
 
 def _parse_number(cell: str) -> float:
+    """A data cell: empty = not measured (NaN); otherwise a finite decimal number.
+
+    ``inf``/``nan`` text and numbers that overflow a float are refused (ValueError): Nexus never
+    writes them, and taken as values they would pass every later check.
+    """
     cell = cell.strip()
     if cell == "":
         return math.nan
-    return float(cell)
+    value = float(cell)
+    if not math.isfinite(value):
+        raise ValueError(f"{cell!r} is not a finite number")
+    return value
 
 
 def _parse_block(path: Path, rows: list[tuple[int, list[str]]], strict: bool, problems: list[str]) -> NexusBlock:
@@ -248,7 +256,7 @@ def _parse_block(path: Path, rows: list[tuple[int, list[str]]], strict: bool, pr
         try:
             frames[i] = int(cells[0])
             sub_frames[i] = int(cells[1]) if cells[1].strip() else 0
-        except ValueError:
+        except (ValueError, OverflowError):  # OverflowError: beyond int64
             message = f"{path}, line {line}: frame number {cells[0]!r} / sub frame {cells[1]!r} are not integers"
             if strict:
                 raise ViconFormatError(message) from None
@@ -313,9 +321,16 @@ def read_nexus_csv(path: str | Path, strict: bool = True) -> ViconCapture:
         ViconFormatError: naming the file and 1-based line.
         FileNotFoundError: the file does not exist.
     """
+    from handtraj.tensorpipe.session import read_regular_file
+
     path = Path(path)
-    raw = path.read_bytes()
-    if b"\x00" in raw[:4096]:
+    try:
+        raw = read_regular_file(path)
+    except FileNotFoundError:
+        raise
+    except OSError as exc:
+        raise ViconFormatError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+    if b"\x00" in raw:
         raise ViconFormatError(f"{path}: a binary file, not a Nexus CSV export (a .c3d needs exporting to CSV first)")
     try:
         text = raw.decode("utf-8-sig")
@@ -323,7 +338,20 @@ def read_nexus_csv(path: str | Path, strict: bool = True) -> ViconCapture:
         text = raw.decode("cp1252", errors="replace")  # Nexus on Windows writes subject names in the ANSI code page
     sample = text[:4096]
     delimiter = ";" if sample.count(";") > sample.count(",") else ","
-    rows = list(csv.reader(io.StringIO(text, newline=""), delimiter=delimiter))
+    try:
+        rows = list(csv.reader(io.StringIO(text, newline=""), delimiter=delimiter))
+    except csv.Error as exc:  # a cell beyond csv's field size limit, a stray quote at the end
+        raise ViconFormatError(f"{path}: not a readable CSV ({exc})") from None
+    if rows and text and not text.endswith(("\n", "\r")):
+        # Nexus ends every line, the last included; a last line without its end was cut off while
+        # written, and its last cell may be a number cut short (11 for 1104.2).
+        message = f"{path}, line {len(rows)}: the last line has no line end (file cut off mid-row)"
+        if strict:
+            raise ViconFormatError(message + "; read with strict=False to ignore that row")
+        problems_cut = [message + "; row ignored"]
+        rows = rows[:-1]
+    else:
+        problems_cut = []
 
     groups: list[list[tuple[int, list[str]]]] = []
     current: list[tuple[int, list[str]]] = []
@@ -339,7 +367,7 @@ def read_nexus_csv(path: str | Path, strict: bool = True) -> ViconCapture:
     if not groups:
         raise ViconFormatError(f"{path}: the file is empty")
 
-    problems: list[str] = []
+    problems: list[str] = problems_cut
     blocks = [_parse_block(path, group, strict, problems) for group in groups]
     trajectories = [b for b in blocks if b.title == TRAJECTORIES]
     if len(trajectories) > 1:

@@ -94,7 +94,9 @@ class OpenPoseJsonError(ValueError):
 def frame_number(path: str | Path) -> int | None:
     """The frame number in an OpenPose file name (``clip_000000000042_keypoints.json`` -> 42)."""
     match = _FRAME_NUMBER.search(Path(path).name)
-    return int(match.group(1)) if match else None
+    if not match or len(match.group(1).lstrip("0")) > 18:  # beyond int64: not a frame number
+        return None
+    return int(match.group(1))
 
 
 @dataclass
@@ -131,10 +133,13 @@ def _parse_hand(values: Any, where: str) -> tuple[Optional[np.ndarray], Optional
         return None, f"{where} is not an array"
     if len(values) != NUM_KEYPOINTS * 3:
         return None, f"{where} has {len(values)} numbers, expected {NUM_KEYPOINTS * 3} (21 x [x, y, c])"
+    # true/false and "512" are not numbers here (Python would take True as 1.0 and float("512") as 512).
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        return None, f"{where} contains values that are not numbers (text, true/false, null or arrays)"
     try:
         array = np.array([float(v) for v in values], dtype=np.float64).reshape(NUM_KEYPOINTS, 3)
-    except (TypeError, ValueError):
-        return None, f"{where} contains values that are not numbers"
+    except OverflowError:  # a 400-digit integer
+        return None, f"{where} contains a number too large for a pixel coordinate"
     hand = array.astype(np.float32)
     absent = (array == 0).all(axis=1)  # OpenPose writes 0,0,0 for a keypoint it did not find
     hand[absent] = (np.nan, np.nan, 0.0)
@@ -147,15 +152,20 @@ def read_openpose_json(path: str | Path) -> OpenPoseFrame:
     Raises:
         OpenPoseJsonError: unreadable, not JSON (e.g. truncated), or without a ``people`` array.
     """
+    from handtraj.tensorpipe.session import read_regular_file
+
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_regular_file(path).decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise OpenPoseJsonError(f"{path}: unreadable ({exc})") from None
+        raise OpenPoseJsonError(f"{path}: unreadable ({str(exc)[:200]})") from None
     try:
         data = json.loads(text)
-    except ValueError as exc:
-        raise OpenPoseJsonError(f"{path}: not valid JSON, truncated or corrupt ({exc})") from None
+    except (ValueError, RecursionError) as exc:
+        # ValueError: JSONDecodeError, or an integer beyond Python's 4300-digit limit;
+        # RecursionError: arrays nested thousands deep.
+        reason = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)[:200]
+        raise OpenPoseJsonError(f"{path}: not valid JSON, truncated or corrupt ({reason})") from None
     if not isinstance(data, dict) or not isinstance(data.get("people"), list):
         raise OpenPoseJsonError(f"{path}: no 'people' array; not an OpenPose --write_json file")
     version = data.get("version")
@@ -163,8 +173,7 @@ def read_openpose_json(path: str | Path) -> OpenPoseFrame:
     for number, entry in enumerate(data["people"]):
         if not isinstance(entry, dict):
             raise OpenPoseJsonError(f"{path}: people[{number}] is not an object")
-        pid = entry.get("person_id")
-        person_id = int(pid[0]) if isinstance(pid, list) and pid and isinstance(pid[0], (int, float)) else None
+        person_id = _person_id(entry.get("person_id"))
         hands, problems = {}, {}
         for name, keys in HAND_KEYS.items():
             key = next((k for k in keys if k in entry), keys[0])
@@ -172,7 +181,30 @@ def read_openpose_json(path: str | Path) -> OpenPoseFrame:
             if problem:
                 problems[name] = problem
         people.append(OpenPosePerson(person_id, hands["left"], hands["right"], problems))
-    return OpenPoseFrame(path, float(version) if isinstance(version, (int, float)) else None, people)
+    return OpenPoseFrame(path, _version(version), people)
+
+
+def _person_id(value: Any) -> Optional[int]:
+    """``person_id: [n]`` as an int; None for anything else (NaN, 400 digits, text, true)."""
+    if not (isinstance(value, list) and value):
+        return None
+    first = value[0]
+    if isinstance(first, bool) or not isinstance(first, (int, float)):
+        return None
+    if isinstance(first, float) and not (math.isfinite(first) and first.is_integer()):
+        return None
+    first = int(first)
+    return first if -2**63 <= first < 2**63 else None
+
+
+def _version(value: Any) -> Optional[float]:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        version = float(value)
+    except OverflowError:
+        return None
+    return version if math.isfinite(version) else None
 
 
 def select_person(people: Sequence[OpenPosePerson], rule: str = "max_hand_confidence") -> Optional[int]:

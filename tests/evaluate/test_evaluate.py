@@ -235,3 +235,13 @@ def test_clock_offset_with_the_marker_on_the_back_of_the_hand(tmp_path, offset):
     # without the lever the rigid fit trades the marker's turn against the clock (~5 ms here; this
     # motion is fast, slow traction loses hundreds: tests/evaluate/test_align.py)
     assert abs(plain["clock"]["offset_s"] - offset) > 3e-3
+
+
+def test_empty_truth_file_is_named_empty(tmp_path):
+    from handtraj.tensorpipe.evaluate.config import EvaluateConfig
+    from handtraj.tensorpipe.evaluate.truth import load_truth
+
+    empty = tmp_path / "truth.csv"
+    empty.write_text("\n\n")
+    with pytest.raises(ValueError, match=r"truth\.csv: the ground-truth file is empty"):
+        load_truth(empty, EvaluateConfig(), ["left", "right"])

@@ -51,3 +51,12 @@ def test_errors_name_the_line(tmp_path, text, line):
     path.write_text(text)
     with pytest.raises(TumFormatError, match=f"line {line}"):
         read_tum(path)
+
+
+# ---------------------------------------------------------------------------- issue 16
+@pytest.mark.parametrize("text", ["0 1 2 inf\n", "0 1 2 1_000\n", ";;\n", "0 1 2 -Infinity\n"])
+def test_infinite_and_odd_cells_are_refused(tmp_path, text):
+    path = tmp_path / "t.txt"
+    path.write_text("0.0 0 0 0\n" + text.replace("0 1", "1 1", 1))
+    with pytest.raises(TumFormatError, match=r"t\.txt, line 2"):
+        read_tum(path)

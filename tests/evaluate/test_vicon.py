@@ -148,3 +148,34 @@ def test_ansi_subject_name_and_binary_file(tmp_path):
     c3d.write_bytes(b"\x02\x50\x00\x00" * 100)
     with pytest.raises(ViconFormatError, match="binary"):
         read_nexus_csv(c3d)
+
+
+# ---------------------------------------------------------------------------- issue 16: values checked before use
+def test_file_cut_mid_number_is_refused_not_read_short(tmp_path):
+    text = FIXTURE.read_bytes()
+    cut = tmp_path / "cut.csv"
+    cut.write_bytes(text[: text.rindex(b"1714.28") + 2])  # "...,17": the last value cut from 1714.28
+    with pytest.raises(ViconFormatError, match=r"cut\.csv, line \d+: the last line has no line end"):
+        read_nexus_csv(cut)
+    capture = read_nexus_csv(cut, strict=False)
+    assert any("cut off" in p for p in capture.problems)
+    # The cut row is dropped from its block instead of holding 17 for 1714.28.
+    assert len(capture.blocks[-1].frames) == len(read_nexus_csv(FIXTURE).blocks[-1].frames) - 1
+
+
+@pytest.mark.parametrize("cell", ["inf", "-inf", "Infinity", "nan", "1e999"])
+def test_non_finite_cells_are_refused(tmp_path, cell):
+    path = _damaged(tmp_path, 8, f"3,0,{cell},-6180.1,1734.4,-378.718,-6189.96,1714.06,-300.52,-6200.27,1690.14")
+    with pytest.raises(ViconFormatError, match=r"line 8, column 3 \(X\)"):
+        read_nexus_csv(path)
+    capture = read_nexus_csv(path, strict=False)
+    assert np.isnan(capture.marker("LFIN")[2]).all()
+
+
+def test_frame_number_beyond_int64_and_huge_cell(tmp_path):
+    path = _damaged(tmp_path, 8, "9" * 30 + ",0,1,2,3,,,,,,")
+    with pytest.raises(ViconFormatError, match="line 8: frame number"):
+        read_nexus_csv(path)
+    path = _damaged(tmp_path, 8, "3,0," + "1" * 200000 + ",,,,,,,,")
+    with pytest.raises(ViconFormatError, match="damaged.csv"):
+        read_nexus_csv(path)

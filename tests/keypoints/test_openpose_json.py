@@ -206,3 +206,38 @@ def test_matching_by_frame_index_reports_gaps_both_ways(tmp_path, make_session):
     loaded = load_keypoints(folder, session=session_dir)  # the store loader accepts the folder directly
     assert loaded.keypoints.shape == (5, 2, 21, 3)
     assert loaded.backend == "openpose-json"
+
+
+# ---------------------------------------------------------------------------- issue 16: one bad file, one frame
+def test_hostile_files_cost_their_frame_only(tmp_path):
+    good = person(hand_values(100, 200), hand_values(300, 200))
+    openpose_file(tmp_path, 0, [good])
+    openpose_file(tmp_path, 1, [good.replace('"person_id":[-1]', '"person_id":[' + "9" * 400 + "]")])
+    openpose_file(tmp_path, 2, [good.replace('"person_id":[-1]', '"person_id":[NaN]')])
+    (tmp_path / "clip_000000000003_keypoints.json").write_text('{"people":' + "[" * 100000 + "]" * 100000 + "}")
+    left = json.dumps(hand_values(100, 200))[1:-1]
+    openpose_file(tmp_path, 4, [good.replace(numbers(hand_values(100, 200)), "9" * 400 + left[left.index(","):], 1)])
+    openpose_file(tmp_path, 5, [good.replace(numbers(hand_values(100, 200)), "true" + left[left.index(","):], 1)])
+    openpose_file(tmp_path, 6, [good.replace(numbers(hand_values(100, 200)), '"100"' + left[left.index(","):], 1)])
+    openpose_file(tmp_path, 7, [good], version="9" * 400)
+    (tmp_path / "clip_000000000008_keypoints.json").write_text('{"people":[{"hand_left_keypoints_2d":[' + "9" * 5000 + "]}]}")
+    result = read_openpose_folder(tmp_path)
+    k = result.keypoints
+    assert list(result.positions) == list(range(9))
+    # person_id of 400 digits or NaN is only an id: the hands are read.
+    for position in (0, 1, 2, 7):
+        assert np.isfinite(k[position, :, :, :2]).all(), position
+    assert "nested too deeply" in result.reasons[3][0] and "clip_000000000003" in result.reasons[3][0]
+    assert "too large" in result.reasons[4][0] and result.reasons[4][0].startswith("left:")
+    assert np.isfinite(k[4, 1, :, :2]).all()  # the right hand of that file is fine
+    for position in (5, 6):
+        assert "not numbers" in result.reasons[position][0] and not np.isfinite(k[position, 0, :, :2]).any()
+    assert "not valid JSON" in result.reasons[8][0]
+    frame = read_openpose_json(tmp_path / "clip_000000000001_keypoints.json")
+    assert frame.people[0].person_id is None
+    assert read_openpose_json(tmp_path / "clip_000000000007_keypoints.json").version is None
+
+
+def test_a_frame_number_beyond_int64_is_not_a_frame_number():
+    assert frame_number("clip_" + "9" * 30 + "_keypoints.json") is None
+    assert frame_number("clip_" + "0" * 30 + "42_keypoints.json") == 42
