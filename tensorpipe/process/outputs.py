@@ -40,6 +40,7 @@ orientation disagreed with their neighbours and were dropped), ``frame_index``, 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import logging
@@ -47,11 +48,12 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 
 from handtraj.kernels.hand_model import HAND_NAMES
+from handtraj.tensorpipe.output_guard import OutputFolder, OutputGuardError, read_manifest, verify_outputs
 
 TRAJECTORY_COLUMNS = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw", "valid")
 #: digits after the point: microseconds, micrometres, ~1e-8 rad
@@ -61,6 +63,8 @@ KEYPOINTS_NAME = "keypoints3d.npz"
 #: ``metadata.json["tool"]``: how an OUT folder is recognised as a previous process output
 TOOL_NAME = "tensorpipe process"
 OUTPUT_FORMAT_VERSION = 1
+#: the files one process run writes (the manifest of output_guard records them)
+PROCESS_FILES = ("metadata.json", "trajectory_left.csv", "trajectory_right.csv", "keypoints3d.npz")
 KEYPOINTS_KEYS = (
     "t", "positions", "keypoints", "valid", "source", "uv", "measured_depth",
     "raw_position", "raw_rotation", "raw_valid",
@@ -102,8 +106,19 @@ class TrajectoryTable:
 
 def _atomic_text(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8", newline="")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text, encoding="utf-8", newline="")
+        os.replace(tmp, path)
+    except OSError:
+        _remove_quietly(tmp)  # disk full: leave no half-written temporary file behind
+        raise
+
+
+def _remove_quietly(path: Path) -> None:
+    try:
+        path.unlink()
+    except OSError:
+        pass
 
 
 def format_trajectory_csv(
@@ -208,8 +223,12 @@ def write_keypoints3d(path: str | Path, arrays: Mapping[str, np.ndarray]) -> Pat
         raise ValueError(f"keypoints3d arrays lack {missing}")
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.tmp.npz")
-    np.savez_compressed(tmp, **{k: np.asarray(v) for k, v in arrays.items()})
-    os.replace(tmp, path)
+    try:
+        np.savez_compressed(tmp, **{k: np.asarray(v) for k, v in arrays.items()})
+        os.replace(tmp, path)
+    except OSError:
+        _remove_quietly(tmp)
+        raise
     return path
 
 
@@ -263,11 +282,14 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     if path.is_dir():
         path = path / METADATA_NAME
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        metadata = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise OutputError(f"{path} does not exist; is this a `tensorpipe process` output folder?") from None
-    except (OSError, ValueError) as exc:
-        raise OutputError(f"{path}: not readable JSON ({exc})") from None
+    except (OSError, ValueError, RecursionError) as exc:
+        raise OutputError(f"{path}: not readable JSON ({str(exc)[:200]})") from None
+    if not isinstance(metadata, dict):
+        raise OutputError(f"{path}: metadata must be a JSON object")
+    return metadata
 
 
 def is_process_output(folder: str | Path) -> bool:
@@ -306,6 +328,11 @@ def read_process_output(folder: str | Path) -> ProcessOutput:
         OutputError: not a process output, or a file in it is damaged (named in the message).
     """
     folder = Path(folder)
+    try:
+        # One run or a refusal: never new trajectories beside the metadata of an older run.
+        verify_outputs(folder, "process", PROCESS_FILES[:3])
+    except OutputGuardError as exc:
+        raise OutputError(str(exc)) from None
     metadata = read_metadata(folder)
     if metadata.get("tool") != TOOL_NAME:
         raise OutputError(f"{folder / METADATA_NAME} was not written by `{TOOL_NAME}`")
@@ -320,10 +347,11 @@ DERIVED_RESULTS = ("evaluation", "robot", "report.html", "recording.rrd", "rende
 def prepare_output_folder(out_dir: str | Path, session_dir: str | Path, force: bool = False) -> Path:
     """Check that ``out_dir`` may receive a process output, and create it.
 
-    Allowed: a new or empty folder, or a previous process output (its files are replaced; other
-    files in it, e.g. ``evaluation/``, are left alone). A non-empty folder of anything else needs
-    ``force``. Never allowed, even with ``force``: the session folder itself, a folder that is a
-    session, or a folder the session lies inside.
+    Ownership is :mod:`~handtraj.tensorpipe.output_guard`'s: the process files
+    (:data:`PROCESS_FILES`) of a previous run are replaced only with ``force``, whichever session
+    they came from; a user's file of one of those names is never replaced; other files in the
+    folder (``evaluation/``, the user's own) are left alone. Never allowed, even with ``force``:
+    the session folder itself, a folder that is a session, or a folder the session lies inside.
 
     Raises:
         OutputError: with the reason and what to do.
@@ -336,11 +364,17 @@ def prepare_output_folder(out_dir: str | Path, session_dir: str | Path, force: b
         raise OutputError(f"--out {out_dir} is a recorded session; refusing to write into it")
     if out.exists() and not out.is_dir():
         raise OutputError(f"--out {out_dir} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not is_process_output(out) and not force:
+    if out.is_dir() and any(out.iterdir()) and not is_process_output(out) and read_manifest(out) is None and not force:
         raise OutputError(
             f"--out {out_dir} is not empty and is not a previous `tensorpipe process` output; "
-            "choose an empty folder or pass --force to write into it anyway"
+            "choose an empty folder or pass --force to write beside its files (they are never replaced)"
         )
+    try:
+        guard = OutputFolder(out, "process", force=force, source=session)
+        _adopt_unlisted_process_output(guard)
+        guard.check(PROCESS_FILES)
+    except OutputGuardError as exc:
+        raise OutputError(f"--out {out_dir}: {exc}") from None
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -352,3 +386,34 @@ def prepare_output_folder(out_dir: str | Path, session_dir: str | Path, force: b
             "%s: the results here (%s) were computed from the previous trajectories and are now stale; rerun "
             "`tensorpipe evaluate` / `robot` / `report` / `view` / `render`", out_dir, ", ".join(derived))
     return out
+
+
+def _adopt_unlisted_process_output(guard: OutputFolder) -> None:
+    """A process output without a manifest (an older version wrote it): its metadata.json says
+    `process` wrote it, so its process files count as tensorpipe's (replaceable with --force)."""
+    if read_manifest(guard.folder) is not None or not is_process_output(guard.folder):
+        return
+    source = read_metadata(guard.folder).get("session")
+    for name in PROCESS_FILES:
+        if (guard.folder / name).is_file():
+            guard.manifest["files"][name] = {"command": "process", "source": str(source), "size": None, "sha256": None}
+
+
+@contextlib.contextmanager
+def staged_process_output(out_dir: str | Path, source: Any = None) -> Iterator[Path]:
+    """A staging folder for one process run's files, moved into ``out_dir`` as a whole.
+
+    :func:`prepare_output_folder` has checked the user's ``--force`` before the run, so the commit
+    replaces the previous run's process files; a user's file is still never replaced.
+
+    Raises:
+        OutputError: a full disk (naming the file) or a file that must not be replaced; ``out_dir``
+            then holds the previous run unchanged.
+    """
+    try:
+        guard = OutputFolder(out_dir, "process", force=True, source=None if source is None else str(source))
+        _adopt_unlisted_process_output(guard)
+        with guard.staged() as staging:
+            yield staging
+    except OutputGuardError as exc:
+        raise OutputError(str(exc)) from None

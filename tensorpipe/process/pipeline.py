@@ -655,16 +655,18 @@ def _npz_arrays(timestamps, positions, keypoints2d, lifted: LiftedKeypoints, sta
 
 
 def write_outputs(out_dir: Path, trajectories: Trajectories, arrays: dict[str, np.ndarray], metadata: dict[str, Any]) -> None:
-    """Write the CSVs, keypoints3d.npz and (last, so a crash never leaves a folder that looks
-    finished) metadata.json."""
+    """Write the CSVs, keypoints3d.npz and metadata.json as a whole: into a staging folder, then
+    renamed into ``out_dir`` (``outputs.staged_process_output``), so a failed run (disk full)
+    leaves the previous run as it was and a reader never sees a mix of two runs."""
     as_np = lambda x: x.detach().cpu().double().numpy()  # noqa: E731
-    for h, name in enumerate(HAND_NAMES):
-        outputs.write_trajectory_csv(
-            outputs.trajectory_path(out_dir, name), as_np(trajectories.t), as_np(trajectories.position[:, h]),
-            as_np(trajectories.quaternion[:, h]), as_np(trajectories.rpy[:, h]), trajectories.valid[:, h].cpu().numpy(),
-        )
-    outputs.write_keypoints3d(out_dir / outputs.KEYPOINTS_NAME, arrays)
-    outputs.write_metadata(out_dir / outputs.METADATA_NAME, metadata)
+    with outputs.staged_process_output(out_dir, (metadata.get("session") or {}).get("path")) as stage:
+        for h, name in enumerate(HAND_NAMES):
+            outputs.write_trajectory_csv(
+                outputs.trajectory_path(stage, name), as_np(trajectories.t), as_np(trajectories.position[:, h]),
+                as_np(trajectories.quaternion[:, h]), as_np(trajectories.rpy[:, h]), trajectories.valid[:, h].cpu().numpy(),
+            )
+        outputs.write_keypoints3d(stage / outputs.KEYPOINTS_NAME, arrays)
+        outputs.write_metadata(stage / outputs.METADATA_NAME, metadata)
 
 
 def _progress_bar(total: int, enabled: bool, description: str):

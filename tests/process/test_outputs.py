@@ -94,7 +94,10 @@ def test_output_folder_rules(tmp_path):
     previous = tmp_path / "previous"
     previous.mkdir()
     outputs.write_metadata(previous / "metadata.json", {"tool": outputs.TOOL_NAME})
-    assert outputs.prepare_output_folder(previous, session) == previous.resolve()
+    # A previous run's files are replaced only with --force (issue 16), whichever session wrote them.
+    with pytest.raises(outputs.OutputError, match=r"metadata\.json exists \(written by `process`.*--force"):
+        outputs.prepare_output_folder(previous, session)
+    assert outputs.prepare_output_folder(previous, session, force=True) == previous.resolve()
     fresh = outputs.prepare_output_folder(tmp_path / "new" / "deeper", session)
     assert fresh.is_dir()
 
@@ -115,6 +118,6 @@ def test_rerun_warns_that_derived_results_are_stale(tmp_path, caplog):
     (previous / "evaluation" / "metrics.json").write_text("{}")
     outputs.write_metadata(previous / "metadata.json", {"tool": outputs.TOOL_NAME})
     with caplog.at_level("WARNING"):
-        outputs.prepare_output_folder(previous, session)
+        outputs.prepare_output_folder(previous, session, force=True)
     assert "evaluation" in caplog.text and "stale" in caplog.text
     assert (previous / "evaluation" / "metrics.json").read_text() == "{}"  # left in place, not deleted
