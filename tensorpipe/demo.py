@@ -9,7 +9,6 @@ is the same code the stand-alone commands run; the demo only chains them.
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from pathlib import Path
 
@@ -20,6 +19,8 @@ DEMO_MARKER = "demo.json"
 
 
 def _prepare(out: Path, force: bool) -> None:
+    """Refuse a folder the demo did not write; with ``force``, delete exactly the files a finished
+    demo recorded in its marker (unchanged since), never anything else."""
     if out.exists() and any(out.iterdir()):
         if not (out / DEMO_MARKER).is_file():
             raise click.ClickException(
@@ -28,8 +29,36 @@ def _prepare(out: Path, force: bool) -> None:
             )
         if not force:
             raise click.ClickException(f"{out} holds a previous demo; pass --force to replace it, or choose another --out")
-        shutil.rmtree(out)
+        _remove_previous_demo(out)
     out.mkdir(parents=True, exist_ok=True)
+
+
+def _demo_files(out: Path) -> dict[str, str]:
+    """Every file under ``out`` except the marker: relative path -> SHA-256."""
+    from handtraj.tensorpipe.output_guard import _sha256
+
+    return {str(p.relative_to(out)): _sha256(p) for p in sorted(out.rglob("*"))
+            if (p.is_file() or p.is_symlink()) and p != out / DEMO_MARKER}
+
+
+def _remove_previous_demo(out: Path) -> None:
+    try:
+        recorded = json.loads((out / DEMO_MARKER).read_text(encoding="utf-8")).get("files")
+    except (OSError, ValueError, AttributeError):
+        recorded = None
+    if not isinstance(recorded, dict):
+        raise click.ClickException(f"{out / DEMO_MARKER}: the previous demo did not finish, so what it wrote is not "
+                                   "known; delete the folder yourself or choose another --out")
+    for name, digest in _demo_files(out).items():
+        if recorded.get(name) != digest:
+            raise click.ClickException(f"{out / name} was not written by the demo (or changed since); refusing to "
+                                       "delete it. Move it away or choose another --out")
+    for name in recorded:
+        (out / name).unlink(missing_ok=True)
+    (out / DEMO_MARKER).unlink()
+    for folder in sorted((p for p in out.rglob("*") if p.is_dir()), key=lambda p: len(p.parts), reverse=True):
+        if not any(folder.iterdir()):
+            folder.rmdir()
 
 
 @click.command(name="demo", help="Simulate, process and evaluate a two-hand inspection in one go.")
@@ -86,6 +115,9 @@ def demo(out: Path, motion: str, duration: float, seed: int, lifting: str, repor
         click.echo("[4/4] writing the report ...")
         report_path = write_report(trajectories_dir, progress=False)
 
+    marker = json.loads((out / DEMO_MARKER).read_text())
+    marker["files"] = _demo_files(out)  # what --force may delete next time, and nothing else
+    (out / DEMO_MARKER).write_text(json.dumps(marker, indent=2))
     click.echo("")
     click.echo(f"done in {time.perf_counter() - started:.1f} s")
     click.echo(f"session:       {session_dir}")

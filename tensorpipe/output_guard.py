@@ -28,6 +28,7 @@ import json
 import os
 import shutil
 import tempfile
+import weakref
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -165,6 +166,35 @@ class OutputFolder:
         finally:
             shutil.rmtree(staging, ignore_errors=True)
 
+    def begin(self, expected: Iterable[str] = ()) -> Path:
+        """:meth:`staged` for code that cannot wrap its writes in a ``with`` block: returns the
+        staging folder; :meth:`commit` moves it in. A staging folder never committed is removed
+        when this object is collected (or at exit), so a failed run leaves nothing behind."""
+        self.check(expected)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            self._staging = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=self.folder))
+        except OSError as exc:
+            raise OutputGuardError(f"cannot create the output folder {self.folder}: {exc.strerror or exc}") from None
+        self._cleanup = weakref.finalize(self, shutil.rmtree, self._staging, True)
+        return self._staging
+
+    def commit(self) -> None:
+        """Move what :meth:`begin`'s staging folder holds into the output folder, as a whole."""
+        staging = self._staging
+        try:
+            names = _relative_files(staging)
+            self.check(names)
+            self._commit(staging, names)
+        except OSError as exc:
+            raise OutputGuardError(self._describe(exc, staging)) from None
+        finally:
+            self._cleanup()
+
+    def final(self, path: str | Path) -> Path:
+        """Where a file under :meth:`begin`'s staging folder ends up."""
+        return self.folder / Path(path).relative_to(self._staging)
+
     def _describe(self, exc: OSError, staging: Path) -> str:
         name = exc.filename
         if name is None:
@@ -233,3 +263,16 @@ def verify_outputs(folder: str | Path, command: str, names: Iterable[str]) -> No
         if not same:
             raise OutputGuardError(f"{path} is not the file `{command}` wrote with the rest of {folder} (changed or "
                                    f"missing since); run `{command}` again with --force")
+
+
+def write_owned_file(path: str | Path, data: bytes, command: str, *, force: bool = False,
+                     source: str | Path | None = None) -> Path:
+    """Write one file through an :class:`OutputFolder` of its parent (ownership, whole or nothing).
+
+    Raises:
+        OutputGuardError: a file the command must not replace, a session folder, a full disk.
+    """
+    path = Path(path)
+    with OutputFolder(path.parent, command, force=force, source=source).staged([path.name]) as staging:
+        (staging / path.name).write_bytes(data)
+    return path

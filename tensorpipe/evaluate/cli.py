@@ -29,9 +29,10 @@ from handtraj.tensorpipe.config import ConfigError
 @click.option("--no-plots", is_flag=True, help="Write no plots.")
 @click.option("--lenient", is_flag=True, help="Read malformed ground-truth rows as missing instead of failing.")
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics as JSON instead of the table.")
+@click.option("--force", is_flag=True, help="Replace the files a previous evaluate wrote (never other files).")
 def evaluate(out: Path, truth: Path, hand: str | None, marker: str | None, time_offset: float | None,
              transform: Path | None, scale: bool | None, config_path: Path | None, plots_dir: Path | None,
-             no_plots: bool, lenient: bool, as_json: bool) -> None:
+             no_plots: bool, lenient: bool, as_json: bool, force: bool) -> None:
     from .evaluation import evaluate_output, format_table
 
     if marker is not None and hand is None:
@@ -43,7 +44,7 @@ def evaluate(out: Path, truth: Path, hand: str | None, marker: str | None, time_
         report = evaluate_output(out, truth, hands=[hand] if hand else None, marker=marker, time_offset_s=time_offset,
                                  transform_path=transform, estimate_scale=scale,
                                  plots_dir=False if no_plots else plots_dir, config_path=config_path,
-                                 strict=not lenient)
+                                 strict=not lenient, force=force)
     except (ValueError, KeyError, OSError, ConfigError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
         raise click.ClickException(str(message)) from None

@@ -191,7 +191,8 @@ def evaluate_output(out_dir: str | Path, truth_path: str | Path, *, hands: list[
                     marker: str | None = None, time_offset_s: float | None = None,
                     transform_path: str | Path | None = None, estimate_scale: bool | None = None,
                     plots_dir: str | Path | None | bool = None, config: EvaluateConfig | None = None,
-                    config_path: str | Path | None = None, write: bool = True, strict: bool = True) -> dict:
+                    config_path: str | Path | None = None, write: bool = True, strict: bool = True,
+                    force: bool = False) -> dict:
     """Compare ``OUT/trajectory_<hand>.csv`` with ground truth and write ``OUT/evaluation/``.
 
     Args:
@@ -206,6 +207,8 @@ def evaluate_output(out_dir: str | Path, truth_path: str | Path, *, hands: list[
         config / config_path: settings (default ``configs/evaluate.yaml``).
         write: write metrics.json, table.md, leather CSVs and plots.
         strict: malformed Nexus rows raise (False: read as missing, listed under ``problems``).
+        force: replace the files a previous ``evaluate`` wrote (in ``OUT/evaluation`` and the
+            plots folder); a file evaluate did not write is never replaced (``output_guard``).
 
     Returns:
         The metrics as written to ``metrics.json`` (JSON-serialisable).
@@ -217,13 +220,13 @@ def evaluate_output(out_dir: str | Path, truth_path: str | Path, *, hands: list[
     try:
         return _evaluate_output(out_dir, truth_path, hands=hands, marker=marker, time_offset_s=time_offset_s,
                                 transform_path=transform_path, estimate_scale=estimate_scale, plots_dir=plots_dir,
-                                config=config, config_path=config_path, write=write, strict=strict)
+                                config=config, config_path=config_path, write=write, strict=strict, force=force)
     except np.linalg.LinAlgError as exc:
         raise ValueError(f"{out_dir} against {truth_path}: {exc} (the paired samples are degenerate or not finite)") from None
 
 
 def _evaluate_output(out_dir, truth_path, *, hands, marker, time_offset_s, transform_path, estimate_scale,
-                     plots_dir, config, config_path, write, strict) -> dict:
+                     plots_dir, config, config_path, write, strict, force) -> dict:
     out_dir = Path(out_dir)
     config = config or load_evaluate_config(config_path)
     with_scale = config.estimate_scale if estimate_scale is None else estimate_scale
@@ -279,6 +282,7 @@ def _evaluate_output(out_dir, truth_path, *, hands, marker, time_offset_s, trans
     series: dict[str, HandSeries] = {}
     evaluation_dir = out_dir / "evaluation"
     leather_results: dict[str, Any] = {}
+    leather_files: dict[str, tuple] = {}  # written with the rest, as a whole, at the end
     for hand, track in tracks.items():
         mine = our[hand]
         truth_xyz, ok = _truth_on_our_clock(mine, track, offset)
@@ -320,10 +324,9 @@ def _evaluate_output(out_dir, truth_path, *, hands, marker, time_offset_s, trans
                              "position": config.leather.position,
                              "disagreement_with_hand": disagreement}
             if write:
-                evaluation_dir.mkdir(parents=True, exist_ok=True)
-                path = write_trajectory(evaluation_dir / f"trajectory_leather_{hand}.csv", mine.times, p_cam, R_cam,
-                                        valid_cam)
-                leather_entry["csv"] = str(path)
+                name = f"trajectory_leather_{hand}.csv"
+                leather_files[name] = (mine.times, p_cam, R_cam, valid_cam)
+                leather_entry["csv"] = str(evaluation_dir / name)
             leather_results[hand] = leather_entry
         results[hand] = entry
         series[hand] = hand_series
@@ -347,16 +350,45 @@ def _evaluate_output(out_dir, truth_path, *, hands, marker, time_offset_s, trans
     }
     report = _json_safe(report)
     if write:
-        evaluation_dir.mkdir(parents=True, exist_ok=True)
-        (evaluation_dir / "metrics.json").write_text(json.dumps(report, indent=2), encoding="utf-8")
-        (evaluation_dir / "table.md").write_text(format_table(report), encoding="utf-8")
+        plots_folder = None
         if plots_dir is not False and (plots_dir is not None or config.plots):
-            from .plots import write_plots
-
-            folder = Path(plots_dir) if plots_dir not in (None, True) else evaluation_dir / "plots"
-            report["plots"] = [str(p) for p in write_plots(folder, series, {h: tracks[h] for h in series}, offset)]
-            (evaluation_dir / "metrics.json").write_text(json.dumps(report, indent=2), encoding="utf-8")
+            plots_folder = Path(plots_dir) if plots_dir not in (None, True) else evaluation_dir / "plots"
+        _write_evaluation(evaluation_dir, plots_folder, report, leather_files,
+                          lambda folder: _plots(folder, series, {h: tracks[h] for h in series}, offset),
+                          force, out_dir)
     return report
+
+
+def _plots(folder: Path, series: dict, tracks: dict, offset: float) -> list[Path]:
+    from .plots import write_plots
+
+    return write_plots(folder, series, tracks, offset)
+
+
+def _write_evaluation(evaluation_dir: Path, plots_folder: Path | None, report: dict, leather_files: dict,
+                      plot, force: bool, source: Path) -> None:
+    """metrics.json, table.md, the leather CSVs and the plots, each folder written as a whole.
+
+    Through :class:`~handtraj.tensorpipe.output_guard.OutputFolder`: a file evaluate did not
+    write (a user's ``positions_left.png`` in ``--plots D``) is never replaced, its own files only
+    with ``force``, and a failure (disk full) leaves the folders as they were.
+    """
+    import contextlib
+
+    from handtraj.tensorpipe.output_guard import OutputFolder
+
+    inside = plots_folder is not None and plots_folder.resolve().is_relative_to(evaluation_dir.resolve())
+    guard = OutputFolder(evaluation_dir, "evaluate", force=force, source=source)
+    plots_guard = OutputFolder(plots_folder, "evaluate", force=force, source=source) \
+        if plots_folder is not None and not inside else None
+    with guard.staged() as stage, (plots_guard.staged() if plots_guard else contextlib.nullcontext()) as plots_stage:
+        for name, arrays in leather_files.items():
+            write_trajectory(stage / name, *arrays)
+        if plots_folder is not None:
+            target = stage / plots_folder.resolve().relative_to(evaluation_dir.resolve()) if inside else plots_stage
+            report["plots"] = [str(plots_folder / p.relative_to(target)) for p in plot(target)]
+        (stage / "metrics.json").write_text(json.dumps(report, indent=2), encoding="utf-8")
+        (stage / "table.md").write_text(format_table(report), encoding="utf-8")
 
 
 def _json_safe(value: Any) -> Any:

@@ -69,7 +69,8 @@ def _describe(report) -> list[str]:
 @click.option("--export", "exports", type=click.Choice(EXPORTS), multiple=True, help="Export format (repeatable).")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), help="Where to write (default OUT/robot).")
 @click.option("--place/--no-place", default=None, help="Search a translation of the demonstration that makes it feasible.")
-def robot(out: Path, arm: str, config_path, base_file, tcp_file, exports, out_dir, place) -> None:
+@click.option("--force", is_flag=True, help="Replace the files a previous robot run wrote (never other files).")
+def robot(out: Path, arm: str, config_path, base_file, tcp_file, exports, out_dir, place, force: bool = False) -> None:
     from .feasibility import FeasibilityError, check_feasibility
 
     try:
@@ -88,10 +89,14 @@ def robot(out: Path, arm: str, config_path, base_file, tcp_file, exports, out_di
     except ImportError as exc:
         raise click.ClickException(str(exc)) from None
     out_dir = out_dir or out / "robot"
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "feasibility.json").write_text(json.dumps(report.to_json(), indent=1), encoding="utf-8")
-        files = export_report(report, trajectories, out_dir, exports) if exports else []
+    from handtraj.tensorpipe.output_guard import OutputFolder, OutputGuardError
+
+    try:  # owned and written as a whole: never into a session, never over a file robot did not write
+        with OutputFolder(out_dir, "robot", force=force, source=out).staged() as stage:
+            (stage / "feasibility.json").write_text(json.dumps(report.to_json(), indent=1), encoding="utf-8")
+            files = [out_dir / f.relative_to(stage) for f in export_report(report, trajectories, stage, exports)] if exports else []
+    except OutputGuardError as exc:
+        raise click.ClickException(str(exc)) from None
     except OSError as exc:
         raise click.ClickException(f"cannot write to {out_dir}: {exc}") from None
     for line in _describe(report):

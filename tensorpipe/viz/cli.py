@@ -8,13 +8,15 @@ from pathlib import Path
 import click
 
 from handtraj.tensorpipe.config import ConfigError
+from handtraj.tensorpipe.output_guard import OutputGuardError
 from handtraj.tensorpipe.viz.config import VizConfig, load_viz_config
 from handtraj.tensorpipe.viz.inputs import VizInputError
 
 OUT_ARGUMENT = click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 CONFIG_OPTION = click.option("--config", "config_path", type=click.Path(dir_okay=False, exists=True, path_type=Path),
                              help="YAML with viz settings laid over configs/viz.yaml.")
-FORCE_OPTION = click.option("--force", is_flag=True, help="Replace an existing file given with --output.")
+FORCE_OPTION = click.option("--force", is_flag=True, help="Replace the files an earlier run of this command wrote "
+                                                           "(a file it did not write is never replaced).")
 
 
 def _config(path: Path | None) -> VizConfig:
@@ -77,8 +79,8 @@ def render(out: Path, output: Path | None, frames: tuple[int, ...], stills_only:
     _check_output(output, force)
     try:
         result = render_video(out, output, still_positions=list(frames) if frames else None, video=not stills_only,
-                              every=every, config=_config(config_path))
-    except VizInputError as exc:
+                              every=every, config=_config(config_path), force=force)
+    except (VizInputError, OutputGuardError) as exc:
         raise click.ClickException(str(exc)) from None
     for problem in result.problems:
         click.echo(f"warning: {problem}", err=True)
@@ -99,8 +101,8 @@ def report(out: Path, output: Path | None, config_path: Path | None, force: bool
 
     _check_output(output, force)
     try:
-        path = write_report(out, output, config=_config(config_path))
-    except VizInputError as exc:
+        path = write_report(out, output, config=_config(config_path), force=force)
+    except (VizInputError, OutputGuardError) as exc:
         raise click.ClickException(str(exc)) from None
     click.echo(f"wrote {path}")
     click.echo(f"open it in a browser:  file://{path.resolve()}")

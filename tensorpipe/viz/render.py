@@ -163,7 +163,7 @@ def _atomic_imwrite(path: Path, image: np.ndarray) -> None:
 
 def render_video(out_dir: str | Path, video_path: str | Path | None = None, *, still_positions: Sequence[int] | None = None,
                  video: bool = True, every: int = 1, config: VizConfig | None = None,
-                 progress: bool = True) -> RenderResult:
+                 progress: bool = True, force: bool = False) -> RenderResult:
     """Write ``OUT/render/overlay.mp4`` (or ``video_path``) and PNG stills ``OUT/render/frame_<position>.png``.
 
     Args:
@@ -181,8 +181,11 @@ def render_video(out_dir: str | Path, video_path: str | Path | None = None, *, s
     run = load_run(out_dir)
     session = run.open_session()
     renderer = OverlayRenderer(run, session, config)
-    render_dir = Path(out_dir) / "render"
-    render_dir.mkdir(parents=True, exist_ok=True)
+    # Owned and written as a whole (output_guard): staged, then moved into OUT/render by commit().
+    from handtraj.tensorpipe.output_guard import OutputFolder
+
+    guards = [OutputFolder(Path(out_dir) / "render", "render", force=force, source=out_dir)]
+    render_dir = guards[0].begin()
     if still_positions is None:
         still_positions = default_still_positions(renderer, config.render.stills)
     still_rows = renderer.rows_for_positions(still_positions)
@@ -197,8 +200,11 @@ def render_video(out_dir: str | Path, video_path: str | Path | None = None, *, s
         result.stills.append(path)
 
     if video:
-        video_path = Path(video_path) if video_path is not None else render_dir / "overlay.mp4"
-        video_path.parent.mkdir(parents=True, exist_ok=True)
+        if video_path is not None:
+            guards.append(OutputFolder(Path(video_path).parent, "render", force=force, source=out_dir))
+            video_path = guards[-1].begin([Path(video_path).name]) / Path(video_path).name
+        else:
+            video_path = render_dir / "overlay.mp4"
         fps = config.render.fps or float(session.nominal_rate_hz) / every
         temporary = video_path.with_name(f".{video_path.stem}.partial{video_path.suffix or '.mp4'}")
         writer = cv2.VideoWriter(str(temporary), cv2.VideoWriter_fourcc(*config.render.fourcc), fps, renderer.video_size)
@@ -216,6 +222,11 @@ def render_video(out_dir: str | Path, video_path: str | Path | None = None, *, s
             writer.release()
         os.replace(temporary, video_path)
         result.video = video_path
+    for guard in guards:
+        guard.commit()
+    result.stills = [guards[0].final(p) for p in result.stills]
+    if result.video is not None:
+        result.video = guards[-1].final(result.video)
     for problem in result.problems:
         log.warning("render: %s", problem)
     return result

@@ -14,7 +14,6 @@ import base64
 import html
 import json
 import logging
-import os
 import shlex
 from datetime import datetime, timezone
 from pathlib import Path
@@ -515,17 +514,19 @@ def build_report_html(run: ProcessedRun, config: VizConfig | None = None, progre
 
 
 def write_report(out_dir: str | Path, path: str | Path | None = None, *, config: VizConfig | None = None,
-                 progress: bool = True) -> Path:
+                 progress: bool = True, force: bool = False) -> Path:
     """Write the report of processing output ``out_dir`` to ``OUT/report.html`` (or ``path``); returns its path.
+
+    ``force`` replaces a report an earlier ``report`` wrote; a file it did not write is never
+    replaced (``output_guard``).
 
     Raises:
         VizInputError: ``out_dir`` is not a readable processing output folder.
+        OutputGuardError: the file must not be replaced, or the disk is full (nothing written).
     """
+    from handtraj.tensorpipe.output_guard import write_owned_file
+
     run = load_run(out_dir)
     page = build_report_html(run, config, progress)
     path = Path(path) if path is not None else Path(out_dir) / "report.html"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.partial")
-    temporary.write_text(page, encoding="utf-8")
-    os.replace(temporary, path)
-    return path
+    return write_owned_file(path, page.encode("utf-8"), "report", force=force, source=out_dir)

@@ -166,6 +166,9 @@ def test_cli_table_json_and_errors(tmp_path):
     assert result.exit_code == 0, result.output
     assert "MSE x" in result.output and "Position RMSE" in result.output
     result = runner.invoke(evaluate, [str(out), "--truth", str(vicon), "--marker", "LFIN", "--json", "--no-plots"])
+    assert result.exit_code == 1 and "metrics.json exists (written by `evaluate`" in result.output  # issue 16
+    result = runner.invoke(evaluate, [str(out), "--truth", str(vicon), "--marker", "LFIN", "--json", "--no-plots",
+                                      "--force"])
     assert result.exit_code == 0, result.output
     assert list(json.loads(result.output)["hands"]) == ["left"]
     result = runner.invoke(evaluate, [str(out), "--truth", str(tmp_path / "missing.csv")])
@@ -245,3 +248,17 @@ def test_empty_truth_file_is_named_empty(tmp_path):
     empty.write_text("\n\n")
     with pytest.raises(ValueError, match=r"truth\.csv: the ground-truth file is empty"):
         load_truth(empty, EvaluateConfig(), ["left", "right"])
+
+
+def test_plots_never_replace_a_users_file(tmp_path):
+    out, vicon = make_case(tmp_path, truth(), hands=("left",))
+    plots = tmp_path / "D"
+    plots.mkdir()
+    (plots / "positions_left.png").write_bytes(b"my figure")
+    result = CliRunner().invoke(evaluate, [str(out), "--truth", str(vicon), "--plots", str(plots), "--force"])
+    assert result.exit_code == 1 and "positions_left.png exists and was not written by tensorpipe" in result.output
+    assert (plots / "positions_left.png").read_bytes() == b"my figure"
+    assert not (out / "evaluation" / "metrics.json").exists()  # nothing half-written either
+    (plots / "positions_left.png").unlink()
+    assert CliRunner().invoke(evaluate, [str(out), "--truth", str(vicon), "--plots", str(plots)]).exit_code == 0
+    assert (plots / "positions_left.png").read_bytes().startswith(b"\x89PNG")

@@ -77,3 +77,24 @@ def test_robot_command_points_to_placement_when_reach_fails(tmp_path):
     assert "hint: right fails on reach or joint ranges; `--place`" in result.output
     near = write_output_folder(tmp_path / "near", {"right": gentle_trajectory(centre=(-0.25, 0.1, 1.2))})
     assert "hint:" not in CliRunner().invoke(cli, ["robot", str(near)]).output
+
+
+def test_robot_never_writes_over_a_users_file_or_into_a_session(tmp_path):
+    out = write_output_folder(tmp_path / "out", {"right": gentle_trajectory(centre=(-0.25, 0.1, 1.2))})
+    mine = tmp_path / "D"
+    mine.mkdir()
+    (mine / "feasibility.json").write_text("my notes")
+    result = CliRunner().invoke(cli, ["robot", str(out), "--out", str(mine), "--force"])
+    assert result.exit_code == 1 and "feasibility.json exists and was not written by tensorpipe" in result.output
+    assert (mine / "feasibility.json").read_text() == "my notes"
+    session = tmp_path / "session"
+    session.mkdir()
+    (session / "session.json").write_text("{}")
+    result = CliRunner().invoke(cli, ["robot", str(out), "--out", str(session)])
+    assert result.exit_code == 1 and "is a recorded session" in result.output
+    assert sorted(p.name for p in session.iterdir()) == ["session.json"]
+    # Its own earlier files: replaced with --force only.
+    assert CliRunner().invoke(cli, ["robot", str(out)]).exit_code == 0
+    again = CliRunner().invoke(cli, ["robot", str(out)])
+    assert again.exit_code == 1 and "--force" in again.output
+    assert CliRunner().invoke(cli, ["robot", str(out), "--force"]).exit_code == 0
