@@ -140,13 +140,14 @@ def _write_atomic(path: Path, data: bytes, fsync: bool = False) -> None:
                 fh.flush()
                 os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except OSError:
+    except OSError as exc:
         # Disk full and friends: leave no half-written temporary file behind (it frees the space, too).
         try:
             tmp.unlink()
         except OSError:
             pass
-        raise
+        # write() errors carry no file name; name the file for the one-line message.
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
 
 
 def write_json_atomic(path: Path, data: Mapping[str, Any], fsync: bool = True) -> None:

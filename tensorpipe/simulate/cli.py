@@ -83,6 +83,9 @@ def simulate(out: Path, config_path: Path | None, **flags) -> None:
         result = simulate_session(out, config, camera=camera)
     except (SessionError, FileExistsError) as exc:
         raise click.ClickException(str(exc)) from None
+    except OSError as exc:  # a full disk: one line naming the file; the session says it did not end cleanly
+        raise click.ClickException(f"{exc.filename or out}: {exc.strerror or exc}; {out} is incomplete "
+                                   "(its manifest says ended_cleanly: false)") from None
     click.echo(f"simulated {config.motion} ({config.hands} moving hand{'s' if config.hands == 2 else ''}), "
                f"{result.frames} of {result.offered} device frames stored, in {result.seconds:.1f} s")
     click.echo(f"session:      {result.session}")

@@ -166,3 +166,49 @@ def test_real_calibration_with_distortion(tmp_path, shared_data):
 
     uv = project(torch.from_numpy(truth["keypoints3d"]), camera).numpy()
     np.testing.assert_allclose(uv, truth["uv"], atol=1e-6)
+
+
+def test_full_disk_during_simulate_is_one_line_naming_the_file(tmp_path, monkeypatch):
+    import builtins
+    import errno
+
+    from click.testing import CliRunner
+
+    from handtraj.tensorpipe import session as session_module
+    from handtraj.tensorpipe.simulate.cli import simulate
+
+    written = []
+
+    class FullDisk:
+        """A file whose write() fails as on a full disk once a few depth frames are stored."""
+
+        def __init__(self, handle):
+            self.handle = handle
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.handle.close()
+
+        def write(self, data):
+            self.handle.write(data[:7])
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def __getattr__(self, name):
+            return getattr(self.handle, name)
+
+    def fake_open(file, mode="r", *args, **kwargs):
+        handle = builtins.open(file, mode, *args, **kwargs)
+        if str(file).endswith(".npy.tmp"):
+            written.append(file)
+            if len(written) > 3:
+                return FullDisk(handle)
+        return handle
+
+    monkeypatch.setattr(session_module, "open", fake_open, raising=False)
+    result = CliRunner().invoke(simulate, ["--out", str(tmp_path / "s"), "--duration", "1"])
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    line = result.output.strip().splitlines()[-1]
+    assert "No space left on device" in line and "000003.npy" in line, line
+    assert not list((tmp_path / "s").rglob("*.tmp"))  # nothing half-written left
