@@ -130,7 +130,11 @@ class PinholeCamera:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"camera calibration {path} does not exist")
-        storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        # OpenCV's parser reports damage as cv2.error (and, from its Python binding, SystemError).
+        try:
+            storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        except (cv2.error, SystemError) as exc:
+            raise ValueError(f"{path}: not a readable OpenCV YAML/XML calibration file ({str(exc).strip()[:200]})") from None
         try:
             if not storage.isOpened():
                 raise ValueError(f"{path}: not a readable OpenCV YAML/XML calibration file")
@@ -139,13 +143,20 @@ class PinholeCamera:
                 raise ValueError(f"{path}: no 3x3 'cameraMatrix' node")
             dist_node = storage.getNode("distortionCoefficients")
             dist = dist_node.mat() if not dist_node.empty() else None
+        except (cv2.error, SystemError) as exc:
+            raise ValueError(f"{path}: damaged calibration matrix ({str(exc).strip()[:200]})") from None
         finally:
             storage.release()
         distortion = tuple(float(d) for d in dist.ravel()) if (dist is not None and use_distortion) else (0.0,) * 5
-        return cls(
-            fx=float(matrix[0, 0]), fy=float(matrix[1, 1]), cx=float(matrix[0, 2]), cy=float(matrix[1, 2]),
-            width=width, height=height, distortion=distortion,
-        )
+        if matrix.dtype.kind not in "fiu":
+            raise ValueError(f"{path}: cameraMatrix must hold numbers, got {matrix.dtype}")
+        try:
+            return cls(
+                fx=float(matrix[0, 0]), fy=float(matrix[1, 1]), cx=float(matrix[0, 2]), cy=float(matrix[1, 2]),
+                width=width, height=height, distortion=distortion,
+            )
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
 
     # ------------------------------------------------------------------ tensors
     @property

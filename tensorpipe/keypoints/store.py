@@ -221,32 +221,60 @@ def _read_store(npz_path: Path) -> KeypointSet:
     json_path = npz_path.with_suffix(".json")
     try:
         with np.load(npz_path, allow_pickle=False) as data:
-            keypoints = np.asarray(data["keypoints"], dtype=np.float32)
-            positions = np.asarray(data["positions"], dtype=np.int64)
-    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise KeypointStoreError(f"{npz_path}: not a readable keypoint store ({exc})") from None
+            raw_keypoints, raw_positions = data["keypoints"], data["positions"]
+            if raw_keypoints.dtype.kind not in "fiu" or raw_positions.dtype.kind not in "iu":
+                raise ValueError(f"keypoints must be numbers and positions integers, got {raw_keypoints.dtype} "
+                                 f"and {raw_positions.dtype}")
+            keypoints = np.asarray(raw_keypoints, dtype=np.float32)
+            positions = np.asarray(raw_positions, dtype=np.int64)
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, MemoryError, OverflowError,
+            NotImplementedError) as exc:  # NotImplementedError: a zip compression numpy cannot read
+        raise KeypointStoreError(f"{npz_path}: not a readable keypoint store ({str(exc)[:200]})") from None
     try:
         _check_shape(keypoints, positions)
+        if positions.size and (positions.min() < 0 or len(np.unique(positions)) != len(positions)):
+            raise ValueError("positions must be unique non-negative session positions")
     except ValueError as exc:
         raise KeypointStoreError(f"{npz_path}: {exc}") from None
-    meta: dict[str, Any] = {}
+    meta: Any = {}
     if json_path.is_file():
         try:
             meta = json.loads(json_path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise KeypointStoreError(f"{json_path}: not readable JSON ({exc})") from None
+        except (OSError, ValueError, RecursionError) as exc:
+            raise KeypointStoreError(f"{json_path}: not readable JSON ({str(exc)[:200]})") from None
     else:
         log.warning("%s has no %s beside it; backend and settings unknown", npz_path, json_path.name)
-    reasons = {int(k): list(v) for k, v in meta.get("reasons", {}).items()}
+    try:
+        reasons, settings, counts, backend = _parse_meta(meta, npz_path.stem)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise KeypointStoreError(f"{json_path}: {exc}") from None
     return KeypointSet(
         positions=positions,
         keypoints=torch.from_numpy(keypoints),
-        backend=str(meta.get("backend", npz_path.stem)),
-        settings=dict(meta.get("settings", {})),
+        backend=backend,
+        settings=settings,
         reasons=reasons,
-        counts=dict(meta.get("counts", {})),
+        counts=counts,
         source=npz_path,
     )
+
+
+def _parse_meta(meta: Any, default_backend: str) -> tuple[dict[int, list[str]], dict, dict, str]:
+    """The store's JSON: reasons (position -> texts), settings, counts, backend; refuses other types."""
+    if not isinstance(meta, dict):
+        raise ValueError("the store's metadata must be a JSON object")
+    raw_reasons, settings, counts = meta.get("reasons", {}), meta.get("settings", {}), meta.get("counts", {})
+    backend = meta.get("backend", default_backend)
+    if not isinstance(raw_reasons, dict) or not all(isinstance(v, list) for v in raw_reasons.values()):
+        raise ValueError("reasons must map frame positions to lists of texts")
+    if not all(k.isdigit() and len(k) < 19 for k in raw_reasons):
+        raise ValueError("reasons must be keyed by non-negative frame positions")
+    if not isinstance(settings, dict) or not isinstance(counts, dict):
+        raise ValueError("settings and counts must be JSON objects")
+    if not isinstance(backend, str):
+        raise ValueError(f"backend must be text, got {backend!r}")
+    reasons = {int(k): [str(text) for text in v] for k, v in raw_reasons.items()}
+    return reasons, dict(settings), dict(counts), backend
 
 
 def list_stores(session_dir: str | Path) -> list[Path]:
