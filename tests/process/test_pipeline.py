@@ -49,7 +49,9 @@ def truth_trajectory(scene, t_query) -> Truth:
 
 def test_end_to_end_files_and_accuracy(processed, scene):
     out = processed.out_dir
-    assert sorted(p.name for p in out.iterdir()) == ["keypoints3d.npz", "metadata.json", "trajectory_left.csv", "trajectory_right.csv"]
+    # the four outputs and the output_guard manifest of what process wrote (nothing half-written left)
+    assert sorted(p.name for p in out.iterdir()) == [".tensorpipe-outputs.json", "keypoints3d.npz", "metadata.json",
+                                                     "trajectory_left.csv", "trajectory_right.csv"]
     result = outputs.read_process_output(out)
     assert result.frame == "camera"
     meta = result.metadata
@@ -78,9 +80,11 @@ def test_end_to_end_files_and_accuracy(processed, scene):
 
 
 def test_rerun_into_previous_output_and_refuse_foreign_folder(session_dir, processed, tmp_path):
-    run_process(session_dir, processed.out_dir, lifting="naive")  # a previous output may be replaced
+    with pytest.raises(outputs.OutputError, match="--force"):  # a previous output: replaced on request only
+        run_process(session_dir, processed.out_dir, lifting="naive")
+    run_process(session_dir, processed.out_dir, lifting="naive", force=True)
     assert outputs.read_metadata(processed.out_dir)["lifting"] == "naive"
-    run_process(session_dir, processed.out_dir)  # put the default back for other tests
+    run_process(session_dir, processed.out_dir, force=True)  # put the default back for other tests
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "thesis.pdf").write_text("not ours")
