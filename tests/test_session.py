@@ -428,8 +428,13 @@ def test_damaged_npy_header_costs_one_frame(tmp_path):
     npy = path / "frames/000000/000001.npy"
     data = npy.read_bytes()
     header_end = data.index(b"\n") + 1
-    # An unterminated string in the header dict: numpy's parser raises tokenize.TokenError.
-    npy.write_bytes(data[:10] + b"{'descr': '<u2, 'fortran_order': False, 'shape': (48, 64), }".ljust(header_end - 11) + b"\n" + data[header_end:])
+    # An unclosed bracket in the header dict: numpy's header parser raises tokenize.TokenError.
+    header = b"{'descr': '<u2', 'fortran_order': False, 'shape': (48, 64"
+    npy.write_bytes(data[:10] + header.ljust(header_end - 11) + b"\n" + data[header_end:])
+    import tokenize
+
+    with pytest.raises(tokenize.TokenError):  # what numpy itself raises: the class this guards against
+        np.load(npy, mmap_mode="r")
     session = Session.open(path)
     with pytest.raises(FrameError, match="not a readable .npy"):
         session.depth(1)
