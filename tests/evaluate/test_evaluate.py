@@ -262,3 +262,15 @@ def test_plots_never_replace_a_users_file(tmp_path):
     (plots / "positions_left.png").unlink()
     assert CliRunner().invoke(evaluate, [str(out), "--truth", str(vicon), "--plots", str(plots)]).exit_code == 0
     assert (plots / "positions_left.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_svd_failure_names_the_files(tmp_path, monkeypatch):
+    out, vicon = make_case(tmp_path, truth(), hands=("left",))
+
+    def no_convergence(*args, **kwargs):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(np.linalg, "svd", no_convergence)
+    result = CliRunner().invoke(evaluate, [str(out), "--truth", str(vicon), "--no-plots"])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "SVD did not converge" in result.output and str(vicon) in result.output and str(out) in result.output
