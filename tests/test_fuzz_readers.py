@@ -4,7 +4,7 @@ A reader's documented error (the one its CLI turns into a one-line message) is t
 allowed; anything else (TypeError, OverflowError, RecursionError, csv.Error, tokenize.TokenError,
 cv2.error, ...) is a bug that would end a run with a traceback.
 
-The normal suite runs ``HANDTRAJ_FUZZ_EXAMPLES`` (default 50) examples per reader (a quarter
+The normal suite runs ``HANDTRAJ_FUZZ_EXAMPLES`` (default 100) examples per reader (a quarter
 for the config YAML, whose reader parses the bundled defaults each time);
 ``scripts/fuzz_readers.sh`` runs the large campaign (e.g. 100,000 per reader).
 """
@@ -35,7 +35,7 @@ from handtraj.tensorpipe.session import (  # noqa: E402
     FrameError, Session, SessionError, SessionWriter, encode_npy,
 )
 
-EXAMPLES = int(os.environ.get("HANDTRAJ_FUZZ_EXAMPLES", "50"))
+EXAMPLES = int(os.environ.get("HANDTRAJ_FUZZ_EXAMPLES", "100"))
 _HEALTH = [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.function_scoped_fixture]
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=None, suppress_health_check=_HEALTH)
 #: the config reader parses the bundled defaults on every call (~0.1 s): a quarter of the examples
