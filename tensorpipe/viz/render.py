@@ -200,11 +200,11 @@ def render_video(out_dir: str | Path, video_path: str | Path | None = None, *, s
         result.stills.append(path)
 
     if video:
-        if video_path is not None:
+        if video_path is None or Path(video_path).parent.resolve() == guards[0].folder.resolve():
+            video_path = render_dir / (Path(video_path).name if video_path is not None else "overlay.mp4")
+        else:
             guards.append(OutputFolder(Path(video_path).parent, "render", force=force, source=out_dir))
             video_path = guards[-1].begin([Path(video_path).name]) / Path(video_path).name
-        else:
-            video_path = render_dir / "overlay.mp4"
         fps = config.render.fps or float(session.nominal_rate_hz) / every
         temporary = video_path.with_name(f".{video_path.stem}.partial{video_path.suffix or '.mp4'}")
         writer = cv2.VideoWriter(str(temporary), cv2.VideoWriter_fourcc(*config.render.fourcc), fps, renderer.video_size)
