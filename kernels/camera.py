@@ -27,6 +27,30 @@ from torch import Tensor
 THESIS_KINECT_V2 = dict(fx=364.26, fy=364.26, cx=255.89, cy=201.82, width=512, height=424)
 
 
+def _read_opencv_matrix(storage: Any, name: str, path: Path):
+    """An ``!!opencv-matrix`` node as a float64 array, or None when absent.
+
+    Read element by element after checking ``rows``, ``cols`` and the length of ``data``:
+    OpenCV's own ``FileNode.mat()`` corrupts its heap (and aborts the process) on a node whose
+    ``cols`` is missing, so it never sees an unchecked node.
+    """
+    import numpy as np
+
+    node = storage.getNode(name)
+    if node.empty():
+        return None
+    rows, cols, data = node.getNode("rows"), node.getNode("cols"), node.getNode("data")
+    if not (node.isMap() and rows.isInt() and cols.isInt() and data.isSeq()):
+        raise ValueError(f"{path}: {name} is not an OpenCV matrix (rows, cols, data)")
+    shape = (int(rows.real()), int(cols.real()))
+    if not (0 < shape[0] <= 16 and 0 < shape[1] <= 16 and data.size() == shape[0] * shape[1]):
+        raise ValueError(f"{path}: {name} is {shape[0]}x{shape[1]} but holds {data.size()} values")
+    values = [data.at(i) for i in range(data.size())]
+    if not all(v.isReal() or v.isInt() for v in values):
+        raise ValueError(f"{path}: {name} holds values that are not numbers")
+    return np.array([v.real() for v in values], dtype=np.float64).reshape(shape)
+
+
 #: the largest image side a camera may declare, in pixels
 MAX_IMAGE_SIDE = 65536
 
@@ -138,11 +162,10 @@ class PinholeCamera:
         try:
             if not storage.isOpened():
                 raise ValueError(f"{path}: not a readable OpenCV YAML/XML calibration file")
-            matrix = storage.getNode("cameraMatrix").mat()
+            matrix = _read_opencv_matrix(storage, "cameraMatrix", path)
             if matrix is None or matrix.shape != (3, 3):
                 raise ValueError(f"{path}: no 3x3 'cameraMatrix' node")
-            dist_node = storage.getNode("distortionCoefficients")
-            dist = dist_node.mat() if not dist_node.empty() else None
+            dist = _read_opencv_matrix(storage, "distortionCoefficients", path)
         except (cv2.error, SystemError) as exc:
             raise ValueError(f"{path}: damaged calibration matrix ({str(exc).strip()[:200]})") from None
         finally:

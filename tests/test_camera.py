@@ -173,3 +173,12 @@ def test_thesis_pixel_to_meter_row_flip():
     assert abs(slope_bottom - 0.2443) < 1e-3 and abs(slope_top - 0.2975) < 1e-3
     # at the thesis' working distance, 1 m: 24-30 cm of height error, 49-60 cm at 2 m
     assert 0.24 < slope_bottom * 1.0 < 0.25 and 0.59 < slope_top * 2.0 < 0.60
+
+
+def test_calibration_yaml_without_cols_is_refused_not_a_crash(tmp_path):
+    # OpenCV's FileNode.mat() corrupts its heap on this node (found by tests/test_fuzz_readers.py).
+    path = tmp_path / "calib_ir.yaml"
+    path.write_text("%YAML:1.0\n---\ncameraMatrix: !!opencv-matrix\n   rows: 3\n   cx: 3\n   dt: d\n"
+                    "   data: [ 364.26, 0., 255.89, 0., 364.26, 201.82, 0., 0., 1. ]\n")
+    with pytest.raises(ValueError, match="cameraMatrix is not an OpenCV matrix"):
+        PinholeCamera.from_opencv_yaml(path)
