@@ -56,8 +56,13 @@ MAX_IMAGE_SIDE = 65536
 
 
 def _is_real(value: Any) -> bool:
-    """A real number (Python or NumPy), not a boolean."""
-    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+    """A finite real number (Python or NumPy), not a boolean; a 400-digit integer is not one."""
+    if not isinstance(value, numbers.Real) or isinstance(value, (bool, np.bool_)):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
 
 
 @dataclass(frozen=True)
