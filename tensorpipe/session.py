@@ -544,7 +544,7 @@ def _check_manifest_types(path: Path, manifest: dict) -> None:
     if per_folder is not None and not (type(per_folder) is int and per_folder >= 1):
         refuse("frames_per_folder", "a positive integer")
     streams = manifest.get("streams")
-    if streams is not None and not (isinstance(streams, list) and all(s in STREAM_SUFFIXES for s in streams)):
+    if streams is not None and not (isinstance(streams, list) and all(isinstance(s, str) and s in STREAM_SUFFIXES for s in streams)):
         refuse("streams", f"a list of names from {sorted(STREAM_SUFFIXES)}")
 
 
