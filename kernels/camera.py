@@ -12,10 +12,12 @@ reads the file formats cameras come with.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+import numpy as np
 import torch
 from kornia.geometry.calibration import distort_points, undistort_points
 from kornia.geometry.camera import project_points, unproject_points
@@ -23,6 +25,44 @@ from torch import Tensor
 
 #: Thesis (section 4.3) Kinect v2 depth intrinsics: f = 364.26 px, principal point (255.89, 201.82).
 THESIS_KINECT_V2 = dict(fx=364.26, fy=364.26, cx=255.89, cy=201.82, width=512, height=424)
+
+
+def _read_opencv_matrix(storage: Any, name: str, path: Path):
+    """An ``!!opencv-matrix`` node as a float64 array, or None when absent.
+
+    Read element by element after checking ``rows``, ``cols`` and the length of ``data``:
+    OpenCV's own ``FileNode.mat()`` corrupts its heap (and aborts the process) on a node whose
+    ``cols`` is missing, so it never sees an unchecked node.
+    """
+    import numpy as np
+
+    node = storage.getNode(name)
+    if node.empty():
+        return None
+    rows, cols, data = node.getNode("rows"), node.getNode("cols"), node.getNode("data")
+    if not (node.isMap() and rows.isInt() and cols.isInt() and data.isSeq()):
+        raise ValueError(f"{path}: {name} is not an OpenCV matrix (rows, cols, data)")
+    shape = (int(rows.real()), int(cols.real()))
+    if not (0 < shape[0] <= 16 and 0 < shape[1] <= 16 and data.size() == shape[0] * shape[1]):
+        raise ValueError(f"{path}: {name} is {shape[0]}x{shape[1]} but holds {data.size()} values")
+    values = [data.at(i) for i in range(data.size())]
+    if not all(v.isReal() or v.isInt() for v in values):
+        raise ValueError(f"{path}: {name} holds values that are not numbers")
+    return np.array([v.real() for v in values], dtype=np.float64).reshape(shape)
+
+
+#: the largest image side a camera may declare, in pixels
+MAX_IMAGE_SIDE = 65536
+
+
+def _is_real(value: Any) -> bool:
+    """A finite real number (Python or NumPy), not a boolean; a 400-digit integer is not one."""
+    if not isinstance(value, numbers.Real) or isinstance(value, (bool, np.bool_)):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
 
 
 @dataclass(frozen=True)
@@ -46,23 +86,36 @@ class PinholeCamera:
     distortion: tuple[float, ...] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0))
 
     def __post_init__(self) -> None:
+        # Values come from manifests and YAML files: a boolean or a string of digits is refused, not
+        # coerced, and each value must be a plausible camera's (a focal length of 1e9 px would give
+        # positions of 1e8 m without any error downstream).
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if not (_is_real(value) and float(value).is_integer() and 1 <= value <= MAX_IMAGE_SIDE):
+                raise ValueError(f"camera {name} must be a whole number of pixels in [1, {MAX_IMAGE_SIDE}], got {value!r}")
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        side = max(self.width, self.height)
         for name in ("fx", "fy"):
             value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"camera {name} must be a positive number of pixels, got {value!r}")
-        for name in ("cx", "cy"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"camera {name} must be finite, got {getattr(self, name)!r}")
-        if int(self.width) <= 0 or int(self.height) <= 0:
-            raise ValueError(f"camera size must be positive, got {self.width}x{self.height}")
+            # 0.01..1000 image sides: fields of view from about 179 degrees down to 0.06 degrees.
+            if not (_is_real(value) and math.isfinite(value) and 0.01 * side <= value <= 1000.0 * side):
+                raise ValueError(f"camera {name} must be a number of pixels in [{0.01 * side:g}, {1000.0 * side:g}] "
+                                 f"for a {self.width}x{self.height} image, got {value!r}")
+        for name, size in (("cx", self.width), ("cy", self.height)):
+            value = getattr(self, name)
+            if not (_is_real(value) and math.isfinite(value) and -size <= value <= 2 * size):
+                raise ValueError(f"camera {name} must be a number of pixels in [{-size}, {2 * size}], got {value!r}")
+        for name in ("fx", "fy", "cx", "cy"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        if isinstance(self.distortion, (str, bytes)) or not all(_is_real(d) for d in self.distortion):
+            raise ValueError(f"distortion must be a list of numbers, got {self.distortion!r}")
         distortion = tuple(float(d) for d in self.distortion)
         if len(distortion) not in (4, 5, 8, 12, 14) or not all(math.isfinite(d) for d in distortion):
             raise ValueError(
                 f"distortion must be 4, 5, 8, 12 or 14 finite OpenCV coefficients, got {self.distortion!r}"
             )
         object.__setattr__(self, "distortion", distortion)
-        object.__setattr__(self, "width", int(self.width))
-        object.__setattr__(self, "height", int(self.height))
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -82,6 +135,8 @@ class PinholeCamera:
             raise ValueError(f"camera is missing {sorted(missing)}")
         kwargs = {k: data[k] for k in known if k in data and data[k] is not None}
         if "distortion" in kwargs:
+            if not isinstance(kwargs["distortion"], (list, tuple)):
+                raise ValueError(f"camera distortion must be a list of numbers, got {kwargs['distortion']!r}")
             kwargs["distortion"] = tuple(kwargs["distortion"])
         return cls(**kwargs)
 
@@ -104,22 +159,32 @@ class PinholeCamera:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"camera calibration {path} does not exist")
-        storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        # OpenCV's parser reports damage as cv2.error (and, from its Python binding, SystemError).
+        try:
+            storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        except (cv2.error, SystemError) as exc:
+            raise ValueError(f"{path}: not a readable OpenCV YAML/XML calibration file ({str(exc).strip()[:200]})") from None
         try:
             if not storage.isOpened():
                 raise ValueError(f"{path}: not a readable OpenCV YAML/XML calibration file")
-            matrix = storage.getNode("cameraMatrix").mat()
+            matrix = _read_opencv_matrix(storage, "cameraMatrix", path)
             if matrix is None or matrix.shape != (3, 3):
                 raise ValueError(f"{path}: no 3x3 'cameraMatrix' node")
-            dist_node = storage.getNode("distortionCoefficients")
-            dist = dist_node.mat() if not dist_node.empty() else None
+            dist = _read_opencv_matrix(storage, "distortionCoefficients", path)
+        except (cv2.error, SystemError) as exc:
+            raise ValueError(f"{path}: damaged calibration matrix ({str(exc).strip()[:200]})") from None
         finally:
             storage.release()
         distortion = tuple(float(d) for d in dist.ravel()) if (dist is not None and use_distortion) else (0.0,) * 5
-        return cls(
-            fx=float(matrix[0, 0]), fy=float(matrix[1, 1]), cx=float(matrix[0, 2]), cy=float(matrix[1, 2]),
-            width=width, height=height, distortion=distortion,
-        )
+        if matrix.dtype.kind not in "fiu":
+            raise ValueError(f"{path}: cameraMatrix must hold numbers, got {matrix.dtype}")
+        try:
+            return cls(
+                fx=float(matrix[0, 0]), fy=float(matrix[1, 1]), cx=float(matrix[0, 2]), cy=float(matrix[1, 2]),
+                width=width, height=height, distortion=distortion,
+            )
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
 
     # ------------------------------------------------------------------ tensors
     @property

@@ -76,8 +76,9 @@ def _describe(report) -> list[str]:
               help="Export a hand whose verdict is NOT feasible too (only its segments that passed, the verdict in each file).")
 @click.option("--joint-names", type=click.Choice(sorted(JOINT_NAMES)), default=None,
               help="Joint names in the exports: joint_a (joint_a1..a7, ROS-Industrial; default) or iiwa_joint (iiwa_joint_1..7).")
+@click.option("--force", is_flag=True, help="Replace the files a previous robot run wrote (never other files).")
 def robot(out: Path, arm: str, config_path, base_file, tcp_file, exports, out_dir, place, allow_infeasible,
-          joint_names) -> None:
+          joint_names, force: bool = False) -> None:
     from .feasibility import FeasibilityError, check_feasibility
 
     overrides = {"arm": {"model": arm}}
@@ -100,10 +101,15 @@ def robot(out: Path, arm: str, config_path, base_file, tcp_file, exports, out_di
     except ImportError as exc:
         raise click.ClickException(str(exc)) from None
     out_dir = out_dir or out / "robot"
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "feasibility.json").write_text(json.dumps(report.to_json(), indent=1), encoding="utf-8")
-        files = export_report(report, trajectories, out_dir, exports, allow_infeasible) if exports else []
+    from handtraj.tensorpipe.output_guard import OutputFolder, OutputGuardError
+
+    try:  # owned and written as a whole: never into a session, never over a file robot did not write
+        with OutputFolder(out_dir, "robot", force=force, source=out).staged() as stage:
+            (stage / "feasibility.json").write_text(json.dumps(report.to_json(), indent=1), encoding="utf-8")
+            files = ([out_dir / f.relative_to(stage) for f in export_report(report, trajectories, stage, exports,
+                                                                           allow_infeasible)] if exports else [])
+    except OutputGuardError as exc:
+        raise click.ClickException(str(exc)) from None
     except OSError as exc:
         raise click.ClickException(f"cannot write to {out_dir}: {exc}") from None
     for line in _describe(report):

@@ -97,6 +97,9 @@ def simulate(out: Path, config_path: Path | None, leap: Path | None, noise: str 
         result = simulate_session(out, config, camera=camera, leap=leap)
     except (SessionError, FileExistsError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
+    except OSError as exc:  # a full disk: one line naming the file; the session says it did not end cleanly
+        raise click.ClickException(f"{exc.filename or out}: {exc.strerror or exc}; {out} is incomplete "
+                                   "(its manifest says ended_cleanly: false)") from None
     what = (f"Leap recording {leap.name}" if leap is not None else
             f"{config.motion} ({config.hands} moving hand{'s' if config.hands == 2 else ''})")
     click.echo(f"simulated {what}, {result.frames} of {result.offered} device frames stored, in {result.seconds:.1f} s")

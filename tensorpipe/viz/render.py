@@ -230,7 +230,7 @@ def video_times(t: np.ndarray, rows: Sequence[int], fps: float | None) -> tuple[
 
 def render_video(out_dir: str | Path, video_path: str | Path | None = None, *, still_positions: Sequence[int] | None = None,
                  video: bool = True, every: int = 1, config: VizConfig | None = None,
-                 progress: bool = True) -> RenderResult:
+                 progress: bool = True, force: bool = False) -> RenderResult:
     """Write ``OUT/render/overlay.mp4`` (or ``video_path``) and PNG stills ``OUT/render/frame_<position>.png``.
 
     Args:
@@ -248,8 +248,11 @@ def render_video(out_dir: str | Path, video_path: str | Path | None = None, *, s
     run = load_run(out_dir)
     session = run.open_session()
     renderer = OverlayRenderer(run, session, config)
-    render_dir = Path(out_dir) / "render"
-    render_dir.mkdir(parents=True, exist_ok=True)
+    # Owned and written as a whole (output_guard): staged, then moved into OUT/render by commit().
+    from handtraj.tensorpipe.output_guard import OutputFolder
+
+    guards = [OutputFolder(Path(out_dir) / "render", "render", force=force, source=out_dir)]
+    render_dir = guards[0].begin()
     if still_positions is None:
         still_positions = default_still_positions(renderer, config.render.stills)
     still_rows = renderer.rows_for_positions(still_positions)
@@ -264,8 +267,11 @@ def render_video(out_dir: str | Path, video_path: str | Path | None = None, *, s
         result.stills.append(path)
 
     if video:
-        video_path = Path(video_path) if video_path is not None else render_dir / "overlay.mp4"
-        video_path.parent.mkdir(parents=True, exist_ok=True)
+        if video_path is None or Path(video_path).parent.resolve() == guards[0].folder.resolve():
+            video_path = render_dir / (Path(video_path).name if video_path is not None else "overlay.mp4")
+        else:
+            guards.append(OutputFolder(Path(video_path).parent, "render", force=force, source=out_dir))
+            video_path = guards[-1].begin([Path(video_path).name]) / Path(video_path).name
         rows = range(0, len(renderer.keypoints), every)
         times, rate = video_times(renderer.keypoints.t, rows, config.render.fps)
         temporary = video_path.with_name(f".{video_path.stem}.partial{video_path.suffix or '.mp4'}")
@@ -289,6 +295,11 @@ def render_video(out_dir: str | Path, video_path: str | Path | None = None, *, s
             writer.release()
         os.replace(temporary, video_path)
         result.video = video_path
+    for guard in guards:
+        guard.commit()
+    result.stills = [guards[0].final(p) for p in result.stills]
+    if result.video is not None:
+        result.video = guards[-1].final(result.video)
     for problem in result.problems:
         log.warning("render: %s", problem)
     return result

@@ -166,6 +166,9 @@ def test_cli_table_json_and_errors(tmp_path):
     assert result.exit_code == 0, result.output
     assert "MSE x" in result.output and "Position RMSE" in result.output
     result = runner.invoke(evaluate, [str(out), "--truth", str(vicon), "--marker", "LFIN", "--json", "--no-plots"])
+    assert result.exit_code == 1 and "metrics.json exists (written by `evaluate`" in result.output  # issue 16
+    result = runner.invoke(evaluate, [str(out), "--truth", str(vicon), "--marker", "LFIN", "--json", "--no-plots",
+                                      "--force"])
     assert result.exit_code == 0, result.output
     assert list(json.loads(result.stdout)["hands"]) == ["left"]
     result = runner.invoke(evaluate, [str(out), "--truth", str(tmp_path / "missing.csv")])
@@ -259,3 +262,37 @@ def test_clock_offset_of_an_unrelated_trajectory_is_flagged_in_one_line(tmp_path
     assert report["clock"]["confidence"] == "ambiguous"
     lines = [w for w in report["warnings"] if w.startswith("clock offset")]
     assert len(lines) == 1 and "ambiguous" in lines[0] and "\n" not in lines[0]
+def test_empty_truth_file_is_named_empty(tmp_path):
+    from handtraj.tensorpipe.evaluate.config import EvaluateConfig
+    from handtraj.tensorpipe.evaluate.truth import load_truth
+
+    empty = tmp_path / "truth.csv"
+    empty.write_text("\n\n")
+    with pytest.raises(ValueError, match=r"truth\.csv: the ground-truth file is empty"):
+        load_truth(empty, EvaluateConfig(), ["left", "right"])
+
+
+def test_plots_never_replace_a_users_file(tmp_path):
+    out, vicon = make_case(tmp_path, truth(), hands=("left",))
+    plots = tmp_path / "D"
+    plots.mkdir()
+    (plots / "positions_left.png").write_bytes(b"my figure")
+    result = CliRunner().invoke(evaluate, [str(out), "--truth", str(vicon), "--plots", str(plots), "--force"])
+    assert result.exit_code == 1 and "positions_left.png exists and was not written by tensorpipe" in result.output
+    assert (plots / "positions_left.png").read_bytes() == b"my figure"
+    assert not (out / "evaluation" / "metrics.json").exists()  # nothing half-written either
+    (plots / "positions_left.png").unlink()
+    assert CliRunner().invoke(evaluate, [str(out), "--truth", str(vicon), "--plots", str(plots)]).exit_code == 0
+    assert (plots / "positions_left.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_svd_failure_names_the_files(tmp_path, monkeypatch):
+    out, vicon = make_case(tmp_path, truth(), hands=("left",))
+
+    def no_convergence(*args, **kwargs):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(np.linalg, "svd", no_convergence)
+    result = CliRunner().invoke(evaluate, [str(out), "--truth", str(vicon), "--no-plots"])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "SVD did not converge" in result.output and str(vicon) in result.output and str(out) in result.output

@@ -85,3 +85,10 @@ def test_evaluate_writes_tum_files_that_evo_ape_reads(tmp_path):
     rmse_m = float(next(line.split()[1] for line in result.stdout.splitlines() if line.strip().startswith("rmse")))
     assert rmse_m * 1000 == pytest.approx(report["hands"]["right"]["position"]["rmse_mm"], rel=0.25)
     assert rmse_m < 0.02
+# ---------------------------------------------------------------------------- issue 16
+@pytest.mark.parametrize("text", ["0 1 2 inf\n", "0 1 2 1_000\n", ";;\n", "0 1 2 -Infinity\n"])
+def test_infinite_and_odd_cells_are_refused(tmp_path, text):
+    path = tmp_path / "t.txt"
+    path.write_text("0.0 0 0 0\n" + text.replace("0 1", "1 1", 1))
+    with pytest.raises(TumFormatError, match=r"t\.txt, line 2"):
+        read_tum(path)
