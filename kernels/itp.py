@@ -26,29 +26,24 @@ Source codes (``LiftResult.source``, ``int8``, also written to ``keypoints3d.npz
 3   ``SOURCE_FUSED``           constrained root chosen because the measured depth agrees with it
 4   ``SOURCE_CLOSEST_POINT``   ``exact``: the ray misses the bone sphere; closest point on the ray
 5   ``SOURCE_NO_ANGLE``        no solution passes the angle test; least-violating one taken
-6   ``SOURCE_WRIST_FROM_PALM`` wrist depth missing or rejected; recovered from the palm MCPs
-7   ``SOURCE_TEMPORAL``        ``exact``: root chosen by temporal continuity (``expected_depth``)
-8   ``SOURCE_BRIDGED``         parent missing: measured depth within reach of the last placed ancestor
-9   ``SOURCE_SURFACE``         the solution lay in front of the measured surface: moved back onto it
-10  ``SOURCE_MISS_MEASURED``   ``exact``: the ray misses the bone sphere, but the joint's own measured
-                               depth is within reach of the parent (bone + slack): moved towards it
-11  ``SOURCE_REJECTED``        ``exact``, ``max_miss_m``: no point (``valid`` False); the ray missed
-                               the bone sphere by more than that and no measurement supported it
-12  ``SOURCE_INSIDE``          ``exact``, ``inside_weight``: the measured depth lies between the two
-                               roots (agreeing with neither): the root moved towards it
+6   ``SOURCE_WRIST_FROM_PALM`` wrist depth missing; recovered from the palm MCPs
 ==  =========================  ==============================================================
 
-Fallback rules (the thesis has none):
+Codes 7-12 are no longer produced (they belonged to rules the hand-model fit,
+``kernels.handfit``, replaced); the numbers are kept so that files written with them still read
+the same.
+
+Fallback rules (the thesis has none), all reproduced loop by loop by ``tests/itp_reference.py``:
 
 - A keypoint with confidence below ``min_confidence`` or a non-finite pixel is missing (NaN,
   ``valid`` False, source 0). Its descendants along the chain are missing too: a joint is only
-  ever placed relative to a placed parent, never from a guess (``bridge_gaps`` below relaxes this
-  to "a placed ancestor").
+  ever placed relative to a placed parent, never from a guess.
 - Wrist: its measured depth when valid; else it is recovered from the measured finger MCPs
   5, 9, 13, 17 (the palm is nearly rigid): on the wrist's ray, at ``bone_lengths[j]`` from each
   measured MCP ``j``; of the two roots per MCP the depth agreed on (within ``depth_agreement_m``)
   by the most MCPs, at least two, is taken (ties: the tighter agreement; the mean of the agreeing
-  roots), flagged 6; else the whole hand is missing. A low-confidence wrist makes the whole hand missing (its pixel is not trusted).
+  roots), flagged 6; else the whole hand is missing. A low-confidence wrist makes the whole hand
+  missing (its pixel is not trusted).
 - ``exact`` root choice, per joint, in this order:
   1. roots behind the camera (z <= 0) are discarded;
   2. roots failing the angle test are discarded (wrist->first links have no test);
@@ -66,53 +61,10 @@ Fallback rules (the thesis has none):
   ``depth_agreement_m`` of a valid measured depth wins (the closest to it): 3; candidates more
   than ``depth_agreement_m`` in front of a valid measured depth are discarded while others
   remain. No candidate passes the angle test: the best bone length among all candidates: 5.
+  With exact inputs every swept joint lies within half a step of its true depth on its ray
+  (``tests/test_itp.py`` checks it per joint against the truth).
 - ``fuse_measured=False`` drops every use of finger depths (steps 3-4 above, the evidence rules of
   the sweep): the thesis exactly, where only the wrist's depth is measured.
-
-Further evidence, each off by default here (``lift_hands`` with only the defaults is the rule set
-above, which ``tests/itp_reference.py`` reproduces loop by loop) and switched on for ``exact`` by
-the processing pipeline (``itp`` settings, ``tensorpipe.hand.lift_from_config``):
-
-- ``wrist_palm_tolerance_m``: a measured wrist that is further in depth from a majority of the
-  measured MCPs than their bone length plus the tolerance cannot be the wrist (the triangle
-  inequality; typically the wall or the other hand seen past it); unless ``wrist_prior_depth``
-  (its depth in the neighbouring frames) says it did not move, it is rejected and recovered from
-  the palm (6), else the hand is missing.
-- ``expected_depth`` (the second, temporal pass): where both roots remain admissible after rules
-  1-4 and no measured depth agrees with either, the root nearer the expected depth wins (7).
-- ``surface_bound``: a joint solved more than ``depth_agreement_m`` in front of its measured depth
-  would have been seen there: when the measured depth is within the bone's reach of the parent,
-  the joint is moved onto it (9) and the chain goes on from there. (A measurement out of reach is
-  the background through a missed pixel and is ignored.)
-- ``bridge_gaps``: a joint whose parent is missing is placed from the last placed ancestor of
-  its finger: it lies on its ray within the summed bone lengths of that ancestor plus
-  ``surface_slack_m`` (the ancestor's own chain error), and its measured depth, when inside that
-  reach (allowing ``depth_agreement_m`` in front), decides (8).
-  Without a usable measured depth it stays missing: no joint is guessed.
-- ``miss_measured_weight``: where the ray misses the sphere of radius ``l`` around the parent
-  (rule 6), the closest point on the ray is a guess from a parent that is itself off (the ray can
-  only miss because the parent or the 2D keypoint is wrong, or the bone lies across the ray and
-  pixel noise makes it look longer than ``l``); its depth error is then up to a bone length. The
-  joint's own measured depth (its surface corrected to the centre) is independent of that chain
-  error: when it is within ``l`` plus ``surface_slack_m`` of the parent in 3D (consistent with
-  the chain; further away it is the background seen past the finger) the joint moves that
-  fraction of the way from the closest point to it (10), like a fused root (the pipeline uses
-  ``fusion_weight``: the same two independent estimates), and the chain goes on from there, so
-  the children are re-anchored on the joint's own surface instead of inheriting the guess.
-- ``inside_weight``: where a constrained root (2 or 7) was chosen although the joint's valid
-  measured depth lies between the two roots (the measured point is inside the sphere of radius
-  ``l`` around the parent), the measurement is either the joint's own surface and the chain has
-  drifted (the parent or the bone length is off, so the bone looks short) or an occluder just in
-  front of the joint (then the truth lies between it and the root); the root moves that fraction
-  of the way to the measured depth (12) and the chain goes on from there. Not on the wrist->first
-  links: their palm-long bones (7-9 cm) put nearly every occluder in front, such as the folded
-  fingers over the knuckles, inside the sphere.
-- ``max_miss_m``: a joint still on the closest point after that (rule 6, source 4: its ray
-  misses the bone sphere and its own measurement is out of reach or missing) whose ray passes
-  further than ``bone + max_miss_m`` from the parent contradicts both its chain and its depth; it
-  gets no point (source 11) and its children are placed from the last placed ancestor
-  (``bridge_gaps``) or stay missing. A smaller miss is what a bone across the ray, a slightly
-  short bone model or pixel noise give, and its closest point is millimetres from the truth.
 
 Conventions: OpenCV camera frame (x right, y down, z forward), metres, radians; bones indexed by
 their child keypoint (``kernels.hand_model.PARENT``).
@@ -135,12 +87,7 @@ SOURCE_FUSED = 3
 SOURCE_CLOSEST_POINT = 4
 SOURCE_NO_ANGLE = 5
 SOURCE_WRIST_FROM_PALM = 6
-SOURCE_TEMPORAL = 7
-SOURCE_BRIDGED = 8
-SOURCE_SURFACE = 9
-SOURCE_MISS_MEASURED = 10
-SOURCE_REJECTED = 11
-SOURCE_INSIDE = 12
+# 7-12 were codes of removed rules: not reused, so older files keep their meaning
 
 SOURCE_NAMES = {
     SOURCE_MISSING: "missing",
@@ -150,12 +97,6 @@ SOURCE_NAMES = {
     SOURCE_CLOSEST_POINT: "closest_point",
     SOURCE_NO_ANGLE: "no_angle_candidate",
     SOURCE_WRIST_FROM_PALM: "wrist_from_palm",
-    SOURCE_TEMPORAL: "temporal",
-    SOURCE_BRIDGED: "bridged",
-    SOURCE_SURFACE: "surface_bound",
-    SOURCE_MISS_MEASURED: "miss_measured",
-    SOURCE_REJECTED: "rejected",
-    SOURCE_INSIDE: "inside",
 }
 
 # The batched chain walk relies on this layout: chain step p of every finger is keypoints 1+p::4.
@@ -227,9 +168,6 @@ class _Step(NamedTuple):
     measured: Tensor
     measured_ok: Tensor
     agreement: float
-    expected: Tensor | None = None  # a prior guess of the joint's depth (temporal continuity)
-    expected_ok: Tensor | None = None
-    pixel_sigma: float = 0.0  # keypoint noise in radians (pixels / focal length)
 
     def widen(self) -> "_Step":
         """The same step with a leading candidate dimension on every tensor (``(1, n, M)``: the
@@ -245,20 +183,6 @@ class _Step(NamedTuple):
     def theta(self, z: Tensor, link_sq: Tensor) -> Tensor:
         """Eq. 4.7 angle at the parent for the joint at depth ``z``: ``A . (z r - P1)`` is linear in z."""
         return _angle_from_dots(self.previous_sq, link_sq, self.previous_ray * z - self.previous_parent)
-
-
-def _agreement_window(step: _Step, z: Tensor, agreement: float, cap: float = 0.05) -> Tensor:
-    """``depth_agreement`` widened by the root's own depth uncertainty from keypoint noise.
-
-    A pixel error ``sigma`` (radians) moves both ends sideways by ``sigma z``; the root's depth
-    moves by that times ``|L_lateral| / |L_along|`` of its link ``L`` (a bone lying across the
-    ray has an ill-defined depth: 1 px puts it centimetres off). The window is
-    ``sqrt(agreement^2 + 2 (sigma z s)^2)``, at most ``cap`` metres. Shapes ``(*, n)``."""
-    along = (z * step.ray_sq - step.ray_parent) / torch.sqrt(step.ray_sq)
-    lateral_sq = torch.clamp(step.link_sq(z) - along * along, min=0)
-    sensitivity = torch.sqrt(lateral_sq) / along.abs().clamp(min=1e-6)
-    spread = step.pixel_sigma * z * sensitivity
-    return torch.sqrt(agreement * agreement + 2 * spread * spread).clamp(max=max(cap, agreement))
 
 
 def _pick(first_ok: Tensor, second_ok: Tensor, first_score: Tensor, second_score: Tensor) -> Tensor:
@@ -288,11 +212,7 @@ def _solve_exact(step: _Step) -> tuple[Tensor, Tensor]:
 
     zm, ok, agreement = step.measured, step.measured_ok, step.agreement
     near_distance, far_distance = (near - zm).abs(), (far - zm).abs()
-    near_window = far_window = agreement
-    if step.pixel_sigma > 0:
-        near_window = _agreement_window(step, near, agreement)
-        far_window = _agreement_window(step, far, agreement)
-    near_agrees, far_agrees = near_feasible & ok & (near_distance <= near_window), far_feasible & ok & (far_distance <= far_window)
+    near_agrees, far_agrees = near_feasible & ok & (near_distance <= agreement), far_feasible & ok & (far_distance <= agreement)
     near_unseen, far_unseen = near_feasible & (~ok | (near >= zm - agreement)), far_feasible & (~ok | (far >= zm - agreement))
     any_unseen = near_unseen | far_unseen
     near_preferred = torch.where(any_unseen, near_unseen, near_feasible)
@@ -301,12 +221,6 @@ def _solve_exact(step: _Step) -> tuple[Tensor, Tensor]:
     any_agrees = near_agrees | far_agrees
     any_feasible = near_feasible | far_feasible
     any_exists = near_ok | far_ok
-    temporal = torch.zeros_like(any_agrees)
-    if step.expected is not None:
-        # two admissible roots and no measured evidence: the one nearer the expected depth
-        temporal = ~any_agrees & near_preferred & far_preferred & step.expected_ok
-        near_tie = torch.where(temporal, (near - step.expected).abs(), near_tie)
-        far_tie = torch.where(temporal, (far - step.expected).abs(), far_tie)
     take_far = torch.where(
         any_agrees,
         _pick(near_agrees, far_agrees, near_distance, far_distance),
@@ -318,7 +232,6 @@ def _solve_exact(step: _Step) -> tuple[Tensor, Tensor]:
     )
     z = torch.where(take_far, far, near)
     source = torch.where(any_agrees, SOURCE_FUSED, torch.where(any_feasible, SOURCE_CONSTRAINED, SOURCE_NO_ANGLE))
-    source = torch.where(temporal, SOURCE_TEMPORAL, source)
     z = torch.where(any_exists, z, b / a)  # no real root: the closest point to the parent on the ray
     source = torch.where(any_exists, source, SOURCE_CLOSEST_POINT)
     return torch.where(z > 0, z, torch.full_like(z, float("nan"))), source
@@ -409,44 +322,6 @@ def _wrist_from_palm(rays, measured_depth, measured, bone_lengths, agreement):
     return z, ok
 
 
-def _bridge(rays: Tensor, anchor: Tensor, reach: Tensor, measured: Tensor, measured_ok: Tensor,
-            agreement: float, slack: float) -> tuple[Tensor, Tensor]:
-    """A joint whose parent is missing, placed from the last placed ancestor ``anchor``.
-
-    The joint lies on its ray within ``reach`` (the summed bone lengths in between, plus
-    ``slack`` for the anchor's own error) of the anchor: the ray segment ``[near, far]`` where
-    ``|z r - anchor| <= reach + slack``. Inside it the
-    measured depth decides (clamped into the segment, allowing ``agreement`` of measurement error
-    in front of it); a depth further in front is an occluder, a depth missing is no evidence:
-    then the joint stays missing (no guess). Shapes ``(3, n, M)`` rays/anchor (component first,
-    the chain walk's keypoint-major layout), ``(n, M)`` the rest; returns ``z (n, M)`` and
-    ``ok (n, M)``."""
-    a = (rays * rays).sum(0)
-    b = (rays * anchor).sum(0)
-    reach = reach + slack  # the anchor carries the chain's error too
-    disc = b * b - a * ((anchor * anchor).sum(0) - reach * reach)
-    sq = torch.sqrt(torch.clamp(disc, min=0))
-    near, far = (b - sq) / a, (b + sq) / a
-    ok = measured_ok & (disc >= 0) & (measured >= near - agreement) & (measured <= far + agreement) & (far > 0)
-    z = torch.minimum(torch.maximum(measured, near), far)
-    return torch.where(ok, z, torch.full_like(z, float("nan"))), ok
-
-
-def _wrist_inconsistent(measured_depth: Tensor, measured: Tensor, bone_lengths: Tensor, tolerance: float) -> Tensor:
-    """True where the measured wrist depth contradicts the measured palm MCPs 5, 9, 13, 17.
-
-    The wrist is ``bone_lengths[j]`` from MCP ``j`` in 3D, so its depth differs from the MCP's by at
-    most that much (triangle inequality). A wrist violating this bound by more than ``tolerance``
-    for a majority (at least two) of the measured MCPs saw something else along its ray: the
-    background, the other hand, a flying pixel. Shapes ``(*, 21)`` in, ``(*,)`` out."""
-    palm = list(PALM_MCP)
-    gap = (measured_depth[..., :1] - measured_depth[..., palm]).abs()
-    usable = measured[..., palm] & measured[..., :1]
-    violated = usable & (gap > bone_lengths[..., palm] + tolerance)
-    count = usable.sum(-1)
-    return (count >= 2) & (2 * violated.sum(-1) > count)
-
-
 def _check_inputs(uv, measured_depth, confidence, bone_lengths, angle_limits):
     if uv.dim() < 2 or uv.shape[-2:] != (NUM_KEYPOINTS, 2):
         raise ValueError(f"uv must have shape (*, 21, 2), got {tuple(uv.shape)}")
@@ -474,18 +349,6 @@ def lift_hands(
     min_confidence: float = 0.1,
     depth_agreement_m: float = 0.015,
     fuse_measured: bool = True,
-    wrist_palm_tolerance_m: float | None = None,
-    expected_depth: Tensor | None = None,
-    bridge_gaps: bool = False,
-    surface_bound: bool = False,
-    wrist_prior_depth: Tensor | None = None,
-    wrist_jump_m: float = 0.06,
-    fusion_weight: float = 0.0,
-    surface_slack_m: float | None = None,
-    pixel_sigma_px: float = 0.0,
-    miss_measured_weight: float = 0.0,
-    max_miss_m: float | None = None,
-    inside_weight: float = 0.0,
 ) -> LiftResult:
     """2D hand keypoints + depth to 3D joints (thesis ITP), for any batch of hands.
 
@@ -506,50 +369,12 @@ def lift_hands(
         depth_agreement_m: a measured depth this close to a root is evidence for that root.
         fuse_measured: use finger joints' measured depths as evidence (False: the thesis, only
             the wrist's depth is used).
-        wrist_palm_tolerance_m: when set, a measured wrist depth further from a majority of the
-            measured palm MCPs than their bone length plus this tolerance is rejected and the
-            wrist recovered from the palm (source 6); None = the wrist's depth is always trusted.
-        fusion_weight: where a root is fused (3), the joint's depth moves this fraction of the way
-            from the root to the measured depth (0: the root, the thesis' bone length exactly;
-            1: the measurement, which is independent of the chain's accumulated error).
-        pixel_sigma_px: ``exact``: keypoint noise in pixels; a measured depth agrees with a root
-            within ``depth_agreement_m`` widened by the root's depth uncertainty from that noise
-            (large for bones across the viewing ray), at most 5 cm. 0 = the fixed window.
-        wrist_prior_depth: ``(*,)`` metres, the wrist's depth in the neighbouring frames (NaN =
-            unknown): a palm-inconsistent wrist within ``wrist_jump_m`` of it is kept (the MCPs
-            were occluded, the wrist was not).
-        expected_depth: ``(*, 21)`` metres, ``exact`` only: a prior guess of every joint's depth
-            (e.g. the neighbouring frames' solutions); where both roots are admissible and no
-            measured depth agrees with either, the root nearer it wins (source 7) instead of the
-            straighter joint. NaN = no guess.
-        bridge_gaps: a joint whose parent is missing is placed from its last placed ancestor when
-            its measured depth lies within reach of it (summed bone lengths): source 8 (False:
-            a missing joint makes its descendants missing).
-        surface_bound: a finger joint solved more than ``depth_agreement_m`` in front of its valid
-            measured depth is moved back onto it (source 9) and the chain continues from there
-            (False: the thesis' chain, unchecked against the first surface). Only measurements
-            within the bone length plus ``surface_slack_m`` (default ``depth_agreement_m``) of the
-            parent count: one further away is the background seen past the hand. The same slack
-            widens the reach of ``bridge_gaps`` and ``miss_measured_weight``.
-        miss_measured_weight: ``exact``: where the ray misses the bone sphere around the parent
-            (source 4) and the joint's valid measured depth lies within the bone length plus
-            ``surface_slack_m`` (default ``depth_agreement_m``) of the parent in 3D, the joint moves
-            this fraction of the way from the closest point to the measured depth (source 10) and
-            its children are placed from there (0: off, the closest point; 1: the measurement).
-        inside_weight: ``exact``: where a constrained root was chosen and the joint's valid measured
-            depth lies between the two roots, the joint moves this fraction of the way from the
-            root to the measurement (source 12), from the first joint on. 0: off.
-        max_miss_m: ``exact``: a joint left on the closest point of its ray (source 4, after
-            ``miss_measured_weight``) whose ray passes further than its bone length plus this from
-            the parent gets no point instead (source 11, ``valid`` False). None: always kept.
 
     Returns:
         :class:`LiftResult` with ``points (*, 21, 3)`` metres, ``valid (*, 21)``, ``source (*, 21)``.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    if not 0 <= miss_measured_weight <= 1:
-        raise ValueError(f"miss_measured_weight must be within 0..1, got {miss_measured_weight}")
     if not uv.is_floating_point():
         raise ValueError(f"uv must be a floating point tensor, got {uv.dtype}")
     dtype, device = uv.dtype, uv.device
@@ -567,11 +392,6 @@ def lift_hands(
     rays = pixel_rays(torch.where(present.unsqueeze(-1), uv, torch.zeros_like(uv)), camera)
     measured_ok = torch.isfinite(measured_depth) & (measured_depth > 0)
     nan = float("nan")
-    if expected_depth is not None:
-        expected_depth = torch.as_tensor(expected_depth, dtype=dtype, device=device)
-        if expected_depth.shape != measured_depth.shape:
-            raise ValueError(f"expected_depth must have shape {tuple(measured_depth.shape)}, got {tuple(expected_depth.shape)}")
-        expected_ok = torch.isfinite(expected_depth) & (expected_depth > 0)
 
     if mode == "naive":
         valid = present & measured_ok
@@ -579,23 +399,11 @@ def lift_hands(
         source = torch.where(valid, SOURCE_MEASURED, SOURCE_MISSING).to(torch.int8)
         return LiftResult(points, valid, source)
 
-    # ---- wrist: measured (and, if asked, consistent with the palm), else from the palm MCPs, else missing
+    # ---- wrist: measured, else from the palm MCPs, else missing
     wrist_measured = present[..., 0] & measured_ok[..., 0]
-    wrist_rejected = torch.zeros_like(wrist_measured)
-    if wrist_palm_tolerance_m is not None:
-        wrist_rejected = wrist_measured & _wrist_inconsistent(
-            measured_depth, present & measured_ok, bone_lengths, wrist_palm_tolerance_m
-        )
-        if wrist_prior_depth is not None:
-            # MCPs all measured on an occluder in front also contradict the wrist: a wrist that
-            # stays where its neighbouring frames put it is kept
-            prior = torch.as_tensor(wrist_prior_depth, dtype=dtype, device=device)
-            steady = torch.isfinite(prior) & ((measured_depth[..., 0] - prior).abs() <= wrist_jump_m)
-            wrist_rejected &= ~steady
-        wrist_measured = wrist_measured & ~wrist_rejected
     wrist_z = torch.where(wrist_measured, measured_depth[..., 0], nan)
     wrist_from_palm = torch.zeros_like(wrist_measured)
-    needs_palm = present[..., 0] & (~measured_ok[..., 0] | wrist_rejected)
+    needs_palm = present[..., 0] & ~measured_ok[..., 0]
     if bool(needs_palm.any()):  # rare: skip the palm solve when every wrist was measured
         palm_depth, palm_ok = _wrist_from_palm(rays, measured_depth, present & measured_ok, bone_lengths, depth_agreement_m)
         wrist_from_palm = needs_palm & palm_ok
@@ -619,8 +427,6 @@ def lift_hands(
     wrist_z_km, wrist_valid_km = wrist_z.reshape(1, hands), wrist_valid.reshape(1, hands)
     present_km, depth_km, depth_ok_km = keypoint_major(present), keypoint_major(measured_depth), keypoint_major(measured_ok)
     lengths_km = keypoint_major(bone_lengths)
-    expected_km = None if expected_depth is None else keypoint_major(expected_depth)
-    expected_ok_km = None if expected_depth is None else keypoint_major(expected_ok)
     # Rays have z = 1, so a joint is its depth times its ray and every dot product the solve needs
     # is a combination of ray dot products: the chain walk carries depths only.
     rx, ry = keypoint_major(rays[..., 0]), keypoint_major(rays[..., 1])
@@ -629,20 +435,11 @@ def lift_hands(
     def ray_dot(i: slice, j: slice) -> Tensor:
         return rx[i] * rx[j] + ry[i] * ry[j] + 1
 
-    def ray_rows(i: slice) -> Tensor:  # (3, n, M) rays of keypoints i, component first
-        return torch.stack((rx[i], ry[i], torch.ones_like(rx[i])))
-
     fingers = len(FINGER_CHAINS)
     parent_z = wrist_z_km.expand(fingers, hands)
     parent_valid = wrist_valid_km.expand(fingers, hands)
     grand_z = None
     steps_z, steps_valid, steps_source = [], [], []
-    if bridge_gaps:  # the last placed joint of every finger and the bone length since it, (3, 5, M) points
-        anchor_point = (ray_rows(slice(0, 1)) * wrist_z_km).expand(3, fingers, hands)
-        anchor_valid = parent_valid
-        anchor_length = torch.zeros_like(parent_z)
-        parent_point, parent_bridged = anchor_point, torch.zeros_like(parent_valid)
-        grand_point = anchor_point
     for position in range(4):  # the only loop: along the finger chains, all fingers at once
         joints = slice(1 + position, NUM_KEYPOINTS, 4)  # keypoints 1+p, 5+p, ..., 17+p
         parents = slice(0, 1) if position == 0 else slice(position, NUM_KEYPOINTS, 4)  # the wrist broadcasts
@@ -666,77 +463,13 @@ def lift_hands(
             previous_sq=previous_sq, previous_ray=previous_ray, previous_parent=previous_parent,
             low=low[joints], high=high[joints],
             measured=zm, measured_ok=zm_ok, agreement=depth_agreement_m,
-            expected=None if expected_km is None else expected_km[joints],
-            expected_ok=None if expected_km is None else expected_ok_km[joints],
-            pixel_sigma=pixel_sigma_px / camera.fx,
         )
-        if bridge_gaps:
-            joint_rays = ray_rows(joints)
-        if bridge_gaps and position > 0:
-            # after a bridge the previous link runs from the anchor to the bridged joint
-            link = parent_point - grand_point
-            bridged_parent = parent_bridged & parent_valid
-            step = step._replace(
-                previous_sq=torch.where(bridged_parent, (link * link).sum(0), step.previous_sq),
-                previous_ray=torch.where(bridged_parent, (link * joint_rays).sum(0), step.previous_ray),
-                previous_parent=torch.where(bridged_parent, (link * parent_point).sum(0), step.previous_parent),
-            )
         z, source = _solve_exact(step) if mode == "exact" else _solve_sweep(step, sweep_step_m)
-        if fusion_weight > 0:
-            # a fused root agrees with an independent measurement: combine the two estimates
-            z = torch.where(source == SOURCE_FUSED, z + fusion_weight * (zm - z), z)
         valid = present_km[joints] & parent_valid & torch.isfinite(z)
-        if inside_weight > 0 and mode == "exact" and position > 0:
-            # the measured point lies inside the bone's sphere, between the two roots and agreeing
-            # with neither: the joint's own surface with the chain drifted (parent or bone off) or
-            # an occluder just in front; meet it that fraction of the way (not on the palm-long
-            # wrist links, whose spheres hold the folded fingers in front of the knuckles)
-            constrained = (source == SOURCE_CONSTRAINED) | (source == SOURCE_TEMPORAL)
-            inside = valid & constrained & zm_ok & (step.link_sq(zm) < length * length)
-            z = torch.where(inside, z + inside_weight * (zm - z), z)
-            source = torch.where(inside, SOURCE_INSIDE, source)
-        slack = depth_agreement_m if surface_slack_m is None else surface_slack_m
-        if miss_measured_weight > 0 and mode == "exact":
-            # the closest point is a guess from a wrong parent or a foreshortened noisy bone; the
-            # joint's own measurement does not carry the chain's error: combine the two when in reach
-            reach = length + slack
-            missed = valid & (source == SOURCE_CLOSEST_POINT) & zm_ok & (step.link_sq(zm) <= reach * reach)
-            z = torch.where(missed, z + miss_measured_weight * (zm - z), z)
-            source = torch.where(missed, SOURCE_MISS_MEASURED, source)
-        rejected = torch.zeros_like(valid)
-        if max_miss_m is not None and mode == "exact":
-            # a ray passing this far beyond the bone's reach: neither the chain nor the joint's own
-            # depth supports the point, no guess (z is the closest point here: |z r - P1| is the miss)
-            reach = length + max_miss_m
-            rejected = valid & (source == SOURCE_CLOSEST_POINT) & (step.link_sq(z) > reach * reach)
-            valid = valid & ~rejected
-        if surface_bound:
-            # the ToF camera sees the first surface: a joint placed in front of its measured depth
-            # would have been seen there, so the chain has drifted and the measurement is the
-            # nearest the joint can be (an occluder would only put the truth further back) ...
-            # ... unless the measurement is out of the bone's reach: the pixel missed the finger
-            reach = length + slack
-            in_front = valid & zm_ok & (z < zm - depth_agreement_m) & (step.link_sq(zm) <= reach * reach)
-            z = torch.where(in_front, zm, z)
-            source = torch.where(in_front, SOURCE_SURFACE, source)
-        if bridge_gaps:
-            reach = anchor_length + length
-            z_bridge, bridged = _bridge(joint_rays, anchor_point, reach, zm, zm_ok, depth_agreement_m, slack)
-            bridged &= present_km[joints] & ~parent_valid & anchor_valid
-            z = torch.where(bridged, z_bridge, z)
-            source = torch.where(bridged, SOURCE_BRIDGED, source)
-            valid = valid | bridged
         z = torch.where(valid, z, nan)
         steps_z.append(z)
         steps_valid.append(valid)
-        steps_source.append(torch.where(valid, source, torch.where(rejected, SOURCE_REJECTED, SOURCE_MISSING)))
-        if bridge_gaps:
-            point = joint_rays * z
-            grand_point = torch.where(bridged, anchor_point, parent_point)
-            parent_point, parent_bridged = point, bridged
-            anchor_point = torch.where(valid, point, anchor_point)
-            anchor_length = torch.where(valid, torch.zeros_like(anchor_length), anchor_length + length)
-            anchor_valid = anchor_valid | valid
+        steps_source.append(torch.where(valid, source, SOURCE_MISSING))
         grand_z, parent_z, parent_valid = parent_z, z, valid
 
     def hands_major(wrist: Tensor, steps: list[Tensor]) -> Tensor:
@@ -866,5 +599,5 @@ __all__ = [
     "estimate_hand_scale",
     "LiftResult", "lift_hands", "estimate_bone_lengths", "joint_angle", "bone_vectors", "SOURCE_NAMES",
     "SOURCE_MISSING", "SOURCE_MEASURED", "SOURCE_CONSTRAINED", "SOURCE_FUSED", "SOURCE_CLOSEST_POINT",
-    "SOURCE_NO_ANGLE", "SOURCE_WRIST_FROM_PALM", "SOURCE_TEMPORAL", "SOURCE_BRIDGED", "SOURCE_SURFACE", "SOURCE_MISS_MEASURED", "SOURCE_REJECTED", "SOURCE_INSIDE", "PALM_MCP", "MODES",
+    "SOURCE_NO_ANGLE", "SOURCE_WRIST_FROM_PALM", "PALM_MCP", "MODES",
 ]
