@@ -195,9 +195,99 @@ def test_naive_fails_on_occluded_joints(dtype, device):
     assert error[:, OCCLUDED].min() > 0.07  # the depth of the occluder, ~8 cm off
 
 
+STEP = 0.005  #: the thesis' sweep spacing (section 4.3.1: "an increment of 5 mm")
+
+
+def half_step_bound(ray, parent, root, length, step=STEP):
+    """How far in depth the thesis' pick can lie from the root ``root`` of ``|z r - P| = l``.
+
+    The grid point nearest the root is within ``step / 2`` of it; the thesis keeps the candidate
+    with the lowest bone-length error, which is that one unless the length ``g(z) = |z r - P|``
+    bends: with ``g'`` and ``g''`` at the root, the better of the two bracketing candidates lies
+    at most ``step / 2 + g'' step^2 / (4 |g'|)`` from it (second order; 10 % and 1 um of slack for
+    the rest). ``g' = r . L / l`` and ``g'' = (|r|^2 - g'^2) / l`` for ``L = z r - P``: a bone
+    along the ray adds nothing, a steep one a few tenths of a millimetre. Shapes ``(N, 3)`` and
+    ``(N,)``; returns ``(N,)`` metres."""
+    link = root[:, None] * ray - parent
+    slope = (ray * link).sum(-1) / length
+    bend = ((ray * ray).sum(-1) - slope * slope) / length
+    return step / 2 + 1.1 * bend * step * step / (4 * slope.abs()) + 1e-6
+
+
+def on_grid_hands(count, seed, free_position):
+    """``occluded_hands`` whose ancestors of chain position ``free_position`` lie exactly on their
+    parent's sweep grid ``z_parent - l + k * STEP``: the bones before that position are scaled
+    (directions unchanged, k the nearest grid index), so the sweep places them with no error and
+    the joints at ``free_position`` are solved from their true parents. A bone nearly along the
+    ray has no grid point within 25 % of a hand's length: it keeps its length and the joints after
+    it are not ``tested``. Returns ``truth (N, 21, 3)``, ``measured (N, 21)`` (the occluder 8 cm
+    in front of DIPs and tips), ``lengths (N, 21)`` and ``tested (N, 21)`` bool."""
+    rng = np.random.default_rng(seed)
+    hands, lengths, tested = [], [], []
+    for _ in range(count):
+        flexion = [[rng.uniform(10, 60), 0.0, 0.0] for _ in range(5)]
+        palm = rotation_matrix([0, 0, 1], rng.uniform(-0.5, 0.5)) @ rotation_matrix([1, 0, 0], rng.uniform(-1.0, -0.6))
+        wrist = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1), rng.uniform(0.7, 1.3)])
+        plain = synthetic_hand(rng, LENGTHS, flexion, wrist=wrist, palm_rotation=palm)
+        scaled, anchored = LENGTHS.copy(), np.zeros(21, dtype=bool)
+        anchored[0] = True  # the measured wrist is the truth
+        for joint in range(1, 21):  # parents come first
+            parent = PARENT[joint]
+            if CHAIN_POSITION[joint] < free_position:
+                along = (plain[joint, 2] - plain[parent, 2]) / LENGTHS[joint]  # the bone's z direction
+                # z_joint - z_parent = l * along = k * STEP - l  ->  l = k * STEP / (1 + along)
+                k = max(round(LENGTHS[joint] * (1 + along) / STEP), 1)
+                length = k * STEP / (1 + along)
+                if abs(math.log(length / LENGTHS[joint])) <= math.log(1.25):
+                    scaled[joint], anchored[joint] = length, anchored[parent]
+            elif CHAIN_POSITION[joint] == free_position:
+                anchored[joint] = anchored[parent]
+        hands.append(synthetic_hand(rng, scaled, flexion, wrist=wrist, palm_rotation=palm))
+        lengths.append(scaled)
+        tested.append(anchored & (np.array(CHAIN_POSITION) == free_position))
+    truth = np.stack(hands)
+    measured = truth[..., 2].copy()
+    measured[:, OCCLUDED] -= 0.08
+    return truth, measured, np.stack(lengths), np.stack(tested)
+
+
+@pytest.mark.parametrize("position", [0, 1, 2, 3], ids=["wrist_link", "pip", "dip", "tip"])
+def test_sweep_places_every_joint_within_half_a_step_of_the_truth(position, dtype, device):
+    """Thesis 4.3.1 / Figure 46: candidate depths 5 mm apart from ``z1 - l`` to ``z1 + l``, the one
+    with the lowest bone-length error that passes the angle test. With exact inputs (true pixels,
+    bones and wrist depth; visible joints measured right, DIPs and tips behind an occluder and
+    decided by the angle test) each joint solved from its true parent lies within half a step of
+    its true depth along its ray (plus the best-length pick's curvature term, ``half_step_bound``).
+    The errors are real: the truth is off the grid, up to the half step."""
+    truth, measured, lengths, tested = on_grid_hands(100, seed=31, free_position=position)
+    tested = torch.as_tensor(tested)
+    assert tested.sum() >= 50  # of the 500 joints at this position (fewer where a bone runs along the ray)
+    points, uv, depth, confidence = as_inputs(truth, measured, dtype, device)
+    limits = angle_limits_tensor(THESIS.hand, dtype=dtype, device=device)
+    bones = torch.as_tensor(lengths, dtype=dtype, device=device)
+    sweep = lift_hands(uv, depth, confidence, CAMERA, bones, limits, mode="sweep", sweep_step_m=STEP,
+                       angle_margin_rad=MARGIN)
+    assert sweep.valid.all()
+    z, z_true = sweep.points[..., 2].double().cpu(), points[..., 2].double().cpu()
+    # the tested joints' parents were placed on their grid points: they are the truth
+    parents = torch.tensor([max(p, 0) for p in PARENT])
+    parent_error = (z - z_true)[:, parents][tested]
+    assert parent_error.abs().max() < (1e-5 if dtype == torch.float32 else 1e-9)
+    truth64 = torch.as_tensor(truth)
+    hand, joint = tested.nonzero(as_tuple=True)
+    parent = parents[joint]
+    ray = truth64[hand, joint] / truth64[hand, joint, 2:3]
+    bound = half_step_bound(ray, truth64[hand, parent], truth64[hand, joint, 2], torch.as_tensor(lengths)[hand, joint])
+    error = (z - z_true)[hand, joint].abs()
+    slack = 2e-5 if dtype == torch.float32 else 0.0
+    assert (error <= bound + slack).all(), float((error - bound).max())
+    assert error.max() > 0.002 and error.mean() > 0.0005  # the truth lies off the grid: the bound is what holds
+
+
 def test_sweep_is_within_half_a_step_of_the_root_from_its_parent():
-    """Each sweep step lands within half a step (in depth) of the exact root from the same parent;
-    the errors of the steps then add up along the chain (next test)."""
+    """In a plain chain each sweep step lands within half a step (``half_step_bound``) of the
+    exact root from the parent the sweep placed; measured against the truth that is the half step
+    plus the parent's own error carried over (the chain's accumulation, next test)."""
     truth, measured = occluded_hands(50, seed=5)
     points, uv, depth, confidence = as_inputs(truth, measured)
     sweep = lift(uv, depth, confidence, "sweep")
@@ -211,9 +301,9 @@ def test_sweep_is_within_half_a_step_of_the_root_from_its_parent():
         roots = torch.stack(((b - sq) / a, (b + sq) / a), -1)
         # the root on the true branch: the one nearer the truth
         true_branch = torch.gather(roots, -1, (roots - points[:, joint, 2:3]).abs().argmin(-1, keepdim=True))[:, 0]
-        # the chosen candidate is one of the two bracketing the root (the nearer one, unless the
-        # length error's slope differs on the two sides) ...
-        assert ((sweep.points[:, joint, 2] - true_branch).abs() < 0.005).all(), joint
+        length = torch.full_like(true_branch, float(LENGTHS[joint]))
+        bound = half_step_bound(ray, parent, true_branch, length)
+        assert ((sweep.points[:, joint, 2] - true_branch).abs() <= bound).all(), joint
         # ... and its bone-length error is within half a step's worth (|d length / dz| <= |ray|)
         residual = (torch.linalg.vector_norm(sweep.points[:, joint] - parent, dim=-1) - float(LENGTHS[joint])).abs()
         assert (residual <= 0.0025 * torch.linalg.vector_norm(ray, dim=-1) + 1e-9).all(), joint
