@@ -29,9 +29,9 @@ Source codes (``LiftResult.source``, ``int8``, also written to ``keypoints3d.npz
 6   ``SOURCE_WRIST_FROM_PALM`` wrist depth missing; recovered from the palm MCPs
 ==  =========================  ==============================================================
 
-Codes 7-12 are no longer produced (they belonged to rules the hand-model fit,
-``kernels.handfit``, replaced); the numbers are kept so that files written with them still read
-the same.
+Codes 7-12 are reserved: never reused, so files that hold them keep their meaning. The pipeline's
+default lifting is the hand-model fit (``kernels.handfit``), which starts from this module's
+``exact`` solve; ``itp`` / ``itp-sweep`` / ``naive`` run it as the thesis describes.
 
 Fallback rules (the thesis has none), all reproduced loop by loop by ``tests/itp_reference.py``:
 
@@ -87,7 +87,7 @@ SOURCE_FUSED = 3
 SOURCE_CLOSEST_POINT = 4
 SOURCE_NO_ANGLE = 5
 SOURCE_WRIST_FROM_PALM = 6
-# 7-12 were codes of removed rules: not reused, so older files keep their meaning
+# 7-12 are reserved (never reused, so files that hold them keep their meaning)
 
 SOURCE_NAMES = {
     SOURCE_MISSING: "missing",

@@ -14,7 +14,6 @@ with the simulator's exact truth (``ground_truth/truth.npz``):
 
     .venv/bin/python scripts/bench_lifting.py                      # all settings, all methods
     .venv/bin/python scripts/bench_lifting.py --settings periodic  # one setting
-    .venv/bin/python scripts/bench_lifting.py --legacy             # the same with the improvements off
     .venv/bin/python scripts/bench_lifting.py --settings --synthetic   # only the exact synthetic scenes
 """
 
@@ -48,14 +47,6 @@ SETTINGS = {
     "leather-0.45": ["--motion", "torsion", "--seed", "7", "--leather-height", "0.45"],
 }
 METHODS = ("naive", "itp-sweep", "itp")
-#: the settings that switch every improvement of the lifting off (the pipeline before them)
-LEGACY = """\
-depth: {surface_offset_mcp_m: 0.009, core_window_px: 0}
-itp: {bone_length_model: per_bone, wrist_palm_tolerance_m: null, gap_fill_max_s: 0.0,
-      temporal_window_frames: 0, bridge_gaps: false, surface_bound: false, fusion_weight: 0.0,
-      keypoint_sigma_px: 0.0, max_miss_m: null, inside_weight: 0.0}
-trajectory: {orientation_outlier_window_s: 0.0}
-"""
 #: exact synthetic scenes of tests/process/synthetic.py: name -> (occluder_row, pixel_noise)
 SYNTHETIC = {"clean": (None, 0.0), "plate": (200, 0.0), "noise-1.5px": (None, 1.5), "plate+noise": (200, 1.5)}
 
@@ -145,15 +136,9 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=15.0)
     parser.add_argument("--work", type=Path, default=Path("/tmp/bench_lifting"))
     parser.add_argument("--config", type=Path, default=None, help="processing YAML laid over the defaults")
-    parser.add_argument("--legacy", action="store_true", help="switch the lifting improvements off (the 'before')")
     parser.add_argument("--synthetic", action="store_true", help="also the exact scenes of tests/process/synthetic.py")
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
-    if args.legacy:
-        if args.config is not None:
-            parser.error("--legacy and --config exclude each other")
-        args.config = args.work / "legacy.yaml"
-        args.config.write_text(LEGACY)
     print(f"# machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
           f"torch {torch.__version__}, python {platform.python_version()}; config: {args.config or 'defaults'}")
     header = ("setting", "method", "vis mean", "vis p95", "occ mean", "occ p95", "lifted", "traj", "pos mm",
