@@ -19,13 +19,7 @@ from handtraj.kernels.itp import (
     SOURCE_FUSED,
     SOURCE_MEASURED,
     SOURCE_MISSING,
-    SOURCE_REJECTED,
-    SOURCE_INSIDE,
-    SOURCE_MISS_MEASURED,
     SOURCE_NO_ANGLE,
-    SOURCE_BRIDGED,
-    SOURCE_SURFACE,
-    SOURCE_TEMPORAL,
     SOURCE_WRIST_FROM_PALM,
     estimate_bone_lengths,
     estimate_hand_scale,
@@ -201,9 +195,99 @@ def test_naive_fails_on_occluded_joints(dtype, device):
     assert error[:, OCCLUDED].min() > 0.07  # the depth of the occluder, ~8 cm off
 
 
+STEP = 0.005  #: the thesis' sweep spacing (section 4.3.1: "an increment of 5 mm")
+
+
+def half_step_bound(ray, parent, root, length, step=STEP):
+    """How far in depth the thesis' pick can lie from the root ``root`` of ``|z r - P| = l``.
+
+    The grid point nearest the root is within ``step / 2`` of it; the thesis keeps the candidate
+    with the lowest bone-length error, which is that one unless the length ``g(z) = |z r - P|``
+    bends: with ``g'`` and ``g''`` at the root, the better of the two bracketing candidates lies
+    at most ``step / 2 + g'' step^2 / (4 |g'|)`` from it (second order; 10 % and 1 um of slack for
+    the rest). ``g' = r . L / l`` and ``g'' = (|r|^2 - g'^2) / l`` for ``L = z r - P``: a bone
+    along the ray adds nothing, a steep one a few tenths of a millimetre. Shapes ``(N, 3)`` and
+    ``(N,)``; returns ``(N,)`` metres."""
+    link = root[:, None] * ray - parent
+    slope = (ray * link).sum(-1) / length
+    bend = ((ray * ray).sum(-1) - slope * slope) / length
+    return step / 2 + 1.1 * bend * step * step / (4 * slope.abs()) + 1e-6
+
+
+def on_grid_hands(count, seed, free_position):
+    """``occluded_hands`` whose ancestors of chain position ``free_position`` lie exactly on their
+    parent's sweep grid ``z_parent - l + k * STEP``: the bones before that position are scaled
+    (directions unchanged, k the nearest grid index), so the sweep places them with no error and
+    the joints at ``free_position`` are solved from their true parents. A bone nearly along the
+    ray has no grid point within 25 % of a hand's length: it keeps its length and the joints after
+    it are not ``tested``. Returns ``truth (N, 21, 3)``, ``measured (N, 21)`` (the occluder 8 cm
+    in front of DIPs and tips), ``lengths (N, 21)`` and ``tested (N, 21)`` bool."""
+    rng = np.random.default_rng(seed)
+    hands, lengths, tested = [], [], []
+    for _ in range(count):
+        flexion = [[rng.uniform(10, 60), 0.0, 0.0] for _ in range(5)]
+        palm = rotation_matrix([0, 0, 1], rng.uniform(-0.5, 0.5)) @ rotation_matrix([1, 0, 0], rng.uniform(-1.0, -0.6))
+        wrist = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1), rng.uniform(0.7, 1.3)])
+        plain = synthetic_hand(rng, LENGTHS, flexion, wrist=wrist, palm_rotation=palm)
+        scaled, anchored = LENGTHS.copy(), np.zeros(21, dtype=bool)
+        anchored[0] = True  # the measured wrist is the truth
+        for joint in range(1, 21):  # parents come first
+            parent = PARENT[joint]
+            if CHAIN_POSITION[joint] < free_position:
+                along = (plain[joint, 2] - plain[parent, 2]) / LENGTHS[joint]  # the bone's z direction
+                # z_joint - z_parent = l * along = k * STEP - l  ->  l = k * STEP / (1 + along)
+                k = max(round(LENGTHS[joint] * (1 + along) / STEP), 1)
+                length = k * STEP / (1 + along)
+                if abs(math.log(length / LENGTHS[joint])) <= math.log(1.25):
+                    scaled[joint], anchored[joint] = length, anchored[parent]
+            elif CHAIN_POSITION[joint] == free_position:
+                anchored[joint] = anchored[parent]
+        hands.append(synthetic_hand(rng, scaled, flexion, wrist=wrist, palm_rotation=palm))
+        lengths.append(scaled)
+        tested.append(anchored & (np.array(CHAIN_POSITION) == free_position))
+    truth = np.stack(hands)
+    measured = truth[..., 2].copy()
+    measured[:, OCCLUDED] -= 0.08
+    return truth, measured, np.stack(lengths), np.stack(tested)
+
+
+@pytest.mark.parametrize("position", [0, 1, 2, 3], ids=["wrist_link", "pip", "dip", "tip"])
+def test_sweep_places_every_joint_within_half_a_step_of_the_truth(position, dtype, device):
+    """Thesis 4.3.1 / Figure 46: candidate depths 5 mm apart from ``z1 - l`` to ``z1 + l``, the one
+    with the lowest bone-length error that passes the angle test. With exact inputs (true pixels,
+    bones and wrist depth; visible joints measured right, DIPs and tips behind an occluder and
+    decided by the angle test) each joint solved from its true parent lies within half a step of
+    its true depth along its ray (plus the best-length pick's curvature term, ``half_step_bound``).
+    The errors are real: the truth is off the grid, up to the half step."""
+    truth, measured, lengths, tested = on_grid_hands(100, seed=31, free_position=position)
+    tested = torch.as_tensor(tested)
+    assert tested.sum() >= 50  # of the 500 joints at this position (fewer where a bone runs along the ray)
+    points, uv, depth, confidence = as_inputs(truth, measured, dtype, device)
+    limits = angle_limits_tensor(THESIS.hand, dtype=dtype, device=device)
+    bones = torch.as_tensor(lengths, dtype=dtype, device=device)
+    sweep = lift_hands(uv, depth, confidence, CAMERA, bones, limits, mode="sweep", sweep_step_m=STEP,
+                       angle_margin_rad=MARGIN)
+    assert sweep.valid.all()
+    z, z_true = sweep.points[..., 2].double().cpu(), points[..., 2].double().cpu()
+    # the tested joints' parents were placed on their grid points: they are the truth
+    parents = torch.tensor([max(p, 0) for p in PARENT])
+    parent_error = (z - z_true)[:, parents][tested]
+    assert parent_error.abs().max() < (1e-5 if dtype == torch.float32 else 1e-9)
+    truth64 = torch.as_tensor(truth)
+    hand, joint = tested.nonzero(as_tuple=True)
+    parent = parents[joint]
+    ray = truth64[hand, joint] / truth64[hand, joint, 2:3]
+    bound = half_step_bound(ray, truth64[hand, parent], truth64[hand, joint, 2], torch.as_tensor(lengths)[hand, joint])
+    error = (z - z_true)[hand, joint].abs()
+    slack = 2e-5 if dtype == torch.float32 else 0.0
+    assert (error <= bound + slack).all(), float((error - bound).max())
+    assert error.max() > 0.002 and error.mean() > 0.0005  # the truth lies off the grid: the bound is what holds
+
+
 def test_sweep_is_within_half_a_step_of_the_root_from_its_parent():
-    """Each sweep step lands within half a step (in depth) of the exact root from the same parent;
-    the errors of the steps then add up along the chain (next test)."""
+    """In a plain chain each sweep step lands within half a step (``half_step_bound``) of the
+    exact root from the parent the sweep placed; measured against the truth that is the half step
+    plus the parent's own error carried over (the chain's accumulation, next test)."""
     truth, measured = occluded_hands(50, seed=5)
     points, uv, depth, confidence = as_inputs(truth, measured)
     sweep = lift(uv, depth, confidence, "sweep")
@@ -217,9 +301,9 @@ def test_sweep_is_within_half_a_step_of_the_root_from_its_parent():
         roots = torch.stack(((b - sq) / a, (b + sq) / a), -1)
         # the root on the true branch: the one nearer the truth
         true_branch = torch.gather(roots, -1, (roots - points[:, joint, 2:3]).abs().argmin(-1, keepdim=True))[:, 0]
-        # the chosen candidate is one of the two bracketing the root (the nearer one, unless the
-        # length error's slope differs on the two sides) ...
-        assert ((sweep.points[:, joint, 2] - true_branch).abs() < 0.005).all(), joint
+        length = torch.full_like(true_branch, float(LENGTHS[joint]))
+        bound = half_step_bound(ray, parent, true_branch, length)
+        assert ((sweep.points[:, joint, 2] - true_branch).abs() <= bound).all(), joint
         # ... and its bone-length error is within half a step's worth (|d length / dz| <= |ray|)
         residual = (torch.linalg.vector_norm(sweep.points[:, joint] - parent, dim=-1) - float(LENGTHS[joint])).abs()
         assert (residual <= 0.0025 * torch.linalg.vector_norm(ray, dim=-1) + 1e-9).all(), joint
@@ -313,31 +397,6 @@ def test_ray_missing_the_sphere_takes_the_closest_point():
     wrist, point = result.points[0], result.points[5]
     ray = point / point[2]
     assert abs(float(torch.dot(point - wrist, ray))) < 1e-9  # perpendicular foot of the wrist on the ray
-
-
-def test_rejected_closest_point_gets_no_point_and_its_children_are_bridged():
-    points, uv, depth, confidence = one_hand()
-    lengths = torch.as_tensor(LENGTHS)
-    uv[6, 0] += 40.0  # a wrong index PIP keypoint: its ray passes centimetres beyond the bone's reach
-    depth[6] = float("nan")  # and no measurement to support it
-    depth[7] = points[7, 2]  # the DIP is visible (one_hand occludes it)
-    limits = angle_limits_tensor(THESIS.hand)
-    kept = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", bridge_gaps=True)
-    assert kept.source[6] == SOURCE_CLOSEST_POINT and kept.valid[6]
-    result = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", bridge_gaps=True,
-                        max_miss_m=0.015)
-    assert result.source[6] == SOURCE_REJECTED and not result.valid[6] and torch.isnan(result.points[6]).all()
-    # the DIP is placed from the MCP (the last placed ancestor) by its own measured depth: exact here
-    assert result.source[7] == SOURCE_BRIDGED and result.valid[7:9].all()
-    assert float(torch.linalg.vector_norm(result.points[7] - points[7])) < 1e-9
-    # everything else is untouched
-    others = [j for j in range(21) if j not in (6, 7, 8)]
-    assert torch.equal(result.points[others], kept.points[others])
-    # a miss within the tolerance keeps its closest point
-    assert lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", max_miss_m=1.0).source[6] == SOURCE_CLOSEST_POINT
-    # the rule needs the exact solve: the sweep has no closest point to reject
-    sweep = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="sweep", max_miss_m=0.015)
-    assert (sweep.source != SOURCE_REJECTED).all()
 
 
 @pytest.mark.parametrize("mode", ["exact", "sweep"])
@@ -517,141 +576,6 @@ def visible_hands(count, seed):
     return truth, truth[..., 2].copy()
 
 
-def test_wrist_on_the_background_is_rejected_for_the_palm(dtype, device):
-    truth, measured = visible_hands(20, seed=12)
-    measured[:, 0] = 3.6  # the wrist's pixel saw the wall behind the hand
-    points, uv, depth, confidence = as_inputs(truth, measured, dtype, device)
-    trusted = lift(uv, depth, confidence, "exact")
-    assert (trusted.source[:, 0] == SOURCE_MEASURED).all()
-    assert torch.linalg.vector_norm(trusted.points[:, 0] - points[:, 0], dim=-1).min() > 1.0  # metres off
-    checked = lift(uv, depth, confidence, "exact", wrist_palm_tolerance_m=0.03)
-    assert (checked.source[:, 0] == SOURCE_WRIST_FROM_PALM).all()
-    assert torch.linalg.vector_norm(checked.points - points, dim=-1).max() < 1e-3
-    # a good wrist stays measured
-    truth_ok = as_inputs(truth, truth[..., 2])
-    good = lift(truth_ok[1], truth_ok[2], truth_ok[3], "exact", wrist_palm_tolerance_m=0.03)
-    assert (good.source[:, 0] == SOURCE_MEASURED).all()
-
-
-@pytest.mark.parametrize("missing", [6, 10, 14])
-def test_missing_joint_is_bridged_from_its_ancestor(missing, dtype, device):
-    truth, measured = visible_hands(20, seed=13)
-    points, uv, depth, confidence = as_inputs(truth, measured, dtype, device)
-    confidence[:, missing] = 0.0  # the detector dropped one intermediate joint
-    chain = next(c for c in FINGER_CHAINS if missing in c)
-    after = list(chain[chain.index(missing) + 1:])
-    plain = lift(uv, depth, confidence, "exact")
-    assert not plain.valid[:, [missing] + after].any()  # the thesis rule: descendants missing
-    bridged = lift(uv, depth, confidence, "exact", bridge_gaps=True)
-    assert not bridged.valid[:, missing].any()  # the dropped joint itself is not guessed
-    assert bridged.valid[:, after].all() and (bridged.source[:, after[0]] == SOURCE_BRIDGED).all()
-    error = torch.linalg.vector_norm(bridged.points[:, after] - points[:, after], dim=-1)
-    assert error.max() < 1e-3 * (3 if dtype == torch.float32 else 1)
-    others = [j for j in range(21) if j not in [missing] + after]
-    assert torch.equal(bridged.points[:, others], plain.points[:, others])
-
-
-def test_bridge_refuses_an_occluder_in_front_of_the_reach():
-    truth, measured = visible_hands(10, seed=14)
-    measured[:, 7] -= 0.15  # joint 7 measured on something 15 cm in front: out of reach of joint 5
-    points, uv, depth, confidence = as_inputs(truth, measured)
-    confidence[:, 6] = 0.0
-    result = lift(uv, depth, confidence, "exact", bridge_gaps=True)
-    assert not result.valid[:, 7].any()
-    # the tip, measured right, is bridged from joint 5 over both missing joints
-    assert (result.source[:, 8] == SOURCE_BRIDGED).all()
-    assert torch.linalg.vector_norm(result.points[:, 8] - points[:, 8], dim=-1).max() < 1e-3
-
-
-def test_measured_depth_between_the_roots_pulls_the_root_towards_it():
-    """The index PIP is measured between its two roots, far from both (an occluder just in front,
-    or the skin seen from a chain that drifted): the measured point is inside the bone's sphere,
-    agrees with neither root, and the root moves inside_weight of the way to it; the rest of the
-    finger is placed from there."""
-    points, uv, depth, confidence = one_hand()
-    limits = angle_limits_tensor(THESIS.hand)
-    lengths = torch.as_tensor(LENGTHS)
-    ray = points[6] / points[6, 2]
-    # the two roots of |z ray - P5| = l: the truth and its mirror through the ray's closest point
-    middle = float(torch.dot(ray, points[5]) / torch.dot(ray, ray))
-    assert abs(float(points[6, 2]) - middle) > 0.02  # far enough from both for no agreement
-    depth[6] = (points[6, 2] + middle) / 2  # between the truth and the middle of the roots
-    plain = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact")
-    assert plain.source[6] == SOURCE_CONSTRAINED
-    assert torch.linalg.vector_norm(plain.points[6] - points[6]) < 1e-9  # the angle test picked the truth
-    for weight in (0.5, 1.0):
-        moved = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", inside_weight=weight)
-        assert moved.source[6] == SOURCE_INSIDE
-        assert abs(float(moved.points[6, 2] - (points[6, 2] + weight * (depth[6] - points[6, 2])))) < 1e-9
-        assert moved.valid[7:9].all()
-        assert torch.equal(moved.points[:6], plain.points[:6])
-    # a measured depth outside the roots (the background past the finger) is no such evidence
-    depth[6] = points[6, 2] + 0.3
-    assert lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", inside_weight=0.5).source[6] != SOURCE_INSIDE
-
-
-def test_bridge_reach_allows_the_chain_error_slack():
-    """The anchor's chain is 4 cm short of the truth (a bone model too short for this person, or
-    an ancestor off): the bridged joint's measured depth lies beyond the summed bones plus the
-    15 mm agreement, but within the ``surface_slack_m`` the other reach tests allow for."""
-    truth, measured = visible_hands(10, seed=15)
-    points, uv, depth, confidence = as_inputs(truth, measured)
-    confidence[:, 6] = 0.0  # the index PIP dropped: the DIP is bridged from the MCP
-    limits = angle_limits_tensor(THESIS.hand)
-    lengths = torch.as_tensor(LENGTHS).repeat(len(truth), 1)
-    span = torch.linalg.vector_norm(points[:, 7] - points[:, 5], dim=-1)
-    lengths[:, 6] = span - lengths[:, 7] - 0.04  # summed bones 4 cm short of the MCP-DIP distance
-    assert (lengths[:, 6] > 0).all()
-    tight = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", bridge_gaps=True)
-    assert not tight.valid[:, 7].any()
-    loose = lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact", bridge_gaps=True, surface_slack_m=0.05)
-    assert (loose.source[:, 7] == SOURCE_BRIDGED).all()
-    assert torch.linalg.vector_norm(loose.points[:, 7] - points[:, 7], dim=-1).max() < 1e-9
-
-
-def test_surface_bound_moves_drifted_joints_behind_the_first_surface(dtype, device):
-    """A chain that drifted in front of the measured surface (here: from a wrist measured 5 cm too
-    near) puts joints where the camera would have seen them; those within the bone's reach are
-    moved back onto their measured surface, which for these visible joints is the truth."""
-    truth, measured = visible_hands(30, seed=15)
-    measured[:, 0] -= 0.05
-    points, uv, depth, confidence = as_inputs(truth, measured, dtype, device)
-    plain = lift(uv, depth, confidence, "exact")
-    bound = lift(uv, depth, confidence, "exact", surface_bound=True)
-    moved = bound.source == SOURCE_SURFACE
-    assert moved.sum() >= 5
-    assert torch.allclose(bound.points[..., 2][moved], depth[moved])
-    error = torch.linalg.vector_norm(bound.points - points, dim=-1)
-    assert error[moved].max() < 1e-3 * (5 if dtype == torch.float32 else 1)
-    # the first moved joint of every chain was more than the agreement in front in the plain chain
-    fingers = list(range(1, 21))
-    assert (plain.points[..., 2] < depth - 0.015)[:, fingers].sum() >= moved.sum() // 2
-    assert torch.equal(bound.points[:, 0], plain.points[:, 0])
-
-
-def test_expected_depth_decides_between_admissible_roots(dtype, device):
-    """No finger depth at all (every root admissible, nothing measured): the straighter-joint rule
-    picks wrong roots on bent fingers; the temporal prior (here the truth, 5 mm off) picks right."""
-    rng = np.random.default_rng(16)
-    hands = []
-    for _ in range(40):
-        flexion = [[rng.uniform(20, 60), rng.uniform(20, 60), rng.uniform(10, 40)] for _ in range(5)]
-        hands.append(synthetic_hand(rng, LENGTHS, flexion))
-    truth = np.stack(hands)
-    measured = np.full(truth.shape[:2], np.nan)
-    measured[:, 0] = truth[:, 0, 2]
-    points, uv, depth, confidence = as_inputs(truth, measured, dtype, device)
-    plain = lift(uv, depth, confidence, "exact")
-    expected = points[..., 2] + 0.005 * torch.sign(torch.randn(points.shape[:2], generator=torch.Generator().manual_seed(0))).to(points)
-    temporal = lift(uv, depth, confidence, "exact", expected_depth=expected)
-    error = lambda r: torch.linalg.vector_norm(r.points - points, dim=-1)  # noqa: E731
-    assert error(plain).max() > 0.01  # wrong roots without the prior
-    assert (temporal.source == SOURCE_TEMPORAL).any()
-    decided = temporal.source == SOURCE_TEMPORAL
-    assert error(temporal)[decided].median() < 1e-3
-    assert error(temporal).mean() < 0.5 * error(plain).mean()
-
-
 def test_fill_short_gaps_interpolates_only_short_gaps(dtype, device):
     F = 12
     t = torch.arange(F, dtype=torch.float64) / 15.0
@@ -671,110 +595,3 @@ def test_fill_short_gaps_interpolates_only_short_gaps(dtype, device):
     untouched, none = fill_short_gaps(keypoints, t, 0.0, 0.5, 0.1)
     assert not none.any() and untouched is keypoints
 
-
-def test_steady_wrist_with_occluded_palm_is_kept():
-    """All four MCPs measured on a plate 15 cm in front contradict the wrist too; the wrist's own
-    neighbouring frames say it did not move, so it is kept (the palm is what was occluded)."""
-    truth, measured = visible_hands(10, seed=17)
-    measured[:, [5, 9, 13, 17]] -= 0.15
-    points, uv, depth, confidence = as_inputs(truth, measured)
-    checked = lift(uv, depth, confidence, "exact", wrist_palm_tolerance_m=0.03)
-    assert (checked.source[:, 0] != SOURCE_MEASURED).all()  # without the temporal evidence: rejected
-    steady = lift(uv, depth, confidence, "exact", wrist_palm_tolerance_m=0.03, wrist_prior_depth=depth[:, 0] + 0.01)
-    assert (steady.source[:, 0] == SOURCE_MEASURED).all()
-    jumped = lift(uv, depth, confidence, "exact", wrist_palm_tolerance_m=0.03, wrist_prior_depth=depth[:, 0] + 0.5)
-    assert (jumped.source[:, 0] != SOURCE_MEASURED).all()
-
-
-def test_fusion_weight_moves_fused_joints_towards_their_measurement():
-    truth, measured = visible_hands(10, seed=18)
-    measured[:, 1:] += 0.006  # every finger depth 6 mm behind: still agrees with its root
-    points, uv, depth, confidence = as_inputs(truth, measured)
-    roots = lift(uv, depth, confidence, "exact")
-    blended = lift(uv, depth, confidence, "exact", fusion_weight=0.8)
-    fused = (roots.source == SOURCE_FUSED) & (blended.source == SOURCE_FUSED)
-    first = torch.tensor([c[0] for c in FINGER_CHAINS])  # parents are the (unchanged) wrist
-    assert fused[:, first].all()
-    z_root, z_blend = roots.points[..., 2][:, first], blended.points[..., 2][:, first]
-    assert torch.allclose(z_blend, z_root + 0.8 * (depth[:, first] - z_root))
-    assert torch.equal(lift(uv, depth, confidence, "exact", fusion_weight=0.0).points, roots.points)
-
-
-def test_miss_measured_takes_the_joints_own_depth_where_the_ray_misses(dtype, device):
-    """Bone lengths 20 % short (a hand larger than the model): bones lying across the viewing ray
-    cannot reach their joint's ray, so the plain chain takes the closest point on it (4), which
-    is centimetres off and drags the children with it. The joints' own measured depths (here
-    exact) are within the bone plus the slack of the parent: taken (10), those joints are the
-    truth and the chain below them starts again from a right point."""
-    truth, measured = visible_hands(30, seed=21)
-    points, uv, depth, confidence = as_inputs(truth, measured, dtype, device)
-    limits = angle_limits_tensor(THESIS.hand, dtype=dtype, device=device)
-    short = torch.as_tensor(LENGTHS * 0.8, dtype=dtype, device=device)
-
-    def run(**kwargs):
-        return lift_hands(uv, depth, confidence, CAMERA, short, limits, mode="exact", angle_margin_rad=MARGIN,
-                          surface_slack_m=0.05, **kwargs)
-
-    plain, taken = run(), run(miss_measured_weight=1.0)
-    missed = plain.source == SOURCE_CLOSEST_POINT
-    assert missed.sum() >= 10
-    assert (taken.source == SOURCE_MISS_MEASURED).any()
-    replaced = taken.source == SOURCE_MISS_MEASURED
-    assert torch.allclose(taken.points[..., 2][replaced], depth[replaced])
-    error = lambda r: torch.linalg.vector_norm(r.points - points, dim=-1)  # noqa: E731
-    assert error(taken)[replaced].max() < 1e-4
-    assert error(plain)[replaced].min() > 1e-3
-    # over the whole hand: nothing worse than before, the fingers' mean error is clearly lower
-    assert error(taken).mean() < 0.7 * error(plain).mean()
-    # a partial weight (the pipeline's fusion_weight) moves that fraction of the way from the
-    # closest point, where the parent is where the plain chain put it
-    blended = run(miss_measured_weight=0.8)
-    parents = torch.tensor([max(p, 0) for p in PARENT], device=device)
-    same_parent = (blended.points[..., parents, :] == plain.points[..., parents, :]).all(-1)
-    first = (blended.source == SOURCE_MISS_MEASURED) & same_parent & missed
-    assert first.sum() >= 5
-    z_plain = plain.points[..., 2][first]
-    assert torch.allclose(blended.points[..., 2][first], z_plain + 0.8 * (depth[first] - z_plain))
-    # a measurement out of reach (the wall behind the finger) is not taken
-    far = depth.clone()
-    far[:, 1:] = 3.6
-    background = lift_hands(uv, far, confidence, CAMERA, short, limits, mode="exact", angle_margin_rad=MARGIN,
-                            surface_slack_m=0.05, miss_measured_weight=1.0)
-    assert not (background.source == SOURCE_MISS_MEASURED).any()
-    # sweep mode ignores the switch
-    sweep = lambda **k: lift_hands(uv, depth, confidence, CAMERA, short, limits, mode="sweep",  # noqa: E731
-                                   angle_margin_rad=MARGIN, **k)
-    assert torch.equal(sweep().source, sweep(miss_measured_weight=1.0).source)
-
-
-def test_surface_bound_ignores_the_background_past_the_hand():
-    """A measurement metres behind (the wall through a pixel that missed the finger) is out of
-    every bone's reach plus the slack: the constrained solution stays."""
-    truth, measured = visible_hands(10, seed=19)
-    measured[:, 0] -= 0.05
-    measured[:, 1:] = 3.6
-    points, uv, depth, confidence = as_inputs(truth, measured)
-    plain = lift(uv, depth, confidence, "exact")
-    bound = lift(uv, depth, confidence, "exact", surface_bound=True, surface_slack_m=0.05)
-    assert not (bound.source == SOURCE_SURFACE).any()
-    assert torch.equal(bound.points, plain.points)
-
-
-def test_noise_aware_agreement_fuses_bones_across_the_ray(dtype, device):
-    """1.5 px of keypoint noise: bones lying across the viewing ray get roots centimetres off in
-    depth, so the fixed 15 mm window rejects the (exact) measured depth; the window widened by
-    each root's own depth uncertainty accepts it more often and the joints land closer to the truth."""
-    rng = np.random.default_rng(20)
-    hands = []
-    for _ in range(40):
-        flexion = [[rng.uniform(0, 30), rng.uniform(0, 30), rng.uniform(0, 20)] for _ in range(5)]
-        palm = rotation_matrix([0, 0, 1], rng.uniform(-0.5, 0.5))  # palm facing the camera
-        hands.append(synthetic_hand(rng, LENGTHS, flexion, palm_rotation=palm))
-    truth = np.stack(hands)
-    points, uv, depth, confidence = as_inputs(truth, truth[..., 2].copy(), dtype, device)
-    uv = uv + torch.as_tensor(rng.normal(0, 1.5, uv.shape), dtype=dtype, device=device)
-    fixed = lift(uv, depth, confidence, "exact")
-    aware = lift(uv, depth, confidence, "exact", pixel_sigma_px=1.5)
-    assert (aware.source == SOURCE_FUSED).sum() > (fixed.source == SOURCE_FUSED).sum()
-    error = lambda r: torch.linalg.vector_norm(r.points - points, dim=-1).nanmean()  # noqa: E731
-    assert error(aware) < 0.95 * error(fixed)
