@@ -620,7 +620,12 @@ def _moment_lengths(problem: _Problem, sigma_m: float, fitted_points: Tensor, fi
     sampling = spread / (4 * chosen_sq.clamp(min=1e-10) ** 2 * keep)
     sigma_sq_var = (2 * sigma_px.unsqueeze(-1) * NOISE_LEVEL_UNCERTAINTY_PX) ** 2 + NOISE_LEVEL_UNCERTAINTY_PX ** 4
     level = (mean_px / (2 * chosen_sq.clamp(min=1e-10))) ** 2 * sigma_sq_var
-    var_log = (sampling + level).clamp(min=1e-8)
+    # and a bias that no number of frames removes: the skin-to-centre offset of each joint is a
+    # model (finger radius 7-11 mm, knuckles more), off by about depth_sigma_m per end for a person
+    # (the palm spans join two knuckles of one offset model, whose biases cancel: not for them)
+    systematic = 2 * w.depth_sigma_m ** 2 / chosen_sq.clamp(min=1e-10)
+    systematic[..., NUM_KEYPOINTS - 1:] = 0.0
+    var_log = (sampling + level + systematic).clamp(min=1e-8)
     prior_var = w.length_log_sigma ** 2
     combined = (log_moment / var_log + prior / prior_var) / (1 / var_log + 1 / prior_var)
     return torch.where(chosen_usable, combined, prior), sigma_px

@@ -201,8 +201,8 @@ def write_ros_yaml(path: Path, t: np.ndarray, q: np.ndarray, frame_id: str = "ba
 
 def _gripper(trajectory: Trajectory, report: FeasibilityReport) -> tuple[Optional[np.ndarray], Optional[np.ndarray]]:
     """``(N,)`` gripper joint positions from the aperture column (None without one) and the grasp column."""
-    if trajectory.aperture is None:
-        return None, trajectory.grasp
+    if trajectory.aperture is None or not np.isfinite(trajectory.aperture).any():
+        return None, trajectory.grasp  # no aperture column, or one never measured: the arm alone
     return report.config.export.gripper.position(trajectory.aperture), trajectory.grasp
 
 

@@ -8,7 +8,6 @@ tip) and ``grasp`` (0/1), which the exports turn into a gripper joint.
 
 from __future__ import annotations
 
-import csv
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -93,9 +92,8 @@ def read_trajectory_csv(path: str | Path, frame: str = "camera", hand: str | Non
 
     path = Path(path)
     hand = hand or path.stem.replace("trajectory_", "")
-    extra = _gripper_columns(path)
     try:
-        table = _read_with_gripper(path, extra) if extra else read_table(path, lenient=True)  # bad rows stay out
+        table = read_table(path, lenient=True)  # bad rows stay out; aperture/grasp read where present
     except OutputError as exc:
         raise TrajectoryError(str(exc)) from None
     t = table.t
@@ -111,53 +109,6 @@ def read_trajectory_csv(path: str | Path, frame: str = "camera", hand: str | Non
     quaternion = np.where(table.valid[:, None], quaternion / np.where(norm > 0, norm, 1.0), np.nan)
     return Trajectory(t, table.position, quaternion, table.valid.copy(), frame, hand, table.bad_rows,
                       getattr(table, "aperture", None), getattr(table, "grasp", None))
-
-
-def _gripper_columns(path: Path) -> tuple[str, ...]:
-    """The optional gripper columns the header names after ``valid`` (empty if none)."""
-    try:
-        with open(path, encoding="utf-8", newline="") as handle:
-            header = tuple(h.strip() for h in next(csv.reader(handle), []))
-    except (OSError, UnicodeDecodeError):
-        return ()  # the table reader reports it
-    extra = header[len(COLUMNS):]
-    if header[:len(COLUMNS)] == COLUMNS and extra and set(extra) <= set(GRIPPER_COLUMNS) and len(set(extra)) == len(extra):
-        return extra
-    return ()
-
-
-def _read_with_gripper(path: Path, extra: tuple[str, ...]):
-    """A trajectory table whose header has gripper columns after ``valid``: the contract's columns
-    are parsed by the processing stage's row reader (same checks), the gripper columns beside them."""
-    from types import SimpleNamespace
-
-    from handtraj.tensorpipe.process.outputs import OutputError, _trajectory_row
-
-    rows, gripper, bad_rows = [], [], []
-    with open(path, encoding="utf-8", newline="") as handle:
-        reader = csv.reader(handle)
-        next(reader)
-        for line, row in enumerate(reader, start=2):
-            if not row:
-                continue
-            try:
-                if len(row) != len(COLUMNS) + len(extra):
-                    raise OutputError(f"{path}, line {line}: expected {len(COLUMNS) + len(extra)} cells, got {len(row)}")
-                values = _trajectory_row(path, line, row[:len(COLUMNS)])
-                cells = [float(c) if c.strip() else np.nan for c in row[len(COLUMNS):]]
-            except (OutputError, ValueError):
-                bad_rows.append(line)
-                continue
-            rows.append(values)
-            gripper.append(cells)
-    if not rows:
-        raise OutputError(f"{path}: no readable row" + (f" (first bad line {bad_rows[0]})" if bad_rows else ""))
-    data = np.array(rows, dtype=np.float64)
-    valid = (data[:, -1] == 1.0) & np.isfinite(data[:, 1:-1]).all(axis=1)
-    values = np.where(valid[:, None], data[:, 1:-1], np.nan)
-    columns = dict(zip(extra, np.array(gripper, dtype=np.float64).T))
-    return SimpleNamespace(t=data[:, 0], position=values[:, 0:3], quaternion=values[:, 3:7], valid=valid,
-                           bad_rows=bad_rows, aperture=columns.get("aperture"), grasp=columns.get("grasp"))
 
 
 def read_processing_output(out_dir: str | Path) -> dict[str, Trajectory]:

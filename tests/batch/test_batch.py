@@ -72,7 +72,7 @@ def test_resume_skips_unchanged_and_redoes_on_change(tmp_path, sessions):
     results, _, _ = run_batch(sessions[:2], out, Settings(lifting="naive"), workers=1)
     assert [r["run"] for r in results] == ["processed", "processed"]
     stamp = json.loads((out / "s2.batch.json").read_text())
-    assert stamp["status"] == "ok" and stamp["settings"]["process"]["itp"]["mode"] == "naive"
+    assert stamp["status"] == "ok" and stamp["settings"]["process"]["lifting"]["method"] == "naive"
     assert json.loads((out / "s2" / "metadata.json").read_text())["lifting"] == "naive"
 
 

@@ -56,7 +56,7 @@ def test_end_to_end_files_and_accuracy(processed, scene):
     assert result.frame == "camera"
     meta = result.metadata
     assert meta["lifting"] == "fit" and meta["settings"]["lifting"]["method"] == "fit"
-    assert meta["bone_lengths"]["source"].startswith("estimated")
+    assert meta["bone_lengths"]["source"] == "fitted per hand"
     assert meta["counts"]["left"]["frames_detected"] == 45 and meta["counts"]["right"]["valid_fraction"] > 0.95
     # 3D keypoints: exact ITP within a few mm of the joint centres on this scene
     arrays = result.keypoints3d()
@@ -328,9 +328,10 @@ def test_openpose_json_folder_as_keypoints(tmp_path, scene):
     assert explicit.metadata["keypoints"]["backend"] == "openpose-json"
     write_keypoints(path, hands, np.arange(15), "exact", {})
     from_store = run_process(path, None, keypoints=path / "keypoints" / "exact.npz")
-    # OpenPose writes 6 significant digits: the same lifting within a fraction of a millimetre
+    # OpenPose writes 6 significant digits: the same lifting within a few millimetres (the fit
+    # stops after its iteration budget, so inputs a micro-pixel apart end a little apart)
     difference = np.linalg.norm(explicit.keypoints.points.numpy() - from_store.keypoints.points.numpy(), axis=-1)
-    assert np.nanmax(difference) < 0.002 and explicit.keypoints.valid.equal(from_store.keypoints.valid)
+    assert np.nanmax(difference) < 0.006 and explicit.keypoints.valid.equal(from_store.keypoints.valid)
     (path / "keypoints" / "exact.npz").unlink()
     (path / "keypoints" / "exact.json").unlink()
     with pytest.warns(ProcessWarning, match="no keypoint store"):

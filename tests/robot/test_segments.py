@@ -64,9 +64,10 @@ def test_nothing_is_exported_for_an_infeasible_verdict_unless_asked(tmp_path):
     result = CliRunner().invoke(cli, ["robot", str(out), "--export", "joint", "--export", "ros"])
     assert result.exit_code == 1
     assert "NOT feasible, nothing exported" in result.output
-    assert sorted(p.name for p in (out / "robot").iterdir()) == ["feasibility.json"]
+    assert sorted(p.name for p in (out / "robot").iterdir() if not p.name.startswith(".")) == ["feasibility.json"]
 
-    result = CliRunner().invoke(cli, ["robot", str(out), "--export", "joint", "--export", "ros", "--allow-infeasible"])
+    result = CliRunner().invoke(cli, ["robot", str(out), "--export", "joint", "--export", "ros", "--allow-infeasible",
+                                      "--force"])
     assert result.exit_code == 0, result.output
     text = (out / "robot" / "joints_right.csv").read_text()
     assert text.startswith("# hand right; verdict: NOT feasible") and "--allow-infeasible" in text
