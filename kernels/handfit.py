@@ -526,6 +526,20 @@ def _unplaced(points: Tensor, problem: _Problem, w: FitWeights) -> Tensor:
     return ~own
 
 
+def _observed_handedness(points: Tensor, active: Tensor, labelled: Tensor) -> Tensor:
+    """``(H,)`` +1 / -1: the side the fingers flex to in a fit without the flexion prior.
+
+    A detector's left/right label, a mirrored image or a mirrored hand model would otherwise turn
+    the prior against the data; a hand whose fingers hardly bend (median bend under 0.1) keeps
+    its label.
+    """
+    bend = palm_side_bend(points, torch.ones(points.shape[-3], dtype=points.dtype, device=points.device))
+    bend = torch.where(active.unsqueeze(-1), bend, float("nan"))  # (F, H, J)
+    typical = torch.nanmedian(bend.movedim(-2, 0).reshape(points.shape[-3], -1), dim=-1).values  # (H,)
+    decided = torch.isfinite(typical) & (typical.abs() >= 0.1)
+    return torch.where(decided, torch.sign(typical), labelled)
+
+
 def _residual_noise(rays_px: Tensor, points: Tensor, problem: _Problem, w: FitWeights) -> tuple[float, float]:
     """Robust noise scales from a fit's residuals: 2D (Rayleigh: median radius = 1.177 sigma) and
     depth (1.4826 x MAD) over the joints whose measured depth is their own surface."""
@@ -660,6 +674,8 @@ def fit_hands(
         lengths: ``(H, E)`` metres to use as they are (frozen); None = fit them.
         handedness: ``(H,)`` +1 for a right hand, -1 for a left one: fingers then flex towards
             the palm (:func:`flexion_energy`); None = no such prior (mirror solutions stay open).
+            When the lengths are fitted, the side the fingers are seen to flex to overrides the
+            label (:func:`_observed_handedness`).
 
     Returns:
         :class:`HandFit` in ``uv``'s dtype and device.
@@ -697,9 +713,9 @@ def fit_hands(
         if hands.shape != (H,):
             raise ValueError(f"handedness must have shape ({H},) (+1 right, -1 left), got {tuple(hands.shape)}")
 
-    def problem(rows: Tensor) -> _Problem:
+    def problem(rows: Tensor, with_hands: bool = True) -> _Problem:
         return _Problem(observed_px[rows], weight[rows], measured[rows], has_depth[rows], timestamps[rows],
-                        active[rows], focal, z_unit, limits, log_prior, hands)
+                        active[rows], focal, z_unit, limits, log_prior, hands if with_hands else None)
 
     rays_out = start_rays.clone()
     depth_out = start_z / z_unit
@@ -714,9 +730,13 @@ def fit_hands(
         log_lengths = log_prior.expand(H, -1).clone()
         rows = _calibration_frames(active, weights.chunk_frames) if len(chunks) > 1 else torch.arange(F, device=device)
         if rows.numel() > 0:
-            r, d, fitted_log = _minimise(problem(rows), start_rays[rows], depth_out[rows], log_lengths, weights, True)
+            # (without the flexion prior: which side is the palm is read off these frames below)
+            r, d, fitted_log = _minimise(problem(rows, False), start_rays[rows], depth_out[rows], log_lengths,
+                                         weights, True)
             if len(chunks) == 1:
                 rays_out, depth_out, first_pass_done = r, d, True
+            if hands is not None:
+                hands = _observed_handedness(_points(r, d, problem(rows, False)), active[rows], hands)
             # 2. the lengths themselves by the method of moments, which the joint fit cannot give:
             #    a length fitted to noisy endpoints comes out long by about the noise (|d + n|^2 =
             #    |d|^2 + tr cov n on average), most of all for the 2-3 cm finger-tip bones
