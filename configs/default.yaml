@@ -114,18 +114,13 @@ filter:
   jerk_psd: 600.0           # m^2/s^5 (ca)
   angular_acceleration_psd: 150.0  # rad^2/s^3 (cv; orientation, error state on SO(3))
   angular_jerk_psd: 15000.0 # rad^2/s^5 (ca)
-  source_sigma_m:           # measurement sigma of a joint by how the lifting placed it (kernels/itp.py
-    measured: 0.006         # sources), used where the lifting gives no per-joint joint_sigma_m:
+  source_sigma_m:           # measurement sigma of a joint by its ITP source (kernels/itp.py), used only where
+    measured: 0.006         # the lifting gives no per-joint joint_sigma_m (the fit and process always do):
     fused: 0.006            # Kinect v2 depth 2-3 mm at 1-1.5 m + keypoint 1.5 px (~4 mm laterally)
-    surface: 0.008          # + skin-to-centre offset ~3 mm; a chain-solved joint carries the bone
-    miss_measured: 0.008    # length and parent errors (~1 cm, itp.fusion_weight); fallbacks more
-    inside: 0.008
-    constrained: 0.010
-    temporal: 0.012
-    wrist_from_palm: 0.015
-    bridged: 0.015
+    constrained: 0.010      # + skin-to-centre offset ~3 mm; a chain-solved joint carries the bone
+    wrist_from_palm: 0.015  # length and parent errors (~1 cm); fallbacks more
     closest_point: 0.02
-    no_angle: 0.02
+    no_angle_candidate: 0.02
   outlier_gate: 16.3        # positions and aperture: a measurement this far from the prediction (normalised innovation squared,
                             # chi-square with 3 dof: p = 0.001 for a correct one) is a wrong joint, not
                             # motion: down-weighted by (NIS / gate)^2 (a real jump is still taken up

@@ -433,9 +433,8 @@ FILTER_METHODS = ("rts", "butterworth", "none")
 #: lifting sources (kernels.itp SOURCE_NAMES) that need a measurement sigma
 #: (configs/default.yaml explains the values)
 DEFAULT_SOURCE_SIGMA_M = {
-    "measured": 0.006, "fused": 0.006, "surface": 0.008, "miss_measured": 0.008, "inside": 0.008,
-    "constrained": 0.010, "temporal": 0.012, "wrist_from_palm": 0.015, "bridged": 0.015,
-    "closest_point": 0.02, "no_angle": 0.02,
+    "measured": 0.006, "fused": 0.006, "constrained": 0.010, "wrist_from_palm": 0.015,
+    "closest_point": 0.02, "no_angle_candidate": 0.02,
 }
 _SIGMA_SOURCES = tuple(DEFAULT_SOURCE_SIGMA_M)
 

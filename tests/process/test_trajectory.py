@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from handtraj.kernels.itp import SOURCE_BRIDGED, SOURCE_MEASURED, SOURCE_MISSING
+from handtraj.kernels.itp import SOURCE_CLOSEST_POINT, SOURCE_MEASURED, SOURCE_MISSING
 from handtraj.tensorpipe.config import load_processing_config
 from handtraj.tensorpipe.process.trajectory import joint_variance, trajectories_from_keypoints
 
@@ -41,12 +41,13 @@ def test_noise_follows_the_lifting_evidence():
     valid = torch.ones(3, 2, 21, dtype=torch.bool)
     valid[2, 1, 4] = False
     source = torch.full((3, 2, 21), SOURCE_MEASURED, dtype=torch.int8)
-    source[1] = SOURCE_BRIDGED
+    source[1] = SOURCE_CLOSEST_POINT
     source[2, 1, 4] = SOURCE_MISSING
     variance = joint_variance(valid, cfg, source)
     table = cfg.filter.source_sigma_m
     assert float(variance[0, 0, 0]) == pytest.approx(table["measured"] ** 2)
-    assert float(variance[1, 0, 0]) == pytest.approx(table["bridged"] ** 2) and table["bridged"] > table["measured"]
+    assert float(variance[1, 0, 0]) == pytest.approx(table["closest_point"] ** 2)
+    assert table["closest_point"] > table["measured"]
     assert variance[2, 1, 4] == float("inf")
     given = torch.full((3, 2, 21), float("nan"), dtype=torch.float64)
     given[0, 0, 0] = 0.002
