@@ -52,6 +52,8 @@ lifting:
 fit:                        # hand-model fit (lifting.method: fit); noise scales in physical units
   pixel_sigma_px: 2.0       # 2D keypoint noise (detectors: 1-3 px in the 512x424 frame)
   depth_sigma_m: 0.01       # a surface that is the joint's own: ToF noise + skin-to-centre spread
+  offset_sigma_m: 0.01      # a joint centre's systematic depth error for one person (skin-offset model,
+                            # the detector's joint placement): limits how far bone lengths follow the data
   occluder_sigmas: 3.0      # a surface this many sigmas in front of the joint is an occluder
   background_sigmas: 5.0    # ... this many behind it is the background past a thin finger
   bone_sigma_m: 0.004       # slack of a bone's length (detectors do not hit joint centres exactly)

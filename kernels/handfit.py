@@ -89,6 +89,7 @@ class FitWeights:
 
     pixel_sigma_px: float = 2.0
     depth_sigma_m: float = 0.01
+    offset_sigma_m: float = 0.01
     occluder_sigmas: float = 3.0
     background_sigmas: float = 5.0
     bone_sigma_m: float = 0.004
@@ -635,9 +636,10 @@ def _moment_lengths(problem: _Problem, sigma_m: float, fitted_points: Tensor, fi
     sigma_sq_var = (2 * sigma_px.unsqueeze(-1) * NOISE_LEVEL_UNCERTAINTY_PX) ** 2 + NOISE_LEVEL_UNCERTAINTY_PX ** 4
     level = (mean_px / (2 * chosen_sq.clamp(min=1e-10))) ** 2 * sigma_sq_var
     # and a bias that no number of frames removes: the skin-to-centre offset of each joint is a
-    # model (finger radius 7-11 mm, knuckles more), off by about depth_sigma_m per end for a person
+    # model (finger radius 7-11 mm, knuckles more) and detectors place joints off their centres
+    # in their own way, off by about offset_sigma_m per end for one person
     # (the palm spans join two knuckles of one offset model, whose biases cancel: not for them)
-    systematic = 2 * w.depth_sigma_m ** 2 / chosen_sq.clamp(min=1e-10)
+    systematic = 2 * w.offset_sigma_m ** 2 / chosen_sq.clamp(min=1e-10)
     systematic[..., NUM_KEYPOINTS - 1:] = 0.0
     var_log = (sampling + level + systematic).clamp(min=1e-8)
     prior_var = w.length_log_sigma ** 2

@@ -303,6 +303,11 @@ class FitConfig:
     #: depth noise of a surface that is the joint's own: ToF noise (1-2 mm at 1 m) plus the skin to
     #: centre offset's spread over joints and people (finger radius 7-11 mm, knuckles more)
     depth_sigma_m: float = 0.01
+    #: a joint centre's systematic depth error for one person, which no number of frames averages
+    #: out: the skin-to-centre offsets are a model (finger radius 7-11 mm, knuckles more) and a
+    #: detector places joints off their centres in its own way; it limits how far the bone lengths
+    #: follow the data (short bones most)
+    offset_sigma_m: float = 0.01
     #: a measured surface this many depth sigmas in front of the joint is an occluder (it only says
     #: the joint lies behind it)
     occluder_sigmas: float = 3.0
@@ -333,7 +338,7 @@ class FitConfig:
     chunk_overlap: int = 16
 
     def __post_init__(self) -> None:
-        for name in ("pixel_sigma_px", "depth_sigma_m", "bone_sigma_m", "length_log_sigma", "scale_log_sigma",
+        for name in ("pixel_sigma_px", "depth_sigma_m", "offset_sigma_m", "bone_sigma_m", "length_log_sigma", "scale_log_sigma",
                      "angle_sigma_deg", "hyperextension_deg", "acceleration_sigma_m_s2", "occluder_sigmas",
                      "background_sigmas"):
             value = getattr(self, name)

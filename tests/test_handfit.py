@@ -38,8 +38,8 @@ CAMERA = PinholeCamera.thesis_kinect_v2()
 CONFIG = load_processing_config()
 TABLE = bone_lengths_tensor(CONFIG.hand).numpy()
 FLEXION = [[20, 25, 15], [30, 35, 20], [25, 30, 15], [20, 30, 20], [15, 25, 10]]
-#: exact inputs: the fit is told the noise is tiny
-EXACT = FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, bone_sigma_m=0.001, iterations=150)
+#: exact inputs: the fit is told the noise and the skin-offset model's error are tiny
+EXACT = FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, offset_sigma_m=0.0005, bone_sigma_m=0.001, iterations=150)
 
 
 def edges_of(bones: np.ndarray) -> torch.Tensor:

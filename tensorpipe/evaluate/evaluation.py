@@ -262,13 +262,14 @@ def evaluate_output(out_dir: str | Path, truth_path: str | Path, *, hands: list[
     try:
         return _evaluate_output(out_dir, truth_path, hands=hands, marker=marker, time_offset_s=time_offset_s,
                                 transform_path=transform_path, estimate_scale=estimate_scale, plots_dir=plots_dir,
-                                config=config, config_path=config_path, write=write, strict=strict, force=force)
+                                config=config, config_path=config_path, write=write, strict=strict, force=force,
+                                say=say)
     except np.linalg.LinAlgError as exc:
         raise ValueError(f"{out_dir} against {truth_path}: {exc} (the paired samples are degenerate or not finite)") from None
 
 
 def _evaluate_output(out_dir, truth_path, *, hands, marker, time_offset_s, transform_path, estimate_scale,
-                     plots_dir, config, config_path, write, strict, force) -> dict:
+                     plots_dir, config, config_path, write, strict, force, say=None) -> dict:
     out_dir = Path(out_dir)
     say = say or (lambda text: None)
     config = config or load_evaluate_config(config_path)

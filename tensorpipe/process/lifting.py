@@ -87,7 +87,8 @@ def fit_weights(config: ProcessingConfig) -> FitWeights:
     """The kernel's :class:`~kernels.handfit.FitWeights` from ``config.fit``."""
     f = config.fit
     return FitWeights(
-        pixel_sigma_px=f.pixel_sigma_px, depth_sigma_m=f.depth_sigma_m, occluder_sigmas=f.occluder_sigmas,
+        pixel_sigma_px=f.pixel_sigma_px, depth_sigma_m=f.depth_sigma_m, offset_sigma_m=f.offset_sigma_m,
+        occluder_sigmas=f.occluder_sigmas,
         background_sigmas=f.background_sigmas, bone_sigma_m=f.bone_sigma_m, length_log_sigma=f.length_log_sigma,
         scale_log_sigma=f.scale_log_sigma, angle_sigma_rad=math.radians(f.angle_sigma_deg),
         acceleration_sigma_m_s2=f.acceleration_sigma_m_s2, hyperextension_rad=math.radians(f.hyperextension_deg), min_confidence=config.itp.min_confidence,

@@ -70,7 +70,7 @@ def test_reader_refuses_a_mix_of_two_runs(session_dir, tmp_path):
     run_process(session_dir, out)
     outputs.read_process_output(out)
     text = (out / "trajectory_right.csv").read_text()
-    (out / "trajectory_right.csv").write_text(text.replace(",1\n", ",0\n", 1))
+    (out / "trajectory_right.csv").write_text(text[:-2] + ("1" if text[-2] != "1" else "2") + "\n")  # one cell changed
     with pytest.raises(outputs.OutputError, match=r"trajectory_right\.csv is not the file `process` wrote"):
         outputs.read_process_output(out)
     manifest = json.loads((out / MANIFEST_NAME).read_text())
