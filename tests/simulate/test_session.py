@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -210,5 +211,6 @@ def test_full_disk_during_simulate_is_one_line_naming_the_file(tmp_path, monkeyp
     result = CliRunner().invoke(simulate, ["--out", str(tmp_path / "s"), "--duration", "1"])
     assert result.exit_code == 1 and "Traceback" not in result.output, result.output
     line = result.output.strip().splitlines()[-1]
-    assert "No space left on device" in line and "000003.npy" in line, line
+    # the writer threads store frames in any order: which depth file hit the full disk varies
+    assert "No space left on device" in line and re.search(r"frames/\d{6}/\d{6}\.npy", line), line
     assert not list((tmp_path / "s").rglob("*.tmp"))  # nothing half-written left
