@@ -541,22 +541,16 @@ def _observed_handedness(points: Tensor, active: Tensor, labelled: Tensor) -> Te
     return torch.where(decided, torch.sign(typical), labelled)
 
 
-def _residual_noise(rays_px: Tensor, points: Tensor, problem: _Problem, w: FitWeights) -> tuple[float, float]:
-    """Robust noise scales from a fit's residuals: 2D (Rayleigh: median radius = 1.177 sigma) and
-    depth (1.4826 x MAD) over the joints whose measured depth is their own surface."""
-    active = problem.active.unsqueeze(-1)
-    observed = (problem.weight > 0) & active
-    radius = torch.linalg.vector_norm(rays_px - problem.observed_px, dim=-1)[observed]
-    sigma_px = float(radius.median()) / 1.177 if radius.numel() >= 20 else w.pixel_sigma_px
+def _residual_depth_noise(points: Tensor, problem: _Problem, w: FitWeights) -> float:
+    """Robust depth noise (1.4826 x MAD) of a fit's residuals over the joints whose measured depth
+    is their own surface; ``w.depth_sigma_m`` when fewer than 20 such joints."""
     residual = (points[..., 2] - problem.measured) / w.depth_sigma_m
-    own = problem.has_depth & active & (residual <= w.occluder_sigmas) & (residual >= -w.background_sigmas)
+    own = problem.has_depth & problem.active.unsqueeze(-1)
+    own = own & (residual <= w.occluder_sigmas) & (residual >= -w.background_sigmas)
     values = (points[..., 2] - problem.measured)[own]
-    if values.numel() >= 20:
-        sigma_m = 1.4826 * float((values - values.median()).abs().median())
-    else:
-        sigma_m = w.depth_sigma_m
-    return sigma_px, sigma_m
-
+    if values.numel() < 20:
+        return w.depth_sigma_m
+    return 1.4826 * float((values - values.median()).abs().median())
 
 #: how well the grid search of :func:`_moment_lengths` knows the detector's 2D noise, pixels
 NOISE_LEVEL_UNCERTAINTY_PX = 1.0
@@ -744,7 +738,7 @@ def fit_hands(
             #    |d|^2 + tr cov n on average), most of all for the 2-3 cm finger-tip bones
             calibration = problem(rows)
             points = _points(r, d, calibration)
-            _, sigma_m = _residual_noise(r, points, calibration, weights)
+            sigma_m = _residual_depth_noise(points, calibration, weights)
             log_lengths, _ = _moment_lengths(calibration, sigma_m, points, fitted_log, weights)
     lengths_m = torch.exp(log_lengths)
 

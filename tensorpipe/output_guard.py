@@ -151,17 +151,11 @@ class OutputFolder:
                 being written); the output folder is then unchanged.
         """
         self.check(expected)
-        try:
-            self.folder.mkdir(parents=True, exist_ok=True)
-            staging = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=self.folder))
-        except OSError as exc:
-            raise OutputGuardError(f"cannot create the output folder {self.folder}: {exc.strerror or exc}") from None
+        staging = self._new_staging()
         try:
             yield staging
-            names = _relative_files(staging)
-            self.check(names)
-            self._commit(staging, names)
-        except OSError as exc:
+            self._move_in(staging)
+        except OSError as exc:  # the caller's writes hit a full disk: one line naming the file
             raise OutputGuardError(self._describe(exc, staging)) from None
         finally:
             shutil.rmtree(staging, ignore_errors=True)
@@ -171,25 +165,33 @@ class OutputFolder:
         staging folder; :meth:`commit` moves it in. A staging folder never committed is removed
         when this object is collected (or at exit), so a failed run leaves nothing behind."""
         self.check(expected)
-        try:
-            self.folder.mkdir(parents=True, exist_ok=True)
-            self._staging = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=self.folder))
-        except OSError as exc:
-            raise OutputGuardError(f"cannot create the output folder {self.folder}: {exc.strerror or exc}") from None
+        self._staging = self._new_staging()
         self._cleanup = weakref.finalize(self, shutil.rmtree, self._staging, True)
         return self._staging
 
     def commit(self) -> None:
         """Move what :meth:`begin`'s staging folder holds into the output folder, as a whole."""
-        staging = self._staging
+        try:
+            self._move_in(self._staging)
+        finally:
+            self._cleanup()
+
+    def _new_staging(self) -> Path:
+        """A fresh staging folder inside the output folder (created if need be)."""
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            return Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=self.folder))
+        except OSError as exc:
+            raise OutputGuardError(f"cannot create the output folder {self.folder}: {exc.strerror or exc}") from None
+
+    def _move_in(self, staging: Path) -> None:
+        """Check and rename a staging folder's files into the output folder, as a whole."""
         try:
             names = _relative_files(staging)
             self.check(names)
             self._commit(staging, names)
         except OSError as exc:
             raise OutputGuardError(self._describe(exc, staging)) from None
-        finally:
-            self._cleanup()
 
     def final(self, path: str | Path) -> Path:
         """Where a file under :meth:`begin`'s staging folder ends up."""

@@ -376,3 +376,15 @@ def nan_statistics(values: np.ndarray, mask: np.ndarray) -> dict[str, list]:
             "mean": np.nanmean(values, axis=0), "std": np.nanstd(values, axis=0),
         }
     return {**{k: v.tolist() for k, v in stats.items()}, "count": count.tolist()}
+
+
+def with_readable_session(episodes: list, skipped: list[str], advice: str) -> list:
+    """The episodes whose session folder (their images) can be read; each other one is added to
+    ``skipped`` with ``advice`` (what to pass to export it without images)."""
+    kept = []
+    for episode in episodes:
+        if episode.session_dir is None or (episode.image_positions < 0).all():
+            skipped.append(f"{episode.out_dir}: {advice}")
+        else:
+            kept.append(episode)
+    return kept

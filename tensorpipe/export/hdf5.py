@@ -35,7 +35,7 @@ import numpy as np
 from handtraj.kernels.hand_model import HAND_NAMES
 from handtraj.tensorpipe import __version__
 
-from .episodes import Episode, HAND_FIELDS, joint_names, nan_statistics, state_names, state_units
+from .episodes import Episode, HAND_FIELDS, joint_names, nan_statistics, state_names, state_units, with_readable_session
 from .target import ExportError, check_target, export_record, is_export_record, staged
 
 ENV_NAME = "handtraj_human_demonstration"
@@ -87,13 +87,7 @@ def write_hdf5(
     out = Path(out)
     skipped = list(skipped)
     if images or depth:
-        kept = []
-        for episode in episodes:
-            if episode.session_dir is None or (episode.image_positions < 0).all():
-                skipped.append(f"{episode.out_dir}: its session cannot be read; export without --images/--depth")
-            else:
-                kept.append(episode)
-        episodes = kept
+        episodes = with_readable_session(episodes, skipped, "its session cannot be read; export without --images/--depth")
     if not episodes:
         raise ExportError("no session to export: " + ("; ".join(skipped) or "none given"))
     check_target(out, force, is_hdf5_export, [p for e in episodes for p in (e.out_dir, e.session_dir) if p])
@@ -167,29 +161,24 @@ def _write_obs(obs, episode: Episode, dtype: str, images: bool, depth: bool) -> 
     camera = session.camera
     height, width = int(camera.height), int(camera.width)
     unique, inverse = np.unique(episode.image_positions, return_inverse=True)
+    streams = []
     if images:
-        rgb = obs.create_dataset("rgb", shape=(len(episode), height, width, 3), dtype=np.uint8,
-                                 chunks=(1, height, width, 3), compression="lzf")
-        rgb.attrs["unit"] = "uint8 RGB, registered to the depth grid; zeros where the frame is unreadable"
-        for k, position in enumerate(unique):
-            try:
-                image = session.rgb(int(position))[:, :, ::-1]
-            except FrameError:
-                continue
-            for row in np.flatnonzero(inverse == k):
-                rgb[row] = image
+        streams.append(("rgb", 3, np.uint8, "uint8 RGB, registered to the depth grid; zeros where the frame is unreadable",
+                        lambda position: session.rgb(position)[:, :, ::-1]))
     if depth:
-        dataset = obs.create_dataset("depth", shape=(len(episode), height, width, 1), dtype=np.float32,
-                                     chunks=(1, height, width, 1), compression="lzf")
-        dataset.attrs["unit"] = "m (z), 0 where invalid or unreadable"
-        for k, position in enumerate(unique):
+        streams.append(("depth", 1, np.float32, "m (z), 0 where invalid or unreadable",
+                        lambda position: session.depth(position)[:, :, None]))
+    for name, channels, dtype, unit, read in streams:
+        dataset = obs.create_dataset(name, shape=(len(episode), height, width, channels), dtype=dtype,
+                                     chunks=(1, height, width, channels), compression="lzf")
+        dataset.attrs["unit"] = unit
+        for k, position in enumerate(unique):  # each session frame read once, written to every step that shows it
             try:
-                values = session.depth(int(position))[:, :, None]
+                values = read(int(position))
             except FrameError:
                 continue
             for row in np.flatnonzero(inverse == k):
                 dataset[row] = values
-
 
 def _write_stats(group, episodes: Sequence[Episode]) -> None:
     state = np.concatenate([e.state for e in episodes])

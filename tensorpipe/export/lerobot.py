@@ -42,7 +42,7 @@ import pyarrow.parquet as pq
 
 from handtraj.tensorpipe import __version__
 
-from .episodes import Episode, HAND_FIELDS, joint_names, state_names, state_units
+from .episodes import Episode, HAND_FIELDS, joint_names, state_names, state_units, with_readable_session
 from .target import ExportError, check_target, export_record, is_export_record, staged
 
 log = logging.getLogger(__name__)
@@ -212,13 +212,7 @@ def write_lerobot(
     out = Path(out)
     skipped = list(skipped)
     if video:
-        kept = []
-        for episode in episodes:
-            if episode.session_dir is None or (episode.image_positions < 0).all():
-                skipped.append(f"{episode.out_dir}: its session (images) cannot be read; export with --no-video")
-            else:
-                kept.append(episode)
-        episodes = kept
+        episodes = with_readable_session(episodes, skipped, "its session (images) cannot be read; export with --no-video")
     if not episodes:
         raise ExportError("no session to export: " + ("; ".join(skipped) or "none given"))
     check_target(out, force, is_lerobot_export, [p for e in episodes for p in (e.out_dir, e.session_dir) if p])

@@ -23,7 +23,7 @@ every method: the nearest consistent surface in a small window, moved from skin 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Callable
 
 import numpy as np
@@ -32,7 +32,7 @@ from torch import Tensor
 
 from handtraj.kernels.camera import PinholeCamera
 from handtraj.kernels.depth import extract_windows
-from handtraj.kernels.handfit import EVIDENCE_NAMES, PALM_SPANS, FitWeights, edge_lengths_from_bones, fit_hands, table_palm_spans
+from handtraj.kernels.handfit import EVIDENCE_NAMES, FitWeights, edge_lengths_from_bones, fit_hands, table_palm_spans
 from handtraj.kernels.hand_model import NUM_KEYPOINTS, PARENT
 from handtraj.kernels.itp import SOURCE_NAMES, estimate_bone_lengths, estimate_hand_scale, lift_hands
 from handtraj.tensorpipe.config import LIFTING_METHODS, ProcessingConfig
@@ -84,18 +84,12 @@ class LiftedKeypoints:
 
 
 def fit_weights(config: ProcessingConfig) -> FitWeights:
-    """The kernel's :class:`~kernels.handfit.FitWeights` from ``config.fit``."""
+    """The kernel's :class:`~kernels.handfit.FitWeights` from ``config.fit`` (the fields of the same
+    name; the angles from degrees) and ``itp.min_confidence``."""
     f = config.fit
-    return FitWeights(
-        pixel_sigma_px=f.pixel_sigma_px, depth_sigma_m=f.depth_sigma_m, offset_sigma_m=f.offset_sigma_m,
-        occluder_sigmas=f.occluder_sigmas,
-        background_sigmas=f.background_sigmas, bone_sigma_m=f.bone_sigma_m, length_log_sigma=f.length_log_sigma,
-        scale_log_sigma=f.scale_log_sigma, angle_sigma_rad=math.radians(f.angle_sigma_deg),
-        acceleration_sigma_m_s2=f.acceleration_sigma_m_s2, hyperextension_rad=math.radians(f.hyperextension_deg), min_confidence=config.itp.min_confidence,
-        min_keypoints=f.min_keypoints, min_depths=f.min_depths, iterations=f.iterations, chunk_frames=f.chunk_frames,
-        chunk_overlap=f.chunk_overlap,
-    )
-
+    same = {field.name: getattr(f, field.name) for field in fields(FitWeights) if hasattr(f, field.name)}
+    return FitWeights(**same, angle_sigma_rad=math.radians(f.angle_sigma_deg),
+                      hyperextension_rad=math.radians(f.hyperextension_deg), min_confidence=config.itp.min_confidence)
 
 def itp_lift(uv: Tensor, measured_depth: Tensor, confidence: Tensor, camera: PinholeCamera, config: ProcessingConfig,
              method: str, bone_lengths: Tensor | None = None):
@@ -348,6 +342,6 @@ def measure_session_depths(
 
 
 __all__ = [
-    "HAND_SCALE_RANGE", "LiftedKeypoints", "PALM_SPANS", "estimate_person", "fit_weights", "itp_lift", "lift_keypoints",
+    "HAND_SCALE_RANGE", "LiftedKeypoints", "estimate_person", "fit_weights", "itp_lift", "lift_keypoints",
     "lift_measured", "measure_session_depths",
 ]
