@@ -228,3 +228,11 @@ def test_online_fit_follows_the_offline_fit_and_freezes_the_lengths():
         errors.append(float((frame.points[0, 0] - torch.as_tensor(truth[f])).norm(dim=-1).max()))
         assert online.calibrated == (f >= 11)
     assert max(errors) < 3e-3
+
+
+def test_kernel_defaults_are_the_configured_defaults():
+    from handtraj.tensorpipe.process.lifting import fit_weights
+
+    configured = fit_weights(CONFIG)
+    for name, value in vars(FitWeights()).items():
+        assert getattr(configured, name) == pytest.approx(value), name
