@@ -37,6 +37,8 @@ mediapipe:                  # tracked as MediaPipe's video mode does (tensorpipe
   search_tiles: 2           # a missing hand not found in the whole image: n x n overlapping tiles
   tile_overlap: 0.3
   lost_search_every: 2      # a hand that stays missing is searched for every n-th frame
+  arm_seed: true            # a missing hand is first looked for at the end of its arm (MediaPipe pose, in the wheel)
+  arm_retry_frames: 15      # after a search in which the pose model saw no arm, wait this many frames
 
 tracking:                   # left/right consistency pass
   enabled: true

@@ -16,7 +16,15 @@ counted and the search for a lost hand can look closer:
    about 3.7 times; the palm detector is not run;
 2. two tracked hands that are one (keypoint boxes overlapping, ``duplicate_overlap``) keep the
    higher-scoring one;
-3. only when a hand is missing does the palm detector run: first on a square around where a hand
+3. only when a hand is missing is anything searched. First, from the arm (``arm_seed``): the wheel
+   also ships MediaPipe's pose models and Holistic's hand re-crop model, so the body-pose graph
+   (``PoseLandmarkCpu``, via ``mediapipe.solutions.pose``) gives each arm's wrist, index and pinky
+   knuckles, Holistic's own ``HandLandmarksFromPoseToRecropRoi`` and ``HandRecropByRoiCpu`` turn
+   them into a hand square, and the landmark model confirms a hand there. The pose's sides are
+   the person's own (for an image that is not mirrored), so a hand found from its arm takes that
+   side. A search in which pose finds no arm (no person in view: the face and shoulders are what
+   the pose detector looks for) pauses the arm search for ``arm_retry_frames`` frames.
+   Then the palm detector runs: first on a square around where a hand
    was just lost (``lost_crop_margin`` times its last square, so the palm detector's 192x192 input
    sees it large), then on the whole image, then on ``search_tiles`` x ``search_tiles``
    overlapping tiles (a 60 px hand in 512x424 is ~22 px in the whole-image input, too small for
@@ -43,6 +51,7 @@ from __future__ import annotations
 import logging
 import os
 import tempfile
+import time
 import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -89,6 +98,10 @@ class MediaPipeConfig:
         tile_overlap: fraction of a tile shared with its neighbour.
         lost_search_every: a hand that stays missing is searched for every n-th frame (one just
             lost is searched at once).
+        arm_seed: a missing hand is first looked for at the end of its arm (MediaPipe's body
+            pose and Holistic's hand re-crop model, both in the wheel), before the palm detector.
+        arm_retry_frames: after a search in which the pose model found no arm of a missing hand,
+            the arm search waits this many frames (the pose models cost about three palm searches).
     """
 
     image: str = "auto"
@@ -103,6 +116,8 @@ class MediaPipeConfig:
     search_tiles: int = 2
     tile_overlap: float = 0.3
     lost_search_every: int = 2
+    arm_seed: bool = True
+    arm_retry_frames: int = 15
 
     def __post_init__(self) -> None:
         require(self.image in ("auto", "registered", "color"), f"image must be auto, registered or color, got {self.image!r}")
@@ -115,6 +130,7 @@ class MediaPipeConfig:
         require(self.search_tiles >= 1, "search_tiles must be >= 1")
         require(0 <= self.tile_overlap < 1, "tile_overlap must be in [0, 1)")
         require(self.lost_search_every >= 1, "lost_search_every must be >= 1")
+        require(self.arm_retry_frames >= 0, "arm_retry_frames must be >= 0")
 
 
 def real_hand(mediapipe_label: str, camera_mirrored: bool) -> int:
@@ -252,6 +268,24 @@ node { calculator: "EndLoopNormalizedRectCalculator" input_stream: "ITEM:roi" in
        output_stream: "ITERABLE:rois" }
 """
 
+# Holistic's hand square from the arm: pose landmarks [wrist, pinky, index] -> the re-crop model's square
+_ARM_GRAPH = """
+input_stream: "IMAGE:image"
+input_stream: "ARM:arm"
+output_stream: "ROI:roi"
+node { calculator: "ImagePropertiesCalculator" input_stream: "IMAGE:image" output_stream: "SIZE:image_size" }
+node { calculator: "HandVisibilityFromHandLandmarksFromPose" input_stream: "HAND_LANDMARKS_FROM_POSE:arm"
+       output_stream: "VISIBILITY:visible" }
+node { calculator: "GateCalculator" input_stream: "arm" input_stream: "ALLOW:visible" output_stream: "visible_arm" }
+node { calculator: "HandLandmarksFromPoseToRecropRoi" input_stream: "HAND_LANDMARKS_FROM_POSE:visible_arm"
+       input_stream: "IMAGE_SIZE:image_size" output_stream: "ROI:pose_roi" }
+node { calculator: "HandRecropByRoiCpu" input_stream: "IMAGE:image" input_stream: "ROI:pose_roi"
+       output_stream: "HAND_ROI_FROM_RECROP:roi" }
+"""
+
+#: pose landmark indices of [wrist, pinky, index] per side as the pose model names them
+_POSE_ARM = {"left": (15, 17, 19), "right": (16, 18, 20)}
+
 
 def _SRGB() -> Any:
     from mediapipe.python._framework_bindings import image_frame
@@ -297,12 +331,66 @@ class MediaPipeGraphs:
             whole = self._rect(x_center=0.5, y_center=0.5, width=1.0, height=1.0, rotation=0.0)
             for graph in self._landmark:
                 graph.process({"image": blank, "roi": whole})
-        self.calls = {"landmark": 0, "palm": 0}
+        self.calls = {"landmark": 0, "palm": 0, "pose": 0}
+        #: wall seconds per step, for profiling: cutting and handing over the landmark model's squares,
+        #: waiting for the graphs (the model, its resampling and decoding), reading their results into
+        #: arrays; the palm search (cut, shrink and graph); the arm search (pose and re-crop graphs)
+        self.seconds = dict.fromkeys(("landmark_prepare", "landmark_graph", "landmark_read", "palm", "arm"), 0.0)
+        self._arm_graphs: Optional[tuple[Any, Any]] = None  # built on first use: most runs never need them
 
     def close(self) -> None:
         for graph in self._landmark:
             graph.close()
         self._palm.close()
+        if self._arm_graphs is not None:
+            for graph in self._arm_graphs:
+                graph.close()
+
+    def _arm_models(self) -> tuple[Any, Any]:
+        if self._arm_graphs is None:
+            mp = import_mediapipe()
+            from google.protobuf import text_format
+            from mediapipe.framework import calculator_pb2
+            from mediapipe.python.solution_base import SolutionBase
+
+            with stderr_to_log("mediapipe pose graph setup"):
+                # model_complexity 1: the one pose landmark model the wheel ships (pose_landmark_full)
+                pose = mp.solutions.pose.Pose(static_image_mode=True, model_complexity=1)
+                arm = SolutionBase(graph_config=text_format.Parse(_ARM_GRAPH, calculator_pb2.CalculatorGraphConfig()))
+                blank = np.zeros((64, 64, 3), np.uint8)
+                pose.process(blank)
+            self._arm_graphs = (pose, arm)
+        return self._arm_graphs
+
+    def arms(self, image_bgr: np.ndarray, camera_mirrored: bool) -> dict[int, np.ndarray]:
+        """Hand squares predicted from the arms of the person in view: ``{real hand: roi (5,)}``
+        (image pixels, edge coordinates); empty when the pose model finds no person, without the
+        hands whose wrist it does not see."""
+        import cv2
+        from mediapipe.framework.formats import landmark_pb2
+
+        pose, arm = self._arm_models()
+        start = time.perf_counter()
+        rgb = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2RGB)
+        height, width = rgb.shape[:2]
+        self.calls["pose"] += 1
+        found: dict[int, np.ndarray] = {}
+        with no_protobuf_warning():
+            body = pose.process(rgb).pose_landmarks
+            if body is None:
+                self.seconds["arm"] += time.perf_counter() - start
+                return found
+            for side, indices in _POSE_ARM.items():
+                # the pose model's sides are the person's own in an image that is not mirrored
+                said = LEFT if side == "left" else RIGHT
+                hand = said if not camera_mirrored else 1 - said
+                points = landmark_pb2.NormalizedLandmarkList(landmark=[body.landmark[i] for i in indices])
+                rect = arm.process({"image": rgb, "arm": points}).roi
+                if rect is not None and rect.width > 0:
+                    found[hand] = np.array([rect.x_center * width, rect.y_center * height, rect.width * width,
+                                            rect.height * height, rect.rotation])
+        self.seconds["arm"] += time.perf_counter() - start
+        return found
 
     @staticmethod
     def _cut(image_bgr: np.ndarray, box: np.ndarray) -> Optional[tuple[np.ndarray, int, int]]:
@@ -333,6 +421,7 @@ class MediaPipeGraphs:
         if len(rois) > len(self._landmark):
             raise ValueError(f"at most {len(self._landmark)} squares at once, got {len(rois)}")
         pending = []
+        start = time.perf_counter()
         for graph, roi in zip(self._landmark, rois):
             cut = self._cut(image_bgr, roi_box(roi))
             if cut is None:
@@ -352,13 +441,19 @@ class MediaPipeGraphs:
             self.calls["landmark"] += 1
             pending.append((graph, x0, y0, cw, ch))
         hands: list[Optional[Hand]] = []
+        waited = time.perf_counter()
+        self.seconds["landmark_prepare"] += waited - start
+        for item in pending:
+            if item is not None:
+                item[0]._graph.wait_until_idle()
+        read = time.perf_counter()
+        self.seconds["landmark_graph"] += read - waited
         with no_protobuf_warning():
             for item in pending:
                 if item is None:
                     hands.append(None)
                     continue
                 graph, x0, y0, cw, ch = item
-                graph._graph.wait_until_idle()
                 outputs = graph._graph_outputs
                 if not all(k in outputs and not outputs[k].is_empty() for k in ("landmarks", "handedness", "next_roi")):
                     hands.append(None)
@@ -370,6 +465,7 @@ class MediaPipeGraphs:
                 next_roi = np.array([nxt.x_center * cw + x0, nxt.y_center * ch + y0, nxt.width * cw,
                                      nxt.height * ch, nxt.rotation])
                 hands.append(Hand(points, real_hand(label.label, camera_mirrored), float(label.score), next_roi))
+        self.seconds["landmark_read"] += time.perf_counter() - read
         return hands
 
     def palms(self, image_bgr: np.ndarray, box: Optional[np.ndarray] = None) -> list[tuple[np.ndarray, float]]:
@@ -381,6 +477,7 @@ class MediaPipeGraphs:
         """
         import cv2
 
+        start = time.perf_counter()
         height, width = image_bgr.shape[:2]
         cut = self._cut(image_bgr, np.array([0, 0, width, height]) if box is None else box)
         if cut is None:
@@ -398,6 +495,7 @@ class MediaPipeGraphs:
             roi = np.array([rect.x_center * cw + x0, rect.y_center * ch + y0, rect.width * cw, rect.height * ch,
                             rect.rotation])
             found.append((roi, float(detection.score[0]) if detection.score else 0.0))
+        self.seconds["palm"] += time.perf_counter() - start
         return sorted(found, key=lambda item: -item[1])
 
 
@@ -420,8 +518,10 @@ class MediaPipeHandDetector:
         self.graphs = MediaPipeGraphs(config.model_complexity, config.min_detection_confidence,
                                       config.min_tracking_confidence)
         self.version = self.graphs.version
-        self.counts = {"tracked": 0, "lost": 0, "duplicates": 0, "palm_searches": 0, "found_by_search": 0}
+        self.counts = {"tracked": 0, "lost": 0, "duplicates": 0, "palm_searches": 0, "found_by_search": 0,
+                       "arm_searches": 0, "found_by_arm": 0}
         self.frame_reasons: list[str] = []
+        self.seconds = 0.0  #: wall seconds inside detect(); graphs.seconds splits them by step
         self.reset()
 
     def close(self) -> None:
@@ -434,6 +534,7 @@ class MediaPipeHandDetector:
         self._since_search = self.config.lost_search_every  # search on the first frame
         self._fresh = True  # nothing tracked since the reset: search every tile
         self._next_tile = -1
+        self._arm_wait = 0  # the arm search runs once this falls below 0 (one less each frame)
 
     def _predicted(self, hand: int) -> np.ndarray:
         roi = self._roi[hand].copy()
@@ -452,9 +553,34 @@ class MediaPipeHandDetector:
                           c * tile_w * (1 - overlap) + tile_w, r * tile_h * (1 - overlap) + tile_h])
                 for r in range(n) for c in range(n)]
 
+    def _arm_search(self, image_bgr: np.ndarray, found: dict[int, Hand]) -> None:
+        """The landmark model at the end of each arm whose hand is missing; adds the hands to ``found``
+        under the arm's side."""
+        self.counts["arm_searches"] += 1
+        missing = [hand for hand in (LEFT, RIGHT) if hand not in found]
+        squares = self.graphs.arms(image_bgr, self.config.camera_mirrored)
+        if not any(hand in squares for hand in missing):
+            self._arm_wait = self.config.arm_retry_frames
+            return
+        for hand in missing:
+            if hand not in squares or len(found) >= self.config.max_num_hands:
+                continue
+            if any(other.holds(squares[hand][:2]) for other in found.values()):
+                continue  # the pose put this wrist on a hand already found
+            seeded = self.graphs.landmarks(image_bgr, squares[hand], self.config.camera_mirrored)
+            limit = self.config.duplicate_overlap
+            if seeded is None or any(overlap(seeded.box(), other.box()) > limit for other in found.values()):
+                continue
+            found[hand] = seeded  # identity from the arm, not from the landmark model's label
+            self.counts["found_by_arm"] += 1
+
     def _search(self, image_bgr: np.ndarray, found: dict[int, Hand], lost: list[int]) -> None:
-        """Palm detector, nearest first (around hands just lost, whole image, tiles), until
-        ``max_num_hands`` are found or the search is done; adds the hands to ``found``."""
+        """From the arms (``arm_seed``), then the palm detector, nearest first (around hands just
+        lost, whole image, tiles), until ``max_num_hands`` are found or the search is done; adds the
+        hands to ``found``."""
+        self._arm_tried = self.config.arm_seed and self._arm_wait < 0
+        if self._arm_tried:
+            self._arm_search(image_bgr, found)
         height, width = image_bgr.shape[:2]
         stages: list[tuple[Optional[int], Optional[np.ndarray]]] = []
         if self.config.lost_crop_margin > 0:
@@ -504,6 +630,13 @@ class MediaPipeHandDetector:
         """
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise ValueError(f"image must be (H, W, 3) uint8 BGR, got {image_bgr.shape} {image_bgr.dtype}")
+        start = time.perf_counter()
+        try:
+            return self._detect(image_bgr)
+        finally:
+            self.seconds += time.perf_counter() - start
+
+    def _detect(self, image_bgr: np.ndarray) -> np.ndarray:
         why: dict[int, str] = {}
         found: dict[int, Hand] = {}
         lost: list[int] = []
@@ -525,12 +658,15 @@ class MediaPipeHandDetector:
             self.counts["duplicates"] += 1
             why[drop] = f"its square had moved onto the {HAND_NAMES[1 - drop]} hand"
         self._since_search += 1
+        self._arm_wait -= 1
         searched = ""
         if len(found) < self.config.max_num_hands:
             if lost or self._since_search >= self.config.lost_search_every:
                 self._since_search = 0
                 self._search(image_bgr, found, lost)
                 searched = "and the palm detector found none"
+                if self._arm_tried:
+                    searched = "and neither its arm (pose model) nor the palm detector showed it"
             else:
                 searched = f"(palm detector run every {self.config.lost_search_every} frames while a hand is missing)"
         out = np.full((2, NUM_KEYPOINTS, 3), np.nan, dtype=np.float32)

@@ -154,7 +154,7 @@ def test_no_hand_gives_nan_and_a_reason_per_hand(detector):
     hands = detector.detect(np.full((424, 512, 3), 100, np.uint8))
     assert np.isnan(hands[..., :2]).all() and (hands[..., 2] == 0).all()
     assert [r.split(":")[0] for r in detector.frame_reasons] == ["left", "right"]
-    assert all("palm detector found none" in r for r in detector.frame_reasons)
+    assert all("neither its arm (pose model) nor the palm detector" in r for r in detector.frame_reasons)
 
 
 @pytest.mark.parametrize("seed, size", [(1, 42), (6, 36)])
@@ -210,3 +210,49 @@ def test_real_photo_at_working_distance_and_mirrored(detector, name):
     detector.reset()
     mirrored = detector.detect(np.ascontiguousarray(photo[:, ::-1]))
     assert np.isfinite(mirrored[1 - slots[0], :, 0]).all() and np.isnan(mirrored[slots[0], :, 0]).all()
+
+
+def test_a_missing_hand_is_seeded_from_its_arm():
+    """basketball1.png (real, two people): the left person's hands hold a ball, about 30 px, which
+    the palm detector does not find; the pose model's wrist and knuckles put the landmark model on
+    one of them. Without the arm seed the same frame has only the other person's open hand."""
+    pytest.importorskip("mediapipe")
+    import cv2
+
+    from handtraj.tensorpipe.keypoints.mediapipe_backend import MediaPipeHandDetector
+
+    photo = cv2.imread(str(REAL_HANDS / "basketball1.png"))
+    found = {}
+    for seed in (True, False):
+        det = MediaPipeHandDetector(MediaPipeConfig(arm_seed=seed))
+        try:
+            hands = det.detect(photo)
+            found[seed] = [hands[h, :, :2] for h in (LEFT, RIGHT) if np.isfinite(hands[h, :, 0]).all()]
+            assert det.counts["found_by_arm"] == (1 if seed else 0) and det.graphs.calls["pose"] == int(seed)
+            if seed:
+                # the arm search never repeats on the tracked frame after
+                det.detect(photo)
+                assert det.graphs.calls["pose"] == 1 and det.counts["tracked"] == 2
+        finally:
+            det.close()
+    assert len(found[True]) == 2 and len(found[False]) == 1
+    by_arm = [h for h in found[True] if h[:, 0].max() < 320]  # the left person's hand
+    assert len(by_arm) == 1 and (np.ptp(by_arm[0], axis=0) > 15).all()
+    assert not any(h[:, 0].max() < 320 for h in found[False])
+
+
+def test_no_person_pauses_the_arm_search(detector):
+    """On a photo of a hand alone the pose model finds no arm: the arm search waits
+    arm_retry_frames frames before it runs again, while the palm search goes on."""
+    import cv2
+
+    blank = np.full((424, 512, 3), 100, np.uint8)
+    detector.reset()
+    detector.detect(cv2.imread(str(REAL_HANDS / "Histogram_Comparison_Source_0.jpg")))
+    pose = detector.graphs.calls["pose"]
+    for _ in range(detector.config.arm_retry_frames):
+        detector.detect(blank)
+    assert detector.graphs.calls["pose"] == pose
+    detector.detect(blank)
+    detector.detect(blank)
+    assert detector.graphs.calls["pose"] == pose + 1
