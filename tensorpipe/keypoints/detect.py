@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional
@@ -118,34 +119,41 @@ def run_detector(
         if progress:
             progress(1)
 
-    for row, position in enumerate(positions):
-        position = int(position)
-        try:
-            frame = session.rgb(position) if image == "registered" else session.color(position)
-        except Exception as exc:  # FrameError (missing/corrupt JPG) or an I/O error
-            skip(position, "unreadable_frame", f"frame unreadable: {exc}")
-            continue
-        try:
-            hands = detector.detect(frame)
-        except Exception as exc:  # a detector failure on one frame must not end the run
-            log.warning("frame %d: %s failed: %s", position, detector.name, exc)
-            skip(position, "detector_error", f"{detector.name} failed on this frame: {exc}")
-            continue
-        for text in getattr(detector, "frame_reasons", ()):  # why the detector found no hand
-            reasons.setdefault(position, []).append(text)
-            counts["not_detected"] += 1
-        height, width = frame.shape[:2]
-        for h, name in enumerate(HAND_NAMES):
-            if not (hands[h, :, 2] > 0).any():
+    read = session.rgb if image == "registered" else session.color
+    # the next frame is read and decoded on a second thread while the detector works on this one
+    # (OpenCV's decoders release the GIL; a 1920x1080 JPEG costs about half a landmark-model run)
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="detect-read") as reader:
+        ahead = reader.submit(read, int(positions[0])) if len(positions) else None
+        for row, position in enumerate(positions):
+            position = int(position)
+            current = ahead
+            ahead = reader.submit(read, int(positions[row + 1])) if row + 1 < len(positions) else None
+            try:
+                frame = current.result()
+            except Exception as exc:  # FrameError (missing/corrupt JPG) or an I/O error
+                skip(position, "unreadable_frame", f"frame unreadable: {exc}")
                 continue
-            why = check_hand(hands[h], width, height, outside_margin_px)
-            if why is not None:
-                reasons.setdefault(position, []).append(f"{name}: {why}")
-                counts["non_finite" if "finite" in why else "outside_image"] += 1
+            try:
+                hands = detector.detect(frame)
+            except Exception as exc:  # a detector failure on one frame must not end the run
+                log.warning("frame %d: %s failed: %s", position, detector.name, exc)
+                skip(position, "detector_error", f"{detector.name} failed on this frame: {exc}")
                 continue
-            keypoints[row, h] = hands[h]
-        if progress:
-            progress(1)
+            for text in getattr(detector, "frame_reasons", ()):  # why the detector found no hand
+                reasons.setdefault(position, []).append(text)
+                counts["not_detected"] += 1
+            height, width = frame.shape[:2]
+            for h, name in enumerate(HAND_NAMES):
+                if not (hands[h, :, 2] > 0).any():
+                    continue
+                why = check_hand(hands[h], width, height, outside_margin_px)
+                if why is not None:
+                    reasons.setdefault(position, []).append(f"{name}: {why}")
+                    counts["non_finite" if "finite" in why else "outside_image"] += 1
+                    continue
+                keypoints[row, h] = hands[h]
+            if progress:
+                progress(1)
     return keypoints, reasons, counts
 
 
