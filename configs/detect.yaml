@@ -38,7 +38,7 @@ mediapipe:                  # tracked as MediaPipe's video mode does (tensorpipe
   tile_overlap: 0.3
   lost_search_every: 2      # a hand that stays missing is searched for every n-th frame
   arm_seed: true            # a missing hand is first looked for at the end of its arm (MediaPipe pose, in the wheel)
-  arm_retry_frames: 15      # after a search in which the pose model saw no arm, wait this many frames
+  arm_retry_frames: 15      # after an arm search that found no hand, wait this many frames
 
 tracking:                   # left/right consistency pass
   enabled: true

@@ -24,6 +24,14 @@ Detectors, each on the same frames:
   ``ours, 1st look`` (palm search, nothing tracked) and ``ours, tracked`` (the same photo again: the
   landmark model on the square from the first look's landmarks, what a still hand gets in a video).
 
+Profile (``ours`` on the sessions): wall ms per frame in each step of the tracker, from the
+detector's own clocks (``MediaPipeGraphs.seconds``): handing the squares to the landmark graphs,
+waiting for them (resampling, the model, decoding), reading their results, palm searches, arm
+searches (pose), and the rest of the tracker. Next to it, when ``ai_edge_litert`` is installed
+(``pip install ai-edge-litert``; not a dependency of the project), the same landmark ``.tflite``
+run alone through that TFLite interpreter on 224x224 inputs, one thread, once per tracked hand: the
+cost of the model itself, so that the difference is what the graphs add.
+
 ``CPU ms/frame`` is the processor time of all the process's threads per frame: less sensitive than
 frames/s to other programs on a shared machine (though spin-waiting worker threads count too).
 
@@ -214,12 +222,15 @@ def session_frames(photos, rng, frames: int, scale_up: float) -> list[tuple[np.n
     return out
 
 
-def run_session(detector, frames) -> tuple[float, float, float, float, float]:
+def run_session(detector, frames, profile: dict | None = None) -> tuple[float, float, float, float, float]:
     """frames/s (after one warm-up frame), CPU ms per frame (all threads of this process), found %,
-    mean and median error over both hands."""
+    mean and median error over both hands. For ``ours``, ``profile`` gets wall ms per frame by step."""
     detector.reset()
     detector.detect(frames[0][0])
     detector.reset()
+    ours = getattr(detector, "detector", None)
+    if ours is not None:
+        before = dict(ours.graphs.seconds), ours.seconds, dict(ours.graphs.calls)
     errors = []
     start, cpu = time.perf_counter(), time.process_time()
     results = [detector.detect(image) for image, _ in frames]
@@ -227,7 +238,36 @@ def run_session(detector, frames) -> tuple[float, float, float, float, float]:
     cpu_ms = 1000 * (time.process_time() - cpu) / len(frames)
     for found, (_, truth) in zip(results, frames):
         errors += [match(found, truth[h]) for h in (0, 1)]
+    if ours is not None and profile is not None:
+        steps = {k: 1000 * (v - before[0][k]) / len(frames) for k, v in ours.graphs.seconds.items()}
+        steps["rest of the tracker"] = 1000 * (ours.seconds - before[1]) / len(frames) - sum(steps.values())
+        steps["total"] = 1000 * (ours.seconds - before[1]) / len(frames)
+        profile.update(steps)
+        profile["_landmark_calls"] = (ours.graphs.calls["landmark"] - before[2]["landmark"]) / len(frames)
     return (rate, cpu_ms, *summary(errors))
+
+
+def model_alone_ms(model_complexity: int, repeats: int = 30) -> tuple[float, float] | None:
+    """Wall and CPU ms of one run of the wheel's landmark model through ``ai_edge_litert``'s TFLite
+    interpreter (one thread, XNNPACK) on a 224x224 input; None when that package is not installed."""
+    try:
+        from ai_edge_litert.interpreter import Interpreter
+    except ImportError:
+        return None
+    import mediapipe as mp
+
+    name = "hand_landmark_full.tflite" if model_complexity == 1 else "hand_landmark_lite.tflite"
+    interpreter = Interpreter(str(Path(mp.__file__).parent / "modules" / "hand_landmark" / name), num_threads=1)
+    interpreter.allocate_tensors()
+    index = interpreter.get_input_details()[0]["index"]
+    data = np.random.default_rng(0).random((1, 224, 224, 3), dtype=np.float32)
+    interpreter.set_tensor(index, data)
+    interpreter.invoke()
+    start, cpu = time.perf_counter(), time.process_time()
+    for _ in range(repeats):
+        interpreter.set_tensor(index, data)
+        interpreter.invoke()
+    return 1000 * (time.perf_counter() - start) / repeats, 1000 * (time.process_time() - cpu) / repeats
 
 
 # ---------------------------------------------------------------------- main
@@ -295,17 +335,37 @@ def main() -> None:
                   f"{args.frames} frames each:", "",
                   "| stream | detector | frames/s | vs raw static | CPU ms/frame | found | mean err. px | median err. px |",
                   "|---|---|---|---|---|---|---|---|"]
+        profiles = {}
         for stream, scale_up in (("512x424", 1.0), ("1920x1080", 3.75)):
             frames = session_frames(photos, np.random.default_rng(args.seed + 1), args.frames, scale_up)
-            results = {d.name: run_session(d, frames) for d in detectors}
+            results = {}
+            for d in detectors:
+                profiles[(stream, d.name)] = {}
+                results[d.name] = run_session(d, frames, profiles[(stream, d.name)])
             base = results["raw static"][0]
             for name, (rate, cpu_ms, found, mean, median) in results.items():
                 lines.append(f"| {stream} | {name} | {rate:.1f} | {rate / base:.2f} | {cpu_ms:.0f} | {found:.1f}% "
                              f"| {mean:.2f} | {median:.2f} |")
+    alone = {c: model_alone_ms(c) for c in (1, 0)}
+    steps = ["landmark_prepare", "landmark_graph", "landmark_read", "palm", "arm", "rest of the tracker", "total"]
+    lines += ["", "Where ours spends a session frame (wall ms per frame, same runs as above; landmark calls per frame "
+              "in brackets), and the landmark model alone (ai_edge_litert, 1 thread, x calls per frame):", "",
+              "| stream | detector | " + " | ".join(s.replace("_", " ") for s in steps) + " | model alone, wall / CPU |",
+              "|---|---|" + "---|" * (len(steps) + 1)]
+    for (stream, name), profile in profiles.items():
+        if not profile:
+            continue
+        complexity = 0 if "model_complexity 0" in name else 1
+        calls = profile["_landmark_calls"]
+        model = ("not installed" if alone[complexity] is None else
+                 f"{alone[complexity][0] * calls:.1f} / {alone[complexity][1] * calls:.1f}")
+        lines.append(f"| {stream} | {name} ({calls:.1f}) | " + " | ".join(f"{profile[s]:.1f}" for s in steps)
+                     + f" | {model} |")
     counts = ours.detector.counts
     lines += ["", f"Ours over the whole run: {counts['tracked']} hands tracked by the landmark model alone, "
               f"{counts['lost']} lost, {counts['palm_searches']} palm-detector calls, "
-              f"{counts['found_by_search']} hands found by a search.",
+              f"{counts['found_by_search']} hands found by a palm search, {counts['arm_searches']} arm searches "
+              f"(pose model), {counts['found_by_arm']} hands found from an arm.",
               f"Load average after the run: {' / '.join(f'{v:.1f}' for v in os.getloadavg())}."]
     text = "\n".join(lines)
     print(text)

@@ -22,8 +22,9 @@ counted and the search for a lost hand can look closer:
    knuckles, Holistic's own ``HandLandmarksFromPoseToRecropRoi`` and ``HandRecropByRoiCpu`` turn
    them into a hand square, and the landmark model confirms a hand there. The pose's sides are
    the person's own (for an image that is not mirrored), so a hand found from its arm takes that
-   side. A search in which pose finds no arm (no person in view: the face and shoulders are what
-   the pose detector looks for) pauses the arm search for ``arm_retry_frames`` frames.
+   side. A search in which this finds no hand (no person in view: the face and shoulders are what
+   the pose detector looks for; or no hand at the end of the arm) pauses the arm search for
+   ``arm_retry_frames`` frames.
    Then the palm detector runs: first on a square around where a hand
    was just lost (``lost_crop_margin`` times its last square, so the palm detector's 192x192 input
    sees it large), then on the whole image, then on ``search_tiles`` x ``search_tiles``
@@ -100,8 +101,8 @@ class MediaPipeConfig:
             lost is searched at once).
         arm_seed: a missing hand is first looked for at the end of its arm (MediaPipe's body
             pose and Holistic's hand re-crop model, both in the wheel), before the palm detector.
-        arm_retry_frames: after a search in which the pose model found no arm of a missing hand,
-            the arm search waits this many frames (the pose models cost about three palm searches).
+        arm_retry_frames: after an arm search that found no hand, the next one waits this many
+            frames (the pose models cost about two and a half palm searches).
     """
 
     image: str = "auto"
@@ -559,9 +560,7 @@ class MediaPipeHandDetector:
         self.counts["arm_searches"] += 1
         missing = [hand for hand in (LEFT, RIGHT) if hand not in found]
         squares = self.graphs.arms(image_bgr, self.config.camera_mirrored)
-        if not any(hand in squares for hand in missing):
-            self._arm_wait = self.config.arm_retry_frames
-            return
+        before = len(found)
         for hand in missing:
             if hand not in squares or len(found) >= self.config.max_num_hands:
                 continue
@@ -573,6 +572,8 @@ class MediaPipeHandDetector:
                 continue
             found[hand] = seeded  # identity from the arm, not from the landmark model's label
             self.counts["found_by_arm"] += 1
+        if len(found) == before:  # no person, or no hand at the end of the arm: rest the pose models
+            self._arm_wait = self.config.arm_retry_frames
 
     def _search(self, image_bgr: np.ndarray, found: dict[int, Hand], lost: list[int]) -> None:
         """From the arms (``arm_seed``), then the palm detector, nearest first (around hands just
