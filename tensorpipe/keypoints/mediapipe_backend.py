@@ -536,6 +536,7 @@ class MediaPipeHandDetector:
         self._fresh = True  # nothing tracked since the reset: search every tile
         self._next_tile = -1
         self._arm_wait = 0  # the arm search runs once this falls below 0 (one less each frame)
+        self._arm_tried = False  # whether this frame's search began at the arms
 
     def _predicted(self, hand: int) -> np.ndarray:
         roi = self._roi[hand].copy()
