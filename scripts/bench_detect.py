@@ -10,7 +10,7 @@ transform below with the same affine map. Errors are in pixels of the image the 
 - ``shrunk``: the same, the hand 55-90 px wide in a 512x424 frame (working distance in the
   registered Kinect frame); ``large err. at that scale`` is the large-size error times the shrink;
 - ``sessions``: two hands (two photos, one mirrored) drifting and turning over 512x424 frames, and
-  the same scene at 1920x1080 (the colour stream, 3.75 times larger).
+  the same scene 3.75 times larger, its middle 1080 rows: a 1920x1080 colour frame.
 
 Detectors, each on the same frames:
 
@@ -23,6 +23,10 @@ Detectors, each on the same frames:
   with the lite models, ``model_complexity 0``). On single photos:
   ``ours, 1st look`` (palm search, nothing tracked) and ``ours, tracked`` (the same photo again: the
   landmark model on the square from the first look's landmarks, what a still hand gets in a video).
+
+Session files: the same two-hand frames written with ``SessionWriter`` (registered PNG, colour
+JPEG) and read back, frames/s of ``run_detector`` (``tensorpipe detect``'s loop: the next frame is
+read and decoded on a second thread) against a plain read-then-detect loop on the same files.
 
 Profile (``ours`` on the sessions): wall ms per frame in each step of the tracker, from the
 detector's own clocks (``MediaPipeGraphs.seconds``): handing the squares to the landmark graphs,
@@ -206,6 +210,9 @@ def session_frames(photos, rng, frames: int, scale_up: float) -> list[tuple[np.n
 
     (_, image_a, ref_a), (_, image_b, ref_b) = photos[0], photos[-1]
     width, height = int(512 * scale_up), int(424 * scale_up)
+    # the colour frame is 1920x1080, not 3.75 x 424 = 1590 rows: its middle rows (the hands stay there)
+    keep = min(height, 1080) if scale_up > 1 else height
+    top = (height - keep) // 2
     out = []
     size_a, size_b = (rng.uniform(60, 85) * scale_up for _ in range(2))
     for f in range(frames):
@@ -218,7 +225,7 @@ def session_frames(photos, rng, frames: int, scale_up: float) -> list[tuple[np.n
         split = int(round((centre_a[0] + centre_b[0]) / 2))
         frame = np.concatenate([left[:, :split], right[:, split:]], axis=1)
         frame = cv2.GaussianBlur(frame, (3, 3), 0) if scale_up == 1 else frame
-        out.append((frame, np.stack([truth_a, truth_b])))
+        out.append((np.ascontiguousarray(frame[top:top + keep]), np.stack([truth_a, truth_b]) - [0, top]))
     return out
 
 
@@ -245,6 +252,42 @@ def run_session(detector, frames, profile: dict | None = None) -> tuple[float, f
         profile.update(steps)
         profile["_landmark_calls"] = (ours.graphs.calls["landmark"] - before[2]["landmark"]) / len(frames)
     return (rate, cpu_ms, *summary(errors))
+
+
+def detect_loop_rates(frames_registered, frames_color, folder: Path) -> dict[str, tuple[float, float]]:
+    """frames/s of ``run_detector`` (what ``tensorpipe detect`` runs: reading and decoding the next
+    frame on a second thread) and of a plain loop (read, then detect) over the same session files,
+    per stream: ``{stream: (run_detector, plain loop)}``."""
+    from handtraj.kernels.camera import PinholeCamera
+    from handtraj.tensorpipe.keypoints.detect import load_detect_config, run_detector
+    from handtraj.tensorpipe.keypoints.mediapipe_backend import MediaPipeHandDetector
+    from handtraj.tensorpipe.session import Session, SessionWriter
+
+    path = folder / "session"
+    with SessionWriter(path, PinholeCamera.thesis_kinect_v2(), nominal_rate_hz=30.0, streams=("color",)) as writer:
+        for i, ((registered, _), (color, _)) in enumerate(zip(frames_registered, frames_color)):
+            writer.write_frame(registered, np.full((424, 512), 1000, np.uint16), i / 30.0, streams={"color": color})
+    session = Session.open(path)
+    positions = np.arange(len(session))
+    detector = MediaPipeHandDetector(load_detect_config().mediapipe)
+    rates = {}
+    try:
+        for stream, read in (("registered", session.rgb), ("color", session.color)):
+            detector.reset()
+            detector.detect(read(0))  # warm-up
+            detector.reset()
+            start = time.perf_counter()
+            run_detector(session, detector, positions, stream)
+            threaded = len(positions) / (time.perf_counter() - start)
+            detector.reset()
+            start = time.perf_counter()
+            for position in positions:
+                detector.detect(read(int(position)))
+            plain = len(positions) / (time.perf_counter() - start)
+            rates[stream] = (threaded, plain)
+    finally:
+        detector.close()
+    return rates
 
 
 def model_alone_ms(model_complexity: int, repeats: int = 30) -> tuple[float, float] | None:
@@ -331,13 +374,14 @@ def main() -> None:
     # two-hand sessions: registered frame and colour stream
     with tempfile.TemporaryDirectory() as folder:
         detectors = [raw, RawSolutions(static=False), RawTasks(Path(folder)), ours, Ours(model_complexity=0)]
-        lines += ["", "Two real hands moving (60-85 px in 512x424; x3.75 on the 1920x1080 colour frame), "
+        lines += ["", "Two real hands moving (60-85 px in 512x424; x3.75 on the 1920x1080 colour frame, its middle rows), "
                   f"{args.frames} frames each:", "",
                   "| stream | detector | frames/s | vs raw static | CPU ms/frame | found | mean err. px | median err. px |",
                   "|---|---|---|---|---|---|---|---|"]
-        profiles = {}
+        profiles, streams = {}, {}
         for stream, scale_up in (("512x424", 1.0), ("1920x1080", 3.75)):
             frames = session_frames(photos, np.random.default_rng(args.seed + 1), args.frames, scale_up)
+            streams[stream] = frames
             results = {}
             for d in detectors:
                 profiles[(stream, d.name)] = {}
@@ -346,6 +390,13 @@ def main() -> None:
             for name, (rate, cpu_ms, found, mean, median) in results.items():
                 lines.append(f"| {stream} | {name} | {rate:.1f} | {rate / base:.2f} | {cpu_ms:.0f} | {found:.1f}% "
                              f"| {mean:.2f} | {median:.2f} |")
+        loop = detect_loop_rates(streams["512x424"], streams["1920x1080"], Path(folder))
+    lines += ["", "The same frames written as a session (registered PNG, colour JPEG) and read back: frames/s of "
+              "`run_detector` (what `tensorpipe detect` runs; it decodes the next frame on a second thread) and of a "
+              "plain read-then-detect loop, ours with the defaults:", "",
+              "| stream | run_detector | read, then detect | ratio |", "|---|---|---|---|"]
+    for stream, (threaded, plain) in loop.items():
+        lines.append(f"| {stream} | {threaded:.1f} | {plain:.1f} | {threaded / plain:.2f} |")
     alone = {c: model_alone_ms(c) for c in (1, 0)}
     steps = ["landmark_prepare", "landmark_graph", "landmark_read", "palm", "arm", "rest of the tracker", "total"]
     lines += ["", "Where ours spends a session frame (wall ms per frame, same runs as above; landmark calls per frame "
