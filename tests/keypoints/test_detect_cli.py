@@ -118,6 +118,37 @@ def test_runner_survives_a_detector_failure_and_a_corrupt_frame(tmp_path, make_s
     assert detector.resets == 2  # tracking state dropped after each bad frame
 
 
+class SeesFrames:
+    """Records each frame it is given; finds no hand."""
+
+    name = "recorder"
+
+    def __init__(self):
+        self.seen = []
+
+    def detect(self, image):
+        self.seen.append(image.copy())
+        out = np.full((2, 21, 3), np.nan, np.float32)
+        out[..., 2] = 0
+        return out
+
+    def reset(self):
+        pass
+
+
+def test_runner_reads_ahead_in_order(tmp_path, make_session):
+    # the next frame is read on another thread: the detector must still get the frames of the
+    # positions asked for, in that order, each once
+    session_dir = make_session(tmp_path / "s", frames=5, hands=lambda i: [{"centre": (120 + 60 * i, 200), "size": 80}])
+    session = Session.open(session_dir)
+    positions = np.array([3, 0, 4, 1])
+    detector = SeesFrames()
+    run_detector(session, detector, positions)
+    assert len(detector.seen) == len(positions)
+    for image, position in zip(detector.seen, positions):
+        assert np.array_equal(image, session.rgb(int(position)))
+
+
 def test_mediapipe_backend_end_to_end(tmp_path, make_session):
     pytest.importorskip("mediapipe")
     # the left hand (drawn mirrored) leaves in the last frame
