@@ -290,6 +290,52 @@ def detect_loop_rates(frames_registered, frames_color, folder: Path) -> dict[str
     return rates
 
 
+def graph_against_direct(detector, frames, repeats: int = 5, calls: int = 10) -> dict[str, tuple[float, float]] | None:
+    """Median wall and CPU ms per two-hand frame of the landmark graphs (``landmarks_many``) and of
+    the same model run directly on the same two squares (``cv2.warpAffine`` to 224x224, RGB float,
+    ``ai_edge_litert``'s interpreter with one thread), interleaved; None without ``ai_edge_litert``."""
+    try:
+        from ai_edge_litert.interpreter import Interpreter
+    except ImportError:
+        return None
+    import cv2
+    import mediapipe as mp
+
+    detector.reset()
+    detector.detect(frames[0][0])
+    detector.detect(frames[1][0])
+    rois = [detector._predicted(h) for h in (0, 1) if detector._roi[h] is not None]
+    image = frames[2][0]
+    model = Path(mp.__file__).parent / "modules" / "hand_landmark" / "hand_landmark_full.tflite"
+    interpreter = Interpreter(str(model), num_threads=1)
+    interpreter.allocate_tensors()
+    index = interpreter.get_input_details()[0]["index"]
+
+    def direct() -> None:
+        for cx, cy, w, h, angle in rois:
+            c, s = np.cos(angle), np.sin(angle)
+            to_image = np.array([[c * w / 224, -s * h / 224, 0.0], [s * w / 224, c * h / 224, 0.0]])
+            to_image[:, 2] = np.array([cx, cy]) - to_image[:, :2] @ [112.0, 112.0]
+            crop = cv2.warpAffine(image, to_image, (224, 224), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_REPLICATE)
+            interpreter.set_tensor(index, (cv2.cvtColor(crop, cv2.COLOR_BGR2RGB)[None] / np.float32(255)))
+            interpreter.invoke()
+            [interpreter.get_tensor(o["index"]) for o in interpreter.get_output_details()]
+
+    def graph() -> None:
+        detector.graphs.landmarks_many(image, rois, detector.config.camera_mirrored)
+
+    timings: dict[str, list[tuple[float, float]]] = {"graphs": [], "direct": []}
+    for _ in range(repeats):
+        for name, run in (("graphs", graph), ("direct", direct)):
+            run()
+            start, cpu = time.perf_counter(), time.process_time()
+            for _ in range(calls):
+                run()
+            timings[name].append((1000 * (time.perf_counter() - start) / calls, 1000 * (time.process_time() - cpu) / calls))
+    return {name: tuple(float(np.median([t[k] for t in runs])) for k in (0, 1)) for name, runs in timings.items()}
+
+
 def model_alone_ms(model_complexity: int, repeats: int = 30) -> tuple[float, float] | None:
     """Wall and CPU ms of one run of the wheel's landmark model through ``ai_edge_litert``'s TFLite
     interpreter (one thread, XNNPACK) on a 224x224 input; None when that package is not installed."""
@@ -398,6 +444,7 @@ def main() -> None:
     for stream, (threaded, plain) in loop.items():
         lines.append(f"| {stream} | {threaded:.1f} | {plain:.1f} | {threaded / plain:.2f} |")
     alone = {c: model_alone_ms(c) for c in (1, 0)}
+    versus = graph_against_direct(ours.detector, streams["512x424"])
     steps = ["landmark_prepare", "landmark_graph", "landmark_read", "palm", "arm", "rest of the tracker", "total"]
     lines += ["", "Where ours spends a session frame (wall ms per frame, same runs as above; landmark calls per frame "
               "in brackets), and the landmark model alone (ai_edge_litert, 1 thread, x calls per frame):", "",
@@ -412,6 +459,12 @@ def main() -> None:
                  f"{alone[complexity][0] * calls:.1f} / {alone[complexity][1] * calls:.1f}")
         lines.append(f"| {stream} | {name} ({calls:.1f}) | " + " | ".join(f"{profile[s]:.1f}" for s in steps)
                      + f" | {model} |")
+    if versus is not None:
+        lines += ["", "The landmark step for two tracked hands (512x424), the graphs against the same model run directly "
+                  "(cv2.warpAffine crop, ai_edge_litert interpreter, 1 thread), interleaved: graphs "
+                  f"{versus['graphs'][0]:.1f} ms wall / {versus['graphs'][1]:.1f} ms CPU, direct "
+                  f"{versus['direct'][0]:.1f} / {versus['direct'][1]:.1f} (CPU ratio "
+                  f"{versus['graphs'][1] / versus['direct'][1]:.2f})."]
     counts = ours.detector.counts
     lines += ["", f"Ours over the whole run: {counts['tracked']} hands tracked by the landmark model alone, "
               f"{counts['lost']} lost, {counts['palm_searches']} palm-detector calls, "
