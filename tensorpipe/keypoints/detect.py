@@ -121,7 +121,7 @@ def run_detector(
 
     read = session.rgb if image == "registered" else session.color
     # the next frame is read and decoded on a second thread while the detector works on this one
-    # (OpenCV's decoders release the GIL; a 1920x1080 JPEG costs about half a landmark-model run)
+    # (OpenCV's decoders release the GIL; decoding a 1920x1080 JPEG is a sizeable share of a frame)
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="detect-read") as reader:
         ahead = reader.submit(read, int(positions[0])) if len(positions) else None
         for row, position in enumerate(positions):

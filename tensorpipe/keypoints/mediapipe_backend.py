@@ -102,7 +102,7 @@ class MediaPipeConfig:
         arm_seed: a missing hand is first looked for at the end of its arm (MediaPipe's body
             pose and Holistic's hand re-crop model, both in the wheel), before the palm detector.
         arm_retry_frames: after an arm search that found no hand, the next one waits this many
-            frames (the pose models cost about two and a half palm searches).
+            frames (a try runs the pose detector and the pose landmark model on the whole image).
     """
 
     image: str = "auto"
