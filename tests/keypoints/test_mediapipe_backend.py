@@ -256,3 +256,18 @@ def test_no_person_pauses_the_arm_search(detector):
     detector.detect(blank)
     detector.detect(blank)
     assert detector.graphs.calls["pose"] == pose + 1
+
+
+def test_arm_sides_follow_camera_mirrored(detector):
+    """The pose model names the person's own sides in an image that is not mirrored: the mirrored
+    photo, read with camera_mirrored=True, puts each arm's hand square in the same real-hand slot,
+    at the mirrored place."""
+    import cv2
+
+    photo = cv2.imread(str(REAL_HANDS / "basketball1.png"))
+    width = photo.shape[1]
+    plain = detector.graphs.arms(photo, camera_mirrored=False)
+    mirrored = detector.graphs.arms(np.ascontiguousarray(photo[:, ::-1]), camera_mirrored=True)
+    assert sorted(plain) == sorted(mirrored) == [LEFT, RIGHT]
+    for hand in (LEFT, RIGHT):
+        assert abs(width - mirrored[hand][0] - plain[hand][0]) < 6 and abs(mirrored[hand][1] - plain[hand][1]) < 6
