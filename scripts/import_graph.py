@@ -166,6 +166,13 @@ def is_package_edge(a: str, b: str) -> bool:
     return a.startswith(b + ".") or b.startswith(a + ".")
 
 
+def is_command_boundary(where: str) -> bool:
+    """A click command's module (``cli.py``, ``demo.py``, the batch planner ``batch --help`` reads)
+    or a package ``__init__`` resolving an attribute on first use."""
+    path = where.split(":")[0]
+    return path.endswith(("/cli.py", "/__init__.py", "tensorpipe/demo.py", "batch/plan.py"))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--list", action="store_true", help="print every function-local import")
@@ -182,7 +189,9 @@ def main(argv=None) -> int:
             print("  " + " <-> ".join(m.removeprefix("handtraj.") for m in group))
     total = sum(len(v) for v in local.values())
     print(f"imports inside functions: {total}")
-    print(f"  of our own modules: {len(local['ours'])}")
+    boundary = [item for item in local["ours"] if is_command_boundary(item[0])]
+    print(f"  of our own modules: {len(local['ours'])} ({len(boundary)} of them in a command module or a lazy "
+          "package attribute, kept there so `--help` does not import torch)")
     print(f"  of optional / heavy third-party modules: {len(local['heavy'])}")
     print(f"  of other modules (standard library, light dependencies): {len(local['other'])}")
     groups = ("ours", "heavy", "other") if args.list else ("ours",)

@@ -20,6 +20,8 @@ from typing import Any, Mapping, Optional, Union
 
 import yaml
 
+from handtraj.kernels.hand_model import FINGER_NAMES
+
 
 class ConfigError(ValueError):
     """A configuration file or value that cannot be used; the message names the key and the file."""
@@ -260,8 +262,6 @@ class HandConfig:
     joint_limits_deg: dict[str, list[list[float]]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        from handtraj.kernels.hand_model import FINGER_NAMES
-
         for finger in self.bone_lengths_m:
             require(finger in FINGER_NAMES, f"bone_lengths_m: unknown finger {finger!r}; fingers are {FINGER_NAMES}")
         for finger in FINGER_NAMES:

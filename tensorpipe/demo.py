@@ -14,6 +14,9 @@ from pathlib import Path
 
 import click
 
+from handtraj.tensorpipe.config import ConfigError
+from handtraj.tensorpipe.output_guard import _sha256
+
 #: marker file that identifies a folder written by ``tensorpipe demo`` (so --force may replace it)
 DEMO_MARKER = "demo.json"
 
@@ -35,8 +38,6 @@ def _prepare(out: Path, force: bool) -> None:
 
 def _demo_files(out: Path) -> dict[str, str]:
     """Every file under ``out`` except the marker: relative path -> SHA-256."""
-    from handtraj.tensorpipe.output_guard import _sha256
-
     return {str(p.relative_to(out)): _sha256(p) for p in sorted(out.rglob("*"))
             if (p.is_file() or p.is_symlink()) and p != out / DEMO_MARKER}
 
@@ -71,7 +72,7 @@ def _remove_previous_demo(out: Path) -> None:
 @click.option("--report/--no-report", default=True, show_default=True, help="Write the HTML report.")
 @click.option("--force", is_flag=True, help="Replace a previous demo in --out.")
 def demo(out: Path, motion: str, duration: float, seed: int, lifting: str, report: bool, force: bool) -> None:
-    from handtraj.tensorpipe.config import ConfigError
+    # the stages import torch: here, so `demo --help` stays light
     from handtraj.tensorpipe.evaluate import evaluate_output
     from handtraj.tensorpipe.evaluate.evaluation import format_table
     from handtraj.tensorpipe.process.pipeline import run_process, summary_lines

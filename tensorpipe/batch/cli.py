@@ -11,7 +11,8 @@ from typing import Any, Callable, Iterable
 
 import click
 
-from .plan import Settings
+from .plan import PlanError, Settings, is_up_to_date, plan_jobs
+from .table import write_tables
 
 HELP = "Process many sessions (resumable) on a local process pool or a Ray cluster; one combined table."
 
@@ -63,9 +64,6 @@ def run_batch(sources: Iterable[str | Path], out: str | Path, settings: Settings
     Raises:
         PlanError: settings that no session can run with.
     """
-    from .plan import is_up_to_date, plan_jobs
-    from .table import write_tables
-
     workers = workers or default_workers()
     if settings.threads <= 0:
         settings = replace(settings, threads=max(1, default_workers() // workers))
@@ -98,6 +96,7 @@ def run_batch(sources: Iterable[str | Path], out: str | Path, settings: Settings
         done(stored)
     try:
         if use_ray:
+            # here, not at the top: the workers import torch, `batch --help` should not
             from .ray_runner import run_ray
 
             run_ray(todo, ray_address, done, workers=workers if not ray_address else None)
@@ -148,8 +147,6 @@ def batch(sessions: tuple[str, ...], out: Path, workers: int | None, ray_address
           config_file: Path | None, preset: str | None, device: str, evaluate: bool, truth: str,
           evaluate_config: Path | None, plots: bool, threads: int, redo: bool, progress: bool | None) -> None:
     """SESSIONS: session folders, files listing one per line, or quoted globs ('lab/*/session_*')."""
-    from .plan import PlanError
-
     def absolute(path: Path | None) -> str | None:
         return str(path.expanduser().resolve()) if path is not None else None
 

@@ -18,6 +18,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+from handtraj.tensorpipe import __version__
+from handtraj.tensorpipe.config import ConfigError, to_mapping
+from handtraj.tensorpipe.evaluate.config import load_evaluate_config
+
 #: suffix of the stamp file written beside each session's output folder
 STAMP_SUFFIX = ".batch.json"
 #: version of the stamp's layout; a change re-runs everything
@@ -160,8 +164,7 @@ def resolve_settings(settings: Settings) -> dict[str, Any]:
     Raises:
         PlanError: a config file, preset or lifting name that the stage refuses.
     """
-    from handtraj.tensorpipe import __version__
-    from handtraj.tensorpipe.config import ConfigError, to_mapping
+    # torch-heavy stages imported here, not at the top: `batch --help` imports this module
     from handtraj.tensorpipe.process.pipeline import resolve_config
 
     resolved: dict[str, Any] = {"software_version": __version__, "stamp_format": STAMP_FORMAT}
@@ -172,8 +175,6 @@ def resolve_settings(settings: Settings) -> dict[str, Any]:
 
             resolved["detect"] = to_mapping(load_detect_config(settings.detect_config, {"backend": settings.detect}))
         if settings.evaluate:
-            from handtraj.tensorpipe.evaluate.config import load_evaluate_config
-
             resolved["evaluate"] = to_mapping(load_evaluate_config(settings.evaluate_config))
     except (ConfigError, OSError) as exc:
         raise PlanError(str(exc)) from None

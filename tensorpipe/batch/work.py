@@ -12,6 +12,11 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from handtraj.tensorpipe.evaluate.evaluation import evaluate_output
+from handtraj.tensorpipe.keypoints.detect import detect_session, load_detect_config
+from handtraj.tensorpipe.process.outputs import is_process_output
+from handtraj.tensorpipe.process.pipeline import ProcessWarning, run_process
+
 from .plan import Job, read_stamp, write_stamp
 
 HANDS = ("left", "right")
@@ -31,8 +36,6 @@ def _resolve(session: Path, value: str | None) -> Path | None:
 
 def _may_write(job: Job) -> tuple[bool, str | None]:
     """(force, problem): batch replaces only folders it wrote itself (it left a stamp beside them)."""
-    from handtraj.tensorpipe.process.outputs import is_process_output
-
     out = Path(job.out_dir)
     if not out.exists() or (out.is_dir() and not any(out.iterdir())):
         return False, None
@@ -104,13 +107,10 @@ def run_job(job: Job) -> dict[str, Any]:
 def _run(job: Job, session: Path, settings: dict[str, Any], force: bool, started: float) -> dict[str, Any]:
     import torch
 
-    from handtraj.tensorpipe.process.pipeline import ProcessWarning, run_process
 
     torch.set_num_threads(max(1, int(settings.get("threads") or 1)))
     keypoints = _resolve(session, settings.get("keypoints"))
     if settings.get("detect"):
-        from handtraj.tensorpipe.keypoints.detect import detect_session, load_detect_config
-
         config = load_detect_config(settings.get("detect_config"), {"backend": settings["detect"]})
         # openpose-json reads the folder --keypoints names into a store, as `detect --json` does
         json_folder = keypoints if settings["detect"] == "openpose-json" else None
@@ -128,8 +128,6 @@ def _run(job: Job, session: Path, settings: dict[str, Any], force: bool, started
     if settings.get("evaluate"):
         truth = _resolve(session, settings.get("truth"))
         if truth is not None and truth.is_file():
-            from handtraj.tensorpipe.evaluate.evaluation import evaluate_output
-
             metrics = evaluate_output(job.out_dir, truth, plots_dir=None if settings.get("plots") else False,
                                       config_path=settings.get("evaluate_config"))
         else:

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from handtraj.tensorpipe.config import to_mapping
+from handtraj.tensorpipe.output_guard import OutputFolder
 
 from . import metrics
 from .align import (SimilarityTransform, estimate_time_offset, estimate_time_offset_by_registration, load_transform,
@@ -36,6 +37,8 @@ from .config import EvaluateConfig, load_evaluate_config
 from .leather import surface_frames
 from .trajectory import HANDS, HandTrajectory, read_output, write_trajectory
 from .truth import TruthTrack, load_truth
+from .plots import write_plots
+from .tum import export_tum, rotation_to_quaternion_wxyz
 
 FORMAT_VERSION = 1
 
@@ -411,8 +414,6 @@ def _write_tum_files(folder: Path, our: dict[str, HandTrajectory], tracks: dict[
     """``ours_<hand>.tum`` (our trajectory, our frame and clock) and ``truth_<hand>.tum`` (the
     ground truth as evaluated: the marker or segment position, its frame, **our** clock:
     ``t_truth - offset``), so ``evo_ape tum truth_right.tum ours_right.tum -a`` pairs them by time."""
-    from .tum import export_tum, rotation_to_quaternion_wxyz
-
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     for hand, track in tracks.items():
@@ -427,8 +428,6 @@ def _write_tum_files(folder: Path, our: dict[str, HandTrajectory], tracks: dict[
 
 
 def _plots(folder: Path, series: dict, tracks: dict, offset: float) -> list[Path]:
-    from .plots import write_plots
-
     return write_plots(folder, series, tracks, offset)
 
 
@@ -442,7 +441,6 @@ def _write_evaluation(evaluation_dir: Path, plots_folder: Path | None, report: d
     """
     import contextlib
 
-    from handtraj.tensorpipe.output_guard import OutputFolder
 
     inside = plots_folder is not None and plots_folder.resolve().is_relative_to(evaluation_dir.resolve())
     guard = OutputFolder(evaluation_dir, "evaluate", force=force, source=source)

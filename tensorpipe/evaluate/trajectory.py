@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from handtraj.kernels.orientation import quaternion_to_rotation, rotation_to_quaternion, rotation_to_rpy
+from handtraj.tensorpipe.process.outputs import read_trajectory_csv, write_trajectory_csv
 
 HANDS = ("left", "right")
 
@@ -59,8 +60,6 @@ def read_trajectory(path: str | Path) -> HandTrajectory:
     Raises:
         OutputError (a ValueError): missing file, wrong header, malformed row (file, line).
     """
-    from handtraj.tensorpipe.process.outputs import read_trajectory_csv
-
     table = read_trajectory_csv(path)
     if len(table.t) > 1 and np.any(np.diff(table.t) <= 0):
         bad = int(np.flatnonzero(np.diff(table.t) <= 0)[0]) + 1
@@ -96,8 +95,6 @@ def write_trajectory(path: str | Path, times: np.ndarray, positions: np.ndarray,
         times: ``(N,)`` s; positions: ``(N, 3)`` m; rotations: ``(N, 3, 3)``; valid: ``(N,)`` bool.
         Invalid rows keep their time, empty cells and ``valid=0``.
     """
-    from handtraj.tensorpipe.process.outputs import write_trajectory_csv
-
     ok = np.asarray(valid, bool)[:, None, None]
     rot = torch.from_numpy(np.where(ok, rotations, np.nan).astype(np.float64))
     quaternions = rotation_to_quaternion(rot).numpy()

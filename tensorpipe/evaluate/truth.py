@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from handtraj.kernels.orientation import frames_from_keypoints, quaternion_to_rotation
+from handtraj.tensorpipe.session import read_regular_file
 
 from .config import EvaluateConfig
 from .tum import read_tum
@@ -39,8 +40,6 @@ class TruthTrack:
 
 def _first_line(path: Path) -> str | None:
     """The first non-blank line (None for an empty file); a named pipe is refused, not read."""
-    from handtraj.tensorpipe.session import read_regular_file
-
     text = read_regular_file(path)[:65536].decode("utf-8-sig", errors="replace")
     return next((line for line in text.splitlines() if line.strip()), None)
 

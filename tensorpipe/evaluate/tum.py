@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from handtraj.tensorpipe.session import read_regular_file
+
 
 class TumFormatError(ValueError):
     """A trajectory text file that cannot be read; the message names the file and line."""
@@ -60,8 +62,6 @@ def read_tum(path: str | Path) -> PoseTrack:
         TumFormatError: wrong column count, text where a number belongs, times not increasing;
             the message names the file and the 1-based line.
     """
-    from handtraj.tensorpipe.session import read_regular_file
-
     path = Path(path)
     try:
         lines = read_regular_file(path).decode("utf-8-sig").splitlines()

@@ -54,6 +54,8 @@ from typing import Mapping
 
 import numpy as np
 
+from handtraj.tensorpipe.session import read_regular_file
+
 #: Block titles this module interprets; others are kept as raw channels.
 TRAJECTORIES = "Trajectories"
 MODEL_OUTPUTS = "Model Outputs"
@@ -321,8 +323,6 @@ def read_nexus_csv(path: str | Path, strict: bool = True) -> ViconCapture:
         ViconFormatError: naming the file and 1-based line.
         FileNotFoundError: the file does not exist.
     """
-    from handtraj.tensorpipe.session import read_regular_file
-
     path = Path(path)
     try:
         raw = read_regular_file(path)

@@ -32,6 +32,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from handtraj.kernels.hand_model import HAND_NAMES
+from handtraj.tensorpipe.session import Session, SessionError
 
 from ..process.outputs import TOOL_NAME, TRAJECTORY_COLUMNS, OutputError, read_metadata, trajectory_path
 
@@ -248,7 +249,6 @@ def _read_joints(out_dir: Path, hand: str, t: np.ndarray, notes: list[str]) -> n
 def _session_positions(session_dir: Path | None, t: np.ndarray, notes: list[str]) -> np.ndarray:
     if session_dir is None:
         return np.full(t.shape, -1, dtype=np.int64)
-    from handtraj.tensorpipe.session import Session, SessionError
 
     try:
         stamps = Session.open(session_dir).timestamps

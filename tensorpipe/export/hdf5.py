@@ -34,6 +34,7 @@ import numpy as np
 
 from handtraj.kernels.hand_model import HAND_NAMES
 from handtraj.tensorpipe import __version__
+from handtraj.tensorpipe.session import FrameError, Session
 
 from .episodes import Episode, HAND_FIELDS, joint_names, nan_statistics, state_names, state_units, with_readable_session
 from .target import ExportError, check_target, export_record, is_export_record, staged
@@ -155,7 +156,6 @@ def _write_obs(obs, episode: Episode, dtype: str, images: bool, depth: bool) -> 
     _dataset(obs, "t", episode.t, "s")
     if not (images or depth):
         return
-    from handtraj.tensorpipe.session import FrameError, Session
 
     session = Session.open(episode.session_dir)
     camera = session.camera

@@ -41,6 +41,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from handtraj.tensorpipe import __version__
+from handtraj.tensorpipe.session import FrameError, Session
 
 from .episodes import Episode, HAND_FIELDS, joint_names, state_names, state_units, with_readable_session
 from .target import ExportError, check_target, export_record, is_export_record, staged
@@ -135,8 +136,6 @@ def _statistics(values: np.ndarray, mask: np.ndarray | None = None) -> tuple[dic
 
 def _read_frames(episode: Episode) -> tuple[dict[int, np.ndarray], list[str]]:
     """RGB ``(H, W, 3)`` uint8 of every session frame the episode uses, decoded once each."""
-    from handtraj.tensorpipe.session import FrameError, Session
-
     session = Session.open(episode.session_dir)
     frames, problems = {}, []
     for position in np.unique(episode.image_positions):

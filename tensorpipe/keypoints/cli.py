@@ -6,7 +6,10 @@ from pathlib import Path
 
 import click
 
-from handtraj.tensorpipe.keypoints.detect import BACKENDS
+from handtraj.tensorpipe.config import ConfigError
+from handtraj.tensorpipe.keypoints.detect import BACKENDS, detect_session, load_detect_config
+from handtraj.tensorpipe.keypoints.store import KeypointStoreError
+from handtraj.tensorpipe.session import SessionError
 
 
 @click.command(name="detect")
@@ -40,10 +43,6 @@ def detect(session: Path, backend, json_folder, coordinates, match_by, calibrati
       openpose       OpenPose's Python API (pyopenpose), the thesis' flags
       openpose-json  files written by `openpose --hand --write_json DIR` (--json DIR)
     """
-    from handtraj.tensorpipe.config import ConfigError
-    from handtraj.tensorpipe.keypoints.detect import detect_session, load_detect_config
-    from handtraj.tensorpipe.keypoints.store import KeypointStoreError
-    from handtraj.tensorpipe.session import SessionError
 
     overrides: dict = {}
     if backend:

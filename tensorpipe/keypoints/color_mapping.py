@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from handtraj.kernels.camera import PinholeCamera, pixel_rays, project
-from handtraj.tensorpipe.keypoints.store import KeypointStoreError, valid_mask
+from handtraj.tensorpipe.keypoints.keypoint_set import KeypointStoreError, check_hand, valid_mask
 
 COLOR_SIZE = (1920, 1080)
 
@@ -193,8 +193,6 @@ def map_color_keypoints(
     """
     out = np.array(keypoints, dtype=np.float32, copy=True)
     reasons: dict[int, list[str]] = {}
-    from handtraj.tensorpipe.keypoints.openpose_json import check_hand
-
     counts: Counter = Counter()
     has_bigdepth = "bigdepth" in getattr(session, "streams", [])
     present = valid_mask(out)  # (F, 2, 21)

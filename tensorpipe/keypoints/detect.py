@@ -12,11 +12,14 @@ import numpy as np
 
 from handtraj.kernels.hand_model import HAND_NAMES
 from handtraj.tensorpipe.config import ConfigError, load_settings, to_mapping
-from handtraj.tensorpipe.keypoints.mediapipe_backend import MediaPipeConfig
-from handtraj.tensorpipe.keypoints.openpose_api import OpenPoseConfig
-from handtraj.tensorpipe.keypoints.openpose_json import OpenPoseJsonConfig, check_hand, read_openpose_folder
-from handtraj.tensorpipe.keypoints.store import empty_keypoints, write_keypoints
+from handtraj.tensorpipe.keypoints.color_mapping import ColorCalibration, map_color_keypoints
+from handtraj.tensorpipe.keypoints.keypoint_set import check_hand
+from handtraj.tensorpipe.keypoints.mediapipe_backend import MediaPipeConfig, MediaPipeHandDetector
+from handtraj.tensorpipe.keypoints.openpose_api import OpenPoseConfig, OpenPoseHandDetector
+from handtraj.tensorpipe.keypoints.openpose_json import OpenPoseJsonConfig, read_openpose_folder
+from handtraj.tensorpipe.keypoints.store import KeypointStoreError, empty_keypoints, summarize, write_keypoints
 from handtraj.tensorpipe.keypoints.tracking import TrackingConfig, enforce_consistency
+from handtraj.tensorpipe.session import Session
 
 log = logging.getLogger(__name__)
 
@@ -79,8 +82,6 @@ def _image_source(session: Any, config: MediaPipeConfig | None, calibration: Any
         if wanted == "color":
             raise ConfigError(f"{session.path}: image: color, but the session stores no colour frames (record --keep-color)")
         return "registered", None
-    from handtraj.tensorpipe.keypoints.color_mapping import ColorCalibration
-    from handtraj.tensorpipe.keypoints.store import KeypointStoreError
 
     try:
         calibration = calibration or ColorCalibration.from_session(session)
@@ -159,13 +160,9 @@ def detect_session(
     show_progress: bool = False,
 ) -> DetectSummary:
     """Run ``config.backend`` over a session and write ``SESSION/keypoints/<backend>.{npz,json}``."""
-    from handtraj.tensorpipe.session import Session
-
     session = Session.open(session_dir)
     calibration = None
     if calibration_folder is not None:
-        from handtraj.tensorpipe.keypoints.color_mapping import ColorCalibration
-
         calibration = ColorCalibration.from_iai_kinect2(calibration_folder)
     backend = config.backend
     settings: dict[str, Any] = {"backend": backend}
@@ -187,13 +184,9 @@ def detect_session(
     else:
         positions = np.arange(len(session), dtype=np.int64)[start:stop]
         if backend == "mediapipe":
-            from handtraj.tensorpipe.keypoints.mediapipe_backend import MediaPipeHandDetector
-
             detector = MediaPipeHandDetector(config.mediapipe)
             image, calibration = _image_source(session, config.mediapipe, calibration)
         else:
-            from handtraj.tensorpipe.keypoints.openpose_api import OpenPoseHandDetector
-
             detector = OpenPoseHandDetector(config.openpose)
             image = "registered"
         bar = None
@@ -215,8 +208,6 @@ def detect_session(
             settings["search_counts"] = dict(detector.counts)
         extra_counts = {}
         if image == "color":
-            from handtraj.tensorpipe.keypoints.color_mapping import map_color_keypoints
-
             full = empty_keypoints(len(session))
             full[positions] = keypoints
             mapped, map_reasons, map_counts = map_color_keypoints(full, session, calibration)
@@ -231,7 +222,6 @@ def detect_session(
     settings["tracking"] = to_mapping(config.tracking)
     all_counts = {**extra_counts, **tracked.counts(), "missing_by_reason": dict(counts)}
     store = write_keypoints(session.path, tracked.keypoints, positions, backend, settings, reasons, all_counts)
-    from handtraj.tensorpipe.keypoints.store import summarize
 
     summary_counts = {**summarize(tracked.keypoints, reasons), **all_counts}
     return DetectSummary(store, backend, len(positions), summary_counts)

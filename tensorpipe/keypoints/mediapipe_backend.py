@@ -51,7 +51,7 @@ from typing import Any, Iterator, Optional
 import numpy as np
 
 from handtraj.kernels.hand_model import HAND_NAMES, LEFT, NUM_KEYPOINTS, RIGHT
-from handtraj.tensorpipe.config import require
+from handtraj.tensorpipe.config import require, to_mapping
 
 log = logging.getLogger(__name__)
 
@@ -554,8 +554,6 @@ class MediaPipeHandDetector:
         return out
 
     def settings(self) -> dict[str, Any]:
-        from handtraj.tensorpipe.config import to_mapping
-
         return {"mediapipe_version": self.version,
                 "api": "MediaPipe's PalmDetectionCpu and HandLandmarkCpu graphs (models in the wheel), tracked here",
                 **to_mapping(self.config)}

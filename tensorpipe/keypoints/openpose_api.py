@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from handtraj.kernels.hand_model import NUM_KEYPOINTS
+from handtraj.tensorpipe.config import to_mapping
 from handtraj.tensorpipe.keypoints.openpose_json import OpenPosePerson, select_person
 
 log = logging.getLogger(__name__)
@@ -142,6 +143,4 @@ class OpenPoseHandDetector:
         return out
 
     def settings(self) -> dict[str, Any]:
-        from handtraj.tensorpipe.config import to_mapping
-
         return {"api": "pyopenpose", **to_mapping(self.config)}

@@ -36,9 +36,11 @@ from typing import Any, Iterable, Optional, Sequence
 
 import numpy as np
 
-from handtraj.tensorpipe.config import require
 from handtraj.kernels.hand_model import HAND_NAMES, NUM_KEYPOINTS
-from handtraj.tensorpipe.keypoints.store import KeypointSet, KeypointStoreError, empty_keypoints
+from handtraj.tensorpipe.config import require
+from handtraj.tensorpipe.keypoints.color_mapping import ColorCalibration, map_color_keypoints
+from handtraj.tensorpipe.keypoints.keypoint_set import KeypointSet, KeypointStoreError, check_hand, empty_keypoints
+from handtraj.tensorpipe.session import Session, read_regular_file
 
 log = logging.getLogger(__name__)
 
@@ -152,8 +154,6 @@ def read_openpose_json(path: str | Path) -> OpenPoseFrame:
     Raises:
         OpenPoseJsonError: unreadable, not JSON (e.g. truncated), or without a ``people`` array.
     """
-    from handtraj.tensorpipe.session import read_regular_file
-
     path = Path(path)
     try:
         text = read_regular_file(path).decode("utf-8")
@@ -215,22 +215,6 @@ def select_person(people: Sequence[OpenPosePerson], rule: str = "max_hand_confid
         return 0
     scores = [p.hand_confidence() for p in people]
     return int(np.argmax(scores))  # argmax: the first of equal scores
-
-
-def check_hand(hand: np.ndarray, width: int, height: int, margin_px: float) -> Optional[str]:
-    """Why a ``(21, 3)`` hand cannot be used in a ``width`` x ``height`` image, or None."""
-    present = hand[:, 2] > 0
-    if not np.isfinite(hand[:, 2]).all() or not np.isfinite(hand[present, :2]).all():
-        return "non-finite value (NaN/inf)"
-    if not present.any():
-        return "no keypoint found (all 0,0,0)"
-    xy = hand[present, :2]
-    low, high_x, high_y = -0.5 - margin_px, width - 0.5 + margin_px, height - 0.5 + margin_px
-    outside = (xy[:, 0] < low) | (xy[:, 0] > high_x) | (xy[:, 1] < low) | (xy[:, 1] > high_y)
-    if outside.any():
-        x, y = xy[np.argmax(outside)]
-        return f"keypoint outside the {width}x{height} image (x={x:.1f}, y={y:.1f})"
-    return None
 
 
 # ---------------------------------------------------------------------------- folder
@@ -323,8 +307,6 @@ def read_openpose_folder(
     """
     folder = Path(folder)
     if session is not None and not hasattr(session, "frame_indices"):
-        from handtraj.tensorpipe.session import Session
-
         session = Session.open(session)
     files = list_openpose_files(folder, config.recursive)
     mode = _coordinates_mode(config, session)
@@ -340,8 +322,6 @@ def read_openpose_folder(
         positions = numbers.copy()
         width, height = 512, 424
     if mode == "color":
-        from handtraj.tensorpipe.keypoints.color_mapping import ColorCalibration
-
         calibration = calibration or ColorCalibration.from_session(session)
         image_w, image_h = calibration.color_camera.width, calibration.color_camera.height
     else:
@@ -391,8 +371,6 @@ def read_openpose_folder(
             keypoints[position, h] = hand
 
     if mode == "color":
-        from handtraj.tensorpipe.keypoints.color_mapping import map_color_keypoints
-
         keypoints, map_reasons, map_counts = map_color_keypoints(keypoints, session, calibration)
         for position, texts in map_reasons.items():
             reasons.setdefault(position, []).extend(texts)

@@ -22,7 +22,6 @@ import os
 import re
 import time
 import zipfile
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -30,80 +29,17 @@ import numpy as np
 import torch
 
 from handtraj.kernels.hand_model import HAND_NAMES, NUM_KEYPOINTS
+# defined in keypoint_set so the OpenPose reader and the colour mapping need not import the store; part of its API
+from handtraj.tensorpipe.keypoints.keypoint_set import (  # noqa: F401
+    KeypointSet, KeypointStoreError, empty_keypoints, normalize_missing, valid_mask,
+)
+from handtraj.tensorpipe.keypoints.openpose_json import OpenPoseJsonConfig, read_openpose_folder
 
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 STORE_FOLDER = "keypoints"
 _BACKEND_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-
-
-class KeypointStoreError(ValueError):
-    """A keypoint store (or OpenPose folder) that cannot be read or written; names the file."""
-
-
-@dataclass
-class KeypointSet:
-    """2D keypoints of both hands over a run of session frames.
-
-    Attributes:
-        positions: ``(F,)`` int64 session positions (rows of frames.csv) the rows belong to.
-        keypoints: ``(F, 2, 21, 3)`` float32: x, y in registered-frame pixels, confidence;
-            x = y = NaN and confidence 0 where missing.
-        backend: detector that produced them (``openpose-json``, ``openpose``, ``mediapipe``, ...).
-        settings: the settings the backend ran with.
-        reasons: session position -> why hands/keypoints of that frame are missing (human text).
-        counts: summary numbers (frames, hands detected, missing per reason, corrections, ...).
-        source: the file or folder the set was read from (None when built in memory).
-    """
-
-    positions: np.ndarray
-    keypoints: torch.Tensor
-    backend: str
-    settings: dict
-    reasons: dict[int, list[str]] = field(default_factory=dict)
-    counts: dict[str, Any] = field(default_factory=dict)
-    source: Path | None = None
-
-    def __len__(self) -> int:
-        return int(self.positions.shape[0])
-
-    @property
-    def valid(self) -> torch.Tensor:
-        """``(F, 2, 21)`` bool: keypoint present (finite and confidence > 0)."""
-        return valid_mask(self.keypoints)
-
-    @property
-    def hand_present(self) -> torch.Tensor:
-        """``(F, 2)`` bool: at least one keypoint of that hand present."""
-        return self.valid.any(dim=-1)
-
-
-def valid_mask(keypoints: torch.Tensor | np.ndarray):
-    """``(*, 21)`` bool mask of present keypoints for ``(*, 21, 3)`` keypoints (tensor or array)."""
-    if isinstance(keypoints, torch.Tensor):
-        return torch.isfinite(keypoints[..., :2]).all(dim=-1) & (keypoints[..., 2] > 0)
-    keypoints = np.asarray(keypoints)
-    return np.isfinite(keypoints[..., :2]).all(axis=-1) & (keypoints[..., 2] > 0)
-
-
-def empty_keypoints(frames: int) -> np.ndarray:
-    """``(frames, 2, 21, 3)`` float32, every keypoint missing (NaN, NaN, 0)."""
-    out = np.full((frames, 2, NUM_KEYPOINTS, 3), np.nan, dtype=np.float32)
-    out[..., 2] = 0.0
-    return out
-
-
-def normalize_missing(keypoints: np.ndarray) -> np.ndarray:
-    """Enforce the store's missing-value convention on ``(*, 21, 3)`` keypoints (a copy, float32).
-
-    A keypoint with a non-finite coordinate or confidence, or confidence <= 0, becomes
-    ``(NaN, NaN, 0)``.
-    """
-    out = np.array(keypoints, dtype=np.float32, copy=True)
-    bad = ~(np.isfinite(out).all(axis=-1) & (out[..., 2] > 0))
-    out[bad] = (np.nan, np.nan, 0.0)
-    return out
 
 
 def _check_shape(keypoints: np.ndarray, positions: np.ndarray) -> None:
@@ -325,8 +261,6 @@ def load_keypoints(path: str | Path, session: Any = None) -> KeypointSet:
     if path.name == STORE_FOLDER and (path.parent / "session.json").is_file():
         return load_keypoints(path.parent, session)
     if _looks_like_openpose_folder(path):
-        from handtraj.tensorpipe.keypoints.openpose_json import OpenPoseJsonConfig, read_openpose_folder
-
         result = read_openpose_folder(path, session=session, config=OpenPoseJsonConfig())
         return result.to_keypoint_set()
     raise KeypointStoreError(

@@ -9,12 +9,15 @@ from pathlib import Path
 
 import click
 
-from handtraj.tensorpipe.cli import HELP
+from handtraj.tensorpipe.config import ConfigError
+from handtraj.tensorpipe.keypoints.store import KeypointStoreError
+from handtraj.tensorpipe.session import SessionError
 
-from .pipeline import LIFTING_MODES, ProcessWarning, run_process, summary_lines
+from .outputs import OutputError
+from .pipeline import LIFTING_MODES, ProcessError, ProcessWarning, run_process, summary_lines
 
 
-@click.command(name="process", help=HELP["process"])
+@click.command(name="process")  # help: the docstring (the top-level CLI lists its own one-liner)
 @click.argument("session", type=click.Path(path_type=Path))
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path),
               help="Output folder (new, empty, or a previous process output).")
@@ -32,12 +35,7 @@ from .pipeline import LIFTING_MODES, ProcessWarning, run_process, summary_lines
 def process(session: Path, out_dir: Path, keypoints: Path | None, lifting: str | None, config_file: Path | None,
             preset: str | None, device: str, force: bool, progress: bool | None) -> None:
     """Session + keypoints to filtered, resampled 6-DoF hand trajectories."""
-    from handtraj.tensorpipe.config import ConfigError
-    from handtraj.tensorpipe.keypoints.store import KeypointStoreError
-    from handtraj.tensorpipe.session import SessionError
 
-    from .outputs import OutputError
-    from .pipeline import ProcessError
 
     show_progress = sys.stderr.isatty() if progress is None else progress
     with warnings.catch_warnings():

@@ -40,8 +40,9 @@ import torch
 from torch.utils.data import Dataset
 
 from handtraj.kernels.hand_model import HAND_NAMES
+from handtraj.tensorpipe.session import FrameError, Session, SessionError
 
-from .outputs import OutputError, read_keypoints3d, read_metadata, trajectory_path
+from .outputs import OutputError, read_keypoints3d, read_metadata, read_trajectory_csv, trajectory_path
 
 ITEMS = ("frames", "trajectory")
 #: the per-sample tensors that :meth:`statistics` covers and ``normalise`` applies to
@@ -50,18 +51,17 @@ STATISTICS_VERSION = 1
 
 
 def _read_hands(folder: Path) -> dict[str, torch.Tensor]:
-    from handtraj.tensorpipe.export.episodes import read_hand_csv
-
-    hands = [read_hand_csv(trajectory_path(folder, hand)) for hand in HAND_NAMES]
+    hands = [read_trajectory_csv(trajectory_path(folder, hand)) for hand in HAND_NAMES]
     if hands[0].t.shape != hands[1].t.shape or not np.array_equal(hands[0].t, hands[1].t):
         raise OutputError(f"{folder}: the two trajectory CSVs are not on one clock")
     stack = lambda name: torch.from_numpy(np.stack([getattr(h, name) for h in hands], axis=1))  # noqa: E731
-    pose = stack("pose")
-    aperture, grasp = stack("aperture"), stack("grasp")
+    aperture = stack("aperture")
+    # the grasp state is known where the aperture is (a CSV without gripper columns: nowhere)
+    grasp = torch.where(torch.isfinite(aperture), stack("grasp").double(), torch.nan)
     return {
         "t": torch.from_numpy(hands[0].t.copy()),
-        "position": pose[..., 0:3].float(),
-        "quaternion": pose[..., 3:7].float(),
+        "position": stack("position").float(),
+        "quaternion": stack("quaternion").float(),
         "rpy": stack("rpy").float(),
         "valid": stack("valid"),
         "aperture": aperture.float(),
@@ -171,8 +171,6 @@ class ProcessedSessionDataset(Dataset):
 
     def _attach_session(self, folder: Path, metadata: dict, data: dict[str, torch.Tensor]) -> None:
         """Per step the session position of its image and each hand's 2D centre (for crops)."""
-        from handtraj.tensorpipe.session import Session, SessionError
-
         path = (metadata.get("session") or {}).get("path")
         if not path:
             raise OutputError(f"{folder}/metadata.json names no session; images and crops need it")
@@ -221,8 +219,6 @@ class ProcessedSessionDataset(Dataset):
         return item
 
     def _pixels(self, number: int, positions: torch.Tensor, centres: torch.Tensor) -> dict[str, torch.Tensor]:
-        from handtraj.tensorpipe.session import FrameError
-
         session = self._sessions[number]
         camera = session.camera
         height, width = int(camera.height), int(camera.width)

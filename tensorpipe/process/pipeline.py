@@ -49,6 +49,8 @@ from handtraj.kernels.resample import segments
 from handtraj.tensorpipe import __version__
 from handtraj.tensorpipe.config import LIFTING_METHODS, ConfigError, ProcessingConfig, load_processing_config, to_mapping
 from handtraj.tensorpipe.hand import fill_short_gaps
+from handtraj.tensorpipe.keypoints.store import KeypointSet, list_stores, load_keypoints
+from handtraj.tensorpipe.session import Session
 
 from . import outputs
 from .lifting import LiftedKeypoints, lift_keypoints, lift_measured, measure_session_depths  # noqa: F401 (API)
@@ -163,8 +165,6 @@ def _session_order(timestamps: np.ndarray, notes: _Notes, session_path: Path) ->
 
 def _default_keypoints(session_dir: Path, manifest: dict, notes: _Notes) -> Path:
     """The session's newest keypoint store; else the OpenPose folder its manifest names (``simulate``)."""
-    from handtraj.tensorpipe.keypoints.store import list_stores
-
     if list_stores(session_dir):
         return session_dir
     named = (manifest.get("extra") or {}).get("openpose_json")
@@ -330,9 +330,6 @@ def run_process(
         ProcessError, ConfigError, outputs.OutputError, SessionError, KeypointStoreError: input that
         cannot be processed, with a message naming the file and what to do.
     """
-    from handtraj.tensorpipe.keypoints.store import KeypointSet, load_keypoints
-    from handtraj.tensorpipe.session import Session
-
     started = time.perf_counter()
     timing: dict[str, float] = {}
     notes = _Notes()

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import click
 
+from handtraj.tensorpipe.config import ConfigError
+
 log = logging.getLogger(__name__)
 
 
@@ -82,7 +84,6 @@ def record(out: Path, device_name: str, duration: float | None, max_frames: int 
     Stops after --duration / --frames or at Ctrl-C, which writes every queued frame and closes the
     session cleanly. OUT must not exist (or be empty) unless --resume.
     """
-    from handtraj.tensorpipe.config import ConfigError
     from handtraj.tensorpipe.session import SessionError, SessionWriter
 
     from .devices import DeviceError, FakeDevice

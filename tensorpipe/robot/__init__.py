@@ -4,8 +4,9 @@ placement, two-arm collisions and exports (joint CSV, KUKA Cartesian, ROS 2 Join
 roboticstoolbox-python (the ``robot`` extra) is imported only when a check runs.
 """
 
+from .arm_check import REASONS, ArmCheck
 from .config import RobotConfig, load_robot_config
-from .feasibility import REASONS, ArmCheck, FeasibilityError, FeasibilityReport, check_feasibility
+from .feasibility import FeasibilityError, FeasibilityReport, check_feasibility
 from .trajectory import Trajectory, read_processing_output, read_trajectory_csv
 
 __all__ = [

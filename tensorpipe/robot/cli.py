@@ -8,9 +8,11 @@ from pathlib import Path
 import click
 
 from handtraj.tensorpipe.config import ConfigError
+from handtraj.tensorpipe.output_guard import OutputFolder, OutputGuardError
 
 from .config import ARMS, JOINT_NAMES, load_robot_config
 from .export import EXPORTS, export_report, feasible_segments, refused_hands
+from .feasibility import FeasibilityError, check_feasibility
 from .trajectory import TrajectoryError, read_processing_output
 
 
@@ -79,8 +81,6 @@ def _describe(report) -> list[str]:
 @click.option("--force", is_flag=True, help="Replace the files a previous robot run wrote (never other files).")
 def robot(out: Path, arm: str, config_path, base_file, tcp_file, exports, out_dir, place, allow_infeasible,
           joint_names, force: bool = False) -> None:
-    from .feasibility import FeasibilityError, check_feasibility
-
     overrides = {"arm": {"model": arm}}
     if joint_names:
         overrides["export"] = {"joint_names": joint_names}
@@ -101,7 +101,6 @@ def robot(out: Path, arm: str, config_path, base_file, tcp_file, exports, out_di
     except ImportError as exc:
         raise click.ClickException(str(exc)) from None
     out_dir = out_dir or out / "robot"
-    from handtraj.tensorpipe.output_guard import OutputFolder, OutputGuardError
 
     try:  # owned and written as a whole: never into a session, never over a file robot did not write
         with OutputFolder(out_dir, "robot", force=force, source=out).staged() as stage:

@@ -41,7 +41,8 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
-from .feasibility import TIMING_REASONS, ArmCheck, FeasibilityReport, tcp_targets
+from .arm_check import TIMING_REASONS, ArmCheck, tcp_targets
+from .feasibility import FeasibilityReport
 from .trajectory import Trajectory
 
 EXPORTS = ("joint", "cartesian", "ros")

@@ -17,6 +17,7 @@ from typing import Mapping
 
 import numpy as np
 
+from .arm_check import check_arm
 from .config import RobotConfig
 from .kinematics import Arm
 from .trajectory import Trajectory
@@ -47,8 +48,6 @@ def search_placement(trajectories: Mapping[str, Trajectory], arms: Mapping[str, 
         ``{"found", "offset_m", "candidates_screened", "full_checks", "seconds", "geometric_failures_at_zero"}``;
         ``offset_m`` is ``[0, 0, 0]`` when nothing is found.
     """
-    from .feasibility import check_arm  # feasibility imports this module lazily
-
     settings = config.placement
     started = time.perf_counter()
     subsamples = {hand: _subsample(trajectories[hand].valid, settings.check_samples) for hand in arms}

@@ -16,6 +16,9 @@ from typing import Optional
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from handtraj.tensorpipe.process.outputs import OutputError
+from handtraj.tensorpipe.process.outputs import read_trajectory_csv as read_table
+
 HANDS = ("left", "right")
 COLUMNS = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw", "valid")
 #: optional columns after ``valid``
@@ -87,9 +90,6 @@ def read_trajectory_csv(path: str | Path, frame: str = "camera", hand: str | Non
             increase or a valid row whose quaternion is not unit length, with
             the file and row (1-based, header = row 1).
     """
-    from handtraj.tensorpipe.process.outputs import OutputError
-    from handtraj.tensorpipe.process.outputs import read_trajectory_csv as read_table
-
     path = Path(path)
     hand = hand or path.stem.replace("trajectory_", "")
     try:

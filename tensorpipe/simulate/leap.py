@@ -40,6 +40,8 @@ from handtraj.kernels.hand_model import FINGER_CHAINS, FINGER_NAMES, LEFT, NUM_K
 from handtraj.tensorpipe.config import HandConfig
 
 from .config import LeapConfig, SimulationConfig
+from .kinematics import thesis_frame
+from .motions import SceneState
 
 log = logging.getLogger(__name__)
 
@@ -281,9 +283,6 @@ class LeapPerformance:
         return points @ self.rotation.T + self.translation
 
     def state(self, times: np.ndarray, drape_sheet: bool = True):
-        from .kinematics import thesis_frame
-        from .motions import SceneState
-
         times = np.asarray(times, dtype=np.float64)
         T = len(times)
         keypoints = np.full((T, 2, NUM_KEYPOINTS, 3), np.nan)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from handtraj.kernels.hand_model import LEFT, RIGHT
+from handtraj.kernels.hand_model import LEFT, PARENT, RIGHT
 from handtraj.tensorpipe.config import HandConfig
 
 from .config import FREE_MOTIONS, SimulationConfig
@@ -381,8 +381,6 @@ def drape(sheet: np.ndarray, normal: np.ndarray, keypoints: np.ndarray, radii: n
     Returns:
         ``(T, R, C, 3)`` draped grid.
     """
-    from handtraj.kernels.hand_model import PARENT
-
     T, Rr, Cc, _ = sheet.shape
     bones = [j for j in range(1, 21) if PARENT[j] != 0]  # finger and thumb segments
     radius = torch.tensor([radii[j] for j in bones], dtype=torch.float32) + 0.5 * thickness_m

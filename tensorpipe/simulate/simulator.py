@@ -21,6 +21,9 @@ from scipy.spatial.transform import Rotation
 from handtraj.kernels.camera import PinholeCamera, project
 from handtraj.kernels.hand_model import LEFT, NUM_KEYPOINTS, RIGHT
 from handtraj.tensorpipe.config import HandConfig, load_processing_config, to_mapping
+from handtraj.tensorpipe.evaluate.vicon import write_nexus_csv
+from handtraj.tensorpipe.keypoints.openpose_json import write_openpose_json
+from handtraj.tensorpipe.session import SessionWriter
 
 from . import render as R
 from .config import SimulationConfig
@@ -29,6 +32,8 @@ from .motions import Performance, SceneState, sample_grid
 from .render import SceneRenderer, sensor_depth
 from .rgb import Painter
 from .timing import frame_timing
+from .kinematics import bone_radii, incident_bones
+from .leap import LeapPerformance, load_leap
 
 log = logging.getLogger(__name__)
 
@@ -84,8 +89,6 @@ def joint_truth(state: SceneState, camera: PinholeCamera) -> np.ndarray:
 
 def own_radii(sim) -> np.ndarray:
     """``(21,)`` the radius of each joint's own skin: its thickest incident capsule (forearm at the wrist)."""
-    from .kinematics import bone_radii, incident_bones
-
     bones = bone_radii(sim)
     out = np.array([max(bones[j] for j in incident_bones(joint)) for joint in range(NUM_KEYPOINTS)])
     out[0] = max(sim.radius_forearm_m, sim.radius_carpal_m)
@@ -177,8 +180,6 @@ def _gaps(n: int, probability: float, rng: np.random.Generator) -> np.ndarray:
 def write_ground_truth_vicon(path: Path, perf: Performance, config: SimulationConfig, duration_s: float,
                              transform: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarray]:
     """The Nexus CSV (60 Hz, world frame, Vicon clock); returns the exact Vicon-frame truth."""
-    from handtraj.tensorpipe.evaluate.vicon import write_nexus_csv
-
     vicon = config.vicon
     n = int(np.ceil((vicon.clock_offset_s + duration_s + vicon.lead_s) * vicon.rate_hz)) + 1
     vicon_times = np.arange(n) / vicon.rate_hz
@@ -244,16 +245,12 @@ def simulate_session(
 
 
 def _simulate(out, config: SimulationConfig, camera, hand_model, progress: bool, leap=None) -> SimulationResult:
-    from handtraj.tensorpipe.keypoints.openpose_json import write_openpose_json
-    from handtraj.tensorpipe.session import SessionWriter
 
     started = time.perf_counter()
     camera = camera or PinholeCamera.thesis_kinect_v2()
     hand_model = hand_model or load_processing_config().hand
     rngs = _seeds(config.seed)
     if leap is not None:
-        from .leap import LeapPerformance, load_leap
-
         recording = load_leap(leap, hand_model)
         left = recording.duration_s - config.leap.start_s
         if left < 0.2:

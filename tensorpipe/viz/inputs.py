@@ -27,6 +27,9 @@ import numpy as np
 
 from handtraj.kernels.hand_model import HAND_NAMES, NUM_KEYPOINTS
 from handtraj.tensorpipe.process import outputs as process_outputs
+from handtraj.tensorpipe.evaluate.config import load_evaluate_config
+from handtraj.tensorpipe.evaluate.truth import load_truth
+from handtraj.tensorpipe.session import Session
 
 
 class VizInputError(ValueError):
@@ -237,8 +240,6 @@ def truth_from_evaluation(metrics: dict[str, Any]) -> GroundTruth:
     if not path.is_file():
         raise VizInputError(f"ground truth {path} named in metrics.json does not exist")
     try:
-        from handtraj.tensorpipe.evaluate.config import load_evaluate_config
-        from handtraj.tensorpipe.evaluate.truth import load_truth
 
         tracks, _ = load_truth(path, load_evaluate_config(), [h for h in HAND_NAMES if h in metrics.get("hands", {})], strict=False)
     except ImportError as exc:
@@ -332,7 +333,6 @@ class ProcessedRun:
             raise VizInputError(f"{self.out_dir / 'metadata.json'}: no 'session' entry, cannot find the RGB-D frames")
         if not path.is_dir():
             raise VizInputError(f"session folder {path} (from {self.out_dir / 'metadata.json'}) does not exist")
-        from handtraj.tensorpipe.session import Session
 
         try:
             return Session.open(path)

@@ -27,6 +27,7 @@ from handtraj.tensorpipe.viz.config import VizConfig, load_viz_config
 from handtraj.tensorpipe.viz.drawing import (InsetView, draw_axes_2d, draw_label, draw_skeleton_2d,
                                              render_inset)
 from handtraj.tensorpipe.viz.inputs import ProcessedRun, VizInputError, frame_poses_camera, load_run
+from handtraj.tensorpipe.output_guard import OutputFolder
 
 log = logging.getLogger(__name__)
 
@@ -249,7 +250,6 @@ def render_video(out_dir: str | Path, video_path: str | Path | None = None, *, s
     session = run.open_session()
     renderer = OverlayRenderer(run, session, config)
     # Owned and written as a whole (output_guard): staged, then moved into OUT/render by commit().
-    from handtraj.tensorpipe.output_guard import OutputFolder
 
     guards = [OutputFolder(Path(out_dir) / "render", "render", force=force, source=out_dir)]
     render_dir = guards[0].begin()

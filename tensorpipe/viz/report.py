@@ -29,6 +29,8 @@ from handtraj.tensorpipe import __version__
 from handtraj.tensorpipe.viz import plots
 from handtraj.tensorpipe.viz.config import VizConfig, load_viz_config
 from handtraj.tensorpipe.viz.inputs import GroundTruth, ProcessedRun, VizInputError, load_run
+from handtraj.tensorpipe.output_guard import write_owned_file
+from handtraj.tensorpipe.viz.render import OverlayRenderer, default_still_positions
 
 log = logging.getLogger(__name__)
 
@@ -404,7 +406,6 @@ def summary_section(run: ProcessedRun, manifest: dict[str, Any] | None, session)
 def stills_section(run: ProcessedRun, session, config: VizConfig) -> str:
     if session is None or run.keypoints is None or config.report.stills == 0:
         return ""
-    from handtraj.tensorpipe.viz.render import OverlayRenderer, default_still_positions
 
     try:
         renderer = OverlayRenderer(run, session, config)
@@ -631,8 +632,6 @@ def write_report(out_dir: str | Path, path: str | Path | None = None, *, config:
         VizInputError: ``out_dir`` is not a readable processing output folder.
         OutputGuardError: the file must not be replaced, or the disk is full (nothing written).
     """
-    from handtraj.tensorpipe.output_guard import write_owned_file
-
     run = load_run(out_dir)
     page = build_report_html(run, config, progress)
     path = Path(path) if path is not None else Path(out_dir) / "report.html"

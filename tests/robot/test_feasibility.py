@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from handtraj.tensorpipe.robot.feasibility import FeasibilityError, check_feasibility, segments, BIT
+from handtraj.tensorpipe.robot.arm_check import BIT, segments
+from handtraj.tensorpipe.robot.feasibility import FeasibilityError, check_feasibility
 from handtraj.tensorpipe.robot.trajectory import Trajectory
 
 from .conftest import gentle_trajectory

@@ -12,7 +12,8 @@ from click.testing import CliRunner
 from handtraj.tensorpipe.cli import cli
 from handtraj.tensorpipe.robot.config import load_robot_config
 from handtraj.tensorpipe.robot.export import export_report, feasible_segments, refused_hands
-from handtraj.tensorpipe.robot.feasibility import check_arm, check_feasibility
+from handtraj.tensorpipe.robot.arm_check import check_arm
+from handtraj.tensorpipe.robot.feasibility import check_feasibility
 from handtraj.tensorpipe.robot.kinematics import Arm
 from handtraj.tensorpipe.robot.trajectory import COLUMNS, read_processing_output
 

@@ -1,6 +1,6 @@
 """IK time per sample along a trajectory: warm-started (the feasibility check) vs cold starts.
 
-    python -m handtraj.tensorpipe.robot.bench [--samples 300] [--simulated] [OUT ...]
+    .venv/bin/python scripts/bench_robot.py [--samples 300] [--simulated] [OUT ...]
 
 Prints the machine setup, then for a synthetic 30 Hz trajectory (and each processing output
 ``OUT`` given) the feasibility verdict and IK milliseconds per sample, warm-started from the
@@ -20,10 +20,10 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .config import load_robot_config
-from .feasibility import check_feasibility
-from .kinematics import Arm
-from .trajectory import Trajectory
+from handtraj.tensorpipe.robot.config import load_robot_config
+from handtraj.tensorpipe.robot.feasibility import check_feasibility
+from handtraj.tensorpipe.robot.kinematics import Arm
+from handtraj.tensorpipe.robot.trajectory import Trajectory
 
 
 def machine() -> str:
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> None:
     report = check_feasibility({"right": trajectory}, config)
     warm = report.arms["right"].summary()
     arm = Arm(config, config.bases.single.matrix)
-    from .feasibility import tcp_targets
+    from handtraj.tensorpipe.robot.arm_check import tcp_targets
 
     targets = tcp_targets(trajectory, config)
     started = time.perf_counter()
