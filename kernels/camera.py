@@ -6,7 +6,8 @@ pixel. A depth value is the point's z, not the length of the ray through it.
 
 The projection arithmetic is kornia's (``kornia.geometry.camera`` and
 ``kornia.geometry.calibration``); this module only carries the intrinsics, broadcasts shapes and
-reads the file formats cameras come with.
+carries them to and from plain data (the calibration files are read by
+``handtraj.tensorpipe.calibration``).
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -25,30 +25,6 @@ from torch import Tensor
 
 #: Thesis (section 4.3) Kinect v2 depth intrinsics: f = 364.26 px, principal point (255.89, 201.82).
 THESIS_KINECT_V2 = dict(fx=364.26, fy=364.26, cx=255.89, cy=201.82, width=512, height=424)
-
-
-def _read_opencv_matrix(storage: Any, name: str, path: Path):
-    """An ``!!opencv-matrix`` node as a float64 array, or None when absent.
-
-    Read element by element after checking ``rows``, ``cols`` and the length of ``data``:
-    OpenCV's own ``FileNode.mat()`` corrupts its heap (and aborts the process) on a node whose
-    ``cols`` is missing, so it never sees an unchecked node.
-    """
-    import numpy as np
-
-    node = storage.getNode(name)
-    if node.empty():
-        return None
-    rows, cols, data = node.getNode("rows"), node.getNode("cols"), node.getNode("data")
-    if not (node.isMap() and rows.isInt() and cols.isInt() and data.isSeq()):
-        raise ValueError(f"{path}: {name} is not an OpenCV matrix (rows, cols, data)")
-    shape = (int(rows.real()), int(cols.real()))
-    if not (0 < shape[0] <= 16 and 0 < shape[1] <= 16 and data.size() == shape[0] * shape[1]):
-        raise ValueError(f"{path}: {name} is {shape[0]}x{shape[1]} but holds {data.size()} values")
-    values = [data.at(i) for i in range(data.size())]
-    if not all(v.isReal() or v.isInt() for v in values):
-        raise ValueError(f"{path}: {name} holds values that are not numbers")
-    return np.array([v.real() for v in values], dtype=np.float64).reshape(shape)
 
 
 #: the largest image side a camera may declare, in pixels
@@ -144,47 +120,6 @@ class PinholeCamera:
         data = asdict(self)
         data["distortion"] = list(self.distortion)
         return data
-
-    @classmethod
-    def from_opencv_yaml(
-        cls, path: str | Path, width: int = 512, height: int = 424, use_distortion: bool = True
-    ) -> "PinholeCamera":
-        """Read an OpenCV ``FileStorage`` calibration (``cameraMatrix``, ``distortionCoefficients``).
-
-        This is the format of iai_kinect2's ``calib_ir.yaml`` / ``calib_color.yaml``. The file does
-        not store the image size, so it is given (512x424 for the IR/depth camera).
-        """
-        import cv2  # local: only this reader needs OpenCV
-
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"camera calibration {path} does not exist")
-        # OpenCV's parser reports damage as cv2.error (and, from its Python binding, SystemError).
-        try:
-            storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-        except (cv2.error, SystemError) as exc:
-            raise ValueError(f"{path}: not a readable OpenCV YAML/XML calibration file ({str(exc).strip()[:200]})") from None
-        try:
-            if not storage.isOpened():
-                raise ValueError(f"{path}: not a readable OpenCV YAML/XML calibration file")
-            matrix = _read_opencv_matrix(storage, "cameraMatrix", path)
-            if matrix is None or matrix.shape != (3, 3):
-                raise ValueError(f"{path}: no 3x3 'cameraMatrix' node")
-            dist = _read_opencv_matrix(storage, "distortionCoefficients", path)
-        except (cv2.error, SystemError) as exc:
-            raise ValueError(f"{path}: damaged calibration matrix ({str(exc).strip()[:200]})") from None
-        finally:
-            storage.release()
-        distortion = tuple(float(d) for d in dist.ravel()) if (dist is not None and use_distortion) else (0.0,) * 5
-        if matrix.dtype.kind not in "fiu":
-            raise ValueError(f"{path}: cameraMatrix must hold numbers, got {matrix.dtype}")
-        try:
-            return cls(
-                fx=float(matrix[0, 0]), fy=float(matrix[1, 1]), cx=float(matrix[0, 2]), cy=float(matrix[1, 2]),
-                width=width, height=height, distortion=distortion,
-            )
-        except ValueError as exc:
-            raise ValueError(f"{path}: {exc}") from None
 
     # ------------------------------------------------------------------ tensors
     @property

@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from handtraj.kernels.camera import PinholeCamera, deproject, pixel_rays, project, thesis_pixel_to_meter
+from handtraj.tensorpipe.calibration import read_opencv_calibration
 
 THESIS = PinholeCamera.thesis_kinect_v2()
 
@@ -55,7 +56,7 @@ def test_round_trip_without_distortion(dtype, device, tol):
 def test_round_trip_with_real_distortion(shared_data, dtype):
     rng = np.random.default_rng(1)
     for path in calibration_files(shared_data):
-        camera = PinholeCamera.from_opencv_yaml(path)
+        camera = read_opencv_calibration(path)
         assert camera.has_distortion
         points = torch.tensor(points_in_view(rng, camera, 200), dtype=dtype)
         uv = project(points, camera)
@@ -67,7 +68,7 @@ def test_round_trip_with_real_distortion(shared_data, dtype):
 def test_projection_matches_opencv_on_real_calibrations(shared_data):
     rng = np.random.default_rng(2)
     for path in calibration_files(shared_data):
-        camera = PinholeCamera.from_opencv_yaml(path)
+        camera = read_opencv_calibration(path)
         points = points_in_view(rng, camera, 100)
         K = camera.matrix().numpy()
         dist = np.array(camera.distortion)
@@ -95,7 +96,7 @@ def test_property_round_trip_random_cameras_and_shapes(fx, aspect, cx, cy, seed,
 # ---------------------------------------------------------------------------- file formats
 def test_opencv_yaml_reader_reads_the_real_kinect2_calibrations(shared_data):
     for path in calibration_files(shared_data):
-        camera = PinholeCamera.from_opencv_yaml(path)
+        camera = read_opencv_calibration(path)
         values = opencv_file_values(path)
         K = values["cameraMatrix"]
         assert (camera.fx, camera.fy, camera.cx, camera.cy) == (K[0], K[4], K[2], K[5])
@@ -103,17 +104,17 @@ def test_opencv_yaml_reader_reads_the_real_kinect2_calibrations(shared_data):
         assert (camera.width, camera.height) == (512, 424)
         # a Kinect v2 depth camera: f ~ 365 px, principal point near the image centre
         assert 340 < camera.fx < 390 and abs(camera.cx - 256) < 25 and abs(camera.cy - 212) < 25
-        assert PinholeCamera.from_opencv_yaml(path, use_distortion=False).has_distortion is False
+        assert read_opencv_calibration(path, use_distortion=False).has_distortion is False
         assert PinholeCamera.from_dict(camera.to_dict()) == camera
 
 
 def test_opencv_yaml_reader_errors_name_the_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="missing.yaml"):
-        PinholeCamera.from_opencv_yaml(tmp_path / "missing.yaml")
+        read_opencv_calibration(tmp_path / "missing.yaml")
     bad = tmp_path / "calib_ir.yaml"
     bad.write_text("%YAML:1.0\nsomething: 3\n")
     with pytest.raises(ValueError, match=r"calib_ir\.yaml.*cameraMatrix"):
-        PinholeCamera.from_opencv_yaml(bad)
+        read_opencv_calibration(bad)
 
 
 def test_camera_rejects_bad_intrinsics():
@@ -181,4 +182,4 @@ def test_calibration_yaml_without_cols_is_refused_not_a_crash(tmp_path):
     path.write_text("%YAML:1.0\n---\ncameraMatrix: !!opencv-matrix\n   rows: 3\n   cx: 3\n   dt: d\n"
                     "   data: [ 364.26, 0., 255.89, 0., 364.26, 201.82, 0., 0., 1. ]\n")
     with pytest.raises(ValueError, match="cameraMatrix is not an OpenCV matrix"):
-        PinholeCamera.from_opencv_yaml(path)
+        read_opencv_calibration(path)

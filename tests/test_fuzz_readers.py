@@ -34,6 +34,7 @@ from handtraj.tensorpipe.keypoints.store import KeypointStoreError, load_keypoin
 from handtraj.tensorpipe.session import (  # noqa: E402
     FrameError, Session, SessionError, SessionWriter, encode_npy,
 )
+from handtraj.tensorpipe.calibration import read_opencv_calibration  # noqa: E402
 
 EXAMPLES = int(os.environ.get("HANDTRAJ_FUZZ_EXAMPLES", "100"))
 _HEALTH = [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.function_scoped_fixture]
@@ -285,7 +286,7 @@ def test_fuzz_camera_yaml(data):
             "   data: [ 0., 0., 0., 0., 0. ]\n")
     path = _write("fuzz_calib.yaml", _mutate(text.encode("utf-8"), data.draw))
     try:
-        PinholeCamera.from_opencv_yaml(path)
+        read_opencv_calibration(path)
     except ValueError:
         pass
 

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from handtraj.kernels.camera import PinholeCamera, pixel_rays, project
+from handtraj.tensorpipe.calibration import read_opencv_calibration
 from handtraj.tensorpipe.keypoints.keypoint_set import KeypointStoreError, check_hand, valid_mask
 
 COLOR_SIZE = (1920, 1080)
@@ -69,7 +70,7 @@ class ColorCalibration:
         import cv2
 
         folder = Path(folder)
-        camera = PinholeCamera.from_opencv_yaml(folder / "calib_color.yaml", width=COLOR_SIZE[0], height=COLOR_SIZE[1])
+        camera = read_opencv_calibration(folder / "calib_color.yaml", width=COLOR_SIZE[0], height=COLOR_SIZE[1])
         pose_path = folder / "calib_pose.yaml"
         if not pose_path.is_file():
             raise FileNotFoundError(f"{pose_path} does not exist")

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from handtraj.kernels.camera import PinholeCamera
+from handtraj.tensorpipe.calibration import read_opencv_calibration
 from handtraj.tensorpipe.config import bundled_config, read_yaml
 from handtraj.tensorpipe.session import (
     MANIFEST_NAME, SessionError, SessionWriter, _tmp_name, encode_npy,
@@ -56,7 +57,7 @@ def camera_from_file(path: str | Path, width: int = 512, height: int = 424) -> P
     if not path.is_file():
         raise FileNotFoundError(f"camera calibration {path} does not exist")
     if "cameraMatrix" in text:
-        return PinholeCamera.from_opencv_yaml(path, width=width, height=height, use_distortion=False)
+        return read_opencv_calibration(path, width=width, height=height, use_distortion=False)
     data = read_yaml(path)
     if "camera" not in data:
         raise ValueError(f"{path}: neither an OpenCV calibration (cameraMatrix) nor a YAML with a 'camera' mapping")

@@ -6,9 +6,12 @@ from pathlib import Path
 
 import click
 
+from handtraj.tensorpipe.calibration import read_opencv_calibration
 from handtraj.tensorpipe.config import ConfigError
+from handtraj.tensorpipe.session import SessionError
 
 from .config import MOTIONS, NOISE_LEVELS, load_simulation_config, merge_overrides
+from .simulator import simulate_session
 
 
 def _overrides(**flags) -> dict:
@@ -72,10 +75,6 @@ def _overrides(**flags) -> dict:
 @click.option("--calibration", type=click.Path(path_type=Path, dir_okay=False, exists=True), default=None,
               help="OpenCV YAML camera calibration (iai_kinect2 calib_ir.yaml) instead of the thesis intrinsics.")
 def simulate(out: Path, config_path: Path | None, leap: Path | None, noise: str | None, **flags) -> None:
-    from handtraj.kernels.camera import PinholeCamera
-
-    from .simulator import simulate_session
-
     if flags.get("calibration") is not None:
         flags["calibration"] = str(flags["calibration"])
     try:
@@ -88,10 +87,9 @@ def simulate(out: Path, config_path: Path | None, leap: Path | None, noise: str 
     camera = None
     if config.camera.calibration:
         try:
-            camera = PinholeCamera.from_opencv_yaml(config.camera.calibration)
+            camera = read_opencv_calibration(config.camera.calibration)
         except (OSError, ValueError) as exc:
             raise click.ClickException(f"camera calibration: {exc}") from None
-    from handtraj.tensorpipe.session import SessionError
 
     try:
         result = simulate_session(out, config, camera=camera, leap=leap)

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from handtraj.tensorpipe.evaluate.align import (SimilarityTransform, estimate_time_offset, load_transform,
                                                  resample_positions, resample_rotations, umeyama)
 
+from .resample_reference import plain_resample_positions, plain_resample_rotations
 from .synthetic_truth import hand_position
 
 
@@ -113,6 +114,27 @@ def test_resampling_keeps_gaps():
     out, ok = resample_positions(t, p, query)
     np.testing.assert_array_equal(ok, [True, False, False, False, True, True, True, False])
     np.testing.assert_allclose(out[ok][:, 0], [0.5, 4.0, 4.25, 5.0])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_resampling_matches_the_plain_reference(seed):
+    """Random irregular clocks with gaps and queries inside, outside and exactly on samples."""
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(rng.uniform(0.01, 0.05, 80))
+    p = rng.normal(size=(80, 3))
+    p[rng.random(80) < 0.2] = np.nan
+    R = Rotation.random(80, random_state=seed).as_matrix()
+    R[rng.random(80) < 0.2] = np.nan
+    query = np.concatenate([rng.uniform(t[0] - 0.1, t[-1] + 0.1, 300), t[::7]])
+    out, ok = resample_positions(t, p, query)
+    ref, ok_ref = plain_resample_positions(t, p, query)
+    np.testing.assert_array_equal(ok, ok_ref)
+    np.testing.assert_allclose(out[ok], ref[ok], atol=1e-12)
+    out, ok = resample_rotations(t, R, query)
+    ref, ok_ref = plain_resample_rotations(t, R, query)
+    np.testing.assert_array_equal(ok, ok_ref)
+    np.testing.assert_allclose(out[ok], ref[ok], atol=1e-9)
+    assert np.isnan(out[~ok]).all()
 
 
 def test_rotation_resampling_is_slerp():

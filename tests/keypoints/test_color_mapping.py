@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from handtraj.kernels.camera import PinholeCamera, pixel_rays, project
+from handtraj.tensorpipe.calibration import read_opencv_calibration
 from handtraj.tensorpipe.keypoints.color_mapping import ColorCalibration, color_to_registered
 
 SERIAL = "196605135147"
@@ -23,7 +24,7 @@ def calibration(shared_data) -> ColorCalibration:
 
 @pytest.fixture
 def registered(shared_data) -> PinholeCamera:
-    return PinholeCamera.from_opencv_yaml(shared_data / "kinect2-calibrations" / SERIAL / "calib_ir.yaml",
+    return read_opencv_calibration(shared_data / "kinect2-calibrations" / SERIAL / "calib_ir.yaml",
                                           use_distortion=False)
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from handtraj.tensorpipe.calibration import read_opencv_calibration
 from handtraj.tensorpipe.cli import cli
 from handtraj.tensorpipe.evaluate.vicon import read_nexus_csv
 from handtraj.tensorpipe.keypoints.store import load_keypoints
@@ -151,14 +152,12 @@ def test_cli_flags_and_errors(tmp_path):
 def test_real_calibration_with_distortion(tmp_path, shared_data):
     """A real iai_kinect2 calib_ir.yaml (with distortion): the truth projects through it."""
 
-    from handtraj.kernels.camera import PinholeCamera
-
     calibration = sorted(shared_data.glob("kinect2-calibrations/*/calib_ir.yaml"))[0]
     runner = CliRunner()
     out = runner.invoke(cli, ["simulate", "--duration", "0.3", "--calibration", str(calibration), "--out", str(tmp_path / "s")])
     assert out.exit_code == 0, out.output
     session = Session.open(tmp_path / "s")
-    camera = PinholeCamera.from_opencv_yaml(calibration)
+    camera = read_opencv_calibration(calibration)
     assert session.camera.fx == pytest.approx(camera.fx) and session.camera.has_distortion
     truth = np.load(tmp_path / "s" / "ground_truth" / "truth.npz")
     import torch
