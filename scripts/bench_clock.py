@@ -68,11 +68,11 @@ def estimate_on_exact_joints(out: Path, vicon: Path, overrides: dict | None = No
     export: what the estimator itself gets wrong, without our trajectory's errors."""
     from handtraj.tensorpipe.evaluate.align import estimate_time_offset_by_registration, resample_positions
     from handtraj.tensorpipe.evaluate.config import load_evaluate_config
-    from handtraj.tensorpipe.evaluate.trajectory import read_output
+    from handtraj.tensorpipe.process.outputs import read_trajectories
     from handtraj.tensorpipe.evaluate.truth import load_truth
 
     config = load_evaluate_config(overrides=overrides)
-    ours, _ = read_output(out)
+    ours = read_trajectories(out)
     tracks, _ = load_truth(vicon, config, list(ours))
     truth = np.load(vicon.parent / "truth.npz")
     world_from_camera = truth["world_from_camera"]
@@ -80,9 +80,9 @@ def estimate_on_exact_joints(out: Path, vicon: Path, overrides: dict | None = No
     for hand, track in tracks.items():
         joint = truth["vicon_position"][:, {"left": 0, "right": 1}[hand]]
         camera = (joint - world_from_camera[:3, 3]) @ world_from_camera[:3, :3]
-        exact, _ = resample_positions(truth["vicon_times"] - float(truth["clock_offset_s"]), camera, ours[hand].times)
+        exact, _ = resample_positions(truth["vicon_times"] - float(truth["clock_offset_s"]), camera, ours[hand].t)
         exact[~ours[hand].valid] = np.nan
-        pairs.append((ours[hand].times, exact, track.times, track.positions, track.rotations))
+        pairs.append((ours[hand].t, exact, track.times, track.positions, track.rotations))
     c = config.clock
     return estimate_time_offset_by_registration(pairs, c.rate_hz, c.max_offset_s, keep=c.keep_fraction,
                                                 max_samples=c.max_samples, lever=c.lever, lever_prior_m=c.lever_prior_m,

@@ -34,10 +34,10 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
 
-    from handtraj.tensorpipe.export.episodes import load_episodes, read_hand_csv
+    from handtraj.tensorpipe.export.episodes import load_episodes
     from handtraj.tensorpipe.export.hdf5 import write_hdf5
     from handtraj.tensorpipe.export.lerobot import write_lerobot
-    from handtraj.tensorpipe.process.outputs import trajectory_path
+    from handtraj.tensorpipe.process.outputs import read_trajectory_csv, trajectory_path
 
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.1f} (shared machine)")
@@ -46,7 +46,7 @@ def main() -> None:
     print(f"{len(episodes)} episodes, {steps} steps at {episodes[0].fps} Hz; skipped {len(skipped)}")
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
-        reference = best(args.repeat, lambda: [read_hand_csv(trajectory_path(o, h)) for o in args.outputs
+        reference = best(args.repeat, lambda: [read_trajectory_csv(trajectory_path(o, h)) for o in args.outputs
                                                 for h in ("left", "right")])
         rows = {
             "read sessions (load_episodes)": best(args.repeat, lambda: load_episodes(args.outputs, fps=args.fps)),

@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from handtraj.tensorpipe.robot.config import load_robot_config
 from handtraj.tensorpipe.robot.feasibility import check_feasibility
 from handtraj.tensorpipe.robot.kinematics import Arm
-from handtraj.tensorpipe.robot.trajectory import Trajectory
+from handtraj.tensorpipe.process.outputs import Trajectory
 
 
 def machine() -> str:

@@ -19,6 +19,7 @@ Steps (each documented where it is implemented):
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from dataclasses import dataclass
@@ -29,16 +30,20 @@ import numpy as np
 
 from handtraj.tensorpipe.config import to_mapping
 from handtraj.tensorpipe.output_guard import OutputFolder
+from handtraj.tensorpipe.process.outputs import (
+    METADATA_NAME, Trajectory, frame_name, read_metadata, read_trajectories, write_rotation_trajectory_csv,
+)
 
 from . import metrics
 from .align import (SimilarityTransform, estimate_time_offset, estimate_time_offset_by_registration, load_transform,
                     refine_time_offset, resample_positions, resample_rotations, robust_umeyama, umeyama)
 from .config import EvaluateConfig, load_evaluate_config
 from .leather import surface_frames
-from .trajectory import HANDS, HandTrajectory, read_output, write_trajectory
-from .truth import TruthTrack, load_truth
 from .plots import write_plots
+from .truth import TruthTrack, load_truth
 from .tum import export_tum, rotation_to_quaternion_wxyz
+
+HANDS = ("left", "right")
 
 FORMAT_VERSION = 1
 
@@ -62,12 +67,12 @@ class HandSeries:
     leather_disagreement_deg: np.ndarray | None = None
 
 
-def _truth_on_our_clock(ours: HandTrajectory, truth: TruthTrack, offset_s: float) -> tuple[np.ndarray, np.ndarray]:
-    positions, ok = resample_positions(truth.times, truth.positions, ours.times + offset_s)
+def _truth_on_our_clock(ours: Trajectory, truth: TruthTrack, offset_s: float) -> tuple[np.ndarray, np.ndarray]:
+    positions, ok = resample_positions(truth.times, truth.positions, ours.t + offset_s)
     return positions, ok & ours.valid
 
 
-def _register(our: dict[str, HandTrajectory], tracks: dict[str, TruthTrack], offset_s: float, with_scale: bool,
+def _register(our: dict[str, Trajectory], tracks: dict[str, TruthTrack], offset_s: float, with_scale: bool,
               known: SimilarityTransform | None, config: EvaluateConfig) -> tuple[SimilarityTransform, int, float, float]:
     """Transform camera -> truth from all hands' paired samples (one camera).
 
@@ -77,7 +82,7 @@ def _register(our: dict[str, HandTrajectory], tracks: dict[str, TruthTrack], off
     source, target = [], []
     for hand, track in tracks.items():
         truth_xyz, ok = _truth_on_our_clock(our[hand], track, offset_s)
-        source.append(our[hand].positions[ok])
+        source.append(our[hand].position[ok])
         target.append(truth_xyz[ok])
     source, target = np.concatenate(source), np.concatenate(target)
     if len(source) < 3:
@@ -277,9 +282,9 @@ def _evaluate_output(out_dir, truth_path, *, hands, marker, time_offset_s, trans
     say = say or (lambda text: None)
     config = config or load_evaluate_config(config_path)
     with_scale = config.estimate_scale if estimate_scale is None else estimate_scale
-    our, metadata = read_output(out_dir)
-    frame_info = metadata.get("frame", {}) if isinstance(metadata, dict) else {}
-    frame_name = str(frame_info.get("name", "camera")) if isinstance(frame_info, dict) else str(frame_info)
+    our = read_trajectories(out_dir)
+    metadata = read_metadata(out_dir) if (out_dir / METADATA_NAME).is_file() else {}
+    frame = frame_name(metadata, out_dir / METADATA_NAME)
     if hands is None:
         hands = [h for h in HANDS if h in our]
     else:
@@ -299,7 +304,7 @@ def _evaluate_output(out_dir, truth_path, *, hands, marker, time_offset_s, trans
     # clock
     if time_offset_s is None:
         # the truth's orientation (when it has one) lets the registration model the marker's lever
-        pairs = [(our[h].times, our[h].positions, tracks[h].times, tracks[h].positions, tracks[h].rotations)
+        pairs = [(our[h].t, our[h].position, tracks[h].times, tracks[h].positions, tracks[h].rotations)
                  for h in tracks]
         say(f"estimating the clock offset (registration at every offset within +-{config.clock.max_offset_s:g} s) ...")
         offset, clock = _estimate_clock(pairs, config, warnings, with_scale and transform_path is None)
@@ -336,46 +341,46 @@ def _evaluate_output(out_dir, truth_path, *, hands, marker, time_offset_s, trans
     for hand, track in tracks.items():
         mine = our[hand]
         truth_xyz, ok = _truth_on_our_clock(mine, track, offset)
-        ours_xyz = np.where(mine.valid[:, None], transform.apply(np.nan_to_num(mine.positions)), np.nan)
-        hand_series = HandSeries(mine.times, ours_xyz, truth_xyz, ok)
-        step = float(np.median(np.diff(mine.times))) if len(mine.times) > 1 else math.nan
+        ours_xyz = np.where(mine.valid[:, None], transform.apply(np.nan_to_num(mine.position)), np.nan)
+        hand_series = HandSeries(mine.t, ours_xyz, truth_xyz, ok)
+        step = float(np.median(np.diff(mine.t))) if len(mine.t) > 1 else math.nan
         truth_valid = np.isfinite(track.positions).all(axis=1)
         entry: dict[str, Any] = {
             "truth_source": track.source, "orientation_source": track.orientation_source,
             "samples": int(ok.sum()), "our_samples": int(mine.valid.sum()), "sample_interval_s": step,
-            "coverage": metrics.coverage(track.times, truth_valid, mine.times, mine.valid, offset),
-            "coverage_within_our_span": metrics.coverage(track.times, truth_valid, mine.times, mine.valid, offset,
+            "coverage": metrics.coverage(track.times, truth_valid, mine.t, mine.valid, offset),
+            "coverage_within_our_span": metrics.coverage(track.times, truth_valid, mine.t, mine.valid, offset,
                                                          within_our_span=True),
-            "thesis": _thesis_metrics(mine.times, ours_xyz, track, offset, config.thesis_rate_hz),
+            "thesis": _thesis_metrics(mine.t, ours_xyz, track, offset, config.thesis_rate_hz),
             "position": metrics.position_errors_mm(truth_xyz, ours_xyz, ok),
             "dtw": _dtw_summary(hand_series, config),
             "orientation": None,
         }
-        R_ours_world = transform.apply_rotation(mine.rotations())
+        R_ours_world = transform.apply_rotation(mine.rotation_matrices())
         if track.rotations is not None:
-            truth_R, _ = resample_rotations(track.times, track.rotations, mine.times + offset)
+            truth_R, _ = resample_rotations(track.times, track.rotations, mine.t + offset)
             entry["orientation"], hand_series.angle_error_deg = _orientation(R_ours_world, truth_R,
                                                                              config.remove_orientation_offset)
         layout = config.leather.hands.get(hand)
         if capture is not None and layout is not None and all(capture.has_marker(m) for m in layout.markers):
             markers = {m: capture.marker_m(m) for m in layout.markers}
             R_leather, origin, leather_ok = surface_frames(markers, layout, config.leather.order, config.leather.min_markers)
-            R_on_ours, _ = resample_rotations(capture.times - offset, R_leather, mine.times)
-            p_on_ours, _ = resample_positions(capture.times - offset, origin, mine.times)
+            R_on_ours, _ = resample_rotations(capture.times - offset, R_leather, mine.t)
+            p_on_ours, _ = resample_positions(capture.times - offset, origin, mine.t)
             inverse = transform.inverse()
             R_cam = inverse.apply_rotation(R_on_ours)
-            p_cam = inverse.apply(p_on_ours) if config.leather.position == "marker" else mine.positions
+            p_cam = inverse.apply(p_on_ours) if config.leather.position == "marker" else mine.position
             valid_cam = np.isfinite(R_cam).all(axis=(1, 2)) & np.isfinite(p_cam).all(axis=1)
             disagreement, shown = _orientation(R_ours_world, R_on_ours, True)
             hand_series.leather_disagreement_deg = shown
             leather_entry = {"valid_fraction_truth": float(leather_ok.mean()) if len(leather_ok) else 0.0,
                              "valid_fraction_ours": float(valid_cam.mean()) if len(valid_cam) else 0.0,
-                             "frame": f"{frame_name} (our trajectories' frame, through the inverse registration)",
+                             "frame": f"{frame} (our trajectories' frame, through the inverse registration)",
                              "position": config.leather.position,
                              "disagreement_with_hand": disagreement}
             if write:
                 name = f"trajectory_leather_{hand}.csv"
-                leather_files[name] = (mine.times, p_cam, R_cam, valid_cam)
+                leather_files[name] = (mine.t, p_cam, R_cam, valid_cam)
                 leather_entry["csv"] = str(evaluation_dir / name)
             leather_results[hand] = leather_entry
         results[hand] = entry
@@ -387,7 +392,7 @@ def _evaluate_output(out_dir, truth_path, *, hands, marker, time_offset_s, trans
         "truth": str(Path(truth_path).resolve()),
         "marker": marker,
         "truth_format": "vicon nexus csv" if capture is not None else "tum",
-        "frame_of_ours": frame_name,
+        "frame_of_ours": frame,
         "truth_rate_hz": capture.rate_hz if capture is not None else None,
         "clock": clock,
         "frame": frame,
@@ -409,7 +414,7 @@ def _evaluate_output(out_dir, truth_path, *, hands, marker, time_offset_s, trans
     return report
 
 
-def _write_tum_files(folder: Path, our: dict[str, HandTrajectory], tracks: dict[str, TruthTrack],
+def _write_tum_files(folder: Path, our: dict[str, Trajectory], tracks: dict[str, TruthTrack],
                      offset_s: float) -> list[Path]:
     """``ours_<hand>.tum`` (our trajectory, our frame and clock) and ``truth_<hand>.tum`` (the
     ground truth as evaluated: the marker or segment position, its frame, **our** clock:
@@ -418,7 +423,7 @@ def _write_tum_files(folder: Path, our: dict[str, HandTrajectory], tracks: dict[
     written = []
     for hand, track in tracks.items():
         mine = our[hand]
-        written.append(export_tum(folder / f"ours_{hand}.tum", mine.times, mine.positions, mine.quaternions_wxyz,
+        written.append(export_tum(folder / f"ours_{hand}.tum", mine.t, mine.position, mine.quaternion,
                                   "our trajectory (trajectory_%s.csv): our frame and clock" % hand))
         quaternions = None if track.rotations is None else rotation_to_quaternion_wxyz(track.rotations)
         note = (f"ground truth {track.source}, orientation {track.orientation_source or 'none (identity written)'}; "
@@ -439,16 +444,13 @@ def _write_evaluation(evaluation_dir: Path, plots_folder: Path | None, report: d
     write (a user's ``positions_left.png`` in ``--plots D``) is never replaced, its own files only
     with ``force``, and a failure (disk full) leaves the folders as they were.
     """
-    import contextlib
-
-
     inside = plots_folder is not None and plots_folder.resolve().is_relative_to(evaluation_dir.resolve())
     guard = OutputFolder(evaluation_dir, "evaluate", force=force, source=source)
     plots_guard = OutputFolder(plots_folder, "evaluate", force=force, source=source) \
         if plots_folder is not None and not inside else None
     with guard.staged() as stage, (plots_guard.staged() if plots_guard else contextlib.nullcontext()) as plots_stage:
         for name, arrays in leather_files.items():
-            write_trajectory(stage / name, *arrays)
+            write_rotation_trajectory_csv(stage / name, *arrays)
         if plots_folder is not None:
             target = stage / plots_folder.resolve().relative_to(evaluation_dir.resolve()) if inside else plots_stage
             report["plots"] = [str(plots_folder / p.relative_to(target)) for p in plot(target)]

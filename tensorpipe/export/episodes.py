@@ -21,9 +21,7 @@ without them gives NaN with a False mask, and :attr:`Episode.has_aperture` says 
 
 from __future__ import annotations
 
-import csv
 import logging
-import math
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,14 +32,10 @@ import numpy as np
 from handtraj.kernels.hand_model import HAND_NAMES
 from handtraj.tensorpipe.session import Session, SessionError
 
-from ..process.outputs import TOOL_NAME, TRAJECTORY_COLUMNS, OutputError, read_metadata, trajectory_path
+from ..process.outputs import TOOL_NAME, OutputError, frame_name, read_metadata, read_trajectory_csv, trajectory_path
 
 log = logging.getLogger(__name__)
 
-#: the columns every trajectory CSV starts with (a later version may append more)
-BASE_COLUMNS = TRAJECTORY_COLUMNS[:12]
-#: optional gripper columns after ``valid``
-GRIPPER_COLUMNS = ("aperture", "grasp")
 HAND_FIELDS = ("x", "y", "z", "qw", "qx", "qy", "qz", "aperture")
 HAND_UNITS = ("m", "m", "m", "1", "1", "1", "1", "m")
 JOINT_FIELDS = tuple(f"q{i}" for i in range(1, 8))
@@ -63,79 +57,6 @@ def joint_names() -> list[str]:
 
 class SkippedSession(Exception):
     """A session that cannot become an episode; the message is the reason."""
-
-
-@dataclass
-class HandColumns:
-    """One hand's CSV read with its optional gripper columns (numpy, NaN where missing).
-
-    Attributes: t ``(N,)`` s; pose ``(N, 7)`` x y z m + qw qx qy qz; rpy ``(N, 3)`` rad;
-    valid ``(N,)`` bool; aperture ``(N,)`` m; grasp ``(N,)`` 0/1 (NaN missing);
-    has_gripper: the CSV had the gripper columns.
-    """
-
-    t: np.ndarray
-    pose: np.ndarray
-    rpy: np.ndarray
-    valid: np.ndarray
-    aperture: np.ndarray
-    grasp: np.ndarray
-    has_gripper: bool
-
-
-def read_hand_csv(path: Path) -> HandColumns:
-    """Read a trajectory CSV whose header starts with :data:`BASE_COLUMNS`, gripper columns optional.
-
-    Empty cells are NaN; a row is valid only when ``valid`` is 1 and its pose cells are numbers.
-
-    Raises:
-        OutputError: missing file, unexpected header, or a cell that is not a number (names the line).
-    """
-    try:
-        with open(path, encoding="utf-8", newline="") as handle:
-            rows = list(csv.reader(handle))
-    except FileNotFoundError:
-        raise OutputError(f"{path} does not exist") from None
-    except OSError as exc:
-        raise OutputError(f"cannot read {path}: {exc.strerror or exc}") from None
-    if not rows:
-        raise OutputError(f"{path}: empty file")
-    header = tuple(cell.strip() for cell in rows[0])
-    if header[:12] != BASE_COLUMNS:
-        raise OutputError(f"{path}: header must start with {','.join(BASE_COLUMNS)}, got {','.join(header)}")
-    body = [row for row in rows[1:] if row]
-    try:
-        data = np.array([[float(c) if c.strip() else math.nan for c in row] for row in body], dtype=np.float64)
-    except ValueError:
-        line = next(i for i, row in enumerate(rows[1:], start=2) if row and not _numbers(row))
-        raise OutputError(f"{path}, line {line}: not a number in {rows[line - 1]}") from None
-    data = data.reshape(-1, len(header))
-    has_gripper = all(name in header for name in GRIPPER_COLUMNS)
-
-    def column(name: str) -> np.ndarray:
-        return data[:, header.index(name)]
-
-    t = column("t")
-    if not np.isfinite(t).all():
-        raise OutputError(f"{path}: a row has no time")
-    values = data[:, 1:11].copy()
-    valid = (column("valid") == 1.0) & np.isfinite(values).all(axis=1)
-    values[~valid] = np.nan
-    nan = np.full(t.shape, np.nan)
-    return HandColumns(
-        t=t, pose=values[:, :7], rpy=values[:, 7:10], valid=valid,
-        aperture=column("aperture").copy() if has_gripper else nan,
-        grasp=column("grasp").copy() if has_gripper else nan.copy(),
-        has_gripper=has_gripper,
-    )
-
-
-def _numbers(row: list[str]) -> bool:
-    try:
-        [float(c) for c in row if c.strip()]
-        return True
-    except ValueError:
-        return False
 
 
 @dataclass
@@ -284,7 +205,8 @@ def load_episode(out_dir: str | Path, fps: int | None = None, session_dir: str |
         metadata = read_metadata(out_dir)
         if metadata.get("tool") != TOOL_NAME:
             raise SkippedSession(f"{out_dir}: not a `{TOOL_NAME}` output (metadata.json)")
-        hands = [read_hand_csv(trajectory_path(out_dir, hand)) for hand in HAND_NAMES]
+        hands = [read_trajectory_csv(trajectory_path(out_dir, hand)) for hand in HAND_NAMES]
+        frame = frame_name(metadata, out_dir / "metadata.json")
     except OutputError as exc:
         raise SkippedSession(str(exc)) from None
     if hands[0].t.shape != hands[1].t.shape or not np.array_equal(hands[0].t, hands[1].t):
@@ -303,7 +225,7 @@ def load_episode(out_dir: str | Path, fps: int | None = None, session_dir: str |
     t = hands[0].t[rows]
     per_hand = []
     for hand in hands:
-        values = np.concatenate([hand.pose[rows], hand.aperture[rows, None]], axis=1)
+        values = np.concatenate([hand.position[rows], hand.quaternion[rows], hand.aperture[rows, None]], axis=1)
         mask = np.concatenate([np.repeat(hand.valid[rows, None], 7, axis=1), np.isfinite(hand.aperture[rows, None])], 1)
         per_hand.append((np.where(mask, values, np.nan), mask))
     state = np.concatenate([p[0] for p in per_hand], axis=1)
@@ -325,11 +247,11 @@ def load_episode(out_dir: str | Path, fps: int | None = None, session_dir: str |
     session = Path(session_dir) if session_dir is not None else _session_dir(metadata, out_dir)
     name = session.name if session is not None else out_dir.name
     return Episode(
-        name=name, out_dir=out_dir, session_dir=session, frame=str(metadata.get("frame", {}).get("name", "camera")),
+        name=name, out_dir=out_dir, session_dir=session, frame=frame,
         frame_metadata=dict(metadata.get("frame", {})), fps=export_fps, t=t, state=state, state_mask=state_mask,
         action=action, action_mask=action_mask,
         rpy=np.stack([hand.rpy[rows] for hand in hands], axis=1),
-        grasp=np.stack([hand.grasp[rows] for hand in hands], axis=1),
+        grasp=np.stack([np.where(hand.gripper_valid, hand.grasp, np.nan)[rows] for hand in hands], axis=1),
         image_positions=_session_positions(session, t, notes),
         has_aperture=all(hand.has_gripper for hand in hands), has_joints=has_joints, notes=notes,
         first_row=int(first), step=step,

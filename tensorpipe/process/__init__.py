@@ -9,7 +9,10 @@
 - :mod:`.cli`: the click command.
 """
 
-from .outputs import ProcessOutput, TrajectoryTable, read_keypoints3d, read_process_output, read_trajectory_csv
+from .outputs import (
+    OutputError, ProcessOutput, Trajectory, read_keypoints3d, read_process_output, read_trajectories,
+    read_trajectory_csv,
+)
 from .pipeline import (
     LiftedKeypoints,
     ProcessResult,
@@ -21,7 +24,8 @@ from .pipeline import (
 )
 
 __all__ = [
-    "LiftedKeypoints", "ProcessOutput", "ProcessResult", "Trajectories", "TrajectoryStages", "TrajectoryTable",
-    "lift_keypoints", "read_keypoints3d", "read_process_output", "read_trajectory_csv", "run_process",
+    "LiftedKeypoints", "OutputError", "ProcessOutput", "ProcessResult", "Trajectories", "TrajectoryStages",
+    "Trajectory", "lift_keypoints", "read_keypoints3d", "read_process_output", "read_trajectories",
+    "read_trajectory_csv", "run_process",
     "trajectories_from_keypoints",
 ]

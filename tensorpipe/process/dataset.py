@@ -42,7 +42,9 @@ from torch.utils.data import Dataset
 from handtraj.kernels.hand_model import HAND_NAMES
 from handtraj.tensorpipe.session import FrameError, Session, SessionError
 
-from .outputs import OutputError, read_keypoints3d, read_metadata, read_trajectory_csv, trajectory_path
+from .outputs import (
+    METADATA_NAME, OutputError, frame_name, read_keypoints3d, read_metadata, read_trajectory_csv, trajectory_path,
+)
 
 ITEMS = ("frames", "trajectory")
 #: the per-sample tensors that :meth:`statistics` covers and ``normalise`` applies to
@@ -138,7 +140,7 @@ class ProcessedSessionDataset(Dataset):
             metadata = read_metadata(folder)
             if metadata.get("tool") != "tensorpipe process":
                 raise OutputError(f"{folder}: not a `tensorpipe process` output")
-            self.frames.append(str(metadata.get("frame", {}).get("name", "camera")))
+            self.frames.append(frame_name(metadata, Path(folder) / METADATA_NAME))
             data = _read_hands(folder) if items == "trajectory" else self._load_frames(folder)
             self._data.append(data)
             if images or crop:

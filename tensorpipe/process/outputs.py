@@ -58,8 +58,11 @@ from pathlib import Path
 from typing import Any, Iterator, Mapping
 
 import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
 
 from handtraj.kernels.hand_model import HAND_NAMES
+from handtraj.kernels.orientation import rotation_to_quaternion, rotation_to_rpy
 from handtraj.tensorpipe.output_guard import OutputFolder, OutputGuardError, read_manifest, verify_outputs
 
 #: the pose columns, then the gripper columns appended after ``valid``
@@ -92,16 +95,20 @@ def trajectory_path(out_dir: str | Path, hand: str) -> Path:
 
 
 @dataclass
-class TrajectoryTable:
-    """One hand's trajectory as read from its CSV (numpy, NaN where ``valid`` is False).
+class Trajectory:
+    """One hand's trajectory as the CSV holds it (numpy, NaN where ``valid`` is False); the one type
+    every stage reads a process output into.
 
     Attributes:
-        t: ``(N,)`` seconds. position: ``(N, 3)`` metres. quaternion: ``(N, 4)`` w first.
-        rpy: ``(N, 3)`` radians (roll, pitch, yaw). valid: ``(N,)`` bool.
+        t: ``(N,)`` seconds, strictly increasing. position: ``(N, 3)`` metres in ``frame``.
+        quaternion: ``(N, 4)`` unit quaternions ``(w, x, y, z)``, the hand frame in ``frame``.
+        rpy: ``(N, 3)`` radians (roll, pitch, yaw, thesis eq. 3.6). valid: ``(N,)`` bool.
         aperture: ``(N,)`` metres, thumb-tip to index-tip, NaN where unknown (or an old file).
-        grasp: ``(N,)`` bool grasp state, False where ``aperture`` is NaN.
+        grasp: ``(N,)`` bool grasp state, False where ``aperture`` is NaN (see :attr:`gripper_valid`).
+        hand: ``left`` or ``right``. frame: the frame's name (``metadata.json["frame"]["name"]``).
         path: the file read (None when built in memory).
         bad_rows: 1-based line numbers skipped by a lenient read (header = line 1).
+        has_gripper: the file has the gripper columns (built in memory: an ``aperture`` was given).
     """
 
     t: np.ndarray
@@ -113,8 +120,18 @@ class TrajectoryTable:
     bad_rows: list[int] = field(default_factory=list)
     aperture: np.ndarray | None = None
     grasp: np.ndarray | None = None
+    hand: str = "right"
+    frame: str = "camera"
+    has_gripper: bool | None = None
 
     def __post_init__(self) -> None:
+        if self.has_gripper is None:
+            self.has_gripper = self.aperture is not None
+        n = len(self.t)
+        if self.position.shape != (n, 3) or self.quaternion.shape != (n, 4) or self.valid.shape != (n,):
+            raise ValueError(f"trajectory arrays disagree: t {self.t.shape}, position {self.position.shape}, "
+                             f"quaternion {self.quaternion.shape}, valid {self.valid.shape}")
+        self.valid = self.valid & np.isfinite(self.position).all(axis=1) & np.isfinite(self.quaternion).all(axis=1)
         if self.aperture is None:
             self.aperture = np.full(self.t.shape, np.nan)
         if self.grasp is None:
@@ -127,6 +144,43 @@ class TrajectoryTable:
     def gripper_valid(self) -> np.ndarray:
         """``(N,)`` bool: rows with an aperture and grasp state."""
         return np.isfinite(self.aperture)
+
+    def rotation_matrices(self) -> np.ndarray:
+        """``(N, 3, 3)`` hand-to-frame rotations (columns: the hand frame's x, y, z axes); NaN where invalid."""
+        out = np.full((len(self), 3, 3), np.nan)
+        if self.valid.any():
+            wxyz = self.quaternion[self.valid]
+            out[self.valid] = Rotation.from_quat(wxyz[:, [1, 2, 3, 0]]).as_matrix()  # scipy: x, y, z, w
+        return out
+
+    def matrices(self) -> np.ndarray:
+        """``(N, 4, 4)`` hand poses in ``frame``; identity rows where the sample is invalid."""
+        out = np.tile(np.eye(4), (len(self), 1, 1))
+        out[self.valid, :3, :3] = self.rotation_matrices()[self.valid]
+        out[self.valid, :3, 3] = self.position[self.valid]
+        return out
+
+    @classmethod
+    def from_matrices(cls, t, matrices, valid=None, frame: str = "camera", hand: str = "right") -> "Trajectory":
+        """From ``(N,)`` seconds and ``(N, 4, 4)`` poses (synthetic trajectories, tests)."""
+        matrices = np.asarray(matrices, dtype=float)
+        rotation = Rotation.from_matrix(matrices[:, :3, :3])
+        valid = np.ones(len(matrices), dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+        rpy = rotation.as_euler("ZYX")[:, ::-1].copy()  # thesis eq. 3.6: R = Rz(yaw) Ry(pitch) Rx(roll)
+        return cls(np.asarray(t, dtype=float), matrices[:, :3, 3].copy(), rotation.as_quat()[:, [3, 0, 1, 2]], rpy,
+                   valid, hand=hand, frame=frame)
+
+    def sample_at(self, times: np.ndarray) -> np.ndarray:
+        """Index of the nearest sample for each of ``times`` ``(M,)`` seconds; ``(M,)`` int, -1 when farther
+        than one sample spacing from every sample."""
+        if len(self.t) == 0:
+            return np.full(len(times), -1)
+        index = np.clip(np.searchsorted(self.t, times), 1, max(len(self.t) - 1, 1))
+        before = np.clip(index - 1, 0, len(self.t) - 1)
+        after = np.clip(index, 0, len(self.t) - 1)
+        nearest = np.where(np.abs(self.t[before] - times) <= np.abs(self.t[after] - times), before, after)
+        spacing = float(np.median(np.diff(self.t))) if len(self.t) > 1 else math.inf
+        return np.where(np.abs(self.t[nearest] - times) <= spacing, nearest, -1)
 
 
 def _atomic_text(path: Path, text: str) -> None:
@@ -194,17 +248,36 @@ def write_trajectory_csv(path: str | Path, t, position, quaternion, rpy, valid, 
     return path
 
 
-def read_trajectory_csv(path: str | Path, *, lenient: bool = False) -> TrajectoryTable:
+def write_rotation_trajectory_csv(path: str | Path, t, position, rotation, valid) -> Path:
+    """Write a trajectory CSV from rotation matrices (the evaluation's leather-surface orientation).
+
+    Args:
+        t: ``(N,)`` s; position: ``(N, 3)`` m; rotation: ``(N, 3, 3)`` hand-to-frame; valid: ``(N,)`` bool.
+        Invalid rows keep their time, empty cells and ``valid=0``.
+    """
+    ok = np.asarray(valid, bool)[:, None, None]
+    rot = torch.from_numpy(np.where(ok, rotation, np.nan).astype(np.float64))
+    quaternion, rpy = rotation_to_quaternion(rot).numpy(), rotation_to_rpy(rot).numpy()
+    return write_trajectory_csv(path, t, position, quaternion, rpy, valid)
+
+
+def read_trajectory_csv(path: str | Path, *, lenient: bool = False, hand: str | None = None,
+                        frame: str = "camera") -> Trajectory:
     """Read a trajectory CSV written by :func:`write_trajectory_csv` (or by hand with the same header).
 
     Empty cells become NaN. A row is valid only when ``valid`` is 1 *and* all its cells are numbers.
+    Quaternions of valid rows are normalised (they are written to 8 decimals).
 
     Args:
         lenient: skip malformed rows (listed in ``bad_rows``) instead of raising, so the rest of a
             damaged file is still used; a file with no readable row still raises.
+        hand: the hand it holds (default: from the name ``trajectory_<hand>.csv``).
+        frame: the name of the frame the numbers are in (:func:`read_trajectories` reads it from
+            metadata.json).
 
     Raises:
-        OutputError: missing file, wrong header, or a malformed row (the message names the line).
+        OutputError: missing file, wrong header, a malformed row, times that do not increase or a
+            valid row whose quaternion is not unit length (the message names the line).
     """
     path = Path(path)
     try:
@@ -219,12 +292,13 @@ def read_trajectory_csv(path: str | Path, *, lenient: bool = False) -> Trajector
         names = None if header is None else tuple(h.strip() for h in header)
         if names not in (TRAJECTORY_COLUMNS, POSE_COLUMNS):
             raise OutputError(f"{path}: header must be {','.join(TRAJECTORY_COLUMNS)}, got {header}")
-        rows, bad_rows = [], []
+        rows, row_lines, bad_rows = [], [], []
         for line_number, row in enumerate(reader, start=2):
             if not row:
                 continue
             try:
                 rows.append(_trajectory_row(path, line_number, row, len(names)))
+                row_lines.append(line_number)
             except OutputError:
                 if not lenient:
                     raise
@@ -240,9 +314,22 @@ def read_trajectory_csv(path: str | Path, *, lenient: bool = False) -> Trajector
         known = valid & np.isfinite(data[:, flag + 1:]).all(axis=1)
         aperture = np.where(known, data[:, flag + 1], np.nan)
         grasp = known & (data[:, flag + 2] == 1.0)
-    return TrajectoryTable(
-        t=data[:, 0], position=values[:, 0:3], quaternion=values[:, 3:7], rpy=values[:, 7:10], valid=valid, path=path,
-        bad_rows=bad_rows, aperture=aperture, grasp=grasp,
+    t = data[:, 0]
+    if len(t) > 1 and not np.all(np.diff(t) > 0):
+        line = row_lines[int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1]
+        raise OutputError(f"{path}, line {line}: the time does not increase")
+    quaternion = values[:, 3:7]
+    norm = np.linalg.norm(quaternion, axis=1)
+    off_unit = valid & (np.abs(norm - 1.0) >= 1e-3)
+    if off_unit.any():
+        line = row_lines[int(np.flatnonzero(off_unit)[0])]
+        raise OutputError(f"{path}, line {line}: quaternion (qw,qx,qy,qz) is not unit length")
+    quaternion = np.where(valid[:, None], quaternion / np.where(norm > 0, norm, 1.0)[:, None], np.nan)
+    hand = hand or path.stem.removeprefix("trajectory_")
+    return Trajectory(
+        t=t, position=values[:, 0:3], quaternion=quaternion, rpy=values[:, 7:10], valid=valid, path=path,
+        bad_rows=bad_rows, aperture=aperture, grasp=grasp, hand=hand, frame=frame,
+        has_gripper=len(names) == len(TRAJECTORY_COLUMNS),
     )
 
 
@@ -353,17 +440,17 @@ class ProcessOutput:
     """An OUT folder read back: both trajectories, the metadata, the 3D keypoints on demand.
 
     Attributes:
-        path: the folder. metadata: metadata.json. trajectories: ``{"left": TrajectoryTable, ...}``.
+        path: the folder. metadata: metadata.json. trajectories: ``{"left": Trajectory, ...}``.
         frame: the frame of reference the trajectories are in (``metadata["frame"]["name"]``).
     """
 
     path: Path
     metadata: dict[str, Any]
-    trajectories: dict[str, TrajectoryTable]
+    trajectories: dict[str, Trajectory]
 
     @property
     def frame(self) -> str:
-        return str(self.metadata.get("frame", {}).get("name", "camera"))
+        return frame_name(self.metadata, self.path / METADATA_NAME)
 
     def keypoints3d(self) -> dict[str, np.ndarray]:
         return read_keypoints3d(self.path / KEYPOINTS_NAME)
@@ -384,8 +471,66 @@ def read_process_output(folder: str | Path) -> ProcessOutput:
     metadata = read_metadata(folder)
     if metadata.get("tool") != TOOL_NAME:
         raise OutputError(f"{folder / METADATA_NAME} was not written by `{TOOL_NAME}`")
-    trajectories = {hand: read_trajectory_csv(trajectory_path(folder, hand)) for hand in HAND_NAMES}
+    frame = frame_name(metadata, folder / METADATA_NAME)
+    trajectories = {hand: read_trajectory_csv(trajectory_path(folder, hand), hand=hand, frame=frame)
+                    for hand in HAND_NAMES}
     return ProcessOutput(path=folder, metadata=metadata, trajectories=trajectories)
+
+
+def frame_name(metadata: Mapping[str, Any], where: Path | str = METADATA_NAME) -> str:
+    """The name of the frame the trajectories are in: ``metadata["frame"]["name"]`` as ``process``
+    writes it (``camera`` when the metadata has no ``frame``).
+
+    Raises:
+        OutputError: a ``frame`` that is not a mapping with a string ``name``.
+    """
+    frame = metadata.get("frame")
+    if frame is None:
+        return "camera"
+    if not isinstance(frame, Mapping) or not isinstance(frame.get("name", "camera"), str):
+        raise OutputError(f"{where}: frame must be a mapping with a name ({{\"name\": ...}}), got {frame!r}")
+    return frame.get("name", "camera")
+
+
+def camera_to_target(metadata: Mapping[str, Any], where: Path | str = METADATA_NAME) -> np.ndarray | None:
+    """``(4, 4)`` camera -> output frame transform (``metadata["frame"]["camera_to_target"]``), or
+    None when the trajectories are in the camera frame.
+
+    Raises:
+        OutputError: a frame that is not a mapping, or a transform that is not a finite 4x4 matrix.
+    """
+    frame_name(metadata, where)
+    matrix = (metadata.get("frame") or {}).get("camera_to_target")
+    if matrix is None:
+        return None
+    try:
+        matrix = np.asarray(matrix, dtype=np.float64)
+    except (TypeError, ValueError):
+        matrix = np.zeros(0)
+    if matrix.shape != (4, 4) or not np.isfinite(matrix).all():
+        raise OutputError(f"{where}: frame.camera_to_target must be a finite 4x4 matrix")
+    return matrix
+
+
+def read_trajectories(folder: str | Path, *, lenient: bool = False) -> dict[str, Trajectory]:
+    """The trajectory CSVs of ``folder`` that exist, keyed ``left`` / ``right``, in the frame its
+    metadata.json names (``camera`` without one). For stages that also take a folder holding only
+    one hand's CSV (e.g. written by hand); :func:`read_process_output` reads a whole process output.
+
+    Raises:
+        OutputError: not a folder, no trajectory CSV, a damaged metadata.json or CSV (named).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise OutputError(f"{folder} is not a folder (expected the output of `{TOOL_NAME}`)")
+    frame = "camera"
+    if (folder / METADATA_NAME).exists():
+        frame = frame_name(read_metadata(folder), folder / METADATA_NAME)
+    trajectories = {hand: read_trajectory_csv(trajectory_path(folder, hand), lenient=lenient, hand=hand, frame=frame)
+                    for hand in HAND_NAMES if trajectory_path(folder, hand).is_file()}
+    if not trajectories:
+        raise OutputError(f"{folder}: no trajectory_left.csv or trajectory_right.csv")
+    return trajectories
 
 
 #: what later commands write into a process output, from its trajectories

@@ -7,9 +7,8 @@ roboticstoolbox-python (the ``robot`` extra) is imported only when a check runs.
 from .arm_check import REASONS, ArmCheck
 from .config import RobotConfig, load_robot_config
 from .feasibility import FeasibilityError, FeasibilityReport, check_feasibility
-from .trajectory import Trajectory, read_processing_output, read_trajectory_csv
 
 __all__ = [
-    "REASONS", "ArmCheck", "FeasibilityError", "FeasibilityReport", "RobotConfig", "Trajectory",
-    "check_feasibility", "load_robot_config", "read_processing_output", "read_trajectory_csv",
+    "REASONS", "ArmCheck", "FeasibilityError", "FeasibilityReport", "RobotConfig", "check_feasibility",
+    "load_robot_config",
 ]

@@ -12,10 +12,11 @@ from typing import Mapping, Optional
 
 import numpy as np
 
+from handtraj.tensorpipe.process.outputs import Trajectory
+
 from .config import RobotConfig
 from .kinematics import IK_JOINT_LIMIT, IK_OK, IK_UNREACHABLE, Arm, IkResult, rotation_angle
 from .timing import TimeScaling, interval_overload, joint_rates, scale_time, window_samples
-from .trajectory import Trajectory
 
 # new reasons go at the end: the bit values are part of the output
 REASONS = ("unreachable", "joint_limit", "singularity", "jump", "speed", "acceleration", "collision", "target_jump")

@@ -9,11 +9,11 @@ import click
 
 from handtraj.tensorpipe.config import ConfigError
 from handtraj.tensorpipe.output_guard import OutputFolder, OutputGuardError
+from handtraj.tensorpipe.process.outputs import OutputError, read_trajectories
 
 from .config import ARMS, JOINT_NAMES, load_robot_config
 from .export import EXPORTS, export_report, feasible_segments, refused_hands
 from .feasibility import FeasibilityError, check_feasibility
-from .trajectory import TrajectoryError, read_processing_output
 
 
 #: failures that depend on where the demonstration sits relative to the arms' bases
@@ -86,8 +86,8 @@ def robot(out: Path, arm: str, config_path, base_file, tcp_file, exports, out_di
         overrides["export"] = {"joint_names": joint_names}
     try:
         config = load_robot_config(config_path, base_file=base_file, tcp_file=tcp_file, overrides=overrides)
-        trajectories = read_processing_output(out)
-    except (ConfigError, TrajectoryError) as exc:
+        trajectories = read_trajectories(out, lenient=True)  # a damaged row is left out, and named
+    except (ConfigError, OutputError) as exc:
         raise click.ClickException(str(exc)) from None
     for trajectory in trajectories.values():
         if trajectory.bad_rows:

@@ -41,9 +41,10 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
+from handtraj.tensorpipe.process.outputs import Trajectory
+
 from .arm_check import TIMING_REASONS, ArmCheck, tcp_targets
 from .feasibility import FeasibilityReport
-from .trajectory import Trajectory
 
 EXPORTS = ("joint", "cartesian", "ros")
 #: default joint names (ROS-Industrial lbr_iiwa_14_r820, the URDF used here); ``export.joint_names``
@@ -202,8 +203,10 @@ def write_ros_yaml(path: Path, t: np.ndarray, q: np.ndarray, frame_id: str = "ba
 
 def _gripper(trajectory: Trajectory, report: FeasibilityReport) -> tuple[Optional[np.ndarray], Optional[np.ndarray]]:
     """``(N,)`` gripper joint positions from the aperture column (None without one) and the grasp column."""
-    if trajectory.aperture is None or not np.isfinite(trajectory.aperture).any():
-        return None, trajectory.grasp  # no aperture column, or one never measured: the arm alone
+    if not trajectory.has_gripper:
+        return None, None  # a file without the gripper columns: the arm alone
+    if not np.isfinite(trajectory.aperture).any():
+        return None, trajectory.grasp  # an aperture never measured: no gripper joint
     return report.config.export.gripper.position(trajectory.aperture), trajectory.grasp
 
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from handtraj.tensorpipe import __version__
 from handtraj.tensorpipe.config import to_mapping
+from handtraj.tensorpipe.process.outputs import Trajectory, read_trajectories
 
 from .arm_check import BIT, REASONS, ArmCheck, check_arm, segments
 from .collision import arm_distance
@@ -35,7 +36,6 @@ from .config import RobotConfig, load_robot_config
 from .kinematics import Arm
 from .placement import search_placement
 from .timing import scale_time_together, window_samples
-from .trajectory import Trajectory, read_processing_output
 
 
 class FeasibilityError(ValueError):
@@ -164,7 +164,7 @@ def check_feasibility(
     """
     config = config or load_robot_config()
     if not isinstance(trajectories, Mapping):
-        trajectories = read_processing_output(trajectories)
+        trajectories = read_trajectories(trajectories, lenient=True)
     frames = {t.frame for t in trajectories.values()}
     if len(frames) != 1:
         raise FeasibilityError(f"trajectories are in different frames: {sorted(frames)}")

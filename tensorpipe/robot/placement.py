@@ -17,10 +17,11 @@ from typing import Mapping
 
 import numpy as np
 
+from handtraj.tensorpipe.process.outputs import Trajectory
+
 from .arm_check import check_arm
 from .config import RobotConfig
 from .kinematics import Arm
-from .trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 

@@ -2,12 +2,13 @@
 
 Formats (docs/architecture.md, "Processing outputs"):
 
-- ``OUT/trajectory_<hand>.csv``: ``t,x,y,z,qw,qx,qy,qz,roll,pitch,yaw,valid``
+- ``OUT/trajectory_<hand>.csv``: ``t,x,y,z,qw,qx,qy,qz,roll,pitch,yaw,valid[,aperture,grasp]``, read as
+  :class:`~handtraj.tensorpipe.process.outputs.Trajectory`
 - ``OUT/keypoints3d.npz``: ``t [F]``, ``positions [F]`` (session positions), ``keypoints [F,2,21,3]``
   m camera frame (NaN invalid), ``valid [F,2,21]``, ``uv [F,2,21,3]``, ``raw_position``,
   ``raw_rotation``, ``raw_valid``, ... (tensorpipe/process/outputs.py, whose readers are used here)
 - ``OUT/metadata.json``: at least ``session`` (a path, or a mapping with ``path``); ``frame``
-  (a name, or a mapping with ``name`` and ``camera_to_target``), ``settings``, ``counts``, ... when present
+  (a mapping with ``name`` and ``camera_to_target``), ``settings``, ``counts``, ... when present
 - ``OUT/evaluation/metrics.json`` and ``OUT/robot/feasibility.json`` when those stages ran
 - ``SESSION/ground_truth/truth.npz`` from the simulator
 
@@ -18,7 +19,6 @@ damaged required file raises :class:`VizInputError` naming it.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,73 +27,15 @@ import numpy as np
 
 from handtraj.kernels.hand_model import HAND_NAMES, NUM_KEYPOINTS
 from handtraj.tensorpipe.process import outputs as process_outputs
+from handtraj.tensorpipe.process.outputs import Trajectory
 from handtraj.tensorpipe.evaluate.config import load_evaluate_config
 from handtraj.tensorpipe.evaluate.truth import load_truth
 from handtraj.tensorpipe.session import Session
 
 
-class VizInputError(ValueError):
-    """An input of the visual outputs that cannot be used; the message names the file."""
-
-
-# ---------------------------------------------------------------------------- trajectories
-@dataclass
-class Trajectory:
-    """One hand's 6-DoF trajectory as ``tensorpipe process`` writes it.
-
-    Attributes:
-        hand: ``"left"`` or ``"right"``.
-        t: ``(T,)`` seconds.
-        position: ``(T, 3)`` metres in the output frame (metadata ``frame``); NaN where invalid.
-        quaternion: ``(T, 4)`` unit quaternion ``(w, x, y, z)``.
-        rpy: ``(T, 3)`` roll, pitch, yaw in radians (thesis eq. 3.6).
-        valid: ``(T,)`` bool.
-    """
-
-    hand: str
-    t: np.ndarray
-    position: np.ndarray
-    quaternion: np.ndarray
-    rpy: np.ndarray
-    valid: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.t)
-
-    def rotation_matrices(self) -> np.ndarray:
-        """``(T, 3, 3)`` rotation matrices (columns = the hand frame's x, y, z axes); NaN where invalid."""
-        import torch
-        from kornia.geometry.conversions import quaternion_to_rotation_matrix
-
-        quaternion = np.where(self.valid[:, None], self.quaternion, [1.0, 0.0, 0.0, 0.0])
-        quaternion = np.nan_to_num(quaternion, nan=0.0)
-        norm = np.linalg.norm(quaternion, axis=1, keepdims=True)
-        quaternion = np.where(norm > 1e-9, quaternion / np.maximum(norm, 1e-12), [1.0, 0.0, 0.0, 0.0])
-        matrices = quaternion_to_rotation_matrix(torch.from_numpy(quaternion)).numpy()
-        matrices[~self.valid] = np.nan
-        return matrices
-
-    def sample_at(self, times: np.ndarray) -> np.ndarray:
-        """Index of the nearest sample for each of ``times`` ``(N,)`` seconds; ``(N,)`` int, -1 when farther
-        than one sample spacing from every sample."""
-        if len(self.t) == 0:
-            return np.full(len(times), -1)
-        index = np.clip(np.searchsorted(self.t, times), 1, max(len(self.t) - 1, 1))
-        before = np.clip(index - 1, 0, len(self.t) - 1)
-        after = np.clip(index, 0, len(self.t) - 1)
-        nearest = np.where(np.abs(self.t[before] - times) <= np.abs(self.t[after] - times), before, after)
-        spacing = float(np.median(np.diff(self.t))) if len(self.t) > 1 else math.inf
-        return np.where(np.abs(self.t[nearest] - times) <= spacing, nearest, -1)
-
-
-def read_trajectory_csv(path: str | Path, hand: str) -> Trajectory:
-    """Read ``trajectory_<hand>.csv`` with the processing stage's own reader (errors name the file and line)."""
-    try:
-        table = process_outputs.read_trajectory_csv(path)
-    except process_outputs.OutputError as exc:
-        raise VizInputError(str(exc)) from None
-    return Trajectory(hand=hand, t=table.t, position=table.position, quaternion=table.quaternion, rpy=table.rpy,
-                      valid=table.valid)
+class VizInputError(process_outputs.OutputError):
+    """An input of the visual outputs that cannot be used; the message names the file. An
+    :class:`~handtraj.tensorpipe.process.outputs.OutputError`, the error of the output folder."""
 
 
 # ---------------------------------------------------------------------------- 3D keypoints
@@ -281,27 +223,12 @@ class ProcessedRun:
 
     @property
     def frame_name(self) -> str:
-        frame = self.metadata.get("frame", "camera")
-        if isinstance(frame, dict):
-            return str(frame.get("name", frame.get("frame_name", "camera")))
-        return str(frame)
+        return process_outputs.frame_name(self.metadata, self.out_dir / process_outputs.METADATA_NAME)
 
     @property
     def camera_to_frame(self) -> np.ndarray | None:
         """``(4, 4)`` camera -> output frame transform when the output is not in the camera frame."""
-        candidates = [self.metadata.get("camera_to_target"), self.metadata.get("frame")]
-        settings = self.metadata.get("settings")
-        if isinstance(settings, dict) and isinstance(settings.get("output"), dict):
-            candidates.append(settings["output"].get("camera_to_target"))
-        for candidate in candidates:
-            if isinstance(candidate, dict):
-                candidate = candidate.get("camera_to_target", candidate.get("transform"))
-            if candidate is None or isinstance(candidate, str):
-                continue
-            matrix = np.asarray(candidate, dtype=np.float64)
-            if matrix.shape == (4, 4) and np.isfinite(matrix).all():
-                return matrix
-        return None
+        return process_outputs.camera_to_target(self.metadata, self.out_dir / process_outputs.METADATA_NAME)
 
     @property
     def position_keypoint(self) -> int:
@@ -424,11 +351,9 @@ def load_run(out_dir: str | Path) -> ProcessedRun:
         raise VizInputError(f"{metadata_path} is missing: {out_dir} is not a `tensorpipe process` output folder")
     warnings: list[str] = []
     metadata = _read_json(metadata_path, None) or {}
-    trajectories = {}
-    for hand in HAND_NAMES:
-        path = out_dir / f"trajectory_{hand}.csv"
-        if path.is_file():
-            trajectories[hand] = read_trajectory_csv(path, hand)
+    frame = process_outputs.frame_name(metadata, metadata_path)
+    trajectories = {hand: process_outputs.read_trajectory_csv(path, hand=hand, frame=frame) for hand in HAND_NAMES
+                    if (path := process_outputs.trajectory_path(out_dir, hand)).is_file()}
     keypoints_path = out_dir / "keypoints3d.npz"
     keypoints = read_keypoints3d(keypoints_path) if keypoints_path.is_file() else None
     if not trajectories and keypoints is None:

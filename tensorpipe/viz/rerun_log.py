@@ -36,7 +36,8 @@ from tqdm import tqdm
 from handtraj.kernels.hand_model import HAND_NAMES, KEYPOINT_NAMES, NUM_KEYPOINTS
 from handtraj.tensorpipe.viz.config import VizConfig, load_viz_config
 from handtraj.tensorpipe.viz.drawing import BONES
-from handtraj.tensorpipe.viz.inputs import GroundTruth, ProcessedRun, Trajectory, VizInputError, load_run
+from handtraj.tensorpipe.process.outputs import Trajectory
+from handtraj.tensorpipe.viz.inputs import GroundTruth, ProcessedRun, VizInputError, load_run
 
 log = logging.getLogger(__name__)
 

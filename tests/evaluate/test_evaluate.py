@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from handtraj.tensorpipe.evaluate import metrics
 from handtraj.tensorpipe.evaluate.cli import evaluate
 from handtraj.tensorpipe.evaluate.evaluation import evaluate_output
-from handtraj.tensorpipe.evaluate.trajectory import read_trajectory
+from handtraj.tensorpipe.process.outputs import read_trajectory_csv as read_trajectory
 from handtraj.tensorpipe.evaluate.tum import write_tum
 
 from .synthetic_truth import Truth, hand_position, hand_rotation, make_case
@@ -114,13 +114,13 @@ def test_leather_orientation_written_and_compared(tmp_path):
     csv = read_trajectory(out / "evaluation" / "trajectory_leather_right.csv")
     assert csv.valid.mean() > 0.95
     ours = read_trajectory(out / "trajectory_right.csv")
-    np.testing.assert_allclose(csv.times, ours.times)
+    np.testing.assert_allclose(csv.t, ours.t)
     # in our (camera) frame, the surface frame is hand frame times a constant
-    relative = np.swapaxes(ours.rotations(), 1, 2) @ csv.rotations()
+    relative = np.swapaxes(ours.rotation_matrices(), 1, 2) @ csv.rotation_matrices()
     ok = csv.valid
     spread = metrics.geodesic_angles_deg(relative[ok], np.broadcast_to(relative[ok][0], relative[ok].shape))
     assert np.nanmax(spread) < 0.1
-    np.testing.assert_allclose(csv.positions[ok], ours.positions[ok], atol=1e-6)  # thesis 5.3: our positions
+    np.testing.assert_allclose(csv.position[ok], ours.position[ok], atol=1e-6)  # thesis 5.3: our positions
     assert {p.split("/")[-1] for p in report["plots"]} >= {"positions_right.png", "gradients_right.png", "paths_3d.png",
                                                           "orientation_error_right.png"}
 
@@ -135,7 +135,7 @@ def test_leather_positions_from_the_grasp_marker(tmp_path):
     ours = read_trajectory(out / "trajectory_right.csv")
     ok = csv.valid & ours.valid
     # LEA5 sits 2 cm along the hand's x axis from the hand position
-    np.testing.assert_allclose(np.linalg.norm(csv.positions[ok] - ours.positions[ok], axis=1), 0.02, atol=1e-4)
+    np.testing.assert_allclose(np.linalg.norm(csv.position[ok] - ours.position[ok], axis=1), 0.02, atol=1e-4)
 
 
 def test_thesis_gradient_mse_is_blind_to_absolute_errors():

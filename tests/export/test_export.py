@@ -11,9 +11,9 @@ import pytest
 
 from handtraj.kernels.hand_model import HAND_NAMES
 from handtraj.tensorpipe.cli import main
-from handtraj.tensorpipe.export.episodes import load_episode, load_episodes, read_hand_csv, state_names
+from handtraj.tensorpipe.export.episodes import load_episode, load_episodes, state_names
 from handtraj.tensorpipe.export.target import ExportError
-from handtraj.tensorpipe.process.outputs import trajectory_path
+from handtraj.tensorpipe.process.outputs import read_trajectory_csv, trajectory_path
 
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
@@ -23,8 +23,8 @@ h5py = pytest.importorskip("h5py")
 
 def _csv_state(out_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``t (N,)``, ``state (N, 16)`` and its mask straight from the CSVs (the reference)."""
-    hands = [read_hand_csv(trajectory_path(out_dir, hand)) for hand in HAND_NAMES]
-    state = np.concatenate([np.c_[h.pose, h.aperture] for h in hands], axis=1)
+    hands = [read_trajectory_csv(trajectory_path(out_dir, hand)) for hand in HAND_NAMES]
+    state = np.concatenate([np.c_[h.position, h.quaternion, h.aperture] for h in hands], axis=1)
     mask = np.concatenate([np.c_[np.repeat(h.valid[:, None], 7, 1), np.isfinite(h.aperture)] for h in hands], 1)
     return hands[0].t, state, mask
 
@@ -153,7 +153,7 @@ def test_robot_joint_targets_join_the_action(tmp_path, processed_out):
 
     out = tmp_path / "out"
     shutil.copytree(processed_out, out)
-    t = read_hand_csv(trajectory_path(out, "left")).t
+    t = read_trajectory_csv(trajectory_path(out, "left")).t
     q = np.linspace(-1, 1, 7)[None, :] + 0.001 * np.arange(len(t))[:, None]
     (out / "robot").mkdir()
     write_joint_csv(out / "robot" / "joints_left.csv", t[::2], q[::2])  # as `tensorpipe robot` writes it

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 pytest.importorskip("roboticstoolbox", reason="the robot stage needs roboticstoolbox-python")
 
 from handtraj.tensorpipe.robot.config import load_robot_config  # noqa: E402
-from handtraj.tensorpipe.robot.trajectory import COLUMNS, Trajectory  # noqa: E402
+from handtraj.tensorpipe.process.outputs import POSE_COLUMNS as COLUMNS, Trajectory  # noqa: E402
 
 #: tool pointing down (hand z = camera +y) in front of the default base layout
 DOWN = Rotation.from_euler("x", -90, degrees=True)
@@ -37,7 +37,7 @@ def write_output_folder(folder: Path, trajectories: dict[str, Trajectory], frame
         roll_pitch_yaw = rotation.as_euler("ZYX")[:, ::-1]  # R = Rz(yaw) Ry(pitch) Rx(roll)
         rows = np.c_[trajectory.t, trajectory.position, trajectory.quaternion, roll_pitch_yaw, trajectory.valid.astype(int)]
         np.savetxt(folder / f"trajectory_{hand}.csv", rows, delimiter=",", header=",".join(COLUMNS), comments="", fmt="%.10g")
-    (folder / "metadata.json").write_text(json.dumps({"frame": frame, "session": "fixture"}), encoding="utf-8")
+    (folder / "metadata.json").write_text(json.dumps({"frame": {"name": frame}, "session": "fixture"}), encoding="utf-8")
     return folder
 
 

@@ -5,7 +5,7 @@ import pytest
 from click.testing import CliRunner
 
 from handtraj.tensorpipe.cli import cli
-from handtraj.tensorpipe.robot.trajectory import TrajectoryError, read_processing_output, read_trajectory_csv
+from handtraj.tensorpipe.process.outputs import OutputError, read_trajectories, read_trajectory_csv
 
 from .conftest import gentle_trajectory, write_output_folder
 
@@ -47,26 +47,38 @@ def test_robot_command_reports_a_missing_folder_without_traceback(tmp_path):
 def test_reader_names_the_file_and_row(tmp_path):
     path = tmp_path / "trajectory_right.csv"
     path.write_text("t,x,y,z,qw,qx,qy,qz,roll,pitch,yaw,valid\n0,0,0,1,1,0,0,0,0,0,0,1\n0.1,0,0,1,2,0,0,0,0,0,0,1\n")
-    with pytest.raises(TrajectoryError, match=r"trajectory_right.csv: row 3: quaternion"):
+    with pytest.raises(OutputError, match=r"trajectory_right.csv, line 3: quaternion"):
         read_trajectory_csv(path)
     path.write_text("t,x,y,z\n0,0,0,1\n")
-    with pytest.raises(TrajectoryError, match="header must be t,x,y,z,qw"):
+    with pytest.raises(OutputError, match="header must be t,x,y,z,qw"):
         read_trajectory_csv(path)
     path.write_text("t,x,y,z,qw,qx,qy,qz,roll,pitch,yaw,valid\n0.1,0,0,1,1,0,0,0,0,0,0,1\n0.1,0,0,1,1,0,0,0,0,0,0,1\n")
-    with pytest.raises(TrajectoryError, match="times must increase; row 3"):
+    with pytest.raises(OutputError, match="line 3: the time does not increase"):
         read_trajectory_csv(path)
 
 
 def test_reader_keeps_going_past_a_bad_row(tmp_path):
     folder = tmp_path / "out"
     folder.mkdir()
-    (folder / "metadata.json").write_text('{"frame": "camera"}')
+    (folder / "metadata.json").write_text('{"frame": {"name": "camera"}}')
     (folder / "trajectory_left.csv").write_text(
         "t,x,y,z,qw,qx,qy,qz,roll,pitch,yaw,valid\n0,0,0,1,1,0,0,0,0,0,0,1\n0.1,zero,0,1,1,0,0,0,0,0,0,1\n"
         "0.2,0,0,1,1,0,0,0,0,0,0,0\n")
-    trajectory = read_processing_output(folder)["left"]
+    trajectory = read_trajectories(folder, lenient=True)["left"]
     assert trajectory.bad_rows == [3]
     assert trajectory.valid.tolist() == [True, False]  # bad row dropped (no time), valid=0 kept as invalid
+
+
+def test_reader_takes_the_frame_as_process_writes_it(tmp_path):
+    """metadata.json's frame is a mapping with a name; a bare string is refused, naming the file."""
+    folder = tmp_path / "out"
+    folder.mkdir()
+    (folder / "trajectory_left.csv").write_text("t,x,y,z,qw,qx,qy,qz,roll,pitch,yaw,valid\n0,0,0,1,1,0,0,0,0,0,0,1\n")
+    (folder / "metadata.json").write_text('{"frame": {"name": "table", "camera_to_target": null}}')
+    assert read_trajectories(folder)["left"].frame == "table"
+    (folder / "metadata.json").write_text('{"frame": "table"}')
+    with pytest.raises(OutputError, match="metadata.json: frame must be a mapping"):
+        read_trajectories(folder)
 
 
 def test_robot_command_points_to_placement_when_reach_fails(tmp_path):

@@ -13,7 +13,7 @@ import pytest
 
 from handtraj.tensorpipe.robot.feasibility import check_feasibility
 from handtraj.tensorpipe.robot.kinematics import IK_OK, Arm, rotation_angle
-from handtraj.tensorpipe.robot.trajectory import Trajectory
+from handtraj.tensorpipe.process.outputs import Trajectory
 
 
 def _true_path(n: int = 40) -> np.ndarray:

@@ -4,7 +4,7 @@ from scipy.spatial.transform import Rotation
 
 from handtraj.tensorpipe.robot.arm_check import BIT, segments
 from handtraj.tensorpipe.robot.feasibility import FeasibilityError, check_feasibility
-from handtraj.tensorpipe.robot.trajectory import Trajectory
+from handtraj.tensorpipe.process.outputs import Trajectory
 
 from .conftest import gentle_trajectory
 

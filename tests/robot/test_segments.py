@@ -15,7 +15,7 @@ from handtraj.tensorpipe.robot.export import export_report, feasible_segments, r
 from handtraj.tensorpipe.robot.arm_check import check_arm
 from handtraj.tensorpipe.robot.feasibility import check_feasibility
 from handtraj.tensorpipe.robot.kinematics import Arm
-from handtraj.tensorpipe.robot.trajectory import COLUMNS, read_processing_output
+from handtraj.tensorpipe.process.outputs import POSE_COLUMNS as COLUMNS, read_trajectories
 
 from .conftest import gentle_trajectory, write_output_folder
 
@@ -102,7 +102,7 @@ def test_gripper_joint_from_the_aperture_column(tmp_path):
     grasp = (aperture < 0.05).astype(int)
     rows = [lines[0] + ",aperture,grasp"] + [f"{line},{a:.4f},{g}" for line, a, g in zip(lines[1:], aperture, grasp)]
     path.write_text("\n".join(rows) + "\n")
-    trajectory = read_processing_output(out)["right"]
+    trajectory = read_trajectories(out)["right"]
     np.testing.assert_allclose(trajectory.aperture, aperture, atol=1e-4)
 
     result = CliRunner().invoke(cli, ["robot", str(out), "--export", "ros", "--export", "joint"])

@@ -4,20 +4,22 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from handtraj.tensorpipe.evaluate import vicon
+from handtraj.tensorpipe.process.outputs import OutputError, read_trajectory_csv
+from handtraj.tensorpipe.viz.inputs import VizInputError, frame_poses_camera, load_run, read_keypoints3d
+
 from .conftest import FRAMES, T0, hand_poses
-from handtraj.tensorpipe.viz.inputs import (VizInputError, frame_poses_camera, load_run, read_keypoints3d,
-                                             read_trajectory_csv)
 
 
 def test_trajectory_csv_round_trip(processed):
-    trajectory = read_trajectory_csv(processed / "trajectory_left.csv", "left")
+    trajectory = read_trajectory_csv(processed / "trajectory_left.csv")
     assert trajectory.position.shape == (len(trajectory), 3) and trajectory.valid.all()
     expected = hand_poses(trajectory.t, 0)[1]
     np.testing.assert_allclose(trajectory.rotation_matrices(), expected, atol=1e-6)
 
 
 def test_rotation_matrices_match_scipy_and_hide_invalid(processed):
-    trajectory = read_trajectory_csv(processed / "trajectory_right.csv", "right")
+    trajectory = read_trajectory_csv(processed / "trajectory_right.csv")
     assert not trajectory.valid.all()
     matrices = trajectory.rotation_matrices()
     assert np.isnan(matrices[~trajectory.valid]).all()
@@ -28,11 +30,11 @@ def test_rotation_matrices_match_scipy_and_hide_invalid(processed):
 def test_trajectory_csv_errors_name_file_and_line(tmp_path):
     path = tmp_path / "trajectory_left.csv"
     path.write_text("t,x,y,z,qw,qx,qy,qz,roll,pitch,yaw,valid\n0,0,0,1,1,0,0,0,0,0,0,1\n0.1,zero,0,1,1,0,0,0,0,0,0,1\n")
-    with pytest.raises(VizInputError, match=r"trajectory_left.csv, line 3"):
-        read_trajectory_csv(path, "left")
+    with pytest.raises(OutputError, match=r"trajectory_left.csv, line 3"):
+        read_trajectory_csv(path)
     path.write_text("t,x,y,z\n0,0,0,1\n")
-    with pytest.raises(VizInputError, match=r"header must be"):
-        read_trajectory_csv(path, "left")
+    with pytest.raises(OutputError, match=r"header must be"):
+        read_trajectory_csv(path)
 
 
 def test_keypoints3d_errors_name_file_and_array(processed):
@@ -98,8 +100,7 @@ def test_frame_poses_undo_output_transform(processed):
         trajectory.position = trajectory.position @ transform[:3, :3].T + transform[:3, 3]
         rotation = Rotation.from_matrix(transform[:3, :3]) * Rotation.from_quat(trajectory.quaternion[:, [1, 2, 3, 0]])
         trajectory.quaternion = rotation.as_quat()[:, [3, 0, 1, 2]]
-    run.metadata["frame"] = "robot_base"
-    run.metadata["settings"]["output"] = {"camera_to_target": transform.tolist(), "frame_name": "robot_base"}
+    run.metadata["frame"] = {"name": "robot_base", "camera_to_target": transform.tolist()}  # as process writes it
     positions, rotations = frame_poses_camera(run)
     np.testing.assert_allclose(positions[:, 0], run.keypoints.keypoints[:, 0, 5], atol=1e-6)
     np.testing.assert_allclose(rotations[:, 0], hand_poses(run.keypoints.t, 0)[1], atol=1e-6)
@@ -122,7 +123,6 @@ def test_ground_truth_from_evaluation_lies_over_our_trajectory(processed_bare, t
 
     import shutil
 
-    vicon = pytest.importorskip("handtraj.tensorpipe.evaluate.vicon")
     from .conftest import keypoints_at
 
     shutil.rmtree(processed_bare.parent / "session" / "ground_truth")  # only the evaluation's truth remains
