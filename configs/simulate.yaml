@@ -29,7 +29,7 @@ hand:
   dip_flexion_deg: [8.0, 9.0, 10.0, 12.0]
   flexion_variation_deg: 6.0   # slow changes of the grip during the movement
   metacarpal_splay_deg: [12.0, 0.0, -11.0, -22.0]
-  # capsule radii: joint centre to skin (SPEC: 8-10 mm fingers, ~2 cm wrist/forearm)
+  # capsule radii: joint centre to skin (adult hands: 8-10 mm fingers, ~2 cm wrist/forearm)
   radius_proximal_m: 0.0095
   radius_middle_m: 0.0085
   radius_distal_m: 0.0078

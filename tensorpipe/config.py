@@ -221,8 +221,8 @@ class DepthConfig:
     window_px: int = 7  #: square window around each keypoint, odd
     surface_tolerance_m: float = 0.02  #: depths within this of the nearest cluster count as one surface
     min_surface_pixels: int = 3  #: a surface cluster needs this many pixels to be trusted
-    surface_offset_wrist_m: float = 0.02  #: skin to joint centre along the ray (SPEC: ~2 cm wrist)
-    surface_offset_finger_m: float = 0.009  #: finger radius (SPEC: 8-10 mm)
+    surface_offset_wrist_m: float = 0.02  #: skin to joint centre along the ray (~2 cm at a wrist)
+    surface_offset_finger_m: float = 0.009  #: finger radius (adult fingers: 8-10 mm)
     #: MCP knuckles 5/9/13/17 lie mid-way through the palm: half the hand thickness at the
     #: metacarpal heads (about 27-30 mm in adult anthropometric surveys, e.g. ANSUR "hand
     #: thickness at metacarpale III"), whichever side faces the camera

@@ -105,7 +105,7 @@ def thin_finger_scene(rng, finger_m=1.0, background_m=1.6, width_px=6, tip_row=2
 
 @pytest.mark.parametrize("window_px", [7, 9])
 def test_thin_fingertip_surface_beats_plain_median(window_px):
-    """SPEC weakness: at 1 m a finger is ~6 px wide. At the fingertip keypoint, with 1-2 px of
+    """Known weakness: at 1 m a finger is ~6 px wide. At the fingertip keypoint, with 1-2 px of
     keypoint error (sideways, or overshooting the tip), most of the window is wall or flying
     pixels: a plain window median lands off the finger; the nearest surface stays on it."""
     rng = np.random.default_rng(1)

@@ -517,8 +517,7 @@ def trimmed_rigid_residual(source: np.ndarray, target: np.ndarray, paired: np.nd
     target_finite, frames = _finite(target, frames)
     model = (frames, groups, lever_prior_m)
     # one lever alternation per fit, each refit starting from the last levers: the trimming and
-    # the lever fit converge together (4 alternations from zero per fit gave the same offsets on
-    # the benchmark at 1.35x the time)
+    # the lever fit converge together, so more alternations per fit only cost time
     residual, levers = _fit_residuals(source, target_finite, weight, *model, 1, with_scale)
     for _ in range(iterations):
         masked = np.where(paired & np.isfinite(residual), residual, np.inf)

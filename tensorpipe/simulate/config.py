@@ -237,7 +237,7 @@ class SimulationConfig:
 
 
 #: named noise levels: overrides of ``configs/simulate.yaml`` (``nominal`` = the file itself).
-#: ``low`` / ``high`` are the levels scripts/bench_accuracy.py has always used; ``independent`` is
+#: ``low`` / ``high`` are the levels of scripts/bench_accuracy.py's table; ``independent`` is
 #: the nominal level without the finger-correlated errors (every keypoint's error on its own).
 NOISE_LEVELS: dict[str, dict] = {
     "low": {"detector": {"pixel_sigma_px": 0.8, "correlated_sigma_px": 0.6, "finger_sigma_px": 0.8, "outlier": 0.003,

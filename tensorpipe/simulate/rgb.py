@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import torch
 
-from . import render as R
+from . import depth_render as R
 
 #: BGR colour per surface label (skin for the hands and forearms)
 _SKIN = (120, 150, 205)

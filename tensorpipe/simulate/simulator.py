@@ -25,11 +25,11 @@ from handtraj.tensorpipe.evaluate.vicon import write_nexus_csv
 from handtraj.tensorpipe.keypoints.openpose_json import write_openpose_json
 from handtraj.tensorpipe.session import SessionWriter
 
-from . import render as R
+from . import depth_render as R
 from .config import SimulationConfig
 from .detector import detect
 from .motions import Performance, SceneState, sample_grid
-from .render import SceneRenderer, sensor_depth
+from .depth_render import SceneRenderer, sensor_depth
 from .rgb import Painter
 from .timing import frame_timing
 from .kinematics import bone_radii, incident_bones
@@ -125,7 +125,7 @@ def joint_visibility(uv: np.ndarray, label: torch.Tensor, depth: torch.Tensor,
         for joint in range(NUM_KEYPOINTS):
             kind[:, hand, joint] = R.occluder_kind(seen[:, hand, joint], hand, joint).numpy()
     # the joint's own bone can still hide it: a finger flexed towards the camera covers its
-    # knuckle (SPEC: self-occlusion). Own skin counts only within a thick radius of the centre.
+    # knuckle. Own skin counts only within a thick radius of the centre.
     if centres is not None and radii is not None:
         covered = (kind == 0) & (surface < centres[..., 2] - radii - OWN_SURFACE_MARGIN_M)
         kind[covered] = 1
@@ -234,8 +234,8 @@ def simulate_session(
             replaces ``config.motion``; it is placed by ``config.leap`` and lasts as long as the
             recording (``config.duration_s`` is ignored).
     """
-    # The tensors here are mid-sized and many; torch's intra-op threads cost more than they give
-    # (measured: 9 s vs 69 s CPU for 264 frames on a busy 2-core machine), so run single-threaded.
+    # The tensors here are mid-sized and many: torch's intra-op threads cost more in
+    # synchronisation than they give, so run single-threaded.
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:

@@ -9,8 +9,8 @@ import click
 
 from handtraj.tensorpipe.config import ConfigError
 from handtraj.tensorpipe.output_guard import OutputGuardError
+from handtraj.tensorpipe.process.outputs import OutputError
 from handtraj.tensorpipe.viz.config import VizConfig, load_viz_config
-from handtraj.tensorpipe.viz.inputs import VizInputError
 
 OUT_ARGUMENT = click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 CONFIG_OPTION = click.option("--config", "config_path", type=click.Path(dir_okay=False, exists=True, path_type=Path),
@@ -53,7 +53,7 @@ def view(out: Path, output: Path | None, every: int, depth_every: int | None, no
         if depth_every is not None:
             config = dataclasses.replace(config, rerun=dataclasses.replace(config.rerun, depth_every=depth_every))
         result = write_recording(out, output, every=every, with_images=not no_images, config=config)
-    except VizInputError as exc:
+    except OutputError as exc:
         raise click.ClickException(str(exc)) from None
     for problem in result.problems:
         click.echo(f"warning: {problem}", err=True)
@@ -74,13 +74,13 @@ def render(out: Path, output: Path | None, frames: tuple[int, ...], stills_only:
            config_path: Path | None, force: bool) -> None:
     """Write an MP4 of the registered RGB with the 2D skeletons, orientation frames and a 3D inset,
     and PNG stills of chosen frames, into OUT/render/."""
-    from handtraj.tensorpipe.viz.render import render_video
+    from handtraj.tensorpipe.viz.overlay_video import render_video
 
     _check_output(output, force)
     try:
         result = render_video(out, output, still_positions=list(frames) if frames else None, video=not stills_only,
                               every=every, config=_config(config_path), force=force)
-    except (VizInputError, OutputGuardError) as exc:
+    except (OutputError, OutputGuardError) as exc:
         raise click.ClickException(str(exc)) from None
     for problem in result.problems:
         click.echo(f"warning: {problem}", err=True)
@@ -102,7 +102,7 @@ def report(out: Path, output: Path | None, config_path: Path | None, force: bool
     _check_output(output, force)
     try:
         path = write_report(out, output, config=_config(config_path), force=force)
-    except (VizInputError, OutputGuardError) as exc:
+    except (OutputError, OutputGuardError) as exc:
         raise click.ClickException(str(exc)) from None
     click.echo(f"wrote {path}")
     click.echo(f"open it in a browser:  file://{path.resolve()}")

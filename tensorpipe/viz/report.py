@@ -28,9 +28,10 @@ from handtraj.kernels.hand_model import HAND_NAMES
 from handtraj.tensorpipe import __version__
 from handtraj.tensorpipe.viz import plots
 from handtraj.tensorpipe.viz.config import VizConfig, load_viz_config
-from handtraj.tensorpipe.viz.inputs import GroundTruth, ProcessedRun, VizInputError, load_run
+from handtraj.tensorpipe.process.outputs import OutputError
+from handtraj.tensorpipe.viz.inputs import GroundTruth, ProcessedRun, load_run
 from handtraj.tensorpipe.output_guard import write_owned_file
-from handtraj.tensorpipe.viz.render import OverlayRenderer, default_still_positions
+from handtraj.tensorpipe.viz.overlay_video import OverlayRenderer, default_still_positions
 
 log = logging.getLogger(__name__)
 
@@ -324,7 +325,7 @@ def _session_manifest(run: ProcessedRun) -> tuple[dict[str, Any] | None, Any]:
     """The session's manifest and the opened session (None where it cannot be opened)."""
     try:
         session = run.open_session()
-    except VizInputError as exc:
+    except OutputError as exc:
         run.warnings.append(str(exc))
         path = run.session_path()
         if path is not None and (path / "session.json").is_file():
@@ -417,7 +418,7 @@ def stills_section(run: ProcessedRun, session, config: VizConfig) -> str:
             if ok:
                 caption = f"frame {position}, t = {run.keypoints.t[row]:.3f} s" + (f" — {problem}" if problem else "")
                 figures.append(f"<figure>{_image(png.tobytes(), caption, 'still')}<figcaption>{_e(caption)}</figcaption></figure>")
-    except VizInputError as exc:
+    except OutputError as exc:
         run.warnings.append(f"overlay stills left out: {exc}")
         return ""
     if not figures:

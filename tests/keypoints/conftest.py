@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from handtraj.kernels.camera import PinholeCamera
-from handtraj.tensorpipe.keypoints.render import render_hand
+from .drawn_hand import render_hand
 from handtraj.tensorpipe.session import SessionWriter
 
 

@@ -15,7 +15,7 @@ from handtraj.tensorpipe.cli import cli
 from handtraj.tensorpipe.keypoints.color_mapping import ColorCalibration
 from handtraj.tensorpipe.keypoints.detect import run_detector
 from handtraj.tensorpipe.keypoints.openpose_json import write_openpose_json
-from handtraj.tensorpipe.keypoints.render import hand_keypoints
+from .drawn_hand import hand_keypoints
 from handtraj.tensorpipe.keypoints.store import load_keypoints
 from handtraj.tensorpipe.session import Session
 
@@ -139,7 +139,7 @@ def test_mediapipe_on_the_stored_colour_frame_maps_onto_the_registered_frame(tmp
     pytest.importorskip("mediapipe")
     from handtraj.kernels.camera import PinholeCamera
     from handtraj.tensorpipe.keypoints.color_mapping import color_to_registered
-    from handtraj.tensorpipe.keypoints.render import render_hand
+    from .drawn_hand import render_hand
     from handtraj.tensorpipe.session import SessionWriter
 
     calib_dir = shared_data / "kinect2-calibrations" / "196605135147"

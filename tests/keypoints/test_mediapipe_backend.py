@@ -1,7 +1,7 @@
 """MediaPipe backend on drawn hands (no annotated real hand photo ships with a registry package we
 could find: see docs/benchmarks.md, MediaPipe detector).
 
-The drawing (tensorpipe/keypoints/render.py) shows the back of the hand (nails visible) with the
+The drawing (tests/keypoints/drawn_hand.py) shows the back of the hand (nails visible) with the
 thumb towards the image's left: the person's right hand for a camera that is not mirrored.
 """
 
@@ -12,7 +12,7 @@ import pytest
 
 from handtraj.kernels.hand_model import LEFT, RIGHT
 from handtraj.tensorpipe.keypoints.mediapipe_backend import MediaPipeConfig, real_hand
-from handtraj.tensorpipe.keypoints.render import render_hand
+from .drawn_hand import render_hand
 
 
 def test_convention_handedness_mapping():

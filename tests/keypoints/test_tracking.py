@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from handtraj.tensorpipe.keypoints.render import hand_keypoints
+from .drawn_hand import hand_keypoints
 from handtraj.tensorpipe.keypoints.store import empty_keypoints
 from handtraj.tensorpipe.keypoints.tracking import TrackingConfig, enforce_consistency, hand_centres_and_sizes
 

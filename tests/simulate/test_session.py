@@ -35,7 +35,7 @@ def test_session_opens_with_irregular_timestamps(short_session, short_config):
 
 
 def test_thesis_depth_sees_skin_not_the_joint_centre(short_session):
-    """SPEC weakness: the depth under a visible knuckle (keypoint 5) is its skin, about a
+    """Known weakness: the depth under a visible knuckle (keypoint 5) is its skin, about a
     metacarpal radius in front of the joint centre; the thesis used it as the joint's depth."""
     result, truth = short_session
     session = Session.open(result.session)

@@ -7,10 +7,14 @@ import re
 import numpy as np
 import pytest
 
-from .conftest import CAMERA, FRAMES, _write_session, keypoints_at
+from handtraj.tensorpipe.keypoints import store
+from handtraj.tensorpipe.process import pipeline
+from handtraj.tensorpipe.viz import rerun_log
+from handtraj.tensorpipe.viz.inputs import load_run
+from handtraj.tensorpipe.viz.overlay_video import render_video
+from handtraj.tensorpipe.viz.report import write_report
 
-pipeline = pytest.importorskip("handtraj.tensorpipe.process.pipeline")
-store = pytest.importorskip("handtraj.tensorpipe.keypoints.store")
+from .conftest import CAMERA, FRAMES, _write_session, keypoints_at
 
 
 @pytest.fixture
@@ -27,10 +31,6 @@ def real_output(tmp_path):
 
 
 def test_report_render_and_view_on_a_real_process_output(real_output):
-    from handtraj.tensorpipe.viz.inputs import load_run
-    from handtraj.tensorpipe.viz.render import render_video
-    from handtraj.tensorpipe.viz.report import write_report
-
     run = load_run(real_output)
     assert run.session_path() == (real_output.parent / "session").resolve()
     assert set(run.trajectories) == {"left", "right"} and run.frame_name == "camera"
@@ -38,7 +38,6 @@ def test_report_render_and_view_on_a_real_process_output(real_output):
     assert re.search(r"<h2 id='[^']+'>Frames</h2>", page) and "--lifting" in page
     result = render_video(real_output, still_positions=[0, FRAMES - 1], video=False, progress=False)
     assert len(result.stills) == 2 and result.problems == []
-    rerun_log = pytest.importorskip("handtraj.tensorpipe.viz.rerun_log")
     pytest.importorskip("rerun")
     recording = rerun_log.write_recording(real_output, progress=False)
     assert recording.frames_logged == FRAMES and recording.problems == []

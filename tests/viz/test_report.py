@@ -118,7 +118,7 @@ def test_every_number_has_a_unit_and_no_raw_json(processed):
 
 def test_rendered_video_plays_inside_the_report(processed):
     pytest.importorskip("av")
-    from handtraj.tensorpipe.viz.render import render_video
+    from handtraj.tensorpipe.viz.overlay_video import render_video
 
     render_video(processed, progress=False)
     page = write_report(processed, progress=False).read_text()
@@ -130,7 +130,7 @@ def test_rendered_video_plays_inside_the_report(processed):
 def test_rendered_video_decodes_in_headless_chromium(processed, tmp_path):
     """The MP4 `render` writes (H.264, yuv420p) is one Chromium decodes; mp4v was not."""
     pytest.importorskip("av")
-    from handtraj.tensorpipe.viz.render import render_video
+    from handtraj.tensorpipe.viz.overlay_video import render_video
 
     video = render_video(processed, progress=False).video
     probe = video.parent / "probe.html"

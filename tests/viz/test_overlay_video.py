@@ -10,7 +10,7 @@ from handtraj.kernels.camera import project
 from handtraj.tensorpipe.session import Session
 from handtraj.tensorpipe.viz.config import load_viz_config
 from handtraj.tensorpipe.viz.inputs import VizInputError, load_run
-from handtraj.tensorpipe.viz.render import OverlayRenderer, render_video
+from handtraj.tensorpipe.viz.overlay_video import OverlayRenderer, render_video
 
 
 def test_video_has_every_frame_at_the_scaled_size(processed):

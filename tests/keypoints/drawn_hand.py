@@ -1,7 +1,7 @@
-"""A shaded open hand drawn with OpenCV, with its exact 21 keypoints: test and benchmark images.
+"""A shaded open hand drawn with OpenCV, with its exact 21 keypoints: the detector tests' images.
 
 No freely licensed hand photograph ships with the packages we depend on (the MediaPipe wheel holds
-models, no images), so tests and ``scripts/bench_detect.py`` draw one: an open hand with the palm
+models, no images), so the tests draw one: an open hand with the palm
 towards the camera, a forearm, rounded (distance-transform) shading, knuckle creases and nails, on a
 textured background. The keypoints are the drawing's own skeleton, so they are exact ground truth.
 """

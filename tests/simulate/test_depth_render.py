@@ -10,7 +10,7 @@ from handtraj.kernels.camera import PinholeCamera
 from handtraj.kernels.hand_model import PARENT
 from handtraj.tensorpipe.config import load_processing_config
 from handtraj.tensorpipe.simulate import load_simulation_config
-from handtraj.tensorpipe.simulate import render as R
+from handtraj.tensorpipe.simulate import depth_render as R
 from handtraj.tensorpipe.simulate.kinematics import bone_radii, incident_bones
 from handtraj.tensorpipe.simulate.motions import Performance
 from handtraj.tensorpipe.simulate.simulator import joint_truth, joint_visibility
@@ -134,7 +134,7 @@ def test_occluder_kind_convention():
 
 
 def test_own_bone_pointing_at_the_camera_covers_the_knuckle():
-    """SPEC: folded fingers cover the knuckles. The proximal phalanx flexed towards the camera is
+    """Folded fingers cover the knuckles. The proximal phalanx flexed towards the camera is
     the MCP's own finger, but the depth there is centimetres in front of the joint: occluded."""
     from handtraj.tensorpipe.simulate.simulator import own_radii
 
