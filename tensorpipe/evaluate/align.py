@@ -85,7 +85,8 @@ def resample_rotations(times: np.ndarray, rotations: np.ndarray, query: np.ndarr
         torch.from_numpy(np.asarray(times, dtype=np.float64)), rotation_to_quaternion(safe), torch.from_numpy(valid),
         torch.from_numpy(np.asarray(query, dtype=np.float64)), max_gap_s=math.inf)
     ok = ok & ~bridged
-    out = quaternion_to_rotation(torch.where(ok[:, None], quaternions, torch.tensor([1.0, 0, 0, 0], dtype=torch.float64)))
+    identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+    out = quaternion_to_rotation(torch.where(ok[:, None], quaternions, identity))
     out[~ok] = math.nan
     return out.numpy(), ok.numpy()
 
