@@ -35,8 +35,7 @@ def installed_layout(root: Path) -> Path:
 
 
 def lint_imports(root: Path) -> subprocess.CompletedProcess:
-    # -I: isolated, so the editable install's finder cannot shadow the copy; -S keeps site-packages
-    # out of sys.path only through PYTHONPATH ordering, hence the explicit path first.
+    # the copy first on sys.path: a regular package there wins over the editable install's mapping
     code = (f"import sys; sys.path.insert(0, {str(root)!r}); "
             "from importlinter.cli import lint_imports_command; sys.argv = ['lint-imports', "
             f"{str(REPO / 'pyproject.toml')!r}, '--no-cache']; lint_imports_command()")
