@@ -20,6 +20,8 @@ from typing import Any, Mapping, Optional, Union
 
 import yaml
 
+from handtraj.kernels.hand_model import FINGER_NAMES
+
 
 class ConfigError(ValueError):
     """A configuration file or value that cannot be used; the message names the key and the file."""
@@ -219,8 +221,8 @@ class DepthConfig:
     window_px: int = 7  #: square window around each keypoint, odd
     surface_tolerance_m: float = 0.02  #: depths within this of the nearest cluster count as one surface
     min_surface_pixels: int = 3  #: a surface cluster needs this many pixels to be trusted
-    surface_offset_wrist_m: float = 0.02  #: skin to joint centre along the ray (SPEC: ~2 cm wrist)
-    surface_offset_finger_m: float = 0.009  #: finger radius (SPEC: 8-10 mm)
+    surface_offset_wrist_m: float = 0.02  #: skin to joint centre along the ray (~2 cm at a wrist)
+    surface_offset_finger_m: float = 0.009  #: finger radius (adult fingers: 8-10 mm)
     #: MCP knuckles 5/9/13/17 lie mid-way through the palm: half the hand thickness at the
     #: metacarpal heads (about 27-30 mm in adult anthropometric surveys, e.g. ANSUR "hand
     #: thickness at metacarpale III"), whichever side faces the camera
@@ -260,8 +262,6 @@ class HandConfig:
     joint_limits_deg: dict[str, list[list[float]]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        from handtraj.kernels.hand_model import FINGER_NAMES
-
         for finger in self.bone_lengths_m:
             require(finger in FINGER_NAMES, f"bone_lengths_m: unknown finger {finger!r}; fingers are {FINGER_NAMES}")
         for finger in FINGER_NAMES:

@@ -34,7 +34,8 @@ import numpy as np
 import torch
 
 from handtraj.kernels.camera import PinholeCamera, pixel_rays, project
-from handtraj.tensorpipe.keypoints.store import KeypointStoreError, valid_mask
+from handtraj.tensorpipe.calibration import read_opencv_calibration
+from handtraj.tensorpipe.keypoints.keypoint_set import KeypointStoreError, check_hand, valid_mask
 
 COLOR_SIZE = (1920, 1080)
 
@@ -69,7 +70,7 @@ class ColorCalibration:
         import cv2
 
         folder = Path(folder)
-        camera = PinholeCamera.from_opencv_yaml(folder / "calib_color.yaml", width=COLOR_SIZE[0], height=COLOR_SIZE[1])
+        camera = read_opencv_calibration(folder / "calib_color.yaml", width=COLOR_SIZE[0], height=COLOR_SIZE[1])
         pose_path = folder / "calib_pose.yaml"
         if not pose_path.is_file():
             raise FileNotFoundError(f"{pose_path} does not exist")
@@ -193,8 +194,6 @@ def map_color_keypoints(
     """
     out = np.array(keypoints, dtype=np.float32, copy=True)
     reasons: dict[int, list[str]] = {}
-    from handtraj.tensorpipe.keypoints.openpose_json import check_hand
-
     counts: Counter = Counter()
     has_bigdepth = "bigdepth" in getattr(session, "streams", [])
     present = valid_mask(out)  # (F, 2, 21)

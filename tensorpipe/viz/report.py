@@ -28,7 +28,10 @@ from handtraj.kernels.hand_model import HAND_NAMES
 from handtraj.tensorpipe import __version__
 from handtraj.tensorpipe.viz import plots
 from handtraj.tensorpipe.viz.config import VizConfig, load_viz_config
-from handtraj.tensorpipe.viz.inputs import GroundTruth, ProcessedRun, VizInputError, load_run
+from handtraj.tensorpipe.process.outputs import OutputError
+from handtraj.tensorpipe.viz.inputs import GroundTruth, ProcessedRun, load_run
+from handtraj.tensorpipe.output_guard import write_owned_file
+from handtraj.tensorpipe.viz.overlay_video import OverlayRenderer, default_still_positions
 
 log = logging.getLogger(__name__)
 
@@ -322,7 +325,7 @@ def _session_manifest(run: ProcessedRun) -> tuple[dict[str, Any] | None, Any]:
     """The session's manifest and the opened session (None where it cannot be opened)."""
     try:
         session = run.open_session()
-    except VizInputError as exc:
+    except OutputError as exc:
         run.warnings.append(str(exc))
         path = run.session_path()
         if path is not None and (path / "session.json").is_file():
@@ -404,7 +407,6 @@ def summary_section(run: ProcessedRun, manifest: dict[str, Any] | None, session)
 def stills_section(run: ProcessedRun, session, config: VizConfig) -> str:
     if session is None or run.keypoints is None or config.report.stills == 0:
         return ""
-    from handtraj.tensorpipe.viz.render import OverlayRenderer, default_still_positions
 
     try:
         renderer = OverlayRenderer(run, session, config)
@@ -416,7 +418,7 @@ def stills_section(run: ProcessedRun, session, config: VizConfig) -> str:
             if ok:
                 caption = f"frame {position}, t = {run.keypoints.t[row]:.3f} s" + (f" — {problem}" if problem else "")
                 figures.append(f"<figure>{_image(png.tobytes(), caption, 'still')}<figcaption>{_e(caption)}</figcaption></figure>")
-    except VizInputError as exc:
+    except OutputError as exc:
         run.warnings.append(f"overlay stills left out: {exc}")
         return ""
     if not figures:
@@ -631,8 +633,6 @@ def write_report(out_dir: str | Path, path: str | Path | None = None, *, config:
         VizInputError: ``out_dir`` is not a readable processing output folder.
         OutputGuardError: the file must not be replaced, or the disk is full (nothing written).
     """
-    from handtraj.tensorpipe.output_guard import write_owned_file
-
     run = load_run(out_dir)
     page = build_report_html(run, config, progress)
     path = Path(path) if path is not None else Path(out_dir) / "report.html"

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from handtraj.tensorpipe.calibration import read_opencv_calibration
 from handtraj.tensorpipe.cli import cli
 from handtraj.tensorpipe.evaluate.vicon import read_nexus_csv
 from handtraj.tensorpipe.keypoints.store import load_keypoints
@@ -34,7 +35,7 @@ def test_session_opens_with_irregular_timestamps(short_session, short_config):
 
 
 def test_thesis_depth_sees_skin_not_the_joint_centre(short_session):
-    """SPEC weakness: the depth under a visible knuckle (keypoint 5) is its skin, about a
+    """Known weakness: the depth under a visible knuckle (keypoint 5) is its skin, about a
     metacarpal radius in front of the joint centre; the thesis used it as the joint's depth."""
     result, truth = short_session
     session = Session.open(result.session)
@@ -151,14 +152,12 @@ def test_cli_flags_and_errors(tmp_path):
 def test_real_calibration_with_distortion(tmp_path, shared_data):
     """A real iai_kinect2 calib_ir.yaml (with distortion): the truth projects through it."""
 
-    from handtraj.kernels.camera import PinholeCamera
-
     calibration = sorted(shared_data.glob("kinect2-calibrations/*/calib_ir.yaml"))[0]
     runner = CliRunner()
     out = runner.invoke(cli, ["simulate", "--duration", "0.3", "--calibration", str(calibration), "--out", str(tmp_path / "s")])
     assert out.exit_code == 0, out.output
     session = Session.open(tmp_path / "s")
-    camera = PinholeCamera.from_opencv_yaml(calibration)
+    camera = read_opencv_calibration(calibration)
     assert session.camera.fx == pytest.approx(camera.fx) and session.camera.has_distortion
     truth = np.load(tmp_path / "s" / "ground_truth" / "truth.npz")
     import torch
