@@ -332,11 +332,14 @@ class RotationResult:
         quaternion: ``(*, T, 4)`` unit, w first, sign-continuous over time.
         rates: ``(*, T, n-1, 3)`` body-frame angular velocity (rad/s) [and acceleration (rad/s^2)].
         variance: ``(*, T)`` variance of the rotation error per axis (rad^2).
+        covariance: ``(*, T, n, n)`` the error state's covariance (rotation, rates; shared by the
+            three axes); forward filter only, so that a causal filter can go on from its last sample.
     """
 
     quaternion: Tensor
     rates: Tensor
     variance: Tensor
+    covariance: Tensor | None = None
 
 
 def rotation_smoother(
@@ -348,6 +351,7 @@ def rotation_smoother(
     causal: bool = False,
     derivative_prior_std: tuple[float, ...] = (5.0, 50.0),
     gate: float | None = None,
+    initial: RotationResult | None = None,
 ) -> RotationResult:
     """Error-state Kalman filter (``causal``) or RTS smoother of rotations on SO(3).
 
@@ -364,6 +368,11 @@ def rotation_smoother(
             acceleration (rad/s^2) at the first sample.
         gate: outlier gate on ``|innovation|^2 / S`` (chi-square, 3 degrees of freedom), as
             :func:`kalman_filter`; None = off.
+        initial: the prior at ``t[0]``, for a causal filter that goes on sample by sample: a
+            forward result whose last sample (``quaternion (*, S, 4)``, ``rates (*, S, n-1, 3)``,
+            ``covariance (*, S, n, n)``) is taken; pass that sample's time as ``t[0]`` with no
+            measurement there (NaN). Default: the first measured rotation with its variance, rates
+            0 with ``derivative_prior_std``.
 
     Returns:
         :class:`RotationResult` in ``q``'s dtype and device.
@@ -389,6 +398,12 @@ def rotation_smoother(
     P[..., 0, 0] = torch.gather(torch.where(measured, var64, 1.0), -1, first[..., None])[..., 0]
     for i in range(1, n):
         P[..., i, i] = float(derivative_prior_std[i - 1]) ** 2
+    if initial is not None:
+        if initial.covariance is None:
+            raise ValueError("initial must be a forward (causal) rotation_smoother result with its covariance")
+        rot = initial.quaternion[..., -1, :].detach().to(device=device, dtype=torch.float64).expand_as(rot).clone()
+        rates = initial.rates[..., -1, :, :].detach().to(device=device, dtype=torch.float64).expand_as(rates).clone()
+        P = initial.covariance[..., -1, :, :].detach().to(device=device, dtype=torch.float64).expand_as(P).clone()
     T = shape[-1]
     masks = measured.to(torch.float64).unbind(-1)
     variances = torch.where(measured, var64, 1.0).unbind(-1)
@@ -419,8 +434,9 @@ def rotation_smoother(
         p_cov.append(Pp)
     unit = lambda items: (lambda q: q / torch.linalg.vector_norm(q, dim=-1, keepdim=True))(torch.stack(items, -2))  # noqa: E731
     if causal or T < 2:
+        covariance = torch.stack(f_cov, -3)
         return RotationResult(unit(f_rot).to(dtype), torch.stack(f_rates, -3).to(dtype),
-                              torch.stack(f_cov, -3)[..., 0, 0].to(dtype))
+                              covariance[..., 0, 0].to(dtype), covariance.to(dtype))
     Pf, Pp_all = _symmetric(torch.stack(f_cov, -3)), _symmetric(torch.stack(p_cov, -3))
     G = torch.linalg.solve(Pp_all[..., 1:, :, :], F[..., 1:, :, :] @ Pf[..., :-1, :, :]).transpose(-1, -2)
     Gs, GTs = G.unbind(-3), G.transpose(-1, -2).unbind(-3)

@@ -30,6 +30,7 @@ COMMANDS = {
     "demo": "handtraj.tensorpipe.demo:demo",
     "export": "handtraj.tensorpipe.export.cli:export",
     "batch": "handtraj.tensorpipe.batch.cli:batch",
+    "live": "handtraj.tensorpipe.live.cli:live",
 }
 
 HELP = {
@@ -47,6 +48,7 @@ HELP = {
     "demo": "Simulate, process and evaluate a two-hand inspection in one go.",
     "export": "Export processed sessions as a LeRobot dataset or a robomimic-style HDF5 file.",
     "batch": "Process many sessions (resumable) on a local process pool or a Ray cluster; one combined table.",
+    "live": "Stream hand poses and gripper aperture live (Kinect, fake device or a replayed session) over UDP / ROS 2.",
 }
 
 

@@ -1,0 +1,32 @@
+# Settings of `tensorpipe live` (validated by tensorpipe/live/settings.py; unknown keys are an error).
+# Command-line flags override these. The processing settings (depth sampling, filter, palm frame,
+# gripper) come from configs/default.yaml (or --config), with the causal filter (filter.zero_phase: false).
+
+pipeline:
+  queue_size: 2           # frames waiting in front of each stage; a full queue drops its oldest frame (counted)
+  when_full: drop         # drop (live: latency stays bounded) | wait (a replay that must not lose frames)
+  print_every_s: 1.0      # live latency / drop line on stderr; 0 = quiet
+  torch_threads: 1        # intra-op threads per stage thread (the hands run on threads of their own)
+
+fit:                      # the online lifting fit (kernels.handfit.OnlineHandFit), per hand
+  iterations: 10          # L-BFGS iterations per frame (warm started from the previous frame)
+  window: 6               # frames solved together (motion prior); >= 3
+  calibration_frames: 150 # frames with the hand seen before the bone lengths are fitted and frozen
+
+palm:
+  calibration_frames: 150 # complete palm frames the person's palm template is built from, then frozen
+  min_frames: 5           # fewer complete palm frames: no orientation yet
+
+udp:
+  host: 127.0.0.1         # where the JSON lines go (--udp HOST:PORT)
+  port: 5005
+
+ros:
+  node_name: handtraj_live
+  topic_prefix: handtraj  # /handtraj/left/pose, /handtraj/right/pose (geometry_msgs/PoseStamped)
+  frame_id: camera        # header.frame_id of the poses: the OpenCV camera frame (x right, y down, z forward)
+  child_prefix: handtraj_ # TF child frames handtraj_left, handtraj_right
+
+source:
+  read_timeout_s: 0.25    # one device read waits at most this long
+  device_timeout_s: 3.0   # no frame for this long: the device is gone

@@ -1,0 +1,219 @@
+"""The live pipeline: capture -> detect -> one thread per hand (lift + smooth) -> publish.
+
+::
+
+    capture thread ──q detect──▶ detect stage ──q left──▶  left hand stage ──┐
+         │                                   └──q right─▶ right hand stage ──┴─q publish──▶ publish stage ─▶ sinks
+         └──▶ recording (own queue, writer threads)
+
+Every arrow is a :class:`~.stages.DropQueue` of ``pipeline.queue_size`` frames: when a stage cannot
+keep up, its queue drops the oldest frame and counts it (``pipeline.when_full: wait`` makes the
+producer wait instead, for a replay that must keep every frame). The two hands are independent
+(each has its own fit and filter), so they run on threads of their own and publish as they finish.
+Latency from the capture time is noted after every stage (:mod:`.latency`).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import torch
+
+from .latency import LatencyLog
+from .messages import pose_message
+from .stages import END, DropQueue, Stage
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class LiveResult:
+    """What a live run did.
+
+    Attributes:
+        frames: frames the source delivered.
+        published: messages sent per hand.
+        queues: per queue ``offered`` / ``dropped`` / ``high_water``.
+        latency: :meth:`LatencyLog.summary` (ms).
+        sinks: per sink its counters. stage_errors: per stage the frames that failed.
+        elapsed_s: first capture to the last message. rate_hz: messages per second per hand, sustained.
+        stop_reason: ``end of source`` | ``interrupted`` | ``source error: ...``.
+    """
+
+    frames: int
+    published: dict[str, int]
+    queues: dict[str, dict[str, int]]
+    latency: dict
+    sinks: dict[str, dict[str, int]]
+    stage_errors: dict[str, int]
+    elapsed_s: float
+    rate_hz: dict[str, float]
+    stop_reason: str
+    recording: dict[str, Any] | None = None
+    errors: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return dict(vars(self))
+
+
+class LivePipeline:
+    """Wires a source, a keypoint provider, both hands' states and the sinks.
+
+    Args:
+        source: :class:`~.sources.ReplaySource` or :class:`~.sources.DeviceSource`.
+        keypoints: :class:`~.detection.StoredKeypoints` or :class:`~.detection.TrackerKeypoints`.
+        hands: two :class:`~.hand_state.HandState` (left, right).
+        depth_config: ``ProcessingConfig.depth`` (joint depth sampling).
+        settings: :class:`~.settings.LiveSettings`.
+        sinks: objects with ``publish(message, frame, pose)``, ``close()``, ``counters()``.
+        recording: a :class:`~.recording.RecordingSink` or None.
+        on_status: called from the main thread every ``pipeline.print_every_s`` with a status line.
+    """
+
+    def __init__(self, source, keypoints, hands, depth_config, settings, sinks=(), recording=None,
+                 on_status: Callable[[str], None] | None = None) -> None:
+        self.source, self.keypoints, self.hands = source, keypoints, list(hands)
+        self.depth_config, self.settings, self.sinks, self.recording = depth_config, settings, list(sinks), recording
+        self.on_status = on_status
+        self.latency = LatencyLog()
+        p = settings.pipeline
+        self.queues = {name: DropQueue(name, p.queue_size, p.when_full) for name in ("detect", "left", "right", "publish")}
+        self.published = {"left": 0, "right": 0}
+        self.frames = 0
+        self._stop = threading.Event()
+        self._source_error: str | None = None
+        self._first_capture: float | None = None
+        self._last_publish: float | None = None
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ stages
+    def _capture(self) -> None:
+        try:
+            for frame in self.source.frames(self._stop):
+                if self._first_capture is None:
+                    self._first_capture = frame.captured
+                self.frames += 1
+                self.latency.note("capture", frame.captured)
+                if self.recording is not None:
+                    self.recording.offer(frame)
+                self.queues["detect"].put(frame)
+        except Exception as exc:  # noqa: BLE001 - SourceError, a device gone: end the run, keep what was sent
+            self._source_error = f"{type(exc).__name__}: {exc}"
+        finally:
+            self.queues["detect"].put(END)
+
+    def _detect(self, frame):
+        from .detection import joint_depths
+
+        tick = time.perf_counter()
+        keypoints = self.keypoints.keypoints(frame)
+        depth = joint_depths(frame.depth_m, keypoints, self.source.camera, self.depth_config)
+        self.latency.duration("detect", time.perf_counter() - tick)
+        self.latency.note("detect", frame.captured)
+        keypoints = torch.from_numpy(keypoints)
+        return [(self.queues[name], (frame, keypoints[h], depth[h])) for h, name in enumerate(("left", "right"))]
+
+    def _hand(self, h: int):
+        state = self.hands[h]
+
+        def work(item):
+            frame, keypoints, depth = item
+            pose = state.step(frame.timestamp_s, keypoints, depth)
+            now = time.monotonic()
+            self.latency.note("lift", frame.captured, now - pose.timings["smooth"])
+            self.latency.note("smooth", frame.captured, now)
+            for stage in ("lift", "smooth"):
+                self.latency.duration(stage, pose.timings[stage])
+            return [(self.queues["publish"], (h, frame, pose))]
+
+        return work
+
+    def _publish(self, item):
+        h, frame, pose = item
+        now = time.monotonic()
+        message = pose_message(h, frame, pose, now - frame.captured, self.settings.ros.frame_id)
+        for sink in self.sinks:
+            sink.publish(message, frame, pose)
+        now = time.monotonic()
+        self.latency.note("published", frame.captured, now)
+        with self._lock:
+            self.published[message["hand"]] += 1
+            self._last_publish = now
+        return ()
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> LiveResult:
+        from .hand_state import warm_up_solver
+
+        torch.set_num_threads(self.settings.pipeline.torch_threads)
+        warm_up_solver()  # before the first frame is captured
+        threads = {
+            "detect": Stage("detect", self.queues["detect"], self._detect, downstream=(self.queues["left"], self.queues["right"])),
+            "left": Stage("left", self.queues["left"], self._hand(0)),
+            "right": Stage("right", self.queues["right"], self._hand(1)),
+            "publish": Stage("publish", self.queues["publish"], self._publish),
+        }
+        for thread in threads.values():
+            thread.start()
+        capture = threading.Thread(target=self._capture, name="live-capture", daemon=True)
+        capture.start()
+        interrupted = False
+        every = self.settings.pipeline.print_every_s
+        try:
+            last = time.monotonic()
+            while threads["left"].is_alive() or threads["right"].is_alive():
+                time.sleep(0.05)
+                if every and self.on_status is not None and time.monotonic() - last >= every:
+                    last = time.monotonic()
+                    self.on_status(self.status_line())
+        except KeyboardInterrupt:
+            interrupted = True
+            self._stop.set()
+            log.warning("interrupted: finishing the frames in flight")
+        finally:
+            self._stop.set()
+            capture.join()
+            for name in ("detect", "left", "right"):
+                threads[name].join()
+            self.queues["publish"].put(END)  # after both hands: the publish stage drains first
+            threads["publish"].join()
+        errors = [f"{name}: {t.first_error} ({t.errors} frames)" for name, t in threads.items() if t.errors]
+        recording = None
+        if self.recording is not None:
+            self.recording.close()
+            recording = {"path": str(self.recording.path), **self.recording.counters()}
+        for sink in self.sinks:
+            try:
+                sink.close()
+            except Exception as exc:  # noqa: BLE001
+                errors.append(f"closing {sink.name}: {exc}")
+        for closer in (getattr(self.keypoints, "close", None),):
+            if closer is not None:
+                closer()
+        elapsed = (self._last_publish - self._first_capture) if self._last_publish and self._first_capture else 0.0
+        reason = f"source error: {self._source_error}" if self._source_error else ("interrupted" if interrupted else "end of source")
+        return LiveResult(
+            frames=self.frames, published=dict(self.published),
+            queues={name: q.counters() for name, q in self.queues.items()},
+            latency=self.latency.summary(),
+            sinks={sink.name: sink.counters() for sink in self.sinks},
+            stage_errors={name: t.errors for name, t in threads.items()},
+            elapsed_s=elapsed,
+            rate_hz={hand: (n / elapsed if elapsed > 0 else 0.0) for hand, n in self.published.items()},
+            stop_reason=reason, recording=recording, errors=errors,
+        )
+
+    def status_line(self) -> str:
+        dropped = {name: q.dropped for name, q in self.queues.items() if q.dropped}
+        drops = ", ".join(f"{k} {v}" for k, v in dropped.items()) or "none"
+        return (f"frames {self.frames}, sent left {self.published['left']} right {self.published['right']}, "
+                f"dropped: {drops}; {self.latency.line()}")
+
+
+def print_status(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)

@@ -1,0 +1,88 @@
+"""Typed settings of ``tensorpipe live`` (defaults in ``configs/live.yaml``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from handtraj.tensorpipe.config import ConfigError, load_settings
+
+
+@dataclass(frozen=True)
+class PipelineSettings:
+    queue_size: int = 2
+    when_full: str = "drop"
+    print_every_s: float = 1.0
+    torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.queue_size < 1:
+            raise ConfigError(f"pipeline.queue_size must be >= 1, got {self.queue_size}")
+        if self.when_full not in ("drop", "wait"):
+            raise ConfigError(f"pipeline.when_full must be drop or wait, got {self.when_full!r}")
+        if self.print_every_s < 0 or self.torch_threads < 1:
+            raise ConfigError("pipeline.print_every_s must be >= 0 and pipeline.torch_threads >= 1")
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    iterations: int = 10
+    window: int = 6
+    calibration_frames: int = 150
+
+    def __post_init__(self) -> None:
+        if self.iterations < 1 or self.window < 3 or self.calibration_frames < 1:
+            raise ConfigError(f"fit needs iterations >= 1, window >= 3, calibration_frames >= 1, got {self}")
+
+
+@dataclass(frozen=True)
+class PalmSettings:
+    calibration_frames: int = 150
+    min_frames: int = 5
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.min_frames <= self.calibration_frames:
+            raise ConfigError(f"palm needs 1 <= min_frames <= calibration_frames, got {self}")
+
+
+@dataclass(frozen=True)
+class UdpSettings:
+    host: str = "127.0.0.1"
+    port: int = 5005
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.port <= 65535:
+            raise ConfigError(f"udp.port must be 0..65535, got {self.port}")
+
+
+@dataclass(frozen=True)
+class RosSettings:
+    node_name: str = "handtraj_live"
+    topic_prefix: str = "handtraj"
+    frame_id: str = "camera"
+    child_prefix: str = "handtraj_"
+
+
+@dataclass(frozen=True)
+class SourceSettings:
+    read_timeout_s: float = 0.25
+    device_timeout_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        if self.read_timeout_s <= 0 or self.device_timeout_s < self.read_timeout_s:
+            raise ConfigError("source.read_timeout_s must be positive and device_timeout_s at least read_timeout_s")
+
+
+@dataclass(frozen=True)
+class LiveSettings:
+    pipeline: PipelineSettings = field(default_factory=PipelineSettings)
+    fit: FitSettings = field(default_factory=FitSettings)
+    palm: PalmSettings = field(default_factory=PalmSettings)
+    udp: UdpSettings = field(default_factory=UdpSettings)
+    ros: RosSettings = field(default_factory=RosSettings)
+    source: SourceSettings = field(default_factory=SourceSettings)
+
+
+def load_live_settings(path: str | Path | None = None, overrides: dict | None = None) -> LiveSettings:
+    """``configs/live.yaml``, then the file at ``path`` laid over it, then ``overrides``."""
+    return load_settings(LiveSettings, "live.yaml", path, overrides, where="configs/live.yaml")
