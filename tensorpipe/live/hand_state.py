@@ -173,7 +173,7 @@ class PalmCalibration:
         if count < self.min_frames or (count < self.calibration_frames and count & (count - 1) and count != self.min_frames):
             return
         P, V = torch.stack(self._points), torch.stack(self._valid)
-        template, _ = estimate_palm_template(P[:, _PALM], V[:, _PALM])
+        template, _ = estimate_palm_template(P[:, _PALM], V[:, _PALM], min_frames=self.min_frames)
         sign = palmar_sign(P, V, torch.tensor(PALMAR_SIGN[self.hand], dtype=P.dtype))
         axes, ok = palm_axes(template, sign)
         if bool(ok) and bool(torch.isfinite(template).all()):

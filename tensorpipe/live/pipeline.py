@@ -40,7 +40,7 @@ class LiveResult:
         published: messages sent per hand.
         queues: per queue ``offered`` / ``dropped`` / ``high_water``.
         latency: :meth:`LatencyLog.summary` (ms).
-        sinks: per sink its counters. stage_errors: per stage the frames that failed.
+        sinks: per sink its counters. stage_errors / stage_frames: per stage the frames that failed / went through.
         elapsed_s: first capture to the last message. rate_hz: messages per second per hand, sustained.
         stop_reason: ``end of source`` | ``interrupted`` | ``source error: ...``.
     """
@@ -51,6 +51,7 @@ class LiveResult:
     latency: dict
     sinks: dict[str, dict[str, int]]
     stage_errors: dict[str, int]
+    stage_frames: dict[str, int]
     elapsed_s: float
     rate_hz: dict[str, float]
     stop_reason: str
@@ -203,6 +204,7 @@ class LivePipeline:
             latency=self.latency.summary(),
             sinks={sink.name: sink.counters() for sink in self.sinks},
             stage_errors={name: t.errors for name, t in threads.items()},
+            stage_frames={name: t.processed for name, t in threads.items()},
             elapsed_s=elapsed,
             rate_hz={hand: (n / elapsed if elapsed > 0 else 0.0) for hand, n in self.published.items()},
             stop_reason=reason, recording=recording, errors=errors,

@@ -53,7 +53,8 @@ class DropQueue:
                     dropped = self._items.popleft()
                     self.dropped += 1
             self._items.append(item)
-            self.high_water = max(self.high_water, len(self._items))
+            if item is not END:
+                self.high_water = max(self.high_water, len(self._items))
             self._lock.notify_all()
         if dropped is not None and self.on_drop is not None:
             self.on_drop(dropped)

@@ -1,0 +1,198 @@
+"""``tensorpipe live``: a short simulated session replayed through the whole live pipeline, the
+messages received on a loopback UDP socket; drops counted when a stage is too slow; the live
+filter equal to the offline causal one; the queue's drop policy."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from handtraj.tensorpipe.live.messages import SCHEMA, check_message
+from handtraj.tensorpipe.live.stages import END, DropQueue
+
+FRAMES = 16
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    from handtraj.tensorpipe.simulate import load_simulation_config, simulate_session
+
+    # every frame of the 30 fps camera stored (no simulated disk): a 30 fps session
+    config = load_simulation_config(overrides={"duration_s": 1.0, "seed": 5, "motion": "periodic", "hands": 2,
+                                               "timing": {"store_time_mean_s": 0.0, "store_time_sd_s": 0.0,
+                                                          "stall_probability": 0.0}})
+    out = tmp_path_factory.mktemp("live") / "session"
+    simulate_session(out, config)
+    return out
+
+
+class Receiver:
+    """A loopback UDP socket collecting JSON lines on a thread."""
+
+    def __init__(self) -> None:
+        self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.socket.bind(("127.0.0.1", 0))
+        self.socket.settimeout(0.2)
+        self.port = self.socket.getsockname()[1]
+        self.lines: list[bytes] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.lines.append(self.socket.recv(65536))
+            except socket.timeout:
+                continue
+
+    def close(self) -> list[dict]:
+        time.sleep(0.3)
+        self._stop.set()
+        self._thread.join()
+        self.socket.close()
+        return [json.loads(line) for line in self.lines]
+
+
+def _settings(port: int, **pipeline):
+    from handtraj.tensorpipe.live.settings import load_live_settings
+
+    return load_live_settings(overrides={"udp": {"port": port}, "pipeline": {"print_every_s": 0.0, **pipeline},
+                                         "fit": {"iterations": 3, "calibration_frames": 8},
+                                         "palm": {"calibration_frames": 8, "min_frames": 2}})
+
+
+def _config():
+    from handtraj.tensorpipe.config import load_processing_config
+
+    return load_processing_config(overrides={"filter": {"zero_phase": False}})
+
+
+def test_replayed_session_arrives_on_udp_with_the_schema_and_near_the_truth(session):
+    from handtraj.tensorpipe.live.cli import run_live
+
+    receiver = Receiver()
+    # lossless and unpaced: every frame is lifted, whatever the machine's load
+    result = run_live(_settings(receiver.port, when_full="wait"), _config(), replay=session,
+                      keypoints=session / "openpose_json", ros=False, max_frames=FRAMES, paced=False)
+    messages = receiver.close()
+    assert result.frames == FRAMES and result.stop_reason == "end of source"
+    assert result.published == {"left": FRAMES, "right": FRAMES}
+    assert all(q["dropped"] == 0 for q in result.queues.values())
+    assert len(messages) == 2 * FRAMES
+    for message in messages:
+        check_message(message)
+        assert message["schema"] == SCHEMA and message["frame_id"] == "camera"
+    truth = np.load(session / "ground_truth" / "truth.npz")
+    times = np.asarray(truth["timestamps"])
+    errors = []
+    for hand, name in enumerate(("left", "right")):
+        mine = [m for m in messages if m["hand"] == name]
+        t = [m["t"] for m in mine]
+        assert t == sorted(t) and len(set(t)) == len(t), "timestamps increase per hand"
+        assert [m["frame"] for m in mine] == list(range(FRAMES))
+        valid = [m for m in mine if m["valid"]]
+        # no orientation before the palm template has its first complete palm frames
+        assert len(valid) >= 5, f"{name}: only {len(valid)} valid poses"
+        for m in valid:
+            row = int(np.argmin(np.abs(times - m["t"])))
+            errors.append(np.linalg.norm(np.asarray(m["position"]) - truth["keypoints3d"][row, hand, 5]))
+            assert m["latency_ms"] >= 0
+    # the causal filter lags and the table hand is in use for the first frames: centimetres, not metres
+    assert float(np.median(errors)) < 0.03, np.median(errors)
+    assert result.latency["from_capture"]["published"]["count"] == 2 * FRAMES
+
+
+class SlowKeypoints:
+    """The stored keypoints behind a detector that takes 0.15 s a frame (slower than 30 fps)."""
+
+    def __init__(self, path, session) -> None:
+        from handtraj.tensorpipe.live.detection import StoredKeypoints
+
+        self.inner = StoredKeypoints(path, session)
+        self.source = "slow"
+
+    def keypoints(self, frame):
+        time.sleep(0.15)
+        return self.inner.keypoints(frame)
+
+
+def test_a_slow_stage_drops_frames_and_counts_them(session):
+    from handtraj.tensorpipe.live.cli import run_live
+    from handtraj.tensorpipe.session import Session
+
+    receiver = Receiver()
+    slow = SlowKeypoints(session / "openpose_json", Session.open(session))
+    result = run_live(_settings(receiver.port, queue_size=1), _config(), replay=session, ros=False,
+                      max_frames=FRAMES, paced=True, keypoints=session / "openpose_json", keypoint_provider=slow)
+    messages = receiver.close()
+    detect = result.queues["detect"]
+    assert detect["offered"] == FRAMES
+    assert detect["dropped"] > 0 and detect["high_water"] <= 1
+    assert result.stage_frames["detect"] + detect["dropped"] == FRAMES
+    for name in ("left", "right"):
+        hand = result.queues[name]
+        assert result.stage_frames[name] + hand["dropped"] == hand["offered"] == result.stage_frames["detect"]
+        assert result.published[name] == result.stage_frames[name]
+    assert len(messages) == sum(result.published.values())
+
+
+def test_drop_queue_drops_the_oldest_and_counts():
+    queue = DropQueue("q", 2)
+    for item in range(5):
+        queue.put(item)
+    queue.put(END)
+    assert [queue.get() for _ in range(3)] == [3, 4, END]
+    assert queue.counters() == {"offered": 5, "dropped": 3, "high_water": 2}
+
+
+def test_drop_queue_waits_when_asked():
+    queue = DropQueue("q", 1, "wait")
+    queue.put(0)
+    threading.Timer(0.1, queue.get).start()
+    queue.put(1)  # blocks until the timer took item 0
+    assert queue.get() == 1 and queue.counters()["dropped"] == 0
+
+
+def test_live_filter_equals_the_offline_causal_filter():
+    from handtraj.kernels.kalman import kalman_filter, quaternion_exp, rotation_smoother
+    from handtraj.tensorpipe.live.hand_state import CausalChannels, CausalRotation
+
+    generator = torch.Generator().manual_seed(0)
+    T = 25
+    t = torch.cumsum(0.02 + 0.03 * torch.rand(T, generator=generator, dtype=torch.float64), 0)
+    z = torch.randn(3, T, generator=generator, dtype=torch.float64) * 0.01 + torch.linspace(0, 0.1, T, dtype=torch.float64)
+    variance = torch.full((3, T), 1e-4, dtype=torch.float64)
+    variance[:, 7] = math.inf  # a missing frame
+    z[:, 12] += 0.2  # an outlier the gate meets
+    q = quaternion_exp(torch.randn(T, 3, generator=generator, dtype=torch.float64) * 0.2)
+    q_var = torch.full((T,), 1e-3, dtype=torch.float64)
+    q_var[9] = math.inf
+    channels, rotation = CausalChannels(3, 4.0, 2, 16.3, pooled=True), CausalRotation(6.0, 2)
+    live_z = torch.stack([channels.step(float(t[k]), z[:, k], variance[:, k]) for k in range(T)], -1)
+    live_q = torch.stack([rotation.step(float(t[k]), q[k] if math.isfinite(q_var[k]) else None, float(q_var[k]))
+                          for k in range(T)])
+    batch = kalman_filter(z, variance, t, 4.0, 2, gate=16.3, gate_dim=0).mean[..., 0]
+    batch_q = rotation_smoother(q, q_var, t, 6.0, 2, causal=True).quaternion
+    torch.testing.assert_close(live_z, batch, rtol=0, atol=1e-12)
+    torch.testing.assert_close(live_q, batch_q, rtol=0, atol=1e-12)
+
+
+def test_live_is_in_the_command_table_and_its_help_is_light():
+    import subprocess
+    import sys
+
+    from handtraj.tensorpipe.cli import COMMANDS
+
+    assert COMMANDS["live"] == "handtraj.tensorpipe.live.cli:live"
+    code = ("import sys; from handtraj.tensorpipe.cli import main; main(['live', '--help']); "
+            "print(sorted(m for m in ('torch', 'mediapipe', 'rerun', 'rclpy') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "--replay" in out.stdout and out.stdout.strip().endswith("[]"), out.stdout + out.stderr
