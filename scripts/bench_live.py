@@ -1,0 +1,216 @@
+"""``tensorpipe live`` on a replayed 30 fps session: latency, drops, sustained rate, and how far the
+live poses are from the offline ``tensorpipe process`` output with the causal filter.
+
+Setup: a session simulated at 30 fps with every frame stored (``--store-time 0``; nominal noise,
+periodic two-hand scene) and its OpenPose JSON, replayed with ``--keypoints`` (no detector), the
+poses sent to a loopback UDP socket that this script reads.
+
+1. **real time** (paced at the recorded timestamps, queues drop): latency p50 / p95 from the
+   capture time to the end of each stage (capture = file read, detect = keypoints + depth at
+   them, lift = online fit, smooth = palm frame + causal filter + gripper, published = on the
+   wire), frames dropped per queue, messages per second per hand sustained.
+2. **lossless** (``--unpaced --lossless``: every frame lifted, as fast as the machine allows): the
+   live poses at their frame times against the offline ``process`` output of the same session
+   and keypoints with ``filter.zero_phase: false`` (its 100 Hz CSV interpolated to the frame
+   times: positions linearly, rotations by slerp), median / p95 position error (mm) and angle
+   (deg); both against the simulator's true keypoint 5 and palm frame for context.
+
+The reference in the same run: the offline ``process`` throughput (frames/s) on the same session.
+
+    .venv/bin/python scripts/bench_live.py [--duration 10] [--session SESSION] [--fit-iterations 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from handtraj.tensorpipe.config import load_processing_config
+from handtraj.tensorpipe.live.cli import run_live
+from handtraj.tensorpipe.live.settings import load_live_settings
+from handtraj.tensorpipe.machine import describe_machine
+
+
+class Receiver:
+    def __init__(self) -> None:
+        self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self.socket.bind(("127.0.0.1", 0))
+        self.socket.settimeout(0.2)
+        self.port = self.socket.getsockname()[1]
+        self.lines: list[bytes] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.lines.append(self.socket.recv(65536))
+            except socket.timeout:
+                continue
+
+    def close(self) -> list[dict]:
+        time.sleep(0.3)
+        self._stop.set()
+        self._thread.join()
+        self.socket.close()
+        return [json.loads(line) for line in self.lines]
+
+
+def simulate(folder: Path, duration: float) -> Path:
+    from handtraj.tensorpipe.simulate import load_simulation_config, simulate_session
+
+    config = load_simulation_config(overrides={"duration_s": duration, "seed": 11, "motion": "periodic", "hands": 2,
+                                               "timing": {"store_time_mean_s": 0.0, "store_time_sd_s": 0.0,
+                                                          "stall_probability": 0.0}})
+    simulate_session(folder, config)
+    return folder
+
+
+def live_run(session: Path, settings_overrides: dict, paced: bool, config):
+    receiver = Receiver()
+    settings = load_live_settings(overrides={**settings_overrides, "udp": {"port": receiver.port}})
+    started = time.perf_counter()
+    result = run_live(settings, config, replay=session, keypoints=session / "openpose_json", ros=False, paced=paced)
+    wall = time.perf_counter() - started
+    return result, receiver.close(), wall
+
+
+def angle_deg(q_a: np.ndarray, q_b: np.ndarray) -> np.ndarray:
+    """Angle between ``(N, 4)`` w-first quaternions."""
+    dot = np.abs(np.sum(q_a * q_b, axis=-1)).clip(0, 1)
+    return np.degrees(2 * np.arccos(dot))
+
+
+def offline_at(table, t: np.ndarray):
+    """The offline trajectory at times ``t`` (NaN where not inside a run of valid samples)."""
+    position = np.full((t.size, 3), np.nan)
+    quaternion = np.full((t.size, 4), np.nan)
+    after = np.searchsorted(table.t, t)
+    inside = (after > 0) & (after < table.t.size)
+    before = np.clip(after - 1, 0, table.t.size - 1)
+    after = np.clip(after, 0, table.t.size - 1)
+    ok = inside & table.valid[before] & table.valid[after]
+    for i in np.flatnonzero(ok):
+        a, b = before[i], after[i]
+        w = (t[i] - table.t[a]) / (table.t[b] - table.t[a])
+        position[i] = (1 - w) * table.position[a] + w * table.position[b]
+        xyzw = Rotation.from_quat(np.roll(table.quaternion[[a, b]], -1, axis=-1))
+        q = Slerp([0.0, 1.0], xyzw)([w]).as_quat()[0]
+        quaternion[i] = np.roll(q, 1)
+    return position, quaternion
+
+
+def stats(values: np.ndarray) -> str:
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        return "n/a"
+    return f"median {np.median(values):.2f}, p95 {np.percentile(values, 95):.2f} (n={values.size})"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--duration", type=float, default=10.0, help="simulated seconds")
+    parser.add_argument("--session", type=Path, default=None, help="an existing session with openpose_json/")
+    parser.add_argument("--fit-iterations", type=int, default=None)
+    parser.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    args = parser.parse_args(argv)
+    print(describe_machine())
+    work = Path(tempfile.mkdtemp(prefix="bench_live_"))
+    session = args.session
+    if session is None:
+        tick = time.perf_counter()
+        session = simulate(work / "session", args.duration)
+        print(f"simulated {args.duration:g} s at 30 fps in {time.perf_counter() - tick:.1f} s: {session}")
+    config = load_processing_config(overrides={"filter": {"zero_phase": False}})
+    overrides = {"pipeline": {"print_every_s": 0.0}}
+    if args.fit_iterations:
+        overrides["fit"] = {"iterations": args.fit_iterations}
+    settings = load_live_settings(overrides=overrides)
+    print(f"live settings: pipeline {vars(settings.pipeline)}, fit {vars(settings.fit)}, palm {vars(settings.palm)}")
+
+    # the reference: offline process (causal filter) on the same session and keypoints
+    from handtraj.tensorpipe.process import run_process
+    from handtraj.tensorpipe.process.outputs import read_trajectory_csv
+    from handtraj.tensorpipe.session import Session
+
+    frames = len(Session.open(session))
+    tick = time.perf_counter()
+    run_process(session, work / "offline", keypoints=session / "openpose_json", config=config)
+    offline_s = time.perf_counter() - tick
+    print(f"\noffline `process` (filter.zero_phase: false): {frames} frames in {offline_s:.1f} s = "
+          f"{frames / offline_s:.1f} frames/s")
+
+    report: dict = {"machine": describe_machine(), "frames": frames, "offline_process_s": offline_s}
+    # 1. real time
+    result, messages, wall = live_run(session, overrides, True, config)
+    print(f"\n1. real time (paced at the recorded timestamps, queues of {settings.pipeline.queue_size} dropping the oldest):")
+    print(f"   {result.frames} frames captured over {wall:.1f} s; sent left {result.published['left']}, "
+          f"right {result.published['right']}; sustained {result.rate_hz['left']:.1f} / {result.rate_hz['right']:.1f} "
+          f"messages/s per hand (camera: {frames / max(float(np.ptp(Session.open(session).timestamps)), 1e-9):.1f} fps)")
+    print("   dropped: " + ", ".join(f"{k} {q['dropped']} of {q['offered']}" for k, q in result.queues.items()))
+    for stage, s in result.latency["from_capture"].items():
+        if s["count"]:
+            print(f"   {stage:>9} from capture: p50 {s['p50_ms']:7.1f} ms, p95 {s['p95_ms']:7.1f} ms  ({s['count']} samples)")
+    for stage, s in result.latency["work"].items():
+        print(f"   {stage:>9} work per frame: p50 {s['p50_ms']:7.1f} ms, p95 {s['p95_ms']:7.1f} ms")
+    report["real_time"] = result.as_dict()
+    report["real_time"]["messages_received"] = len(messages)
+
+    # 2. lossless: accuracy against the offline causal output
+    result, messages, wall = live_run(session, {**overrides, "pipeline": {"print_every_s": 0.0, "when_full": "wait"}},
+                                      False, config)
+    print(f"\n2. lossless (unpaced, queues wait): {result.published} messages in {wall:.1f} s "
+          f"({sum(result.published.values()) / wall:.1f} hand-frames/s); received {len(messages)}")
+    truth = np.load(session / "ground_truth" / "truth.npz")
+    report["lossless"] = {"wall_s": wall, "published": result.published, "hands": {}}
+    for hand, name in enumerate(("left", "right")):
+        mine = [m for m in messages if m["hand"] == name and m["valid"]]
+        if not mine:
+            print(f"   {name}: no valid live pose")
+            continue
+        t = np.array([m["t"] for m in mine])
+        position = np.array([m["position"] for m in mine])
+        quaternion = np.array([m["quaternion"] for m in mine])
+        calibrated = np.array([m["calibrated"] for m in mine])
+        table = read_trajectory_csv(work / "offline" / f"trajectory_{name}.csv")
+        off_p, off_q = offline_at(table, t)
+        d_mm = 1e3 * np.linalg.norm(position - off_p, axis=-1)
+        d_deg = angle_deg(quaternion, off_q)
+        rows = np.array([int(np.argmin(np.abs(truth["timestamps"] - x))) for x in t])
+        true_p = truth["keypoints3d"][rows, hand, 5]
+        true_q = np.roll(Rotation.from_matrix(truth["palm_rotation"][rows, hand]).as_quat(), 1, axis=-1)
+        live_truth_mm = 1e3 * np.linalg.norm(position - true_p, axis=-1)
+        off_truth_mm = 1e3 * np.linalg.norm(off_p - true_p, axis=-1)
+        print(f"   {name}: {len(mine)} valid live poses ({int(calibrated.sum())} after calibration)")
+        print(f"     live vs offline causal: position mm {stats(d_mm)}; angle deg {stats(d_deg)}")
+        print(f"       after calibration only: position mm {stats(d_mm[calibrated])}; angle deg {stats(d_deg[calibrated])}")
+        print(f"     vs truth (keypoint 5): live mm {stats(live_truth_mm)}; offline causal mm {stats(off_truth_mm)}")
+        print(f"     vs true palm frame: live deg {stats(angle_deg(quaternion, true_q))}; "
+              f"offline causal deg {stats(angle_deg(off_q, true_q))}")
+        report["lossless"]["hands"][name] = {
+            "valid": len(mine), "calibrated": int(calibrated.sum()),
+            "live_vs_offline_mm_median": float(np.nanmedian(d_mm)), "live_vs_offline_deg_median": float(np.nanmedian(d_deg)),
+            "live_vs_offline_mm_median_calibrated": float(np.nanmedian(d_mm[calibrated])) if calibrated.any() else None,
+            "live_vs_offline_deg_median_calibrated": float(np.nanmedian(d_deg[calibrated])) if calibrated.any() else None,
+            "live_vs_truth_mm_median": float(np.nanmedian(live_truth_mm)),
+            "offline_vs_truth_mm_median": float(np.nanmedian(off_truth_mm)),
+        }
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2, default=str) + "\n")
+    print(f"\nwork folder: {work}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
