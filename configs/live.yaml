@@ -3,7 +3,7 @@
 # gripper) come from configs/default.yaml (or --config), with the causal filter (filter.zero_phase: false).
 
 pipeline:
-  queue_size: 2           # frames waiting in front of each stage; a full queue drops its oldest frame (counted)
+  queue_size: 1           # frames waiting in front of each stage; a full queue drops its oldest frame (counted)
   when_full: drop         # drop (live: latency stays bounded) | wait (a replay that must not lose frames)
   print_every_s: 1.0      # live latency / drop line on stderr; 0 = quiet
   torch_threads: 1        # intra-op threads per stage thread (the hands run on threads of their own)

@@ -99,7 +99,7 @@ def run_live(settings, config, *, replay=None, device_name="kinect", keypoints=N
              rerun_view=False, rerun_save=None, record_to=None, max_frames=None, duration=None, speed=1.0,
              paced=True, extra_sinks=(), keypoint_provider=None):
     """The whole command from Python (tests, benchmarks); returns the :class:`~.pipeline.LiveResult`."""
-    from .hand_state import HandState
+    from .hand_state import HandState, OnlineLift
     from .pipeline import LivePipeline, print_status
 
     need_rgb = keypoints is None or record_to is not None
@@ -170,8 +170,9 @@ def run_live(settings, config, *, replay=None, device_name="kinect", keypoints=N
 
         recording = RecordingSink(record_to, source.camera, source.nominal_rate_hz,
                                   "float32_m" if replay is not None else device.depth_unit, source.info)
-    hands = [HandState(h, source.camera, config, settings.fit, settings.palm) for h in range(2)]
-    pipeline = LivePipeline(source, provider, hands, config.depth, settings, sinks, recording,
+    lift = OnlineLift(source.camera, config, settings.fit)
+    hands = [HandState(h, config, settings.palm) for h in range(2)]
+    pipeline = LivePipeline(source, provider, lift, hands, config.depth, settings, sinks, recording,
                             on_status=print_status if settings.pipeline.print_every_s else None)
     result = pipeline.run()
     result.source = {"replay": str(replay) if replay else None, "device": None if replay else device_name,

@@ -1,12 +1,13 @@
-"""One hand, frame by frame: online lifting fit -> palm frame and aperture -> causal filter -> grasp.
+"""Both hands' online lifting, then per hand: palm frame and aperture -> causal filter -> grasp.
 
 The same stages as ``tensorpipe process`` (:mod:`handtraj.tensorpipe.process.trajectory`), in
 their causal form, each frame using only the frames before it:
 
-1. **Lifting**: :class:`~handtraj.kernels.handfit.OnlineHandFit` (warm-started, table bone lengths
-   until ``fit.calibration_frames`` frames with the hand were seen, then the person's lengths,
-   frozen). Its per-joint sigma gives the measurement variances, as offline
-   (:func:`~handtraj.tensorpipe.process.trajectory.joint_variance`).
+1. **Lifting** (:class:`OnlineLift`, both hands in one solve as offline: the solver's cost is
+   mostly per call, not per hand): :class:`~handtraj.kernels.handfit.OnlineHandFit` (warm-started,
+   table bone lengths until ``fit.calibration_frames`` frames with a hand were seen, then the
+   person's lengths, frozen). Its per-joint sigma gives the measurement variances, as offline
+   (:func:`~handtraj.tensorpipe.process.trajectory.joint_variance`). Then per hand (:class:`HandState`):
 2. **Per frame**: position (``trajectory.position``: the keypoint, or the fitted palm centre),
    orientation (the person's palm template fitted by weighted Kabsch, ``kernels.palm``; the
    template and the palm's side are built from the first ``palm.calibration_frames`` complete
@@ -77,7 +78,7 @@ class HandPose:
         grasp: the gripper state (hysteresis); None where ``aperture`` is None.
         calibrated: the bone lengths and the palm template are the person's (frozen).
         raw_position, raw_quaternion: the unfiltered per-frame measurement (None when missing).
-        timings: seconds spent in ``lift`` and ``smooth`` on this frame.
+        timings: seconds spent in ``smooth`` (this class) on this frame.
     """
 
     valid: bool
@@ -182,24 +183,56 @@ class PalmCalibration:
             self.frozen, self._points, self._valid = True, [], []
 
 
-class HandState:
-    """The live state of one hand (``hand`` 0 = left, 1 = right); :meth:`step` once per frame, in time order.
+@dataclass
+class LiftedFrame:
+    """Both hands' 3D joints of one frame: ``points (2, 21, 3)`` m, ``valid (2, 21)``, ``sigma (2, 21)`` m,
+    ``calibrated`` (the person's bone lengths in use), ``seconds`` the solve took."""
+
+    points: Tensor
+    valid: Tensor
+    sigma: Tensor
+    calibrated: bool
+    seconds: float
+
+
+class OnlineLift:
+    """The online fit of both hands (left, right) of a live stream; :meth:`step` once per frame, in time order.
 
     Args:
-        hand: 0 left, 1 right (the fit's handedness prior).
         camera: the registered frame's intrinsics.
-        config: the processing settings (``ProcessingConfig``; depth, fit, trajectory, filter, gripper).
-        fit: ``LiveSettings.fit`` (iterations, window, calibration frames). palm: ``LiveSettings.palm``.
+        config: the processing settings (hand model, ``fit`` noise scales, ``itp.angle_margin_deg``).
+        fit: ``LiveSettings.fit`` (iterations, window, calibration frames).
     """
 
-    def __init__(self, hand: int, camera, config, fit, palm) -> None:
-        self.hand, self.config = hand, config
+    def __init__(self, camera, config, fit) -> None:
         table = bone_lengths_tensor(config.hand, torch.float64, "cpu")
         prior = edge_lengths_from_bones(table, table_palm_spans(table))
         limits = angle_limits_tensor(config.hand, config.itp.angle_margin_deg, torch.float64, "cpu")
         self.fit = OnlineHandFit(camera, prior, limits, replace(fit_weights(config), iterations=fit.iterations),
-                                 handedness=HANDEDNESS[hand:hand + 1].double(), window=fit.window,
+                                 handedness=HANDEDNESS.double(), window=fit.window,
                                  calibration_frames=fit.calibration_frames)
+
+    def step(self, t: float, keypoints: Tensor, measured_depth: Tensor) -> LiftedFrame:
+        """``keypoints (2, 21, 3)`` pixels + confidence (NaN / 0 missing), ``measured_depth (2, 21)`` m, at ``t`` s."""
+        tick = time.perf_counter()
+        keypoints = keypoints.double()
+        fitted = self.fit.step(keypoints[..., :2], keypoints[..., 2], measured_depth.double(), t)
+        points, valid = fitted.points[0].double(), fitted.valid[0]
+        return LiftedFrame(points, valid & torch.isfinite(points).all(-1), fitted.sigma_m[0].double(),
+                           self.fit.calibrated, time.perf_counter() - tick)
+
+
+class HandState:
+    """The live state of one hand after the lifting (``hand`` 0 = left, 1 = right); :meth:`step` once per frame.
+
+    Args:
+        hand: 0 left, 1 right (the palm's default side).
+        config: the processing settings (``ProcessingConfig``: trajectory, filter, gripper).
+        palm: ``LiveSettings.palm``.
+    """
+
+    def __init__(self, hand: int, config, palm) -> None:
+        self.hand, self.config = hand, config
         f = config.filter
         order, psd_position, psd_rotation = (3, f.jerk_psd, f.angular_jerk_psd) if f.model == "ca" else \
             (2, f.acceleration_psd, f.angular_acceleration_psd)
@@ -261,21 +294,15 @@ class HandState:
         return outlier
 
     # ------------------------------------------------------------------ one frame
-    def step(self, t: float, keypoints: Tensor, measured_depth: Tensor) -> HandPose:
+    def step(self, t: float, points: Tensor, valid: Tensor, sigma: Tensor, calibrated: bool) -> HandPose:
         """One frame of this hand.
 
         Args:
             t: capture time, seconds (strictly increasing from call to call).
-            keypoints: ``(21, 3)`` pixels (column, row) + confidence, NaN / 0 where missing.
-            measured_depth: ``(21,)`` joint-centre depth, metres, NaN where none.
+            points: ``(21, 3)`` lifted joints, metres, camera frame. valid: ``(21,)`` bool.
+            sigma: ``(21,)`` the fit's per-joint sigma, metres. calibrated: the fit's lengths are the person's.
         """
         tick = time.perf_counter()
-        keypoints = keypoints.double()
-        fitted = self.fit.step(keypoints[None, :, :2], keypoints[None, :, 2], measured_depth.double()[None], t)
-        points, valid, sigma = fitted.points[0, 0].double(), fitted.valid[0, 0], fitted.sigma_m[0, 0].double()
-        valid = valid & torch.isfinite(points).all(-1)
-        lifted = time.perf_counter()
-
         variance = joint_variance(valid, self.config, joint_sigma_m=sigma)
         position, position_var, rotation, rotation_var, aperture = self._measure(points, valid, variance)
         valid_pose = position is not None and rotation is not None and not self._outlier(t, rotation)
@@ -306,8 +333,8 @@ class HandState:
             quaternion=q_f.tolist() if valid_pose and q_f is not None else None,
             aperture=float(ap_f[0]) if valid_pose and aperture is not None and ap_f is not None else None,
             grasp=grasp if valid_pose else None,
-            calibrated=self.fit.calibrated and self.palm.frozen,
+            calibrated=calibrated and self.palm.frozen,
             raw_position=position.tolist() if position is not None else None,
             raw_quaternion=q_raw.tolist() if q_raw is not None else None,
-            timings={"lift": lifted - tick, "smooth": done - lifted},
+            timings={"smooth": done - tick},
         )

@@ -1,16 +1,17 @@
-"""The live pipeline: capture -> detect -> one thread per hand (lift + smooth) -> publish.
+"""The live pipeline: capture -> detect -> lift (both hands) -> smooth (per hand) -> publish.
 
 ::
 
-    capture thread ──q detect──▶ detect stage ──q left──▶  left hand stage ──┐
-         │                                   └──q right─▶ right hand stage ──┴─q publish──▶ publish stage ─▶ sinks
-         └──▶ recording (own queue, writer threads)
+    capture ──q detect──▶ detect ──q lift──▶ lift ──q smooth──▶ smooth ──q publish──▶ publish ─▶ sinks
+       └──▶ recording (own queue, writer threads)
 
-Every arrow is a :class:`~.stages.DropQueue` of ``pipeline.queue_size`` frames: when a stage cannot
-keep up, its queue drops the oldest frame and counts it (``pipeline.when_full: wait`` makes the
-producer wait instead, for a replay that must keep every frame). The two hands are independent
-(each has its own fit and filter), so they run on threads of their own and publish as they finish.
-Latency from the capture time is noted after every stage (:mod:`.latency`).
+Every arrow is a :class:`~.stages.DropQueue` of ``pipeline.queue_size`` frames, each stage a
+thread: when a stage cannot keep up, its queue drops the oldest frame and counts it
+(``pipeline.when_full: wait`` makes the producer wait instead, for a replay that must keep every
+frame). The lifting solves both hands at once (:class:`~.hand_state.OnlineLift`: the solver costs
+per call, hardly per hand); each hand then has its own :class:`~.hand_state.HandState` (palm
+frame, causal filter, gripper) and its own message. Latency from the capture time is noted after
+every stage (:mod:`.latency`).
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ from .messages import pose_message
 from .stages import END, DropQueue, Stage
 
 log = logging.getLogger(__name__)
+
+#: the stages in order; each reads a queue of its name
+STAGE_NAMES = ("detect", "lift", "smooth", "publish")
 
 
 @dataclass
@@ -68,7 +72,7 @@ class LivePipeline:
     Args:
         source: :class:`~.sources.ReplaySource` or :class:`~.sources.DeviceSource`.
         keypoints: :class:`~.detection.StoredKeypoints` or :class:`~.detection.TrackerKeypoints`.
-        hands: two :class:`~.hand_state.HandState` (left, right).
+        lift: :class:`~.hand_state.OnlineLift`. hands: two :class:`~.hand_state.HandState` (left, right).
         depth_config: ``ProcessingConfig.depth`` (joint depth sampling).
         settings: :class:`~.settings.LiveSettings`.
         sinks: objects with ``publish(message, frame, pose)``, ``close()``, ``counters()``.
@@ -76,14 +80,14 @@ class LivePipeline:
         on_status: called from the main thread every ``pipeline.print_every_s`` with a status line.
     """
 
-    def __init__(self, source, keypoints, hands, depth_config, settings, sinks=(), recording=None,
+    def __init__(self, source, keypoints, lift, hands, depth_config, settings, sinks=(), recording=None,
                  on_status: Callable[[str], None] | None = None) -> None:
-        self.source, self.keypoints, self.hands = source, keypoints, list(hands)
+        self.source, self.keypoints, self.lift, self.hands = source, keypoints, lift, list(hands)
         self.depth_config, self.settings, self.sinks, self.recording = depth_config, settings, list(sinks), recording
         self.on_status = on_status
         self.latency = LatencyLog()
         p = settings.pipeline
-        self.queues = {name: DropQueue(name, p.queue_size, p.when_full) for name in ("detect", "left", "right", "publish")}
+        self.queues = {name: DropQueue(name, p.queue_size, p.when_full) for name in STAGE_NAMES}
         self.published = {"left": 0, "right": 0}
         self.frames = 0
         self._stop = threading.Event()
@@ -116,34 +120,36 @@ class LivePipeline:
         depth = joint_depths(frame.depth_m, keypoints, self.source.camera, self.depth_config)
         self.latency.duration("detect", time.perf_counter() - tick)
         self.latency.note("detect", frame.captured)
-        keypoints = torch.from_numpy(keypoints)
-        return [(self.queues[name], (frame, keypoints[h], depth[h])) for h, name in enumerate(("left", "right"))]
+        return [(self.queues["lift"], (frame, torch.from_numpy(keypoints), depth))]
 
-    def _hand(self, h: int):
-        state = self.hands[h]
+    def _lift(self, item):
+        frame, keypoints, depth = item
+        lifted = self.lift.step(frame.timestamp_s, keypoints, depth)
+        self.latency.duration("lift", lifted.seconds)
+        self.latency.note("lift", frame.captured)
+        return [(self.queues["smooth"], (frame, lifted))]
 
-        def work(item):
-            frame, keypoints, depth = item
-            pose = state.step(frame.timestamp_s, keypoints, depth)
-            now = time.monotonic()
-            self.latency.note("lift", frame.captured, now - pose.timings["smooth"])
-            self.latency.note("smooth", frame.captured, now)
-            for stage in ("lift", "smooth"):
-                self.latency.duration(stage, pose.timings[stage])
-            return [(self.queues["publish"], (h, frame, pose))]
-
-        return work
+    def _smooth(self, item):
+        frame, lifted = item
+        tick = time.perf_counter()
+        poses = [state.step(frame.timestamp_s, lifted.points[h], lifted.valid[h], lifted.sigma[h], lifted.calibrated)
+                 for h, state in enumerate(self.hands)]
+        self.latency.duration("smooth", time.perf_counter() - tick)
+        self.latency.note("smooth", frame.captured)
+        return [(self.queues["publish"], (frame, poses))]  # one item per frame: a drop loses both hands' messages
 
     def _publish(self, item):
-        h, frame, pose = item
-        now = time.monotonic()
-        message = pose_message(h, frame, pose, now - frame.captured, self.settings.ros.frame_id)
-        for sink in self.sinks:
-            sink.publish(message, frame, pose)
+        frame, poses = item
+        for h, pose in enumerate(poses):
+            now = time.monotonic()
+            message = pose_message(h, frame, pose, now - frame.captured, self.settings.ros.frame_id)
+            for sink in self.sinks:
+                sink.publish(message, frame, pose)
+            with self._lock:
+                self.published[message["hand"]] += 1
         now = time.monotonic()
         self.latency.note("published", frame.captured, now)
         with self._lock:
-            self.published[message["hand"]] += 1
             self._last_publish = now
         return ()
 
@@ -153,12 +159,10 @@ class LivePipeline:
 
         torch.set_num_threads(self.settings.pipeline.torch_threads)
         warm_up_solver()  # before the first frame is captured
-        threads = {
-            "detect": Stage("detect", self.queues["detect"], self._detect, downstream=(self.queues["left"], self.queues["right"])),
-            "left": Stage("left", self.queues["left"], self._hand(0)),
-            "right": Stage("right", self.queues["right"], self._hand(1)),
-            "publish": Stage("publish", self.queues["publish"], self._publish),
-        }
+        work = {"detect": self._detect, "lift": self._lift, "smooth": self._smooth, "publish": self._publish}
+        threads = {name: Stage(name, self.queues[name], work[name],
+                               downstream=(self.queues[after],) if after else ())
+                   for name, after in zip(STAGE_NAMES, STAGE_NAMES[1:] + (None,))}
         for thread in threads.values():
             thread.start()
         capture = threading.Thread(target=self._capture, name="live-capture", daemon=True)
@@ -167,7 +171,7 @@ class LivePipeline:
         every = self.settings.pipeline.print_every_s
         try:
             last = time.monotonic()
-            while threads["left"].is_alive() or threads["right"].is_alive():
+            while threads["publish"].is_alive():
                 time.sleep(0.05)
                 if every and self.on_status is not None and time.monotonic() - last >= every:
                     last = time.monotonic()
@@ -179,10 +183,8 @@ class LivePipeline:
         finally:
             self._stop.set()
             capture.join()
-            for name in ("detect", "left", "right"):
-                threads[name].join()
-            self.queues["publish"].put(END)  # after both hands: the publish stage drains first
-            threads["publish"].join()
+            for thread in threads.values():  # the end marker travels behind the last frame
+                thread.join()
         errors = [f"{name}: {t.first_error} ({t.errors} frames)" for name, t in threads.items() if t.errors]
         recording = None
         if self.recording is not None:

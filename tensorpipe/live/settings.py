@@ -10,7 +10,7 @@ from handtraj.tensorpipe.config import ConfigError, load_settings
 
 @dataclass(frozen=True)
 class PipelineSettings:
-    queue_size: int = 2
+    queue_size: int = 1
     when_full: str = "drop"
     print_every_s: float = 1.0
     torch_threads: int = 1

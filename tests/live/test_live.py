@@ -107,7 +107,7 @@ def test_replayed_session_arrives_on_udp_with_the_schema_and_near_the_truth(sess
             assert m["latency_ms"] >= 0
     # the causal filter lags and the table hand is in use for the first frames: centimetres, not metres
     assert float(np.median(errors)) < 0.03, np.median(errors)
-    assert result.latency["from_capture"]["published"]["count"] == 2 * FRAMES
+    assert result.latency["from_capture"]["published"]["count"] == FRAMES
 
 
 class SlowKeypoints:
@@ -137,10 +137,11 @@ def test_a_slow_stage_drops_frames_and_counts_them(session):
     assert detect["offered"] == FRAMES
     assert detect["dropped"] > 0 and detect["high_water"] <= 1
     assert result.stage_frames["detect"] + detect["dropped"] == FRAMES
-    for name in ("left", "right"):
-        hand = result.queues[name]
-        assert result.stage_frames[name] + hand["dropped"] == hand["offered"] == result.stage_frames["detect"]
-        assert result.published[name] == result.stage_frames[name]
+    for stage, before in (("lift", "detect"), ("smooth", "lift"), ("publish", "smooth")):
+        queue = result.queues[stage]
+        assert queue["offered"] == result.stage_frames[before]
+        assert result.stage_frames[stage] + queue["dropped"] == queue["offered"]
+    assert result.published == {"left": result.stage_frames["publish"], "right": result.stage_frames["publish"]}
     assert len(messages) == sum(result.published.values())
 
 
