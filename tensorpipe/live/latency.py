@@ -8,7 +8,6 @@ included), and ``published`` is camera to pose on the wire.
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 
@@ -62,6 +61,3 @@ class LatencyLog:
                 parts.append(f"{stage} {stats['p50_ms']:.0f}/{stats['p95_ms']:.0f}")
         return "latency p50/p95 ms: " + (", ".join(parts) if parts else "none yet")
 
-
-def finite_or_none(value: float | None) -> float | None:
-    return None if value is None or not math.isfinite(value) else float(value)

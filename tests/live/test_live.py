@@ -197,3 +197,33 @@ def test_live_is_in_the_command_table_and_its_help_is_light():
             "print(sorted(m for m in ('torch', 'mediapipe', 'rerun', 'rclpy') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert "--replay" in out.stdout and out.stdout.strip().endswith("[]"), out.stdout + out.stderr
+
+
+class NoHands:
+    """A detector that finds nothing (the fake device shows no hand)."""
+
+    source = "none"
+
+    def keypoints(self, frame):
+        out = np.full((2, 21, 3), np.nan, dtype=np.float32)
+        out[..., 2] = 0.0
+        return out
+
+
+def test_fake_device_streams_invalid_poses_and_records_the_frames(tmp_path):
+    from handtraj.tensorpipe.live.cli import run_live
+    from handtraj.tensorpipe.session import Session
+
+    receiver = Receiver()
+    result = run_live(_settings(receiver.port, when_full="wait"), _config(), device_name="fake", ros=False,
+                      max_frames=8, record_to=tmp_path / "recorded", keypoint_provider=NoHands())
+    messages = receiver.close()
+    assert result.frames == 8 and len(messages) == 16
+    assert all(not m["valid"] and m["position"] is None for m in messages)
+    assert result.recording["written"] == 8 and result.recording["dropped"] == 0
+    recorded = Session.open(tmp_path / "recorded")
+    assert len(recorded) == 8 and recorded.manifest["ended_cleanly"]
+    assert recorded.depth(0).shape == (424, 512)
+    # the fake device's frames as `record` stores them: uint16 mm depth, the device's own timestamps
+    assert recorded.manifest["depth_unit"] == "uint16_mm"
+    assert np.all(np.diff(recorded.timestamps) > 0)
