@@ -13,7 +13,11 @@ poses sent to a loopback UDP socket that this script reads.
    live poses at their frame times against the offline ``process`` output of the same session
    and keypoints with ``filter.zero_phase: false`` (its 100 Hz CSV interpolated to the frame
    times: positions linearly, rotations by slerp), median / p95 position error (mm) and angle
-   (deg); both against the simulator's true keypoint 5 and palm frame for context.
+   (deg), over all frames and over those after the bone lengths were calibrated (``calibrated``);
+   both against the simulator's true keypoint 5 for context.
+3. **the live smoothing alone**: the offline lifting's 3D joints (``keypoints3d.npz``) through the
+   live per-hand stage (palm template from the first frames, causal filter carried frame to
+   frame) against the same offline output: what the online fit adds is the difference to 2.
 
 The reference in the same run: the offline ``process`` throughput (frames/s) on the same session.
 
@@ -111,6 +115,31 @@ def offline_at(table, t: np.ndarray):
     return position, quaternion
 
 
+def smoothing_only(offline: Path, config, settings) -> dict:
+    import torch
+
+    from handtraj.tensorpipe.live.hand_state import HandState
+    from handtraj.tensorpipe.process.outputs import read_trajectory_csv
+
+    lifted = np.load(offline / "keypoints3d.npz")
+    t = lifted["t"]
+    out = {}
+    for hand, name in enumerate(("left", "right")):
+        state = HandState(hand, config, settings.palm)
+        poses = [state.step(float(t[k]), torch.from_numpy(lifted["keypoints"][k, hand]).double(),
+                            torch.from_numpy(lifted["valid"][k, hand]), torch.from_numpy(lifted["joint_sigma_m"][k, hand]).double(),
+                            True) for k in range(t.size)]
+        keep = [k for k, p in enumerate(poses) if p.valid]
+        position = np.array([poses[k].position for k in keep])
+        quaternion = np.array([poses[k].quaternion for k in keep])
+        off_p, off_q = offline_at(read_trajectory_csv(offline / f"trajectory_{name}.csv"), t[keep])
+        d_mm = 1e3 * np.linalg.norm(position - off_p, axis=-1)
+        d_deg = angle_deg(quaternion, off_q)
+        print(f"   {name}: {len(keep)} valid; vs offline causal: position mm {stats(d_mm)}; angle deg {stats(d_deg)}")
+        out[name] = {"mm_median": float(np.nanmedian(d_mm)), "deg_median": float(np.nanmedian(d_deg))}
+    return out
+
+
 def stats(values: np.ndarray) -> str:
     values = values[np.isfinite(values)]
     if values.size == 0:
@@ -122,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration", type=float, default=10.0, help="simulated seconds")
     parser.add_argument("--session", type=Path, default=None, help="an existing session with openpose_json/")
+    parser.add_argument("--offline", type=Path, default=None,
+                        help="an existing `process` output of --session with filter.zero_phase: false (skips the reference run)")
     parser.add_argument("--fit-iterations", type=int, default=None)
     parser.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = parser.parse_args(argv)
@@ -145,11 +176,16 @@ def main(argv: list[str] | None = None) -> int:
     from handtraj.tensorpipe.session import Session
 
     frames = len(Session.open(session))
-    tick = time.perf_counter()
-    run_process(session, work / "offline", keypoints=session / "openpose_json", config=config)
-    offline_s = time.perf_counter() - tick
-    print(f"\noffline `process` (filter.zero_phase: false): {frames} frames in {offline_s:.1f} s = "
-          f"{frames / offline_s:.1f} frames/s")
+    offline_s = None
+    if args.offline is not None:
+        (work / "offline").symlink_to(args.offline.resolve())
+        print(f"\noffline `process` output given: {args.offline}")
+    else:
+        tick = time.perf_counter()
+        run_process(session, work / "offline", keypoints=session / "openpose_json", config=config)
+        offline_s = time.perf_counter() - tick
+        print(f"\noffline `process` (filter.zero_phase: false): {frames} frames in {offline_s:.1f} s = "
+              f"{frames / offline_s:.1f} frames/s")
 
     report: dict = {"machine": describe_machine(), "frames": frames, "offline_process_s": offline_s}
     # 1. real time
@@ -189,15 +225,13 @@ def main(argv: list[str] | None = None) -> int:
         d_deg = angle_deg(quaternion, off_q)
         rows = np.array([int(np.argmin(np.abs(truth["timestamps"] - x))) for x in t])
         true_p = truth["keypoints3d"][rows, hand, 5]
-        true_q = np.roll(Rotation.from_matrix(truth["palm_rotation"][rows, hand]).as_quat(), 1, axis=-1)
         live_truth_mm = 1e3 * np.linalg.norm(position - true_p, axis=-1)
         off_truth_mm = 1e3 * np.linalg.norm(off_p - true_p, axis=-1)
         print(f"   {name}: {len(mine)} valid live poses ({int(calibrated.sum())} after calibration)")
         print(f"     live vs offline causal: position mm {stats(d_mm)}; angle deg {stats(d_deg)}")
         print(f"       after calibration only: position mm {stats(d_mm[calibrated])}; angle deg {stats(d_deg[calibrated])}")
-        print(f"     vs truth (keypoint 5): live mm {stats(live_truth_mm)}; offline causal mm {stats(off_truth_mm)}")
-        print(f"     vs true palm frame: live deg {stats(angle_deg(quaternion, true_q))}; "
-              f"offline causal deg {stats(angle_deg(off_q, true_q))}")
+        print(f"     vs truth (keypoint 5): live mm {stats(live_truth_mm)} (after calibration {stats(live_truth_mm[calibrated])}); "
+              f"offline causal mm {stats(off_truth_mm)}")
         report["lossless"]["hands"][name] = {
             "valid": len(mine), "calibrated": int(calibrated.sum()),
             "live_vs_offline_mm_median": float(np.nanmedian(d_mm)), "live_vs_offline_deg_median": float(np.nanmedian(d_deg)),
@@ -206,6 +240,11 @@ def main(argv: list[str] | None = None) -> int:
             "live_vs_truth_mm_median": float(np.nanmedian(live_truth_mm)),
             "offline_vs_truth_mm_median": float(np.nanmedian(off_truth_mm)),
         }
+    (work / "live_messages.jsonl").write_text("".join(json.dumps(m) + "\n" for m in messages))
+
+    # 3. the live per-hand stage on the offline lifting
+    print("\n3. the live smoothing alone (offline-lifted joints through the live per-hand stage):")
+    report["smoothing_only"] = smoothing_only(work / "offline", config, settings)
     if args.json:
         args.json.write_text(json.dumps(report, indent=2, default=str) + "\n")
     print(f"\nwork folder: {work}")

@@ -76,7 +76,7 @@ class HandPose:
             camera frame; None when not valid.
         aperture: thumb-tip to index-tip, metres, filtered; None where a tip is not seen.
         grasp: the gripper state (hysteresis); None where ``aperture`` is None.
-        calibrated: the bone lengths and the palm template are the person's (frozen).
+        calibrated: the fit uses the person's bone lengths (frozen), no longer the table hand's.
         raw_position, raw_quaternion: the unfiltered per-frame measurement (None when missing).
         timings: seconds spent in ``smooth`` (this class) on this frame.
     """
@@ -333,7 +333,7 @@ class HandState:
             quaternion=q_f.tolist() if valid_pose and q_f is not None else None,
             aperture=float(ap_f[0]) if valid_pose and aperture is not None and ap_f is not None else None,
             grasp=grasp if valid_pose else None,
-            calibrated=calibrated and self.palm.frozen,
+            calibrated=calibrated,
             raw_position=position.tolist() if position is not None else None,
             raw_quaternion=q_raw.tolist() if q_raw is not None else None,
             timings={"smooth": done - tick},

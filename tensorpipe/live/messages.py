@@ -13,7 +13,7 @@ Schema ``handtraj.live.pose/1`` (every key always present; ``null`` where not kn
                   (README "Hand frame") as the columns of R in the camera frame
     aperture      thumb-tip to index-tip distance, metres (filtered)
     grasp         true = closed (hysteresis: below gripper.close_m, open again above gripper.open_m)
-    calibrated    the person's bone lengths and palm template are in use (false: table hand)
+    calibrated    the person's bone lengths are in use (false: the table hand, before fit.calibration_frames)
     frame_id      "camera"
     latency_ms    capture to the message being sent, milliseconds
 
