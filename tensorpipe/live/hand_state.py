@@ -11,7 +11,8 @@ their causal form, each frame using only the frames before it:
 2. **Per frame**: position (``trajectory.position``: the keypoint, or the fitted palm centre),
    orientation (the person's palm template fitted by weighted Kabsch, ``kernels.palm``; the
    template and the palm's side are built from the first ``palm.calibration_frames`` complete
-   palm frames, then frozen; before ``palm.min_frames`` of them there is no orientation) or the
+   palm frames, then frozen, and built again once the fit has the person's bone lengths; before
+   ``palm.min_frames`` complete frames there is no orientation) or the
    thesis triple (``trajectory.orientation_method: triple``), thumb-index aperture. A frame whose
    orientation disagrees with most of the frames of the last ``orientation_outlier_window_s``
    (``kernels.orientation.rotation_outliers`` on the past only) is dropped.
@@ -164,6 +165,11 @@ class PalmCalibration:
         self.axes: Tensor | None = None  # (3, 3)
         self.frozen = False
 
+    def restart(self) -> None:
+        """Build the template again from the next frames (the fit's bone lengths changed); the
+        current one stays in use until the new one has ``min_frames`` frames."""
+        self._points, self._valid, self.frozen = [], [], False
+
     def update(self, points: Tensor, valid: Tensor) -> None:
         if self.frozen or not bool(valid[_PALM].all()):
             return
@@ -246,6 +252,7 @@ class HandState:
         self._recent: list[tuple[float, Tensor]] = []
         self._grasp = False
         self._last_q: Tensor | None = None
+        self._fit_calibrated = False
 
     # ------------------------------------------------------------------ stage 2
     def _measure(self, points: Tensor, valid: Tensor, variance: Tensor):
@@ -303,6 +310,9 @@ class HandState:
             sigma: ``(21,)`` the fit's per-joint sigma, metres. calibrated: the fit's lengths are the person's.
         """
         tick = time.perf_counter()
+        if calibrated and not self._fit_calibrated:
+            self.palm.restart()  # the joints now come from the person's bones: so must the template
+        self._fit_calibrated = calibrated
         variance = joint_variance(valid, self.config, joint_sigma_m=sigma)
         position, position_var, rotation, rotation_var, aperture = self._measure(points, valid, variance)
         valid_pose = position is not None and rotation is not None and not self._outlier(t, rotation)
