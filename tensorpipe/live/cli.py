@@ -54,6 +54,7 @@ def live(replay, device_name, keypoints, udp, no_udp, ros, rerun_view, rerun_sav
     and counted. The UDP message schema is in the README ("Live") and tensorpipe/live/messages.py.
     """
     from handtraj.tensorpipe.config import ConfigError, load_processing_config
+    from handtraj.tensorpipe.session import SessionError
 
     from .settings import load_live_settings
 
@@ -83,7 +84,8 @@ def live(replay, device_name, keypoints, udp, no_udp, ros, rerun_view, rerun_sav
         result = run_live(settings, config, replay=replay, device_name=device_name or "kinect", keypoints=keypoints,
                           udp=not no_udp, ros=ros, rerun_view=rerun_view, rerun_save=rerun_save, record_to=record_to,
                           max_frames=max_frames, duration=duration, speed=speed, paced=not unpaced)
-    except (ValueError, RuntimeError, OSError) as exc:
+    except (SessionError, ValueError, RuntimeError, OSError, ImportError) as exc:
+        # a session or keypoint file that cannot be read, a device that cannot start, a missing detector
         raise click.ClickException(str(exc)) from None
     summary = result.as_dict()
     for line in summary_lines(result):

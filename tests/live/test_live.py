@@ -227,3 +227,11 @@ def test_fake_device_streams_invalid_poses_and_records_the_frames(tmp_path):
     # the fake device's frames as `record` stores them: uint16 mm depth, the device's own timestamps
     assert recorded.manifest["depth_unit"] == "uint16_mm"
     assert np.all(np.diff(recorded.timestamps) > 0)
+
+
+def test_bad_arguments_are_refused_with_a_message(tmp_path, capsys):
+    from handtraj.tensorpipe.cli import main
+
+    assert main(["live", "--keypoints", str(tmp_path)]) == 2  # stored keypoints need a replay
+    assert main(["live", "--replay", str(tmp_path), "--quiet", "--no-udp"]) == 1  # not a session
+    assert "session.json" in capsys.readouterr().err
