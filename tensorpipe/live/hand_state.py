@@ -316,12 +316,11 @@ class HandState:
         variance = joint_variance(valid, self.config, joint_sigma_m=sigma)
         position, position_var, rotation, rotation_var, aperture = self._measure(points, valid, variance)
         valid_pose = position is not None and rotation is not None and not self._outlier(t, rotation)
-        if not valid_pose:
-            position_var, rotation_var = math.inf, math.inf
+        # as offline: a measured position feeds its filter whatever the rotation, a rotation only in a valid pose
         z = position if position is not None else torch.full((3,), _NAN, dtype=torch.float64)
         q_raw = rotation_to_quaternion(rotation) if rotation is not None else None
-        position_f = self.position_filter.step(t, z, torch.full((3,), position_var if position_var is not None else math.inf))
-        q_f = self.rotation_filter.step(t, q_raw if valid_pose else None, rotation_var)
+        position_f = self.position_filter.step(t, z, torch.full((3,), position_var if position is not None else math.inf))
+        q_f = self.rotation_filter.step(t, q_raw if valid_pose else None, rotation_var if valid_pose else math.inf)
         ap_value, ap_var = aperture if aperture is not None else (_NAN, math.inf)
         ap_f = self.aperture_filter.step(t, torch.tensor([ap_value]), torch.tensor([ap_var]))
         grasp = None
