@@ -235,3 +235,19 @@ def test_bad_arguments_are_refused_with_a_message(tmp_path, capsys):
     assert main(["live", "--keypoints", str(tmp_path)]) == 2  # stored keypoints need a replay
     assert main(["live", "--replay", str(tmp_path), "--quiet", "--no-udp"]) == 1  # not a session
     assert "session.json" in capsys.readouterr().err
+
+
+def test_rerun_view_writes_a_recording(tmp_path):
+    pytest.importorskip("rerun")
+    from handtraj.tensorpipe.live.rerun_view import RerunSink
+
+    sink = RerunSink(save=str(tmp_path / "live.rrd"))
+    base = {"schema": SCHEMA, "hand": "right", "frame": 0, "t": 0.0, "stamp": 0.0, "calibrated": False,
+            "frame_id": "camera", "latency_ms": 1.0}
+    sink.publish({**base, "valid": True, "position": [0.1, 0.0, 1.0], "quaternion": [1.0, 0.0, 0.0, 0.0],
+                  "aperture": 0.05, "grasp": False})
+    sink.publish({**base, "frame": 1, "t": 0.033, "valid": False, "position": None, "quaternion": None,
+                  "aperture": None, "grasp": None})
+    sink.close()
+    assert sink.counters() == {"sent": 1}
+    assert (tmp_path / "live.rrd").stat().st_size > 0
