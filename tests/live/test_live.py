@@ -251,3 +251,17 @@ def test_rerun_view_writes_a_recording(tmp_path):
     sink.close()
     assert sink.counters() == {"sent": 1}
     assert (tmp_path / "live.rrd").stat().st_size > 0
+
+
+def test_ros_sink_publishes_poses_where_rclpy_is_importable():
+    pytest.importorskip("rclpy")
+    from handtraj.tensorpipe.live.ros import RosSink
+
+    sink = RosSink("handtraj_live_test", "handtraj_test", "camera", "handtraj_test_")
+    message = {"schema": SCHEMA, "hand": "left", "frame": 0, "t": 0.0, "stamp": 1700000000.25, "valid": True,
+               "position": [0.1, 0.2, 1.0], "quaternion": [1.0, 0.0, 0.0, 0.0], "aperture": None, "grasp": None,
+               "calibrated": False, "frame_id": "camera", "latency_ms": 1.0}
+    sink.publish(message)
+    sink.publish({**message, "valid": False, "position": None, "quaternion": None})  # not published
+    sink.close()
+    assert sink.counters() == {"sent": 1}
