@@ -19,9 +19,14 @@ poses sent to a loopback UDP socket that this script reads.
    live per-hand stage (palm template from the first frames, causal filter carried frame to
    frame) against the same offline output: what the online fit adds is the difference to 2.
 
+4. ``--fit-sweep 10x6,30x6``: the online fit alone (iterations x window) on the first
+   ``--sweep-frames`` frames, bones calibrated after half of them: its joints after calibration
+   against the offline fit's joints and the truth, and its time per frame.
+
 The reference in the same run: the offline ``process`` throughput (frames/s) on the same session.
 
-    .venv/bin/python scripts/bench_live.py [--duration 10] [--session SESSION] [--fit-iterations 10]
+    .venv/bin/python scripts/bench_live.py [--duration 10] [--session SESSION [--offline OUT]] [--fit-iterations 10]
+        [--fit-sweep 10x6,30x6,10x12 [--sweep-frames 120] [--only-sweep]]
 """
 
 from __future__ import annotations
@@ -140,6 +145,49 @@ def smoothing_only(offline: Path, config, settings) -> dict:
     return out
 
 
+def fit_sweep(session: Path, offline: Path, config, variants: list[tuple[int, int]], frames: int) -> dict:
+    import torch
+
+    from handtraj.tensorpipe.live.detection import StoredKeypoints, joint_depths
+    from handtraj.tensorpipe.live.hand_state import OnlineLift, warm_up_solver
+    from handtraj.tensorpipe.live.sources import ReplaySource
+    from handtraj.tensorpipe.session import Session
+
+    warm_up_solver()
+    replay = Session.open(session)
+    lifted = np.load(offline / "keypoints3d.npz")
+    truth = np.load(session / "ground_truth" / "truth.npz")
+    stored = StoredKeypoints(session / "openpose_json", replay)
+    data = []
+    for frame in ReplaySource(replay, paced=False, need_rgb=False, limit=frames).frames(threading.Event()):
+        keypoints = stored.keypoints(frame)
+        data.append((frame.timestamp_s, torch.from_numpy(keypoints),
+                     joint_depths(frame.depth_m, keypoints, replay.camera, config.depth), frame.position))
+    half = len(data) // 2
+    rows = [p for *_, p in data[half:]]
+    offline_truth = 1e3 * np.linalg.norm(lifted["keypoints"][rows] - truth["keypoints3d"][rows], axis=-1)[lifted["valid"][rows]]
+    out = {}
+    for iterations, window in variants:
+        settings = load_live_settings(overrides={"fit": {"iterations": iterations, "window": window, "calibration_frames": half}})
+        lift = OnlineLift(replay.camera, config, settings.fit)
+        seconds, to_offline, to_truth = [], [], []
+        for k, (t, keypoints, depth, position) in enumerate(data):
+            result = lift.step(t, keypoints, depth)
+            seconds.append(result.seconds)
+            if k >= half:
+                points, valid = result.points.numpy(), result.valid.numpy()
+                both = valid & lifted["valid"][position]
+                to_offline.append(np.linalg.norm(points - lifted["keypoints"][position], axis=-1)[both])
+                to_truth.append(np.linalg.norm(points - truth["keypoints3d"][position], axis=-1)[valid])
+        to_offline, to_truth = 1e3 * np.concatenate(to_offline), 1e3 * np.concatenate(to_truth)
+        print(f"   {iterations} iterations, window {window}: {1e3 * np.median(seconds):.0f} ms/frame; joints after "
+              f"calibration: to the offline fit median {np.median(to_offline):.1f} mm, to the truth {np.median(to_truth):.1f} mm "
+              f"(offline fit to the truth {np.median(offline_truth):.1f} mm)", flush=True)
+        out[f"{iterations}x{window}"] = {"ms_per_frame": 1e3 * float(np.median(seconds)),
+                                         "to_offline_mm": float(np.median(to_offline)), "to_truth_mm": float(np.median(to_truth))}
+    return out
+
+
 def stats(values: np.ndarray) -> str:
     values = values[np.isfinite(values)]
     if values.size == 0:
@@ -155,6 +203,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="an existing `process` output of --session with filter.zero_phase: false (skips the reference run)")
     parser.add_argument("--fit-iterations", type=int, default=None)
     parser.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    parser.add_argument("--fit-sweep", type=str, default=None, help="online fit variants ITERATIONSxWINDOW,...")
+    parser.add_argument("--sweep-frames", type=int, default=120)
+    parser.add_argument("--only-sweep", action="store_true", help="with --offline: run part 4 only")
     args = parser.parse_args(argv)
     print(describe_machine())
     work = Path(tempfile.mkdtemp(prefix="bench_live_"))
@@ -188,6 +239,13 @@ def main(argv: list[str] | None = None) -> int:
               f"{frames / offline_s:.1f} frames/s")
 
     report: dict = {"machine": describe_machine(), "frames": frames, "offline_process_s": offline_s}
+    variants = [tuple(int(x) for x in v.split("x")) for v in args.fit_sweep.split(",")] if args.fit_sweep else []
+    if args.only_sweep:
+        print("\n4. the online fit alone:")
+        report["fit_sweep"] = fit_sweep(session, work / "offline", config, variants, args.sweep_frames)
+        if args.json:
+            args.json.write_text(json.dumps(report, indent=2, default=str) + "\n")
+        return 0
     # 1. real time
     result, messages, wall = live_run(session, overrides, True, config)
     print(f"\n1. real time (paced at the recorded timestamps, queues of {settings.pipeline.queue_size} dropping the oldest):")
@@ -245,6 +303,9 @@ def main(argv: list[str] | None = None) -> int:
     # 3. the live per-hand stage on the offline lifting
     print("\n3. the live smoothing alone (offline-lifted joints through the live per-hand stage):")
     report["smoothing_only"] = smoothing_only(work / "offline", config, settings)
+    if variants:
+        print("\n4. the online fit alone:")
+        report["fit_sweep"] = fit_sweep(session, work / "offline", config, variants, args.sweep_frames)
     if args.json:
         args.json.write_text(json.dumps(report, indent=2, default=str) + "\n")
     print(f"\nwork folder: {work}")
