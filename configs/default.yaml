@@ -103,7 +103,9 @@ resample:                   # uniform clock from the real frame timestamps (not 
 filter:
   enabled: true
   method: rts               # rts: Kalman filter + Rauch-Tung-Striebel smoother on the real frame times
-                            # (kernels/kalman.py) | butterworth: low-pass on the uniform clock | none
+                            # (kernels/kalman.py) | one-euro: causal adaptive low-pass on the real frame
+                            # times (kernels/one_euro.py; zero_phase does not apply) | butterworth:
+                            # low-pass on the uniform clock | none
   zero_phase: true          # offline default (RTS smoother / forward-backward Butterworth); false = causal:
                             # the forward Kalman filter alone, or the thesis' lfilter (~0.6 s lag at 1 Hz)
   # rts: process noise from the physics of hand motion, not from any recording. A white-noise
@@ -127,6 +129,15 @@ filter:
                             # chi-square with 3 dof: p = 0.001 for a correct one) is a wrong joint, not
                             # motion: down-weighted by (NIS / gate)^2 (a real jump is still taken up
                             # within a few frames, no lock-out as with a hard reject); null = off
+  psd_search: 30.0          # rts offline: the PSDs above are the middle of a log grid PSD/30 .. PSD*30 (9 values);
+                            # per hand and session the one of highest likelihood is used (the measurement
+                            # noise is the lifting's own, so the motion's strength is the free number); 1 = fixed
+  # one-euro: cut-off 1 Hz at rest (jitter of ~6 mm at 30 Hz down to ~2 mm), rising with speed so that
+  # brisk motion (0.3 m/s, 2.5 rad/s) is followed with a cut-off of ~5-6 Hz (first-order lag ~30 ms)
+  one_euro_min_cutoff_hz: 1.0
+  one_euro_beta: 15.0       # Hz per m/s (positions, aperture)
+  one_euro_angular_beta: 2.0  # Hz per rad/s (orientation, on SO(3))
+  one_euro_derivative_cutoff_hz: 1.0  # the speed estimate's cut-off (the authors' default)
   order: 6                  # butterworth (thesis)
   cutoff_hz: 1.0            # butterworth (thesis); must stay below half the resampling rate
 

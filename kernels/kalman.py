@@ -85,6 +85,8 @@ class KalmanResult:
             sample's measurement); None for a smoother result.
         transition: ``(*, T, n, n)`` ``F`` from sample ``k-1`` to ``k`` (``F[..., 0]`` = I).
         rejected: ``(*, T)`` measurements down-weighted by the outlier gate (forward result only).
+        log_likelihood: ``(*,)`` float64 Gaussian log-likelihood of the measurements under the model
+            (sum over the innovations, with the gate's inflated variances; forward result only).
     """
 
     mean: Tensor
@@ -93,6 +95,7 @@ class KalmanResult:
     predicted_covariance: Tensor | None = None
     transition: Tensor | None = None
     rejected: Tensor | None = None
+    log_likelihood: Tensor | None = None
 
 
 def _times(t: Tensor, shape: torch.Size, device) -> Tensor:
@@ -189,6 +192,7 @@ def _linear_forward(z64, var64, measured, F, Q, x, P, dtype, gate=None, gate_dim
     FTs = F.transpose(-1, -2).unbind(-3)
     x = x.unsqueeze(-1)  # (*, n, 1) column
     means, covs, pmeans, pcovs, accepted = [], [], [], [], []
+    log_likelihood = z64.new_zeros(z64.shape[:-1])
     for k in range(T):
         xp = Fs[k] @ x
         Pp = Fs[k] @ P @ FTs[k] + Qs[k]
@@ -207,6 +211,7 @@ def _linear_forward(z64, var64, measured, F, Q, x, P, dtype, gate=None, gate_dim
             S = (Pp[..., 0, 0] + variances[k] * inflate)[..., None, None]
             K = Pp[..., :, :1] / S
             accepted.append(inflate.expand_as(m) == 1.0)
+        log_likelihood = log_likelihood - 0.5 * m * (torch.log(S[..., 0, 0]) + innovation ** 2 / S[..., 0, 0])
         x = xp + K * innovation[..., None, None]
         P = Pp - (K @ K.transpose(-1, -2)) * (S * m[..., None, None])
         means.append(x)
@@ -217,7 +222,8 @@ def _linear_forward(z64, var64, measured, F, Q, x, P, dtype, gate=None, gate_dim
     covariance = _symmetric(torch.stack(covs, dim=-3)).to(dtype)
     predicted = _symmetric(torch.stack(pcovs, dim=-3)).to(dtype)
     rejected = measured & ~torch.stack(accepted, -1) if accepted else torch.zeros_like(measured)
-    return KalmanResult(stack(means, -3)[..., 0], covariance, stack(pmeans, -3)[..., 0], predicted, F.to(dtype), rejected)
+    return KalmanResult(stack(means, -3)[..., 0], covariance, stack(pmeans, -3)[..., 0], predicted, F.to(dtype), rejected,
+                        log_likelihood)
 
 
 def _smoother_gains(filtered: KalmanResult) -> Tensor:
@@ -280,6 +286,56 @@ def smooth_channels(
     return result.mean[..., 0], result.covariance[..., 0, 0]
 
 
+def psd_grid(psd: float, span: float, points: int = 9) -> Tensor:
+    """``(points,)`` float64 PSDs log-spaced from ``psd / span`` to ``psd * span`` (``psd`` in the middle)."""
+    if span < 1 or points < 1:
+        raise ValueError(f"psd_grid needs span >= 1 and points >= 1, got {span}, {points}")
+    if span == 1 or points == 1:
+        return torch.tensor([float(psd)], dtype=torch.float64)
+    return float(psd) * torch.logspace(-math.log10(span), math.log10(span), points, dtype=torch.float64)
+
+
+def most_likely(log_likelihood: Tensor, grid: Tensor) -> Tensor:
+    """The grid value of highest log-likelihood: ``(G, *)`` over ``(G,)`` candidates -> ``(*,)``.
+
+    Channels without a measurement (all log-likelihoods equal) get the grid's middle value.
+    """
+    best = torch.argmax(log_likelihood, dim=0)
+    flat = (log_likelihood.amax(0) - log_likelihood.amin(0)) <= 0
+    best = torch.where(flat, grid.numel() // 2, best)
+    return grid.to(log_likelihood.device)[best]
+
+
+def select_psd(
+    z: Tensor, variance: Tensor, t: Tensor, grid: Tensor, order: int = 2, pool_dims: tuple[int, ...] = (),
+    derivative_prior_std: tuple[float, ...] = (1.0, 10.0), gate: float | None = None, gate_dim: int | None = None,
+) -> Tensor:
+    """Maximum-likelihood process noise per channel: the PSD of ``grid`` under which the forward
+    filter's innovations are most probable (the measurements' marginal likelihood, Mehra 1970).
+
+    The measurement variances are taken as given (the lifting's own), so the PSD is the one free
+    number: slow motion gets a small one (more smoothing), fast motion a large one (less lag).
+
+    Args:
+        z, variance, t, order, derivative_prior_std, gate, gate_dim: as :func:`kalman_filter`.
+        grid: ``(G,)`` candidate PSDs (:func:`psd_grid`).
+        pool_dims: dimensions of ``z[..., T]`` (non-negative, before T) whose channels share one
+            PSD (e.g. x, y, z of a point): their log-likelihoods are summed.
+
+    Returns:
+        ``(*,)`` float64 PSD per channel (equal along ``pool_dims``).
+    """
+    G = grid.numel()
+    zg, vg = z.unsqueeze(0).expand(G, *z.shape), variance.unsqueeze(0).expand(G, *variance.shape)
+    psd = grid.to(z.device).reshape(G, *([1] * (z.dim() - 1))).expand(G, *z.shape[:-1])
+    result = kalman_filter(zg, vg, t, psd, order, derivative_prior_std=derivative_prior_std, gate=gate,
+                           gate_dim=None if gate_dim is None else gate_dim % z.dim() + 1)
+    ll = result.log_likelihood
+    for d in pool_dims:
+        ll = ll.sum(d + 1, keepdim=True)
+    return most_likely(ll, grid).expand(z.shape[:-1])
+
+
 # ---------------------------------------------------------------------------- rotations
 def _q_mul(a: Tensor, b: Tensor) -> Tensor:
     """Hamilton product of ``(*, 4)`` quaternions (w, x, y, z), in few torch calls (hot loop)."""
@@ -337,13 +393,14 @@ class RotationResult:
     quaternion: Tensor
     rates: Tensor
     variance: Tensor
+    log_likelihood: Tensor | None = None
 
 
 def rotation_smoother(
     q: Tensor,
     variance: Tensor,
     t: Tensor,
-    psd: float,
+    psd: float | Tensor,
     order: int = 2,
     causal: bool = False,
     derivative_prior_std: tuple[float, ...] = (5.0, 50.0),
@@ -357,7 +414,7 @@ def rotation_smoother(
             inf / NaN = missing.
         t: ``(T,)`` or ``(*, T)`` seconds, non-decreasing.
         psd: PSD of the white angular acceleration (rad^2/s^3, order 2) or angular jerk
-            (rad^2/s^5, order 3), the same on the three axes.
+            (rad^2/s^5, order 3), the same on the three axes; scalar or ``(*,)`` per sequence.
         order: 2 (constant angular velocity) or 3 (constant angular acceleration).
         causal: forward filter only.
         derivative_prior_std: prior standard deviations of angular velocity (rad/s) and
@@ -366,7 +423,8 @@ def rotation_smoother(
             :func:`kalman_filter`; None = off.
 
     Returns:
-        :class:`RotationResult` in ``q``'s dtype and device.
+        :class:`RotationResult` in ``q``'s dtype and device; ``log_likelihood`` ``(*,)`` float64 is
+        the forward pass's Gaussian log-likelihood of the measured rotation vectors (innovations).
     """
     _check_order(order)
     if q.dim() < 2 or q.shape[-1] != 4 or variance.shape != q.shape[:-1]:
@@ -380,7 +438,8 @@ def rotation_smoother(
     q64 = q64 / torch.linalg.vector_norm(q64, dim=-1, keepdim=True)
     shape = q.shape[:-1]
     dt = _times(t, shape, device)
-    F, Q = motion_model(dt, order, float(psd))
+    psd = torch.as_tensor(psd, dtype=torch.float64, device=device)
+    F, Q = motion_model(dt, order, psd[..., None] if psd.dim() else psd)
     # prior: the first measured rotation (identity where none) with its variance
     first = torch.argmax(measured.to(torch.int8), dim=-1)
     rot = torch.gather(q64, -2, first[..., None, None].expand(*shape[:-1], 1, 4))[..., 0, :]
@@ -397,6 +456,7 @@ def rotation_smoother(
     rate_steps = [Fk[..., 0, 1:].unsqueeze(-1) for Fk in Fs]  # integral weights of the rates over a step
     rate_maps = [Fk[..., 1:, 1:] for Fk in Fs]
     f_rot, f_rates, f_cov, p_rot, p_rates, p_cov = [], [], [], [], [], []
+    log_likelihood = q64.new_zeros(shape[:-1])
     for k in range(T):
         rot_p = _q_mul(rot, _exp((rate_steps[k] * rates).sum(-2)))
         rates_p = rate_maps[k] @ rates
@@ -408,6 +468,7 @@ def rotation_smoother(
         if gate is not None:
             m = m * ((innovation ** 2).sum(-1) / S[..., 0, 0] <= gate)
             innovation = innovation * m[..., None]
+        log_likelihood = log_likelihood - 0.5 * m * (3 * torch.log(S[..., 0, 0]) + (innovation ** 2).sum(-1) / S[..., 0, 0])
         rot = _q_mul(rot_p, _exp(K[..., 0, :] * innovation))
         rates = rates_p + K[..., 1:, :] * innovation.unsqueeze(-2)
         P = Pp - (K @ K.transpose(-1, -2)) * (S * m[..., None, None])
@@ -420,7 +481,7 @@ def rotation_smoother(
     unit = lambda items: (lambda q: q / torch.linalg.vector_norm(q, dim=-1, keepdim=True))(torch.stack(items, -2))  # noqa: E731
     if causal or T < 2:
         return RotationResult(unit(f_rot).to(dtype), torch.stack(f_rates, -3).to(dtype),
-                              torch.stack(f_cov, -3)[..., 0, 0].to(dtype))
+                              torch.stack(f_cov, -3)[..., 0, 0].to(dtype), log_likelihood)
     Pf, Pp_all = _symmetric(torch.stack(f_cov, -3)), _symmetric(torch.stack(p_cov, -3))
     G = torch.linalg.solve(Pp_all[..., 1:, :, :], F[..., 1:, :, :] @ Pf[..., :-1, :, :]).transpose(-1, -2)
     Gs, GTs = G.unbind(-3), G.transpose(-1, -2).unbind(-3)
@@ -436,7 +497,7 @@ def rotation_smoother(
     for items in (s_rot, s_rates, s_cov):
         items.reverse()
     return RotationResult(unit(s_rot).to(dtype), torch.stack(s_rates, -3).to(dtype),
-                          torch.stack(s_cov, -3)[..., 0, 0].to(dtype))
+                          torch.stack(s_cov, -3)[..., 0, 0].to(dtype), log_likelihood)
 
 
 def steady_state_lag_s(

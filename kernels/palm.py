@@ -169,11 +169,13 @@ def palm_axes(template: Tensor, palmar_sign: Tensor | float) -> tuple[Tensor, Te
 
 
 def rotation_variance(offsets: Tensor, variance: Tensor) -> Tensor:
-    """Per-axis variance (rad^2) of a rotation fitted to points with isotropic noise.
+    """Mean per-axis variance (rad^2) of a rotation fitted to points with isotropic noise.
 
     For points at ``d_j`` from the fit's centre with variances ``s_j^2`` the rotation's information
-    matrix is ``sum_j (|d_j|^2 I - d_j d_j^T) / s_j^2``, whose trace is ``2 sum_j |d_j|^2 / s_j^2``;
-    the variance per axis of the isotropic equivalent is 3 / trace.
+    matrix is ``A = sum_j (|d_j|^2 I - d_j d_j^T) / s_j^2``; the rotation error's covariance is
+    ``A^-1`` and the isotropic equivalent the mean of its diagonal, ``trace(A^-1) / 3``. (For a flat
+    point set such as the palm the two in-plane axes are determined half as well as the normal;
+    ``3 / trace(A)`` would understate their variance.)
 
     Args:
         offsets: ``(*, K, 3)`` point positions relative to the fit's centre, metres.
@@ -182,9 +184,13 @@ def rotation_variance(offsets: Tensor, variance: Tensor) -> Tensor:
     Returns:
         ``(*,)`` rad^2 (inf where no point counts).
     """
-    information = torch.where(torch.isfinite(variance) & (variance > 0),
-                              (offsets ** 2).sum(-1) / variance, 0.0).sum(-1)
-    return 3.0 / (2.0 * information)
+    weight = torch.where(torch.isfinite(variance) & (variance > 0), 1.0 / torch.where(variance > 0, variance, 1.0), 0.0)
+    d = torch.nan_to_num(offsets) * weight.unsqueeze(-1).sqrt()
+    eye = torch.eye(3, dtype=offsets.dtype, device=offsets.device)
+    A = (d ** 2).sum((-1, -2))[..., None, None] * eye - d.transpose(-1, -2) @ d
+    eigen = torch.linalg.eigvalsh(A)
+    return torch.where(eigen[..., 0] > 1e-12 * eigen[..., -1].clamp_min(1e-300), (1.0 / eigen.clamp_min(1e-300)).sum(-1) / 3.0,
+                       float("inf"))
 
 
 def fit_palm(points: Tensor, variance: Tensor, template: Tensor, axes: Tensor):

@@ -1,33 +1,44 @@
-"""The trajectory stage against the simulator's truth: does the filter keep the real motion?
+"""The trajectory stage against the truth: does the filter keep the real motion, and whose error is it?
 
-For every scene in :data:`SCENES` a session is simulated (``tensorpipe simulate``'s machinery, the
-nominal noise), lifted once with the default ``tensorpipe process`` settings, and the trajectory
-stage (:func:`trajectories_from_keypoints`) is run on the same lifted keypoints with each
-configuration of :data:`VARIANTS` (RTS smoother, its causal forward filter, the zero-phase
-Butterworth, the thesis' causal Butterworth with its triple). Everything is compared at the
-camera's frame times with the simulator's exact joints:
+For every scene (:data:`SCENES`, simulated at nominal noise; with ``--leap`` also the real Leap
+Motion recordings in ``../shared/data/leap-recordings``: the real motion, depth rendered by the
+simulator, the sensor's own palm orientation as a second truth) the trajectory stage
+(:func:`trajectories_from_keypoints`) is fed three kinds of 3D joints (``--inputs``):
 
-- position: output (interpolated from 100 Hz to the frame times) against the true position point,
-  and the per-frame error of the same point straight from the lifting; ratio = output / per-frame
-  (target <= 0.8);
-- orientation: median and p95 angle between the output and the true hand frame of the same kind
-  (palm frame of the true palm points, or the triple of the true keypoints), targets 5 / 15 deg;
-  and the median with the constant offset between the two frames removed ("-offset");
-- lag: the time shift that best aligns the output with the truth (target <= 50 ms causal);
-- the largest step between consecutive 100 Hz output samples (deg and mm), beside the truth's.
+- ``lifted``: the joints ``tensorpipe process`` lifts from the simulated session (default settings),
+  with the lifting's own per-joint ``sigma_m`` and sources, as the pipeline passes them;
+- ``true+iso``: the simulator's exact joints plus white isotropic noise of ``--iso-sigma-mm``;
+- ``true+tof``: the exact joints plus white noise elongated along the camera ray like a ToF camera's
+  (``--tof-lateral-mm`` across, ``--tof-ray-mm`` along), given to the stage as the isotropic
+  sigma of the same mean variance (the stage's noise model is isotropic per joint).
 
-The scene list is the place to add scenes (faster motions, other recordings): a name and
-``configs/simulate.yaml`` overrides. Nothing here was tuned to these scenes.
+The truth inputs separate the trajectory stage's own error from the lifting's: on them every error
+left is the stage's. Each configuration of :data:`VARIANTS` runs on each input; all is compared at
+the camera's frame times:
 
-    .venv/bin/python scripts/bench_trajectory.py [--duration 8] [--scenes periodic,torsion_fast]
+- position: output (interpolated from 100 Hz) against the true position point, and the per-frame
+  error of the same point in the input; ratio = output / per-frame (target <= 0.8);
+- orientation (median / p95 deg, targets 5 / 15): ``rot`` against the same kind of hand frame
+  built on the exact joints (the palm frame of a template of the true palm points, or the triple
+  of the true keypoints); ``-off`` the same with one constant rotation between the two frames
+  removed per hand and session (``R_out ~ R_true C``: a template built from biased joints turns
+  the whole frame once); for the Leap recordings ``sensor``: against the sensor's palm frame
+  (its axes are not ours: x distal, z palmar), constant offset removed per hand and session;
+- lag: the time shift that best aligns the output position with the truth (target <= 50 ms causal);
+- step: the largest step between consecutive 100 Hz output samples (deg), beside the truth's.
+
+Nothing here was tuned to these scenes; the noise of the truth inputs is the reader's choice.
+
+    .venv/bin/python scripts/bench_trajectory.py [--duration 8] [--scenes periodic,flap] [--leap]
+        [--inputs lifted,true+iso,true+tof] [--variants rts,thesis]
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -35,14 +46,15 @@ import torch
 from scipy.spatial.transform import Rotation, Slerp
 
 from handtraj.kernels.orientation import frames_from_keypoints
-from handtraj.kernels.palm import PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes
+from handtraj.kernels.palm import PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palmar_sign
 from handtraj.tensorpipe.config import load_processing_config
 from handtraj.tensorpipe.machine import describe_machine
 from handtraj.tensorpipe.process import run_process, trajectories_from_keypoints
 from handtraj.tensorpipe.simulate import load_simulation_config, simulate_session
 
-#: name -> configs/simulate.yaml overrides (nominal noise). The fast ones shorten the existing
-#: motions' periods (2-3 Hz) until the simulator has its own fast motions.
+LEAP_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "leap-recordings"
+
+#: name -> configs/simulate.yaml overrides (nominal noise)
 SCENES = {
     "traction": {"motion": "traction"},
     "periodic": {"motion": "periodic"},
@@ -50,16 +62,42 @@ SCENES = {
     "periodic_2hz": {"motion": "periodic", "motions": {"periodic_period_s": 0.5, "periodic_amplitude_m": 0.04,
                                                         "periodic_depth_amplitude_m": 0.02}},
     "torsion_1.5hz": {"motion": "torsion", "motions": {"torsion_period_s": 0.67, "torsion_amplitude_deg": 30.0}},
+    "flap": {"motion": "flap"},
+    "grab": {"motion": "grab"},
 }
 #: name -> processing overrides of the trajectory stage
 VARIANTS = {
     "rts": {},
     "rts causal": {"filter": {"zero_phase": False}},
     "rts ca": {"filter": {"model": "ca"}},
+    "one-euro": {"filter": {"method": "one-euro"}},
     "butterworth": {"filter": {"method": "butterworth"}},
     "thesis": "thesis",  # the preset: causal Butterworth 1 Hz, triple (0, 9, 12)
     "none": {"filter": {"method": "none"}},
 }
+INPUTS = ("lifted", "true+iso", "true+tof")
+
+
+@dataclass
+class Joints:
+    """What the trajectory stage is fed: ``(F, 2, 21, 3)`` metres, valid, sigma ``(F, 2, 21)`` m, source."""
+
+    points: torch.Tensor
+    valid: torch.Tensor
+    sigma: torch.Tensor | None
+    source: torch.Tensor | None
+
+
+@dataclass
+class Truth:
+    """At the input's frame times: exact joints ``(F, 2, 21, 3)``, which hands move / exist, and the
+    sensor's palm frame ``(F, 2, 3, 3)`` where the scene has one independent of the joints (Leap)."""
+
+    points: np.ndarray
+    moving: np.ndarray
+    present: np.ndarray
+    sensor_rotation: np.ndarray | None
+    steps_deg: float
 
 
 def deep_merge(a: dict, b: dict) -> dict:
@@ -69,6 +107,24 @@ def deep_merge(a: dict, b: dict) -> dict:
     return out
 
 
+def noisy_truth(points: np.ndarray, present: np.ndarray, kind: str, args, rng: np.random.Generator) -> Joints:
+    """The exact joints plus white noise of a known size (module notes)."""
+    valid = np.isfinite(points).all(-1) & present[None, :, None]
+    if kind == "true+iso":
+        sigma = args.iso_sigma_mm * 1e-3
+        noise = rng.normal(0.0, sigma, points.shape)
+    else:
+        lateral, ray = args.tof_lateral_mm * 1e-3, args.tof_ray_mm * 1e-3
+        direction = points / np.linalg.norm(points, axis=-1, keepdims=True)  # camera at the origin
+        noise = rng.normal(0.0, lateral, points.shape)
+        along = (noise * direction).sum(-1, keepdims=True)
+        noise = noise - along * direction + direction * rng.normal(0.0, ray, points.shape[:-1] + (1,))
+        sigma = float(np.sqrt((2 * lateral ** 2 + ray ** 2) / 3))
+    p = torch.from_numpy(np.where(valid[..., None], points + noise, np.nan))
+    v = torch.from_numpy(valid)
+    return Joints(p, v, torch.where(v, sigma, float("nan")).double(), None)
+
+
 def true_frames(points: np.ndarray, method: str, triple) -> np.ndarray:
     """``(F, 2, 3, 3)`` the exact hand frame of the true joints (palm template of the truth itself)."""
     p = torch.from_numpy(points).movedim(0, 1)  # (2, F, 21, 3)
@@ -76,10 +132,13 @@ def true_frames(points: np.ndarray, method: str, triple) -> np.ndarray:
         R, _ = frames_from_keypoints(p, tuple(triple))
         return R.movedim(0, 1).numpy()
     palm = p[:, :, list(PALM_KEYPOINTS)]
-    ok = torch.ones(palm.shape[:-1], dtype=torch.bool)
+    ok = torch.isfinite(palm).all(-1)
     template, _ = estimate_palm_template(palm, ok)
-    axes, _ = palm_axes(template, torch.tensor(PALMAR_SIGN, dtype=p.dtype))
-    R, _, _, _ = fit_palm(palm, torch.full(palm.shape[:-1], 1e-6, dtype=p.dtype), template.unsqueeze(1), axes.unsqueeze(1))
+    valid = torch.isfinite(p).all(-1)
+    sign = palmar_sign(p, valid, torch.tensor(PALMAR_SIGN, dtype=p.dtype))
+    axes, _ = palm_axes(template, sign)
+    var = torch.where(ok, 1e-6, float("inf")).to(p.dtype)
+    R, _, _, _ = fit_palm(palm, var, template.unsqueeze(1), axes.unsqueeze(1))
     return R.movedim(0, 1).numpy()
 
 
@@ -91,9 +150,10 @@ def at_times(out, t_query: np.ndarray, hand: int, shift: float = 0.0):
     inside = (tq >= t[0]) & (tq <= t[-1])
     index = np.clip(np.searchsorted(t, tq), 1, len(t) - 1)
     ok = inside & valid[index] & valid[index - 1]
-    position = np.stack([np.interp(tq, t[valid], out.position[valid, hand, k].double().numpy()) for k in range(3)], -1)
+    position = np.full((len(tq), 3), np.nan)
     rotation = np.full((len(tq), 3, 3), np.nan)
     if valid.sum() > 1:
+        position = np.stack([np.interp(tq, t[valid], out.position[valid, hand, k].double().numpy()) for k in range(3)], -1)
         slerp = Slerp(t[valid], Rotation.from_quat(out.quaternion[valid, hand].double().numpy()[:, [1, 2, 3, 0]]))
         rotation[ok] = slerp(tq[ok]).as_matrix()
     return position, rotation, ok
@@ -104,9 +164,17 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1, 1)))
 
 
+def offset_removed(R_out: np.ndarray, R_true: np.ndarray) -> np.ndarray:
+    """Angles after removing the one constant body-frame offset ``C`` (``R_out ~ R_true C``, chordal
+    least squares); ``(n, 3, 3)`` each -> ``(n,)`` degrees."""
+    U, _, Vt = np.linalg.svd(np.einsum("nji,njk->ik", R_true, R_out))
+    offset = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    return angle_deg(R_out @ offset.T, R_true)
+
+
 def best_lag_s(out, t: np.ndarray, truth_p: np.ndarray, hand: int, frames_ok: np.ndarray) -> float:
     """Shift of the output (s) that minimises its mean position error (output lags by that much)."""
-    shifts = np.arange(0, 0.3001, 0.002)
+    shifts = np.arange(-0.05, 0.3001, 0.002)
     errors = []
     for s in shifts:
         p, _, ok = at_times(out, t, hand, s)
@@ -115,91 +183,126 @@ def best_lag_s(out, t: np.ndarray, truth_p: np.ndarray, hand: int, frames_ok: np
     return float(shifts[int(np.argmin(errors))])
 
 
-def evaluate(name: str, variant, lifted, t: np.ndarray, positions, truth: dict, rate: float) -> dict:
+def evaluate(name: str, variant, joints: Joints, t: np.ndarray, truth: Truth, rate: float) -> dict:
     cfg = load_processing_config(preset=variant) if isinstance(variant, str) else load_processing_config(overrides=variant)
     tick = time.perf_counter()
-    stages = trajectories_from_keypoints(lifted.points, lifted.valid, t, cfg, rate, source=lifted.source)
+    stages = trajectories_from_keypoints(joints.points, joints.valid, t, cfg, rate, source=joints.source,
+                                         joint_sigma_m=joints.sigma)
     seconds = time.perf_counter() - tick
     out = stages.output
-    true_points = truth["keypoints3d"][positions]
     k = cfg.trajectory.position_keypoint
-    frame_truth = true_frames(true_points, cfg.trajectory.orientation_method, cfg.trajectory.orientation_keypoints)
-    lifted_points = lifted.points.double().numpy()
-    row = {"variant": name, "seconds": seconds}
-    out_err, raw_err, rot_err, rot_err_offset, lags, steps_deg, steps_mm = [], [], [], [], [], [], []
+    frame_truth = true_frames(truth.points, cfg.trajectory.orientation_method, cfg.trajectory.orientation_keypoints)
+    points = joints.points.double().numpy()
+    row = {"variant": name, "seconds": seconds, "frame": cfg.trajectory.orientation_method}
+    errs = {key: [] for key in ("out", "raw", "rot", "off", "sensor", "lag", "step")}
     for hand in (0, 1):
-        moving = truth["moving"][hand] if np.ndim(truth["moving"]) == 1 else bool(np.asarray(truth["moving"])[..., hand].any())
-        true_p = true_points[:, hand, k]
-        raw = np.linalg.norm(lifted_points[:, hand, k] - true_p, axis=-1)
-        raw_err.append(raw[np.isfinite(raw)])
+        if not truth.present[hand]:
+            continue
+        true_p = truth.points[:, hand, k]
+        raw = np.linalg.norm(points[:, hand, k] - true_p, axis=-1)
+        errs["raw"].append(raw[np.isfinite(raw)])
         p, R, ok = at_times(out, t, hand)
-        out_err.append(np.linalg.norm(p[ok] - true_p[ok], axis=-1))
-        rot_err.append(angle_deg(R[ok], frame_truth[ok, hand]))
-        # the same with the constant offset between the two frames removed (chordal mean of
-        # R_true^T R_out): a template built from biased joints turns the whole frame once
+        ok = ok & np.isfinite(frame_truth[:, hand]).all((-1, -2))
+        errs["out"].append(np.linalg.norm(p[ok] - true_p[ok], axis=-1))
+        errs["rot"].append(angle_deg(R[ok], frame_truth[ok, hand]))
         if ok.sum() > 2:
-            U, _, Vt = np.linalg.svd(np.einsum("nji,njk->ik", frame_truth[ok, hand], R[ok]))
-            offset = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
-            rot_err_offset.append(angle_deg(R[ok] @ offset.T, frame_truth[ok, hand]))
-        if moving:
-            lags.append(best_lag_s(out, t, true_p, hand, ok))
+            errs["off"].append(offset_removed(R[ok], frame_truth[ok, hand]))
+            if truth.sensor_rotation is not None:
+                errs["sensor"].append(offset_removed(R[ok], truth.sensor_rotation[ok, hand]))
+        if truth.moving[hand]:
+            errs["lag"].append(best_lag_s(out, t, true_p, hand, ok))
         q = out.rotation[:, hand].double().numpy()
         both = out.valid[1:, hand].numpy() & out.valid[:-1, hand].numpy()
-        steps_deg.append(angle_deg(q[1:][both], q[:-1][both]))
-        steps_mm.append(1000 * np.linalg.norm(np.diff(out.position[:, hand].double().numpy(), axis=0)[both], axis=-1))
+        errs["step"].append(angle_deg(q[1:][both], q[:-1][both]))
     cat = np.concatenate
+    stat = lambda key, f: float(f(cat(errs[key]))) if errs[key] and cat(errs[key]).size else float("nan")  # noqa: E731
     row.update(
-        position_mm=1000 * float(np.mean(cat(out_err))), per_frame_mm=1000 * float(np.mean(cat(raw_err))),
-        orientation_median=float(np.median(cat(rot_err))), orientation_p95=float(np.percentile(cat(rot_err), 95)),
-        offset_removed_median=float(np.median(cat(rot_err_offset))) if rot_err_offset else float("nan"),
-        lag_ms=1000 * float(np.mean(lags)) if lags else float("nan"),
-        max_step_deg=float(max((s.max() for s in steps_deg if s.size), default=float("nan"))),
-        max_step_mm=float(max((s.max() for s in steps_mm if s.size), default=float("nan"))),
-        frame=f"{cfg.trajectory.orientation_method}",
+        position_mm=1000 * stat("out", np.mean), per_frame_mm=1000 * stat("raw", np.mean),
+        rot_median=stat("rot", np.median), rot_p95=stat("rot", lambda e: np.percentile(e, 95)),
+        off_median=stat("off", np.median), off_p95=stat("off", lambda e: np.percentile(e, 95)),
+        sensor_median=stat("sensor", np.median), sensor_p95=stat("sensor", lambda e: np.percentile(e, 95)),
+        lag_ms=1000 * float(np.mean(errs["lag"])) if errs["lag"] else float("nan"),
+        max_step_deg=float(max((s.max() for s in errs["step"] if s.size), default=float("nan"))),
     )
     row["ratio"] = row["position_mm"] / row["per_frame_mm"]
     return row
 
 
-def truth_steps(truth: dict, rate_out: float = 100.0) -> tuple[float, float]:
-    """The truth's own largest step between 100 Hz samples (from the 60 Hz Vicon rotation / position)."""
+def truth_steps(truth: dict, rate_out: float = 100.0) -> float:
+    """The truth's own largest step between 100 Hz samples (from the 60 Hz Vicon rotation)."""
     times, R = truth["vicon_times"], truth["vicon_rotation"]
     grid = np.arange(times[0], times[-1], 1 / rate_out)
-    worst_deg, worst_mm = 0.0, 0.0
+    worst = 0.0
     for hand in (0, 1):
+        if not np.isfinite(R[:, hand]).all():
+            continue
         r = Slerp(times, Rotation.from_matrix(R[:, hand]))(grid).as_matrix()
-        worst_deg = max(worst_deg, float(angle_deg(r[1:], r[:-1]).max()))
-        p = np.stack([np.interp(grid, times, truth["vicon_position"][:, hand, c]) for c in range(3)], -1)
-        worst_mm = max(worst_mm, 1000 * float(np.linalg.norm(np.diff(p, axis=0), axis=-1).max()))
-    return worst_deg, worst_mm
+        worst = max(worst, float(angle_deg(r[1:], r[:-1]).max()))
+    return worst
+
+
+def scene_sessions(args, work: Path):
+    """(name, session folder, truth.npz dict) for every simulated scene and Leap recording asked for."""
+    base = {"hands": 2, "duration_s": args.duration, "seed": args.seed}
+    for scene in [s for s in args.scenes.split(",") if s]:
+        session = work / scene
+        sim = simulate_session(session, load_simulation_config(overrides=deep_merge(base, SCENES[scene])))
+        yield scene, session, dict(np.load(sim.truth)), False
+    if args.leap:
+        for path in sorted(Path(args.leap_dir).glob("*.json*")):
+            session = work / path.name.split(".")[0]
+            sim = simulate_session(session, load_simulation_config(overrides={"seed": args.seed}), leap=path)
+            yield "leap:" + path.name.split(".")[0], session, dict(np.load(sim.truth)), True
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--duration", type=float, default=8.0, help="seconds per simulated scene")
-    parser.add_argument("--scenes", default=",".join(SCENES), help=f"comma-separated, from {list(SCENES)}")
+    parser.add_argument("--scenes", default=",".join(SCENES), help=f"comma-separated, from {list(SCENES)}; '' for none")
+    parser.add_argument("--leap", action="store_true", help="also the real Leap Motion recordings (--leap-dir)")
+    parser.add_argument("--leap-dir", default=str(LEAP_DIR))
+    parser.add_argument("--inputs", default=",".join(INPUTS), help=f"comma-separated, from {list(INPUTS)}")
+    parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, from {list(VARIANTS)}")
+    parser.add_argument("--iso-sigma-mm", type=float, default=5.0)
+    parser.add_argument("--tof-lateral-mm", type=float, default=3.0)
+    parser.add_argument("--tof-ray-mm", type=float, default=10.0)
     parser.add_argument("--seed", type=int, default=3)
     args = parser.parse_args()
+    inputs = args.inputs.split(",")
+    variants = {name: VARIANTS[name] for name in args.variants.split(",")}
     print(describe_machine())
-    print(f"scenes {args.scenes}, {args.duration:g} s each, nominal noise, seed {args.seed}; times on a shared CPU")
-    head = (f"{'scene':14s} {'variant':12s} {'frame':6s} {'pos mm':>7s} {'frame mm':>8s} {'ratio':>5s} "
-            f"{'rot med':>7s} {'rot p95':>7s} {'-offset':>7s} {'lag ms':>6s} {'step deg':>8s} {'step mm':>7s} {'s':>5s}")
+    print(f"scenes {args.scenes or '-'}{' + leap recordings' if args.leap else ''}, {args.duration:g} s each, nominal "
+          f"noise, seed {args.seed}; inputs {inputs} (iso {args.iso_sigma_mm:g} mm; tof {args.tof_lateral_mm:g} mm "
+          f"across / {args.tof_ray_mm:g} mm along the ray); times on a shared CPU")
+    head = (f"{'scene':22s} {'input':9s} {'variant':11s} {'frame':6s} {'pos mm':>6s} {'in mm':>6s} {'ratio':>5s} "
+            f"{'rot med':>7s} {'p95':>5s} {'-off med':>8s} {'p95':>5s} {'sensor':>6s} {'p95':>5s} {'lag ms':>6s} "
+            f"{'step':>5s} {'s':>4s}")
     with tempfile.TemporaryDirectory() as work:
-        for scene in args.scenes.split(","):
-            overrides = deep_merge({"hands": 2, "duration_s": args.duration, "seed": args.seed}, SCENES[scene])
-            session = Path(work) / scene
-            sim = simulate_session(session, load_simulation_config(overrides=overrides))
-            truth = dict(np.load(sim.truth))
-            lifted_run = run_process(session, None, keypoints=session / "openpose_json")
-            rate = lifted_run.metadata["clock"]["resample_rate_hz"]
-            true_deg, true_mm = truth_steps(truth)
-            print(f"\n{scene}: {sim.frames} frames at ~{rate:g} Hz; truth's largest 100 Hz step {true_deg:.1f} deg / {true_mm:.1f} mm")
-            print(head)
-            for name, variant in VARIANTS.items():
-                r = evaluate(name, variant, lifted_run.keypoints, lifted_run.timestamps, lifted_run.positions, truth, rate)
-                print(f"{scene:14s} {name:12s} {r['frame']:6s} {r['position_mm']:7.1f} {r['per_frame_mm']:8.1f} {r['ratio']:5.2f} "
-                      f"{r['orientation_median']:7.1f} {r['orientation_p95']:7.1f} {r['offset_removed_median']:7.1f} {r['lag_ms']:6.0f} {r['max_step_deg']:8.1f} "
-                      f"{r['max_step_mm']:7.1f} {r['seconds']:5.1f}", flush=True)
+        for scene, session, truth_npz, is_leap in scene_sessions(args, Path(work)):
+            rng = np.random.default_rng(args.seed)
+            present = np.asarray(truth_npz["present"], dtype=bool)
+            moving = np.asarray(truth_npz["moving"], dtype=bool) & present
+            lifted_run = run_process(session, None, keypoints=session / "openpose_json") if "lifted" in inputs else None
+            rate = (lifted_run.metadata["clock"]["resample_rate_hz"] if lifted_run is not None
+                    else load_simulation_config().timing.device_rate_hz)
+            print(f"\n{scene}: {len(truth_npz['timestamps'])} frames; truth's largest 100 Hz step "
+                  f"{truth_steps(truth_npz):.1f} deg\n{head}")
+            for kind in inputs:
+                if kind == "lifted":
+                    lifted = lifted_run.keypoints
+                    t, rows = lifted_run.timestamps, lifted_run.positions
+                    joints = Joints(lifted.points, lifted.valid, lifted.sigma_m, lifted.source)
+                else:
+                    t, rows = truth_npz["timestamps"], truth_npz["positions"]
+                    joints = noisy_truth(truth_npz["keypoints3d"][rows], present, kind, args, rng)
+                sensor = truth_npz["palm_rotation"][rows] if is_leap else None
+                truth = Truth(truth_npz["keypoints3d"][rows], moving, present, sensor, 0.0)
+                for name, variant in variants.items():
+                    r = evaluate(name, variant, joints, t, truth, rate)
+                    print(f"{scene:22s} {kind:9s} {name:11s} {r['frame']:6s} {r['position_mm']:6.1f} {r['per_frame_mm']:6.1f} "
+                          f"{r['ratio']:5.2f} {r['rot_median']:7.1f} {r['rot_p95']:5.1f} {r['off_median']:8.1f} "
+                          f"{r['off_p95']:5.1f} {r['sensor_median']:6.1f} {r['sensor_p95']:5.1f} {r['lag_ms']:6.0f} "
+                          f"{r['max_step_deg']:5.1f} {r['seconds']:4.1f}", flush=True)
 
 
 if __name__ == "__main__":

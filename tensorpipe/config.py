@@ -434,7 +434,7 @@ class ResampleConfig:
 
 
 #: filter.method choices
-FILTER_METHODS = ("rts", "butterworth", "none")
+FILTER_METHODS = ("rts", "one-euro", "butterworth", "none")
 #: lifting sources (kernels.itp SOURCE_NAMES) that need a measurement sigma
 #: (configs/default.yaml explains the values)
 DEFAULT_SOURCE_SIGMA_M = {
@@ -452,7 +452,7 @@ class FilterConfig:
     cutoff_hz: float = 1.0
     zero_phase: bool = True  #: offline (RTS smoother / forward-backward); false = causal (forward filter / lfilter)
     enabled: bool = True
-    method: str = "rts"  #: rts | butterworth | none
+    method: str = "rts"  #: rts | one-euro | butterworth | none
     model: str = "cv"  #: rts motion model: cv (constant velocity) | ca (constant acceleration)
     acceleration_psd: float = 4.0  #: m^2/s^3, cv position and aperture
     jerk_psd: float = 600.0  #: m^2/s^5, ca position and aperture
@@ -463,6 +463,14 @@ class FilterConfig:
     #: rts: a position (aperture) measurement whose normalised innovation squared (chi-square, 3 dof;
     #: 1 for the aperture) exceeds this is down-weighted by (NIS / gate)^2; None = off
     outlier_gate: Optional[float] = 16.3
+    #: rts offline: the process-noise PSDs above are the middle of a log grid from PSD / psd_search
+    #: to PSD x psd_search (9 values); per hand and session the most likely one is used; 1 = fixed
+    psd_search: float = 30.0
+    #: one-euro (causal, Casiez et al. 2012): cut-off at rest, its rise per unit of speed, the speed's cut-off
+    one_euro_min_cutoff_hz: float = 1.0
+    one_euro_beta: float = 15.0  #: Hz per m/s (positions, aperture)
+    one_euro_angular_beta: float = 2.0  #: Hz per rad/s (orientation)
+    one_euro_derivative_cutoff_hz: float = 1.0
 
     def __post_init__(self) -> None:
         require(1 <= self.order <= 12, f"filter.order must be 1..12, got {self.order}")
@@ -472,6 +480,11 @@ class FilterConfig:
         for name in ("acceleration_psd", "jerk_psd", "angular_acceleration_psd", "angular_jerk_psd"):
             require(getattr(self, name) > 0, f"filter.{name} must be positive, got {getattr(self, name)}")
         require(self.outlier_gate is None or self.outlier_gate > 0, f"filter.outlier_gate must be positive or null, got {self.outlier_gate}")
+        require(self.psd_search >= 1, f"filter.psd_search must be >= 1 (1 = the fixed PSDs), got {self.psd_search}")
+        for name in ("one_euro_min_cutoff_hz", "one_euro_derivative_cutoff_hz"):
+            require(getattr(self, name) > 0, f"filter.{name} must be positive, got {getattr(self, name)}")
+        for name in ("one_euro_beta", "one_euro_angular_beta"):
+            require(getattr(self, name) >= 0, f"filter.{name} must be >= 0, got {getattr(self, name)}")
         unknown = sorted(set(self.source_sigma_m) - set(_SIGMA_SOURCES))
         require(not unknown, f"filter.source_sigma_m: unknown sources {unknown}; known: {list(_SIGMA_SOURCES)}")
         require(all(v > 0 for v in self.source_sigma_m.values()), "filter.source_sigma_m values must be positive metres")

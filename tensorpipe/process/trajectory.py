@@ -13,8 +13,12 @@ Stages 4-8 of :mod:`.pipeline`, :func:`trajectories_from_keypoints` is the tenso
    per-frame variances belong to those samples, a frame missing is a missing measurement (not an
    interpolated one that the filter would trust), and irregular spacing is part of the model.
    Positions and aperture by a constant-velocity (or -acceleration) Kalman filter and RTS
-   smoother, orientations by its error-state form on SO(3) (kernels/kalman.py); the forward filter
-   alone with ``filter.zero_phase: false`` (online use).
+   smoother, orientations by its error-state form on SO(3) (kernels/kalman.py); offline, each
+   hand's process noise is the most likely of a log grid around the configured PSD
+   (``filter.psd_search``; the measurement noise is the lifting's, so how hard the hand moves is
+   the one number read off the session). The forward filter alone with ``filter.zero_phase:
+   false`` (online use; configured PSDs). ``one-euro``: the causal One Euro filter
+   (kernels/one_euro.py) on the same raw frames, positions per coordinate, orientations on SO(3).
    ``butterworth`` filters on the uniform clock (after stage 6), zero-phase or the thesis' lfilter.
 6. **Resample** onto a uniform clock from the real timestamps; gaps up to ``resample.max_gap_s``
    are interpolated, longer ones split the trajectory.
@@ -38,7 +42,8 @@ from handtraj.kernels.gripper import aperture as hand_aperture
 from handtraj.kernels.gripper import grasp_state
 from handtraj.kernels.hand_model import NUM_KEYPOINTS
 from handtraj.kernels.itp import SOURCE_NAMES
-from handtraj.kernels.kalman import rotation_smoother, smooth_channels
+from handtraj.kernels.kalman import most_likely, psd_grid, rotation_smoother, select_psd, smooth_channels
+from handtraj.kernels.one_euro import one_euro, one_euro_rotation
 from handtraj.kernels.palm import PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palmar_sign, rotation_variance
 from handtraj.kernels.orientation import (
     frames_from_keypoints,
@@ -129,6 +134,7 @@ class TrajectoryStages:
     palm_template: Tensor | None = None  # (2, 6, 3) metres, centred (NaN: not estimated)
     palm_template_frames: Tensor | None = None  # (2,) complete frames the template was built from
     orientation_method: tuple[str, str] = ("triple", "triple")  # per hand, as used (palm falls back to triple)
+    filter_psd: dict | None = None  # rts: the process-noise PSD used per hand {position, orientation, aperture}
 
 
 def hand_frame_metadata(stages: TrajectoryStages, config: ProcessingConfig) -> dict:
@@ -351,25 +357,52 @@ def trajectories_from_keypoints(
     causal = not cfg.filter.zero_phase
     order, psd_position, psd_rotation = _psd(cfg)
     position_s, quaternion_s, aperture_s = position_h, raw_quaternion_h, aperture_h
+    psd_used = None
     if method_in_effect == "rts" and F > 1:
         t_cpu = t_src
         z = position_h.detach().cpu().double().movedim(-1, 1)  # (2, 3, F)
         pos_var = torch.where(position_ok, per_frame["position_var"], float("inf")).detach().cpu().double()
-        gate = cfg.filter.outlier_gate
-        smoothed, _ = smooth_channels(z, pos_var.unsqueeze(1).expand_as(z), t_cpu, psd_position, order, causal,
-                                      gate=gate, gate_dim=1)
-        position_s = smoothed.movedim(1, -1).to(dtype=dtype, device=device)
+        pos_var = pos_var.unsqueeze(1).expand_as(z)
         rot_var = torch.where(hand_valid, per_frame["rotation_var"], float("inf")).detach().cpu().double()
         q_meas = torch.where(hand_valid.unsqueeze(-1), raw_quaternion_h, float("nan")).detach().cpu().double()
-        # no gate on rotations: flipped frames are already dropped (rotation_outliers), and the
-        # per-frame rotation variance from the palm fit is a lower bound (palm joints err together)
-        quaternion_s = rotation_smoother(q_meas, rot_var, t_cpu, psd_rotation, order, causal).quaternion.to(dtype=dtype, device=device)
         ap_var = torch.where(aperture_ok, per_frame["aperture_var"], float("inf")).detach().cpu().double()
+        gate = cfg.filter.outlier_gate
         # one degree of freedom: the 3-dof gate's tail probability at 1 dof (p = 0.001 -> 10.8 of 16.3)
         ap_gate = None if gate is None else gate * 10.83 / 16.27
-        ap_s, _ = smooth_channels(aperture_h.detach().cpu().double(), ap_var, t_cpu, psd_position, order, causal,
+        psd_position_h = torch.full((2,), psd_position, dtype=torch.float64)
+        psd_rotation_h = torch.full((2,), psd_rotation, dtype=torch.float64)
+        psd_aperture_h = psd_position_h
+        if not causal and cfg.filter.psd_search > 1:
+            # offline: each hand's motion strength from its own session (maximum likelihood); the
+            # causal form keeps the configured PSDs (an online filter cannot look ahead)
+            grid = psd_grid(psd_position, cfg.filter.psd_search)
+            psd_position_h = select_psd(z, pos_var, t_cpu, grid, order, pool_dims=(1,), gate=gate, gate_dim=1)[:, 0]
+            psd_aperture_h = select_psd(aperture_h.detach().cpu().double(), ap_var, t_cpu, grid, order, gate=ap_gate)
+            rgrid = psd_grid(psd_rotation, cfg.filter.psd_search)
+            G = rgrid.numel()
+            trial = rotation_smoother(q_meas.expand(G, *q_meas.shape), rot_var.expand(G, *rot_var.shape), t_cpu,
+                                      rgrid[:, None].expand(G, 2), order, causal=True)
+            psd_rotation_h = most_likely(trial.log_likelihood, rgrid)
+        psd_used = {"position": psd_position_h.tolist(), "orientation": psd_rotation_h.tolist(),
+                    "aperture": psd_aperture_h.tolist()}
+        smoothed, _ = smooth_channels(z, pos_var, t_cpu, psd_position_h[:, None], order, causal, gate=gate, gate_dim=1)
+        position_s = smoothed.movedim(1, -1).to(dtype=dtype, device=device)
+        # no gate on rotations: flipped frames are already dropped (rotation_outliers), and the
+        # per-frame rotation variance from the palm fit is a lower bound (palm joints err together)
+        quaternion_s = rotation_smoother(q_meas, rot_var, t_cpu, psd_rotation_h, order, causal).quaternion.to(dtype=dtype, device=device)
+        ap_s, _ = smooth_channels(aperture_h.detach().cpu().double(), ap_var, t_cpu, psd_aperture_h, order, causal,
                                   gate=ap_gate)
         aperture_s = ap_s.to(dtype=dtype, device=device)
+    elif method_in_effect == "one-euro" and F > 1:
+        f = cfg.filter
+        common = dict(min_cutoff_hz=f.one_euro_min_cutoff_hz, derivative_cutoff_hz=f.one_euro_derivative_cutoff_hz,
+                      max_gap_s=cfg.resample.max_gap_s)
+        t_dev = t_src.to(device)
+        z = torch.where(position_ok.unsqueeze(-1), position_h, float("nan")).movedim(-1, 1)  # (2, 3, F)
+        position_s = one_euro(z, t_dev, beta=f.one_euro_beta, **common).movedim(1, -1)
+        q_meas = torch.where(hand_valid.unsqueeze(-1), raw_quaternion_h, float("nan"))
+        quaternion_s = one_euro_rotation(q_meas, t_dev, beta=f.one_euro_angular_beta, **common)
+        aperture_s = one_euro(aperture_h, t_dev, beta=f.one_euro_beta, **common)
 
     # stage 6: uniform clock from the real timestamps
     clock = uniform_clock(float(t_src[0]), float(t_src[-1]), rate)
@@ -379,7 +412,7 @@ def trajectories_from_keypoints(
     aperture_u, ap_valid_u, _ = resample_positions(t_src, aperture_h.unsqueeze(-1), aperture_ok, clock, gap, "linear")
     uniform = _finish(clock, position_u, quaternion_u, valid_u, interp_u, "camera", rate, aperture_u[..., 0])
 
-    if method_in_effect == "rts":
+    if method_in_effect in ("rts", "one-euro"):
         position_f, _, _ = resample_positions(t_src, position_s, hand_valid, clock, gap, "linear")
         quaternion_f, _, _ = resample_rotations(t_src, quaternion_sign_continuity(quaternion_s, hand_valid, dim=-2),
                                                 hand_valid, clock, gap)
@@ -425,4 +458,5 @@ def trajectories_from_keypoints(
         raw_position_sigma=per_frame["position_var"].sqrt().movedim(0, 1),
         raw_rotation_sigma=per_frame["rotation_var"].sqrt().movedim(0, 1),
         palm_template=template, palm_template_frames=template_frames, orientation_method=method,
+        filter_psd=psd_used,
     )
