@@ -85,8 +85,9 @@ class KalmanResult:
             sample's measurement); None for a smoother result.
         transition: ``(*, T, n, n)`` ``F`` from sample ``k-1`` to ``k`` (``F[..., 0]`` = I).
         rejected: ``(*, T)`` measurements down-weighted by the outlier gate (forward result only).
-        log_likelihood: ``(*,)`` float64 Gaussian log-likelihood of the measurements under the model
-            (sum over the innovations, with the gate's inflated variances; forward result only).
+        log_likelihood: ``(*,)`` float64 Gaussian log-likelihood of the measurements under the
+            model (sum over the innovations, each with its prediction's variance before any gate;
+            constants left out); forward result only.
     """
 
     mean: Tensor
@@ -200,6 +201,10 @@ def _linear_forward(z64, var64, measured, F, Q, x, P, dtype, gate=None, gate_dim
         K = Pp[..., :, :1] / S
         m = masks[k]
         innovation = (innovations_z[k] - xp[..., 0, 0]) * m
+        # the Gaussian score of the innovation under the model's own prediction (before any gate:
+        # a score with the gate's inflated variance makes every sample an outlier "explained" for
+        # free and favours a process that follows nothing)
+        log_likelihood = log_likelihood - 0.5 * m * (torch.log(S[..., 0, 0]) + innovation ** 2 / S[..., 0, 0])
         if gate is not None:
             # beyond the gate the measurement's variance grows with the square of its distance (a
             # redescending weight): a wrong joint barely moves the state, yet the filter never
@@ -211,7 +216,7 @@ def _linear_forward(z64, var64, measured, F, Q, x, P, dtype, gate=None, gate_dim
             S = (Pp[..., 0, 0] + variances[k] * inflate)[..., None, None]
             K = Pp[..., :, :1] / S
             accepted.append(inflate.expand_as(m) == 1.0)
-        log_likelihood = log_likelihood - 0.5 * m * (torch.log(S[..., 0, 0]) + innovation ** 2 / S[..., 0, 0])
+
         x = xp + K * innovation[..., None, None]
         P = Pp - (K @ K.transpose(-1, -2)) * (S * m[..., None, None])
         means.append(x)

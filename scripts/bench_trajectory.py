@@ -25,7 +25,11 @@ the camera's frame times:
   the whole frame once); for the Leap recordings ``sensor``: against the sensor's palm frame
   (its axes are not ours: x distal, z palmar), constant offset removed per hand and session;
 - lag: the time shift that best aligns the output position with the truth (target <= 50 ms causal);
-- step: the largest step between consecutive 100 Hz output samples (deg), beside the truth's.
+- step: the largest step between consecutive 100 Hz output samples (deg), beside the truth's;
+- z pos / z rot: how honest the stage's per-frame measurement sigmas are (the lifting's
+  ``joint_sigma_m`` for the position point, the palm fit's rotation sigma): the per-frame error over
+  its sigma per axis, as a robust RMS (median of the chi-square-3 statistic over its median 0.79,
+  square-rooted); 1 = calibrated, above 1 = the sigma claims too much accuracy.
 
 Nothing here was tuned to these scenes; the noise of the truth inputs is the reader's choice.
 
@@ -164,12 +168,36 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1, 1)))
 
 
-def offset_removed(R_out: np.ndarray, R_true: np.ndarray) -> np.ndarray:
-    """Angles after removing the one constant body-frame offset ``C`` (``R_out ~ R_true C``, chordal
-    least squares); ``(n, 3, 3)`` each -> ``(n,)`` degrees."""
+def constant_offset(R_out: np.ndarray, R_true: np.ndarray) -> np.ndarray:
+    """The one body-frame rotation ``C`` with ``R_out ~ R_true C`` (chordal least squares), ``(3, 3)``."""
     U, _, Vt = np.linalg.svd(np.einsum("nji,njk->ik", R_true, R_out))
-    offset = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
-    return angle_deg(R_out @ offset.T, R_true)
+    return U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def offset_removed(R_out: np.ndarray, R_true: np.ndarray) -> np.ndarray:
+    """Angles after removing the one constant body-frame offset (:func:`constant_offset`);
+    ``(n, 3, 3)`` each -> ``(n,)`` degrees."""
+    return angle_deg(R_out @ constant_offset(R_out, R_true).T, R_true)
+
+
+#: the sensor's palm axes (x distal, y, z palmar) as ours (x = y x z, y palmar, z distal): ours = sensor @ this
+SENSOR_TO_PALM_AXES = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+def convention_report(true_points: np.ndarray, sensor: np.ndarray, present: np.ndarray) -> str:
+    """Is the sensor's palm frame ours up to a constant? Our palm frame built on the exact joints
+    against the sensor's, per hand: the offset's angle from the nominal axis permutation and what
+    is left once that one constant is removed (median / p95 deg)."""
+    ours = true_frames(true_points, "palm", (0, 9, 12))
+    parts = []
+    for hand in np.flatnonzero(present):
+        ok = np.isfinite(ours[:, hand]).all((-1, -2)) & np.isfinite(sensor[:, hand]).all((-1, -2))
+        offset = constant_offset(ours[ok, hand], sensor[ok, hand])
+        beyond = angle_deg(offset[None], SENSOR_TO_PALM_AXES[None])[0]
+        left = offset_removed(ours[ok, hand], sensor[ok, hand])
+        parts.append(f"{('left', 'right')[hand]}: constant offset {beyond:.1f} deg beyond the axis permutation, "
+                     f"then {np.median(left):.1f} / {np.percentile(left, 95):.1f} deg")
+    return "  our palm frame on the exact joints vs the sensor's: " + "; ".join(parts)
 
 
 def best_lag_s(out, t: np.ndarray, truth_p: np.ndarray, hand: int, frames_ok: np.ndarray) -> float:
@@ -194,13 +222,20 @@ def evaluate(name: str, variant, joints: Joints, t: np.ndarray, truth: Truth, ra
     frame_truth = true_frames(truth.points, cfg.trajectory.orientation_method, cfg.trajectory.orientation_keypoints)
     points = joints.points.double().numpy()
     row = {"variant": name, "seconds": seconds, "frame": cfg.trajectory.orientation_method}
-    errs = {key: [] for key in ("out", "raw", "rot", "off", "sensor", "lag", "step")}
+    errs = {key: [] for key in ("out", "raw", "rot", "off", "sensor", "lag", "step", "z_pos", "z_rot")}
+    raw_p, raw_R = stages.raw_position.double().numpy(), stages.raw_rotation.double().numpy()
+    sig_p, sig_R = stages.raw_position_sigma.double().numpy(), stages.raw_rotation_sigma.double().numpy()
     for hand in (0, 1):
         if not truth.present[hand]:
             continue
         true_p = truth.points[:, hand, k]
         raw = np.linalg.norm(points[:, hand, k] - true_p, axis=-1)
         errs["raw"].append(raw[np.isfinite(raw)])
+        # calibration of the stage's per-frame measurement sigmas: error / sigma per axis (1 = honest)
+        use = stages.raw_valid[:, hand].numpy() & np.isfinite(sig_p[:, hand]) & np.isfinite(sig_R[:, hand])
+        use &= np.isfinite(frame_truth[:, hand]).all((-1, -2))
+        errs["z_pos"].append(((raw_p[use, hand] - true_p[use]) ** 2).sum(-1) / (3 * sig_p[use, hand] ** 2))
+        errs["z_rot"].append(np.radians(angle_deg(raw_R[use, hand], frame_truth[use, hand])) ** 2 / (3 * sig_R[use, hand] ** 2))
         p, R, ok = at_times(out, t, hand)
         ok = ok & np.isfinite(frame_truth[:, hand]).all((-1, -2))
         errs["out"].append(np.linalg.norm(p[ok] - true_p[ok], axis=-1))
@@ -223,9 +258,29 @@ def evaluate(name: str, variant, joints: Joints, t: np.ndarray, truth: Truth, ra
         sensor_median=stat("sensor", np.median), sensor_p95=stat("sensor", lambda e: np.percentile(e, 95)),
         lag_ms=1000 * float(np.mean(errs["lag"])) if errs["lag"] else float("nan"),
         max_step_deg=float(max((s.max() for s in errs["step"] if s.size), default=float("nan"))),
+        z_pos=float(np.sqrt(stat("z_pos", np.median) / 0.79)), z_rot=float(np.sqrt(stat("z_rot", np.median) / 0.79)),
     )
     row["ratio"] = row["position_mm"] / row["per_frame_mm"]
     return row
+
+
+def joint_sigma_report(joints: Joints, true_points: np.ndarray) -> str:
+    """Per palm joint and the position point: the lifted joints' RMS error against the truth and the
+    RMS of the sigma the lifting claims for them (per axis, mm), and the median error's share along
+    the camera ray."""
+    p = joints.points.double().numpy()
+    ok = joints.valid.numpy() & np.isfinite(p).all(-1)
+    sigma = joints.sigma.double().numpy() if joints.sigma is not None else np.full(ok.shape, np.nan)
+    parts = []
+    for j in sorted(set(PALM_KEYPOINTS) | {5}):
+        e = (p[..., j, :] - true_points[..., j, :])[ok[..., j]]
+        ray = true_points[..., j, :][ok[..., j]]
+        ray = ray / np.linalg.norm(ray, axis=-1, keepdims=True)
+        along = np.abs((e * ray).sum(-1))
+        rms = 1000 * np.sqrt(np.mean((e ** 2).sum(-1) / 3)) if e.size else np.nan
+        claimed = 1000 * np.sqrt(np.nanmean(sigma[..., j][ok[..., j]] ** 2)) if e.size else np.nan
+        parts.append(f"{j}: {rms:.1f}/{claimed:.1f} (ray {1000 * np.median(along):.0f})")
+    return "  lifted joints, error RMS per axis / claimed sigma RMS, mm (median |error along the ray| mm): " + ", ".join(parts)
 
 
 def truth_steps(truth: dict, rate_out: float = 100.0) -> float:
@@ -276,7 +331,7 @@ def main() -> None:
           f"across / {args.tof_ray_mm:g} mm along the ray); times on a shared CPU")
     head = (f"{'scene':22s} {'input':9s} {'variant':11s} {'frame':6s} {'pos mm':>6s} {'in mm':>6s} {'ratio':>5s} "
             f"{'rot med':>7s} {'p95':>5s} {'-off med':>8s} {'p95':>5s} {'sensor':>6s} {'p95':>5s} {'lag ms':>6s} "
-            f"{'step':>5s} {'s':>4s}")
+            f"{'step':>5s} {'z pos':>5s} {'z rot':>5s} {'s':>4s}")
     with tempfile.TemporaryDirectory() as work:
         for scene, session, truth_npz, is_leap in scene_sessions(args, Path(work)):
             rng = np.random.default_rng(args.seed)
@@ -287,11 +342,15 @@ def main() -> None:
                     else load_simulation_config().timing.device_rate_hz)
             print(f"\n{scene}: {len(truth_npz['timestamps'])} frames; truth's largest 100 Hz step "
                   f"{truth_steps(truth_npz):.1f} deg\n{head}")
+            if is_leap:
+                rows = truth_npz["positions"]
+                print(convention_report(truth_npz["keypoints3d"][rows], truth_npz["palm_rotation"][rows], present))
             for kind in inputs:
                 if kind == "lifted":
                     lifted = lifted_run.keypoints
                     t, rows = lifted_run.timestamps, lifted_run.positions
                     joints = Joints(lifted.points, lifted.valid, lifted.sigma_m, lifted.source)
+                    print(joint_sigma_report(joints, truth_npz["keypoints3d"][rows]))
                 else:
                     t, rows = truth_npz["timestamps"], truth_npz["positions"]
                     joints = noisy_truth(truth_npz["keypoints3d"][rows], present, kind, args, rng)
@@ -302,7 +361,7 @@ def main() -> None:
                     print(f"{scene:22s} {kind:9s} {name:11s} {r['frame']:6s} {r['position_mm']:6.1f} {r['per_frame_mm']:6.1f} "
                           f"{r['ratio']:5.2f} {r['rot_median']:7.1f} {r['rot_p95']:5.1f} {r['off_median']:8.1f} "
                           f"{r['off_p95']:5.1f} {r['sensor_median']:6.1f} {r['sensor_p95']:5.1f} {r['lag_ms']:6.0f} "
-                          f"{r['max_step_deg']:5.1f} {r['seconds']:4.1f}", flush=True)
+                          f"{r['max_step_deg']:5.1f} {r['z_pos']:5.2f} {r['z_rot']:5.2f} {r['seconds']:4.1f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -13,10 +13,12 @@ from handtraj.kernels.orientation import quaternion_multiply
 from handtraj.kernels.kalman import (
     kalman_filter,
     motion_model,
+    psd_grid,
     quaternion_exp,
     rotation_difference,
     rotation_smoother,
     rts_smoother,
+    select_psd,
     smooth_channels,
     steady_state_lag_s,
 )
@@ -192,3 +194,41 @@ def test_outlier_gate_refuses_a_wrong_point_and_takes_up_a_real_jump():
     jump[:, 60:] += 0.1
     out = rts_smoother(kalman_filter(jump, variance, t, 4.0, gate=16.3, gate_dim=0)).mean[..., 0]
     assert float((out[:, 70:] - 0.1).abs().max()) < 0.015
+
+
+def test_most_likely_psd_recovers_the_process_that_made_the_data():
+    """Channels drawn from the constant-velocity model itself with known PSDs (slow and fast) plus
+    known noise: the maximum-likelihood PSD of a 9-point grid spanning 1/30..30 x lands within a
+    factor of 3 of each true one, and the pooled (x, y, z) estimate is one value."""
+    rng = np.random.default_rng(11)
+    t = irregular_times(rng, 600)
+    sigma = 0.005
+    true_psd = np.array([0.2, 4.0, 60.0])
+    F, Q = motion_model(torch.from_numpy(np.diff(t)), 2, 1.0)
+    L = np.linalg.cholesky(Q.numpy())  # (599, 2, 2) unit-PSD process noise per step
+    z = np.zeros((3, 2, 600))
+    for c, q in enumerate(true_psd):
+        x = np.zeros((2, 2))  # (axis, state)
+        drive = np.einsum("kij,akj->aki", L, rng.standard_normal((2, 599, 2))) * math.sqrt(q)
+        for k in range(599):
+            x = x @ F[k].numpy().T + drive[:, k]
+            z[c, :, k + 1] = x[:, 0]
+    z += rng.normal(0, sigma, z.shape)
+    psd = select_psd(torch.from_numpy(z), torch.full(z.shape, sigma ** 2, dtype=torch.float64), torch.from_numpy(t),
+                     psd_grid(4.0, 30.0), pool_dims=(1,))
+    assert psd.shape == (3, 2) and bool((psd[:, 0] == psd[:, 1]).all())
+    ratio = psd[:, 0].numpy() / true_psd
+    assert np.all((ratio > 1 / 3) & (ratio < 3)), ratio
+
+
+def test_rotation_smoother_takes_a_psd_per_sequence():
+    """A PSD per batch row is the same as running each row with its own scalar PSD."""
+    rng = np.random.default_rng(12)
+    t = torch.from_numpy(irregular_times(rng, 50))
+    q = quaternion_exp(torch.from_numpy(rng.normal(0, 0.3, (2, 50, 3))))
+    var = torch.full((2, 50), 0.003, dtype=torch.float64)
+    both = rotation_smoother(q, var, t, torch.tensor([10.0, 500.0], dtype=torch.float64))
+    for row, psd in enumerate((10.0, 500.0)):
+        alone = rotation_smoother(q[row], var[row], t, psd)
+        torch.testing.assert_close(both.quaternion[row], alone.quaternion, rtol=0, atol=1e-12)
+        torch.testing.assert_close(both.log_likelihood[row], alone.log_likelihood, rtol=1e-12, atol=1e-9)

@@ -150,3 +150,22 @@ def test_palm_frame_is_the_thesis_triple_frame_for_a_flexed_middle_finger():
     _, triple_ok = frames_from_keypoints(straight, (0, 9, 12))
     _, _, _, palm_ok = fit_palm(straight[list(PALM_KEYPOINTS)], variance, template, axes)
     assert not bool(triple_ok) and bool(palm_ok)
+
+
+def test_rotation_variance_is_the_kabsch_fits_own_scatter():
+    """Monte Carlo: Kabsch fits of a flat palm under isotropic noise scatter per axis (mean over the
+    three axes) as rotation_variance says; the old 3 / trace(A) form understated the in-plane axes."""
+    from handtraj.kernels.palm import rotation_variance
+
+    rng = np.random.default_rng(3)
+    template = right_hand()[list(PALM_KEYPOINTS)]
+    template = template - template.mean(0)
+    sigma = 0.005
+    n = 4000
+    noisy = template[None] + rng.normal(0, sigma, (n, *template.shape))
+    R, _, ok = weighted_kabsch(torch.from_numpy(template), torch.from_numpy(noisy), torch.ones(n, len(template), dtype=torch.float64))
+    rotvec = Rotation.from_matrix(R.numpy()).as_rotvec()
+    empirical = float((rotvec ** 2).sum(-1).mean() / 3)
+    predicted = float(rotation_variance(torch.from_numpy(template), torch.full((len(template),), sigma ** 2, dtype=torch.float64)))
+    assert bool(ok.all())
+    assert predicted == pytest.approx(empirical, rel=0.1)
