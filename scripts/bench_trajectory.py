@@ -265,22 +265,26 @@ def evaluate(name: str, variant, joints: Joints, t: np.ndarray, truth: Truth, ra
 
 
 def joint_sigma_report(joints: Joints, true_points: np.ndarray) -> str:
-    """Per palm joint and the position point: the lifted joints' RMS error against the truth and the
-    RMS of the sigma the lifting claims for them (per axis, mm), and the median error's share along
-    the camera ray."""
+    """Per palm joint: the lifted joints' error against the truth beside the sigma the lifting
+    claims for them, robustly (the errors have heavy tails): median 3D error / (median claimed
+    sigma x 1.54, the median 3D error of an honest isotropic sigma), the p95 3D error (mm), and
+    the median error along the camera ray (mm)."""
     p = joints.points.double().numpy()
     ok = joints.valid.numpy() & np.isfinite(p).all(-1)
     sigma = joints.sigma.double().numpy() if joints.sigma is not None else np.full(ok.shape, np.nan)
     parts = []
-    for j in sorted(set(PALM_KEYPOINTS) | {5}):
+    for j in PALM_KEYPOINTS:
         e = (p[..., j, :] - true_points[..., j, :])[ok[..., j]]
+        if not e.size:
+            continue
         ray = true_points[..., j, :][ok[..., j]]
         ray = ray / np.linalg.norm(ray, axis=-1, keepdims=True)
-        along = np.abs((e * ray).sum(-1))
-        rms = 1000 * np.sqrt(np.mean((e ** 2).sum(-1) / 3)) if e.size else np.nan
-        claimed = 1000 * np.sqrt(np.nanmean(sigma[..., j][ok[..., j]] ** 2)) if e.size else np.nan
-        parts.append(f"{j}: {rms:.1f}/{claimed:.1f} (ray {1000 * np.median(along):.0f})")
-    return "  lifted joints, error RMS per axis / claimed sigma RMS, mm (median |error along the ray| mm): " + ", ".join(parts)
+        norm = np.linalg.norm(e, axis=-1)
+        honest = 1.538 * np.nanmedian(sigma[..., j][ok[..., j]])
+        parts.append(f"{j}: {np.median(norm) / honest:.1f}x, p95 {1000 * np.percentile(norm, 95):.0f}, "
+                     f"ray {1000 * np.median(np.abs((e * ray).sum(-1))):.0f}")
+    return ("  lifted palm joints: median error / claimed sigma's, p95 error mm, median |error along the ray| mm: "
+            + "; ".join(parts))
 
 
 def truth_steps(truth: dict, rate_out: float = 100.0) -> float:

@@ -88,3 +88,38 @@ def test_thesis_preset_is_the_thesis_stage(scene):
         out = output_at_frames(stages.output, scene.t, 1)[inner]
         error[name] = np.linalg.norm(out - scene.points[inner, 1, 5], axis=-1).mean()
     assert error["ours"] < 0.001 < error["thesis"]
+
+
+def test_one_euro_is_the_kernel_on_the_raw_frames(scene):
+    """filter.method one-euro: each hand's raw positions filtered by the One Euro kernel at the
+    real frame times, then resampled like the RTS output; no process-noise search."""
+    from handtraj.kernels.one_euro import one_euro
+
+    rng = np.random.default_rng(1)
+    noisy = torch.from_numpy(scene.points) + torch.from_numpy(rng.normal(0, 0.004, scene.points.shape))
+    valid = torch.ones(noisy.shape[:-1], dtype=torch.bool)
+    cfg = load_processing_config(overrides={"filter": {"method": "one-euro"}})
+    stages = trajectories_from_keypoints(noisy, valid, scene.t, cfg)
+    f = cfg.filter
+    expected = one_euro(noisy[:, 1, 5].T, torch.from_numpy(scene.t), f.one_euro_min_cutoff_hz, f.one_euro_beta,
+                        f.one_euro_derivative_cutoff_hz).T.numpy()
+    clock = stages.filtered.t.numpy()  # the uniform clock: linear between the filtered frames
+    ok = stages.filtered.valid[:, 1].numpy()
+    resampled = np.stack([np.interp(clock, scene.t, expected[:, k]) for k in range(3)], -1)
+    np.testing.assert_allclose(stages.filtered.position[ok, 1].numpy(), resampled[ok], atol=1e-9)
+    assert stages.filter_psd is None and bool(stages.output.valid.any())
+
+
+def test_rts_reports_the_process_noise_it_chose(scene):
+    """Offline RTS picks a PSD per hand from the grid around the configured one; causal keeps it."""
+    rng = np.random.default_rng(2)
+    noisy = torch.from_numpy(scene.points) + torch.from_numpy(rng.normal(0, 0.006, scene.points.shape))
+    valid = torch.ones(noisy.shape[:-1], dtype=torch.bool)
+    cfg = load_processing_config()
+    chosen = trajectories_from_keypoints(noisy, valid, scene.t, cfg).filter_psd
+    f = cfg.filter
+    for key, configured in (("position", f.acceleration_psd), ("orientation", f.angular_acceleration_psd)):
+        assert len(chosen[key]) == 2
+        assert all(configured / f.psd_search * 0.999 <= p <= configured * f.psd_search * 1.001 for p in chosen[key])
+    causal = trajectories_from_keypoints(noisy, valid, scene.t, load_processing_config(overrides={"filter": {"zero_phase": False}}))
+    assert causal.filter_psd["position"] == [f.acceleration_psd] * 2
