@@ -203,7 +203,7 @@ def fit_palm(points: Tensor, variance: Tensor, template: Tensor, axes: Tensor):
 
     Returns:
         ``rotation (*, 3, 3)`` palm frame in the points' frame, ``centre (*, 3)`` the palm centre
-        (:data:`PALM_CENTRE_ROWS`), ``rotation_variance (*,)`` rad^2 (fit residual included),
+        (:data:`PALM_CENTRE_ROWS`), ``rotation_variance (*,)`` rad^2 (scaled up where the fit residual exceeds the noise),
         ``valid (*,)`` bool.
     """
     ok = torch.isfinite(points).all(-1) & torch.isfinite(variance) & (variance > 0)
@@ -211,13 +211,15 @@ def fit_palm(points: Tensor, variance: Tensor, template: Tensor, axes: Tensor):
     R, t, valid = weighted_kabsch(template, points, weights)
     fitted = (template @ R.transpose(-1, -2)) + t.unsqueeze(-2)  # (*, 6, 3)
     centre = fitted[..., list(PALM_CENTRE_ROWS), :].mean(-2)
-    # the palm is not perfectly rigid and the template not perfect: the fit's own residual is
-    # added to every point's variance (3K - 6 degrees of freedom of K points)
-    residual = torch.where(ok, ((fitted - torch.nan_to_num(points)) ** 2).sum(-1), 0.0).sum(-1)
+    # the palm is not perfectly rigid and the template not perfect: where the fit's residual is
+    # larger than the points' own variances explain (chi-square over 3K - 6 degrees of freedom of
+    # K points above 1), every variance is scaled by that ratio (Birge ratio); a residual the
+    # noise explains adds nothing (adding it on top would count the same noise twice)
+    chi2 = torch.where(ok, ((fitted - torch.nan_to_num(points)) ** 2).sum(-1) * weights, 0.0).sum(-1)
     dof = (3 * ok.sum(-1) - 6).clamp_min(1)
-    misfit = residual / dof  # per coordinate (m^2)
+    scale = (chi2 / dof).clamp_min(1.0)
     offsets = fitted - (weights.unsqueeze(-1) * fitted).sum(-2, keepdim=True) / weights.sum(-1, keepdim=True)[..., None]
-    var_rot = rotation_variance(offsets, torch.where(ok, variance + misfit.unsqueeze(-1), float("inf")))
+    var_rot = rotation_variance(offsets, torch.where(ok, variance, float("inf"))) * scale
     rotation = R @ axes
     nan = float("nan")
     return (rotation, torch.where(valid[..., None], centre, nan), torch.where(valid, var_rot, nan), valid)
