@@ -40,6 +40,7 @@ Nothing here was tuned to these scenes; the noise of the truth inputs is the rea
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from dataclasses import dataclass
@@ -56,7 +57,8 @@ from handtraj.tensorpipe.machine import describe_machine
 from handtraj.tensorpipe.process import run_process, trajectories_from_keypoints
 from handtraj.tensorpipe.simulate import load_simulation_config, simulate_session
 
-LEAP_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "leap-recordings"
+#: ../shared/data beside the checkout, as the tests find it; HANDTRAJ_SHARED_DATA overrides
+LEAP_DIR = Path(os.environ.get("HANDTRAJ_SHARED_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data")) / "leap-recordings"
 
 #: name -> configs/simulate.yaml overrides (nominal noise)
 SCENES = {
@@ -308,7 +310,10 @@ def scene_sessions(args, work: Path):
         sim = simulate_session(session, load_simulation_config(overrides=deep_merge(base, SCENES[scene])))
         yield scene, session, dict(np.load(sim.truth)), False
     if args.leap:
-        for path in sorted(Path(args.leap_dir).glob("*.json*")):
+        recordings = sorted(Path(args.leap_dir).glob("*.json*"))
+        if not recordings:
+            raise SystemExit(f"--leap: no recordings (*.json, *.json.lz) in {args.leap_dir}; set --leap-dir or HANDTRAJ_SHARED_DATA")
+        for path in recordings:
             session = work / path.name.split(".")[0]
             sim = simulate_session(session, load_simulation_config(overrides={"seed": args.seed}), leap=path)
             yield "leap:" + path.name.split(".")[0], session, dict(np.load(sim.truth)), True
