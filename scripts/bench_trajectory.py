@@ -272,7 +272,7 @@ def joint_sigma_report(joints: Joints, true_points: np.ndarray) -> str:
     sigma x 1.54, the median 3D error of an honest isotropic sigma), the p95 3D error (mm), and
     the median error along the camera ray (mm)."""
     p = joints.points.double().numpy()
-    ok = joints.valid.numpy() & np.isfinite(p).all(-1)
+    ok = joints.valid.numpy() & np.isfinite(p).all(-1) & np.isfinite(true_points).all(-1)  # a hand the scene lacks: none
     sigma = joints.sigma.double().numpy() if joints.sigma is not None else np.full(ok.shape, np.nan)
     parts = []
     for j in PALM_KEYPOINTS:
