@@ -54,7 +54,10 @@ fit:                        # hand-model fit (lifting.method: fit); noise scales
   depth_sigma_m: 0.01       # a surface that is the joint's own: ToF noise + skin-to-centre spread
   offset_sigma_m: 0.01      # a joint centre's systematic depth error for one person (skin-offset model,
                             # the detector's joint placement): limits how far bone lengths follow the data
-  occluder_sigmas: 3.0      # a surface this many sigmas in front of the joint is an occluder
+  occluder_sigmas: 2.0      # a surface this many sigmas in front of the joint is an occluder: where the
+                            # mixture's two densities meet, exp(-k^2/2) = p/(1-p) x sigma sqrt(2 pi) / range
+                            # for a joint hidden with p ~ 0.3 (fingers over the palm) by a surface anywhere
+                            # in a ~10 cm range in front: k ~ 2
   background_sigmas: 5.0    # ... this many behind it is the background past a thin finger
   bone_sigma_m: 0.004       # slack of a bone's length (detectors do not hit joint centres exactly)
   length_log_sigma: 0.15    # per-bone freedom around table x scale (real hands: 0.69-1.38 x table)

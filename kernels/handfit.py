@@ -90,7 +90,7 @@ class FitWeights:
     pixel_sigma_px: float = 2.0
     depth_sigma_m: float = 0.01
     offset_sigma_m: float = 0.01
-    occluder_sigmas: float = 3.0
+    occluder_sigmas: float = 2.0
     background_sigmas: float = 5.0
     bone_sigma_m: float = 0.004
     length_log_sigma: float = 0.15
@@ -401,22 +401,36 @@ def _minimise(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengt
     work = problem.observed_px.dtype
     rays_px = rays_px.detach().double().clone().requires_grad_(True)
     depth_units = depth_units.detach().double().clone().requires_grad_(True)
-    log_lengths = log_lengths.detach().double().clone().requires_grad_(free_lengths)
-    log_scale = (log_lengths.detach() - problem.log_prior.double()).mean(-1).clone().requires_grad_(free_lengths)
-    variables = [rays_px, depth_units] + ([log_lengths, log_scale] if free_lengths else [])
+    # The lengths are shared by every frame, so the energy is far stiffer in them than in one
+    # joint's position (a bone's curvature is frames x (length / bone_sigma)^2 in log units against
+    # about 1 per pixel for a joint): L-BFGS on unscaled variables crawls along the lengths. They
+    # are optimised in units of their expected stiffness, which makes the problem round.
+    count = problem.active.sum(0).clamp(min=1).double().unsqueeze(-1)  # (H, 1) frames per hand
+    length_unit = 1.0 / (count.sqrt() * torch.exp(problem.log_prior.double()) / w.bone_sigma_m).clamp(min=1.0)
+    scale_unit = 1.0 / math.sqrt(NUM_EDGES / w.length_log_sigma ** 2 + 1 / w.scale_log_sigma ** 2)
+    start_log = log_lengths.detach().double()
+    start_scale = (start_log - problem.log_prior.double()).mean(-1)
+    length_step = torch.zeros_like(start_log, requires_grad=free_lengths)
+    scale_step = torch.zeros_like(start_scale, requires_grad=free_lengths)
+
+    def lengths_now() -> tuple[Tensor, Tensor]:
+        return start_log + length_step * length_unit, start_scale + scale_step * scale_unit
+
+    variables = [rays_px, depth_units] + ([length_step, scale_step] if free_lengths else [])
     if w.iterations > 0:
         optimiser = torch.optim.LBFGS(variables, lr=1.0, max_iter=w.iterations, history_size=20,
                                       line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
 
         def closure() -> Tensor:
             optimiser.zero_grad()
+            log_lengths, log_scale = lengths_now()
             energy = _energy(rays_px.to(work), depth_units.to(work), log_lengths.to(work), log_scale.to(work),
                              problem, w, w.depth_sigma_m, free_lengths)
             energy.backward()
             return energy
 
         optimiser.step(closure)
-    return rays_px.detach().to(work), depth_units.detach().to(work), log_lengths.detach().to(work)
+    return rays_px.detach().to(work), depth_units.detach().to(work), lengths_now()[0].detach().to(work)
 
 
 # ---------------------------------------------------------------------------- entry point

@@ -310,7 +310,7 @@ class FitConfig:
     offset_sigma_m: float = 0.01
     #: a measured surface this many depth sigmas in front of the joint is an occluder (it only says
     #: the joint lies behind it)
-    occluder_sigmas: float = 3.0
+    occluder_sigmas: float = 2.0
     #: ... this many behind the joint is the background past a thin finger (a missed pixel)
     background_sigmas: float = 5.0
     #: joint centres are not exactly where detectors put them: slack of a bone's length, metres
