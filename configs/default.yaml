@@ -64,11 +64,13 @@ fit:                        # hand-model fit (lifting.method: fit); noise scales
   scale_log_sigma: 0.15     # person's overall hand size (adult hand length 0.16-0.22 m)
   angle_sigma_deg: 5.0      # softness of hand.joint_limits_deg
   hyperextension_deg: 20.0  # fingers flex towards the palm; bends backwards beyond this are penalised
-  acceleration_sigma_m_s2: 5.0   # scale of a Cauchy prior: inspection moves reach 1-5 m/s^2, its tail
-                            # lets bursts through (a 5 Hz clap of 3 cm: 30 m/s^2)
+  acceleration_sigma_m_s2: 5.0   # floor of the Cauchy motion prior's scale; per hand the scale is the
+                            # motion's RMS acceleration read off the detections (real Leap recordings
+                            # at 15 Hz: median 1.3, p90 6 m/s^2; a 5 Hz flap of 3 cm: 30 m/s^2)
   min_keypoints: 5          # a hand is fitted in a frame with this many 2D keypoints
   min_depths: 2             # ... and this many measured depths among them
-  iterations: 40            # L-BFGS iterations per solve
+  iterations: 80            # L-BFGS iterations of the final solve (the calibration solve: half); the
+                            # motion prior couples frames, its slow temporal modes need them
   chunk_frames: 1024        # frames solved at once; longer sessions in overlapping chunks
   chunk_overlap: 16
 

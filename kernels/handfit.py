@@ -25,7 +25,9 @@ priors
     * joint angles: the eq. 4.7 angle between consecutive bones inside its range, a squared hinge
       with ``angle_sigma_rad``; fingers flex towards the palm, not backwards beyond
       ``hyperextension_rad`` (needs the hands' handedness);
-    * time: the joints' acceleration on the real timestamps, ``acceleration_sigma_m_s2``.
+    * time: the joints' acceleration on the real timestamps, Cauchy with a scale per hand: the
+      motion's RMS acceleration read off the detections (:func:`_motion_acceleration`), at least
+      ``acceleration_sigma_m_s2``.
 
 Solved by L-BFGS with a strong-Wolfe line search over all unknowns at once (autograd gives the
 gradient; every term is a batched tensor expression, no loop over frames), starting from each
@@ -101,7 +103,7 @@ class FitWeights:
     min_confidence: float = 0.1
     min_keypoints: int = 5
     min_depths: int = 2
-    iterations: int = 40
+    iterations: int = 80
     chunk_frames: int = 1024
     chunk_overlap: int = 16
 
@@ -322,13 +324,13 @@ def flexion_energy(points: Tensor, handedness: Tensor, hyperextension_rad: float
     return 0.5 * (excess / math.sin(sigma_rad)) ** 2 + 0.5 * rest ** 2
 
 
-def acceleration_energy(points: Tensor, timestamps: Tensor, active: Tensor, sigma_m_s2: float) -> Tensor:
+def acceleration_energy(points: Tensor, timestamps: Tensor, active: Tensor, sigma_m_s2: float | Tensor) -> Tensor:
     """Smooth motion on the real clock: Cauchy loss on the joints' second differences over time.
 
     Args:
         points: ``(F, H, 21, 3)`` frames first, time order. timestamps: ``(F,)`` seconds, increasing.
         active: ``(F, H)`` bool, frames where the hand is fitted (a term needs three active frames).
-        sigma_m_s2: acceleration scale.
+        sigma_m_s2: acceleration scale, or a tensor broadcasting against ``(H, 21)`` (per hand: ``(H, 1)``).
 
     Returns:
         ``(F - 2, H, 21)`` energies (frame ``i`` of the result is centred on frame ``i + 1``).
@@ -363,6 +365,7 @@ class _Problem:
     limits: Tensor  # (21, 2)
     log_prior: Tensor  # (E,)
     handedness: Tensor | None  # (H,) +1 right, -1 left; None: no flexion-side prior
+    acceleration_sigma: Tensor | None = None  # (H,) m/s^2 per hand; None: the weights' own
 
 
 def _points(rays_px: Tensor, depth_units: Tensor, problem: _Problem) -> Tensor:
@@ -384,7 +387,8 @@ def _energy(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, log_scale
     if problem.handedness is not None:
         flexion = flexion_energy(points, problem.handedness, w.hyperextension_rad, w.angle_sigma_rad)
         total = total + torch.where(active, flexion, 0.0).sum()
-    total = total + acceleration_energy(points, problem.timestamps, problem.active, w.acceleration_sigma_m_s2).sum()
+    sigma_a = w.acceleration_sigma_m_s2 if problem.acceleration_sigma is None else problem.acceleration_sigma.view(-1, 1)
+    total = total + acceleration_energy(points, problem.timestamps, problem.active, sigma_a).sum()
     if free_lengths:
         total = total + length_prior_energy(log_lengths, problem.log_prior, log_scale, w.length_log_sigma,
                                             w.scale_log_sigma).sum()
@@ -566,6 +570,51 @@ def _residual_depth_noise(points: Tensor, problem: _Problem, w: FitWeights) -> f
         return w.depth_sigma_m
     return 1.4826 * float((values - values.median()).abs().median())
 
+def _motion_acceleration(problem: _Problem, points: Tensor, sigma_px: Tensor, floor_m_s2: float) -> Tensor:
+    """Per-hand scale of the motion prior from the detections themselves, ``(H,)`` m/s^2.
+
+    A hand that flaps at 5 Hz accelerates at tens of m/s^2 and a slow inspection at a few: one
+    fixed scale either smooths the first away or lets the second's noise through. The 2D tracks
+    say which: the second differences of a joint's detections over three frames hold the motion
+    plus the detector's noise, whose part is known from its 2D noise ``sigma_px`` (per hand, from
+    :func:`_moment_lengths`; white noise, an upper bound for a detector's correlated errors).
+    Taken to metres at the joint's depth and to 3D (the depth axis moving like one image axis),
+    their mean square (the largest 10 % left out: detector outliers) less the noise's is the
+    motion's; the configured scale is the floor.
+
+    Args:
+        problem: the solve's data. points: ``(F, H, 21, 3)`` a fit's joints (their depths scale
+            pixels to metres). sigma_px: ``(H,)`` 2D noise. floor_m_s2: the configured scale.
+    """
+    t = problem.timestamps.to(points.dtype)
+    F = points.shape[0]
+    floor = torch.full((points.shape[1],), floor_m_s2, dtype=points.dtype, device=points.device)
+    if F < 3:
+        return floor
+    dt0 = (t[1:-1] - t[:-2]).view(-1, 1, 1)
+    dt1 = (t[2:] - t[1:-1]).view(-1, 1, 1)
+    u = problem.observed_px
+    seen = (problem.weight > 0) & problem.active.unsqueeze(-1)
+    ok = seen[:-2] & seen[1:-1] & seen[2:]
+    a = 2 * ((u[2:] - u[1:-1]) / dt1.unsqueeze(-1) - (u[1:-1] - u[:-2]) / dt0.unsqueeze(-1)) / (dt0 + dt1).unsqueeze(-1)
+    # white 2D noise of sigma per axis: var(a) per axis = sigma^2 (2 / (dt0 + dt1))^2 (1/dt0^2 + (1/dt0 + 1/dt1)^2 + 1/dt1^2)
+    gain = (2 / (dt0 + dt1)) ** 2 * (1 / dt0 ** 2 + (1 / dt0 + 1 / dt1) ** 2 + 1 / dt1 ** 2)
+    noise = 2 * gain * sigma_px.to(points.dtype).view(1, -1, 1) ** 2
+    to_metres = (points[1:-1, ..., 2] / problem.focal.mean()).clamp(min=0) ** 2 * 1.5  # px^2 -> m^2, 2D -> 3D
+    H = points.shape[1]
+    observed = torch.where(ok, (a ** 2).sum(-1) * to_metres, float("inf")).transpose(0, 1).reshape(H, -1)
+    count = ok.sum(dim=(0, 2))  # (H,)
+    # trimmed (detector outliers); the noise is subtracted from the trimmed mean, so the motion
+    # comes out, if anything, low (a smoother hand)
+    keep = (0.9 * count.to(points.dtype)).floor().long().clamp(min=1)
+    rank = torch.arange(observed.shape[-1], device=points.device).unsqueeze(0)
+    trimmed = torch.where(rank < keep.unsqueeze(-1), torch.sort(observed, dim=-1).values, 0.0).sum(-1) / keep
+    noise_sq = torch.where(ok, noise * to_metres, 0.0).sum(dim=(0, 2)) / count.clamp(min=1)
+    mean_sq = (trimmed - noise_sq).clamp(min=0)
+    scale = torch.where(count >= 30, mean_sq.sqrt(), floor)
+    return torch.maximum(scale, floor)
+
+
 #: how well the grid search of :func:`_moment_lengths` knows the detector's 2D noise, pixels
 NOISE_LEVEL_UNCERTAINTY_PX = 1.0
 
@@ -723,9 +772,11 @@ def fit_hands(
         if hands.shape != (H,):
             raise ValueError(f"handedness must have shape ({H},) (+1 right, -1 left), got {tuple(hands.shape)}")
 
+    motion_sigma = None  # (H,) the motion prior's scale per hand, once the calibration gave the 2D noise
+
     def problem(rows: Tensor, with_hands: bool = True) -> _Problem:
         return _Problem(observed_px[rows], weight[rows], measured[rows], has_depth[rows], timestamps[rows],
-                        active[rows], focal, z_unit, limits, log_prior, hands if with_hands else None)
+                        active[rows], focal, z_unit, limits, log_prior, hands if with_hands else None, motion_sigma)
 
     rays_out = start_rays.clone()
     depth_out = start_z / z_unit
@@ -741,8 +792,10 @@ def fit_hands(
         rows = _calibration_frames(active, weights.chunk_frames) if len(chunks) > 1 else torch.arange(F, device=device)
         if rows.numel() > 0:
             # (without the flexion prior: which side is the palm is read off these frames below)
+            # (half the iterations: what this solve gives, the evidence classes and the residuals,
+            # settles before the slow temporal modes that the final solve must converge)
             r, d, fitted_log = _minimise(problem(rows, False), start_rays[rows], depth_out[rows], log_lengths,
-                                         weights, True)
+                                         replace(weights, iterations=weights.iterations // 2), True)
             if len(chunks) == 1:
                 rays_out, depth_out, first_pass_done = r, d, True
             if hands is not None:
@@ -753,7 +806,8 @@ def fit_hands(
             calibration = problem(rows)
             points = _points(r, d, calibration)
             sigma_m = _residual_depth_noise(points, calibration, weights)
-            log_lengths, _ = _moment_lengths(calibration, sigma_m, points, fitted_log, weights)
+            log_lengths, sigma_px = _moment_lengths(calibration, sigma_m, points, fitted_log, weights)
+            motion_sigma = _motion_acceleration(calibration, points, sigma_px, weights.acceleration_sigma_m_s2)
     lengths_m = torch.exp(log_lengths)
 
     previous_stop = 0
@@ -779,7 +833,8 @@ def fit_hands(
         rays_out[rows], depth_out[rows] = r, d
         previous_stop = stop
 
-    base = _Problem(observed_px, weight, measured, has_depth, timestamps, active, focal, z_unit, limits, log_prior, hands)
+    base = _Problem(observed_px, weight, measured, has_depth, timestamps, active, focal, z_unit, limits, log_prior, hands,
+                    motion_sigma)
     points = _points(rays_out, depth_out, base)
     result = _summarise(points, rays_out, base, observed, torch.exp(log_lengths), weights)
     return result._replace(**{name: getattr(result, name).to(out_dtype) for name in

@@ -324,15 +324,16 @@ class FitConfig:
     #: fingers flex towards the palm; bends the other way beyond this are penalised (MCP joints
     #: hyperextend 20-30 deg passively, PIP a few, DIP 10-20 when pressing)
     hyperextension_deg: float = 20.0
-    #: scale of the joints' Cauchy acceleration prior: inspection moves reach 1-5 m/s^2, the heavy
-    #: tail lets bursts through (a 5 Hz clap of 3 cm reaches (2 pi 5)^2 0.03 = 30 m/s^2)
+    #: floor of the joints' Cauchy acceleration prior's scale; per hand the scale is the motion's
+    #: RMS acceleration read off the detections (a 5 Hz flap of 3 cm reaches (2 pi 5)^2 0.03 = 30 m/s^2)
     acceleration_sigma_m_s2: float = 5.0
     #: a hand is fitted in a frame with at least this many 2D keypoints ...
     min_keypoints: int = 5
     #: ... and this many measured depths among them (the hand's distance)
     min_depths: int = 2
-    #: L-BFGS iterations per solve (three solves: lengths, then the fit, then after the restart)
-    iterations: int = 40
+    #: L-BFGS iterations of the final solve; the calibration solve (lengths free) runs half as many.
+    #: The motion prior couples the frames, and those slow temporal modes need about this many
+    iterations: int = 80
     #: frames solved at once (memory); longer sessions in chunks overlapping by chunk_overlap
     chunk_frames: int = 1024
     chunk_overlap: int = 16

@@ -28,6 +28,7 @@ from handtraj.kernels.handfit import (
     reprojection_energy,
     table_palm_spans,
 )
+from handtraj.kernels.handfit import _motion_acceleration, _Problem
 from handtraj.kernels.hand_model import NUM_KEYPOINTS, PARENT
 from handtraj.tensorpipe.config import load_processing_config
 from handtraj.tensorpipe.hand import angle_limits_tensor, bone_lengths_tensor
@@ -115,6 +116,34 @@ def test_gradients_of_every_energy_term():
     ]
     for function, inputs in checks:
         assert torch.autograd.gradcheck(function, inputs, eps=1e-7, atol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_motion_prior_scale_is_the_detections_acceleration_less_their_noise(dtype):
+    """A hand oscillating at 4 Hz (RMS acceleration known) seen with white 2D noise of known sigma:
+    the scale comes out at the motion's RMS acceleration, and a still hand keeps the configured floor."""
+    rng = np.random.default_rng(3)
+    frames, rate, depth, focal = 150, 15.0, 1.2, float(CAMERA.fx)
+    t = np.arange(frames) / rate
+    amplitude_m = np.array([0.04, 0.0])  # hand 0 oscillates, hand 1 holds still
+    x_m = amplitude_m[None, :, None] * np.sin(2 * np.pi * 4.0 * t)[:, None, None] + 0.01 * rng.random((1, 2, 21))
+    sigma_px = 4.0  # the noise's share is then large: left in, the still hand would read ~12 m/s^2
+    u = np.stack([x_m / depth * focal, np.zeros_like(x_m)], -1) + rng.normal(0, sigma_px, (frames, 2, 21, 2))
+    points = np.concatenate([np.zeros((frames, 2, 21, 2)), np.full((frames, 2, 21, 1), depth)], -1)
+    d = dict(dtype=dtype)
+    problem = _Problem(torch.tensor(u, **d), torch.ones(frames, 2, 21, **d), torch.zeros(frames, 2, 21, **d),
+                       torch.zeros(frames, 2, 21, dtype=torch.bool), torch.tensor(t, dtype=torch.float64),
+                       torch.ones(frames, 2, dtype=torch.bool), torch.tensor([focal, focal], **d), depth / focal,
+                       torch.zeros(21, 2, **d), torch.zeros(NUM_EDGES, **d), None)
+    scale = _motion_acceleration(problem, torch.tensor(points, **d), torch.tensor([sigma_px, sigma_px]), 5.0)
+    # the sampled motion's own second differences (15 Hz samples of a 4 Hz sine), in 3D as the
+    # estimator takes it (the depth axis moving like one image axis)
+    sampled = (x_m[2:, 0] - 2 * x_m[1:-1, 0] + x_m[:-2, 0]) * rate ** 2
+    expected = math.sqrt(1.5 * np.mean(np.sort(sampled.ravel() ** 2)[: int(0.9 * sampled.size)]))
+    assert expected > 10.0  # well above the floor
+    assert scale.dtype == dtype
+    assert abs(float(scale[0]) - expected) < 0.15 * expected
+    assert float(scale[1]) == pytest.approx(5.0)
 
 
 def test_depth_energy_is_one_sided_for_occluders():
