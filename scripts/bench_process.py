@@ -39,7 +39,7 @@ sys.path.insert(0, str(REPO / "tests" / "process"))  # the exact synthetic scene
 from synthetic import make_scene, write_scene_session  # noqa: E402
 
 from handtraj.tensorpipe.machine import describe_machine
-from handtraj.kernels.filters import lowpass, lowpass_masked, smooth_quaternions  # noqa: E402
+from handtraj.tensorpipe.process.filters import lowpass, lowpass_masked, smooth_quaternions  # noqa: E402
 from handtraj.kernels.hand_model import KEYPOINT_NAMES  # noqa: E402
 from handtraj.kernels.orientation import (  # noqa: E402
     frames_from_keypoints,

@@ -66,7 +66,7 @@ def _print_report(label: str, report) -> None:
 def simulated(config, seconds: float = 10.0, rate_hz: float = 30.0) -> None:
     import torch
 
-    from handtraj.kernels.filters import lowpass, smooth_quaternions
+    from handtraj.tensorpipe.process.filters import lowpass, smooth_quaternions
     from handtraj.tensorpipe.config import load_processing_config
     from handtraj.tensorpipe.simulate.config import load_simulation_config
     from handtraj.tensorpipe.simulate.motions import Performance

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from handtraj.kernels.filters import lowpass_masked, smooth_quaternions
+from handtraj.tensorpipe.process.filters import lowpass_masked, smooth_quaternions
 from handtraj.kernels.gripper import aperture as hand_aperture
 from handtraj.kernels.gripper import grasp_state
 from handtraj.kernels.hand_model import NUM_KEYPOINTS

@@ -1,5 +1,9 @@
 """Butterworth low-pass filtering of trajectories (thesis 3.1.4 and 4.3), positions and rotations.
 
+Part of the trajectory stage (``filter.method: butterworth``, ``--preset thesis``), not of
+``kernels/``: the filtering itself is scipy's on CPU float64 arrays, which is what the thesis ran
+and what stays exact at order 6 and a low cut-off; only the masking around it is tensor code.
+
 The filter is designed by ``scipy.signal.butter`` in second-order sections (numerically sound at
 order 6 and low cut-off, where the thesis' ``(b, a)`` polynomial form loses digits) and applied
 by scipy on CPU float64 arrays; tensors are converted at the boundary and come back with their
@@ -8,7 +12,7 @@ own dtype and device.
 - Zero-phase (``sosfiltfilt``, forward then backward) is the default for offline data: no delay,
   squared magnitude response.
 - Causal (``sosfilt``, the thesis' ``lfilter``) is kept for live use; it delays the signal by the
-  filter's group delay (about 0.6 s for order 6 at 1 Hz, see ``tests/test_filters.py``).
+  filter's group delay (about 0.6 s for order 6 at 1 Hz, see ``tests/process/test_filters.py``).
 
 Rotations are never filtered angle by angle (angles wrap and couple): unit quaternions are made
 sign-continuous, filtered component-wise like any 4-channel signal and projected back onto the
@@ -23,7 +27,7 @@ import torch
 from scipy import signal
 from torch import Tensor
 
-from .orientation import quaternion_sign_continuity
+from handtraj.kernels.orientation import quaternion_sign_continuity
 
 #: How a causal filter starts: "steady" = as if the first sample had always been there (no
 #: start-up transient); "zero" = from rest, exactly ``scipy.signal.lfilter``'s default (thesis).

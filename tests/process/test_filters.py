@@ -10,7 +10,7 @@ import torch
 from scipy import signal
 from scipy.spatial.transform import Rotation
 
-from handtraj.kernels.filters import butterworth_sos, lowpass, lowpass_masked, smooth_quaternions, valid_runs
+from handtraj.tensorpipe.process.filters import butterworth_sos, lowpass, lowpass_masked, smooth_quaternions, valid_runs
 from handtraj.kernels.orientation import quaternion_to_rotation, rotation_angle_between, rotation_to_quaternion
 
 
