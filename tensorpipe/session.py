@@ -69,6 +69,8 @@ MANIFEST_KEYS = (
     "start_time", "software_version", "ended_cleanly", "counters", "extra",
 )
 #: extra per-frame streams a writer may add: name -> file suffix
+#: bytes read to find a ``.npy`` header (numpy pads headers to 64-byte multiples; depth headers are 128)
+_NPY_PREFIX = 512
 STREAM_SUFFIXES = {"color": ".color.jpg", "bigdepth": ".bigdepth.npy"}
 JPEG_QUALITY = 95
 #: the highest nominal rate a manifest may state (a Kinect v2 runs at 30 Hz)
@@ -121,10 +123,15 @@ def read_regular_file(path: str | Path) -> bytes:
     """
     fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
             raise OSError(22, "not a regular file (a named pipe, device or folder)", str(path))
-        with os.fdopen(fd, "rb", closefd=False) as fh:
-            return fh.read()
+        # os.read straight into bytes: no buffered file object per call (OpenPose folders are
+        # thousands of small files); read on until EOF in case the file grew since fstat
+        chunks = [os.read(fd, info.st_size + 1)]
+        while chunks[-1]:
+            chunks.append(os.read(fd, 1 << 20))
+        return b"".join(chunks)
     finally:
         os.close(fd)
 
@@ -696,6 +703,7 @@ class Session:
         self.frame_indices = np.concatenate(indices) if indices else np.zeros(0, np.int64)
         self.timestamps = np.concatenate(stamps) if stamps else np.zeros(0, np.float64)
         self._shape = (self.camera.height, self.camera.width)
+        self._npy_headers: dict[tuple[bytes, str], tuple[int, np.dtype] | bool] = {}  # see _npy_layout
 
     @classmethod
     def open(cls, path: str | Path) -> "Session":
@@ -841,6 +849,74 @@ class Session:
         except OSError as exc:
             raise FrameError(index, path, f"unreadable: {exc.strerror or exc}") from None
 
+    def _depth_rows(self, position: int, lo: int, hi: int) -> np.ndarray:
+        """Rows ``lo:hi`` of a frame's depth array as stored (uint16 mm / float32 m), ``(hi - lo, W)``.
+
+        One ``pread`` of just those rows (a hand covers a band of the image): cheaper than a memory
+        map or a whole-file ``np.load`` per frame. The ``.npy`` header is parsed once per distinct
+        header text (a session's frames share one) and checked against the camera's shape and the
+        manifest's unit; a file too short for its header (truncated) is refused. Headers this fast
+        path does not take (Fortran order, other versions, damaged ones) go through
+        :meth:`_depth_array`, which gives the same errors as :meth:`depth`.
+        """
+        path = self.file(position, "depth")
+        index = int(self.frame_indices[position])
+        try:
+            fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+        except FileNotFoundError:
+            raise FrameError(index, path, "file missing") from None
+        except OSError as exc:
+            raise FrameError(index, path, f"unreadable: {exc.strerror or exc}") from None
+        try:
+            info = os.fstat(fd)
+            if not stat.S_ISREG(info.st_mode):
+                raise FrameError(index, path, "not a regular file (a named pipe, device or folder); refused")
+            layout = self._npy_layout(os.pread(fd, _NPY_PREFIX, 0), position)
+            if layout is None:
+                return self._depth_array(position, mmap=True)[lo:hi]
+            offset, dtype = layout
+            width = self._shape[1]
+            if info.st_size < offset + self._shape[0] * width * dtype.itemsize:
+                raise FrameError(index, path, "not a readable .npy file (truncated or corrupt): "
+                                 f"{info.st_size} bytes, the header needs {offset + self._shape[0] * width * dtype.itemsize}")
+            start = offset + lo * width * dtype.itemsize
+            count = (hi - lo) * width * dtype.itemsize
+            data = os.pread(fd, count, start)
+            if len(data) != count:  # shrunk since fstat
+                raise FrameError(index, path, "not a readable .npy file (truncated or corrupt): short read")
+            return np.frombuffer(data, dtype=dtype).reshape(hi - lo, width)
+        except OSError as exc:
+            raise FrameError(index, path, f"unreadable: {exc.strerror or exc}") from None
+        finally:
+            os.close(fd)
+
+    def _npy_layout(self, prefix: bytes, position: int) -> tuple[int, np.dtype] | None:
+        """(data offset, dtype) of a C-order ``.npy`` v1/v2 header that matches this session's depth,
+        or None where the header is not one the fast path takes (:meth:`_depth_array` decides)."""
+        if prefix[:6] != b"\x93NUMPY" or len(prefix) < 12 or prefix[6] not in (1, 2):
+            return None
+        size_bytes = 2 if prefix[6] == 1 else 4
+        length = int.from_bytes(prefix[8:8 + size_bytes], "little")
+        offset = 8 + size_bytes + length
+        if offset > len(prefix):
+            return None
+        header = prefix[8 + size_bytes:offset]
+        key = (header, self._units[position])
+        cached = self._npy_headers.get(key)
+        if cached is None:
+            try:
+                fields = np.lib.format.read_array_header_1_0(io.BytesIO(prefix[8:])) if prefix[6] == 1 else \
+                    np.lib.format.read_array_header_2_0(io.BytesIO(prefix[8:]))
+            except (ValueError, SyntaxError, tokenize.TokenError, OverflowError, TypeError, MemoryError):
+                return None
+            shape, fortran, dtype = fields
+            want = np.uint16 if self._units[position] == "uint16_mm" else np.float32
+            ok = tuple(shape) == self._shape and not fortran and dtype == np.dtype(want)
+            cached = (offset, dtype) if ok else False
+            if len(self._npy_headers) < 64:
+                self._npy_headers[key] = cached
+        return cached or None
+
     def _to_metres(self, array: np.ndarray, position: int) -> np.ndarray:
         if self._units[position] == "uint16_mm":
             return array.astype(np.float32) * np.float32(0.001)
@@ -938,11 +1014,17 @@ class Session:
         cols_c = np.broadcast_to(np.clip(cols, 0, width - 1), inside.shape)
         windows = np.zeros((batch, keypoints, size, size), dtype=np.float32)
         frame_ok = np.zeros(batch, dtype=bool)
+        # each frame's rows from the top of its highest window to the bottom of its lowest (one read)
+        used = inside.any(axis=(-1, -2))  # (B, K) windows with any pixel in the image
+        first = np.where(used, rows_c[..., 0, 0], height).min(axis=1)  # (B,)
+        last = np.where(used, rows_c[..., -1, 0], -1).max(axis=1)
         for row, position in enumerate(positions):
             position = self._position(int(position))
+            lo, hi = (int(first[row]), int(last[row]) + 1) if last[row] >= 0 else (0, 1)
             try:
-                mm = self._depth_array(position, mmap=True)
-                picked = np.asarray(mm[rows_c[row], cols_c[row]])  # fancy indexing touches only these pages
+                band = self._depth_rows(position, lo, hi)
+                # windows wholly outside the image may index outside the band; they are zeroed below
+                picked = band[np.clip(rows_c[row] - lo, 0, hi - lo - 1), cols_c[row]]
             except FrameError as exc:
                 log.warning("%s", exc)
                 continue

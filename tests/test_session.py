@@ -272,22 +272,58 @@ def test_depth_windows_match_reference(tmp_path, device, dtype, size, unit):
     np.testing.assert_allclose(windows.cpu().numpy(), expected, atol=1e-6)
 
 
-def test_depth_windows_read_through_memory_map(tmp_path, monkeypatch):
+def test_depth_windows_read_only_the_rows_of_the_windows(tmp_path, monkeypatch):
     path = make_session(tmp_path / "s", n=3)
     session = Session.open(path)
-    calls = []
-    real_load = np.load
+    reads = []
+    real_pread = os.pread
 
-    def spy(file, *args, **kwargs):
-        calls.append(kwargs.get("mmap_mode"))
-        return real_load(file, *args, **kwargs)
+    def spy(fd, count, offset):
+        reads.append(count)
+        return real_pread(fd, count, offset)
 
-    monkeypatch.setattr(session_module.np, "load", spy)
+    monkeypatch.setattr(session_module.os, "pread", spy)
     (path / "frames/000000/000001.npy").unlink()
-    windows, ok = session.depth_windows([0, 1, 2], np.full((3, 2, 2), 10.0), 3)
-    assert calls == ["r", "r"]  # never a whole-file read; the missing file is refused before np.load
-    assert ok.tolist() == [True, False, True]
-    assert torch.all(windows[1] == 0) and torch.all(windows[0] > 0)
+    uv = np.full((3, 2, 2), 10.0)
+    uv[:, 1] = (20.0, 12.0)  # windows over rows 9..13 (size 3 around rows 10 and 12)
+    windows, ok = session.depth_windows([0, 1, 2], uv, 3)
+    assert ok.tolist() == [True, False, True]  # the missing file is refused, the others read
+    data_reads = [count for count in reads if count != session_module._NPY_PREFIX]
+    assert data_reads == [5 * 64 * 2, 5 * 64 * 2]  # rows 9..13 of a 64-wide uint16 frame, not the whole frame
+    expected = windows_reference([session.depth(p) for p in (0, 2)], uv[[0, 2]], 3)
+    np.testing.assert_allclose(windows[[0, 2]].numpy(), expected, atol=1e-6)
+    assert torch.all(windows[1] == 0)
+
+
+@pytest.mark.parametrize("damage", ["fortran", "truncated", "wrong_shape", "long_header"])
+def test_depth_windows_other_npy_layouts(tmp_path, damage):
+    """Files the row reader does not take itself: read the slow way (Fortran order, long header) or
+    refused for that frame alone with the message depth() gives."""
+    path = make_session(tmp_path / "s", n=3)
+    npy = path / "frames/000000/000001.npy"
+    depth = np.load(npy)
+    if damage == "fortran":
+        np.save(npy, np.asfortranarray(depth))
+    elif damage == "truncated":
+        npy.write_bytes(npy.read_bytes()[:-100])
+    elif damage == "wrong_shape":
+        np.save(npy, depth[:-1])
+    else:
+        # a valid v1.0 header padded past the first bytes the row reader looks at (numpy allows any padding)
+        text = repr({"descr": depth.dtype.str, "fortran_order": False, "shape": depth.shape}).encode()
+        text = text.ljust(1024 - 10 - 1) + b"\n"
+        npy.write_bytes(b"\x93NUMPY\x01\x00" + len(text).to_bytes(2, "little") + text + depth.tobytes())
+        np.testing.assert_array_equal(np.load(npy), depth)
+    session = Session.open(path)
+    uv = np.full((3, 1, 2), 10.0)
+    windows, ok = session.depth_windows([0, 1, 2], uv, 3)
+    if damage in ("fortran", "long_header"):
+        assert ok.all()
+        np.testing.assert_allclose(windows[1].numpy(), windows_reference([depth / 1000.0], uv[:1], 3)[0], atol=1e-6)
+    else:
+        assert ok.tolist() == [True, False, True]
+        with pytest.raises(FrameError, match="frame 1: "):
+            session.depth(1)
 
 
 def test_depth_windows_shape_errors(tmp_path):

@@ -126,6 +126,10 @@ class OpenPoseFrame:
     people: list[OpenPosePerson]
 
 
+#: the Python types a JSON number decodes to (``bool`` is its own type, so true/false are refused)
+_NUMBER_TYPES = frozenset((int, float))
+
+
 def _parse_hand(values: Any, where: str) -> tuple[Optional[np.ndarray], Optional[str]]:
     if values is None or (isinstance(values, list) and len(values) == 0):
         return None, None
@@ -133,16 +137,16 @@ def _parse_hand(values: Any, where: str) -> tuple[Optional[np.ndarray], Optional
         return None, f"{where} is not an array"
     if len(values) != NUM_KEYPOINTS * 3:
         return None, f"{where} has {len(values)} numbers, expected {NUM_KEYPOINTS * 3} (21 x [x, y, c])"
-    # true/false and "512" are not numbers here (Python would take True as 1.0 and float("512") as 512).
-    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+    # true/false and "512" are not numbers here (numpy would take True as 1.0 and "512" as 512);
+    # one pass over the types in C instead of an isinstance per value
+    if not set(map(type, values)) <= _NUMBER_TYPES:
         return None, f"{where} contains values that are not numbers (text, true/false, null or arrays)"
     try:
-        array = np.array([float(v) for v in values], dtype=np.float64).reshape(NUM_KEYPOINTS, 3)
+        array = np.array(values, dtype=np.float64).reshape(NUM_KEYPOINTS, 3)
     except OverflowError:  # a 400-digit integer
         return None, f"{where} contains a number too large for a pixel coordinate"
     hand = array.astype(np.float32)
-    absent = (array == 0).all(axis=1)  # OpenPose writes 0,0,0 for a keypoint it did not find
-    hand[absent] = (np.nan, np.nan, 0.0)
+    hand[~array.any(axis=1)] = (np.nan, np.nan, 0.0)  # OpenPose writes 0,0,0 for a keypoint it did not find
     return hand, None
 
 
@@ -211,7 +215,7 @@ def select_person(people: Sequence[OpenPosePerson], rule: str = "max_hand_confid
     """Index of the person whose hands are used (None when ``people`` is empty)."""
     if not people:
         return None
-    if rule == "first":
+    if rule == "first" or len(people) == 1:
         return 0
     scores = [p.hand_confidence() for p in people]
     return int(np.argmax(scores))  # argmax: the first of equal scores
@@ -219,18 +223,28 @@ def select_person(people: Sequence[OpenPosePerson], rule: str = "max_hand_confid
 
 def check_hand(hand: np.ndarray, width: int, height: int, margin_px: float) -> Optional[str]:
     """Why a ``(21, 3)`` hand cannot be used in a ``width`` x ``height`` image, or None."""
-    present = hand[:, 2] > 0
-    if not np.isfinite(hand[:, 2]).all() or not np.isfinite(hand[present, :2]).all():
-        return "non-finite value (NaN/inf)"
-    if not present.any():
-        return "no keypoint found (all 0,0,0)"
-    xy = hand[present, :2]
+    return check_hands(hand[None], width, height, margin_px)[0]
+
+
+def check_hands(hands: np.ndarray, width: int, height: int, margin_px: float) -> list[Optional[str]]:
+    """:func:`check_hand` of every hand of ``hands`` ``(N, 21, 3)`` (x, y pixels, confidence) at once."""
+    hands = np.asarray(hands)
+    xy, confidence = hands[..., :2], hands[..., 2]
+    present = confidence > 0  # (N, 21)
+    non_finite = ~np.isfinite(confidence).all(-1) | (present[..., None] & ~np.isfinite(xy)).any((-1, -2))
     low, high_x, high_y = -0.5 - margin_px, width - 0.5 + margin_px, height - 0.5 + margin_px
-    outside = (xy[:, 0] < low) | (xy[:, 0] > high_x) | (xy[:, 1] < low) | (xy[:, 1] > high_y)
-    if outside.any():
-        x, y = xy[np.argmax(outside)]
-        return f"keypoint outside the {width}x{height} image (x={x:.1f}, y={y:.1f})"
-    return None
+    with np.errstate(invalid="ignore"):
+        outside = present & ((xy[..., 0] < low) | (xy[..., 0] > high_x) | (xy[..., 1] < low) | (xy[..., 1] > high_y))
+    reasons: list[Optional[str]] = [None] * hands.shape[0]
+    for n in np.flatnonzero(non_finite | ~present.any(-1) | outside.any(-1)).tolist():
+        if non_finite[n]:
+            reasons[n] = "non-finite value (NaN/inf)"
+        elif not present[n].any():
+            reasons[n] = "no keypoint found (all 0,0,0)"
+        else:
+            x, y = xy[n, np.argmax(outside[n])]
+            reasons[n] = f"keypoint outside the {width}x{height} image (x={x:.1f}, y={y:.1f})"
+    return reasons
 
 
 # ---------------------------------------------------------------------------- folder
@@ -357,6 +371,9 @@ def read_openpose_folder(
         reasons.setdefault(position, []).append(f"{hand}: {why}")
         kinds[kind] += 1
 
+    # Parse every file first, then check all hands in one vectorised pass (check_hands), then go
+    # through the files again in their order, so reasons and log lines come out as file by file.
+    chosen_hands: list[tuple[int, Path, str, Any]] = []  # (position, path, hand name, array or problem text)
     for number, path in files.items():
         position = number_to_position.get(number)
         if position is None:
@@ -364,31 +381,37 @@ def read_openpose_folder(
         try:
             frame = read_openpose_json(path)
         except OpenPoseJsonError as exc:
-            log.warning("%s", exc)
-            reasons.setdefault(position, []).append(f"both: {exc}")
-            kinds["unreadable_file"] += 1
+            chosen_hands.append((position, path, "", exc))
             continue
         people_counts[str(min(len(frame.people), 2)) if len(frame.people) < 2 else "2+"] += 1
         chosen = select_person(frame.people, config.person_rule)
         if chosen is None:
             continue  # "people": [] is a normal "nobody seen", not an error
         person = frame.people[chosen]
-        for h, name in enumerate(HAND_NAMES):
+        for name in HAND_NAMES:
             if name in person.problems:
-                log.warning("%s: %s", path, person.problems[name])
-                refuse(position, name, f"{path.name}: {person.problems[name]}", "bad_array")
-                continue
-            hand = person.hand(name)
-            if hand is None:
-                continue
-            why = check_hand(hand, image_w, image_h, config.outside_margin_px)
+                chosen_hands.append((position, path, name, person.problems[name]))
+            elif person.hand(name) is not None:
+                chosen_hands.append((position, path, name, person.hand(name)))
+    arrays = [entry[3] for entry in chosen_hands if isinstance(entry[3], np.ndarray)]
+    checks = iter(check_hands(np.stack(arrays), image_w, image_h, config.outside_margin_px) if arrays else [])
+    for position, path, name, item in chosen_hands:
+        if isinstance(item, OpenPoseJsonError):
+            log.warning("%s", item)
+            reasons.setdefault(position, []).append(f"both: {item}")
+            kinds["unreadable_file"] += 1
+        elif isinstance(item, str):
+            log.warning("%s: %s", path, item)
+            refuse(position, name, f"{path.name}: {item}", "bad_array")
+        else:
+            why = next(checks)
             if why == "no keypoint found (all 0,0,0)":
                 continue  # OpenPose's plain "hand not found"
             if why is not None:
                 log.warning("%s: %s hand: %s", path, name, why)
                 refuse(position, name, f"{path.name}: {why}", "non_finite" if "finite" in why else "outside_image")
                 continue
-            keypoints[position, h] = hand
+            keypoints[position, HAND_NAMES.index(name)] = item
 
     if mode == "color":
         from handtraj.tensorpipe.keypoints.color_mapping import map_color_keypoints
