@@ -14,8 +14,15 @@ peak memory (max RSS) is its own:
 Printed per session: frames, read s, process s, process / read, peak RSS of each, and the ratio
 of the longest session's peak RSS to the shortest's.
 
+``--baseline-tree DIR`` runs the process child a second time on the code in DIR (an earlier commit
+unpacked with ``git archive COMMIT | tar -x -C DIR``, imported as ``handtraj`` through a shim on
+``PYTHONPATH``), prints both and the ratio of their times, and checks that the two runs wrote the
+same bytes into the trajectory CSVs and keypoints3d.npz. ``--threads`` sets torch's intra-op threads in every child (default 1:
+on a shared, oversubscribed machine more threads than free cores cost far more than they give).
+
     .venv/bin/python scripts/bench_process_scaling.py --durations 60 600 --profile
     .venv/bin/python scripts/bench_process_scaling.py --sessions /tmp/sim60 /tmp/sim600 --profile
+    .venv/bin/python scripts/bench_process_scaling.py --sessions /tmp/sim600 --lifting itp --baseline-tree /tmp/base
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -50,14 +58,14 @@ def child_read(session: Path) -> dict:
     return {"frames": len(files), "read_s": time.perf_counter() - tick, "rss_mb": peak_rss_mb(), "pixels": total}
 
 
-def child_process(session: Path, profile: int) -> dict:
+def child_process(session: Path, profile: int, lifting: str | None, keep: Path | None) -> dict:
     import warnings
 
     from handtraj.tensorpipe.process.pipeline import ProcessWarning, run_process
 
     warnings.simplefilter("ignore", ProcessWarning)
     with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "out"
+        out = keep if keep is not None else Path(tmp) / "out"
         if profile:
             import cProfile
             import pstats
@@ -65,7 +73,7 @@ def child_process(session: Path, profile: int) -> dict:
             profiler = cProfile.Profile()
             profiler.enable()
         tick = time.perf_counter()
-        result = run_process(session, out)
+        result = run_process(session, out, lifting=lifting, force=True)
         seconds = time.perf_counter() - tick
         report = {"process_s": seconds, "rss_mb": peak_rss_mb(), "timing_s": result.metadata["timing_s"]}
         if profile:
@@ -80,9 +88,17 @@ def child_process(session: Path, profile: int) -> dict:
     return report
 
 
-def run_child(kind: str, session: Path, profile: int = 0) -> dict:
-    done = subprocess.run([sys.executable, __file__, "--child", kind, str(session), str(profile)],
-                          capture_output=True, text=True, check=False)
+def run_child(kind: str, session: Path, profile: int = 0, *, lifting: str | None = None, threads: int = 1,
+              tree: Path | None = None, keep: Path | None = None) -> dict:
+    env = dict(os.environ)
+    if tree is not None:
+        shim = Path(tempfile.mkdtemp(prefix="handtraj_baseline_")) / "handtraj"
+        shim.mkdir()
+        for top in ("kernels", "tensorpipe", "configs"):
+            (shim / top).symlink_to(tree.resolve() / top)
+        env["PYTHONPATH"] = str(shim.parent) + os.pathsep + env.get("PYTHONPATH", "")
+    done = subprocess.run([sys.executable, __file__, "--child", kind, str(session), str(profile), lifting or "",
+                           str(threads), str(keep or "")], capture_output=True, text=True, check=False, env=env)
     if done.returncode != 0:
         raise SystemExit(f"{kind} on {session} failed:\n{done.stderr[-3000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -99,7 +115,14 @@ def simulated(work: Path, duration: float) -> Path:
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
         kind, session, profile = sys.argv[2], Path(sys.argv[3]), int(sys.argv[4])
-        print(json.dumps(child_read(session) if kind == "read" else child_process(session, profile)))
+        lifting, threads, keep = sys.argv[5] or None, int(sys.argv[6]), Path(sys.argv[7]) if sys.argv[7] else None
+        if kind == "read":
+            print(json.dumps(child_read(session)))
+            return
+        import torch
+
+        torch.set_num_threads(threads)
+        print(json.dumps(child_process(session, profile, lifting, keep)))
         return
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sessions", nargs="*", type=Path, default=None)
@@ -107,19 +130,38 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "handtraj_bench_scaling")
     parser.add_argument("--profile", nargs="?", type=int, const=25, default=0,
                         help="cProfile the process run of the longest session; show N functions (25)")
+    parser.add_argument("--lifting", default=None, help="lifting method (default: the config's)")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads in the children (1)")
+    parser.add_argument("--baseline-tree", type=Path, default=None,
+                        help="also run process on the code in this folder (kernels/, tensorpipe/, configs/)")
     args = parser.parse_args()
+    opts = {"lifting": args.lifting, "threads": args.threads}
     args.work.mkdir(parents=True, exist_ok=True)
     sessions = args.sessions or [simulated(args.work, d) for d in args.durations]
-    print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} (shared machine: ratios within this run)")
+    print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} (shared machine: ratios within this run); "
+          f"lifting {args.lifting or 'default'}, {args.threads} torch thread(s)")
     print(f"{'session':28s} {'frames':>7s} {'read s':>8s} {'process s':>10s} {'x read':>7s} "
           f"{'read MB':>8s} {'proc MB':>8s}  stages (s)")
     rows = []
     for session in sessions:
         read = run_child("read", session)
-        proc = run_child("process", session)
+        keep = Path(tempfile.mkdtemp(prefix="handtraj_scaling_out_"))
+        proc = run_child("process", session, **opts, keep=keep / "current")
         stages = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in proc["timing_s"].items() if k != "total_s")
         print(f"{session.name:28s} {read['frames']:7d} {read['read_s']:8.2f} {proc['process_s']:10.2f} "
               f"{proc['process_s'] / read['read_s']:7.1f} {read['rss_mb']:8.0f} {proc['rss_mb']:8.0f}  {stages}")
+        if args.baseline_tree is not None:
+            base = run_child("process", session, **opts, tree=args.baseline_tree, keep=keep / "baseline")
+            stages = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in base["timing_s"].items() if k != "total_s")
+            print(f"{'  baseline tree':28s} {'':7s} {'':8s} {base['process_s']:10.2f} "
+                  f"{base['process_s'] / read['read_s']:7.1f} {'':8s} {base['rss_mb']:8.0f}  {stages}")
+            same = all((keep / "current" / name).read_bytes() == (keep / "baseline" / name).read_bytes()
+                       for name in ("trajectory_left.csv", "trajectory_right.csv", "keypoints3d.npz"))
+            ratios = ", ".join(f"{k[:-2]} {base['timing_s'][k] / v:.2f}x" for k, v in proc["timing_s"].items()
+                               if k in base["timing_s"] and v > 0)
+            print(f"{'  baseline / current':28s} process {base['process_s'] / proc['process_s']:.2f}x; {ratios}; "
+                  f"trajectory CSVs and keypoints3d.npz {'byte-identical' if same else 'DIFFER'}")
+        shutil.rmtree(keep, ignore_errors=True)
         rows.append((session, read, proc))
     if len(rows) > 1:
         print(f"peak RSS of process, longest / shortest session: {rows[-1][2]['rss_mb'] / rows[0][2]['rss_mb']:.2f}x; "
@@ -127,7 +169,7 @@ def main() -> None:
               f"{(rows[-1][2]['process_s'] / rows[-1][1]['frames']) / (rows[0][2]['process_s'] / rows[0][1]['frames']):.2f}x")
     if args.profile:
         session = rows[-1][0]
-        proc = run_child("process", session, args.profile)
+        proc = run_child("process", session, args.profile, **opts)
         print(f"\ncProfile of run_process on {session.name} ({proc['process_s']:.1f} s under the profiler)")
         for title, key in (("cumulative", "top_cumulative"), ("own time", "top_own")):
             print(f"  by {title}:   calls      own s   cumul s")

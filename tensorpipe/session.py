@@ -69,6 +69,10 @@ MANIFEST_KEYS = (
     "start_time", "software_version", "ended_cleanly", "counters", "extra",
 )
 #: extra per-frame streams a writer may add: name -> file suffix
+#: the message for a frame file that resolves outside its session folder
+_OUTSIDE_SYMLINK = "resolves outside the session folder (symlink); refused"
+#: Linux names every open descriptor's file under /proc/self/fd (used to confine what was opened)
+_PROC_FD = os.path.isdir("/proc/self/fd")
 #: bytes read to find a ``.npy`` header (numpy pads headers to 64-byte multiples; depth headers are 128)
 _NPY_PREFIX = 512
 STREAM_SUFFIXES = {"color": ".color.jpg", "bigdepth": ".bigdepth.npy"}
@@ -703,6 +707,7 @@ class Session:
         self.frame_indices = np.concatenate(indices) if indices else np.zeros(0, np.int64)
         self.timestamps = np.concatenate(stamps) if stamps else np.zeros(0, np.float64)
         self._shape = (self.camera.height, self.camera.width)
+        self._real_folders: dict[Path, str] = {}  # part folder -> its realpath (see _open_confined)
         self._npy_headers: dict[tuple[bytes, str], tuple[int, np.dtype] | bool] = {}  # see _npy_layout
 
     @classmethod
@@ -763,11 +768,55 @@ class Session:
         folder, name = self._folders[position], names[stream]
         reason = _outside_reason(name)
         if reason is None and not _inside(os.path.realpath(folder), os.path.realpath(folder / name)):
-            reason = "resolves outside the session folder (symlink); refused"
+            reason = _OUTSIDE_SYMLINK
         if reason is not None:
-            raise FrameError(int(self.frame_indices[position]), folder / INDEX_NAME,
-                             f"row {self._rows[position]}: {stream} path {name[:200]!r} {reason}")
+            raise self._refused(position, stream, reason)
         return folder / name
+
+    def _refused(self, position: int, stream: str, reason: str) -> FrameError:
+        name = self._files[position][stream]
+        return FrameError(int(self.frame_indices[position]), self._folders[position] / INDEX_NAME,
+                          f"row {self._rows[position]}: {stream} path {name[:200]!r} {reason}")
+
+    def _open_confined(self, position: int, stream: str) -> tuple[int, Path]:
+        """An open descriptor of a frame's file and its path, confined as :meth:`file` confines.
+
+        The check runs on the file actually opened (``/proc/self/fd`` names it, one syscall instead
+        of :func:`os.path.realpath`'s ``lstat`` per path component), so no symlink can be swapped in
+        between check and open. Where ``/proc`` is missing, :meth:`file` checks first.
+
+        Raises:
+            FrameError: refused path (same message as :meth:`file`), missing or unreadable file.
+        """
+        names = self._files[position]
+        if stream not in names:
+            raise KeyError(f"{self.path}: the session has no stream {stream!r}; it has {sorted(names)}")
+        folder, name = self._folders[position], names[stream]
+        reason = _outside_reason(name)
+        if reason is not None:
+            raise self._refused(position, stream, reason)
+        path = folder / name if _PROC_FD else self.file(position, stream)
+        index = int(self.frame_indices[position])
+        try:
+            fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+        except FileNotFoundError:
+            self.file(position, stream)  # a dangling symlink out of the session: the refusal, not "missing"
+            raise FrameError(index, path, "file missing") from None
+        except OSError as exc:
+            self.file(position, stream)
+            raise FrameError(index, path, f"unreadable: {exc.strerror or exc}") from None
+        if _PROC_FD:
+            root = self._real_folders.get(folder)
+            if root is None:
+                root = self._real_folders[folder] = os.path.realpath(folder)
+            try:
+                opened = os.readlink(f"/proc/self/fd/{fd}")
+            except OSError:
+                opened = os.path.realpath(path)
+            if not _inside(root, opened):
+                os.close(fd)
+                raise self._refused(position, stream, _OUTSIDE_SYMLINK)
+        return fd, path
 
     def _regular_file(self, position: int, stream: str) -> Path:
         """:meth:`file`, and refuse what is missing or not a regular file before anything opens it."""
@@ -859,14 +908,8 @@ class Session:
         path does not take (Fortran order, other versions, damaged ones) go through
         :meth:`_depth_array`, which gives the same errors as :meth:`depth`.
         """
-        path = self.file(position, "depth")
+        fd, path = self._open_confined(position, "depth")
         index = int(self.frame_indices[position])
-        try:
-            fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
-        except FileNotFoundError:
-            raise FrameError(index, path, "file missing") from None
-        except OSError as exc:
-            raise FrameError(index, path, f"unreadable: {exc.strerror or exc}") from None
         try:
             info = os.fstat(fd)
             if not stat.S_ISREG(info.st_mode):
@@ -1018,13 +1061,16 @@ class Session:
         used = inside.any(axis=(-1, -2))  # (B, K) windows with any pixel in the image
         first = np.where(used, rows_c[..., 0, 0], height).min(axis=1)  # (B,)
         last = np.where(used, rows_c[..., -1, 0], -1).max(axis=1)
+        first = np.where(last >= 0, first, 0)
+        last = np.where(last >= 0, last, 0)
+        # rows within each frame's band; windows wholly outside the image may fall outside it (zeroed below)
+        band_rows = np.clip(rows_c - first[:, None, None, None], 0, (last - first)[:, None, None, None])
         for row, position in enumerate(positions):
             position = self._position(int(position))
-            lo, hi = (int(first[row]), int(last[row]) + 1) if last[row] >= 0 else (0, 1)
+            lo, hi = int(first[row]), int(last[row]) + 1
             try:
                 band = self._depth_rows(position, lo, hi)
-                # windows wholly outside the image may index outside the band; they are zeroed below
-                picked = band[np.clip(rows_c[row] - lo, 0, hi - lo - 1), cols_c[row]]
+                picked = band[band_rows[row], cols_c[row]]
             except FrameError as exc:
                 log.warning("%s", exc)
                 continue
