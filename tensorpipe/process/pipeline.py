@@ -137,6 +137,46 @@ def resolve_config(
 
 
 
+# ---------------------------------------------------------------------------- chunked stages
+#: frames per chunk of the depth stage: its (chunk, 2, 21, S, S) windows and their sorting
+#: temporaries are the largest arrays of a run; 256 frames keeps them at a few tens of MB
+DEPTH_CHUNK_FRAMES = 256
+#: frames per chunk of the 2D gap filling (plus the overlap its gaps need on both sides)
+GAP_CHUNK_FRAMES = 4096
+
+
+def fill_gaps_in_chunks(keypoints2d: Tensor, timestamps: np.ndarray, cfg: ProcessingConfig,
+                        chunk: int | None = None) -> tuple[Tensor, Tensor]:
+    """:func:`fill_short_gaps` over ``chunk`` frames at a time, the same result in bounded memory.
+
+    A frame's fill depends only on the nearest detections before and after it, and only when they
+    are at most ``itp.gap_fill_max_s`` apart; each chunk is read with that much time (and one frame)
+    of context on both sides, so every frame sees the detections the whole-session call would.
+
+    Args:
+        keypoints2d: ``(F, 2, 21, 3)`` pixels and confidence, frames in time order.
+        timestamps: ``(F,)`` seconds, increasing.
+
+    Returns:
+        ``filled (F, 2, 21, 3)`` and ``was_filled (F, 2, 21)`` bool, as :func:`fill_short_gaps`.
+    """
+    chunk = chunk or GAP_CHUNK_FRAMES
+    frames, max_gap = keypoints2d.shape[0], cfg.itp.gap_fill_max_s
+    args = (cfg.itp.gap_fill_max_s, cfg.itp.gap_fill_confidence_scale, cfg.itp.min_confidence)
+    if frames <= chunk or max_gap <= 0:
+        return fill_short_gaps(keypoints2d, torch.from_numpy(timestamps), *args)
+    filled = torch.empty_like(keypoints2d)
+    was_filled = torch.empty(keypoints2d.shape[:-1], dtype=torch.bool)
+    for start in range(0, frames, chunk):
+        stop = min(start + chunk, frames)
+        lo = max(0, int(np.searchsorted(timestamps, timestamps[start] - max_gap, side="left")) - 1)
+        hi = min(frames, int(np.searchsorted(timestamps, timestamps[stop - 1] + max_gap, side="right")) + 1)
+        part, part_filled = fill_short_gaps(keypoints2d[lo:hi], torch.from_numpy(timestamps[lo:hi]), *args)
+        filled[start:stop] = part[start - lo:stop - lo]
+        was_filled[start:stop] = part_filled[start - lo:stop - lo]
+    return filled, was_filled
+
+
 # ---------------------------------------------------------------------------- whole command
 def _session_order(timestamps: np.ndarray, notes: _Notes, session_path: Path) -> np.ndarray:
     """Session positions in time order, without non-finite or duplicate timestamps."""
@@ -369,14 +409,13 @@ def run_process(
             notes.warn(f"{keypoint_source}: the {name} hand is never detected; its trajectory is all invalid")
 
     # short 2D gaps of single keypoints (detector drops) filled before depth sampling
-    keypoints_used, gap_filled = fill_short_gaps(
-        keypoints2d, torch.from_numpy(timestamps), cfg.itp.gap_fill_max_s, cfg.itp.gap_fill_confidence_scale,
-        cfg.itp.min_confidence,
-    )
+    keypoints_used, gap_filled = fill_gaps_in_chunks(keypoints2d, timestamps, cfg)
 
     tick = time.perf_counter()
     with _progress_bar(order.size, progress, "depth at keypoints") as bar:
-        measured, frame_ok = measure_session_depths(session, order, keypoints_used, cfg, device, dtype, bar.update)
+        # the depth windows' working set is proportional to the chunk, not to the session
+        depth_cfg = replace(cfg, batch_frames=min(cfg.batch_frames, DEPTH_CHUNK_FRAMES))
+        measured, frame_ok = measure_session_depths(session, order, keypoints_used, depth_cfg, device, dtype, bar.update)
     timing["depth_s"] = time.perf_counter() - tick
     if (~frame_ok).any():
         first = int(session.frame_indices[order[np.flatnonzero(~frame_ok)[0]]])

@@ -1,0 +1,44 @@
+"""The chunked stages of ``process`` (depth windows, 2D gap filling) give what whole-session calls give."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from handtraj.tensorpipe.config import load_processing_config
+from handtraj.tensorpipe.hand import fill_short_gaps
+from handtraj.tensorpipe.process import pipeline
+from handtraj.tensorpipe.process.outputs import PROCESS_FILES
+
+
+@pytest.mark.parametrize("chunk", [3, 7, 50])
+def test_gap_filling_in_chunks_equals_the_whole_session(chunk):
+    rng = np.random.default_rng(chunk)
+    frames = 120
+    # irregular clock with a few long pauses: gaps that are and are not short enough to fill
+    steps = rng.uniform(0.03, 0.1, frames)
+    steps[rng.choice(frames, 6, replace=False)] = 0.5
+    timestamps = np.cumsum(steps)
+    keypoints = torch.from_numpy(rng.uniform(0, 400, (frames, 2, 21, 3))).to(torch.float32)
+    keypoints[..., 2] = torch.from_numpy(rng.uniform(0.05, 1.0, (frames, 2, 21))).to(torch.float32)
+    dropped = torch.from_numpy(rng.uniform(size=(frames, 2, 21)) < 0.3)
+    keypoints[dropped] = torch.tensor([float("nan"), float("nan"), 0.0])
+    cfg = load_processing_config()
+    whole = fill_short_gaps(keypoints, torch.from_numpy(timestamps), cfg.itp.gap_fill_max_s,
+                            cfg.itp.gap_fill_confidence_scale, cfg.itp.min_confidence)
+    chunked = pipeline.fill_gaps_in_chunks(keypoints, timestamps, cfg, chunk=chunk)
+    assert bool(whole[1].any())  # the case has filled gaps at all
+    torch.testing.assert_close(chunked[0], whole[0], rtol=0, atol=0, equal_nan=True)
+    assert torch.equal(chunked[1], whole[1])
+
+
+def test_small_chunks_write_the_same_files(tmp_path, session_dir, monkeypatch):
+    whole = pipeline.run_process(session_dir, tmp_path / "whole", lifting="itp")
+    monkeypatch.setattr(pipeline, "DEPTH_CHUNK_FRAMES", 4)
+    monkeypatch.setattr(pipeline, "GAP_CHUNK_FRAMES", 5)
+    chunked = pipeline.run_process(session_dir, tmp_path / "chunked", lifting="itp")
+    for name in PROCESS_FILES:
+        if name != "metadata.json":  # holds the run's time and timings
+            assert (tmp_path / "whole" / name).read_bytes() == (tmp_path / "chunked" / name).read_bytes(), name
+    assert whole.metadata["counts"] == chunked.metadata["counts"]
