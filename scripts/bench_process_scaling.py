@@ -23,6 +23,7 @@ on a shared, oversubscribed machine more threads than free cores cost far more t
     .venv/bin/python scripts/bench_process_scaling.py --durations 60 600 --profile
     .venv/bin/python scripts/bench_process_scaling.py --sessions /tmp/sim60 /tmp/sim600 --profile
     .venv/bin/python scripts/bench_process_scaling.py --sessions /tmp/sim600 --lifting itp --baseline-tree /tmp/base
+    .venv/bin/python scripts/bench_process_scaling.py --sessions /tmp/sim60 /tmp/sim600 --repeat 6 --lifting itp
 """
 
 from __future__ import annotations
@@ -112,6 +113,48 @@ def simulated(work: Path, duration: float) -> Path:
     return path
 
 
+def repeated(work: Path, session: Path, times: int) -> Path:
+    """``session`` played ``times`` times in a row: one longer session of hard links to its files.
+
+    Frames, their depth and image files and the OpenPose files are linked (no copy, same bytes);
+    each repetition's timestamps continue one median frame interval after the previous one's last.
+    The motion jumps back to its start at every repetition: a stand-in for a longer recording
+    where simulating one (about 3 frames/s here) would take hours.
+    """
+    path = work / f"{session.name}_x{times}"
+    if (path / "session.json").is_file():
+        return path
+    lines = (session / "frames.csv").read_text().splitlines()
+    header, rows = lines[0], [line.split(",") for line in lines[1:] if line.strip()]
+    stamps = [float(r[1]) for r in rows]
+    period = stamps[-1] - stamps[0] + sorted(b - a for a, b in zip(stamps, stamps[1:]))[len(stamps) // 2]
+    manifest = json.loads((session / "session.json").read_text())
+    per_folder = int(manifest.get("frames_per_folder", 500))
+    opened = session / manifest["extra"]["openpose_json"]
+    by_number = {int(p.name.rsplit("_", 2)[-2]): p for p in opened.glob("*_keypoints.json")}
+    tmp = work / f".{path.name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "openpose_json").mkdir(parents=True)
+    out = [header]
+    for k in range(times):
+        for row, stamp in zip(rows, stamps):
+            index = k * len(rows) + int(row[0])
+            folder = f"frames/{index // per_folder * per_folder:06d}"
+            (tmp / folder).mkdir(parents=True, exist_ok=True)
+            names = [f"{folder}/{index:06d}.jpg", f"{folder}/{index:06d}.npy"]
+            for source, name in zip(row[2:4], names):
+                os.link(session / source, tmp / name)
+            if int(row[0]) in by_number:
+                os.link(by_number[int(row[0])], tmp / "openpose_json" / f"{path.name}_{index:012d}_keypoints.json")
+            out.append(f"{index},{stamp + k * period!r},{names[0]},{names[1]}")
+    (tmp / "frames.csv").write_text("\n".join(out) + "\n")
+    manifest.update(frame_count=len(out) - 1, counters={"offered": len(out) - 1, "written": len(out) - 1, "dropped": 0})
+    manifest["extra"] = {**manifest["extra"], "openpose_json": "openpose_json", "repeated": {"of": str(session), "times": times}}
+    (tmp / "session.json").write_text(json.dumps(manifest, indent=2))
+    tmp.rename(path)
+    return path
+
+
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
         kind, session, profile = sys.argv[2], Path(sys.argv[3]), int(sys.argv[4])
@@ -134,10 +177,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads in the children (1)")
     parser.add_argument("--baseline-tree", type=Path, default=None,
                         help="also run process on the code in this folder (kernels/, tensorpipe/, configs/)")
+    parser.add_argument("--repeat", nargs="*", type=int, default=[],
+                        help="also the last session played N times in a row (hard links), for each N")
     args = parser.parse_args()
     opts = {"lifting": args.lifting, "threads": args.threads}
     args.work.mkdir(parents=True, exist_ok=True)
     sessions = args.sessions or [simulated(args.work, d) for d in args.durations]
+    sessions += [repeated(args.work, sessions[-1], n) for n in args.repeat]
     print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} (shared machine: ratios within this run); "
           f"lifting {args.lifting or 'default'}, {args.threads} torch thread(s)")
     print(f"{'session':28s} {'frames':>7s} {'read s':>8s} {'process s':>10s} {'x read':>7s} "
