@@ -1,0 +1,272 @@
+"""Kernel against plain per-frame loop, and against a plain ``torch`` copy of the same bytes, at 100k frames.
+
+Two kernels, both on ``--frames`` frames x 2 hands x 21 keypoints (default 100k), CPU times
+(``time.process_time``, one torch thread: other processes on a shared machine do not inflate
+them) or ``--clock wall`` (use it with ``--device cuda``):
+
+* **exact ITP** (``kernels.itp.lift_hands``, ``mode="exact"``) in chunks of ``--chunk`` frames,
+  against ``tests/itp_reference.reference_exact`` (plain Python, one hand at a time) on
+  ``--loop-frames`` frames;
+* **the fit's energy**: the sum of ``kernels.handfit``'s terms as the fit evaluates it in every
+  L-BFGS step (reprojection, depth mixture, bones and palm spans, joint angles, flexion,
+  acceleration on the real clock), forward and forward + backward, against a plain per-frame,
+  per-hand Python loop of the same formulas below (forward), on ``--loop-frames`` frames. The
+  loop's total is checked against the kernel's on those frames.
+
+The bandwidth reference is ``dst.copy_(src)`` of a buffer as large as the kernel's inputs plus
+outputs: a kernel near it is bounded by memory bandwidth, not by its arithmetic.
+
+    .venv/bin/python scripts/bench_kernel_ratios.py
+    .venv/bin/python scripts/bench_kernel_ratios.py --frames 1000000 --device cuda --clock wall
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO / "scripts"))
+
+from itp_reference import reference_exact  # noqa: E402
+
+from handtraj.kernels import handfit  # noqa: E402
+from handtraj.kernels.hand_model import NUM_KEYPOINTS, PARENT  # noqa: E402
+from handtraj.kernels.itp import lift_hands  # noqa: E402
+from handtraj.tensorpipe.config import load_processing_config  # noqa: E402
+from handtraj.tensorpipe.hand import angle_limits_tensor, bone_lengths_tensor  # noqa: E402
+from handtraj.tensorpipe.machine import describe_machine  # noqa: E402
+
+clock = time.process_time
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(function, device, repeat: int = 1) -> float:
+    sync(device)
+    start = clock()
+    for _ in range(repeat):
+        function()
+    sync(device)
+    return (clock() - start) / repeat
+
+
+def copy_seconds(nbytes: int, device: torch.device, repeat: int = 5) -> float:
+    """Seconds of one ``dst.copy_(src)`` of ``nbytes`` bytes (the bandwidth reference)."""
+    src = torch.ones(max(1, nbytes // 8), dtype=torch.float64, device=device)
+    dst = torch.empty_like(src)
+    dst.copy_(src)  # first touch of the pages outside the timing
+    return timed(lambda: dst.copy_(src), device, repeat)
+
+
+# ---------------------------------------------------------------------------- exact ITP
+def bench_itp(args, device, dtype) -> dict:
+    from bench_kernels import CAMERA, frame_batch, make_pool
+
+    config = load_processing_config()
+    itp = config.itp
+    lengths, limits = bone_lengths_tensor(config.hand), angle_limits_tensor(config.hand)
+    margin = math.radians(itp.angle_margin_deg) if hasattr(itp, "angle_margin_deg") else 0.0
+    pool_uv, pool_points = make_pool(512, 0, config)
+    rng = torch.Generator().manual_seed(0)
+    kernel = 0.0
+    nbytes = 0
+    for start in range(0, args.frames, args.chunk):
+        count = min(args.chunk, args.frames - start)
+        uv, depth = frame_batch(pool_uv, pool_points, start, count, device, dtype, rng)
+        confidence = torch.ones_like(depth)
+        sync(device)
+        tick = clock()
+        result = lift_hands(uv, depth, confidence, CAMERA, lengths.to(device, dtype), limits.to(device, dtype),
+                            mode="exact", angle_margin_rad=margin, min_confidence=itp.min_confidence,
+                            depth_agreement_m=itp.depth_agreement_m)
+        sync(device)
+        kernel += clock() - tick
+        nbytes += sum(t.numel() * t.element_size() for t in (uv, depth, confidence, result.points))
+    camera = (CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy)
+    hands = [(pool_uv[i % len(pool_uv)].tolist(), pool_points[i % len(pool_uv), :, 2].tolist())
+             for i in range(2 * args.loop_frames)]
+    lengths_list, limits_list = lengths.tolist(), limits.tolist()
+    tick = clock()
+    for uv, z in hands:
+        reference_exact(uv, z, [1.0] * 21, camera, lengths_list, limits_list, margin=margin, agreement=itp.depth_agreement_m)
+    loop = (clock() - tick) / args.loop_frames * args.frames
+    return {"kernel_s": kernel, "loop_s": loop, "copy_s": copy_seconds(nbytes, device), "bytes": nbytes}
+
+
+# ---------------------------------------------------------------------------- the fit's energy
+def energy_inputs(frames: int, device, dtype, seed: int = 0) -> dict:
+    """A fit problem of ``frames`` x 2 hands: rays, depth units, observations, lengths (synthetic hands)."""
+    from bench_kernels import CAMERA, make_pool
+
+    config = load_processing_config()
+    pool_uv, pool_points = make_pool(256, seed, config)
+    rng = np.random.default_rng(seed)
+    index = (np.arange(2 * frames) % len(pool_uv)).reshape(frames, 2)
+    points = torch.tensor(pool_points[index], dtype=dtype, device=device)  # (F, 2, 21, 3) metres
+    focal = torch.tensor([CAMERA.fx, CAMERA.fy], dtype=dtype, device=device)
+    rays = points[..., :2] / points[..., 2:] * focal  # normalised coordinates in pixel units
+    observed = rays + torch.tensor(rng.normal(0, 1.0, rays.shape), dtype=dtype, device=device)
+    weight = torch.tensor(rng.uniform(0.2, 1.0, rays.shape[:-1]), dtype=dtype, device=device)
+    has_depth = torch.tensor(rng.uniform(size=rays.shape[:-1]) < 0.7, device=device)
+    measured = points[..., 2] + torch.tensor(rng.normal(0, 0.01, rays.shape[:-1]), dtype=dtype, device=device)
+    z_unit = 1.0 / float(CAMERA.fx)
+    timestamps = torch.tensor(np.cumsum(rng.uniform(0.05, 0.09, frames)), dtype=torch.float64, device=device)
+    bones = bone_lengths_tensor(config.hand).to(device, dtype)
+    lengths = handfit.edge_lengths_from_bones(bones, handfit.table_palm_spans(bones)).expand(2, -1).clone()
+    return {
+        "rays": rays, "depth_units": points[..., 2] / z_unit, "observed": observed, "weight": weight,
+        "has_depth": has_depth, "measured": torch.where(has_depth, measured, 0.0), "z_unit": z_unit, "focal": focal,
+        "timestamps": timestamps, "lengths": lengths, "limits": angle_limits_tensor(config.hand).to(device, dtype),
+        "handedness": torch.tensor([-1.0, 1.0], dtype=dtype, device=device),
+        "active": torch.ones(frames, 2, dtype=torch.bool, device=device),
+    }
+
+
+def kernel_energy(x: dict, rays: torch.Tensor, depth_units: torch.Tensor, w: handfit.FitWeights) -> torch.Tensor:
+    """The fit's energy as one batched expression of ``kernels.handfit``'s terms."""
+    z = depth_units * x["z_unit"]
+    points = torch.cat((rays / x["focal"] * z.unsqueeze(-1), z.unsqueeze(-1)), dim=-1)
+    total = handfit.reprojection_energy(rays, x["observed"], x["weight"], w.pixel_sigma_px).sum()
+    total = total + handfit.depth_energy(z, x["measured"], x["has_depth"], w.depth_sigma_m, w.occluder_sigmas,
+                                         w.background_sigmas).sum()
+    total = total + handfit.edge_energy(points, x["lengths"], w.bone_sigma_m).sum()
+    total = total + handfit.angle_energy(points, x["limits"], w.angle_sigma_rad).sum()
+    total = total + handfit.flexion_energy(points, x["handedness"], w.hyperextension_rad, w.angle_sigma_rad).sum()
+    total = total + handfit.acceleration_energy(points, x["timestamps"], x["active"], w.acceleration_sigma_m_s2).sum()
+    return total
+
+
+def loop_energy(x: dict, frames: int, w: handfit.FitWeights) -> float:
+    """The same energy, frame by frame and hand by hand in plain Python floats."""
+    rays, units = x["rays"][:frames].tolist(), x["depth_units"][:frames].tolist()
+    observed, weight = x["observed"][:frames].tolist(), x["weight"][:frames].tolist()
+    has_depth, measured = x["has_depth"][:frames].tolist(), x["measured"][:frames].tolist()
+    lengths, limits, handedness = x["lengths"].tolist(), x["limits"].tolist(), x["handedness"].tolist()
+    t = x["timestamps"][:frames].tolist()
+    fx, fy = x["focal"].tolist()
+    z_unit = x["z_unit"]
+    sub = lambda a, b: [a[0] - b[0], a[1] - b[1], a[2] - b[2]]  # noqa: E731
+    dot = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]  # noqa: E731
+    cross = lambda a, b: [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]  # noqa: E731
+    sin_hyper, sin_rest, sin_rest_sigma = (math.sin(w.hyperextension_rad), math.sin(handfit.REST_FLEXION_RAD),
+                                           math.sin(handfit.REST_SIGMA_RAD))
+    total = 0.0
+    all_points = []
+    for f in range(frames):
+        frame_points = []
+        for h in range(2):
+            p = []
+            for j in range(NUM_KEYPOINTS):
+                z = units[f][h][j] * z_unit
+                (rx, ry), (ox, oy) = rays[f][h][j], observed[f][h][j]
+                p.append([rx / fx * z, ry / fy * z, z])
+                total += weight[f][h][j] * math.log1p(0.5 * ((rx - ox) ** 2 + (ry - oy) ** 2) / w.pixel_sigma_px ** 2)
+                if has_depth[f][h][j]:
+                    r = (z - measured[f][h][j]) / w.depth_sigma_m
+                    k = w.occluder_sigmas if r > 0 else w.background_sigmas
+                    eps = math.exp(-0.5 * k * k)
+                    total += -math.log(math.exp(-0.5 * r * r) + eps) + math.log1p(eps)
+            for e, (a, b) in enumerate(handfit.EDGES):
+                distance = math.sqrt(dot(sub(p[a], p[b]), sub(p[a], p[b])) + 1e-12)
+                total += 0.5 * ((distance - lengths[h][e]) / w.bone_sigma_m) ** 2
+            for j in handfit.ANGLE_JOINTS:
+                previous, link = sub(p[PARENT[j]], p[PARENT[PARENT[j]]]), sub(p[j], p[PARENT[j]])
+                c = cross(previous, link)
+                theta = math.atan2(math.sqrt(dot(c, c) + 1e-14), dot(previous, link))
+                low, high = limits[j]
+                low, high = (-math.inf if math.isnan(low) else low), (math.inf if math.isnan(high) else high)
+                excess = max(theta - high, 0.0) + max(low - theta, 0.0)
+                total += 0.5 * (excess / w.angle_sigma_rad) ** 2
+            normal = cross(sub(p[5], p[0]), sub(p[17], p[0]))
+            scale = handedness[h] / math.sqrt(dot(normal, normal) + 1e-12)
+            normal = [n * scale for n in normal]
+            for j in handfit.FLEXION_JOINTS:
+                previous, link = sub(p[PARENT[j]], p[PARENT[PARENT[j]]]), sub(p[j], p[PARENT[j]])
+                norm = math.sqrt(dot(previous, previous) + 1e-12)
+                along = [v / norm for v in previous]
+                k = dot(link, along)
+                across = [link[i] - k * along[i] for i in range(3)]
+                bend = dot(across, normal) / math.sqrt(dot(link, link) + 1e-12)
+                excess = max(-bend - sin_hyper, 0.0)
+                rest = (bend - sin_rest) / sin_rest_sigma
+                total += 0.5 * (excess / math.sin(w.angle_sigma_rad)) ** 2 + 0.5 * rest ** 2
+            frame_points.append(p)
+        all_points.append(frame_points)
+        if f >= 2:  # acceleration centred on frame f - 1
+            dt0, dt1 = t[f - 1] - t[f - 2], t[f] - t[f - 1]
+            for h in range(2):
+                for j in range(NUM_KEYPOINTS):
+                    p0, p1, p2 = all_points[f - 2][h][j], all_points[f - 1][h][j], all_points[f][h][j]
+                    acc = [2 * ((p2[i] - p1[i]) / dt1 - (p1[i] - p0[i]) / dt0) / (dt0 + dt1) for i in range(3)]
+                    total += math.log1p(0.5 * dot(acc, acc) / w.acceleration_sigma_m_s2 ** 2)
+    return total
+
+
+def bench_energy(args, device, dtype) -> dict:
+    w = handfit.FitWeights()
+    x = energy_inputs(args.frames, device, dtype)
+    nbytes = sum(v.numel() * v.element_size() for v in x.values() if isinstance(v, torch.Tensor))
+    forward = timed(lambda: kernel_energy(x, x["rays"], x["depth_units"], w), device, repeat=3)
+
+    def forward_backward():
+        rays = x["rays"].clone().requires_grad_(True)
+        units = x["depth_units"].clone().requires_grad_(True)
+        kernel_energy(x, rays, units, w).backward()
+
+    both = timed(forward_backward, device, repeat=3)
+    small = {k: (v[:args.loop_frames] if isinstance(v, torch.Tensor) and v.dim() and v.shape[0] == args.frames else v)
+             for k, v in x.items()}
+    check = float(kernel_energy(small, small["rays"], small["depth_units"], w))
+    tick = clock()
+    reference = loop_energy(x, args.loop_frames, w)
+    loop = (clock() - tick) / args.loop_frames * args.frames
+    return {"kernel_s": forward, "kernel_grad_s": both, "loop_s": loop, "copy_s": copy_seconds(nbytes, device),
+            "bytes": nbytes, "check": (check, reference)}
+
+
+def main() -> None:
+    global clock
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", type=int, default=100_000)
+    parser.add_argument("--chunk", type=int, default=10_000, help="ITP frames per kernel call")
+    parser.add_argument("--loop-frames", type=int, default=300, help="frames the loop references run on")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--dtype", default="float64", choices=("float32", "float64"))
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--clock", default="cpu", choices=("cpu", "wall"))
+    args = parser.parse_args()
+    if args.clock == "wall":
+        clock = time.perf_counter
+    torch.set_num_threads(args.threads)
+    device, dtype = torch.device(args.device), getattr(torch, args.dtype)
+    print(f"machine: {describe_machine()}; load average {os.getloadavg()[0]:.1f} (shared machine)")
+    print(f"{args.frames} frames x 2 hands, {args.device} {args.dtype}, {args.threads} thread(s), {args.clock} clock; "
+          f"loops on {args.loop_frames} frames, scaled to {args.frames}")
+    print(f"{'kernel':24s} {'kernel s':>9s} {'loop s':>9s} {'loop/kernel':>12s} {'copy s':>9s} {'kernel/copy':>12s} {'MB':>7s}")
+    itp = bench_itp(args, device, dtype)
+    energy = bench_energy(args, device, dtype)
+    rows = [("exact ITP", itp["kernel_s"], itp),
+            ("fit energy (forward)", energy["kernel_s"], energy),
+            ("fit energy + gradient", energy["kernel_grad_s"], energy)]
+    for name, seconds, data in rows:
+        print(f"{name:24s} {seconds:9.3f} {data['loop_s']:9.1f} {data['loop_s'] / seconds:12.0f} "
+              f"{data['copy_s']:9.4f} {seconds / data['copy_s']:12.1f} {data['bytes'] / 1e6:7.0f}")
+    kernel_total, loop_total = energy["check"]
+    print(f"energy check on the loop's frames: kernel {kernel_total:.6f}, loop {loop_total:.6f} "
+          f"(relative difference {abs(kernel_total - loop_total) / abs(loop_total):.1e}, {kernel_total!r} vs {loop_total!r})")
+
+
+if __name__ == "__main__":
+    main()
