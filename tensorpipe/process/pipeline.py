@@ -142,7 +142,7 @@ def resolve_config(
 #: temporaries are the largest arrays of a run; 256 frames keeps them at a few tens of MB
 DEPTH_CHUNK_FRAMES = 256
 #: frames per chunk of the 2D gap filling (plus the overlap its gaps need on both sides)
-GAP_CHUNK_FRAMES = 4096
+GAP_CHUNK_FRAMES = 1024
 
 
 def fill_gaps_in_chunks(keypoints2d: Tensor, timestamps: np.ndarray, cfg: ProcessingConfig,
