@@ -11,7 +11,9 @@ them) or ``--clock wall`` (use it with ``--device cuda``):
   L-BFGS step (reprojection, depth mixture, bones and palm spans, joint angles, flexion,
   acceleration on the real clock), forward and forward + backward, against a plain per-frame,
   per-hand Python loop of the same formulas below (forward), on ``--loop-frames`` frames. The
-  loop's total is checked against the kernel's on those frames.
+  loop's total is checked against the kernel's on those frames. The energy runs in chunks of
+  ``--energy-chunk`` frames (default: the fit's ``chunk_frames``, as the fit evaluates it; 0 =
+  one call over all frames, whose temporaries of hundreds of MB then dominate).
 
 The bandwidth reference is ``dst.copy_(src)`` of a buffer as large as the kernel's inputs plus
 outputs: a kernel near it is bounded by memory bandwidth, not by its arithmetic.
@@ -214,25 +216,37 @@ def loop_energy(x: dict, frames: int, w: handfit.FitWeights) -> float:
     return total
 
 
+def frames_slice(x: dict, start: int, stop: int, frames: int) -> dict:
+    return {k: (v[start:stop] if isinstance(v, torch.Tensor) and v.dim() and v.shape[0] == frames else v)
+            for k, v in x.items()}
+
+
 def bench_energy(args, device, dtype) -> dict:
     w = handfit.FitWeights()
     x = energy_inputs(args.frames, device, dtype)
     nbytes = sum(v.numel() * v.element_size() for v in x.values() if isinstance(v, torch.Tensor))
-    forward = timed(lambda: kernel_energy(x, x["rays"], x["depth_units"], w), device, repeat=3)
+    # as the fit evaluates it: chunks of FitWeights.chunk_frames (the acceleration term within each)
+    step = args.energy_chunk or args.frames
+    chunks = [frames_slice(x, a, min(a + step, args.frames), args.frames) for a in range(0, args.frames, step)]
+
+    def forward():
+        for c in chunks:
+            kernel_energy(c, c["rays"], c["depth_units"], w)
 
     def forward_backward():
-        rays = x["rays"].clone().requires_grad_(True)
-        units = x["depth_units"].clone().requires_grad_(True)
-        kernel_energy(x, rays, units, w).backward()
+        for c in chunks:
+            rays = c["rays"].clone().requires_grad_(True)
+            units = c["depth_units"].clone().requires_grad_(True)
+            kernel_energy(c, rays, units, w).backward()
 
+    forward_s = timed(forward, device, repeat=3)
     both = timed(forward_backward, device, repeat=3)
-    small = {k: (v[:args.loop_frames] if isinstance(v, torch.Tensor) and v.dim() and v.shape[0] == args.frames else v)
-             for k, v in x.items()}
+    small = frames_slice(x, 0, args.loop_frames, args.frames)
     check = float(kernel_energy(small, small["rays"], small["depth_units"], w))
     tick = clock()
     reference = loop_energy(x, args.loop_frames, w)
     loop = (clock() - tick) / args.loop_frames * args.frames
-    return {"kernel_s": forward, "kernel_grad_s": both, "loop_s": loop, "copy_s": copy_seconds(nbytes, device),
+    return {"kernel_s": forward_s, "kernel_grad_s": both, "loop_s": loop, "copy_s": copy_seconds(nbytes, device),
             "bytes": nbytes, "check": (check, reference)}
 
 
@@ -242,6 +256,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=100_000)
     parser.add_argument("--chunk", type=int, default=10_000, help="ITP frames per kernel call")
     parser.add_argument("--loop-frames", type=int, default=300, help="frames the loop references run on")
+    parser.add_argument("--energy-chunk", type=int, default=handfit.FitWeights().chunk_frames,
+                        help="frames per energy evaluation (the fit's chunk_frames; 0 = all at once)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--dtype", default="float64", choices=("float32", "float64"))
     parser.add_argument("--threads", type=int, default=1)
@@ -253,7 +269,8 @@ def main() -> None:
     device, dtype = torch.device(args.device), getattr(torch, args.dtype)
     print(f"machine: {describe_machine()}; load average {os.getloadavg()[0]:.1f} (shared machine)")
     print(f"{args.frames} frames x 2 hands, {args.device} {args.dtype}, {args.threads} thread(s), {args.clock} clock; "
-          f"loops on {args.loop_frames} frames, scaled to {args.frames}")
+          f"loops on {args.loop_frames} frames, scaled to {args.frames}; energy in chunks of "
+          f"{args.energy_chunk or args.frames} frames, ITP in chunks of {args.chunk}")
     print(f"{'kernel':24s} {'kernel s':>9s} {'loop s':>9s} {'loop/kernel':>12s} {'copy s':>9s} {'kernel/copy':>12s} {'MB':>7s}")
     itp = bench_itp(args, device, dtype)
     energy = bench_energy(args, device, dtype)
