@@ -1020,7 +1020,7 @@ class Session:
     def depth_windows(
         self, positions: Sequence[int] | np.ndarray | torch.Tensor, uv: np.ndarray | torch.Tensor, size: int
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Square depth windows around pixels, read through memory maps (only the pixels needed).
+        """Square depth windows around pixels; of each file only the rows the windows span are read.
 
         The window of pixel ``(u, v)`` covers columns ``round(u) - size // 2 + [0, size)`` and rows
         ``round(v) - size // 2 + [0, size)`` (centred for odd ``size``).

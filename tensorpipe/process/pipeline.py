@@ -2,10 +2,11 @@
 
 Stages (thesis 4.3, with the fixes SPEC.md asks for):
 
-1. **Depth at keypoints**, a chunk of ``batch_frames`` frames at a time, reading only the depth
-   windows around the keypoints (memory maps; a one-hour recording runs in bounded memory). Short
-   2D gaps of single keypoints (``itp.gap_fill_max_s``) are interpolated in time first
-   (:func:`tensorpipe.hand.fill_short_gaps`, marked ``gap_filled`` in keypoints3d.npz).
+1. **Depth at keypoints**, at most ``DEPTH_CHUNK_FRAMES`` (and ``batch_frames``) frames at a time,
+   reading of each depth file only the rows its keypoint windows span (``Session.depth_windows``).
+   Short 2D gaps of single keypoints (``itp.gap_fill_max_s``) are interpolated in time first
+   (:func:`tensorpipe.hand.fill_short_gaps`, in chunks by :func:`fill_gaps_in_chunks`, marked
+   ``gap_filled`` in keypoints3d.npz).
 2. **Bone lengths** of this person (``itp.bone_length_model``): ``scaled_prior`` (default) = the
    configured hand times one factor, the median ratio of measured to model bones over the long
    bones (>= 40 mm: palm, proximal phalanges, thumb metacarpal; :func:`kernels.itp.estimate_hand_scale`);
