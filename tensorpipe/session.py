@@ -69,6 +69,12 @@ MANIFEST_KEYS = (
     "start_time", "software_version", "ended_cleanly", "counters", "extra",
 )
 #: extra per-frame streams a writer may add: name -> file suffix
+#: the message for a frame file that resolves outside its session folder
+_OUTSIDE_SYMLINK = "resolves outside the session folder (symlink); refused"
+#: Linux names every open descriptor's file under /proc/self/fd (used to confine what was opened)
+_PROC_FD = os.path.isdir("/proc/self/fd")
+#: bytes read to find a ``.npy`` header (numpy pads headers to 64-byte multiples; depth headers are 128)
+_NPY_PREFIX = 512
 STREAM_SUFFIXES = {"color": ".color.jpg", "bigdepth": ".bigdepth.npy"}
 JPEG_QUALITY = 95
 #: the highest nominal rate a manifest may state (a Kinect v2 runs at 30 Hz)
@@ -121,10 +127,15 @@ def read_regular_file(path: str | Path) -> bytes:
     """
     fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
             raise OSError(22, "not a regular file (a named pipe, device or folder)", str(path))
-        with os.fdopen(fd, "rb", closefd=False) as fh:
-            return fh.read()
+        # os.read straight into bytes: no buffered file object per call (OpenPose folders are
+        # thousands of small files); read on until EOF in case the file grew since fstat
+        chunks = [os.read(fd, info.st_size + 1)]
+        while chunks[-1]:
+            chunks.append(os.read(fd, 1 << 20))
+        return b"".join(chunks)
     finally:
         os.close(fd)
 
@@ -696,6 +707,8 @@ class Session:
         self.frame_indices = np.concatenate(indices) if indices else np.zeros(0, np.int64)
         self.timestamps = np.concatenate(stamps) if stamps else np.zeros(0, np.float64)
         self._shape = (self.camera.height, self.camera.width)
+        self._real_folders: dict[Path, str] = {}  # part folder -> its realpath (see _open_confined)
+        self._npy_headers: dict[tuple[bytes, str], tuple[int, np.dtype] | bool] = {}  # see _npy_layout
 
     @classmethod
     def open(cls, path: str | Path) -> "Session":
@@ -755,11 +768,55 @@ class Session:
         folder, name = self._folders[position], names[stream]
         reason = _outside_reason(name)
         if reason is None and not _inside(os.path.realpath(folder), os.path.realpath(folder / name)):
-            reason = "resolves outside the session folder (symlink); refused"
+            reason = _OUTSIDE_SYMLINK
         if reason is not None:
-            raise FrameError(int(self.frame_indices[position]), folder / INDEX_NAME,
-                             f"row {self._rows[position]}: {stream} path {name[:200]!r} {reason}")
+            raise self._refused(position, stream, reason)
         return folder / name
+
+    def _refused(self, position: int, stream: str, reason: str) -> FrameError:
+        name = self._files[position][stream]
+        return FrameError(int(self.frame_indices[position]), self._folders[position] / INDEX_NAME,
+                          f"row {self._rows[position]}: {stream} path {name[:200]!r} {reason}")
+
+    def _open_confined(self, position: int, stream: str) -> tuple[int, Path]:
+        """An open descriptor of a frame's file and its path, confined as :meth:`file` confines.
+
+        The check runs on the file actually opened (``/proc/self/fd`` names it, one syscall instead
+        of :func:`os.path.realpath`'s ``lstat`` per path component), so no symlink can be swapped in
+        between check and open. Where ``/proc`` is missing, :meth:`file` checks first.
+
+        Raises:
+            FrameError: refused path (same message as :meth:`file`), missing or unreadable file.
+        """
+        names = self._files[position]
+        if stream not in names:
+            raise KeyError(f"{self.path}: the session has no stream {stream!r}; it has {sorted(names)}")
+        folder, name = self._folders[position], names[stream]
+        reason = _outside_reason(name)
+        if reason is not None:
+            raise self._refused(position, stream, reason)
+        path = folder / name if _PROC_FD else self.file(position, stream)
+        index = int(self.frame_indices[position])
+        try:
+            fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+        except FileNotFoundError:
+            self.file(position, stream)  # a dangling symlink out of the session: the refusal, not "missing"
+            raise FrameError(index, path, "file missing") from None
+        except OSError as exc:
+            self.file(position, stream)
+            raise FrameError(index, path, f"unreadable: {exc.strerror or exc}") from None
+        if _PROC_FD:
+            root = self._real_folders.get(folder)
+            if root is None:
+                root = self._real_folders[folder] = os.path.realpath(folder)
+            try:
+                opened = os.readlink(f"/proc/self/fd/{fd}")
+            except OSError:
+                opened = os.path.realpath(path)
+            if not _inside(root, opened):
+                os.close(fd)
+                raise self._refused(position, stream, _OUTSIDE_SYMLINK)
+        return fd, path
 
     def _regular_file(self, position: int, stream: str) -> Path:
         """:meth:`file`, and refuse what is missing or not a regular file before anything opens it."""
@@ -841,6 +898,68 @@ class Session:
         except OSError as exc:
             raise FrameError(index, path, f"unreadable: {exc.strerror or exc}") from None
 
+    def _depth_rows(self, position: int, lo: int, hi: int) -> np.ndarray:
+        """Rows ``lo:hi`` of a frame's depth array as stored (uint16 mm / float32 m), ``(hi - lo, W)``.
+
+        One ``pread`` of just those rows (a hand covers a band of the image): cheaper than a memory
+        map or a whole-file ``np.load`` per frame. The ``.npy`` header is parsed once per distinct
+        header text (a session's frames share one) and checked against the camera's shape and the
+        manifest's unit; a file too short for its header (truncated) is refused. Headers this fast
+        path does not take (Fortran order, other versions, damaged ones) go through
+        :meth:`_depth_array`, which gives the same errors as :meth:`depth`.
+        """
+        fd, path = self._open_confined(position, "depth")
+        index = int(self.frame_indices[position])
+        try:
+            info = os.fstat(fd)
+            if not stat.S_ISREG(info.st_mode):
+                raise FrameError(index, path, "not a regular file (a named pipe, device or folder); refused")
+            layout = self._npy_layout(os.pread(fd, _NPY_PREFIX, 0), position)
+            if layout is None:
+                return self._depth_array(position, mmap=True)[lo:hi]
+            offset, dtype = layout
+            width = self._shape[1]
+            if info.st_size < offset + self._shape[0] * width * dtype.itemsize:
+                raise FrameError(index, path, "not a readable .npy file (truncated or corrupt): "
+                                 f"{info.st_size} bytes, the header needs {offset + self._shape[0] * width * dtype.itemsize}")
+            start = offset + lo * width * dtype.itemsize
+            count = (hi - lo) * width * dtype.itemsize
+            data = os.pread(fd, count, start)
+            if len(data) != count:  # shrunk since fstat
+                raise FrameError(index, path, "not a readable .npy file (truncated or corrupt): short read")
+            return np.frombuffer(data, dtype=dtype).reshape(hi - lo, width)
+        except OSError as exc:
+            raise FrameError(index, path, f"unreadable: {exc.strerror or exc}") from None
+        finally:
+            os.close(fd)
+
+    def _npy_layout(self, prefix: bytes, position: int) -> tuple[int, np.dtype] | None:
+        """(data offset, dtype) of a C-order ``.npy`` v1/v2 header that matches this session's depth,
+        or None where the header is not one the fast path takes (:meth:`_depth_array` decides)."""
+        if prefix[:6] != b"\x93NUMPY" or len(prefix) < 12 or prefix[6] not in (1, 2):
+            return None
+        size_bytes = 2 if prefix[6] == 1 else 4
+        length = int.from_bytes(prefix[8:8 + size_bytes], "little")
+        offset = 8 + size_bytes + length
+        if offset > len(prefix):
+            return None
+        header = prefix[8 + size_bytes:offset]
+        key = (header, self._units[position])
+        cached = self._npy_headers.get(key)
+        if cached is None:
+            try:
+                fields = np.lib.format.read_array_header_1_0(io.BytesIO(prefix[8:])) if prefix[6] == 1 else \
+                    np.lib.format.read_array_header_2_0(io.BytesIO(prefix[8:]))
+            except (ValueError, SyntaxError, tokenize.TokenError, OverflowError, TypeError, MemoryError):
+                return None
+            shape, fortran, dtype = fields
+            want = np.uint16 if self._units[position] == "uint16_mm" else np.float32
+            ok = tuple(shape) == self._shape and not fortran and dtype == np.dtype(want)
+            cached = (offset, dtype) if ok else False
+            if len(self._npy_headers) < 64:
+                self._npy_headers[key] = cached
+        return cached or None
+
     def _to_metres(self, array: np.ndarray, position: int) -> np.ndarray:
         if self._units[position] == "uint16_mm":
             return array.astype(np.float32) * np.float32(0.001)
@@ -901,7 +1020,7 @@ class Session:
     def depth_windows(
         self, positions: Sequence[int] | np.ndarray | torch.Tensor, uv: np.ndarray | torch.Tensor, size: int
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Square depth windows around pixels, read through memory maps (only the pixels needed).
+        """Square depth windows around pixels; of each file only the rows the windows span are read.
 
         The window of pixel ``(u, v)`` covers columns ``round(u) - size // 2 + [0, size)`` and rows
         ``round(v) - size // 2 + [0, size)`` (centred for odd ``size``).
@@ -938,11 +1057,20 @@ class Session:
         cols_c = np.broadcast_to(np.clip(cols, 0, width - 1), inside.shape)
         windows = np.zeros((batch, keypoints, size, size), dtype=np.float32)
         frame_ok = np.zeros(batch, dtype=bool)
+        # each frame's rows from the top of its highest window to the bottom of its lowest (one read)
+        used = inside.any(axis=(-1, -2))  # (B, K) windows with any pixel in the image
+        first = np.where(used, rows_c[..., 0, 0], height).min(axis=1)  # (B,)
+        last = np.where(used, rows_c[..., -1, 0], -1).max(axis=1)
+        first = np.where(last >= 0, first, 0)
+        last = np.where(last >= 0, last, 0)
+        # rows within each frame's band; windows wholly outside the image may fall outside it (zeroed below)
+        band_rows = np.clip(rows_c - first[:, None, None, None], 0, (last - first)[:, None, None, None])
         for row, position in enumerate(positions):
             position = self._position(int(position))
+            lo, hi = int(first[row]), int(last[row]) + 1
             try:
-                mm = self._depth_array(position, mmap=True)
-                picked = np.asarray(mm[rows_c[row], cols_c[row]])  # fancy indexing touches only these pages
+                band = self._depth_rows(position, lo, hi)
+                picked = band[band_rows[row], cols_c[row]]
             except FrameError as exc:
                 log.warning("%s", exc)
                 continue

@@ -89,15 +89,25 @@ def normalize_missing(keypoints: np.ndarray) -> np.ndarray:
 
 def check_hand(hand: np.ndarray, width: int, height: int, margin_px: float) -> Optional[str]:
     """Why a ``(21, 3)`` hand cannot be used in a ``width`` x ``height`` image, or None."""
-    present = hand[:, 2] > 0
-    if not np.isfinite(hand[:, 2]).all() or not np.isfinite(hand[present, :2]).all():
-        return "non-finite value (NaN/inf)"
-    if not present.any():
-        return "no keypoint found (all 0,0,0)"
-    xy = hand[present, :2]
+    return check_hands(hand[None], width, height, margin_px)[0]
+
+
+def check_hands(hands: np.ndarray, width: int, height: int, margin_px: float) -> list[Optional[str]]:
+    """:func:`check_hand` of every hand of ``hands`` ``(N, 21, 3)`` (x, y pixels, confidence) at once."""
+    hands = np.asarray(hands)
+    xy, confidence = hands[..., :2], hands[..., 2]
+    present = confidence > 0  # (N, 21)
+    non_finite = ~np.isfinite(confidence).all(-1) | (present[..., None] & ~np.isfinite(xy)).any((-1, -2))
     low, high_x, high_y = -0.5 - margin_px, width - 0.5 + margin_px, height - 0.5 + margin_px
-    outside = (xy[:, 0] < low) | (xy[:, 0] > high_x) | (xy[:, 1] < low) | (xy[:, 1] > high_y)
-    if outside.any():
-        x, y = xy[np.argmax(outside)]
-        return f"keypoint outside the {width}x{height} image (x={x:.1f}, y={y:.1f})"
-    return None
+    with np.errstate(invalid="ignore"):
+        outside = present & ((xy[..., 0] < low) | (xy[..., 0] > high_x) | (xy[..., 1] < low) | (xy[..., 1] > high_y))
+    reasons: list[Optional[str]] = [None] * hands.shape[0]
+    for n in np.flatnonzero(non_finite | ~present.any(-1) | outside.any(-1)).tolist():
+        if non_finite[n]:
+            reasons[n] = "non-finite value (NaN/inf)"
+        elif not present[n].any():
+            reasons[n] = "no keypoint found (all 0,0,0)"
+        else:
+            x, y = xy[n, np.argmax(outside[n])]
+            reasons[n] = f"keypoint outside the {width}x{height} image (x={x:.1f}, y={y:.1f})"
+    return reasons

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from handtraj.kernels.hand_model import NUM_KEYPOINTS
+from handtraj.tensorpipe.keypoints.keypoint_set import check_hand
 
 
 def _missing() -> np.ndarray:
@@ -76,8 +77,6 @@ class TrackerKeypoints:
         self.errors = 0
 
     def keypoints(self, frame) -> np.ndarray:
-        from handtraj.tensorpipe.keypoints.openpose_json import check_hand
-
         if frame.rgb is None:
             raise ValueError("the detector needs the colour frame")
         try:
