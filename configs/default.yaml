@@ -67,6 +67,8 @@ fit:                        # hand-model fit (lifting.method: fit); noise scales
   acceleration_sigma_m_s2: 5.0   # floor of the Cauchy motion prior's scale; per hand the scale is the
                             # motion's RMS acceleration read off the detections (real Leap recordings
                             # at 15 Hz: median 1.3, p90 6 m/s^2; a 5 Hz flap of 3 cm: 30 m/s^2)
+  palm_flatness_m: 0.006    # middle and ring knuckles near the plane of the wrist and the outer knuckles
+                            # (transverse metacarpal arch: a few mm; more in a cupped hand; 0 = off)
   min_keypoints: 5          # a hand is fitted in a frame with this many 2D keypoints
   min_depths: 2             # ... and this many measured depths among them
   iterations: 80            # L-BFGS iterations of the final solve (the calibration solve: half); the

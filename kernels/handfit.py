@@ -25,6 +25,8 @@ priors
     * joint angles: the eq. 4.7 angle between consecutive bones inside its range, a squared hinge
       with ``angle_sigma_rad``; fingers flex towards the palm, not backwards beyond
       ``hyperextension_rad`` (needs the hands' handedness);
+    * the palm: the middle and ring knuckles near the plane of the wrist and the outer knuckles,
+      ``palm_flatness_m`` (:func:`palm_flatness_energy`);
     * time: the joints' acceleration on the real timestamps, Cauchy with a scale per hand: the
       motion's RMS acceleration read off the detections (:func:`_motion_acceleration`), at least
       ``acceleration_sigma_m_s2``.
@@ -100,6 +102,7 @@ class FitWeights:
     angle_sigma_rad: float = math.radians(5.0)
     hyperextension_rad: float = math.radians(20.0)
     acceleration_sigma_m_s2: float = 5.0
+    palm_flatness_m: float = 0.006
     min_confidence: float = 0.1
     min_keypoints: int = 5
     min_depths: int = 2
@@ -324,6 +327,28 @@ def flexion_energy(points: Tensor, handedness: Tensor, hyperextension_rad: float
     return 0.5 * (excess / math.sin(sigma_rad)) ** 2 + 0.5 * rest ** 2
 
 
+def palm_flatness_energy(points: Tensor, sigma_m: float) -> Tensor:
+    """The palm is nearly flat: the middle and ring knuckles (9, 13) near the plane of the wrist and
+    the index and little knuckles (0, 5, 17).
+
+    The metacarpals are one near-rigid fan; the transverse metacarpal arch lifts the middle
+    knuckles by a few millimetres (more in a cupped hand), so the prior is soft. Without it, a
+    knuckle hidden by its own flexed proximal phalanx (the surface there is the phalanx, ~2 cm in
+    front) bends the palm towards the camera, and the palm frame with it.
+
+    Args:
+        points: ``(*, 21, 3)``. sigma_m: the knuckles' spread about the plane.
+
+    Returns:
+        ``(*, 2)`` energies of knuckles 9 and 13.
+    """
+    wrist = points[..., 0, :]
+    normal = torch.linalg.cross(points[..., 5, :] - wrist, points[..., 17, :] - wrist, dim=-1)
+    normal = normal / torch.sqrt((normal ** 2).sum(-1, keepdim=True) + 1e-12)
+    offset = ((points[..., [9, 13], :] - wrist.unsqueeze(-2)) * normal.unsqueeze(-2)).sum(-1)
+    return 0.5 * (offset / sigma_m) ** 2
+
+
 def acceleration_energy(points: Tensor, timestamps: Tensor, active: Tensor, sigma_m_s2: float | Tensor) -> Tensor:
     """Smooth motion on the real clock: Cauchy loss on the joints' second differences over time.
 
@@ -384,6 +409,8 @@ def _energy(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, log_scale
                                  w.occluder_sigmas, w.background_sigmas).sum()
     total = total + torch.where(active, edge_energy(points, lengths, w.bone_sigma_m), 0.0).sum()
     total = total + torch.where(active, angle_energy(points, problem.limits, w.angle_sigma_rad), 0.0).sum()
+    if w.palm_flatness_m > 0:
+        total = total + torch.where(active, palm_flatness_energy(points, w.palm_flatness_m), 0.0).sum()
     if problem.handedness is not None:
         flexion = flexion_energy(points, problem.handedness, w.hyperextension_rad, w.angle_sigma_rad)
         total = total + torch.where(active, flexion, 0.0).sum()

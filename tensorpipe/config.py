@@ -327,6 +327,9 @@ class FitConfig:
     #: floor of the joints' Cauchy acceleration prior's scale; per hand the scale is the motion's
     #: RMS acceleration read off the detections (a 5 Hz flap of 3 cm reaches (2 pi 5)^2 0.03 = 30 m/s^2)
     acceleration_sigma_m_s2: float = 5.0
+    #: spread of the middle and ring knuckles about the plane of the wrist and the outer knuckles
+    #: (the transverse metacarpal arch: a few mm; 0 = no palm flatness prior)
+    palm_flatness_m: float = 0.006
     #: a hand is fitted in a frame with at least this many 2D keypoints ...
     min_keypoints: int = 5
     #: ... and this many measured depths among them (the hand's distance)
@@ -344,6 +347,8 @@ class FitConfig:
                      "background_sigmas"):
             value = getattr(self, name)
             require(math.isfinite(value) and value > 0, f"fit.{name} must be a positive number, got {value!r}")
+        require(math.isfinite(self.palm_flatness_m) and self.palm_flatness_m >= 0,
+                f"fit.palm_flatness_m must be 0 (off) or a positive number, got {self.palm_flatness_m!r}")
         require(1 <= self.min_keypoints <= 21, "fit.min_keypoints must be within 1..21")
         require(1 <= self.min_depths <= 21, "fit.min_depths must be within 1..21")
         require(0 <= self.iterations <= 10000, "fit.iterations must be within 0..10000")

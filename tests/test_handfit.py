@@ -25,6 +25,7 @@ from handtraj.kernels.handfit import (
     fit_hands,
     joint_angles,
     length_prior_energy,
+    palm_flatness_energy,
     reprojection_energy,
     table_palm_spans,
 )
@@ -113,6 +114,7 @@ def test_gradients_of_every_energy_term():
         (lambda ll, ls: length_prior_energy(ll, log_prior, ls, 0.15, 0.15), (log_lengths, log_scale)),
         (lambda p: angle_energy(p, limits, 0.05), (points,)),
         (lambda p: acceleration_energy(p.unsqueeze(1), t, active, 5.0), (points,)),
+        (lambda p: palm_flatness_energy(p, 0.006), (points,)),
     ]
     for function, inputs in checks:
         assert torch.autograd.gradcheck(function, inputs, eps=1e-7, atol=1e-5)
