@@ -11,8 +11,9 @@ JSON with the default settings, and the result is compared with the simulator's 
   the leather, other fingers, the other hand) and visible;
 - position error (mm): the output trajectory (keypoint 5, filtered, resampled) against the true
   keypoint 5 at the same instants (from the exact 60 Hz truth);
-- orientation error (deg): geodesic angle between the output rotation and the true thesis frame
-  (keypoints 0, 9, 12);
+- orientation error (deg): geodesic angle between the output rotation and the true hand frame of
+  the same kind (the simulator's palm frame for the default palm frame), at the frame times, with
+  each hand's constant offset between the two frames' axes removed (``bench_scenes.offset_removed_deg``);
 - the thesis' normalised gradient MSE (eq. 5.1-5.3, x 1e-3, Table 7 reports 0.48-2.78) on the
   60 Hz grid.
 
@@ -36,6 +37,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 REPO = Path(__file__).resolve().parents[1]
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_scenes import offset_removed_deg, trajectory_at  # noqa: E402
 
 from handtraj.tensorpipe.machine import describe_machine
 from handtraj.tensorpipe.evaluate.metrics import geodesic_angles_deg, thesis_gradient_metrics  # noqa: E402
@@ -123,7 +127,11 @@ def trajectory_errors(result, truth: Truth) -> dict:
         true_p, true_R, inside = truth.on_camera_clock(t, hand)
         ok = valid[:, hand] & inside & np.isfinite(position[:, hand]).all(-1)
         pos_err.append(np.linalg.norm(position[ok, hand] - true_p[ok], axis=-1) * 1000.0)
-        rot_err.append(geodesic_angles_deg(rotation[ok, hand], true_R[ok]))
+        # orientation at the frame times against the truth's palm frame, offset removed
+        positions = np.asarray(result.positions)
+        _, r_frames, ok_frames = trajectory_at(traj, d["timestamps"][positions], hand)
+        palm = d["palm_rotation"][positions][:, hand]
+        rot_err.append(offset_removed_deg(palm[ok_frames], r_frames[ok_frames]))
         # thesis eq. 5.1-5.3 on the 60 Hz grid inside our time span
         grid = d["vicon_times"] - float(d["clock_offset_s"])
         grid = grid[(grid >= t[0]) & (grid <= t[-1])]
@@ -239,9 +247,10 @@ def main(argv=None) -> int:
             "Errors of `tensorpipe process` (default settings, keypoints from the session's OpenPose JSON) against the "
             "simulator's exact truth, per movement (two moving hands), noise level and lifting method. Joint errors in mm "
             "over all valid lifted joints, split by whether the joint's own surface was hidden in the depth image; "
-            "position (keypoint 5) in mm and orientation (thesis frame from keypoints 0, 9, 12) in degrees of the "
-            "filtered, resampled output trajectory; the thesis' normalised gradient MSE (eq. 5.3, Table 7: 0.48-2.78) "
-            "on the 60 Hz grid. Absolute errors, no alignment. The simulator's defaults (`configs/simulate.yaml`) were "
+            "position (keypoint 5) in mm of the filtered, resampled output trajectory (absolute, no alignment) and its "
+            "orientation in degrees at the frame times against the simulator's palm frame, each hand's constant offset "
+            "between the two frames' axes removed; the thesis' normalised gradient MSE (eq. 5.3, Table 7: 0.48-2.78) "
+            "on the 60 Hz grid. The simulator's defaults (`configs/simulate.yaml`) were "
             "not tuned to these numbers.\n\n"
             f"Sessions: {args.duration:g} s each, {frames[0]}-{frames[-1]} stored frames (30 fps device, ~13 fps stored), "
             f"seed {args.seed}; {100 * occl:.0f}% of joint-frames occluded. Machine: {describe_machine()}; whole run "
