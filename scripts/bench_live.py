@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import sys
 import tempfile
 import threading
@@ -45,36 +44,9 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from handtraj.tensorpipe.config import load_processing_config
 from handtraj.tensorpipe.live.cli import run_live
+from handtraj.tensorpipe.live.messages import PoseReceiver
 from handtraj.tensorpipe.live.settings import load_live_settings
 from handtraj.tensorpipe.machine import describe_machine
-
-
-class Receiver:
-    def __init__(self) -> None:
-        self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-        self.socket.bind(("127.0.0.1", 0))
-        self.socket.settimeout(0.2)
-        self.port = self.socket.getsockname()[1]
-        self.lines: list[bytes] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self.lines.append(self.socket.recv(65536))
-            except socket.timeout:
-                continue
-
-    def close(self) -> list[dict]:
-        time.sleep(0.3)
-        self._stop.set()
-        self._thread.join()
-        self.socket.close()
-        return [json.loads(line) for line in self.lines]
-
 
 def simulate(folder: Path, duration: float) -> Path:
     from handtraj.tensorpipe.simulate import load_simulation_config, simulate_session
@@ -87,7 +59,7 @@ def simulate(folder: Path, duration: float) -> Path:
 
 
 def live_run(session: Path, settings_overrides: dict, paced: bool, config):
-    receiver = Receiver()
+    receiver = PoseReceiver(buffer_bytes=1 << 22)
     settings = load_live_settings(overrides={**settings_overrides, "udp": {"port": receiver.port}})
     started = time.perf_counter()
     result = run_live(settings, config, replay=session, keypoints=session / "openpose_json", ros=False, paced=paced)

@@ -25,6 +25,9 @@ from __future__ import annotations
 
 import json
 import math
+import socket
+import threading
+import time
 
 SCHEMA = "handtraj.live.pose/1"
 HAND_NAMES = ("left", "right")
@@ -72,3 +75,38 @@ def check_message(message: dict) -> None:
             raise ValueError(f"live message: quaternion {message['quaternion']} is not unit")
     elif any(message[k] is not None for k in ("position", "quaternion", "aperture", "grasp")):
         raise ValueError("live message: an invalid pose must leave position, quaternion, aperture, grasp null")
+
+
+class PoseReceiver:
+    """Collect the JSON lines sent to a UDP port, on a thread (a minimal receiver of this schema).
+
+    ``PoseReceiver()`` binds a free loopback port (``.port``); ``close()`` waits briefly for the
+    last datagrams, stops, and returns the messages decoded, in arrival order. A receive buffer of
+    ``buffer_bytes`` keeps bursts of datagrams from being dropped by the kernel.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, buffer_bytes: int | None = None) -> None:
+        self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        if buffer_bytes is not None:
+            self.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, buffer_bytes)
+        self.socket.bind((host, port))
+        self.socket.settimeout(0.2)
+        self.port = self.socket.getsockname()[1]
+        self.lines: list[bytes] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.lines.append(self.socket.recv(65536))
+            except socket.timeout:
+                continue
+
+    def close(self, linger_s: float = 0.3) -> list[dict]:
+        time.sleep(linger_s)
+        self._stop.set()
+        self._thread.join()
+        self.socket.close()
+        return [json.loads(line) for line in self.lines]

@@ -4,9 +4,7 @@ filter equal to the offline causal one; the queue's drop policy."""
 
 from __future__ import annotations
 
-import json
 import math
-import socket
 import threading
 import time
 
@@ -14,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from handtraj.tensorpipe.live.messages import SCHEMA, check_message
+from handtraj.tensorpipe.live.messages import SCHEMA, PoseReceiver, check_message
 from handtraj.tensorpipe.live.stages import END, DropQueue
 
 FRAMES = 16
@@ -31,35 +29,6 @@ def session(tmp_path_factory):
     out = tmp_path_factory.mktemp("live") / "session"
     simulate_session(out, config)
     return out
-
-
-class Receiver:
-    """A loopback UDP socket collecting JSON lines on a thread."""
-
-    def __init__(self) -> None:
-        self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.socket.bind(("127.0.0.1", 0))
-        self.socket.settimeout(0.2)
-        self.port = self.socket.getsockname()[1]
-        self.lines: list[bytes] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self.lines.append(self.socket.recv(65536))
-            except socket.timeout:
-                continue
-
-    def close(self) -> list[dict]:
-        time.sleep(0.3)
-        self._stop.set()
-        self._thread.join()
-        self.socket.close()
-        return [json.loads(line) for line in self.lines]
-
 
 def _settings(port: int, **pipeline):
     from handtraj.tensorpipe.live.settings import load_live_settings
@@ -78,7 +47,7 @@ def _config():
 def test_replayed_session_arrives_on_udp_with_the_schema_and_near_the_truth(session):
     from handtraj.tensorpipe.live.cli import run_live
 
-    receiver = Receiver()
+    receiver = PoseReceiver()
     # lossless and unpaced: every frame is lifted, whatever the machine's load
     result = run_live(_settings(receiver.port, when_full="wait"), _config(), replay=session,
                       keypoints=session / "openpose_json", ros=False, max_frames=FRAMES, paced=False)
@@ -128,7 +97,7 @@ def test_a_slow_stage_drops_frames_and_counts_them(session):
     from handtraj.tensorpipe.live.cli import run_live
     from handtraj.tensorpipe.session import Session
 
-    receiver = Receiver()
+    receiver = PoseReceiver()
     slow = SlowKeypoints(session / "openpose_json", Session.open(session))
     result = run_live(_settings(receiver.port, queue_size=1), _config(), replay=session, ros=False,
                       max_frames=FRAMES, paced=True, keypoints=session / "openpose_json", keypoint_provider=slow)
@@ -214,7 +183,7 @@ def test_fake_device_streams_invalid_poses_and_records_the_frames(tmp_path):
     from handtraj.tensorpipe.live.cli import run_live
     from handtraj.tensorpipe.session import Session
 
-    receiver = Receiver()
+    receiver = PoseReceiver()
     result = run_live(_settings(receiver.port, when_full="wait"), _config(), device_name="fake", ros=False,
                       max_frames=8, record_to=tmp_path / "recorded", keypoint_provider=NoHands())
     messages = receiver.close()
