@@ -81,6 +81,15 @@ JPEG_QUALITY = 95
 MAX_RATE_HZ = 10_000.0
 
 
+def depth_to_metres(array: np.ndarray, unit: str) -> np.ndarray:
+    """A depth image as stored (``unit``: ``"uint16_mm"`` or ``"float32_m"``) to float32 metres, 0 where invalid."""
+    if unit == "uint16_mm":
+        return array.astype(np.float32) * np.float32(0.001)
+    metres = np.array(array, dtype=np.float32)
+    metres[~(np.isfinite(metres) & (metres > 0))] = 0.0
+    return metres
+
+
 class SessionError(Exception):
     """A session folder that cannot be used; the message names the file."""
 
@@ -961,11 +970,7 @@ class Session:
         return cached or None
 
     def _to_metres(self, array: np.ndarray, position: int) -> np.ndarray:
-        if self._units[position] == "uint16_mm":
-            return array.astype(np.float32) * np.float32(0.001)
-        metres = np.array(array, dtype=np.float32)
-        metres[~(np.isfinite(metres) & (metres > 0))] = 0.0
-        return metres
+        return depth_to_metres(array, self._units[position])
 
     def depth(self, i: int) -> np.ndarray:
         """``(H, W)`` float32 depth in metres of position ``i``, 0 where invalid.

@@ -124,6 +124,7 @@ class DeviceSource:
 
     def frames(self, stop: threading.Event) -> Iterator[CapturedFrame]:
         from handtraj.tensorpipe.record.devices import DeviceError
+        from handtraj.tensorpipe.session import depth_to_metres
 
         started = last = time.monotonic()
         sequence = 0
@@ -144,10 +145,7 @@ class DeviceSource:
                     continue
                 last = now
                 raw = frame.depth
-                if self.device.depth_unit == "uint16_mm":
-                    depth_m = raw.astype(np.float32) * np.float32(0.001)
-                else:
-                    depth_m = np.where(np.isfinite(raw) & (raw > 0), raw, 0).astype(np.float32)
+                depth_m = depth_to_metres(raw, self.device.depth_unit)
                 yield CapturedFrame(sequence, float(frame.timestamp_s), now, time.time(), depth_m, frame.rgb, raw,
                                     self.device.depth_unit, None)
                 sequence += 1
