@@ -1,10 +1,13 @@
-"""What a benchmark ran on, in one line: every script in scripts/ prints it beside its figures."""
+"""The machine: what a benchmark ran on, in one line (every script in scripts/ prints it beside its
+figures), and how many CPU threads torch gets for a run (:func:`torch_threads`)."""
 
 from __future__ import annotations
 
 import os
 import platform
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 
 def cpu_model() -> str:
@@ -34,3 +37,29 @@ def describe_machine() -> str:
             f"{gpu}; {platform.system()} {platform.release()}; Python {platform.python_version()}, "
             f"torch {torch.__version__} ({torch.get_num_threads()} threads), numpy {numpy.__version__}, "
             f"scipy {scipy.__version__}")
+
+
+@contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """Run the block with ``threads`` torch intra-op CPU threads, then restore the previous count.
+
+    The pipeline's tensor work is many small operations (the lifting fit's solver: a few hundred
+    ops on ~10^5 elements per energy evaluation); splitting each over threads gains little and,
+    when other jobs share the cores, every op waits at a barrier for a descheduled thread. Measured
+    on a 2-core machine at load 5: ``process`` of a 60 s session 4.2 s with 1 thread, 32.3 s with 2
+    (the fit 2.7 s against 28.3 s). None leaves torch's setting as it is. The count is process-wide
+    (``torch.set_num_threads``): not for code that runs torch on other threads meanwhile.
+    """
+    import torch
+
+    if threads is None:
+        yield
+        return
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -32,8 +32,11 @@ from .pipeline import LIFTING_MODES, ProcessError, ProcessWarning, run_process, 
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
 @click.option("--force", is_flag=True, help="Write into a non-empty folder that is not a previous process output.")
 @click.option("--progress/--no-progress", default=None, help="Progress bar (default: when stderr is a terminal).")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="torch CPU threads. 1 is fastest for this workload of many small tensor operations, "
+                   "and it does not stall when other jobs share the cores.")
 def process(session: Path, out_dir: Path, keypoints: Path | None, lifting: str | None, config_file: Path | None,
-            preset: str | None, device: str, force: bool, progress: bool | None) -> None:
+            preset: str | None, device: str, force: bool, progress: bool | None, threads: int) -> None:
     """Session + keypoints to filtered, resampled 6-DoF hand trajectories."""
 
 
@@ -44,7 +47,7 @@ def process(session: Path, out_dir: Path, keypoints: Path | None, lifting: str |
         try:
             result = run_process(session, out_dir, keypoints=keypoints, lifting=lifting, config=config_file,
                                  device=device, preset=preset, force=force, progress=show_progress,
-                                 command=_command_line())
+                                 command=_command_line(), threads=threads)
         except (ConfigError, KeypointStoreError, SessionError, OutputError, ProcessError) as exc:
             raise click.ClickException(str(exc)) from None
     for line in summary_lines(result):

@@ -51,6 +51,7 @@ from handtraj.tensorpipe import __version__
 from handtraj.tensorpipe.config import LIFTING_METHODS, ConfigError, ProcessingConfig, load_processing_config, to_mapping
 from handtraj.tensorpipe.hand import fill_short_gaps
 from handtraj.tensorpipe.keypoints.store import KeypointSet, list_stores, load_keypoints
+from handtraj.tensorpipe.machine import torch_threads
 from handtraj.tensorpipe.session import Session
 
 from . import outputs
@@ -349,6 +350,7 @@ def run_process(
     progress: bool = False,
     dtype: torch.dtype = torch.float64,
     command: str | None = None,
+    threads: int | None = 1,
 ) -> ProcessResult:
     """The whole ``tensorpipe process`` command from Python.
 
@@ -366,11 +368,34 @@ def run_process(
         progress: show a tqdm progress bar.
         dtype: floating point type of the tensor stages.
         command: the command line that asked for this run, recorded in ``metadata.json``.
+        threads: torch CPU threads for the run (restored after it; :func:`machine.torch_threads`:
+            1 is the fast setting for these many small tensor operations, above all when other
+            jobs share the cores); None = leave torch's setting.
 
     Raises:
         ProcessError, ConfigError, outputs.OutputError, SessionError, KeypointStoreError: input that
         cannot be processed, with a message naming the file and what to do.
     """
+    with torch_threads(threads if torch.device(device).type == "cpu" else None):
+        return _run_process(session_dir, out_dir, keypoints, lifting, config, device, preset=preset, force=force,
+                            progress=progress, dtype=dtype, command=command)
+
+
+def _run_process(
+    session_dir: str | Path,
+    out_dir: str | Path | None,
+    keypoints: str | Path | Any | None,
+    lifting: str | None,
+    config: ProcessingConfig | str | Path | None,
+    device: str | torch.device,
+    *,
+    preset: str | None,
+    force: bool,
+    progress: bool,
+    dtype: torch.dtype,
+    command: str | None,
+) -> ProcessResult:
+    """:func:`run_process` at the thread count it set."""
     started = time.perf_counter()
     timing: dict[str, float] = {}
     notes = _Notes()

@@ -41,3 +41,29 @@ def test_process_command_user_errors_are_messages(session_dir, tmp_path, capsys)
     assert code == 1 and "--force" in capsys.readouterr().err
     code = main(["process", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o2")])
     assert code == 1 and "nowhere" in capsys.readouterr().err
+
+
+def test_process_runs_at_the_asked_thread_count_and_restores_it(session_dir, tmp_path, monkeypatch):
+    import torch
+
+    from handtraj.tensorpipe.process import pipeline
+
+    seen = []
+    real = pipeline.lift_measured
+
+    def spy(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "lift_measured", spy)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        for threads in ("1", "2"):
+            result = CliRunner().invoke(cli, ["process", str(session_dir), "--out", str(tmp_path / threads), "--lifting",
+                                              "naive", "--no-progress", "--threads", threads])
+            assert result.exit_code == 0, result.output
+            assert torch.get_num_threads() == 2
+        assert seen == [1, 2]
+    finally:
+        torch.set_num_threads(before)
