@@ -386,7 +386,8 @@ class _Problem:
     timestamps: Tensor  # (F,)
     active: Tensor  # (F, H)
     focal: Tensor  # (2,) fx, fy
-    z_unit: float  # metres per unit of the depth parameter (about one pixel sideways)
+    z_unit: Tensor  # () metres per unit of the depth parameter (about one pixel sideways); a tensor, so a
+    #                 compiled energy (:func:`compiled_energy`) does not specialise on its value
     limits: Tensor  # (21, 2)
     log_prior: Tensor  # (E,)
     handedness: Tensor | None  # (H,) +1 right, -1 left; None: no flexion-side prior
@@ -422,13 +423,33 @@ def _energy(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, log_scale
     return total
 
 
+_COMPILED: dict[str, object] = {}
+
+
+def compiled_energy():
+    """:func:`_energy` through ``torch.compile`` (inductor), built once per process.
+
+    The energy is a few hundred small tensor operations; on a window of a few frames (the online
+    fit) their dispatch is all the cost, and the compiled forward and backward are about 10x
+    faster (2.0 -> 0.19 ms for 6 frames x 2 hands on one CPU thread). Compiling takes tens of
+    seconds per input shape (the shapes are fixed: ``dynamic=False``), so it pays only where one
+    shape is solved many times; it needs the C++ compiler inductor uses (:meth:`OnlineHandFit.warm_up`
+    falls back to the plain energy where it fails).
+    """
+    if "energy" not in _COMPILED:
+        _COMPILED["energy"] = torch.compile(_energy, dynamic=False)
+    return _COMPILED["energy"]
+
+
 def _minimise(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, w: FitWeights,
-              free_lengths: bool) -> tuple[Tensor, Tensor, Tensor]:
+              free_lengths: bool, energy_fn=None) -> tuple[Tensor, Tensor, Tensor]:
     """L-BFGS from the given start.
 
     The optimiser's variables and history are float64 (its line search extrapolates steps that
-    overflow float32); the energy is evaluated in the problem's dtype.
+    overflow float32); the energy is evaluated in the problem's dtype, by ``energy_fn`` (a
+    compiled :func:`_energy`, :func:`compiled_energy`) or :func:`_energy`.
     """
+    energy_fn = _energy if energy_fn is None else energy_fn
     work = problem.observed_px.dtype
     rays_px = rays_px.detach().double().clone().requires_grad_(True)
     depth_units = depth_units.detach().double().clone().requires_grad_(True)
@@ -455,8 +476,8 @@ def _minimise(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengt
         def closure() -> Tensor:
             optimiser.zero_grad()
             log_lengths, log_scale = lengths_now()
-            energy = _energy(rays_px.to(work), depth_units.to(work), log_lengths.to(work), log_scale.to(work),
-                             problem, w, w.depth_sigma_m, free_lengths)
+            energy = energy_fn(rays_px.to(work), depth_units.to(work), log_lengths.to(work), log_scale.to(work),
+                               problem, w, w.depth_sigma_m, free_lengths)
             energy.backward()
             return energy
 
@@ -743,6 +764,7 @@ def fit_hands(
     init_depth: Tensor | None = None,
     lengths: Tensor | None = None,
     handedness: Tensor | None = None,
+    compiled: bool = False,
 ) -> HandFit:
     """Fit the hand model to every frame and hand at once (see the module docstring).
 
@@ -762,6 +784,7 @@ def fit_hands(
             the palm (:func:`flexion_energy`); None = no such prior (mirror solutions stay open).
             When the lengths are fitted, the side the fingers are seen to flex to overrides the
             label (:func:`_observed_handedness`).
+        compiled: evaluate the energy through :func:`compiled_energy` (for many solves of one shape).
 
     Returns:
         :class:`HandFit` in ``uv``'s dtype and device.
@@ -789,7 +812,7 @@ def fit_hands(
     start_z = _initial_depth(torch.where(has_depth, measured, float("nan")), has_depth, init_depth, reach)
     start_z = torch.where(active.unsqueeze(-1), start_z, torch.ones_like(start_z))
     typical_z = float(torch.nanmedian(start_z[active])) if bool(active.any()) else 1.0
-    z_unit = typical_z / float(camera.fx)
+    z_unit = torch.tensor(typical_z / float(camera.fx), dtype=dtype, device=device)
     start_rays = _initial_rays(observed_px, observed)
     log_prior = torch.log(prior_lengths.to(dtype=dtype, device=device))
     limits = angle_limits.to(dtype=dtype, device=device)
@@ -805,6 +828,7 @@ def fit_hands(
         return _Problem(observed_px[rows], weight[rows], measured[rows], has_depth[rows], timestamps[rows],
                         active[rows], focal, z_unit, limits, log_prior, hands if with_hands else None, motion_sigma)
 
+    energy_fn = compiled_energy() if compiled else _energy
     rays_out = start_rays.clone()
     depth_out = start_z / z_unit
     chunks = _chunks(F, weights.chunk_frames, weights.chunk_overlap)
@@ -846,11 +870,11 @@ def fit_hands(
         chunk = problem(rows)
         r, d = rays_out[rows], depth_out[rows]
         if not first_pass_done:
-            r, d, _ = _minimise(chunk, r, d, log_lengths, weights, False)
+            r, d, _ = _minimise(chunk, r, d, log_lengths, weights, False, energy_fn)
         # 3. the joints the data did not place start again from their chains (a first fit can
         #    settle on a finger's mirror solution, which no small step leaves), then the final fit
         d = _chain_start(r, d, _unplaced(_points(r, d, chunk), chunk, weights), chunk, lengths_m)
-        r, d, _ = _minimise(chunk, r, d, log_lengths, weights, False)
+        r, d, _ = _minimise(chunk, r, d, log_lengths, weights, False, energy_fn)
         # the overlap with the previous chunk: blend linearly so the two solutions meet without a step
         overlap = max(previous_stop - start, 0)
         if overlap > 0:
@@ -910,16 +934,19 @@ class OnlineHandFit:
         weights: noise scales; ``iterations`` per frame (default 10 here: a warm start needs few).
         window: frames solved together (>= 3 for the motion prior).
         calibration_frames: frames kept for the one-off length fit.
+        compile: solve full windows with :func:`compiled_energy` (about 10x faster per step once
+            compiled; call :meth:`warm_up` before the first frame, or the first full window waits
+            for the compilation).
     """
 
     def __init__(self, camera: PinholeCamera, prior_lengths: Tensor, angle_limits: Tensor,
                  weights: FitWeights = FitWeights(iterations=10), handedness: Tensor | None = None,
-                 window: int = 6, calibration_frames: int = 150) -> None:
+                 window: int = 6, calibration_frames: int = 150, compile: bool = False) -> None:
         if window < 3:
             raise ValueError(f"window must be >= 3 frames, got {window}")
         self.camera, self.prior_lengths, self.angle_limits = camera, prior_lengths, angle_limits
         self.weights, self.handedness, self.window = weights, handedness, window
-        self.calibration_frames = calibration_frames
+        self.calibration_frames, self.compile = calibration_frames, compile
         self.lengths: Tensor | None = None  # (H, E) once calibrated
         self._recent: list[tuple[Tensor, Tensor, Tensor, float, Tensor | None]] = []
         self._calibration: list[tuple[Tensor, Tensor, Tensor, float]] = []
@@ -946,14 +973,50 @@ class OnlineHandFit:
         start = torch.stack([frame[4] if frame[4] is not None else torch.full_like(frame[2], float("nan"))
                              for frame in self._recent])
         lengths = self.lengths if self.calibrated else self.prior_lengths.expand(uv.shape[0], -1)
+        # compiled for the full window only: one shape, one compilation
+        compiled = self.compile and len(self._recent) == self.window
         result = fit_hands(stack(0), stack(1), stack(2), times, self.camera, self.prior_lengths, self.angle_limits,
-                           self.weights, init_depth=start, lengths=lengths, handedness=self.handedness)
+                           self.weights, init_depth=start, lengths=lengths, handedness=self.handedness, compiled=compiled)
         newest = result.points[-1, ..., 2]
         self._recent[-1] = self._recent[-1][:4] + (torch.where(result.valid[-1], newest, float("nan")),)
         fitted = int(sum(bool(frame[1].gt(0).any()) for frame in self._calibration))
         if not self.calibrated and fitted >= self.calibration_frames:
             self._calibrate()
         return HandFit(*(x[-1:] if x.dim() > 0 and x.shape[0] == len(self._recent) else x for x in result))
+
+    def warm_up(self, hands: int, dtype: torch.dtype = torch.float64) -> bool:
+        """Compile the full window's solve before the first frame (with ``compile``), on a made-up window.
+
+        Two solves: the compiler specialises on the first call's inputs and generalises on the
+        second. Where compiling fails (no C++ compiler for inductor, an unsupported platform)
+        ``compile`` is switched off with a warning and the plain energy is used.
+
+        Args:
+            hands: ``H`` of the frames :meth:`step` will get. dtype: their dtype.
+
+        Returns:
+            True when the compiled solve is in use.
+        """
+        if not self.compile:
+            return False
+        camera = self.camera
+        joints = torch.arange(NUM_KEYPOINTS, dtype=dtype)
+        uv = torch.stack((camera.cx + 3.0 * joints, camera.cy + 2.0 * (joints % 5)), dim=-1).expand(self.window, hands, -1, -1)
+        confidence = torch.ones(self.window, hands, NUM_KEYPOINTS, dtype=dtype)
+        lengths = self.prior_lengths.to(dtype).expand(hands, -1)
+        try:
+            for depth in (0.8, 0.9):
+                measured = (depth + 0.002 * joints).expand(self.window, hands, -1)
+                times = torch.arange(self.window, dtype=torch.float64) / 30.0 + depth
+                fit_hands(uv, confidence, measured, times, camera, self.prior_lengths, self.angle_limits, self.weights,
+                          lengths=lengths, handedness=self.handedness, compiled=True)
+        except Exception as exc:  # inductor's failures have no common base class
+            import warnings
+
+            warnings.warn(f"torch.compile of the online fit failed ({type(exc).__name__}: {exc}); "
+                          "using the plain energy", RuntimeWarning, stacklevel=2)
+            self.compile = False
+        return self.compile
 
     def _calibrate(self) -> None:
         frames = self._calibration

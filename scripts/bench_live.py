@@ -142,6 +142,7 @@ def fit_sweep(session: Path, offline: Path, config, variants: list[tuple[int, in
     for iterations, window in variants:
         settings = load_live_settings(overrides={"fit": {"iterations": iterations, "window": window, "calibration_frames": half}})
         lift = OnlineLift(replay.camera, config, settings.fit)
+        lift.warm_up()
         seconds, to_offline, to_truth = [], [], []
         for k, (t, keypoints, depth, position) in enumerate(data):
             result = lift.step(t, keypoints, depth)

@@ -261,6 +261,39 @@ def test_online_fit_follows_the_offline_fit_and_freezes_the_lengths():
     assert max(errors) < 3e-3
 
 
+def test_compiled_online_fit_matches_the_plain_one():
+    """OnlineHandFit(compile=True): full windows solved with the torch.compile'd energy reach the
+    same joints as the plain energy on exact data (and the energies agree to float rounding)."""
+    from handtraj.kernels.handfit import OnlineHandFit, _energy, _Problem, compiled_energy
+
+    truth = moving_hand(TABLE, 14, seed=3)
+    uv, confidence, depth = observations(truth)
+    weights = FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, bone_sigma_m=0.001, iterations=20)
+    fits = {}
+    for compile in (False, True):
+        online = OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0), weights,
+                               handedness=torch.ones(1), window=4, calibration_frames=6, compile=compile)
+        assert online.warm_up(hands=1) == compile
+        fits[compile] = torch.cat([online.step(uv[f], confidence[f], depth[f], f / 15.0).points for f in range(14)])
+    for compile, points in fits.items():
+        assert float((points[:, 0] - torch.as_tensor(truth)).norm(dim=-1).max()) < 3e-3, compile
+    # the compiled energy itself, value and gradient, on one problem
+    d = dict(dtype=torch.float32)
+    rays = (torch.randn(4, 1, 21, 2, **d) * 50).requires_grad_()
+    units = (300 + torch.randn(4, 1, 21, **d)).requires_grad_()
+    problem = _Problem(rays.detach() + 1, torch.ones(4, 1, 21, **d), torch.full((4, 1, 21), 0.9, **d),
+                       torch.ones(4, 1, 21, dtype=torch.bool), torch.arange(4, dtype=torch.float64) / 15,
+                       torch.ones(4, 1, dtype=torch.bool), torch.tensor([365.0, 365.0], **d), torch.tensor(0.003, **d),
+                       angle_limits_tensor(CONFIG.hand, 5.0).float(), torch.log(edges_of(TABLE).float()), torch.ones(1, **d))
+    lengths, scale = problem.log_prior.expand(1, -1), torch.zeros(1, **d)
+    values = []
+    for energy in (_energy, compiled_energy()):
+        value = energy(rays, units, lengths, scale, problem, weights, weights.depth_sigma_m, False)
+        values.append((value.detach(), *torch.autograd.grad(value, (rays, units))))
+    for plain, compiled in zip(*values):
+        assert torch.allclose(plain, compiled, rtol=1e-4, atol=1e-3 * float(plain.abs().max()))
+
+
 def test_kernel_defaults_are_the_configured_defaults():
     from handtraj.tensorpipe.process.lifting import fit_weights
 

@@ -216,7 +216,12 @@ class OnlineLift:
         limits = angle_limits_tensor(config.hand, config.itp.angle_margin_deg, torch.float64, "cpu")
         self.fit = OnlineHandFit(camera, prior, limits, replace(fit_weights(config), iterations=fit.iterations),
                                  handedness=HANDEDNESS.double(), window=fit.window,
-                                 calibration_frames=fit.calibration_frames)
+                                 calibration_frames=fit.calibration_frames, compile=fit.compile)
+
+    def warm_up(self) -> bool:
+        """Compile the solve before the first frame when ``fit.compile`` (see ``OnlineHandFit.warm_up``);
+        True when the compiled solve is in use."""
+        return self.fit.warm_up(hands=2, dtype=torch.float64)
 
     def step(self, t: float, keypoints: Tensor, measured_depth: Tensor) -> LiftedFrame:
         """``keypoints (2, 21, 3)`` pixels + confidence (NaN / 0 missing), ``measured_depth (2, 21)`` m, at ``t`` s."""

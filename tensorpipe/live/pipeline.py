@@ -159,6 +159,8 @@ class LivePipeline:
 
         torch.set_num_threads(self.settings.pipeline.torch_threads)
         warm_up_solver()  # before the first frame is captured
+        if hasattr(self.lift, "warm_up"):
+            self.lift.warm_up()
         work = {"detect": self._detect, "lift": self._lift, "smooth": self._smooth, "publish": self._publish}
         threads = {name: Stage(name, self.queues[name], work[name],
                                downstream=(self.queues[after],) if after else ())

@@ -29,6 +29,7 @@ class FitSettings:
     iterations: int = 10
     window: int = 6
     calibration_frames: int = 150
+    compile: bool = False
 
     def __post_init__(self) -> None:
         if self.iterations < 1 or self.window < 3 or self.calibration_frames < 1:
