@@ -7,6 +7,8 @@ noise of configs/simulate.yaml, each simulated person with their own bone propor
 - ``flap``, ``grab``, ``clap``, ``shake``: fast free-hand motion (2.5-5 Hz wrist flaps and shakes,
   1.5-3 Hz grabs and claps), no leather;
 - ``periodic-0.6m``, ``periodic-1.0m``, ``periodic-1.5m``: the distance sweep;
+- ``traction-low-0.95m``, ``periodic-low-0.95m``: hands at 0.95 m with the ``low`` noise level
+  (sub-pixel to 1 px detector noise, half the ToF noise): the regime of a good detector close up;
 - ``leap-*``: the five real Leap Motion recordings (real motion and real finger proportions of a
   real hand, one hand) in front of the simulated Kinect at 1.2 m (``tensorpipe simulate --leap``).
 
@@ -54,6 +56,7 @@ from handtraj.tensorpipe.machine import describe_machine  # noqa: E402
 from handtraj.tensorpipe.process import run_process  # noqa: E402
 from handtraj.tensorpipe.process.outputs import read_metadata  # noqa: E402
 from handtraj.tensorpipe.simulate import load_simulation_config, simulate_session  # noqa: E402
+from handtraj.tensorpipe.simulate.config import NOISE_LEVELS, merge_overrides  # noqa: E402
 
 METHODS = ("naive", "itp", "itp-sweep")
 #: name -> overrides of configs/simulate.yaml (seeds fixed: each scene is its own person)
@@ -68,6 +71,9 @@ SYNTHETIC = {
     "periodic-0.6m": {"motion": "periodic", "seed": 108, "scene": {"distance_m": 0.6}},
     "periodic-1.0m": {"motion": "periodic", "seed": 109, "scene": {"distance_m": 1.0}},
     "periodic-1.5m": {"motion": "periodic", "seed": 110, "scene": {"distance_m": 1.5}},
+    # the held-out set's regime (hands at 0.95 m, a detector's 1-2 px): low noise (NOISE_LEVELS["low"])
+    "traction-low-0.95m": {"motion": "traction", "seed": 111, "scene": {"distance_m": 0.95}, "noise": "low"},
+    "periodic-low-0.95m": {"motion": "periodic", "seed": 112, "scene": {"distance_m": 0.95}, "noise": "low"},
 }
 LEAP = ("confidence-demo", "brian", "test-paddle-rightwards", "pinch", "HandSplay-110fps")
 SCENES = list(SYNTHETIC) + [f"leap-{name}" for name in LEAP]
@@ -235,7 +241,8 @@ def main(argv=None) -> int:
             "whole `process` run, and the output trajectory against the truth at the frame times: position against "
             "the true keypoint 5 next to the lifting's own per-frame error of keypoint 5, orientation against the "
             "truth's palm frame with each hand's constant offset removed. Synthetic scenes: 2 moving hands, "
-            f"{args.duration:g} s, nominal noise, each its own person (per-bone proportions); `leap-*`: real Leap "
+            f"{args.duration:g} s, nominal noise (`*-low-0.95m`: the low level at 0.95 m), each its own person (per-bone "
+            "proportions); `leap-*`: real Leap "
             "Motion recordings (one real hand) at 1.2 m, the Kinect 35 deg above the hand (`leap:` in configs/simulate.yaml). "
             "See the script's docstring for the scene list.\n\n"
             f"Machine: {machine} (shared with other jobs while measured; times are indicative).\n\n"
@@ -258,7 +265,9 @@ def scene_session(scene: str, session: Path, duration_s: float, leap_dir: Path) 
         config = load_simulation_config(overrides={"seed": 200 + LEAP.index(scene[5:])})
         result = simulate_session(session, config, leap=path)
     else:
-        config = load_simulation_config(overrides={"hands": 2, "duration_s": duration_s, **SYNTHETIC[scene]})
+        settings = dict(SYNTHETIC[scene])
+        noise = NOISE_LEVELS[settings.pop("noise", "nominal")]
+        config = load_simulation_config(overrides=merge_overrides(noise, {"hands": 2, "duration_s": duration_s, **settings}))
         result = simulate_session(session, config)
     print(f"# simulated {scene}: {result.frames} frames in {time.perf_counter() - tick:.0f} s", file=sys.stderr, flush=True)
     return session
