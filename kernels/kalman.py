@@ -26,9 +26,13 @@ once per sample inside the recursion). The error-state transition is approximate
 (``exp(-w dt) ~ I``: ``|w dt|`` is ~0.1 rad for a 3 rad/s turn at 30 Hz), which makes the error
 covariance isotropic over the three axes, so rotations share the scalar covariance recursion.
 
-The recursion over time is a Python loop (it is sequential by nature); every step is batched over
-all leading dimensions (hands, axes). Internally float64 on the input's device; results come back
-in the input's dtype.
+The recursion over time is a Python loop (it is sequential by nature), but each step is a handful
+of elementwise numpy operations over all channels at once (hands x axes x PSD candidates): the
+integrator chain's ``F`` is upper triangular with constant diagonals, so ``F P F^T`` is shifted
+rows and columns added, the update a rank-one correction, and no tiny matrix is multiplied
+(section "elementwise recursion"). The smoother gains ``G_k`` need no recursion and are solved for
+all steps in one batched call. Internally float64 numpy on the CPU (a sequential recursion of tiny
+operations is slower on a GPU); results come back in the input's dtype and device.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -99,33 +104,235 @@ class KalmanResult:
     log_likelihood: Tensor | None = None
 
 
-def _times(t: Tensor, shape: torch.Size, device) -> Tensor:
-    t = torch.as_tensor(t, dtype=torch.float64, device=device)
-    if t.shape[-1] != shape[-1]:
+# ---------------------------------------------------------------------------- elementwise recursion
+# The integrator chain decouples per channel and its F is upper triangular with constant diagonals
+# (F[i, i + d] = dt^d / d!), so one step of the recursion is a handful of elementwise numpy
+# operations over every channel at once (hands x axes x PSD candidates): predicting adds shifted
+# rows ("F P") and then shifted columns ("(F P) F^T") of the covariance, updating is a rank-one
+# correction. Arrays are laid out step first, components next, channels last: states
+# ``(T, n, *B)``, covariances ``(T, n, n, *B)``, so a step's slice is a view and no tiny matrix is
+# multiplied. numpy rather than torch: a step is ~20 small operations, ~1 us each in numpy against
+# ~5 us in torch; a sequential recursion of tiny operations would be slower still on a GPU, so it
+# runs on the CPU whatever the input's device (results go back to that device).
+
+
+def _np(x, dtype=np.float64) -> np.ndarray:
+    if isinstance(x, Tensor):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=dtype)
+
+
+def _steps_first(a: np.ndarray, lead: int) -> np.ndarray:
+    """``(*B, T, *c)`` -> ``(T, *c, *B)`` contiguous, ``lead = len(B)``."""
+    return np.ascontiguousarray(a.transpose(list(range(lead, a.ndim)) + list(range(lead))))
+
+
+def _steps_last(a: np.ndarray, lead: int) -> np.ndarray:
+    """``(T, *c, *B)`` -> ``(*B, T, *c)``, ``lead = len(B)`` (inverse of :func:`_steps_first`)."""
+    c = a.ndim - lead
+    return a.transpose(list(range(c, a.ndim)) + list(range(c)))
+
+
+def _time_steps(t, shape: tuple[int, ...]) -> np.ndarray:
+    """``(T, *Bt)`` step lengths for measurements of ``shape = (*B, T)``, ``Bt`` broadcastable to
+    ``B`` with ``len(Bt) == len(B)``; ``dt[0] = 0``."""
+    t = _np(t)
+    if t.ndim < 1 or t.shape[-1] != shape[-1] or t.ndim > len(shape):
         raise ValueError(f"t must have shape (*, T={shape[-1]}), got {tuple(t.shape)}")
-    dt = torch.diff(t, dim=-1, prepend=t[..., :1])
-    if bool((dt < 0).any()) or not bool(torch.isfinite(dt).all()):
+    dt = np.diff(t, axis=-1, prepend=t[..., :1])
+    if not np.isfinite(dt).all() or (dt < 0).any():
         raise ValueError("t must be finite and non-decreasing")
-    return dt.expand(shape)
+    dt = dt.reshape((1,) * (len(shape) - t.ndim) + dt.shape)
+    np.broadcast_shapes(dt.shape, shape)  # raises on a t that does not fit the channels
+    return _steps_first(dt, len(shape) - 1)
 
 
-def _symmetric(P: Tensor) -> Tensor:
-    return 0.5 * (P + P.transpose(-1, -2))
+def _diagonals(dt: np.ndarray, order: int) -> list[np.ndarray]:
+    """``[dt^d / d!]``, ``d = 0..order-1``: the diagonals of ``F`` per step."""
+    return [dt ** d / math.factorial(d) for d in range(order)]
 
 
-def _initial_state(z: Tensor, measured: Tensor, variance: Tensor, order: int, prior_std: tuple[float, ...]):
-    """Prior at the first sample time: the first measured value (0 where none), its variance, and
-    ``prior_std`` for the derivatives."""
-    first = torch.argmax(measured.to(torch.int8), dim=-1, keepdim=True)
-    value = torch.where(measured.any(-1, keepdim=True), torch.gather(torch.nan_to_num(z), -1, first), 0.0)[..., 0]
-    var0 = torch.gather(torch.where(measured, variance, 1.0), -1, first)[..., 0]
-    mean = z.new_zeros((*z.shape[:-1], order))
-    mean[..., 0] = value
-    covariance = z.new_zeros((*z.shape[:-1], order, order))
-    covariance[..., 0, 0] = var0
-    for i in range(1, order):
-        covariance[..., i, i] = float(prior_std[i - 1]) ** 2
-    return mean, covariance
+def _unit_noise(dt: np.ndarray, order: int) -> np.ndarray:
+    """``(T, n, n, *Bt)`` process noise of unit PSD for steps ``dt (T, *Bt)`` (:func:`motion_model`)."""
+    n = order
+    Q = np.empty((n, n, *dt.shape))
+    for i in range(n):
+        for j in range(n):
+            m = 2 * n - 1 - i - j
+            Q[i, j] = dt ** m / (m * math.factorial(n - 1 - i) * math.factorial(n - 1 - j))
+    return np.ascontiguousarray(np.moveaxis(Q, 2, 0))
+
+
+def _transitions(f: list[np.ndarray], lead: int) -> np.ndarray:
+    """``F (*Bt, T, n, n)`` from the per-step diagonals ``f[d] (T, *Bt)``."""
+    n = len(f)
+    F = np.zeros((n, n, *f[0].shape))
+    for d in range(n):
+        for i in range(n - d):
+            F[i, i + d] = f[d]
+    return _steps_last(np.moveaxis(F, 2, 0), lead)
+
+
+def _predict_state(x: np.ndarray, fk: list) -> np.ndarray:
+    """``F x`` for a state ``x (n, *rest)``, ``F[i, i + d] = fk[d]`` (``fk[0]`` unused: 1)."""
+    xp = x.copy()
+    for d in range(1, len(fk)):
+        xp[:-d] += fk[d] * x[d:]
+    return xp
+
+
+def _predict_covariance(P: np.ndarray, fk: list, Q: np.ndarray) -> np.ndarray:
+    """``F P F^T + Q`` elementwise: shifted rows, then shifted columns."""
+    A = _predict_state(P, fk)
+    Pp = A.copy()
+    for d in range(1, len(fk)):
+        Pp[:, :-d] += fk[d] * A[:, d:]
+    return Pp + Q
+
+
+def _symmetrised(P: np.ndarray) -> np.ndarray:
+    """``(T, n, n, *B)`` covariances made exactly symmetric."""
+    return 0.5 * (P + P.swapaxes(1, 2))
+
+
+def _smoother_gains_np(Pf: np.ndarray, Pp: np.ndarray, f: list[np.ndarray]) -> np.ndarray:
+    """``G[k] = Pf[k] F[k+1]^T Pp[k+1]^-1``, ``k = 0..T-2``, all at once (no recursion).
+
+    ``Pf, Pp (T, n, n, *B)`` -> ``(T-1, n, n, *B)``."""
+    lead = Pf.ndim - 3
+    F = _transitions(f, lead)[..., 1:, :, :]
+    Pf_b, Pp_b = _steps_last(Pf, lead)[..., :-1, :, :], _steps_last(Pp, lead)[..., 1:, :, :]
+    # G^T = Pp^-1 (F Pf), Pp and Pf symmetric
+    G = np.linalg.solve(Pp_b, F @ Pf_b).swapaxes(-1, -2)
+    return _steps_first(G, lead)
+
+
+def _backward_covariance(Ps: np.ndarray, Pf: np.ndarray, Pp_next: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """``Pf + G (Ps - Pp_next) G^T`` elementwise, ``(n, n, *B)`` each."""
+    return Pf + np.einsum("ia...,ab...,jb...->ij...", G, Ps - Pp_next, G)
+
+
+@dataclass
+class _Channels:
+    """Scalar channels ready for the recursion, step first: ``(T, *B)`` each (see module notes)."""
+
+    z: np.ndarray  # 0 where missing
+    variance: np.ndarray  # 1 where missing
+    measured: np.ndarray  # bool
+    f: list  # diagonals of F, (T, *Bt) each
+    unit_noise: np.ndarray  # (T, n, n, *Bt)
+    psd: np.ndarray  # (1, 1, *B)
+    x: np.ndarray  # (n, *B) prior mean
+    P: np.ndarray  # (n, n, *B) prior covariance
+
+
+def _channels(z, variance, t, psd, order, initial_mean=None, initial_covariance=None,
+              derivative_prior_std=(1.0, 10.0)) -> _Channels:
+    _check_order(order)
+    z64, var64 = _np(z), _np(variance)
+    if z64.ndim < 1 or var64.shape != z64.shape:
+        raise ValueError(f"z and variance must have one shape (*, T), got {tuple(z64.shape)} / {tuple(var64.shape)}")
+    shape, lead = z64.shape, z64.ndim - 1
+    with np.errstate(invalid="ignore"):
+        measured = np.isfinite(z64) & np.isfinite(var64) & (var64 > 0)
+    dt = _time_steps(t, shape)
+    f = _diagonals(dt, order)
+    psd = np.broadcast_to(_np(psd), shape[:-1])[None, None]
+    if initial_mean is None or initial_covariance is None:
+        # the first measured value (0 where none) with its variance, derivatives 0 with prior_std
+        any_measured = measured.any(-1)
+        first = np.argmax(measured, axis=-1)[..., None]
+        value = np.where(any_measured, np.take_along_axis(np.nan_to_num(z64), first, -1)[..., 0], 0.0)
+        var0 = np.take_along_axis(np.where(measured, var64, 1.0), first, -1)[..., 0]
+        x = np.zeros((order, *shape[:-1]))
+        x[0] = value
+        P = np.zeros((order, order, *shape[:-1]))
+        P[0, 0] = var0
+        for i in range(1, order):
+            P[i, i] = float(derivative_prior_std[i - 1]) ** 2
+    else:
+        x = np.moveaxis(np.broadcast_to(_np(initial_mean), (*shape[:-1], order)), -1, 0).copy()
+        P = np.moveaxis(np.broadcast_to(_np(initial_covariance), (*shape[:-1], order, order)), (-2, -1), (0, 1)).copy()
+    return _Channels(_steps_first(np.where(measured, z64, 0.0), lead), _steps_first(np.where(measured, var64, 1.0), lead),
+                     _steps_first(measured, lead), f, _unit_noise(dt, order), psd, x, P)
+
+
+@dataclass
+class _Forward:
+    """The forward recursion's output, step first (None where not stored)."""
+
+    log_likelihood: np.ndarray  # (*B,)
+    mean: np.ndarray | None = None  # (T, n, *B)
+    covariance: np.ndarray | None = None  # (T, n, n, *B)
+    predicted_mean: np.ndarray | None = None
+    predicted_covariance: np.ndarray | None = None
+    accepted: np.ndarray | None = None  # (T, *B) bool, gate only
+
+
+def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = None, store: bool = True) -> _Forward:
+    """The Kalman recursion over the steps of ``c``; ``store=False`` keeps only the likelihood."""
+    T, n = c.z.shape[0], c.x.shape[0]
+    mask = c.measured.astype(np.float64)
+    innovations, variances = np.empty(c.z.shape), np.empty(c.z.shape)  # for the likelihood, before any gate
+    if store:
+        means, covs = np.empty((T, *c.x.shape)), np.empty((T, *c.P.shape))
+        pmeans, pcovs = np.empty_like(means), np.empty_like(covs)
+    accepted = np.ones(c.z.shape, dtype=bool) if gate is not None else None
+    steps = [list(d) for d in c.f]
+    x, P = c.x, c.P
+    for k in range(T):
+        fk = [None] + [steps[d][k] for d in range(1, n)]
+        xp = _predict_state(x, fk)
+        Pp = _predict_covariance(P, fk, c.unit_noise[k] * c.psd)
+        Pp00 = Pp[0, 0]
+        S = Pp00 + c.variance[k]
+        m = mask[k]
+        innovation = (c.z[k] - xp[0]) * m
+        innovations[k], variances[k] = innovation, S
+        if gate is not None:
+            nis = innovation * innovation / S
+            # beyond the gate the measurement's variance grows with the square of its distance (a
+            # redescending weight): a wrong joint barely moves the state, yet the filter never
+            # locks out the real motion the way a hard reject can after a run of refused samples
+            pooled = nis if gate_dim is None else nis.sum(gate_dim, keepdims=True)
+            inflate = np.maximum(pooled / gate, 1.0) ** 2
+            S = Pp00 + c.variance[k] * inflate
+            accepted[k] = inflate == 1.0
+        K = Pp[:, 0] / S
+        x = xp + K * innovation
+        P = Pp - K[:, None] * K[None] * (S * m)
+        if store:
+            means[k], covs[k], pmeans[k], pcovs[k] = x, P, xp, Pp
+    # the Gaussian score of the innovations under the model's own predictions, before any gate (a
+    # score with the gate's inflated variance makes every sample an outlier "explained" for free
+    # and favours a process that follows nothing)
+    result = _Forward(-0.5 * (mask * np.log(variances) + innovations ** 2 / variances).sum(0), accepted=accepted)
+    if store:
+        result.mean, result.covariance = means, _symmetrised(covs)
+        result.predicted_mean, result.predicted_covariance = pmeans, _symmetrised(pcovs)
+    return result
+
+
+def _backward(fwd: _Forward, f: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Rauch-Tung-Striebel pass over a stored forward result: smoothed ``(T, n, *B)``, ``(T, n, n, *B)``."""
+    xf, Pf, xp, Pp = fwd.mean, fwd.covariance, fwd.predicted_mean, fwd.predicted_covariance
+    T = xf.shape[0]
+    xs, Ps = np.empty_like(xf), np.empty_like(Pf)
+    xs[-1], Ps[-1] = xf[-1], Pf[-1]
+    if T < 2:
+        return xs, Ps
+    G = _smoother_gains_np(Pf, Pp, f)
+    x, P = xf[-1], Pf[-1]
+    for k in range(T - 2, -1, -1):
+        Gk = G[k]
+        x = xf[k] + np.einsum("ia...,a...->i...", Gk, x - xp[k + 1])
+        P = _backward_covariance(P, Pf[k], Pp[k + 1], Gk)
+        xs[k], Ps[k] = x, P
+    return xs, _symmetrised(Ps)
+
+
+def _torch(a: np.ndarray, like: Tensor, dtype=None) -> Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a)).to(device=like.device, dtype=dtype or like.dtype)
 
 
 def kalman_filter(
@@ -162,82 +369,17 @@ def kalman_filter(
         :class:`KalmanResult` with ``(*, T, n)`` filtered means (each uses samples up to its own);
         ``rejected`` ``(*, T)`` marks the measurements the gate down-weighted.
     """
-    _check_order(order)
-    if z.dim() < 1 or variance.shape != z.shape:
-        raise ValueError(f"z and variance must have one shape (*, T), got {tuple(z.shape)} / {tuple(variance.shape)}")
-    dtype, device = z.dtype, z.device
-    z64, var64 = z.detach().double(), variance.detach().to(device=device, dtype=torch.float64)
-    measured = torch.isfinite(z64) & torch.isfinite(var64) & (var64 > 0)
-    dt = _times(t, z.shape, device)
-    psd = torch.as_tensor(psd, dtype=torch.float64, device=device)
-    F, Q = motion_model(dt, order, psd[..., None] if psd.dim() else psd)
-    if initial_mean is None or initial_covariance is None:
-        x, P = _initial_state(z64, measured, var64, order, derivative_prior_std)
-    else:
-        x = initial_mean.detach().to(device=device, dtype=torch.float64).expand(*z.shape[:-1], order).clone()
-        P = initial_covariance.detach().to(device=device, dtype=torch.float64).expand(*z.shape[:-1], order, order).clone()
+    c = _channels(z, variance, t, psd, order, initial_mean, initial_covariance, derivative_prior_std)
+    lead = z.dim() - 1
     if gate_dim is not None and gate_dim < 0:
         gate_dim = z.dim() + gate_dim
-    return _linear_forward(z64, var64, measured, F, Q, x, P, dtype, gate, gate_dim)
-
-
-def _linear_forward(z64, var64, measured, F, Q, x, P, dtype, gate=None, gate_dim=None) -> KalmanResult:
-    """The forward recursion; per-step tensors are sliced once up front (each torch call costs
-    tens of microseconds on a busy CPU, so the loop body keeps to ~15 of them)."""
-    T = z64.shape[-1]
-    mask = measured.to(torch.float64)
-    innovations_z = torch.where(measured, z64, 0.0).unbind(-1)
-    variances = torch.where(measured, var64, 1.0).unbind(-1)
-    masks = mask.unbind(-1)
-    Fs, Qs = F.unbind(-3), Q.unbind(-3)
-    FTs = F.transpose(-1, -2).unbind(-3)
-    x = x.unsqueeze(-1)  # (*, n, 1) column
-    means, covs, pmeans, pcovs, accepted = [], [], [], [], []
-    log_likelihood = z64.new_zeros(z64.shape[:-1])
-    for k in range(T):
-        xp = Fs[k] @ x
-        Pp = Fs[k] @ P @ FTs[k] + Qs[k]
-        S = (Pp[..., 0, 0] + variances[k])[..., None, None]
-        K = Pp[..., :, :1] / S
-        m = masks[k]
-        innovation = (innovations_z[k] - xp[..., 0, 0]) * m
-        # the Gaussian score of the innovation under the model's own prediction (before any gate:
-        # a score with the gate's inflated variance makes every sample an outlier "explained" for
-        # free and favours a process that follows nothing)
-        log_likelihood = log_likelihood - 0.5 * m * (torch.log(S[..., 0, 0]) + innovation ** 2 / S[..., 0, 0])
-        if gate is not None:
-            # beyond the gate the measurement's variance grows with the square of its distance (a
-            # redescending weight): a wrong joint barely moves the state, yet the filter never
-            # locks out the real motion the way a hard reject can after a run of refused samples
-            nis = innovation ** 2 / S[..., 0, 0]
-            if gate_dim is not None:
-                nis = nis.sum(gate_dim, keepdim=True)
-            inflate = (nis / gate).clamp_min(1.0) ** 2
-            S = (Pp[..., 0, 0] + variances[k] * inflate)[..., None, None]
-            K = Pp[..., :, :1] / S
-            accepted.append(inflate.expand_as(m) == 1.0)
-
-        x = xp + K * innovation[..., None, None]
-        P = Pp - (K @ K.transpose(-1, -2)) * (S * m[..., None, None])
-        means.append(x)
-        covs.append(P)
-        pmeans.append(xp)
-        pcovs.append(Pp)
-    stack = lambda items, dim: torch.stack(items, dim=dim).to(dtype)  # noqa: E731
-    covariance = _symmetric(torch.stack(covs, dim=-3)).to(dtype)
-    predicted = _symmetric(torch.stack(pcovs, dim=-3)).to(dtype)
-    rejected = measured & ~torch.stack(accepted, -1) if accepted else torch.zeros_like(measured)
-    return KalmanResult(stack(means, -3)[..., 0], covariance, stack(pmeans, -3)[..., 0], predicted, F.to(dtype), rejected,
-                        log_likelihood)
-
-
-def _smoother_gains(filtered: KalmanResult) -> Tensor:
-    """``G[k] = P_f[k] F[k+1]^T P_p[k+1]^-1`` for ``k = 0..T-2``: ``(*, T-1, n, n)`` (no recursion)."""
-    Pf = filtered.covariance[..., :-1, :, :].double()
-    Pp = filtered.predicted_covariance[..., 1:, :, :].double()
-    F = filtered.transition[..., 1:, :, :].double()
-    # G^T = Pp^-1 (F Pf) since Pp and Pf are symmetric
-    return torch.linalg.solve(Pp, F @ Pf).transpose(-1, -2)
+    fwd = _forward(c, gate, gate_dim)
+    rejected = c.measured & ~fwd.accepted if fwd.accepted is not None else np.zeros_like(c.measured)
+    to = lambda a: _torch(_steps_last(a, lead), z)  # noqa: E731
+    return KalmanResult(to(fwd.mean), to(fwd.covariance), to(fwd.predicted_mean), to(fwd.predicted_covariance),
+                        _torch(_transitions(c.f, lead), z).expand(*z.shape, order, order),
+                        _torch(_steps_last(rejected, lead), z, torch.bool),
+                        _torch(np.asarray(fwd.log_likelihood), z, torch.float64))
 
 
 def rts_smoother(filtered: KalmanResult) -> KalmanResult:
@@ -249,25 +391,18 @@ def rts_smoother(filtered: KalmanResult) -> KalmanResult:
     """
     if filtered.predicted_mean is None:
         raise ValueError("rts_smoother needs a forward kalman_filter result (with its predictions)")
-    dtype = filtered.mean.dtype
     T = filtered.mean.shape[-2]
-    xf, Pf = filtered.mean.double(), filtered.covariance.double()
     if T < 2:
         return KalmanResult(filtered.mean.clone(), filtered.covariance.clone(), transition=filtered.transition)
-    xp, Pp = filtered.predicted_mean.double(), filtered.predicted_covariance.double()
-    G = _smoother_gains(filtered)
-    Gs, GTs = G.unbind(-3), G.transpose(-1, -2).unbind(-3)
-    xf_k, Pf_k = xf.unsqueeze(-1).unbind(-3), Pf.unbind(-3)
-    xp_k, Pp_k = xp.unsqueeze(-1).unbind(-3), Pp.unbind(-3)
-    xs, Ps = [xf_k[-1]], [Pf_k[-1]]
-    for k in range(T - 2, -1, -1):
-        xs.append(xf_k[k] + Gs[k] @ (xs[-1] - xp_k[k + 1]))
-        Ps.append(Pf_k[k] + Gs[k] @ (Ps[-1] - Pp_k[k + 1]) @ GTs[k])
-    xs.reverse()
-    Ps.reverse()
-    xs = [x[..., 0] for x in xs]
-    Ps = [_symmetric(torch.stack(Ps, -3))]
-    return KalmanResult(torch.stack(xs, -2).to(dtype), Ps[0].to(dtype), transition=filtered.transition)
+    lead = filtered.mean.dim() - 2
+    first = lambda a: _steps_first(_np(a), lead)  # noqa: E731
+    fwd = _Forward(None, first(filtered.mean), first(filtered.covariance), first(filtered.predicted_mean),
+                   first(filtered.predicted_covariance))
+    F = _np(filtered.transition)
+    f = [_steps_first(np.diagonal(F, d, -2, -1)[..., 0], lead) for d in range(F.shape[-1])]
+    xs, Ps = _backward(fwd, f)
+    return KalmanResult(_torch(_steps_last(xs, lead), filtered.mean), _torch(_steps_last(Ps, lead), filtered.mean),
+                        transition=filtered.transition)
 
 
 def smooth_channels(
@@ -285,10 +420,11 @@ def smooth_channels(
     Returns:
         ``value (*, T)`` (first state component) and ``value_variance (*, T)``.
     """
-    result = kalman_filter(z, variance, t, psd, order, derivative_prior_std=derivative_prior_std, gate=gate, gate_dim=gate_dim)
-    if not causal:
-        result = rts_smoother(result)
-    return result.mean[..., 0], result.covariance[..., 0, 0]
+    c = _channels(z, variance, t, psd, order, derivative_prior_std=derivative_prior_std)
+    lead = z.dim() - 1
+    fwd = _forward(c, gate, None if gate_dim is None else gate_dim % z.dim())
+    mean, covariance = (fwd.mean, fwd.covariance) if causal else _backward(fwd, c.f)
+    return _torch(_steps_last(mean[:, 0], lead), z), _torch(_steps_last(covariance[:, 0, 0], lead), z)
 
 
 def psd_grid(psd: float, span: float, points: int = 9) -> Tensor:
@@ -331,16 +467,16 @@ def select_psd(
         ``(*,)`` float64 PSD per channel (equal along ``pool_dims``).
     """
     G = grid.numel()
-    zg, vg = z.unsqueeze(0).expand(G, *z.shape), variance.unsqueeze(0).expand(G, *variance.shape)
-    psd = grid.to(z.device).reshape(G, *([1] * (z.dim() - 1))).expand(G, *z.shape[:-1])
-    result = kalman_filter(zg, vg, t, psd, order, derivative_prior_std=derivative_prior_std, gate=gate,
-                           gate_dim=None if gate_dim is None else gate_dim % z.dim() + 1)
-    ll = result.log_likelihood
+    zg, vg = _np(z)[None], _np(variance)[None]
+    shape = (G, *zg.shape[1:])
+    psd = _np(grid).reshape(G, *([1] * (z.dim() - 1)))
+    c = _channels(np.broadcast_to(zg, shape), np.broadcast_to(vg, shape), t, np.broadcast_to(psd, shape[:-1]), order,
+                  derivative_prior_std=derivative_prior_std)
+    ll = _forward(c, gate, None if gate_dim is None else gate_dim % z.dim() + 1, store=False).log_likelihood
+    ll = torch.from_numpy(np.asarray(ll))
     for d in pool_dims:
         ll = ll.sum(d + 1, keepdim=True)
-    return most_likely(ll, grid).expand(z.shape[:-1])
-
-
+    return most_likely(ll, grid).expand(z.shape[:-1]).to(z.device)
 # ---------------------------------------------------------------------------- rotations
 def _q_mul(a: Tensor, b: Tensor) -> Tensor:
     """Hamilton product of ``(*, 4)`` quaternions (w, x, y, z), in few torch calls (hot loop)."""
@@ -406,6 +542,51 @@ class RotationResult:
     log_likelihood: Tensor | None = None
 
 
+def _product_table(conjugate_first: bool = False) -> np.ndarray:
+    """``(16, 4)`` table ``C`` of the Hamilton product: ``(a b)_i = sum_j a_j (C b)_{4i+j}``
+    (``a`` conjugated first when asked), so a product over all channels is one small matmul."""
+    C = np.zeros((4, 4, 4))
+    for i, j, k, sign in ((0, 0, 0, 1), (0, 1, 1, -1), (0, 2, 2, -1), (0, 3, 3, -1),
+                          (1, 0, 1, 1), (1, 1, 0, 1), (1, 2, 3, 1), (1, 3, 2, -1),
+                          (2, 0, 2, 1), (2, 2, 0, 1), (2, 3, 1, 1), (2, 1, 3, -1),
+                          (3, 0, 3, 1), (3, 3, 0, 1), (3, 1, 2, 1), (3, 2, 1, -1)):
+        C[i, j, k] = sign * (-1 if conjugate_first and j > 0 else 1)
+    return C.reshape(16, 4)
+
+
+_PRODUCT, _CONJUGATE_PRODUCT = _product_table(), _product_table(True)
+
+
+def _np_q_mul(a: np.ndarray, b: np.ndarray, table: np.ndarray = _PRODUCT) -> np.ndarray:
+    """Hamilton product of component-first quaternions ``(4, N)`` (w, x, y, z)."""
+    return np.einsum("ijn,jn->in", (table @ b).reshape(4, 4, -1), a)
+
+
+def _np_exp(rotvec: np.ndarray) -> np.ndarray:
+    """``(3, N)`` rotation vectors -> ``(4, N)`` quaternions (as :func:`_exp`).
+
+    ``sin(a / 2) / a`` needs no branch at ``a = 0``: the vector it multiplies is 0 there, and for
+    a tiny ``a`` it is 1/2 to rounding."""
+    angle = np.sqrt(np.add.reduce(rotvec * rotvec, 0))
+    half = 0.5 * angle
+    return np.concatenate((np.cos(half)[None], rotvec * (np.sin(half) / np.maximum(angle, 1e-300))[None]))
+
+
+def _np_log(q: np.ndarray) -> np.ndarray:
+    """``(4, N)`` quaternions -> ``(3, N)`` rotation vectors of the shorter arc (as :func:`_log`).
+
+    ``angle / s = 2 atan2(s, w) / s`` needs no branch near ``s = 0``: atan2 of a tiny ``s`` is
+    ``s / w`` to rounding, and at ``s = 0`` the vector part it multiplies is 0."""
+    v = q[1:] * np.where(q[0] < 0, -1.0, 1.0)  # the shorter arc
+    s = np.sqrt(np.add.reduce(v * v, 0))
+    return v * (2.0 * np.arctan2(s, np.abs(q[0])) / np.maximum(s, 1e-300))
+
+
+def _np_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``log(a^-1 b)``, component first."""
+    return _np_log(_np_q_mul(a, b, _CONJUGATE_PRODUCT))
+
+
 def rotation_smoother(
     q: Tensor,
     variance: Tensor,
@@ -445,82 +626,97 @@ def rotation_smoother(
     _check_order(order)
     if q.dim() < 2 or q.shape[-1] != 4 or variance.shape != q.shape[:-1]:
         raise ValueError(f"q must be (*, T, 4) with variance (*, T), got {tuple(q.shape)} / {tuple(variance.shape)}")
-    dtype, device = q.dtype, q.device
     n = order
-    q64 = q.detach().double()
-    var64 = variance.detach().to(device=device, dtype=torch.float64)
-    measured = torch.isfinite(q64).all(-1) & torch.isfinite(var64) & (var64 > 0)
-    q64 = torch.where(measured.unsqueeze(-1), q64, q64.new_tensor([1.0, 0.0, 0.0, 0.0]))
-    q64 = q64 / torch.linalg.vector_norm(q64, dim=-1, keepdim=True)
-    shape = q.shape[:-1]
-    dt = _times(t, shape, device)
-    psd = torch.as_tensor(psd, dtype=torch.float64, device=device)
-    F, Q = motion_model(dt, order, psd[..., None] if psd.dim() else psd)
+    q64, var64 = _np(q), _np(variance)
+    shape = q64.shape[:-1]
+    lead = len(shape) - 1
+    with np.errstate(invalid="ignore"):
+        measured = np.isfinite(q64).all(-1) & np.isfinite(var64) & (var64 > 0)
+    q64 = np.where(measured[..., None], q64, np.array([1.0, 0.0, 0.0, 0.0]))
+    q64 = q64 / np.linalg.norm(q64, axis=-1, keepdims=True)
+    dt = _time_steps(t, shape)
+    f = _diagonals(dt, order)
+    unit_noise = _unit_noise(dt, order)
+    psd = np.broadcast_to(_np(psd), shape[:-1])[None, None]
     # prior: the first measured rotation (identity where none) with its variance
-    first = torch.argmax(measured.to(torch.int8), dim=-1)
-    rot = torch.gather(q64, -2, first[..., None, None].expand(*shape[:-1], 1, 4))[..., 0, :]
-    rates = q64.new_zeros((*shape[:-1], n - 1, 3))
-    P = q64.new_zeros((*shape[:-1], n, n))
-    P[..., 0, 0] = torch.gather(torch.where(measured, var64, 1.0), -1, first[..., None])[..., 0]
+    first = np.argmax(measured, axis=-1)
+    rot = np.take_along_axis(q64, first[..., None, None], -2)[..., 0, :]
+    rates = np.zeros((*shape[:-1], n - 1, 3))
+    P = np.zeros((*shape[:-1], n, n))
+    P[..., 0, 0] = np.take_along_axis(np.where(measured, var64, 1.0), first[..., None], -1)[..., 0]
     for i in range(1, n):
         P[..., i, i] = float(derivative_prior_std[i - 1]) ** 2
     if initial is not None:
         if initial.covariance is None:
             raise ValueError("initial must be a forward (causal) rotation_smoother result with its covariance")
-        rot = initial.quaternion[..., -1, :].detach().to(device=device, dtype=torch.float64).expand_as(rot).clone()
-        rates = initial.rates[..., -1, :, :].detach().to(device=device, dtype=torch.float64).expand_as(rates).clone()
-        P = initial.covariance[..., -1, :, :].detach().to(device=device, dtype=torch.float64).expand_as(P).clone()
-    T = shape[-1]
-    masks = measured.to(torch.float64).unbind(-1)
-    variances = torch.where(measured, var64, 1.0).unbind(-1)
-    targets = q64.unbind(-2)
-    Fs, Qs, FTs = F.unbind(-3), Q.unbind(-3), F.transpose(-1, -2).unbind(-3)
-    rate_steps = [Fk[..., 0, 1:].unsqueeze(-1) for Fk in Fs]  # integral weights of the rates over a step
-    rate_maps = [Fk[..., 1:, 1:] for Fk in Fs]
-    f_rot, f_rates, f_cov, p_rot, p_rates, p_cov = [], [], [], [], [], []
-    log_likelihood = q64.new_zeros(shape[:-1])
+        rot = np.broadcast_to(_np(initial.quaternion[..., -1, :]), rot.shape)
+        rates = np.broadcast_to(_np(initial.rates[..., -1, :, :]), rates.shape)
+        P = np.broadcast_to(_np(initial.covariance[..., -1, :, :]), P.shape)
+    # component first, the channels flattened last (module notes)
+    B = shape[:-1]
+    N, T = int(np.prod(B, dtype=np.int64)), shape[-1]
+    flat = lambda a, c: a.reshape(*a.shape[:c], -1)  # noqa: E731
+    channels_last = lambda a, c: np.ascontiguousarray(flat(np.moveaxis(a, list(range(len(B))), list(range(-len(B), 0))), c))  # noqa: E731
+    rot, rates, P = channels_last(rot, 1), channels_last(rates, 2), channels_last(P, 2)
+    per_step = lambda a, c: flat(a if all(d == 1 for d in a.shape[c:]) else np.broadcast_to(a, (*a.shape[:c], *B)), c)  # noqa: E731
+    f = [per_step(d, 1) for d in f]
+    unit_noise = per_step(unit_noise, 3)
+    psd = flat(psd, 2)
+    targets = flat(_steps_first(q64, lead), 2)  # (T, 4, N)
+    mask = flat(_steps_first(measured, lead).astype(np.float64), 1)
+    variances = flat(_steps_first(np.where(measured, var64, 1.0), lead), 1)
+    f_rot, p_rot = np.empty((T, *rot.shape)), np.empty((T, *rot.shape))
+    f_rates, p_rates = np.empty((T, *rates.shape)), np.empty((T, *rates.shape))
+    f_cov, p_cov = np.empty((T, *P.shape)), np.empty((T, *P.shape))
+    innovations_sq, innovation_variances, used = np.empty(mask.shape), np.empty(mask.shape), mask
+    if gate is not None:
+        used = np.empty(mask.shape)
+    steps = [list(d) for d in f]
     for k in range(T):
-        rot_p = _q_mul(rot, _exp((rate_steps[k] * rates).sum(-2)))
-        rates_p = rate_maps[k] @ rates
-        Pp = Fs[k] @ P @ FTs[k] + Qs[k]
-        S = (Pp[..., 0, 0] + variances[k])[..., None, None]
-        K = Pp[..., :, :1] / S  # (*, n, 1), the same on each axis
-        m = masks[k]
-        innovation = rotation_difference(rot_p, targets[k]) * m[..., None]  # (*, 3)
+        fk = [None] + [steps[d][k] for d in range(1, n)]
+        increment = fk[1] * rates[0]  # the rates' integral over the step
+        if n == 3:
+            increment = increment + fk[2] * rates[1]
+        rot_p = _np_q_mul(rot, _np_exp(increment))
+        rates_p = _predict_state(rates, fk[:n - 1])
+        Pp = _predict_covariance(P, fk, unit_noise[k] * psd)
+        S = Pp[0, 0] + variances[k]
+        K = Pp[:, 0] / S  # (n, *B), the same on each axis
+        m = mask[k]
+        innovation = _np_difference(rot_p, targets[k]) * m  # (3, *B)
+        squared = np.add.reduce(innovation * innovation, 0)
         if gate is not None:
-            m = m * ((innovation ** 2).sum(-1) / S[..., 0, 0] <= gate)
-            innovation = innovation * m[..., None]
-        log_likelihood = log_likelihood - 0.5 * m * (3 * torch.log(S[..., 0, 0]) + (innovation ** 2).sum(-1) / S[..., 0, 0])
-        rot = _q_mul(rot_p, _exp(K[..., 0, :] * innovation))
-        rates = rates_p + K[..., 1:, :] * innovation.unsqueeze(-2)
-        P = Pp - (K @ K.transpose(-1, -2)) * (S * m[..., None, None])
-        f_rot.append(rot)
-        f_rates.append(rates)
-        f_cov.append(P)
-        p_rot.append(rot_p)
-        p_rates.append(rates_p)
-        p_cov.append(Pp)
-    unit = lambda items: (lambda q: q / torch.linalg.vector_norm(q, dim=-1, keepdim=True))(torch.stack(items, -2))  # noqa: E731
+            m = m * (squared / S <= gate)
+            innovation, squared = innovation * m, squared * m
+            used[k] = m
+        innovations_sq[k], innovation_variances[k] = squared, S
+        rot = _np_q_mul(rot_p, _np_exp(K[0] * innovation))
+        rates = rates_p + K[1:, None] * innovation[None]
+        P = Pp - K[:, None] * K[None] * (S * m)
+        f_rot[k], f_rates[k], f_cov[k], p_rot[k], p_rates[k], p_cov[k] = rot, rates, P, rot_p, rates_p, Pp
+    scores = used * 3 * np.log(innovation_variances) + innovations_sq / innovation_variances
+    log_likelihood = torch.from_numpy(np.asarray(-0.5 * scores.sum(0)).reshape(B)).to(q.device)
+    unit = lambda r: r / np.sqrt((r * r).sum(1, keepdims=True))  # noqa: E731
+    out = lambda a: _torch(_steps_last(a.reshape(*a.shape[:-1], *B), lead), q)  # noqa: E731
     if causal or T < 2:
-        covariance = torch.stack(f_cov, -3)
-        return RotationResult(unit(f_rot).to(dtype), torch.stack(f_rates, -3).to(dtype),
-                              covariance[..., 0, 0].to(dtype), covariance.to(dtype), log_likelihood)
-    Pf, Pp_all = _symmetric(torch.stack(f_cov, -3)), _symmetric(torch.stack(p_cov, -3))
-    G = torch.linalg.solve(Pp_all[..., 1:, :, :], F[..., 1:, :, :] @ Pf[..., :-1, :, :]).transpose(-1, -2)
-    Gs, GTs = G.unbind(-3), G.transpose(-1, -2).unbind(-3)
-    Pf_k, Pp_k = Pf.unbind(-3), Pp_all.unbind(-3)
-    s_rot, s_rates, s_cov = [f_rot[-1]], [f_rates[-1]], [Pf_k[-1]]
+        return RotationResult(out(unit(f_rot)), out(f_rates), out(f_cov[:, 0, 0]), out(f_cov), log_likelihood)
+    Pf, Pp_all = _symmetrised(f_cov), _symmetrised(p_cov)
+    G = _smoother_gains_np(Pf, Pp_all, f)
+    s_rot, s_rates, s_cov = np.empty_like(f_rot), np.empty_like(f_rates), np.empty_like(Pf)
+    s_rot[-1], s_rates[-1], s_cov[-1] = f_rot[-1], f_rates[-1], Pf[-1]
+    rot, rates, P = f_rot[-1], f_rates[-1], Pf[-1]
+    delta = np.empty((n, *rates.shape[1:]))
     for k in range(T - 2, -1, -1):
         # error of the smoothed next state against the prediction, as (n, 3): rotation vector, rates
-        delta = torch.cat((rotation_difference(p_rot[k + 1], s_rot[-1]).unsqueeze(-2), s_rates[-1] - p_rates[k + 1]), -2)
-        correction = Gs[k] @ delta  # (*, n, 3)
-        s_rot.append(_q_mul(f_rot[k], _exp(correction[..., 0, :])))
-        s_rates.append(f_rates[k] + correction[..., 1:, :])
-        s_cov.append(Pf_k[k] + Gs[k] @ (s_cov[-1] - Pp_k[k + 1]) @ GTs[k])
-    for items in (s_rot, s_rates, s_cov):
-        items.reverse()
-    return RotationResult(unit(s_rot).to(dtype), torch.stack(s_rates, -3).to(dtype),
-                          torch.stack(s_cov, -3)[..., 0, 0].to(dtype), log_likelihood=log_likelihood)
+        delta[0] = _np_difference(p_rot[k + 1], rot)
+        delta[1:] = rates - p_rates[k + 1]
+        Gk = G[k]
+        correction = np.einsum("ijn,jcn->icn", Gk, delta)  # (n, 3, N)
+        rot = _np_q_mul(f_rot[k], _np_exp(correction[0]))
+        rates = f_rates[k] + correction[1:]
+        P = _backward_covariance(P, Pf[k], Pp_all[k + 1], Gk)
+        s_rot[k], s_rates[k], s_cov[k] = rot, rates, P
+    return RotationResult(out(unit(s_rot)), out(s_rates), out(s_cov[:, 0, 0]), log_likelihood=log_likelihood)
 
 
 def steady_state_lag_s(
