@@ -269,8 +269,10 @@ class _Forward:
     accepted: np.ndarray | None = None  # (T, *B) bool, gate only
 
 
-def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = None, store: bool = True) -> _Forward:
-    """The Kalman recursion over the steps of ``c``; ``store=False`` keeps only the likelihood."""
+def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = None, store: bool = True,
+             robust: float | None = None) -> _Forward:
+    """The Kalman recursion over the steps of ``c``; ``store=False`` keeps only the likelihood;
+    ``robust``: the likelihood's Huber threshold on each innovation's NIS (:func:`_huber`)."""
     T, n = c.z.shape[0], c.x.shape[0]
     mask = c.measured.astype(np.float64)
     innovations, variances = np.empty(c.z.shape), np.empty(c.z.shape)  # for the likelihood, before any gate
@@ -306,11 +308,21 @@ def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = Non
     # the Gaussian score of the innovations under the model's own predictions, before any gate (a
     # score with the gate's inflated variance makes every sample an outlier "explained" for free
     # and favours a process that follows nothing)
-    result = _Forward(-0.5 * (mask * np.log(variances) + innovations ** 2 / variances).sum(0), accepted=accepted)
+    nis = innovations ** 2 / variances
+    result = _Forward(-0.5 * (mask * np.log(variances) + (nis if robust is None else _huber(nis, robust))).sum(0),
+                      accepted=accepted)
     if store:
         result.mean, result.covariance = means, _symmetrised(covs)
         result.predicted_mean, result.predicted_covariance = pmeans, _symmetrised(pcovs)
     return result
+
+
+def _huber(nis: np.ndarray, threshold: float) -> np.ndarray:
+    """Huber's loss on normalised innovations: ``nis`` up to ``threshold``, ``2 sqrt(threshold nis)
+    - threshold`` beyond (linear in ``|innovation| / sqrt(S)``). Its density's normalisation does
+    not depend on ``S``, so candidates still compete fairly through ``log S``; an outlier costs its
+    distance, not its square, and cannot choose the model (the filter's gate down-weights it too)."""
+    return np.where(nis <= threshold, nis, 2.0 * np.sqrt(threshold * nis) - threshold)
 
 
 def _backward(fwd: _Forward, f: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -447,15 +459,72 @@ def most_likely(log_likelihood: Tensor, grid: Tensor) -> Tensor:
     return grid.to(log_likelihood.device)[best]
 
 
+def noise_grid(span: float, points: int = 5) -> Tensor:
+    """``(points,)`` float64 measurement-variance scales log-spaced from ``1 / span^2`` to 1: the
+    measurement sigma from the given one (the upper end) down to ``sigma / span``."""
+    if span < 1 or points < 1:
+        raise ValueError(f"noise_grid needs span >= 1 and points >= 1, got {span}, {points}")
+    if span == 1 or points == 1:
+        return torch.ones(1, dtype=torch.float64)
+    return torch.logspace(-2 * math.log10(span), 0.0, points, dtype=torch.float64)
+
+
+def most_likely_pair(
+    log_likelihood: Tensor, psd_grid: Tensor, noise_scales: Tensor,
+    psd_pool_dims: tuple[int, ...] = (), noise_pool_dims: tuple[int, ...] = (),
+) -> tuple[Tensor, Tensor]:
+    """Maximum-likelihood (PSD, noise scale) from ``(G, S, *)`` log-likelihoods over ``G`` PSDs x
+    ``S`` measurement-variance scales.
+
+    The scale is shared by the channels along ``noise_pool_dims`` (dimensions of ``*``), the PSD
+    by those along ``psd_pool_dims`` (a subset); each PSD group takes its own most likely PSD at
+    every scale, and the scale of the highest total wins (a profile likelihood). Channels without a
+    measurement (all log-likelihoods equal) get the PSD grid's middle and the scale nearest 1.
+
+    Returns:
+        ``psd (*,)`` and ``scale (*,)`` float64, expanded to ``*``.
+    """
+    shape = log_likelihood.shape[2:]
+    ll = log_likelihood.double()
+    for d in psd_pool_dims:
+        ll = ll.sum(d + 2, keepdim=True)
+    best_psd = torch.argmax(ll, dim=0)  # (S, *) per scale
+    profile = ll.amax(0)  # (S, *)
+    flat_psd = (ll.amax(0) - ll.amin(0)) <= 0
+    best_psd = torch.where(flat_psd, psd_grid.numel() // 2, best_psd)
+    total = profile
+    for d in noise_pool_dims:
+        total = total.sum(d + 1, keepdim=True)
+    best_scale = torch.argmax(total, dim=0, keepdim=True)  # (1, *)
+    flat_scale = (total.amax(0, keepdim=True) - total.amin(0, keepdim=True)) <= 0
+    best_scale = torch.where(flat_scale, int(torch.argmin(noise_scales.double().log().abs())), best_scale)
+    psd_index = torch.gather(best_psd, 0, best_scale.expand(1, *best_psd.shape[1:]))[0]
+    psd = psd_grid.to(ll.device)[psd_index].expand(shape)
+    scale = noise_scales.to(ll.device)[best_scale[0]].expand(shape)
+    return psd, scale
+
+
+def _candidates_log_likelihood(z, variance, t, psd_grid, noise_scales, order, derivative_prior_std, gate, gate_dim,
+                               robust=None):
+    """``(G, S, *)`` forward log-likelihoods of every (PSD, variance scale) candidate."""
+    G, S = psd_grid.numel(), noise_scales.numel()
+    zc, vc = _np(z), _np(variance)
+    shape = (G, S, *zc.shape)
+    variances = vc * _np(noise_scales).reshape(1, S, *([1] * zc.ndim))
+    psd = np.broadcast_to(_np(psd_grid).reshape(G, 1, *([1] * (zc.ndim - 1))), shape[:-1])
+    c = _channels(np.broadcast_to(zc, shape), np.broadcast_to(variances, shape), t, psd, order,
+                  derivative_prior_std=derivative_prior_std)
+    ll = _forward(c, gate, None if gate_dim is None else gate_dim % zc.ndim + 2, store=False, robust=robust).log_likelihood
+    return torch.from_numpy(np.asarray(ll))
+
+
 def select_psd(
     z: Tensor, variance: Tensor, t: Tensor, grid: Tensor, order: int = 2, pool_dims: tuple[int, ...] = (),
     derivative_prior_std: tuple[float, ...] = (1.0, 10.0), gate: float | None = None, gate_dim: int | None = None,
 ) -> Tensor:
     """Maximum-likelihood process noise per channel: the PSD of ``grid`` under which the forward
-    filter's innovations are most probable (the measurements' marginal likelihood, Mehra 1970).
-
-    The measurement variances are taken as given (the lifting's own), so the PSD is the one free
-    number: slow motion gets a small one (more smoothing), fast motion a large one (less lag).
+    filter's innovations are most probable (the measurements' marginal likelihood, Mehra 1970),
+    the measurement variances taken as given (:func:`select_noise` estimates them as well).
 
     Args:
         z, variance, t, order, derivative_prior_std, gate, gate_dim: as :func:`kalman_filter`.
@@ -466,17 +535,45 @@ def select_psd(
     Returns:
         ``(*,)`` float64 PSD per channel (equal along ``pool_dims``).
     """
-    G = grid.numel()
-    zg, vg = _np(z)[None], _np(variance)[None]
-    shape = (G, *zg.shape[1:])
-    psd = _np(grid).reshape(G, *([1] * (z.dim() - 1)))
-    c = _channels(np.broadcast_to(zg, shape), np.broadcast_to(vg, shape), t, np.broadcast_to(psd, shape[:-1]), order,
-                  derivative_prior_std=derivative_prior_std)
-    ll = _forward(c, gate, None if gate_dim is None else gate_dim % z.dim() + 1, store=False).log_likelihood
-    ll = torch.from_numpy(np.asarray(ll))
-    for d in pool_dims:
-        ll = ll.sum(d + 1, keepdim=True)
-    return most_likely(ll, grid).expand(z.shape[:-1]).to(z.device)
+    one = torch.ones(1, dtype=torch.float64)
+    ll = _candidates_log_likelihood(z, variance, t, grid, one, order, derivative_prior_std, gate, gate_dim)
+    return most_likely_pair(ll, grid, one, pool_dims, pool_dims)[0].to(z.device)
+
+
+def select_noise(
+    z: Tensor, variance: Tensor, t: Tensor, grid: Tensor, noise_scales: Tensor, order: int = 2,
+    psd_pool_dims: tuple[int, ...] = (), noise_pool_dims: tuple[int, ...] = (),
+    derivative_prior_std: tuple[float, ...] = (1.0, 10.0), gate: float | None = None, gate_dim: int | None = None,
+    robust: float | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Maximum-likelihood process noise *and* measurement noise: the (PSD, variance scale) pair of
+    ``grid x noise_scales`` under which the forward filter's innovations are most probable.
+
+    The measurement variance is ``scale * variance``: the given variances keep their shape over
+    time (a joint the lifting trusts less stays trusted less), the one scale per pool says how much
+    of the claimed noise is white, i.e. what a smoother can average away. An input whose errors are
+    correlated in time (a lifting with its own motion prior carries an error from frame to frame)
+    is mostly "motion" to any smoother: the likelihood then picks a small scale, and the smoother
+    follows the input instead of smoothing real motion away to average a noise that is not there.
+
+    Args:
+        z, variance, t, order, derivative_prior_std, gate, gate_dim: as :func:`kalman_filter`.
+        grid: ``(G,)`` candidate PSDs (:func:`psd_grid`); noise_scales: ``(S,)`` (:func:`noise_grid`).
+        psd_pool_dims, noise_pool_dims: dimensions of ``z[..., T]`` (non-negative, before T) whose
+            channels share one PSD / one scale (:func:`most_likely_pair`).
+        robust: Huber threshold of the likelihood on each innovation's normalised square (e.g. the
+            gate's 1-dof equivalent): beyond it an innovation costs its distance, not its square,
+            so a few wrong joints do not choose the model; None = Gaussian.
+
+    Returns:
+        ``psd (*,)`` and ``scale (*,)`` float64 per channel.
+    """
+    ll = _candidates_log_likelihood(z, variance, t, grid, noise_scales, order, derivative_prior_std, gate, gate_dim,
+                                    robust)
+    psd, scale = most_likely_pair(ll, grid, noise_scales, psd_pool_dims, noise_pool_dims)
+    return psd.to(z.device), scale.to(z.device)
+
+
 # ---------------------------------------------------------------------------- rotations
 def _q_mul(a: Tensor, b: Tensor) -> Tensor:
     """Hamilton product of ``(*, 4)`` quaternions (w, x, y, z), in few torch calls (hot loop)."""
@@ -597,6 +694,7 @@ def rotation_smoother(
     derivative_prior_std: tuple[float, ...] = (5.0, 50.0),
     gate: float | None = None,
     initial: RotationResult | None = None,
+    robust: float | None = None,
 ) -> RotationResult:
     """Error-state Kalman filter (``causal``) or RTS smoother of rotations on SO(3).
 
@@ -618,6 +716,8 @@ def rotation_smoother(
             ``covariance (*, S, n, n)``) is taken; pass that sample's time as ``t[0]`` with no
             measurement there (NaN). Default: the first measured rotation with its variance, rates
             0 with ``derivative_prior_std``.
+        robust: Huber threshold of the log-likelihood on ``|innovation|^2 / S`` (as
+            :func:`select_noise`; e.g. the 3-dof gate); None = Gaussian.
 
     Returns:
         :class:`RotationResult` in ``q``'s dtype and device; ``log_likelihood`` ``(*,)`` float64 is
@@ -694,7 +794,8 @@ def rotation_smoother(
         rates = rates_p + K[1:, None] * innovation[None]
         P = Pp - K[:, None] * K[None] * (S * m)
         f_rot[k], f_rates[k], f_cov[k], p_rot[k], p_rates[k], p_cov[k] = rot, rates, P, rot_p, rates_p, Pp
-    scores = used * 3 * np.log(innovation_variances) + innovations_sq / innovation_variances
+    nis = innovations_sq / innovation_variances
+    scores = used * 3 * np.log(innovation_variances) + (nis if robust is None else _huber(nis, robust))
     log_likelihood = torch.from_numpy(np.asarray(-0.5 * scores.sum(0)).reshape(B)).to(q.device)
     unit = lambda r: r / np.sqrt((r * r).sum(1, keepdims=True))  # noqa: E731
     out = lambda a: _torch(_steps_last(a.reshape(*a.shape[:-1], *B), lead), q)  # noqa: E731

@@ -160,13 +160,32 @@ def stage_keypoints(frames: int, seed: int = 0):
     return torch.from_numpy(points), torch.from_numpy(valid), t
 
 
+def load_module(name: str, source: str):
+    path = Path(tempfile.mkdtemp()) / f"{name}.py"
+    path.write_text(source, encoding="utf-8")
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
 def stage_speed(args, ref) -> None:
-    """The whole trajectory stage (default settings: rts, PSD search) with this kalman module and
-    with the reference's, swapped into tensorpipe/process/trajectory.py."""
+    """The whole trajectory stage (default settings) three ways: the reference revision's stage
+    with its own kernels/kalman.py, the same stage with this kernels/kalman.py (same algorithm:
+    the outputs must agree to rounding), and this revision's stage (its default may do more, e.g.
+    the noise search). The time inside kernels/kalman.py is measured by wrapping its functions."""
     import handtraj.tensorpipe.process.trajectory as trajectory
 
-    names = [name for name in ("most_likely", "psd_grid", "rotation_smoother", "select_psd", "smooth_channels",
-                               "smooth_channels_ml", "rotation_smoother_ml") if hasattr(trajectory, name)]
+    stages = {"this stage, this kalman": (trajectory, kalman)}
+    if ref is not None:
+        source = subprocess.run(["git", "-C", str(REPO), "show", f"{args.reference}:tensorpipe/process/trajectory.py"],
+                                check=True, capture_output=True, text=True).stdout
+        old_stage = load_module("trajectory_reference", source.replace(
+            "from handtraj.kernels.kalman import", "from kalman_reference import"))
+        mixed = load_module("trajectory_reference_new_kalman", source)
+        stages = {"reference stage, reference kalman": (old_stage, ref),
+                  "reference stage, this kalman": (mixed, kalman), **stages}
     spent = [0.0]
 
     def timed(fn):
@@ -178,36 +197,36 @@ def stage_speed(args, ref) -> None:
                 spent[0] += time.perf_counter() - tick
         return wrapper
 
-    def run_with(module):
-        saved = {name: getattr(trajectory, name) for name in names}
+    def run_with(module, kalman_module, points, valid, t):
+        names = [n for n in dir(module) if callable(getattr(module, n, None))
+                 and getattr(getattr(module, n), "__module__", "") == kalman_module.__name__]
+        saved = {name: getattr(module, name) for name in names}
         try:
             for name in names:
-                setattr(trajectory, name, timed(getattr(module, name)))
+                setattr(module, name, timed(getattr(kalman_module, name)))
             spent[0] = 0.0
             tick = time.perf_counter()
-            out = trajectory.trajectories_from_keypoints(points, valid, t)
+            out = module.trajectories_from_keypoints(points, valid, t)
             return time.perf_counter() - tick, spent[0], out
         finally:
             for name, value in saved.items():
-                setattr(trajectory, name, value)
+                setattr(module, name, value)
 
     print()
-    print("| frames | whole stage new s | of it kernels/kalman s | whole stage reference s | of it kernels/kalman s | "
-          "stage ratio | kalman ratio | max position diff m |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| frames | trajectory stage | whole stage s | of it kernels/kalman s | kalman ms / 1000 frames | "
+          "max position diff to the first row m |")
+    print("|---|---|---|---|---|---|")
     for frames in args.frames:
         points, valid, t = stage_keypoints(frames)
-        new_s, new_k, new_out = min((run_with(kalman) for _ in range(max(1, args.repeat // 2))), key=lambda r: r[0])
-        if ref is not None:
-            if any(not hasattr(ref, name) for name in names):
-                names_ref = names
-                raise SystemExit(f"the reference lacks one of {names_ref}")
-            ref_s, ref_k, ref_out = run_with(ref)
-            diff = float(np.nanmax(np.abs(new_out.output.position.numpy() - ref_out.output.position.numpy())))
-        else:
-            ref_s = ref_k = diff = float("nan")
-        print(f"| {frames} | {new_s:.2f} | {new_k:.3f} | {ref_s:.2f} | {ref_k:.3f} | {ref_s / new_s:.1f}x | "
-              f"{ref_k / new_k:.1f}x | {diff:.1e} |", flush=True)
+        first = None
+        for label, (module, kalman_module) in stages.items():
+            runs = [run_with(module, kalman_module, points, valid, t) for _ in range(max(1, args.repeat // 2))]
+            whole, inside, out = min(runs, key=lambda r: r[0])
+            position = out.output.position.numpy()
+            first = position if first is None else first
+            diff = float(np.nanmax(np.abs(position - first)))
+            print(f"| {frames} | {label} | {whole:.2f} | {inside:.3f} | {1e6 * inside / frames:.0f} | {diff:.1e} |",
+                  flush=True)
 
 
 # ---------------------------------------------------------------------------- cache / accuracy
@@ -270,15 +289,19 @@ def score_trajectory(stages, data) -> dict:
     valid = valid & np.isfinite(points).all(-1) & np.isfinite(true).all(-1) & present[None, :, None]
     error = np.linalg.norm(np.nan_to_num(points - true), axis=-1) * 1000.0
     times = data["true_t"]
-    pos_err, kp5_err, ori_err = [], [], []
+    pos_err, kp5_err, ori_err, same_out, same_in = [], [], [], [], []
     for hand in np.flatnonzero(present):
         p, r, ok = bench_scenes.trajectory_at(stages.output, times, hand)
         ok &= np.isfinite(true[:, hand, 5]).all(-1)
         pos_err.append(np.linalg.norm(p[ok] - true[ok, hand, 5], axis=-1) * 1000.0)
         kp5_err.append(error[valid[:, hand, 5], hand, 5])
+        both = ok & valid[:, hand, 5]
+        same_out.append(np.linalg.norm(p[both] - true[both, hand, 5], axis=-1) * 1000.0)
+        same_in.append(error[both, hand, 5])
         ori_err.append(bench_scenes.offset_removed_deg(data["true_palm"][ok, hand], r[ok]))
     pos, kp5, ori = np.concatenate(pos_err), np.concatenate(kp5_err), np.concatenate(ori_err)
     return {"traj_mm": pos.mean(), "kp5_mm": kp5.mean(), "ratio": pos.mean() / kp5.mean(),
+            "same": np.concatenate(same_out).mean() / np.concatenate(same_in).mean(),
             "ori_median": float(np.median(ori)) if ori.size else float("nan"),
             "ori_p95": float(np.percentile(ori, 95)) if ori.size else float("nan")}
 
@@ -290,9 +313,10 @@ def cmd_accuracy(args) -> int:
     overrides = parse_overrides(args.set)
     cfg = load_processing_config(overrides=overrides) if overrides else load_processing_config()
     print(f"trajectory stage on cached {args.lifting} inputs ({args.work / 'inputs'}); overrides: {overrides or 'none'}")
-    print("| scene | frames | traj pos mm | kp5 per-frame mm | traj / kp5 | ori median deg | ori p95 deg | psd position | psd orientation |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    ratios = []
+    print("| scene | frames | traj pos mm | kp5 per-frame mm | traj / kp5 | same frames | ori median deg | ori p95 deg | "
+          "position PSD (x,y,z) | position noise scale | orientation PSD | orientation noise scale |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    ratios, same = [], []
     for scene in args.scenes:
         name = scene if scene.startswith("leap-") else f"{scene}_{args.duration:g}s"
         path = args.work / "inputs" / f"{name}_{args.lifting}.npz"
@@ -306,13 +330,17 @@ def cmd_accuracy(args) -> int:
                                              joint_sigma_m=torch.from_numpy(data["sigma"]))
         r = score_trajectory(stages, data)
         ratios.append(r["ratio"])
+        same.append(r["same"])
         psd = stages.filter_psd or {}
-        fmt = lambda v: "/".join(f"{x:.3g}" for x in v) if v else "-"  # noqa: E731
-        print(f"| {scene} | {len(data['positions'])} | {r['traj_mm']:.1f} | {r['kp5_mm']:.1f} | {r['ratio']:.2f} | "
-              f"{r['ori_median']:.1f} | {r['ori_p95']:.1f} | {fmt(psd.get('position'))} | {fmt(psd.get('orientation'))} |",
-              flush=True)
+        present = np.flatnonzero(data["present"])
+        fmt = lambda v: "; ".join(",".join(f"{x:.2g}" for x in np.atleast_1d(v[h])) for h in present) if v else "-"  # noqa: E731
+        scale = psd.get("noise_scale", {})
+        print(f"| {scene} | {len(data['positions'])} | {r['traj_mm']:.1f} | {r['kp5_mm']:.1f} | {r['ratio']:.2f} | {r['same']:.2f} | "
+              f"{r['ori_median']:.1f} | {r['ori_p95']:.1f} | {fmt(psd.get('position'))} | {fmt(scale.get('position'))} | "
+              f"{fmt(psd.get('orientation'))} | {fmt(scale.get('orientation'))} |", flush=True)
     if ratios:
-        print(f"ratio: max {max(ratios):.2f}, mean {np.mean(ratios):.2f} over {len(ratios)} scenes")
+        print(f"traj / kp5: max {max(ratios):.2f}, mean {np.mean(ratios):.2f}; on the same frames: max {max(same):.2f}, "
+              f"mean {np.mean(same):.2f} over {len(ratios)} scenes")
     return 0
 
 

@@ -472,6 +472,10 @@ class FilterConfig:
     #: rts offline: the process-noise PSDs above are the middle of a log grid from PSD / psd_search
     #: to PSD x psd_search (9 values); per hand and session the most likely one is used; 1 = fixed
     psd_search: float = 30.0
+    #: rts offline: the measurement sigma is searched too, from the lifting's own (the upper end)
+    #: down to sigma / noise_search (5 values, log grid), one per hand and session, jointly with the
+    #: PSDs (most likely pair); 1 = the lifting's sigma as given
+    noise_search: float = 10.0
     #: one-euro (causal, Casiez et al. 2012): cut-off at rest, its rise per unit of speed, the speed's cut-off
     one_euro_min_cutoff_hz: float = 1.0
     one_euro_beta: float = 15.0  #: Hz per m/s (positions, aperture)
@@ -487,6 +491,7 @@ class FilterConfig:
             require(getattr(self, name) > 0, f"filter.{name} must be positive, got {getattr(self, name)}")
         require(self.outlier_gate is None or self.outlier_gate > 0, f"filter.outlier_gate must be positive or null, got {self.outlier_gate}")
         require(self.psd_search >= 1, f"filter.psd_search must be >= 1 (1 = the fixed PSDs), got {self.psd_search}")
+        require(self.noise_search >= 1, f"filter.noise_search must be >= 1 (1 = the lifting's sigma), got {self.noise_search}")
         for name in ("one_euro_min_cutoff_hz", "one_euro_derivative_cutoff_hz"):
             require(getattr(self, name) > 0, f"filter.{name} must be positive, got {getattr(self, name)}")
         for name in ("one_euro_beta", "one_euro_angular_beta"):

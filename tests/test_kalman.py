@@ -12,12 +12,15 @@ import torch
 from handtraj.kernels.orientation import quaternion_multiply
 from handtraj.kernels.kalman import (
     kalman_filter,
+    most_likely_pair,
     motion_model,
+    noise_grid,
     psd_grid,
     quaternion_exp,
     rotation_difference,
     rotation_smoother,
     rts_smoother,
+    select_noise,
     select_psd,
     smooth_channels,
     steady_state_lag_s,
@@ -232,3 +235,85 @@ def test_rotation_smoother_takes_a_psd_per_sequence():
         alone = rotation_smoother(q[row], var[row], t, psd)
         torch.testing.assert_close(both.quaternion[row], alone.quaternion, rtol=0, atol=1e-12)
         torch.testing.assert_close(both.log_likelihood[row], alone.log_likelihood, rtol=1e-12, atol=1e-9)
+
+
+def _cv_channels(rng, t, psd, sigma, channels):
+    """``(channels, T)`` positions drawn from the constant-velocity model itself plus white noise."""
+    F, Q = motion_model(torch.from_numpy(np.diff(t)), 2, 1.0)
+    L = np.linalg.cholesky(Q.numpy())
+    x = np.zeros((channels, 2))
+    truth = np.zeros((channels, len(t)))
+    drive = np.einsum("kij,ckj->cki", L, rng.standard_normal((channels, len(t) - 1, 2))) * math.sqrt(psd)
+    for k in range(len(t) - 1):
+        x = x @ F[k].numpy().T + drive[:, k]
+        truth[:, k + 1] = x[:, 0]
+    return truth, truth + rng.normal(0, sigma, truth.shape)
+
+
+def test_select_noise_finds_the_white_part_of_a_conservative_sigma():
+    """Measurements with 4 mm white noise, claimed at 12 mm (variance 9x): the most likely scale
+    of the claimed variance is the grid value nearest 1/9, the PSD within a factor 3 of the one
+    that made the data, one scale shared by the pooled channels."""
+    rng = np.random.default_rng(21)
+    t = irregular_times(rng, 800)
+    truth, z = _cv_channels(rng, t, 4.0, 0.004, 3)
+    claimed = torch.full(z.shape, 0.012 ** 2, dtype=torch.float64)
+    scales = noise_grid(10.0)
+    psd, scale = select_noise(torch.from_numpy(z), claimed, torch.from_numpy(t), psd_grid(4.0, 30.0), scales,
+                              noise_pool_dims=(0,))
+    assert psd.shape == scale.shape == (3,) and bool((scale == scale[0]).all())
+    nearest = scales[torch.argmin((scales.log() - math.log(1 / 9)).abs())]
+    assert float(scale[0]) == pytest.approx(float(nearest))
+    assert np.all((psd.numpy() / 4.0 > 1 / 3) & (psd.numpy() / 4.0 < 3)), psd
+
+
+def test_select_noise_follows_an_input_without_white_noise():
+    """An input that is already smooth (a slowly varying error of 10 mm, no white noise) claimed at
+    10 mm: the smallest scale wins, and the smoother then follows the input within a millimetre
+    instead of smoothing its (real) motion away."""
+    rng = np.random.default_rng(22)
+    t = irregular_times(rng, 600)
+    motion = 0.03 * np.sin(2 * np.pi * 2.0 * t)
+    error = 0.01 * np.sin(2 * np.pi * 0.2 * t + 1.0)
+    z = torch.from_numpy((motion + error)[None])
+    claimed = torch.full(z.shape, 0.01 ** 2, dtype=torch.float64)
+    scales = noise_grid(10.0)
+    psd, scale = select_noise(z, claimed, torch.from_numpy(t), psd_grid(4.0, 30.0), scales)
+    assert float(scale[0]) == pytest.approx(float(scales[0]))
+    value, _ = smooth_channels(z, claimed * scale[:, None], torch.from_numpy(t), psd)
+    assert float((value - z).abs().max()) < 0.001
+
+
+def test_huber_likelihood_is_pulled_less_by_outliers():
+    """5 % of the samples 10 sigma off, the given sigma the upper end of the scale: the Gaussian
+    likelihood explains the outliers as motion (a larger PSD); the Huber one, whose tail grows with
+    the distance and not its square, stays closer to the PSD that made the data, never further."""
+    errors = {10.83: [], None: []}
+    for seed in (23, 24, 25):
+        rng = np.random.default_rng(seed)
+        t = irregular_times(rng, 800)
+        _, z = _cv_channels(rng, t, 4.0, 0.004, 3)
+        hit = rng.uniform(size=z.shape) < 0.05
+        z = np.where(hit, z + rng.choice([-1, 1], z.shape) * 0.08, z)
+        given = torch.full(z.shape, 0.008 ** 2, dtype=torch.float64)
+        args = (torch.from_numpy(z), given, torch.from_numpy(t), psd_grid(4.0, 30.0), noise_grid(10.0))
+        for robust in errors:
+            psd, _ = select_noise(*args, noise_pool_dims=(0,), gate=16.3, gate_dim=0, robust=robust)
+            errors[robust].append(np.abs(np.log(psd.numpy() / 4.0)))
+    robust, gaussian = np.concatenate(errors[10.83]), np.concatenate(errors[None])
+    assert np.all(robust <= gaussian + 1e-12) and robust.sum() < gaussian.sum()
+
+
+def test_most_likely_pair_profiles_the_psd_per_group():
+    """Two channels share the scale but not the PSD: each takes its own best PSD at the scale of
+    the highest total; a channel without any measurement gets the middle PSD and the scale nearest 1."""
+    grid, scales = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64), torch.tensor([0.1, 1.0], dtype=torch.float64)
+    ll = torch.zeros(3, 2, 2)
+    ll[:, 0, 0] = torch.tensor([5.0, 1.0, 0.0])  # channel 0 at scale 0.1: best PSD 1
+    ll[:, 1, 0] = torch.tensor([0.0, 2.0, 0.0])
+    ll[:, 0, 1] = torch.tensor([0.0, 0.0, 1.0])  # channel 1 at scale 0.1: best PSD 3 (total 6 > 2 + 3)
+    ll[:, 1, 1] = torch.tensor([0.0, 3.0, 0.0])
+    psd, scale = most_likely_pair(ll, grid, scales, noise_pool_dims=(0,))
+    assert psd.tolist() == [1.0, 3.0] and scale.tolist() == [0.1, 0.1]
+    psd, scale = most_likely_pair(torch.zeros(3, 2, 1), grid, scales)
+    assert psd.tolist() == [2.0] and scale.tolist() == [1.0]

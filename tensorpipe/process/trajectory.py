@@ -14,10 +14,11 @@ Stages 4-8 of :mod:`.pipeline`, :func:`trajectories_from_keypoints` is the tenso
    interpolated one that the filter would trust), and irregular spacing is part of the model.
    Positions and aperture by a constant-velocity (or -acceleration) Kalman filter and RTS
    smoother, orientations by its error-state form on SO(3) (kernels/kalman.py); offline, each
-   hand's process noise is the most likely of a log grid around the configured PSD
-   (``filter.psd_search``; the measurement noise is the lifting's, so how hard the hand moves is
-   the one number read off the session). The forward filter alone with ``filter.zero_phase:
-   false`` (online use; configured PSDs). ``one-euro``: the causal One Euro filter
+   hand's process noise (per axis for positions) and measurement-noise scale are the most likely
+   pair of a log grid around the configured PSD (``filter.psd_search``) and of the lifting's
+   sigma (``filter.noise_search``: positions from the lifting's joint sigma down, orientations
+   from the palm fit's up), under a Huber likelihood. The forward filter alone with
+   ``filter.zero_phase: false`` (online use; configured PSDs, the lifting's sigma). ``one-euro``: the causal One Euro filter
    (kernels/one_euro.py) on the same raw frames, positions per coordinate, orientations on SO(3).
    ``butterworth`` filters on the uniform clock (after stage 6), zero-phase or the thesis' lfilter.
 6. **Resample** onto a uniform clock from the real timestamps; gaps up to ``resample.max_gap_s``
@@ -42,7 +43,7 @@ from handtraj.kernels.gripper import aperture as hand_aperture
 from handtraj.kernels.gripper import grasp_state
 from handtraj.kernels.hand_model import NUM_KEYPOINTS
 from handtraj.kernels.itp import SOURCE_NAMES
-from handtraj.kernels.kalman import most_likely, psd_grid, rotation_smoother, select_psd, smooth_channels
+from handtraj.kernels.kalman import most_likely_pair, noise_grid, psd_grid, rotation_smoother, select_noise, smooth_channels
 from handtraj.kernels.one_euro import one_euro, one_euro_rotation
 from handtraj.kernels.palm import PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palmar_sign, rotation_variance
 from handtraj.kernels.orientation import (
@@ -134,7 +135,9 @@ class TrajectoryStages:
     palm_template: Tensor | None = None  # (2, 6, 3) metres, centred (NaN: not estimated)
     palm_template_frames: Tensor | None = None  # (2,) complete frames the template was built from
     orientation_method: tuple[str, str] = ("triple", "triple")  # per hand, as used (palm falls back to triple)
-    filter_psd: dict | None = None  # rts: the process-noise PSD used per hand {position, orientation, aperture}
+    #: rts: the process-noise PSDs used {position (2, 3), orientation (2,), aperture (2,)} and
+    #: noise_scale {position, orientation, aperture} (2,) each: the lifting's variance times it
+    filter_psd: dict | None = None
 
 
 def hand_frame_metadata(stages: TrajectoryStages, config: ProcessingConfig) -> dict:
@@ -369,29 +372,50 @@ def trajectories_from_keypoints(
         gate = cfg.filter.outlier_gate
         # one degree of freedom: the 3-dof gate's tail probability at 1 dof (p = 0.001 -> 10.8 of 16.3)
         ap_gate = None if gate is None else gate * 10.83 / 16.27
-        psd_position_h = torch.full((2,), psd_position, dtype=torch.float64)
+        psd_position_h = torch.full((2, 3), psd_position, dtype=torch.float64)
         psd_rotation_h = torch.full((2,), psd_rotation, dtype=torch.float64)
-        psd_aperture_h = psd_position_h
-        if not causal and cfg.filter.psd_search > 1:
-            # offline: each hand's motion strength from its own session (maximum likelihood); the
-            # causal form keeps the configured PSDs (an online filter cannot look ahead)
+        psd_aperture_h = psd_position_h[:, 0]
+        ones = torch.ones(2, dtype=torch.float64)
+        scale_position_h, scale_rotation_h, scale_aperture_h = ones, ones, ones
+        ap_z = aperture_h.detach().cpu().double()
+        if not causal and cfg.filter.psd_search * cfg.filter.noise_search > 1:
+            # offline: each hand's motion strength (per axis: a hand shaking sideways hardly moves
+            # up and down) and the white part of its measurement noise from its own session, the
+            # most likely pair under a Huber likelihood (outliers beyond the gate neither choose
+            # the model nor vanish from it). The lifting's joint sigma is the upper end of the
+            # position noise: errors its motion prior carries from frame to frame are motion to
+            # any smoother, and a larger white noise cannot be told from fast motion sampled a few
+            # times per cycle. The causal form keeps the configured PSDs and the lifting's sigma
+            # (an online filter cannot look ahead)
             grid = psd_grid(psd_position, cfg.filter.psd_search)
-            psd_position_h = select_psd(z, pos_var, t_cpu, grid, order, pool_dims=(1,), gate=gate, gate_dim=1)[:, 0]
-            psd_aperture_h = select_psd(aperture_h.detach().cpu().double(), ap_var, t_cpu, grid, order, gate=ap_gate)
+            scales = noise_grid(cfg.filter.noise_search)
+            psd_position_h, scale_position_h = select_noise(z, pos_var, t_cpu, grid, scales, order, noise_pool_dims=(1,),
+                                                            gate=gate, gate_dim=1, robust=ap_gate)
+            scale_position_h = scale_position_h[:, 0]
+            psd_aperture_h, scale_aperture_h = select_noise(ap_z, ap_var, t_cpu, grid, scales, order, gate=ap_gate,
+                                                            robust=ap_gate)
             rgrid = psd_grid(psd_rotation, cfg.filter.psd_search)
-            G = rgrid.numel()
-            trial = rotation_smoother(q_meas.expand(G, *q_meas.shape), rot_var.expand(G, *rot_var.shape), t_cpu,
-                                      rgrid[:, None].expand(G, 2), order, causal=True)
-            psd_rotation_h = most_likely(trial.log_likelihood, rgrid)
+            G, S = rgrid.numel(), scales.numel()
+            # the palm fit's rotation variance treats the palm joints' errors as independent (they
+            # err together): a lower bound, so its search runs upwards from it
+            rscales = 1.0 / scales.flip(0)
+            trial = rotation_smoother(q_meas.expand(G, S, *q_meas.shape),
+                                      (rot_var * rscales[:, None, None]).expand(G, S, *rot_var.shape), t_cpu,
+                                      rgrid[:, None, None].expand(G, S, 2), order, causal=True, robust=gate)
+            psd_rotation_h, scale_rotation_h = most_likely_pair(trial.log_likelihood, rgrid, rscales)
         psd_used = {"position": psd_position_h.tolist(), "orientation": psd_rotation_h.tolist(),
-                    "aperture": psd_aperture_h.tolist()}
-        smoothed, _ = smooth_channels(z, pos_var, t_cpu, psd_position_h[:, None], order, causal, gate=gate, gate_dim=1)
+                    "aperture": psd_aperture_h.tolist(),
+                    "noise_scale": {"position": scale_position_h.tolist(), "orientation": scale_rotation_h.tolist(),
+                                    "aperture": scale_aperture_h.tolist()}}
+        pos_var = pos_var * scale_position_h[:, None, None]
+        rot_var = rot_var * scale_rotation_h[:, None]
+        ap_var = ap_var * scale_aperture_h[:, None]
+        smoothed, _ = smooth_channels(z, pos_var, t_cpu, psd_position_h, order, causal, gate=gate, gate_dim=1)
         position_s = smoothed.movedim(1, -1).to(dtype=dtype, device=device)
         # no gate on rotations: flipped frames are already dropped (rotation_outliers), and the
         # per-frame rotation variance from the palm fit is a lower bound (palm joints err together)
         quaternion_s = rotation_smoother(q_meas, rot_var, t_cpu, psd_rotation_h, order, causal).quaternion.to(dtype=dtype, device=device)
-        ap_s, _ = smooth_channels(aperture_h.detach().cpu().double(), ap_var, t_cpu, psd_aperture_h, order, causal,
-                                  gate=ap_gate)
+        ap_s, _ = smooth_channels(ap_z, ap_var, t_cpu, psd_aperture_h, order, causal, gate=ap_gate)
         aperture_s = ap_s.to(dtype=dtype, device=device)
     elif method_in_effect == "one-euro" and F > 1:
         f = cfg.filter
