@@ -267,7 +267,7 @@ def test_select_noise_finds_the_white_part_of_a_conservative_sigma():
     assert np.all((psd.numpy() / 4.0 > 1 / 3) & (psd.numpy() / 4.0 < 3)), psd
 
 
-def test_select_noise_follows_an_input_without_white_noise():
+def test_select_noise_follows_an_input_without_white_noise(device, dtype):
     """An input that is already smooth (a slowly varying error of 10 mm, no white noise) claimed at
     10 mm: the smallest scale wins, and the smoother then follows the input within a millimetre
     instead of smoothing its (real) motion away."""
@@ -275,12 +275,15 @@ def test_select_noise_follows_an_input_without_white_noise():
     t = irregular_times(rng, 600)
     motion = 0.03 * np.sin(2 * np.pi * 2.0 * t)
     error = 0.01 * np.sin(2 * np.pi * 0.2 * t + 1.0)
-    z = torch.from_numpy((motion + error)[None])
-    claimed = torch.full(z.shape, 0.01 ** 2, dtype=torch.float64)
+    z = torch.from_numpy((motion + error)[None]).to(device=device, dtype=dtype)
+    claimed = torch.full(z.shape, 0.01 ** 2, dtype=dtype, device=device)
     scales = noise_grid(10.0)
-    psd, scale = select_noise(z, claimed, torch.from_numpy(t), psd_grid(4.0, 30.0), scales)
+    t = torch.from_numpy(t).to(device=device, dtype=torch.float64)
+    psd, scale = select_noise(z, claimed, t, psd_grid(4.0, 30.0), scales)
+    assert psd.device.type == scale.device.type == device.type and psd.dtype == torch.float64
     assert float(scale[0]) == pytest.approx(float(scales[0]))
-    value, _ = smooth_channels(z, claimed * scale[:, None], torch.from_numpy(t), psd)
+    value, _ = smooth_channels(z, claimed * scale[:, None].to(dtype), t, psd)
+    assert value.dtype == dtype and value.device.type == device.type
     assert float((value - z).abs().max()) < 0.001
 
 
