@@ -139,9 +139,11 @@ filter:
   psd_search: 30.0          # rts offline: the PSDs above are the middle of a log grid PSD/30 .. PSD*30 (9 values);
                             # per hand and session the one of highest likelihood is used (the measurement
                             # noise is the lifting's own, so the motion's strength is the free number); 1 = fixed
-  noise_search: 10.0        # rts offline: the measurement sigma too, from the lifting's own down to sigma/10 (5 values),
+  noise_search: 10.0        # rts offline: the position sigma too, from the lifting's own down to sigma/10 (5 values),
                             # jointly with the PSDs: how much of the claimed noise is white (a smoother can average
-                            # it) and how much is carried from frame to frame (motion to any smoother); 1 = as given
+                            # it) and how much is carried from frame to frame (motion to any smoother); the lifting's
+                            # kept unless a likelihood-ratio test rejects it (p = 0.001); orientations keep the palm
+                            # fit's sigma; 1 = as given
   # one-euro: cut-off 1 Hz at rest (jitter of ~6 mm at 30 Hz down to ~2 mm), rising with speed so that
   # brisk motion (0.3 m/s, 2.5 rad/s) is followed with a cut-off of ~5-6 Hz (first-order lag ~30 ms)
   one_euro_min_cutoff_hz: 1.0

@@ -472,6 +472,7 @@ def noise_grid(span: float, points: int = 5) -> Tensor:
 def most_likely_pair(
     log_likelihood: Tensor, psd_grid: Tensor, noise_scales: Tensor,
     psd_pool_dims: tuple[int, ...] = (), noise_pool_dims: tuple[int, ...] = (),
+    keep_given: float | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Maximum-likelihood (PSD, noise scale) from ``(G, S, *)`` log-likelihoods over ``G`` PSDs x
     ``S`` measurement-variance scales.
@@ -480,6 +481,10 @@ def most_likely_pair(
     by those along ``psd_pool_dims`` (a subset); each PSD group takes its own most likely PSD at
     every scale, and the scale of the highest total wins (a profile likelihood). Channels without a
     measurement (all log-likelihoods equal) get the PSD grid's middle and the scale nearest 1.
+    ``keep_given``: a likelihood-ratio test against the scale nearest 1 (the given variances): the
+    best scale replaces it only where twice the log-likelihood gain exceeds this chi-square value
+    (1 dof; e.g. 10.83 for p = 0.001), so a short session does not talk the lifting out of its
+    sigma by chance.
 
     Returns:
         ``psd (*,)`` and ``scale (*,)`` float64, expanded to ``*``.
@@ -496,8 +501,11 @@ def most_likely_pair(
     for d in noise_pool_dims:
         total = total.sum(d + 1, keepdim=True)
     best_scale = torch.argmax(total, dim=0, keepdim=True)  # (1, *)
-    flat_scale = (total.amax(0, keepdim=True) - total.amin(0, keepdim=True)) <= 0
-    best_scale = torch.where(flat_scale, int(torch.argmin(noise_scales.double().log().abs())), best_scale)
+    given = int(torch.argmin(noise_scales.double().log().abs()))
+    keep = (total.amax(0, keepdim=True) - total.amin(0, keepdim=True)) <= 0
+    if keep_given is not None:
+        keep = keep | (2 * (total.amax(0, keepdim=True) - total[given:given + 1]) <= keep_given)
+    best_scale = torch.where(keep, given, best_scale)
     psd_index = torch.gather(best_psd, 0, best_scale.expand(1, *best_psd.shape[1:]))[0]
     psd = psd_grid.to(ll.device)[psd_index].expand(shape)
     scale = noise_scales.to(ll.device)[best_scale[0]].expand(shape)
@@ -544,7 +552,7 @@ def select_noise(
     z: Tensor, variance: Tensor, t: Tensor, grid: Tensor, noise_scales: Tensor, order: int = 2,
     psd_pool_dims: tuple[int, ...] = (), noise_pool_dims: tuple[int, ...] = (),
     derivative_prior_std: tuple[float, ...] = (1.0, 10.0), gate: float | None = None, gate_dim: int | None = None,
-    robust: float | None = None,
+    robust: float | None = None, keep_given: float | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Maximum-likelihood process noise *and* measurement noise: the (PSD, variance scale) pair of
     ``grid x noise_scales`` under which the forward filter's innovations are most probable.
@@ -564,13 +572,14 @@ def select_noise(
         robust: Huber threshold of the likelihood on each innovation's normalised square (e.g. the
             gate's 1-dof equivalent): beyond it an innovation costs its distance, not its square,
             so a few wrong joints do not choose the model; None = Gaussian.
+        keep_given: the likelihood-ratio test that keeps the given variances (:func:`most_likely_pair`).
 
     Returns:
         ``psd (*,)`` and ``scale (*,)`` float64 per channel.
     """
     ll = _candidates_log_likelihood(z, variance, t, grid, noise_scales, order, derivative_prior_std, gate, gate_dim,
                                     robust)
-    psd, scale = most_likely_pair(ll, grid, noise_scales, psd_pool_dims, noise_pool_dims)
+    psd, scale = most_likely_pair(ll, grid, noise_scales, psd_pool_dims, noise_pool_dims, keep_given)
     return psd.to(z.device), scale.to(z.device)
 
 

@@ -76,6 +76,7 @@ VARIANTS = {
     "rts": {},
     "rts causal": {"filter": {"zero_phase": False}},
     "rts ca": {"filter": {"model": "ca"}},
+    "rts given-noise": {"filter": {"noise_search": 1.0}},  # the lifting's sigma as given (no noise search)
     "one-euro": {"filter": {"method": "one-euro"}},
     "butterworth": {"filter": {"method": "butterworth"}},
     "thesis": "thesis",  # the preset: causal Butterworth 1 Hz, triple (0, 9, 12)

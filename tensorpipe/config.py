@@ -472,9 +472,10 @@ class FilterConfig:
     #: rts offline: the process-noise PSDs above are the middle of a log grid from PSD / psd_search
     #: to PSD x psd_search (9 values); per hand and session the most likely one is used; 1 = fixed
     psd_search: float = 30.0
-    #: rts offline: the measurement sigma is searched too, from the lifting's own (the upper end)
-    #: down to sigma / noise_search (5 values, log grid), one per hand and session, jointly with the
-    #: PSDs (most likely pair); 1 = the lifting's sigma as given
+    #: rts offline: the position (and aperture) sigma is searched too, from the lifting's own (the
+    #: upper end) down to sigma / noise_search (5 values, log grid), one per hand and session,
+    #: jointly with the PSDs (most likely pair; the lifting's kept unless a likelihood-ratio test
+    #: rejects it at p = 0.001); orientations keep the palm fit's sigma; 1 = the lifting's as given
     noise_search: float = 10.0
     #: one-euro (causal, Casiez et al. 2012): cut-off at rest, its rise per unit of speed, the speed's cut-off
     one_euro_min_cutoff_hz: float = 1.0

@@ -320,3 +320,14 @@ def test_most_likely_pair_profiles_the_psd_per_group():
     assert psd.tolist() == [1.0, 3.0] and scale.tolist() == [0.1, 0.1]
     psd, scale = most_likely_pair(torch.zeros(3, 2, 1), grid, scales)
     assert psd.tolist() == [2.0] and scale.tolist() == [1.0]
+
+
+def test_most_likely_pair_keeps_the_given_scale_unless_the_data_reject_it():
+    """A likelihood-ratio test against the scale nearest 1: a gain of 2 nats (chi-square 4 < 10.83)
+    keeps the given variances, a gain of 10 nats (20 > 10.83) does not."""
+    grid, scales = torch.tensor([1.0], dtype=torch.float64), torch.tensor([0.1, 1.0], dtype=torch.float64)
+    ll = torch.tensor([[[2.0, 10.0], [0.0, 0.0]]], dtype=torch.float64)  # (G=1, S=2, 2 channels)
+    _, scale = most_likely_pair(ll, grid, scales)
+    assert scale.tolist() == [0.1, 0.1]
+    _, scale = most_likely_pair(ll, grid, scales, keep_given=10.83)
+    assert scale.tolist() == [1.0, 0.1]

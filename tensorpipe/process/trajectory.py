@@ -16,8 +16,8 @@ Stages 4-8 of :mod:`.pipeline`, :func:`trajectories_from_keypoints` is the tenso
    smoother, orientations by its error-state form on SO(3) (kernels/kalman.py); offline, each
    hand's process noise (per axis for positions) and measurement-noise scale are the most likely
    pair of a log grid around the configured PSD (``filter.psd_search``) and of the lifting's
-   sigma (``filter.noise_search``: positions from the lifting's joint sigma down, orientations
-   from the palm fit's up), under a Huber likelihood. The forward filter alone with
+   sigma (``filter.noise_search``: positions from the lifting's joint sigma down, kept unless a
+   likelihood-ratio test rejects it; orientations keep the palm fit's), under a Huber likelihood. The forward filter alone with
    ``filter.zero_phase: false`` (online use; configured PSDs, the lifting's sigma). ``one-euro``: the causal One Euro filter
    (kernels/one_euro.py) on the same raw frames, positions per coordinate, orientations on SO(3).
    ``butterworth`` filters on the uniform clock (after stage 6), zero-phase or the thesis' lfilter.
@@ -382,7 +382,9 @@ def trajectories_from_keypoints(
             # offline: each hand's motion strength (per axis: a hand shaking sideways hardly moves
             # up and down) and the white part of its measurement noise from its own session, the
             # most likely pair under a Huber likelihood (outliers beyond the gate neither choose
-            # the model nor vanish from it). The lifting's joint sigma is the upper end of the
+            # the model nor vanish from it), the lifting's sigma kept unless a likelihood-ratio
+            # test at the gate's p = 0.001 rejects it (a 100-frame session can favour "all motion"
+            # by chance). The lifting's joint sigma is the upper end of the
             # position noise: errors its motion prior carries from frame to frame are motion to
             # any smoother, and a larger white noise cannot be told from fast motion sampled a few
             # times per cycle. The causal form keeps the configured PSDs and the lifting's sigma
@@ -390,19 +392,19 @@ def trajectories_from_keypoints(
             grid = psd_grid(psd_position, cfg.filter.psd_search)
             scales = noise_grid(cfg.filter.noise_search)
             psd_position_h, scale_position_h = select_noise(z, pos_var, t_cpu, grid, scales, order, noise_pool_dims=(1,),
-                                                            gate=gate, gate_dim=1, robust=ap_gate)
+                                                            gate=gate, gate_dim=1, robust=ap_gate, keep_given=ap_gate)
             scale_position_h = scale_position_h[:, 0]
             psd_aperture_h, scale_aperture_h = select_noise(ap_z, ap_var, t_cpu, grid, scales, order, gate=ap_gate,
-                                                            robust=ap_gate)
+                                                            robust=ap_gate, keep_given=ap_gate)
+            # rotations: the palm fit's sigma as given (it treats the palm joints' errors as
+            # independent, so it is no upper end of the white noise, and above it a noise cannot be
+            # told from a fast turn sampled a few times per cycle: a larger scale smooths a 3 Hz
+            # wrist flap away); the PSD alone, under the same Huber likelihood
             rgrid = psd_grid(psd_rotation, cfg.filter.psd_search)
-            G, S = rgrid.numel(), scales.numel()
-            # the palm fit's rotation variance treats the palm joints' errors as independent (they
-            # err together): a lower bound, so its search runs upwards from it
-            rscales = 1.0 / scales.flip(0)
-            trial = rotation_smoother(q_meas.expand(G, S, *q_meas.shape),
-                                      (rot_var * rscales[:, None, None]).expand(G, S, *rot_var.shape), t_cpu,
-                                      rgrid[:, None, None].expand(G, S, 2), order, causal=True, robust=gate)
-            psd_rotation_h, scale_rotation_h = most_likely_pair(trial.log_likelihood, rgrid, rscales)
+            G = rgrid.numel()
+            trial = rotation_smoother(q_meas.expand(G, *q_meas.shape), rot_var.expand(G, *rot_var.shape), t_cpu,
+                                      rgrid[:, None].expand(G, 2), order, causal=True, robust=gate)
+            psd_rotation_h, scale_rotation_h = most_likely_pair(trial.log_likelihood[:, None], rgrid, ones[:1])
         psd_used = {"position": psd_position_h.tolist(), "orientation": psd_rotation_h.tolist(),
                     "aperture": psd_aperture_h.tolist(),
                     "noise_scale": {"position": scale_position_h.tolist(), "orientation": scale_rotation_h.tolist(),

@@ -113,7 +113,7 @@ def test_one_euro_is_the_kernel_on_the_raw_frames(scene):
 def test_rts_reports_the_process_noise_it_chose(scene):
     """Offline RTS picks a PSD per hand (per hand and axis for positions) from the grid around the
     configured one, and a measurement-noise scale per hand (positions down from the lifting's
-    sigma to 1 / noise_search^2 of its variance, orientations up from the palm fit's); causal
+    sigma to 1 / noise_search^2 of its variance; orientations keep the palm fit's); causal
     keeps the configured PSDs and the lifting's sigma."""
     rng = np.random.default_rng(2)
     noisy = torch.from_numpy(scene.points) + torch.from_numpy(rng.normal(0, 0.006, scene.points.shape))
@@ -125,8 +125,8 @@ def test_rts_reports_the_process_noise_it_chose(scene):
         values = np.asarray(chosen[key])
         assert values.shape == ((2, 3) if key == "position" else (2,))
         assert np.all((configured / f.psd_search * 0.999 <= values) & (values <= configured * f.psd_search * 1.001))
-        # positions: the lifting's sigma is the upper end; orientations: the palm fit's the lower end
-        low, high = (f.noise_search ** -2, 1.0) if key == "position" else (1.0, f.noise_search ** 2)
+        # positions: the lifting's sigma is the upper end; orientations keep the palm fit's
+        low, high = (f.noise_search ** -2, 1.0) if key == "position" else (1.0, 1.0)
         scales = np.asarray(chosen["noise_scale"][key])
         assert scales.shape == (2,) and np.all((scales >= low * 0.999) & (scales <= high * 1.001))
     causal = trajectories_from_keypoints(noisy, valid, scene.t, load_processing_config(overrides={"filter": {"zero_phase": False}}))
