@@ -331,3 +331,48 @@ def test_most_likely_pair_keeps_the_given_scale_unless_the_data_reject_it():
     assert scale.tolist() == [0.1, 0.1]
     _, scale = most_likely_pair(ll, grid, scales, keep_given=10.83)
     assert scale.tolist() == [1.0, 0.1]
+
+
+def _gated_filter_reference(z, r, t, psd, gate, x0, P0):
+    """Plain per-sample reference of the gated filter for one 3D point: ``z (3, T)``, ``r (T,)``
+    shared variance; matrices written out, one sample at a time."""
+    T = z.shape[-1]
+    x, P = np.tile(x0, (3, 1)).astype(float), P0.astype(float)
+    means, log_likelihood = [], 0.0
+    for k in range(T):
+        dt = t[k] - t[k - 1] if k else 0.0
+        F = np.array([[1.0, dt], [0.0, 1.0]])
+        Q = psd * np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]])
+        x = x @ F.T
+        P = F @ P @ F.T + Q
+        if np.isfinite(z[:, k]).all() and np.isfinite(r[k]):
+            S = P[0, 0] + r[k]
+            innovation = z[:, k] - x[:, 0]
+            log_likelihood -= 0.5 * (3 * np.log(S) + (innovation ** 2).sum() / S)
+            inflate = max((innovation ** 2).sum() / S / gate, 1.0) ** 2
+            S = P[0, 0] + r[k] * inflate
+            K = P[:, 0] / S
+            x = x + innovation[:, None] * K[None, :]
+            P = P - np.outer(K, K) * S
+        means.append(x[:, 0].copy())
+    return np.stack(means, -1), log_likelihood
+
+
+def test_gated_filter_equals_a_plain_reference():
+    """The elementwise recursion with the pooled outlier gate equals a per-sample loop with the
+    matrices written out (random irregular times, missing samples, outliers)."""
+    rng = np.random.default_rng(31)
+    T = 60
+    t = irregular_times(rng, T)
+    z = np.cumsum(rng.normal(0, 0.01, (3, T)), -1) + rng.normal(0, 0.004, (3, T))
+    z[:, rng.choice(T, 4, replace=False)] += 0.1  # outliers the gate down-weights
+    z[:, rng.choice(T, 5, replace=False)] = np.nan
+    r = rng.uniform(1e-5, 4e-5, T)
+    x0, P0 = np.array([np.nanmean(z[0]), 0.0]), np.diag([1e-4, 1.0])
+    expected, expected_ll = _gated_filter_reference(z, r, t, 6.0, 16.3, x0, P0)
+    ours = kalman_filter(torch.from_numpy(z), torch.from_numpy(np.broadcast_to(r, z.shape).copy()), torch.from_numpy(t),
+                         6.0, 2, torch.from_numpy(np.tile(x0, (3, 1))), torch.from_numpy(np.tile(P0, (3, 1, 1))),
+                         gate=16.3, gate_dim=0)
+    np.testing.assert_allclose(ours.mean[..., 0].numpy(), expected, atol=1e-12)
+    assert float(ours.log_likelihood.sum()) == pytest.approx(expected_ll, rel=1e-12)
+    assert bool(ours.rejected.any())
