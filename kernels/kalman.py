@@ -275,11 +275,15 @@ def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = Non
     ``robust``: the likelihood's Huber threshold on each innovation's NIS (:func:`_huber`)."""
     T, n = c.z.shape[0], c.x.shape[0]
     mask = c.measured.astype(np.float64)
-    innovations, variances = np.empty(c.z.shape), np.empty(c.z.shape)  # for the likelihood, before any gate
+    # the innovations and their variances before any gate, for the likelihood: kept for a block of
+    # steps at a time, so that a search over many candidates needs no (T, candidates) arrays
+    block = T if store else min(T, _LIKELIHOOD_BLOCK)
+    innovations, variances = np.empty((block, *c.z.shape[1:])), np.empty((block, *c.z.shape[1:]))
+    log_likelihood = np.zeros(c.z.shape[1:])
     if store:
         means, covs = np.empty((T, *c.x.shape)), np.empty((T, *c.P.shape))
         pmeans, pcovs = np.empty_like(means), np.empty_like(covs)
-    accepted = np.ones(c.z.shape, dtype=bool) if gate is not None else None
+    accepted = np.ones(c.z.shape, dtype=bool) if gate is not None and store else None
     steps = [list(d) for d in c.f]
     x, P = c.x, c.P
     for k in range(T):
@@ -290,7 +294,10 @@ def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = Non
         S = Pp00 + c.variance[k]
         m = mask[k]
         innovation = (c.z[k] - xp[0]) * m
-        innovations[k], variances[k] = innovation, S
+        b = k % block
+        innovations[b], variances[b] = innovation, S
+        if b == block - 1 or k == T - 1:
+            log_likelihood += _log_likelihood(innovations[:b + 1], variances[:b + 1], mask[k - b:k + 1], robust)
         if gate is not None:
             nis = innovation * innovation / S
             # beyond the gate the measurement's variance grows with the square of its distance (a
@@ -299,22 +306,30 @@ def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = Non
             pooled = nis if gate_dim is None else nis.sum(gate_dim, keepdims=True)
             inflate = np.maximum(pooled / gate, 1.0) ** 2
             S = Pp00 + c.variance[k] * inflate
-            accepted[k] = inflate == 1.0
+            if accepted is not None:
+                accepted[k] = inflate == 1.0
         K = Pp[:, 0] / S
         x = xp + K * innovation
         P = Pp - K[:, None] * K[None] * (S * m)
         if store:
             means[k], covs[k], pmeans[k], pcovs[k] = x, P, xp, Pp
-    # the Gaussian score of the innovations under the model's own predictions, before any gate (a
-    # score with the gate's inflated variance makes every sample an outlier "explained" for free
-    # and favours a process that follows nothing)
-    nis = innovations ** 2 / variances
-    result = _Forward(-0.5 * (mask * np.log(variances) + (nis if robust is None else _huber(nis, robust))).sum(0),
-                      accepted=accepted)
+    result = _Forward(log_likelihood, accepted=accepted)
     if store:
         result.mean, result.covariance = means, _symmetrised(covs)
         result.predicted_mean, result.predicted_covariance = pmeans, _symmetrised(pcovs)
     return result
+
+
+#: steps whose innovations a likelihood-only pass keeps at a time
+_LIKELIHOOD_BLOCK = 1024
+
+
+def _log_likelihood(innovations: np.ndarray, variances: np.ndarray, mask: np.ndarray, robust: float | None) -> np.ndarray:
+    """Summed over the steps: the Gaussian (or Huber) score of the innovations under the model's
+    own predictions, before any gate (a score with the gate's inflated variance makes every sample
+    an outlier "explained" for free and favours a process that follows nothing)."""
+    nis = innovations ** 2 / variances
+    return -0.5 * (mask * np.log(variances) + (nis if robust is None else _huber(nis, robust))).sum(0)
 
 
 def _huber(nis: np.ndarray, threshold: float) -> np.ndarray:

@@ -376,3 +376,19 @@ def test_gated_filter_equals_a_plain_reference():
     np.testing.assert_allclose(ours.mean[..., 0].numpy(), expected, atol=1e-12)
     assert float(ours.log_likelihood.sum()) == pytest.approx(expected_ll, rel=1e-12)
     assert bool(ours.rejected.any())
+
+
+def test_likelihood_in_blocks_equals_the_whole_sum():
+    """A likelihood-only pass sums its innovations' scores a block of steps at a time (bounded
+    memory over many candidates): the same as the stored pass over a session longer than a block."""
+    from handtraj.kernels import kalman
+
+    rng = np.random.default_rng(41)
+    T = kalman._LIKELIHOOD_BLOCK * 2 + 37
+    t = irregular_times(rng, T)
+    z = np.cumsum(rng.normal(0, 0.01, (2, 3, T)), -1) + rng.normal(0, 0.004, (2, 3, T))
+    z[:, :, rng.choice(T, 50, replace=False)] = np.nan
+    c = kalman._channels(z, np.full(z.shape, 2e-5), t, np.array([[2.0], [9.0]]), 2)
+    whole = kalman._forward(c, 16.3, 1, store=True, robust=10.83).log_likelihood
+    blocks = kalman._forward(c, 16.3, 1, store=False, robust=10.83).log_likelihood
+    np.testing.assert_allclose(blocks, whole, rtol=1e-12)
