@@ -9,7 +9,11 @@ peak memory (max RSS) is its own:
 2. ``run_process`` (default settings, exact ITP, CPU), timed inside the child, so interpreter and
    torch import are left out; its stage timings come from ``metadata.json``;
 3. with ``--profile``: the same under cProfile, printing the functions with the most cumulative
-   and own time.
+   and own time;
+4. with ``--stages``: the same with the peak RSS of each top-level stage of ``run_process``
+   (the functions of :data:`STAGES` that the pipeline module has): the kernel's peak counter is
+   reset (``/proc/self/clear_refs``, Linux) when a stage starts and read when it ends, so each
+   figure is that stage's own high-water mark, printed with the RSS it started from.
 
 Printed per session: frames, read s, process s, process / read, peak RSS of each, and the ratio
 of the longest session's peak RSS to the shortest's.
@@ -40,8 +44,44 @@ import time
 from pathlib import Path
 
 
+#: the pipeline's top-level stages whose own peak RSS ``--stages`` measures (those the module has)
+STAGES = ("load_keypoints", "_gather_keypoints", "fill_gaps_in_chunks", "measure_session_depths", "lift_measured",
+          "trajectories_from_keypoints", "_npz_arrays", "write_outputs", "lift_session", "finish_outputs")
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _status_mb(field: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def watch_stages(module) -> list[dict]:
+    """Wrap the :data:`STAGES` functions of ``module``; each call appends its name, the RSS it
+    started from and its own peak RSS (MB) to the returned list."""
+    import functools
+
+    records: list[dict] = []
+
+    def wrap(name, function):
+        @functools.wraps(function)
+        def stage(*args, **kwargs):
+            start = _status_mb("VmRSS")
+            Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
+            try:
+                return function(*args, **kwargs)
+            finally:
+                records.append({"stage": name, "start_mb": start, "peak_mb": _status_mb("VmHWM")})
+        return stage
+
+    for name in STAGES:
+        if hasattr(module, name):
+            setattr(module, name, wrap(name, getattr(module, name)))
+    return records
 
 
 def child_read(session: Path) -> dict:
@@ -59,12 +99,14 @@ def child_read(session: Path) -> dict:
     return {"frames": len(files), "read_s": time.perf_counter() - tick, "rss_mb": peak_rss_mb(), "pixels": total}
 
 
-def child_process(session: Path, profile: int, lifting: str | None, keep: Path | None) -> dict:
+def child_process(session: Path, profile: int, lifting: str | None, keep: Path | None, stages: bool = False) -> dict:
     import warnings
 
+    from handtraj.tensorpipe.process import pipeline
     from handtraj.tensorpipe.process.pipeline import ProcessWarning, run_process
 
     warnings.simplefilter("ignore", ProcessWarning)
+    records = watch_stages(pipeline) if stages else None
     with tempfile.TemporaryDirectory() as tmp:
         out = keep if keep is not None else Path(tmp) / "out"
         if profile:
@@ -77,6 +119,8 @@ def child_process(session: Path, profile: int, lifting: str | None, keep: Path |
         result = run_process(session, out, lifting=lifting, force=True)
         seconds = time.perf_counter() - tick
         report = {"process_s": seconds, "rss_mb": peak_rss_mb(), "timing_s": result.metadata["timing_s"]}
+        if records is not None:
+            report["stages"] = records
         if profile:
             profiler.disable()
             stats = pstats.Stats(profiler)
@@ -90,7 +134,7 @@ def child_process(session: Path, profile: int, lifting: str | None, keep: Path |
 
 
 def run_child(kind: str, session: Path, profile: int = 0, *, lifting: str | None = None, threads: int = 1,
-              tree: Path | None = None, keep: Path | None = None) -> dict:
+              tree: Path | None = None, keep: Path | None = None, stages: bool = False) -> dict:
     env = dict(os.environ)
     if tree is not None:
         shim = Path(tempfile.mkdtemp(prefix="handtraj_baseline_")) / "handtraj"
@@ -99,7 +143,7 @@ def run_child(kind: str, session: Path, profile: int = 0, *, lifting: str | None
             (shim / top).symlink_to(tree.resolve() / top)
         env["PYTHONPATH"] = str(shim.parent) + os.pathsep + env.get("PYTHONPATH", "")
     done = subprocess.run([sys.executable, __file__, "--child", kind, str(session), str(profile), lifting or "",
-                           str(threads), str(keep or "")], capture_output=True, text=True, check=False, env=env)
+                           str(threads), str(keep or ""), "1" if stages else ""], capture_output=True, text=True, check=False, env=env)
     if done.returncode != 0:
         raise SystemExit(f"{kind} on {session} failed:\n{done.stderr[-3000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -159,13 +203,14 @@ def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
         kind, session, profile = sys.argv[2], Path(sys.argv[3]), int(sys.argv[4])
         lifting, threads, keep = sys.argv[5] or None, int(sys.argv[6]), Path(sys.argv[7]) if sys.argv[7] else None
+        stages = bool(sys.argv[8])
         if kind == "read":
             print(json.dumps(child_read(session)))
             return
         import torch
 
         torch.set_num_threads(threads)
-        print(json.dumps(child_process(session, profile, lifting, keep)))
+        print(json.dumps(child_process(session, profile, lifting, keep, stages)))
         return
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sessions", nargs="*", type=Path, default=None)
@@ -177,6 +222,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads in the children (1)")
     parser.add_argument("--baseline-tree", type=Path, default=None,
                         help="also run process on the code in this folder (kernels/, tensorpipe/, configs/)")
+    parser.add_argument("--stages", action="store_true",
+                        help="also print each pipeline stage's own peak RSS (Linux /proc) for every session")
     parser.add_argument("--repeat", nargs="*", type=int, default=[],
                         help="also the last session played N times in a row (hard links), for each N")
     args = parser.parse_args()
@@ -192,10 +239,13 @@ def main() -> None:
     for session in sessions:
         read = run_child("read", session)
         keep = Path(tempfile.mkdtemp(prefix="handtraj_scaling_out_"))
-        proc = run_child("process", session, **opts, keep=keep / "current")
+        proc = run_child("process", session, **opts, keep=keep / "current", stages=args.stages)
         stages = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in proc["timing_s"].items() if k != "total_s")
         print(f"{session.name:28s} {read['frames']:7d} {read['read_s']:8.2f} {proc['process_s']:10.2f} "
               f"{proc['process_s'] / read['read_s']:7.1f} {read['rss_mb']:8.0f} {proc['rss_mb']:8.0f}  {stages}")
+        for record in proc.get("stages", []):
+            print(f"    stage {record['stage']:30s} starts at {record['start_mb']:7.0f} MB, its peak {record['peak_mb']:7.0f} MB "
+                  f"(+{record['peak_mb'] - record['start_mb']:.0f})")
         if args.baseline_tree is not None:
             base = run_child("process", session, **opts, tree=args.baseline_tree, keep=keep / "baseline")
             stages = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in base["timing_s"].items() if k != "total_s")
