@@ -8,6 +8,11 @@ roboticstoolbox, mediapipe, rerun, ray) and the slowest imports by cumulative ti
 
     .venv/bin/python scripts/bench_startup.py                    # a 20-frame synthetic session
     .venv/bin/python scripts/bench_startup.py --session SESSION --repeat 5
+    .venv/bin/python scripts/bench_startup.py --session SESSION --baseline-tree /tmp/base
+
+``--baseline-tree DIR`` also times every command on the code in DIR (an earlier commit unpacked with
+``git archive COMMIT | tar -x -C DIR``, imported as ``handtraj`` through a shim on ``PYTHONPATH``),
+in the same run, and prints the heavy modules it imported.
 """
 
 from __future__ import annotations
@@ -26,18 +31,32 @@ HEAVY = ("torch", "kornia", "cv2", "matplotlib", "scipy", "roboticstoolbox", "me
 CLI = [sys.executable, "-m", "handtraj.tensorpipe.cli"]
 
 
-def wall(argv: list[str], repeat: int) -> float:
+def tree_env(tree: Path | None) -> dict | None:
+    """The environment that imports ``handtraj`` from ``tree`` (None: this checkout's install)."""
+    if tree is None:
+        return None
+    shim = Path(tempfile.mkdtemp(prefix="handtraj_baseline_")) / "handtraj"
+    shim.mkdir()
+    for top in ("kernels", "tensorpipe", "configs"):
+        (shim / top).symlink_to(tree.resolve() / top)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(shim.parent) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def wall(argv: list[str], repeat: int, env: dict | None = None) -> float:
     times = []
     for _ in range(repeat):
         tick = time.perf_counter()
-        subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+        subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False, env=env)
         times.append(time.perf_counter() - tick)
     return statistics.median(times)
 
 
-def import_profile(argv: list[str]) -> list[tuple[str, float, float]]:
+def import_profile(argv: list[str], env: dict | None = None) -> list[tuple[str, float, float]]:
     """(module, self s, cumulative s) of every import of one run, from ``-X importtime``."""
-    done = subprocess.run([argv[0], "-X", "importtime", *argv[1:]], capture_output=True, text=True, check=False)
+    done = subprocess.run([argv[0], "-X", "importtime", *argv[1:]], capture_output=True, text=True, check=False,
+                          env=env)
     rows = []
     for line in done.stderr.splitlines():
         if not line.startswith("import time:") or "self [us]" in line:
@@ -58,7 +77,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--session", type=Path, default=None, help="session for `check` (default: synthetic)")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--baseline-tree", type=Path, default=None,
+                        help="also time the commands on the code in this folder (kernels/, tensorpipe/, configs/)")
     args = parser.parse_args()
+    trees = {"": None} if args.baseline_tree is None else {"": None, " [baseline]": tree_env(args.baseline_tree)}
     with tempfile.TemporaryDirectory() as tmp:
         session = args.session or synthetic_session(Path(tmp))
         commands = {
@@ -75,11 +97,12 @@ def main() -> None:
         print(f"{'python -c pass':34s} {nothing:6.2f} s")
         print(f"{'python -c import-torch':34s} {torch_only:6.2f} s")
         for label, argv in commands.items():
-            seconds = wall(argv, args.repeat)
-            profile = import_profile(argv)
-            heavy = sorted({name.split(".")[0] for name, _, _ in profile} & set(HEAVY))
-            print(f"{label:34s} {seconds:6.2f} s  ({seconds / torch_only:4.2f}x import torch)  "
-                  f"heavy modules: {', '.join(heavy) or 'none'}")
+            for suffix, env in trees.items():
+                seconds = wall(argv, args.repeat, env)
+                profile = import_profile(argv, env)
+                heavy = sorted({name.split(".")[0] for name, _, _ in profile} & set(HEAVY))
+                print(f"{label + suffix:34s} {seconds:6.2f} s  ({seconds / torch_only:4.2f}x import torch)  "
+                      f"heavy modules: {', '.join(heavy) or 'none'}")
         print("\nslowest imports of `tensorpipe check` (cumulative s, top-level names):")
         top = [row for row in import_profile(commands["tensorpipe check SESSION"]) if "." not in row[0]]
         for name, _, cumulative in sorted(top, key=lambda r: -r[2])[:8]:

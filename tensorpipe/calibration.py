@@ -12,7 +12,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from handtraj.kernels.camera import PinholeCamera
+from handtraj.kernels.intrinsics import PinholeCamera
 
 
 def read_opencv_calibration(

@@ -51,7 +51,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from handtraj.kernels.camera import PinholeCamera
+from handtraj.kernels.intrinsics import PinholeCamera
 from handtraj.tensorpipe import __version__
 
 log = logging.getLogger(__name__)

@@ -9,23 +9,27 @@
 - :mod:`.cli`: the click command.
 """
 
-from .outputs import (
-    OutputError, ProcessOutput, Trajectory, read_keypoints3d, read_process_output, read_trajectories,
-    read_trajectory_csv,
-)
-from .pipeline import (
-    LiftedKeypoints,
-    ProcessResult,
-    Trajectories,
-    TrajectoryStages,
-    lift_keypoints,
-    run_process,
-    trajectories_from_keypoints,
-)
+import importlib
 
-__all__ = [
-    "LiftedKeypoints", "OutputError", "ProcessOutput", "ProcessResult", "Trajectories", "TrajectoryStages",
-    "Trajectory", "lift_keypoints", "read_keypoints3d", "read_process_output", "read_trajectories",
-    "read_trajectory_csv", "run_process",
-    "trajectories_from_keypoints",
-]
+#: public name -> the submodule that defines it; imported on first use (PEP 562), so that
+#: ``tensorpipe process --help`` (which imports this package) does not import torch
+_EXPORTS = {
+    **dict.fromkeys(("OutputError", "ProcessOutput", "Trajectory", "read_keypoints3d", "read_process_output",
+                     "read_trajectories", "read_trajectory_csv"), "outputs"),
+    **dict.fromkeys(("LiftedKeypoints", "ProcessResult", "Trajectories", "TrajectoryStages", "lift_keypoints",
+                     "run_process", "trajectories_from_keypoints"), "pipeline"),
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -1,4 +1,8 @@
-"""``tensorpipe process SESSION --out OUT``: the click command over :func:`pipeline.run_process`."""
+"""``tensorpipe process SESSION --out OUT``: the click command over :func:`pipeline.run_process`.
+
+The pipeline (torch, kornia, scipy) is imported when the command runs, so ``process --help``
+stays light.
+"""
 
 from __future__ import annotations
 
@@ -9,12 +13,11 @@ from pathlib import Path
 
 import click
 
-from handtraj.tensorpipe.config import ConfigError
-from handtraj.tensorpipe.keypoints.store import KeypointStoreError
+from handtraj.tensorpipe.config import LIFTING_METHODS, ConfigError
 from handtraj.tensorpipe.session import SessionError
 
-from .outputs import OutputError
-from .pipeline import LIFTING_MODES, ProcessError, ProcessWarning, run_process, summary_lines
+#: ``--lifting`` choices (pipeline.LIFTING_MODES, without importing the pipeline)
+LIFTING_MODES = tuple(LIFTING_METHODS)
 
 
 @click.command(name="process")  # help: the docstring (the top-level CLI lists its own one-liner)
@@ -35,7 +38,10 @@ from .pipeline import LIFTING_MODES, ProcessError, ProcessWarning, run_process, 
 def process(session: Path, out_dir: Path, keypoints: Path | None, lifting: str | None, config_file: Path | None,
             preset: str | None, device: str, force: bool, progress: bool | None) -> None:
     """Session + keypoints to filtered, resampled 6-DoF hand trajectories."""
+    from handtraj.tensorpipe.keypoints.store import KeypointStoreError
 
+    from .outputs import OutputError
+    from .pipeline import ProcessError, ProcessWarning, run_process, summary_lines
 
     show_progress = sys.stderr.isatty() if progress is None else progress
     with warnings.catch_warnings():

@@ -205,7 +205,7 @@ def import_session(source: Path, destination: Path, camera_path: Path | None, in
     The source has no timestamps: the session's are synthetic (position / --rate) and the
     manifest says so. The source files are hard-linked or copied, never moved or changed.
     """
-    from handtraj.kernels.camera import PinholeCamera
+    from handtraj.kernels.intrinsics import PinholeCamera
     from handtraj.tensorpipe.session import SessionError, SessionExistsError
 
     from .importer import camera_from_file, import_folder

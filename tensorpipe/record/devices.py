@@ -14,7 +14,7 @@ from typing import Protocol
 
 import numpy as np
 
-from handtraj.kernels.camera import PinholeCamera
+from handtraj.kernels.intrinsics import PinholeCamera
 
 
 class DeviceError(RuntimeError):

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handtraj.kernels.camera import PinholeCamera
+from handtraj.kernels.intrinsics import PinholeCamera
 from handtraj.tensorpipe.calibration import read_opencv_calibration
 from handtraj.tensorpipe.config import bundled_config, read_yaml
 from handtraj.tensorpipe.session import (
