@@ -120,7 +120,10 @@ def child_process(session: Path, profile: int, lifting: str | None, keep: Path |
         seconds = time.perf_counter() - tick
         report = {"process_s": seconds, "rss_mb": peak_rss_mb(), "timing_s": result.metadata["timing_s"]}
         if records is not None:
+            # resetting the kernel's high-water mark resets getrusage's too: the run's peak is the
+            # largest of the stages' peaks and what followed the last one
             report["stages"] = records
+            report["rss_mb"] = max([_status_mb("VmHWM")] + [r["peak_mb"] for r in records])
         if profile:
             profiler.disable()
             stats = pstats.Stats(profiler)

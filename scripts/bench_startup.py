@@ -94,14 +94,14 @@ def main() -> None:
               f"(shared machine: compare ratios within this run), median of {args.repeat}")
         nothing = wall([sys.executable, "-c", "pass"], args.repeat)
         torch_only = wall([sys.executable, "-c", "import torch"], args.repeat)
-        print(f"{'python -c pass':34s} {nothing:6.2f} s")
-        print(f"{'python -c import-torch':34s} {torch_only:6.2f} s")
+        print(f"{'python -c pass':46s} {nothing:6.2f} s")
+        print(f"{'python -c import-torch':46s} {torch_only:6.2f} s")
         for label, argv in commands.items():
             for suffix, env in trees.items():
                 seconds = wall(argv, args.repeat, env)
                 profile = import_profile(argv, env)
                 heavy = sorted({name.split(".")[0] for name, _, _ in profile} & set(HEAVY))
-                print(f"{label + suffix:34s} {seconds:6.2f} s  ({seconds / torch_only:4.2f}x import torch)  "
+                print(f"{label + suffix:46s} {seconds:6.2f} s  ({seconds / torch_only:4.2f}x import torch)  "
                       f"heavy modules: {', '.join(heavy) or 'none'}")
         print("\nslowest imports of `tensorpipe check` (cumulative s, top-level names):")
         top = [row for row in import_profile(commands["tensorpipe check SESSION"]) if "." not in row[0]]
