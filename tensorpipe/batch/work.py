@@ -121,7 +121,7 @@ def _run(job: Job, session: Path, settings: dict[str, Any], force: bool, started
         processed = run_process(session, job.out_dir, keypoints=keypoints, lifting=settings.get("lifting", "itp"),
                                 config=settings.get("config"), device=settings.get("device", "cpu"),
                                 preset=settings.get("preset"), force=force, progress=False,
-                                command=f"tensorpipe batch ({job.name})")
+                                command=f"tensorpipe batch ({job.name})", keep_arrays=False)
     metadata = processed.metadata
     metrics = None
     reason = None

@@ -48,9 +48,10 @@ def process(session: Path, out_dir: Path, keypoints: Path | None, lifting: str |
         # degradations are logged and listed in the summary; no Python warning trace on the terminal
         warnings.simplefilter("ignore", ProcessWarning)
         try:
+            # keep_arrays=False: memory flat in the session's length (the files are the same)
             result = run_process(session, out_dir, keypoints=keypoints, lifting=lifting, config=config_file,
                                  device=device, preset=preset, force=force, progress=show_progress,
-                                 command=_command_line())
+                                 command=_command_line(), keep_arrays=False)
         except (ConfigError, KeypointStoreError, SessionError, OutputError, ProcessError) as exc:
             raise click.ClickException(str(exc)) from None
     for line in summary_lines(result):

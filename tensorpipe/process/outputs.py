@@ -53,6 +53,8 @@ import json
 import logging
 import math
 import os
+import shutil
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping
@@ -200,17 +202,15 @@ def _remove_quietly(path: Path) -> None:
         pass
 
 
-def format_trajectory_csv(
+#: rows formatted at a time by the CSV writers (a few MB of text and Python floats per block)
+CSV_BLOCK_ROWS = 32768
+
+
+def _csv_rows(
     t: np.ndarray, position: np.ndarray, quaternion: np.ndarray, rpy: np.ndarray, valid: np.ndarray,
     aperture: np.ndarray | None = None, grasp: np.ndarray | None = None,
 ) -> str:
-    """CSV text of one hand's trajectory; invalid rows get empty cells (see the module notes).
-
-    Args:
-        t: ``(N,)`` seconds; position ``(N, 3)`` m; quaternion ``(N, 4)`` w first; rpy ``(N, 3)``
-        rad; valid ``(N,)`` bool. A row marked valid with a non-finite value is written invalid.
-        aperture: ``(N,)`` metres (NaN = unknown; None = unknown everywhere); grasp: ``(N,)`` bool.
-    """
+    """The data rows of one hand's trajectory CSV (no header), each ending in a newline."""
     t = np.asarray(t, dtype=np.float64)
     columns = np.concatenate(
         [np.asarray(position, np.float64), np.asarray(quaternion, np.float64), np.asarray(rpy, np.float64)], axis=1
@@ -227,25 +227,104 @@ def format_trajectory_csv(
     gripper = valid & np.isfinite(aperture)
     names = POSE_COLUMNS[1:-1]
     pose_row = ",".join(["%.6f"] + [f"%.{_DECIMALS[n]}f" for n in names] + ["1"])
-    gripper_row = pose_row + ",%.6f,%d"
-    pose_only_row = pose_row + ",,"
-    invalid_row = "%.6f" + "," * len(names) + ",0,,"
+    gripper_row = pose_row + ",%.6f,%d\n"
+    pose_only_row = pose_row + ",,\n"
+    invalid_row = "%.6f" + "," * len(names) + ",0,,\n"
     # one %-format per row from plain Python floats: the hot loop of an hour-long recording
     times, values, flags = t.tolist(), columns.tolist(), valid.tolist()
     openings, states, known = aperture.tolist(), grasp.astype(int).tolist(), gripper.tolist()
-    lines = [",".join(TRAJECTORY_COLUMNS)]
-    lines.extend(
+    return "".join(
         (gripper_row % (time, *row, opening, state) if has else pose_only_row % (time, *row)) if ok else invalid_row % time
         for time, row, ok, opening, state, has in zip(times, values, flags, openings, states, known)
     )
-    return "\n".join(lines) + "\n"
+
+
+def _blocks(t, arrays, rows: int) -> Iterator[tuple]:
+    """``(t, *arrays)`` in slices of ``rows`` samples (None stays None)."""
+    count = len(t)
+    for start in range(0, max(count, 1), rows):
+        stop = start + rows
+        yield (t[start:stop], *(None if a is None else a[start:stop] for a in arrays))
+
+
+def format_trajectory_csv(
+    t: np.ndarray, position: np.ndarray, quaternion: np.ndarray, rpy: np.ndarray, valid: np.ndarray,
+    aperture: np.ndarray | None = None, grasp: np.ndarray | None = None,
+) -> str:
+    """CSV text of one hand's trajectory; invalid rows get empty cells (see the module notes).
+
+    Args:
+        t: ``(N,)`` seconds; position ``(N, 3)`` m; quaternion ``(N, 4)`` w first; rpy ``(N, 3)``
+        rad; valid ``(N,)`` bool. A row marked valid with a non-finite value is written invalid.
+        aperture: ``(N,)`` metres (NaN = unknown; None = unknown everywhere); grasp: ``(N,)`` bool.
+    """
+    return CSV_HEADER + _csv_rows(t, position, quaternion, rpy, valid, aperture, grasp)
+
+
+#: the first line of every trajectory CSV
+CSV_HEADER = ",".join(TRAJECTORY_COLUMNS) + "\n"
+
+
+class TrajectoryCsvWriter:
+    """One hand's trajectory CSV written block by block as the samples are produced, atomically.
+
+    The rows go to a temporary file beside ``path``; :meth:`close` renames it into place, so a run
+    that fails half-way (disk full) leaves no partial CSV. The bytes equal
+    :func:`format_trajectory_csv` of all blocks together. Use as a context manager.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._tmp = self.path.with_name(f".{self.path.name}.tmp")
+        self._file = open(self._tmp, "w", encoding="utf-8", newline="")
+        self.rows = 0
+        try:
+            self._file.write(CSV_HEADER)
+        except OSError:
+            self._abandon()
+            raise
+
+    def write(self, t, position, quaternion, rpy, valid, aperture=None, grasp=None) -> None:
+        """Append rows; arguments as :func:`format_trajectory_csv` (any number of samples)."""
+        try:
+            for block in _blocks(t, (position, quaternion, rpy, valid, aperture, grasp), CSV_BLOCK_ROWS):
+                self._file.write(_csv_rows(*block))
+            self.rows += len(t)
+        except BaseException:
+            self._abandon()
+            raise
+
+    def close(self) -> Path:
+        """Finish the file and rename it into place."""
+        try:
+            self._file.close()
+            os.replace(self._tmp, self.path)
+        except OSError:
+            self._abandon()
+            raise
+        return self.path
+
+    def _abandon(self) -> None:
+        with contextlib.suppress(OSError):
+            self._file.close()
+        _remove_quietly(self._tmp)
+
+    def __enter__(self) -> "TrajectoryCsvWriter":
+        return self
+
+    def __exit__(self, kind, value, traceback) -> None:
+        if kind is None:
+            self.close()
+        else:
+            self._abandon()
 
 
 def write_trajectory_csv(path: str | Path, t, position, quaternion, rpy, valid, aperture=None, grasp=None) -> Path:
-    """Write one hand's CSV atomically (temporary file + rename); arguments as :func:`format_trajectory_csv`."""
-    path = Path(path)
-    _atomic_text(path, format_trajectory_csv(t, position, quaternion, rpy, valid, aperture, grasp))
-    return path
+    """Write one hand's CSV atomically (temporary file + rename), ``CSV_BLOCK_ROWS`` rows formatted
+    at a time; arguments as :func:`format_trajectory_csv`."""
+    with TrajectoryCsvWriter(path) as writer:
+        writer.write(t, position, quaternion, rpy, valid, aperture, grasp)
+    return writer.path
 
 
 def write_rotation_trajectory_csv(path: str | Path, t, position, rotation, valid) -> Path:
@@ -351,15 +430,103 @@ def _trajectory_row(path: Path, line_number: int, row: list[str], width: int = l
     return values
 
 
-def write_keypoints3d(path: str | Path, arrays: Mapping[str, np.ndarray]) -> Path:
-    """Write keypoints3d.npz (compressed, atomically); ``arrays`` needs every :data:`KEYPOINTS_KEYS`."""
+class FrameArrays:
+    """The per-frame arrays of one process run, on disk as they are produced (``.npy`` files).
+
+    ``tensorpipe process`` keeps no whole-session copy of what it writes into keypoints3d.npz:
+    each stage appends its frames' rows here chunk by chunk (:meth:`append`, time order) and
+    forgets them; :func:`write_keypoints3d` then streams the files into the archive. A file's
+    bytes are exactly the ``.npy`` member ``numpy.savez`` writes for the same array.
+
+    Args:
+        folder: an empty folder for the files (the run's staging folder holds it).
+        frames: ``F``, the rows every appended array gets.
+    """
+
+    def __init__(self, folder: str | Path, frames: int):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.frames = int(frames)
+        self._files: dict[str, Any] = {}
+        self._rows: dict[str, int] = {}
+        self._layout: dict[str, tuple[np.dtype, tuple[int, ...]]] = {}
+
+    def path(self, name: str) -> Path:
+        return self.folder / f"{name}.npy"
+
+    def append(self, name: str, rows: np.ndarray | torch.Tensor, dtype: Any = None) -> None:
+        """Append the next rows ``(n, *tail)`` of array ``name`` (converted to ``dtype``; the first
+        call fixes dtype and tail, and writes the header of the whole ``(F, *tail)`` array)."""
+        if isinstance(rows, torch.Tensor):
+            rows = rows.detach().cpu().numpy()
+        rows = np.ascontiguousarray(rows, dtype=dtype)
+        if name not in self._files:
+            self._layout[name] = (rows.dtype, rows.shape[1:])
+            handle = open(self.path(name), "wb")
+            self._files[name], self._rows[name] = handle, 0
+            np.lib.format.write_array_header_1_0(handle, {
+                "descr": np.lib.format.dtype_to_descr(rows.dtype), "fortran_order": False,
+                "shape": (self.frames, *rows.shape[1:])})
+        kind, tail = self._layout[name]
+        if rows.dtype != kind or rows.shape[1:] != tail:
+            raise ValueError(f"{name}: rows {rows.dtype} {rows.shape[1:]} after {kind} {tail}")
+        if self._rows[name] + rows.shape[0] > self.frames:
+            raise ValueError(f"{name}: more than {self.frames} rows")
+        self._files[name].write(rows.tobytes())
+        self._rows[name] += rows.shape[0]
+
+    def put(self, name: str, array: np.ndarray | torch.Tensor, dtype: Any = None) -> None:
+        """Write a whole array at once (per-frame or not, e.g. the palm template), in its own memory
+        order (a Fortran-ordered array is written so, as ``numpy.savez`` does)."""
+        if isinstance(array, torch.Tensor):
+            array = array.detach().cpu().numpy()
+        array = np.asarray(array) if dtype is None else np.asarray(array).astype(dtype)
+        with open(self.path(name), "wb") as handle:
+            np.lib.format.write_array(handle, array, allow_pickle=False)
+        self._rows[name] = -1  # complete
+
+    def close(self) -> dict[str, Path]:
+        """Close the files; returns name -> file. Raises ValueError for an array left short."""
+        for handle in self._files.values():
+            handle.close()
+        short = {n: r for n, r in self._rows.items() if 0 <= r != self.frames}
+        if short:
+            raise ValueError(f"per-frame arrays left short of {self.frames} rows: {short}")
+        return {name: self.path(name) for name in self._rows}
+
+    def discard(self) -> None:
+        for handle in self._files.values():
+            with contextlib.suppress(OSError):
+                handle.close()
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+#: bytes copied at a time from a spooled ``.npy`` file into the archive
+_COPY_BLOCK = 1 << 20
+
+
+def write_keypoints3d(path: str | Path, arrays: Mapping[str, np.ndarray | Path]) -> Path:
+    """Write keypoints3d.npz (compressed, atomically); ``arrays`` needs every :data:`KEYPOINTS_KEYS`.
+
+    A value is an array or the path of a ``.npy`` file (:class:`FrameArrays`), streamed into the
+    archive a block at a time; the members come in ``arrays``' order and are the bytes
+    ``numpy.savez_compressed`` writes.
+    """
     missing = [k for k in KEYPOINTS_KEYS if k not in arrays]
     if missing:
         raise ValueError(f"keypoints3d arrays lack {missing}")
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.tmp.npz")
     try:
-        np.savez_compressed(tmp, **{k: np.asarray(v) for k, v in arrays.items()})
+        # numpy.savez_compressed's archive: deflate, zip64 members named NAME.npy
+        with zipfile.ZipFile(tmp, mode="w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as archive:
+            for name, value in arrays.items():
+                with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                    if isinstance(value, (str, Path)):
+                        with open(value, "rb") as source:
+                            shutil.copyfileobj(source, member, _COPY_BLOCK)
+                    else:
+                        np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=True)
         os.replace(tmp, path)
     except OSError:
         _remove_quietly(tmp)

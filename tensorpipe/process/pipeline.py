@@ -32,7 +32,9 @@ Python API for tensors (no files): :func:`lift_keypoints` (``[F, 2, 21, 3]`` key
 from __future__ import annotations
 
 import logging
+import os
 import platform
+import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field, replace
@@ -51,6 +53,7 @@ from handtraj.tensorpipe import __version__
 from handtraj.tensorpipe.config import LIFTING_METHODS, ConfigError, ProcessingConfig, load_processing_config, to_mapping
 from handtraj.tensorpipe.hand import fill_short_gaps
 from handtraj.tensorpipe.keypoints.store import KeypointSet, list_stores, load_keypoints
+from handtraj.tensorpipe.output_guard import STAGING_PREFIX
 from handtraj.tensorpipe.session import Session
 
 from . import outputs
@@ -59,7 +62,11 @@ from .trajectory import (  # noqa: F401 (re-exported)
     Trajectories,
     TrajectoryStages,
     check_rates,
+    frame_stages,
     hand_frame_metadata,
+    output_chunks,
+    resample_frames,
+    smoothed_frames,
     trajectories_from_keypoints,
 )
 
@@ -79,26 +86,23 @@ class ProcessWarning(UserWarning):
 
 # ---------------------------------------------------------------------------- results
 @dataclass
-
-
-@dataclass
 class ProcessResult:
     """What :func:`run_process` produced.
 
     Attributes:
         out_dir: the output folder (None when nothing was written).
-        trajectories: the output :class:`Trajectories`.
-        stages: intermediate trajectories (:class:`TrajectoryStages`).
-        keypoints: :class:`LiftedKeypoints` per session frame in time order.
+        trajectories: the output :class:`Trajectories` (None with ``keep_arrays=False``).
+        stages: intermediate trajectories (:class:`TrajectoryStages`; None with ``keep_arrays=False``).
+        keypoints: :class:`LiftedKeypoints` per session frame in time order (None with ``keep_arrays=False``).
         timestamps: ``(F,)`` float64 seconds of those frames; positions: ``(F,)`` session positions.
         metadata: the content of metadata.json.
         warnings: degradations met on the way, in words.
     """
 
     out_dir: Path | None
-    trajectories: Trajectories
-    stages: TrajectoryStages
-    keypoints: LiftedKeypoints
+    trajectories: Trajectories | None
+    stages: TrajectoryStages | None
+    keypoints: LiftedKeypoints | None
     timestamps: np.ndarray
     positions: np.ndarray
     metadata: dict[str, Any]
@@ -262,71 +266,125 @@ def _bone_metadata(lifted: LiftedKeypoints, config: ProcessingConfig) -> dict[st
     }
 
 
-def _counts(stages: TrajectoryStages, keypoints2d: Tensor, lifted: LiftedKeypoints, frame_ok: np.ndarray) -> dict[str, Any]:
-    present = (torch.isfinite(keypoints2d[..., :2]).all(-1) & (keypoints2d[..., 2] > 0)).any(-1)  # (F, 2)
-    out = stages.output
-    counts: dict[str, Any] = {"frames": int(keypoints2d.shape[0]), "frames_depth_unreadable": int((~frame_ok).sum())}
+class OutputTally:
+    """Per hand, what metadata.json counts of the output clock, summed over the pieces written."""
+
+    def __init__(self) -> None:
+        self.samples = [0, 0]
+        self.valid = [0, 0]
+        self.interpolated = [0, 0]
+        self.segments = [0, 0]
+        self._last = [False, False]
+
+    def add(self, piece: Trajectories) -> None:
+        for h in range(2):
+            valid = piece.valid[:, h].cpu().numpy().astype(bool)
+            if valid.size == 0:
+                continue
+            self.samples[h] += int(valid.size)
+            self.valid[h] += int(valid.sum())
+            self.interpolated[h] += int(piece.interpolated[:, h].sum())
+            # a segment starts at every valid sample after an invalid one (or at the start)
+            starts = valid & ~np.concatenate(([self._last[h]], valid[:-1]))
+            self.segments[h] += int(starts.sum())
+            self._last[h] = bool(valid[-1])
+
+
+def _counts(tally: OutputTally, present: Tensor, raw_valid: Tensor, outliers: Tensor, lifted: LiftedKeypoints,
+            frame_ok: np.ndarray) -> dict[str, Any]:
+    """metadata.json's counts; ``present`` ``(F, 2)`` hands detected, ``raw_valid`` / ``outliers`` ``(F, 2)``."""
+    counts: dict[str, Any] = {"frames": int(present.shape[0]), "frames_depth_unreadable": int((~frame_ok).sum())}
     for h, name in enumerate(HAND_NAMES):
-        valid = out.valid[:, h]
-        interp = out.interpolated[:, h]
         names = lifted.source_names or {}
         source_counts = {name: int((lifted.source[:, h] == code).sum()) for code, name in names.items()}
+        samples, valid = tally.samples[h], tally.valid[h]
         counts[name] = {
             "frames_detected": int(present[:, h].sum()),
-            "frames_valid": int(stages.raw_valid[:, h].sum()),
-            "frames_invalid": int((~stages.raw_valid[:, h]).sum()),
-            "frames_orientation_outliers": int(stages.orientation_outliers[:, h].sum()),
-            "samples": int(valid.numel()),
-            "samples_valid": int(valid.sum()),
-            "samples_interpolated": int(interp.sum()),
-            "samples_invalid": int((~valid).sum()),
-            "valid_fraction": float(valid.double().mean()) if valid.numel() else 0.0,
-            "segments": len(segments(valid.cpu())),
+            "frames_valid": int(raw_valid[:, h].sum()),
+            "frames_invalid": int((~raw_valid[:, h]).sum()),
+            "frames_orientation_outliers": int(outliers[:, h].sum()),
+            "samples": samples,
+            "samples_valid": valid,
+            "samples_interpolated": tally.interpolated[h],
+            "samples_invalid": samples - valid,
+            "valid_fraction": valid / samples if samples else 0.0,
+            "segments": tally.segments[h],
             "keypoint_sources": source_counts,
         }
     return counts
 
 
-def _npz_arrays(timestamps, positions, keypoints2d, lifted: LiftedKeypoints, stages: TrajectoryStages) -> dict[str, np.ndarray]:
-    as_np = lambda x: x.detach().cpu().numpy()  # noqa: E731
-    arrays = {
-        "t": np.asarray(timestamps, dtype=np.float64),
-        "positions": np.asarray(positions, dtype=np.int64),
-        "keypoints": as_np(lifted.points).astype(np.float32),
-        "valid": as_np(lifted.valid).astype(bool),
-        "source": as_np(lifted.source).astype(np.int8),
-        "uv": as_np(keypoints2d).astype(np.float32),
-        "measured_depth": as_np(lifted.measured_depth).astype(np.float32),
-        "raw_position": as_np(stages.raw_position).astype(np.float64),
-        "raw_rotation": as_np(stages.raw_rotation).astype(np.float64),
-        "raw_valid": as_np(stages.raw_valid).astype(bool),
-        "orientation_outlier": as_np(stages.orientation_outliers).astype(bool),
-        "raw_aperture": as_np(stages.raw_aperture).astype(np.float64),
-        "raw_position_sigma": as_np(stages.raw_position_sigma).astype(np.float32),
-        "raw_rotation_sigma": as_np(stages.raw_rotation_sigma).astype(np.float32),
-        "palm_template": as_np(stages.palm_template).astype(np.float64),
-    }
+#: keypoints3d.npz's members in the order they are written (``joint_*`` only for the fit)
+NPZ_ORDER = ("t", "positions", "keypoints", "valid", "source", "uv", "measured_depth", "raw_position", "raw_rotation",
+             "raw_valid", "orientation_outlier", "raw_aperture", "raw_position_sigma", "raw_rotation_sigma",
+             "palm_template", "joint_residual_px", "joint_residual_depth_m", "joint_sigma_m", "frame_index",
+             "gap_filled")
+#: frames converted and appended to the spooled arrays at a time
+SPOOL_CHUNK_FRAMES = 8192
+
+
+def _spool_rows(spool: outputs.FrameArrays | None, name: str, values: Tensor | np.ndarray | None, dtype) -> None:
+    """Append a whole-session array to ``spool`` ``SPOOL_CHUNK_FRAMES`` frames at a time (so its
+    conversion to the file's dtype never copies the whole session).
+
+    The member is the one ``numpy.savez`` writes for ``values.astype(dtype)``: an array whose
+    conversion would be Fortran-ordered (an ``(F, 2)`` view of a hands-first ``(2, F)`` tensor)
+    is written whole, in that order, as before.
+    """
+    if spool is None or values is None:
+        return
+    view = values.detach().cpu().numpy() if isinstance(values, Tensor) else np.asarray(values)
+    layout = np.empty_like(view, dtype=dtype)  # the layout astype(dtype) gives, without the copy
+    if layout.flags.f_contiguous and not layout.flags.c_contiguous:
+        spool.put(name, view.astype(dtype))
+        return
+    for start in range(0, max(int(view.shape[0]), 1), SPOOL_CHUNK_FRAMES):
+        spool.append(name, view[start:start + SPOOL_CHUNK_FRAMES], dtype)
+
+
+def _spool_lifted(spool: outputs.FrameArrays | None, lifted: LiftedKeypoints) -> None:
+    _spool_rows(spool, "keypoints", lifted.points, np.float32)
+    _spool_rows(spool, "valid", lifted.valid, bool)
+    _spool_rows(spool, "source", lifted.source, np.int8)
+    _spool_rows(spool, "measured_depth", lifted.measured_depth, np.float32)
     for name in ("residual_px", "residual_depth_m", "sigma_m"):
-        value = getattr(lifted, name)
-        if value is not None:
-            arrays[f"joint_{name}"] = as_np(value).astype(np.float32)
-    return arrays
+        _spool_rows(spool, f"joint_{name}", getattr(lifted, name), np.float32)
 
 
-def write_outputs(out_dir: Path, trajectories: Trajectories, arrays: dict[str, np.ndarray], metadata: dict[str, Any]) -> None:
-    """Write the CSVs, keypoints3d.npz and metadata.json as a whole: into a staging folder, then
-    renamed into ``out_dir`` (``outputs.staged_process_output``), so a failed run (disk full)
-    leaves the previous run as it was and a reader never sees a mix of two runs."""
+def _spool_frames(spool: outputs.FrameArrays | None, stages: TrajectoryStages) -> None:
+    _spool_rows(spool, "raw_position", stages.raw_position, np.float64)
+    _spool_rows(spool, "raw_rotation", stages.raw_rotation, np.float64)
+    _spool_rows(spool, "raw_valid", stages.raw_valid, bool)
+    _spool_rows(spool, "orientation_outlier", stages.orientation_outliers, bool)
+    _spool_rows(spool, "raw_aperture", stages.raw_aperture, np.float64)
+    _spool_rows(spool, "raw_position_sigma", stages.raw_position_sigma, np.float32)
+    _spool_rows(spool, "raw_rotation_sigma", stages.raw_rotation_sigma, np.float32)
+    if spool is not None:
+        spool.put("palm_template", stages.palm_template, np.float64)
+
+
+def _write_csv_pieces(writers: list[outputs.TrajectoryCsvWriter] | None, piece: Trajectories) -> None:
+    if writers is None:
+        return
     as_np = lambda x: x.detach().cpu().double().numpy()  # noqa: E731
+    for h, writer in enumerate(writers):
+        writer.write(
+            as_np(piece.t), as_np(piece.position[:, h]), as_np(piece.quaternion[:, h]), as_np(piece.rpy[:, h]),
+            piece.valid[:, h].cpu().numpy(), None if piece.aperture is None else as_np(piece.aperture[:, h]),
+            None if piece.grasp is None else piece.grasp[:, h].cpu().numpy(),
+        )
+
+
+def finish_outputs(out_dir: Path, spool: outputs.FrameArrays, metadata: dict[str, Any]) -> None:
+    """Move the streamed CSVs, keypoints3d.npz (from the spooled arrays) and metadata.json into
+    ``out_dir`` as a whole: into a staging folder, then renamed into ``out_dir``
+    (``outputs.staged_process_output``), so a failed run (disk full) leaves the previous run as it
+    was and a reader never sees a mix of two runs."""
+    files = spool.close()
     with outputs.staged_process_output(out_dir, (metadata.get("session") or {}).get("path")) as stage:
-        for h, name in enumerate(HAND_NAMES):
-            outputs.write_trajectory_csv(
-                outputs.trajectory_path(stage, name), as_np(trajectories.t), as_np(trajectories.position[:, h]),
-                as_np(trajectories.quaternion[:, h]), as_np(trajectories.rpy[:, h]), trajectories.valid[:, h].cpu().numpy(),
-                None if trajectories.aperture is None else as_np(trajectories.aperture[:, h]),
-                None if trajectories.grasp is None else trajectories.grasp[:, h].cpu().numpy(),
-            )
-        outputs.write_keypoints3d(stage / outputs.KEYPOINTS_NAME, arrays)
+        for name in HAND_NAMES:
+            os.replace(outputs.trajectory_path(spool.folder, name), outputs.trajectory_path(stage, name))
+        outputs.write_keypoints3d(stage / outputs.KEYPOINTS_NAME, {k: files[k] for k in NPZ_ORDER if k in files})
         outputs.write_metadata(stage / outputs.METADATA_NAME, metadata)
 
 
@@ -349,6 +407,7 @@ def run_process(
     progress: bool = False,
     dtype: torch.dtype = torch.float64,
     command: str | None = None,
+    keep_arrays: bool = True,
 ) -> ProcessResult:
     """The whole ``tensorpipe process`` command from Python.
 
@@ -366,6 +425,11 @@ def run_process(
         progress: show a tqdm progress bar.
         dtype: floating point type of the tensor stages.
         command: the command line that asked for this run, recorded in ``metadata.json``.
+        keep_arrays: return the whole session's tensors in the result (lifting, trajectory stages,
+            output trajectories). False (the CLI, batch) keeps memory flat in the session's length:
+            every per-frame array goes to disk as soon as it is final and the output trajectories
+            are computed and written a piece at a time; the result then holds the metadata only.
+            The files are the same bytes either way.
 
     Raises:
         ProcessError, ConfigError, outputs.OutputError, SessionError, KeypointStoreError: input that
@@ -397,6 +461,9 @@ def run_process(
     order = _session_order(np.asarray(session.timestamps, dtype=np.float64), notes, session_dir)
     timestamps = np.asarray(session.timestamps, dtype=np.float64)[order]
     keypoints2d = _gather_keypoints(keypoint_set, len(session), order, keypoint_source)
+    keypoint_info = {"source": keypoint_source, "backend": keypoint_set.backend, "settings": keypoint_set.settings,
+                     "frames": len(keypoint_set)}
+    del keypoint_set  # the store's whole-session keypoints: only the gathered copy goes on
     timing["load_s"] = time.perf_counter() - tick
     if order.size == 1:
         notes.warn(f"{session_dir}: a single frame; the trajectory has one sample and is not filtered")
@@ -406,8 +473,52 @@ def run_process(
         if not bool(present[:, h].any()):
             notes.warn(f"{keypoint_source}: the {name} hand is never detected; its trajectory is all invalid")
 
+    # every per-frame array of keypoints3d.npz goes to disk when it is final and is forgotten
+    # (outputs.FrameArrays, in a staging folder inside OUT); the CSVs are written piece by piece
+    spool = None
+    if out_path is not None:
+        spool = outputs.FrameArrays(tempfile.mkdtemp(prefix=STAGING_PREFIX + "frames-", dir=out_path), order.size)
+    handed_over = [keypoints2d]  # _process_frames takes the only reference and frees it when spooled
+    del keypoints2d
+    try:
+        stages, lifted, tally, frame_ok, gap_count, clock = _process_frames(
+            session, session_dir, cfg, timestamps, order, handed_over, present, resample_rate, device, dtype,
+            progress, notes, timing, spool, keep_arrays)
+        timing["total_s"] = time.perf_counter() - started
+        metadata = _metadata(session, session_dir, cfg, timestamps, keypoint_info, lifted, stages, tally, clock,
+                             present, frame_ok, gap_count, device, dtype, command, notes, timing)
+        if out_path is not None:
+            tick = time.perf_counter()
+            spool.put("t", timestamps, np.float64)
+            spool.put("positions", order, np.int64)
+            spool.put("frame_index", np.asarray(session.frame_indices, dtype=np.int64)[order], np.int64)
+            finish_outputs(out_path, spool, metadata)
+            timing["write_s"] = time.perf_counter() - tick
+    finally:
+        if spool is not None:
+            spool.discard()
+    if not keep_arrays:
+        stages, lifted = None, None
+    return ProcessResult(out_path, None if stages is None else stages.output, stages, lifted, timestamps, order,
+                         metadata, list(notes.messages))
+
+
+def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, present, resample_rate, device, dtype,
+                    progress, notes, timing, spool, keep_arrays):
+    """Stages 1-8 of :func:`run_process`, each per-frame array spooled (and dropped) once final.
+
+    Returns the trajectory stages (per frame; the clocks' trajectories only with ``keep_arrays``),
+    the lifting, the output tally, ``frame_ok``, the gap-filled keypoint count and
+    ``(output frame, uniform rate, output rate)``.
+    """
+    keypoints2d = handed_over.pop()  # (F, 2, 21, 3) float32
+    _spool_rows(spool, "uv", keypoints2d, np.float32)
     # short 2D gaps of single keypoints (detector drops) filled before depth sampling
     keypoints_used, gap_filled = fill_gaps_in_chunks(keypoints2d, timestamps, cfg)
+    del keypoints2d
+    gap_count = int(gap_filled.sum())
+    _spool_rows(spool, "gap_filled", gap_filled, bool)
+    del gap_filled
 
     tick = time.perf_counter()
     with _progress_bar(order.size, progress, "depth at keypoints") as bar:
@@ -426,16 +537,45 @@ def run_process(
     tick = time.perf_counter()
     uv = keypoints_used[..., :2].to(device=device, dtype=dtype)
     confidence = keypoints_used[..., 2].to(device=device, dtype=dtype)
+    del keypoints_used
     with _progress_bar(order.size, progress, f"lifting ({cfg.lifting.method})") as bar:
         lifted = lift_measured(uv, measured, confidence, session.camera, cfg, timestamps, progress=bar.update)
+    del uv, confidence, measured
     timing["lift_s"] = time.perf_counter() - tick
+    _spool_lifted(spool, lifted)
+    if not keep_arrays:  # on disk now; the trajectory stage needs only points, masks, sources and sigmas
+        lifted.measured_depth = lifted.residual_px = lifted.residual_depth_m = None
 
     tick = time.perf_counter()
-    stages = trajectories_from_keypoints(lifted.points, lifted.valid, timestamps, cfg, resample_rate,
-                                         source=lifted.source, joint_sigma_m=lifted.sigma_m)
+    frames = smoothed_frames(lifted.points, lifted.valid, timestamps, cfg, resample_rate,
+                             source=lifted.source, joint_sigma_m=lifted.sigma_m)
+    if not keep_arrays:
+        lifted.points = lifted.valid = lifted.sigma_m = None
+    tally = OutputTally()
+    writers = None
+    if spool is not None:
+        writers = [outputs.TrajectoryCsvWriter(outputs.trajectory_path(spool.folder, name)) for name in HAND_NAMES]
+    try:
+        if keep_arrays:
+            stages = frame_stages(frames, *resample_frames(frames, cfg))
+            pieces = [stages.output]
+        else:
+            stages = frame_stages(frames, None, None, None)
+            pieces = output_chunks(frames, cfg)
+        for piece in pieces:
+            tally.add(piece)
+            _write_csv_pieces(writers, piece)
+            output_frame, output_rate = piece.frame, piece.rate_hz
+        for writer in writers or ():
+            writer.close()
+    except BaseException:
+        for writer in writers or ():
+            writer._abandon()
+        raise
+    _spool_frames(spool, stages)
     timing["trajectory_s"] = time.perf_counter() - tick
     for h, name in enumerate(HAND_NAMES):
-        if bool(present[:, h].any()) and not bool(stages.output.valid[:, h].any()):
+        if bool(present[:, h].any()) and not tally.valid[h]:
             notes.warn(f"the {name} hand has no frame with both its position keypoint "
                        f"{cfg.trajectory.position_keypoint} and orientation keypoints "
                        f"{list(cfg.trajectory.orientation_keypoints)} in 3D; its trajectory is all invalid")
@@ -443,17 +583,22 @@ def run_process(
         if cfg.trajectory.orientation_method == "palm" and stages.orientation_method[h] != "palm" and bool(present[:, h].any()):
             notes.warn(f"the {name} hand has too few frames with all six palm points (0, 1, 5, 9, 13, 17) for a palm "
                        f"template; its orientation is the triple {list(cfg.trajectory.orientation_keypoints)}")
-    counts = _counts(stages, keypoints2d, lifted, frame_ok)
-    counts["keypoints_gap_filled"] = int(gap_filled.sum())
-    timing["total_s"] = time.perf_counter() - started
+    return stages, lifted, tally, frame_ok, gap_count, (output_frame, frames.rate_hz, output_rate)
+
+
+def _metadata(session, session_dir, cfg, timestamps, keypoint_info, lifted, stages, tally, clock, present,
+              frame_ok, gap_count, device, dtype, command, notes, timing) -> dict[str, Any]:
+    output_frame, uniform_rate, output_rate = clock
+    counts = _counts(tally, present, stages.raw_valid, stages.orientation_outliers, lifted, frame_ok)
+    counts["keypoints_gap_filled"] = gap_count
     frame_info = {
-        "name": stages.output.frame,
+        "name": output_frame,
         "camera_to_target": cfg.output.camera_to_target,
         "convention": "camera = OpenCV camera frame (x right, y down, z forward), metres",
         "keypoints3d_frame": "camera",
         "hand_frame": hand_frame_metadata(stages, cfg),
     }
-    metadata = {
+    return {
         "tool": outputs.TOOL_NAME,
         "format_version": outputs.OUTPUT_FORMAT_VERSION,
         "software_version": __version__,
@@ -467,20 +612,15 @@ def run_process(
             "camera": session.camera.to_dict(),
             "problems": list(session.problems),
         },
-        "keypoints": {
-            "source": keypoint_source,
-            "backend": keypoint_set.backend,
-            "settings": keypoint_set.settings,
-            "frames": len(keypoint_set),
-        },
+        "keypoints": keypoint_info,
         "lifting": cfg.lifting.method,
         "source_codes": {str(code): name for code, name in (lifted.source_names or {}).items()},
         "device": str(device),
         "dtype": str(dtype).replace("torch.", ""),
         "settings": to_mapping(cfg),
         "clock": {
-            "resample_rate_hz": stages.uniform.rate_hz,
-            "output_rate_hz": stages.output.rate_hz,
+            "resample_rate_hz": uniform_rate,
+            "output_rate_hz": output_rate,
             "t_start_s": float(timestamps[0]),
             "t_stop_s": float(timestamps[-1]),
             "median_frame_interval_s": float(np.median(np.diff(timestamps))) if timestamps.size > 1 else None,
@@ -492,14 +632,6 @@ def run_process(
         "timing_s": timing,
         "host": {"python": platform.python_version(), "torch": torch.__version__, "machine": platform.machine()},
     }
-    if out_path is not None:
-        tick = time.perf_counter()
-        arrays = _npz_arrays(timestamps, order, keypoints2d, lifted, stages)
-        arrays["frame_index"] = np.asarray(session.frame_indices, dtype=np.int64)[order]
-        arrays["gap_filled"] = gap_filled.cpu().numpy().astype(bool)
-        write_outputs(out_path, stages.output, arrays, metadata)
-        timing["write_s"] = time.perf_counter() - tick
-    return ProcessResult(out_path, stages.output, stages, lifted, timestamps, order, metadata, list(notes.messages))
 
 
 def summary_lines(result: ProcessResult) -> list[str]:
@@ -508,7 +640,7 @@ def summary_lines(result: ProcessResult) -> list[str]:
     counts = meta["counts"]
     lines = [
         f"{counts['frames']} frames, {meta['clock']['resample_rate_hz']:g} Hz clock -> "
-        f"{len(result.trajectories.t)} samples at {meta['clock']['output_rate_hz']:g} Hz, frame: {meta['frame']['name']}",
+        f"{counts[HAND_NAMES[0]]['samples']} samples at {meta['clock']['output_rate_hz']:g} Hz, frame: {meta['frame']['name']}",
     ]
     for name in HAND_NAMES:
         c = counts[name]

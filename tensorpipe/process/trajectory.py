@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -135,6 +136,43 @@ class TrajectoryStages:
     palm_template_frames: Tensor | None = None  # (2,) complete frames the template was built from
     orientation_method: tuple[str, str] = ("triple", "triple")  # per hand, as used (palm falls back to triple)
     filter_psd: dict | None = None  # rts: the process-noise PSD used per hand {position, orientation, aperture}
+
+
+@dataclass
+class FrameTrajectories:
+    """Stages 4-5 per session frame (:func:`smoothed_frames`), hands first: the raw poses, the
+    filtered ones (``*_s``) and what the later stages and the metadata need. ``F`` frames.
+
+    Attributes:
+        t: ``(F,)`` float64 seconds. position: ``(2, F, 3)`` metres, camera frame.
+        quaternion: ``(2, F, 4)`` raw, sign-continuous. valid: ``(2, F)`` position and orientation
+            both defined (no orientation outlier). aperture: ``(2, F)`` metres; aperture_ok ``(2, F)``.
+        position_s, quaternion_s, aperture_s: filtered on the raw frames (``rts``, ``one-euro``;
+            the raw ones otherwise), quaternions sign-continuous.
+        rotation: ``(2, F, 3, 3)`` raw hand frames. outliers: ``(2, F)`` orientation outliers.
+        position_var, rotation_var: ``(2, F)`` measurement variances (m^2, rad^2).
+        rate_hz: the uniform clock's rate. filter_method: ``filter.active`` in effect.
+    """
+
+    t: Tensor
+    position: Tensor
+    quaternion: Tensor
+    valid: Tensor
+    aperture: Tensor
+    aperture_ok: Tensor
+    position_s: Tensor
+    quaternion_s: Tensor
+    aperture_s: Tensor
+    rotation: Tensor
+    outliers: Tensor
+    position_var: Tensor
+    rotation_var: Tensor
+    rate_hz: float
+    filter_method: str
+    palm_template: Tensor | None = None
+    palm_template_frames: Tensor | None = None
+    orientation_method: tuple[str, str] = ("triple", "triple")
+    filter_psd: dict | None = None
 
 
 def hand_frame_metadata(stages: TrajectoryStages, config: ProcessingConfig) -> dict:
@@ -282,7 +320,7 @@ def _per_frame(points: Tensor, valid: Tensor, variance: Tensor, cfg: ProcessingC
     return values, template, frames, method
 
 
-def trajectories_from_keypoints(
+def smoothed_frames(
     points: Tensor,
     valid: Tensor,
     timestamps: Tensor | np.ndarray,
@@ -290,8 +328,12 @@ def trajectories_from_keypoints(
     resample_rate_hz: float | None = None,
     source: Tensor | None = None,
     joint_sigma_m: Tensor | None = None,
-) -> TrajectoryStages:
-    """3D keypoints over time to both hands' 6-DoF trajectories and gripper aperture (stages 4-8).
+) -> FrameTrajectories:
+    """Stages 4-5 of :func:`trajectories_from_keypoints`: per raw frame, before any resampling.
+
+    Arguments, shapes and errors as :func:`trajectories_from_keypoints`; the result holds every
+    session frame's pose (raw and filtered), the input of :func:`resample_frames` and
+    :func:`output_chunks`.
 
     Args:
         points: ``(F, 2, 21, 3)`` metres, camera frame, NaN where invalid.
@@ -304,10 +346,7 @@ def trajectories_from_keypoints(
         joint_sigma_m: ``(F, 2, 21)`` the lifting's per-joint sigma in metres, when it has one.
 
     Returns:
-        :class:`TrajectoryStages`; ``.output`` is the final :class:`Trajectories` (``(N, 2, ...)``).
-
-    Raises:
-        ValueError: bad shapes or unordered timestamps. ConfigError: cut-off above Nyquist.
+        :class:`FrameTrajectories`.
     """
     cfg = _resolve_config(config)
     if points.dim() != 4 or points.shape[1:] != (2, NUM_KEYPOINTS, 3) or valid.shape != points.shape[:-1]:
@@ -404,9 +443,126 @@ def trajectories_from_keypoints(
         quaternion_s = one_euro_rotation(q_meas, t_dev, beta=f.one_euro_angular_beta, **common)
         aperture_s = one_euro(aperture_h, t_dev, beta=f.one_euro_beta, **common)
 
+    if method_in_effect in ("rts", "one-euro"):
+        quaternion_s = quaternion_sign_continuity(quaternion_s, hand_valid, dim=-2)
+    return FrameTrajectories(
+        t=t_src, position=position_h, quaternion=raw_quaternion_h, valid=hand_valid, aperture=aperture_h,
+        aperture_ok=aperture_ok, position_s=position_s, quaternion_s=quaternion_s, aperture_s=aperture_s,
+        rotation=raw_rotation_h, outliers=outliers_h, position_var=per_frame["position_var"],
+        rotation_var=per_frame["rotation_var"], rate_hz=float(rate), filter_method=method_in_effect,
+        palm_template=template, palm_template_frames=template_frames, orientation_method=method, filter_psd=psd_used,
+    )
+
+
+def trajectories_from_keypoints(
+    points: Tensor,
+    valid: Tensor,
+    timestamps: Tensor | np.ndarray,
+    config: ProcessingConfig | str | Path | None = None,
+    resample_rate_hz: float | None = None,
+    source: Tensor | None = None,
+    joint_sigma_m: Tensor | None = None,
+) -> TrajectoryStages:
+    """3D keypoints over time to both hands' 6-DoF trajectories and gripper aperture (stages 4-8).
+
+    Args:
+        points: ``(F, 2, 21, 3)`` metres, camera frame, NaN where invalid.
+        valid: ``(F, 2, 21)`` bool.
+        timestamps: ``(F,)`` seconds, strictly increasing (real frame times, not an assumed rate).
+        config: settings (object, YAML path or None for the defaults).
+        resample_rate_hz: the uniform clock's rate when ``config.resample.rate_hz`` is None
+            (``run_process`` passes the session's nominal rate); default: the median frame rate.
+        source: ``(F, 2, 21)`` the lifting's ``kernels.itp`` SOURCE_* codes (measurement noise).
+        joint_sigma_m: ``(F, 2, 21)`` the lifting's per-joint sigma in metres, when it has one.
+
+    Returns:
+        :class:`TrajectoryStages`; ``.output`` is the final :class:`Trajectories` (``(N, 2, ...)``).
+
+    Raises:
+        ValueError: bad shapes or unordered timestamps. ConfigError: cut-off above Nyquist.
+    """
+    cfg = _resolve_config(config)
+    frames = smoothed_frames(points, valid, timestamps, cfg, resample_rate_hz, source, joint_sigma_m)
+    return frame_stages(frames, *resample_frames(frames, cfg))
+
+
+def frame_stages(frames: FrameTrajectories, uniform: Trajectories | None, filtered: Trajectories | None,
+                 output: Trajectories | None) -> TrajectoryStages:
+    """:class:`TrajectoryStages` of ``frames`` (raw arrays ``(F, 2, ...)``, frames first) and the clocks' trajectories."""
+    nan = float("nan")
+    hand_valid = frames.valid
+    return TrajectoryStages(
+        raw_position=torch.where(hand_valid.unsqueeze(-1), frames.position, nan).movedim(0, 1),
+        raw_rotation=torch.where(hand_valid[..., None, None], frames.rotation, nan).movedim(0, 1),
+        raw_valid=hand_valid.movedim(0, 1), orientation_outliers=frames.outliers.movedim(0, 1),
+        uniform=uniform, filtered=filtered, output=output,
+        raw_aperture=frames.aperture.movedim(0, 1),
+        raw_position_sigma=frames.position_var.sqrt().movedim(0, 1),
+        raw_rotation_sigma=frames.rotation_var.sqrt().movedim(0, 1),
+        palm_template=frames.palm_template, palm_template_frames=frames.palm_template_frames,
+        orientation_method=frames.orientation_method, filter_psd=frames.filter_psd,
+    )
+
+
+def clocks(frames: FrameTrajectories, config: ProcessingConfig) -> tuple[Tensor, Tensor]:
+    """The uniform clock ``(U,)`` (``frames.rate_hz``) and the output clock ``(N,)``
+    (``upsample.rate_hz``), float64 seconds, both from the first frame's time."""
+    clock = uniform_clock(float(frames.t[0]), float(frames.t[-1]), frames.rate_hz)
+    return clock, uniform_clock(float(clock[0]), float(clock[-1]), config.upsample.rate_hz)
+
+
+def streams_in_time(config: ProcessingConfig) -> bool:
+    """True when every output sample depends only on frames near it (the default): linear or
+    slerp interpolation after the raw-frame filters. The Butterworth filter and cubic upsampling
+    run over whole segments, so :func:`output_chunks` gives their output in one piece."""
+    return config.filter.active != "butterworth" and config.upsample.position_method == "linear"
+
+
+def resample_frames(frames: FrameTrajectories, config: ProcessingConfig, out_range: tuple[int, int] | None = None,
+                    grasp_before: Tensor | None = None) -> tuple[Trajectories, Trajectories, Trajectories]:
+    """Stages 6-8: ``frames`` onto the uniform clock, filtered there (Butterworth), upsampled to
+    the output clock and moved into the target frame.
+
+    Args:
+        frames: :func:`smoothed_frames`'s result.
+        config: the settings it was made with.
+        out_range: ``[start, stop)`` output-clock samples to compute (None = all). Only the frames
+            and uniform samples these need are read; with :func:`streams_in_time` the samples equal
+            those of the whole call bit for bit.
+        grasp_before: ``(2,)`` bool grasp state after the output sample before ``start`` (the
+            hysteresis carried from one range to the next); None = open.
+
+    Returns:
+        ``(uniform, filtered, output)`` :class:`Trajectories`; with ``out_range`` the uniform and
+        filtered ones cover just the uniform samples used.
+    """
+    cfg = config
+    clock, out_clock = clocks(frames, cfg)
+    rate, gap = frames.rate_hz, cfg.resample.max_gap_s
+    step_gap = 1.0 / rate + 1e-6
+    t_src = frames.t
+    if out_range is None:
+        f_lo, f_hi, u_lo, u_hi, o_lo, o_hi = 0, t_src.numel(), 0, clock.numel(), 0, out_clock.numel()
+    else:
+        if not streams_in_time(cfg):
+            raise ValueError("out_range needs a configuration whose output streams in time (streams_in_time)")
+        o_lo, o_hi = out_range
+        # neighbours of every sample, with a second's margin (any margin >= the kernels' 1e-9 s does)
+        u_lo = max(0, int(torch.searchsorted(clock, out_clock[o_lo] - step_gap - 1.0)) - 1)
+        u_hi = min(clock.numel(), int(torch.searchsorted(clock, out_clock[o_hi - 1] + step_gap + 1.0)) + 1)
+        f_lo = max(0, int(torch.searchsorted(t_src, clock[u_lo] - gap - 1.0)) - 1)
+        f_hi = min(t_src.numel(), int(torch.searchsorted(t_src, clock[u_hi - 1] + gap + 1.0)) + 1)
+    frame_part = slice(f_lo, f_hi)
+    t_src, clock, out_clock = t_src[frame_part], clock[u_lo:u_hi], out_clock[o_lo:o_hi]
+    position_h, hand_valid = frames.position[:, frame_part], frames.valid[:, frame_part]
+    raw_quaternion_h, aperture_h = frames.quaternion[:, frame_part], frames.aperture[:, frame_part]
+    aperture_ok = frames.aperture_ok[:, frame_part]
+    position_s, quaternion_s = frames.position_s[:, frame_part], frames.quaternion_s[:, frame_part]
+    aperture_s = frames.aperture_s[:, frame_part]
+    method_in_effect = frames.filter_method
+    dtype, device = position_h.dtype, position_h.device
+
     # stage 6: uniform clock from the real timestamps
-    clock = uniform_clock(float(t_src[0]), float(t_src[-1]), rate)
-    gap = cfg.resample.max_gap_s
     position_u, valid_u, interp_u = resample_positions(t_src, position_h, hand_valid, clock, gap, "linear")
     quaternion_u, _, _ = resample_rotations(t_src, raw_quaternion_h, hand_valid, clock, gap)
     aperture_u, ap_valid_u, _ = resample_positions(t_src, aperture_h.unsqueeze(-1), aperture_ok, clock, gap, "linear")
@@ -414,8 +570,7 @@ def trajectories_from_keypoints(
 
     if method_in_effect in ("rts", "one-euro"):
         position_f, _, _ = resample_positions(t_src, position_s, hand_valid, clock, gap, "linear")
-        quaternion_f, _, _ = resample_rotations(t_src, quaternion_sign_continuity(quaternion_s, hand_valid, dim=-2),
-                                                hand_valid, clock, gap)
+        quaternion_f, _, _ = resample_rotations(t_src, quaternion_s, hand_valid, clock, gap)
         aperture_f, _, _ = resample_positions(t_src, aperture_s.unsqueeze(-1), aperture_ok, clock, gap, "linear")
     elif method_in_effect == "butterworth":
         f = cfg.filter
@@ -429,15 +584,19 @@ def trajectories_from_keypoints(
 
     # stage 7: upsample for the robot; only neighbouring samples of the uniform clock are joined
     out_rate = cfg.upsample.rate_hz
-    out_clock = uniform_clock(float(clock[0]), float(clock[-1]), out_rate)
-    step_gap = 1.0 / rate + 1e-6
     position_o, valid_o, _ = resample_positions(clock, position_f, valid_u, out_clock, step_gap, cfg.upsample.position_method)
     quaternion_o, _, _ = resample_rotations(clock, quaternion_f, valid_u, out_clock, step_gap)
     b = bracket(clock, valid_u, out_clock, step_gap)
     interp_o = valid_o & (torch.gather(interp_u, -1, b.before) | torch.gather(interp_u, -1, b.after))
     aperture_o, ap_valid_o, _ = resample_positions(clock, aperture_f, ap_valid_u, out_clock, step_gap, "linear")
     aperture_o = aperture_o[..., 0]
-    grasp_o = grasp_state(aperture_o, ap_valid_o, cfg.gripper.close_m, cfg.gripper.open_m)
+    if grasp_before is None:
+        grasp_o = grasp_state(aperture_o, ap_valid_o, cfg.gripper.close_m, cfg.gripper.open_m)
+    else:
+        # the state carried in as one decisive sample before the range (closed: 0 m; open: none)
+        carried = torch.where(grasp_before, 0.0, float("nan")).to(aperture_o)[:, None]
+        grasp_o = grasp_state(torch.cat((carried, aperture_o), -1), torch.cat((grasp_before[:, None], ap_valid_o), -1),
+                              cfg.gripper.close_m, cfg.gripper.open_m)[:, 1:]
 
     # stage 8: camera -> target frame
     frame = "camera"
@@ -448,15 +607,33 @@ def trajectories_from_keypoints(
         quaternion_o = quaternion_multiply(quaternion_t, quaternion_o)
         frame = cfg.output.frame_name
     output = _finish(out_clock, position_o, quaternion_o, valid_o, interp_o, frame, out_rate, aperture_o, grasp_o)
-    nan = float("nan")
-    return TrajectoryStages(
-        raw_position=torch.where(hand_valid.unsqueeze(-1), position_h, nan).movedim(0, 1),
-        raw_rotation=torch.where(hand_valid[..., None, None], raw_rotation_h, nan).movedim(0, 1),
-        raw_valid=hand_valid.movedim(0, 1), orientation_outliers=outliers_h.movedim(0, 1),
-        uniform=uniform, filtered=filtered, output=output,
-        raw_aperture=aperture_h.movedim(0, 1),
-        raw_position_sigma=per_frame["position_var"].sqrt().movedim(0, 1),
-        raw_rotation_sigma=per_frame["rotation_var"].sqrt().movedim(0, 1),
-        palm_template=template, palm_template_frames=template_frames, orientation_method=method,
-        filter_psd=psd_used,
-    )
+    return uniform, filtered, output
+
+
+#: output samples per piece of :func:`output_chunks` (a multiple of 64, so the pieces split the
+#: kernels' vectorised loops where the whole call does: the samples stay bit for bit the same)
+OUTPUT_CHUNK_SAMPLES = 1 << 15
+
+
+def output_chunks(frames: FrameTrajectories, config: ProcessingConfig,
+                  samples: int | None = None) -> Iterator[Trajectories]:
+    """The output trajectories (stage 8's ``output`` of :func:`resample_frames`) in pieces of
+    ``samples`` output-clock samples, in time order: the same samples as one whole call, in
+    memory proportional to the piece. With a configuration that does not stream in time
+    (:func:`streams_in_time`) the one piece is the whole output.
+
+    Yields:
+        :class:`Trajectories` ``(n, 2, ...)``, consecutive ranges of the output clock.
+    """
+    samples = samples or OUTPUT_CHUNK_SAMPLES
+    if samples % 64:
+        raise ValueError(f"samples must be a multiple of 64, got {samples}")
+    if not streams_in_time(config):
+        yield resample_frames(frames, config)[2]
+        return
+    total = clocks(frames, config)[1].numel()
+    grasp = torch.zeros(2, dtype=torch.bool, device=frames.position.device)
+    for start in range(0, total, samples):
+        piece = resample_frames(frames, config, (start, min(start + samples, total)), grasp)[2]
+        grasp = piece.grasp[-1]
+        yield piece

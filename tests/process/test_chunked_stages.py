@@ -42,3 +42,41 @@ def test_small_chunks_write_the_same_files(tmp_path, session_dir, monkeypatch):
         if name != "metadata.json":  # holds the run's time and timings
             assert (tmp_path / "whole" / name).read_bytes() == (tmp_path / "chunked" / name).read_bytes(), name
     assert whole.metadata["counts"] == chunked.metadata["counts"]
+
+
+def _same_outputs(a, b):
+    """Two OUT folders hold the same CSV bytes, the same keypoints3d.npz members (names, order,
+    bytes; the archive's own member times differ) and the same metadata but for times."""
+    import json
+    import zipfile
+
+    for name in ("trajectory_left.csv", "trajectory_right.csv"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    with zipfile.ZipFile(a / "keypoints3d.npz") as za, zipfile.ZipFile(b / "keypoints3d.npz") as zb:
+        assert za.namelist() == zb.namelist()
+        for member in za.namelist():
+            assert za.read(member) == zb.read(member), member
+    meta = [json.loads((folder / "metadata.json").read_text()) for folder in (a, b)]
+    for m in meta:
+        for key in ("created_utc", "timing_s"):
+            m.pop(key)
+    assert meta[0] == meta[1]
+
+
+@pytest.mark.parametrize("lifting", ["itp", "naive", "fit"])
+def test_streamed_run_writes_what_the_whole_session_run_writes(tmp_path, session_dir, monkeypatch, lifting):
+    """keep_arrays=False (the CLI): per-frame arrays spooled to disk in small pieces, the output
+    clock computed and written 64 samples at a time; the files are those of the in-memory run."""
+    from handtraj.tensorpipe.process import trajectory
+
+    whole = pipeline.run_process(session_dir, tmp_path / "whole", lifting=lifting)
+    monkeypatch.setattr(pipeline, "SPOOL_CHUNK_FRAMES", 7)
+    monkeypatch.setattr(trajectory, "OUTPUT_CHUNK_SAMPLES", 64)
+    streamed = pipeline.run_process(session_dir, tmp_path / "streamed", lifting=lifting, keep_arrays=False)
+    assert streamed.trajectories is None and streamed.stages is None and streamed.keypoints is None
+    assert whole.metadata["counts"][HAND]["samples"] > 3 * 64  # several pieces
+    _same_outputs(tmp_path / "whole", tmp_path / "streamed")
+    assert not [p for p in (tmp_path / "streamed").iterdir() if p.name.startswith(".tensorpipe-staging")]
+
+
+HAND = "right"

@@ -143,3 +143,53 @@ def test_rerun_warns_that_derived_results_are_stale(tmp_path, caplog):
         outputs.prepare_output_folder(previous, session, force=True)
     assert "evaluation" in caplog.text and "stale" in caplog.text
     assert (previous / "evaluation" / "metrics.json").read_text() == "{}"  # left in place, not deleted
+
+
+def test_spooled_arrays_make_the_archive_numpy_writes(tmp_path):
+    """FrameArrays + write_keypoints3d (streamed from the files) give the members and the
+    compressed bytes of numpy.savez_compressed, Fortran-ordered arrays included."""
+    import zipfile
+
+    rng = np.random.default_rng(0)
+    F = 301
+    arrays = {"t": np.arange(F, dtype=np.float64), "positions": np.arange(F), "keypoints": rng.normal(size=(F, 2, 21, 3)).astype(np.float32),
+              "valid": rng.random((F, 2, 21)) > 0.5, "source": rng.integers(0, 5, (F, 2, 21)).astype(np.int8),
+              "uv": rng.normal(size=(F, 2, 21, 3)).astype(np.float32), "measured_depth": rng.normal(size=(F, 2, 21)).astype(np.float32),
+              "raw_position": rng.normal(size=(F, 2, 3)), "raw_rotation": rng.normal(size=(F, 2, 3, 3)),
+              "raw_valid": np.asfortranarray(rng.random((F, 2)) > 0.5), "palm_template": rng.normal(size=(2, 6, 3))}
+    np.savez_compressed(tmp_path / "numpy.npz", **arrays)
+    spool = outputs.FrameArrays(tmp_path / "spool", F)
+    for name, value in arrays.items():
+        if name in ("palm_template", "raw_valid"):
+            spool.put(name, value)
+        else:
+            for start in range(0, F, 70):
+                spool.append(name, value[start:start + 70])
+    files = spool.close()
+    outputs.write_keypoints3d(tmp_path / "ours.npz", {name: files[name] for name in arrays})
+    with zipfile.ZipFile(tmp_path / "numpy.npz") as ref, zipfile.ZipFile(tmp_path / "ours.npz") as ours:
+        assert ours.namelist() == ref.namelist()
+        for a, b in zip(ours.infolist(), ref.infolist()):
+            assert ours.read(a) == ref.read(b) and (a.CRC, a.compress_size, a.extra) == (b.CRC, b.compress_size, b.extra)
+    with pytest.raises(ValueError, match="short"):
+        short = outputs.FrameArrays(tmp_path / "short", F)
+        short.append("t", np.zeros(F - 1))
+        short.close()
+
+
+def test_csv_written_in_blocks_is_the_formatted_text(tmp_path, monkeypatch):
+    rng = np.random.default_rng(1)
+    N = 1000
+    t = np.arange(N) / 100
+    values = rng.normal(size=(N, 10))
+    valid = rng.random(N) > 0.2
+    aperture = np.where(rng.random(N) > 0.5, rng.random(N), np.nan)
+    grasp = rng.random(N) > 0.5
+    text = outputs.format_trajectory_csv(t, values[:, :3], values[:, 3:7], values[:, 7:], valid, aperture, grasp)
+    monkeypatch.setattr(outputs, "CSV_BLOCK_ROWS", 7)
+    with outputs.TrajectoryCsvWriter(tmp_path / "a.csv") as writer:
+        for start in range(0, N, 333):
+            part = slice(start, start + 333)
+            writer.write(t[part], values[part, :3], values[part, 3:7], values[part, 7:], valid[part], aperture[part], grasp[part])
+    assert (tmp_path / "a.csv").read_text() == text
+    assert not list(tmp_path.glob(".*.tmp"))

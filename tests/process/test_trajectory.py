@@ -123,3 +123,42 @@ def test_rts_reports_the_process_noise_it_chose(scene):
         assert all(configured / f.psd_search * 0.999 <= p <= configured * f.psd_search * 1.001 for p in chosen[key])
     causal = trajectories_from_keypoints(noisy, valid, scene.t, load_processing_config(overrides={"filter": {"zero_phase": False}}))
     assert causal.filter_psd["position"] == [f.acceleration_psd] * 2
+
+
+def _assert_same_samples(pieces, whole):
+    for name in ("t", "position", "quaternion", "rotation", "rpy", "valid", "interpolated", "aperture", "grasp"):
+        joined = torch.cat([getattr(piece, name) for piece in pieces])
+        torch.testing.assert_close(joined, getattr(whole, name), rtol=0, atol=0, equal_nan=True, msg=name)
+
+
+@pytest.mark.parametrize("method", ["rts", "one-euro", "none"])
+def test_output_in_pieces_is_the_whole_output_bit_for_bit(scene, method, dtype, device):
+    """output_chunks (what `process` streams into the CSVs) gives exactly the samples of the
+    whole-session call: pieces of 64 samples, frames missing in runs, the grasp state carried."""
+    from handtraj.tensorpipe.process.trajectory import output_chunks, resample_frames, smoothed_frames
+
+    points = torch.from_numpy(scene.points).clone()
+    opening = torch.from_numpy(0.05 + 0.03 * np.cos(6 * np.pi * (scene.t - scene.t[0]) / (scene.t[-1] - scene.t[0])))
+    points[:, :, 4] = points[:, :, 8] + opening[:, None, None] * torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+    valid = torch.ones(points.shape[:-1], dtype=torch.bool)
+    valid[10:13, 1] = False  # a short gap (interpolated) and a long one (split)
+    valid[20:32, 0] = False
+    cfg = load_processing_config(overrides={"filter": {"method": method, "psd_search": 1}})
+    frames = smoothed_frames(points.to(device=device, dtype=dtype), valid.to(device), scene.t, cfg)
+    whole = resample_frames(frames, cfg)[2]
+    pieces = list(output_chunks(frames, cfg, samples=64))
+    assert len(pieces) > 3 and whole.grasp.any() and not whole.grasp.all()
+    _assert_same_samples(pieces, whole)
+
+
+def test_output_that_does_not_stream_comes_in_one_piece(scene):
+    from handtraj.tensorpipe.process.trajectory import output_chunks, resample_frames, smoothed_frames, streams_in_time
+
+    points = torch.from_numpy(scene.points)
+    valid = torch.ones(points.shape[:-1], dtype=torch.bool)
+    cfg = load_processing_config(preset="thesis")  # the Butterworth filter runs over whole segments
+    assert not streams_in_time(cfg)
+    frames = smoothed_frames(points, valid, scene.t, cfg)
+    pieces = list(output_chunks(frames, cfg, samples=64))
+    assert len(pieces) == 1
+    _assert_same_samples(pieces, resample_frames(frames, cfg)[2])
