@@ -322,6 +322,25 @@ def _wrist_from_palm(rays, measured_depth, measured, bone_lengths, agreement):
     return z, ok
 
 
+def _keypoint_major_rays(uv: Tensor, present: Tensor, camera: PinholeCamera, keypoint_major) -> tuple[Tensor, Tensor]:
+    """x and y of :func:`kernels.camera.pixel_rays` (z = 1), keypoint-major ``(21, M)``, the same
+    numbers: a missing keypoint's ray through pixel (0, 0).
+
+    Without distortion the ray is kornia's ``(u - cx) / fx, (v - cy) / fy``
+    (``normalize_points_with_intrinsics``), computed here on the contiguous keypoint-major rows
+    instead of the ``(*, 21, 2)`` pairs, where each op is a strided two-element inner loop (a
+    fifth of the whole solve's time); with distortion, :func:`pixel_rays` itself.
+    """
+    if camera.has_distortion:
+        rays = pixel_rays(torch.where(present.unsqueeze(-1), uv, torch.zeros_like(uv)), camera)
+        return keypoint_major(rays[..., 0]), keypoint_major(rays[..., 1])
+    K = camera.matrix(uv.dtype, uv.device)
+    present_km = keypoint_major(present)
+    u = torch.where(present_km, keypoint_major(uv[..., 0]), 0.0)
+    v = torch.where(present_km, keypoint_major(uv[..., 1]), 0.0)
+    return (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
+
+
 def _check_inputs(uv, measured_depth, confidence, bone_lengths, angle_limits):
     if uv.dim() < 2 or uv.shape[-2:] != (NUM_KEYPOINTS, 2):
         raise ValueError(f"uv must have shape (*, 21, 2), got {tuple(uv.shape)}")
@@ -384,16 +403,23 @@ def lift_hands(
     angle_limits = torch.as_tensor(angle_limits, dtype=dtype, device=device)
     _check_inputs(uv, measured_depth, confidence, bone_lengths, angle_limits)
     lead = uv.shape[:-2]
-    bone_lengths = torch.broadcast_to(bone_lengths, lead + (NUM_KEYPOINTS,))
     if not bool((bone_lengths[..., 1:] > 0).all()):  # NaN fails too: a bone without a length has no solution
         raise ValueError("bone_lengths[..., 1:] must be positive metres (entry 0 is unused), got NaN, 0 or negative values")
+    # one length per bone for every hand: a (21, 1) column the chain walk broadcasts (the same numbers)
+    shared_lengths = bone_lengths[:, None] if bone_lengths.dim() == 1 else None
+    bone_lengths = torch.broadcast_to(bone_lengths, lead + (NUM_KEYPOINTS,))
 
-    present = torch.isfinite(uv).all(-1) & (confidence >= min_confidence)
-    rays = pixel_rays(torch.where(present.unsqueeze(-1), uv, torch.zeros_like(uv)), camera)
+    # (an .all(-1) over the pair of coordinates is a slow two-element reduction per keypoint)
+    present = torch.isfinite(uv[..., 0]) & torch.isfinite(uv[..., 1]) & (confidence >= min_confidence)
     measured_ok = torch.isfinite(measured_depth) & (measured_depth > 0)
     nan = float("nan")
 
+    def hands_rays() -> Tensor:
+        """``(*, 21, 3)`` rays through the pixels (a missing keypoint's through pixel (0, 0))."""
+        return pixel_rays(torch.where(present.unsqueeze(-1), uv, torch.zeros_like(uv)), camera)
+
     if mode == "naive":
+        rays = hands_rays()
         valid = present & measured_ok
         points = torch.where(valid.unsqueeze(-1), rays * measured_depth.unsqueeze(-1), nan)
         source = torch.where(valid, SOURCE_MEASURED, SOURCE_MISSING).to(torch.int8)
@@ -405,7 +431,8 @@ def lift_hands(
     wrist_from_palm = torch.zeros_like(wrist_measured)
     needs_palm = present[..., 0] & ~measured_ok[..., 0]
     if bool(needs_palm.any()):  # rare: skip the palm solve when every wrist was measured
-        palm_depth, palm_ok = _wrist_from_palm(rays, measured_depth, present & measured_ok, bone_lengths, depth_agreement_m)
+        palm_depth, palm_ok = _wrist_from_palm(hands_rays(), measured_depth, present & measured_ok, bone_lengths,
+                                               depth_agreement_m)
         wrist_from_palm = needs_palm & palm_ok
         wrist_z = torch.where(wrist_from_palm, palm_depth, wrist_z)
     wrist_valid = wrist_measured | wrist_from_palm
@@ -426,10 +453,10 @@ def lift_hands(
     hands = wrist_z.numel()
     wrist_z_km, wrist_valid_km = wrist_z.reshape(1, hands), wrist_valid.reshape(1, hands)
     present_km, depth_km, depth_ok_km = keypoint_major(present), keypoint_major(measured_depth), keypoint_major(measured_ok)
-    lengths_km = keypoint_major(bone_lengths)
+    lengths_km = keypoint_major(bone_lengths) if shared_lengths is None else shared_lengths
     # Rays have z = 1, so a joint is its depth times its ray and every dot product the solve needs
     # is a combination of ray dot products: the chain walk carries depths only.
-    rx, ry = keypoint_major(rays[..., 0]), keypoint_major(rays[..., 1])
+    rx, ry = _keypoint_major_rays(uv, present, camera, keypoint_major)
     ray_sq = rx * rx + ry * ry + 1
 
     def ray_dot(i: slice, j: slice) -> Tensor:
@@ -477,11 +504,12 @@ def lift_hands(
         rows = torch.cat((wrist, torch.stack(steps, dim=1).reshape(NUM_KEYPOINTS - 1, hands)))
         return rows.t().reshape(*lead, NUM_KEYPOINTS)
 
-    depth = hands_major(wrist_z_km, steps_z)
+    depth = hands_major(wrist_z_km, steps_z).reshape(hands, NUM_KEYPOINTS)
     valid = hands_major(wrist_valid_km, steps_valid)
     source = hands_major(wrist_source.reshape(1, hands).to(torch.int8), [s.to(torch.int8) for s in steps_source])
-    points = rays * depth.unsqueeze(-1)  # NaN depth where not valid
-    return LiftResult(points, valid, source)
+    # ray * depth with the ray's z = 1: (x z, y z, z); NaN depth where not valid
+    points = torch.stack((rx.t() * depth, ry.t() * depth, depth), dim=-1)  # (M, 21, 3)
+    return LiftResult(points.reshape(*lead, NUM_KEYPOINTS, 3), valid, source)
 
 
 def bone_vectors(points: Tensor) -> Tensor:

@@ -20,6 +20,7 @@ outputs: a kernel near it is bounded by memory bandwidth, not by its arithmetic.
 
     .venv/bin/python scripts/bench_kernel_ratios.py
     .venv/bin/python scripts/bench_kernel_ratios.py --frames 1000000 --device cuda --clock wall
+    .venv/bin/python scripts/bench_kernel_ratios.py --only itp
 """
 
 from __future__ import annotations
@@ -262,6 +263,7 @@ def main() -> None:
     parser.add_argument("--dtype", default="float64", choices=("float32", "float64"))
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--clock", default="cpu", choices=("cpu", "wall"))
+    parser.add_argument("--only", default=None, choices=("itp", "energy"), help="run one of the two kernels")
     args = parser.parse_args()
     if args.clock == "wall":
         clock = time.perf_counter
@@ -272,14 +274,19 @@ def main() -> None:
           f"loops on {args.loop_frames} frames, scaled to {args.frames}; energy in chunks of "
           f"{args.energy_chunk or args.frames} frames, ITP in chunks of {args.chunk}")
     print(f"{'kernel':24s} {'kernel s':>9s} {'loop s':>9s} {'loop/kernel':>12s} {'copy s':>9s} {'kernel/copy':>12s} {'MB':>7s}")
-    itp = bench_itp(args, device, dtype)
-    energy = bench_energy(args, device, dtype)
-    rows = [("exact ITP", itp["kernel_s"], itp),
-            ("fit energy (forward)", energy["kernel_s"], energy),
-            ("fit energy + gradient", energy["kernel_grad_s"], energy)]
+    rows = []
+    if args.only in (None, "itp"):
+        itp = bench_itp(args, device, dtype)
+        rows.append(("exact ITP", itp["kernel_s"], itp))
+    if args.only in (None, "energy"):
+        energy = bench_energy(args, device, dtype)
+        rows += [("fit energy (forward)", energy["kernel_s"], energy),
+                 ("fit energy + gradient", energy["kernel_grad_s"], energy)]
     for name, seconds, data in rows:
         print(f"{name:24s} {seconds:9.3f} {data['loop_s']:9.1f} {data['loop_s'] / seconds:12.0f} "
               f"{data['copy_s']:9.4f} {seconds / data['copy_s']:12.1f} {data['bytes'] / 1e6:7.0f}")
+    if args.only == "itp":
+        return
     kernel_total, loop_total = energy["check"]
     print(f"energy check on the loop's frames: kernel {kernel_total:.6f}, loop {loop_total:.6f} "
           f"(relative difference {abs(kernel_total - loop_total) / abs(loop_total):.1e}, {kernel_total!r} vs {loop_total!r})")

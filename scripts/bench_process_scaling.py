@@ -6,8 +6,9 @@ peak memory (max RSS) is its own:
 
 1. the read pass: ``np.load`` of every depth ``.npy`` listed in ``frames.csv`` (run twice, the
    first to warm the page cache; the second is timed), the least any processing must do;
-2. ``run_process`` (default settings, exact ITP, CPU), timed inside the child, so interpreter and
-   torch import are left out; its stage timings come from ``metadata.json``;
+2. ``run_process`` (default settings, exact ITP, CPU) as the CLI calls it (``keep_arrays=False``
+   where the code has it), timed inside the child, so interpreter and torch import are left out;
+   its stage timings come from ``metadata.json``;
 3. with ``--profile``: the same under cProfile, printing the functions with the most cumulative
    and own time;
 4. with ``--stages``: the same with the peak RSS of each top-level stage of ``run_process``
@@ -44,9 +45,11 @@ import time
 from pathlib import Path
 
 
-#: the pipeline's top-level stages whose own peak RSS ``--stages`` measures (those the module has)
+#: the stages whose own peak RSS ``--stages`` measures: functions of the pipeline and trajectory
+#: modules, those each version of the code has (called once, or once per piece of the output)
 STAGES = ("load_keypoints", "_gather_keypoints", "fill_gaps_in_chunks", "measure_session_depths", "lift_measured",
-          "trajectories_from_keypoints", "_npz_arrays", "write_outputs", "lift_session", "finish_outputs")
+          "trajectories_from_keypoints", "smoothed_frames", "resample_frames", "_write_csv_pieces", "_npz_arrays",
+          "write_outputs", "finish_outputs")
 
 
 def peak_rss_mb() -> float:
@@ -78,10 +81,24 @@ def watch_stages(module) -> list[dict]:
                 records.append({"stage": name, "start_mb": start, "peak_mb": _status_mb("VmHWM")})
         return stage
 
+    from handtraj.tensorpipe.process import trajectory
+
     for name in STAGES:
-        if hasattr(module, name):
-            setattr(module, name, wrap(name, getattr(module, name)))
+        for owner in (module, trajectory):  # each module calls the name it holds
+            if hasattr(owner, name):
+                setattr(owner, name, wrap(name, getattr(owner, name)))
     return records
+
+
+def stage_summary(records: list[dict]) -> list[dict]:
+    """One row per stage in the order first called: calls, the highest RSS it started from and its highest peak."""
+    rows: dict[str, dict] = {}
+    for r in records:
+        row = rows.setdefault(r["stage"], {"stage": r["stage"], "calls": 0, "start_mb": 0.0, "peak_mb": 0.0})
+        row["calls"] += 1
+        row["start_mb"] = max(row["start_mb"], r["start_mb"])
+        row["peak_mb"] = max(row["peak_mb"], r["peak_mb"])
+    return list(rows.values())
 
 
 def child_read(session: Path) -> dict:
@@ -100,6 +117,7 @@ def child_read(session: Path) -> dict:
 
 
 def child_process(session: Path, profile: int, lifting: str | None, keep: Path | None, stages: bool = False) -> dict:
+    import inspect
     import warnings
 
     from handtraj.tensorpipe.process import pipeline
@@ -116,7 +134,9 @@ def child_process(session: Path, profile: int, lifting: str | None, keep: Path |
             profiler = cProfile.Profile()
             profiler.enable()
         tick = time.perf_counter()
-        result = run_process(session, out, lifting=lifting, force=True)
+        # as the CLI runs it: without the whole-session arrays in the result (where the code has that)
+        lean = {"keep_arrays": False} if "keep_arrays" in inspect.signature(run_process).parameters else {}
+        result = run_process(session, out, lifting=lifting, force=True, **lean)
         seconds = time.perf_counter() - tick
         report = {"process_s": seconds, "rss_mb": peak_rss_mb(), "timing_s": result.metadata["timing_s"]}
         if records is not None:
@@ -150,6 +170,17 @@ def run_child(kind: str, session: Path, profile: int = 0, *, lifting: str | None
     if done.returncode != 0:
         raise SystemExit(f"{kind} on {session} failed:\n{done.stderr[-3000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def same_outputs(a: Path, b: Path) -> bool:
+    """The trajectory CSVs byte for byte, keypoints3d.npz member by member (names, order, bytes: the
+    archive also holds each member's write time, which differs between any two runs)."""
+    import zipfile
+
+    if any((a / n).read_bytes() != (b / n).read_bytes() for n in ("trajectory_left.csv", "trajectory_right.csv")):
+        return False
+    with zipfile.ZipFile(a / "keypoints3d.npz") as za, zipfile.ZipFile(b / "keypoints3d.npz") as zb:
+        return za.namelist() == zb.namelist() and all(za.read(m) == zb.read(m) for m in za.namelist())
 
 
 def simulated(work: Path, duration: float) -> Path:
@@ -246,20 +277,19 @@ def main() -> None:
         stages = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in proc["timing_s"].items() if k != "total_s")
         print(f"{session.name:28s} {read['frames']:7d} {read['read_s']:8.2f} {proc['process_s']:10.2f} "
               f"{proc['process_s'] / read['read_s']:7.1f} {read['rss_mb']:8.0f} {proc['rss_mb']:8.0f}  {stages}")
-        for record in proc.get("stages", []):
-            print(f"    stage {record['stage']:30s} starts at {record['start_mb']:7.0f} MB, its peak {record['peak_mb']:7.0f} MB "
-                  f"(+{record['peak_mb'] - record['start_mb']:.0f})")
+        for record in stage_summary(proc.get("stages", [])):
+            print(f"    stage {record['stage']:28s} x{record['calls']:<3d} starts at {record['start_mb']:6.0f} MB, "
+                  f"its peak {record['peak_mb']:6.0f} MB (+{record['peak_mb'] - record['start_mb']:.0f})")
         if args.baseline_tree is not None:
             base = run_child("process", session, **opts, tree=args.baseline_tree, keep=keep / "baseline")
             stages = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in base["timing_s"].items() if k != "total_s")
             print(f"{'  baseline tree':28s} {'':7s} {'':8s} {base['process_s']:10.2f} "
                   f"{base['process_s'] / read['read_s']:7.1f} {'':8s} {base['rss_mb']:8.0f}  {stages}")
-            same = all((keep / "current" / name).read_bytes() == (keep / "baseline" / name).read_bytes()
-                       for name in ("trajectory_left.csv", "trajectory_right.csv", "keypoints3d.npz"))
+            same = same_outputs(keep / "current", keep / "baseline")
             ratios = ", ".join(f"{k[:-2]} {base['timing_s'][k] / v:.2f}x" for k, v in proc["timing_s"].items()
                                if k in base["timing_s"] and v > 0)
             print(f"{'  baseline / current':28s} process {base['process_s'] / proc['process_s']:.2f}x; {ratios}; "
-                  f"trajectory CSVs and keypoints3d.npz {'byte-identical' if same else 'DIFFER'}")
+                  f"trajectory CSVs and keypoints3d.npz members {'byte-identical' if same else 'DIFFER'}")
         shutil.rmtree(keep, ignore_errors=True)
         rows.append((session, read, proc))
     if len(rows) > 1:

@@ -595,3 +595,21 @@ def test_fill_short_gaps_interpolates_only_short_gaps(dtype, device):
     untouched, none = fill_short_gaps(keypoints, t, 0.0, 0.5, 0.1)
     assert not none.any() and untouched is keypoints
 
+
+
+@pytest.mark.parametrize("distortion", [(0.0,) * 5, (0.05, -0.01, 0.001, 0.0, 0.0)], ids=["pinhole", "distorted"])
+def test_keypoint_major_rays_are_pixel_rays(distortion, dtype, device):
+    """The chain walk's rays (computed keypoint-major, kornia's formula without distortion) are
+    kernels.camera.pixel_rays bit for bit, a missing keypoint's through pixel (0, 0)."""
+    from handtraj.kernels.camera import pixel_rays
+    from handtraj.kernels.itp import _keypoint_major_rays
+
+    camera = PinholeCamera(fx=364.26, fy=365.1, cx=255.89, cy=201.82, width=512, height=424, distortion=distortion)
+    generator = torch.Generator().manual_seed(0)
+    uv = (torch.rand(50, 2, 21, 2, generator=generator, dtype=torch.float64) * 500).to(device=device, dtype=dtype)
+    present = torch.rand(50, 2, 21, generator=generator).to(device) > 0.2
+    uv[~present] = float("nan")
+    major = lambda x: x.reshape(-1, 21).t().contiguous()  # noqa: E731
+    rx, ry = _keypoint_major_rays(uv, present, camera, major)
+    rays = pixel_rays(torch.where(present.unsqueeze(-1), uv, torch.zeros_like(uv)), camera)
+    assert torch.equal(rx, major(rays[..., 0])) and torch.equal(ry, major(rays[..., 1]))
