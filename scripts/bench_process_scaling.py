@@ -116,7 +116,8 @@ def child_read(session: Path) -> dict:
     return {"frames": len(files), "read_s": time.perf_counter() - tick, "rss_mb": peak_rss_mb(), "pixels": total}
 
 
-def child_process(session: Path, profile: int, lifting: str | None, keep: Path | None, stages: bool = False) -> dict:
+def child_process(session: Path, profile: int, lifting: str | None, keep: Path | None, stages: bool = False,
+                  config: Path | None = None) -> dict:
     import inspect
     import warnings
 
@@ -136,7 +137,7 @@ def child_process(session: Path, profile: int, lifting: str | None, keep: Path |
         tick = time.perf_counter()
         # as the CLI runs it: without the whole-session arrays in the result (where the code has that)
         lean = {"keep_arrays": False} if "keep_arrays" in inspect.signature(run_process).parameters else {}
-        result = run_process(session, out, lifting=lifting, force=True, **lean)
+        result = run_process(session, out, lifting=lifting, config=config, force=True, **lean)
         seconds = time.perf_counter() - tick
         report = {"process_s": seconds, "rss_mb": peak_rss_mb(), "timing_s": result.metadata["timing_s"]}
         if records is not None:
@@ -157,7 +158,8 @@ def child_process(session: Path, profile: int, lifting: str | None, keep: Path |
 
 
 def run_child(kind: str, session: Path, profile: int = 0, *, lifting: str | None = None, threads: int = 1,
-              tree: Path | None = None, keep: Path | None = None, stages: bool = False) -> dict:
+              tree: Path | None = None, keep: Path | None = None, stages: bool = False,
+              config: Path | None = None) -> dict:
     env = dict(os.environ)
     if tree is not None:
         shim = Path(tempfile.mkdtemp(prefix="handtraj_baseline_")) / "handtraj"
@@ -166,7 +168,7 @@ def run_child(kind: str, session: Path, profile: int = 0, *, lifting: str | None
             (shim / top).symlink_to(tree.resolve() / top)
         env["PYTHONPATH"] = str(shim.parent) + os.pathsep + env.get("PYTHONPATH", "")
     done = subprocess.run([sys.executable, __file__, "--child", kind, str(session), str(profile), lifting or "",
-                           str(threads), str(keep or ""), "1" if stages else ""], capture_output=True, text=True, check=False, env=env)
+                           str(threads), str(keep or ""), "1" if stages else "", str(config or "")], capture_output=True, text=True, check=False, env=env)
     if done.returncode != 0:
         raise SystemExit(f"{kind} on {session} failed:\n{done.stderr[-3000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -237,14 +239,14 @@ def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
         kind, session, profile = sys.argv[2], Path(sys.argv[3]), int(sys.argv[4])
         lifting, threads, keep = sys.argv[5] or None, int(sys.argv[6]), Path(sys.argv[7]) if sys.argv[7] else None
-        stages = bool(sys.argv[8])
+        stages, config = bool(sys.argv[8]), Path(sys.argv[9]) if sys.argv[9] else None
         if kind == "read":
             print(json.dumps(child_read(session)))
             return
         import torch
 
         torch.set_num_threads(threads)
-        print(json.dumps(child_process(session, profile, lifting, keep, stages)))
+        print(json.dumps(child_process(session, profile, lifting, keep, stages, config)))
         return
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sessions", nargs="*", type=Path, default=None)
@@ -253,6 +255,7 @@ def main() -> None:
     parser.add_argument("--profile", nargs="?", type=int, const=25, default=0,
                         help="cProfile the process run of the longest session; show N functions (25)")
     parser.add_argument("--lifting", default=None, help="lifting method (default: the config's)")
+    parser.add_argument("--config", type=Path, default=None, help="YAML laid over the default settings")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads in the children (1)")
     parser.add_argument("--baseline-tree", type=Path, default=None,
                         help="also run process on the code in this folder (kernels/, tensorpipe/, configs/)")
@@ -261,12 +264,12 @@ def main() -> None:
     parser.add_argument("--repeat", nargs="*", type=int, default=[],
                         help="also the last session played N times in a row (hard links), for each N")
     args = parser.parse_args()
-    opts = {"lifting": args.lifting, "threads": args.threads}
+    opts = {"lifting": args.lifting, "threads": args.threads, "config": args.config}
     args.work.mkdir(parents=True, exist_ok=True)
     sessions = args.sessions or [simulated(args.work, d) for d in args.durations]
     sessions += [repeated(args.work, sessions[-1], n) for n in args.repeat]
     print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} (shared machine: ratios within this run); "
-          f"lifting {args.lifting or 'default'}, {args.threads} torch thread(s)")
+          f"lifting {args.lifting or 'default'}, {args.threads} torch thread(s), config {args.config or 'default'}")
     print(f"{'session':28s} {'frames':>7s} {'read s':>8s} {'process s':>10s} {'x read':>7s} "
           f"{'read MB':>8s} {'proc MB':>8s}  stages (s)")
     rows = []

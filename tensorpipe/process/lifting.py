@@ -108,6 +108,28 @@ def itp_lift(uv: Tensor, measured_depth: Tensor, confidence: Tensor, camera: Pin
     )
 
 
+def _lift_in_batches(uv: Tensor, measured_depth: Tensor, confidence: Tensor, camera: PinholeCamera,
+                     config: ProcessingConfig, method: str, bone_lengths: Tensor | None = None,
+                     progress: Callable[[int], None] | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`itp_lift` ``config.batch_frames`` frames at a time, each batch written into the
+    whole-session result (no list of pieces to concatenate: one copy of the result in memory).
+
+    Returns ``points (F, 2, 21, 3)`` (``uv``'s dtype), ``valid (F, 2, 21)``, ``source (F, 2, 21)`` int8.
+    """
+    F = uv.shape[0]
+    points = uv.new_zeros((F, *uv.shape[1:-1], 3))
+    valid = torch.zeros(uv.shape[:-1], dtype=torch.bool, device=uv.device)
+    source = torch.zeros(uv.shape[:-1], dtype=torch.int8, device=uv.device)
+    for start in range(0, F, config.batch_frames):
+        stop = start + config.batch_frames
+        piece = itp_lift(uv[start:stop], measured_depth[start:stop], confidence[start:stop], camera, config, method,
+                         bone_lengths)
+        points[start:stop], valid[start:stop], source[start:stop] = piece.points, piece.valid, piece.source
+        if progress is not None:
+            progress(piece.points.shape[0])
+    return points, valid, source
+
+
 def estimate_person(uv: Tensor, measured: Tensor, confidence: Tensor, camera: PinholeCamera, config: ProcessingConfig
                     ) -> tuple[Tensor, Tensor, Tensor, float | None]:
     """Bone lengths of this person for the ITP methods, from the naive joints.
@@ -124,13 +146,10 @@ def estimate_person(uv: Tensor, measured: Tensor, confidence: Tensor, camera: Pi
     none = torch.zeros(NUM_KEYPOINTS, dtype=torch.int64), torch.zeros(NUM_KEYPOINTS, dtype=torch.bool)
     if not config.itp.estimate_bone_lengths:
         return configured, none[0], none[1], None
-    step = config.batch_frames
-    naive = [itp_lift(uv[i:i + step], measured[i:i + step], confidence[i:i + step], camera, config, "naive")
-             for i in range(0, uv.shape[0], step)]
-    if not naive:
+    if uv.shape[0] == 0:
         return configured, none[0], none[1], None
-    points = torch.cat([n.points for n in naive]).double()
-    measured_valid = torch.cat([n.valid for n in naive])
+    points, measured_valid, _ = _lift_in_batches(uv, measured, confidence, camera, config, "naive")
+    points = points.double()
     if config.itp.bone_length_model == "per_bone":
         estimated, counts = estimate_bone_lengths(points, measured_valid, prior=configured)
         use = torch.isfinite(estimated)
@@ -239,19 +258,8 @@ def lift_measured(
         counts = torch.zeros(NUM_KEYPOINTS, dtype=torch.int64)
         estimated = torch.zeros(NUM_KEYPOINTS, dtype=torch.bool)
         scale = None
-    pieces = []
-    for start in range(0, F, config.batch_frames):
-        stop = start + config.batch_frames
-        pieces.append(itp_lift(uv[start:stop], measured_depth[start:stop], confidence[start:stop], camera, config,
-                               method, lengths.to(uv.dtype)))
-        if progress is not None:
-            progress(pieces[-1].points.shape[0])
-    if pieces:
-        points, valid, source = (torch.cat([getattr(p, name) for p in pieces]) for name in ("points", "valid", "source"))
-    else:
-        points = uv.new_zeros((0, 2, NUM_KEYPOINTS, 3))
-        valid = torch.zeros((0, 2, NUM_KEYPOINTS), dtype=torch.bool, device=uv.device)
-        source = torch.zeros((0, 2, NUM_KEYPOINTS), dtype=torch.int8, device=uv.device)
+    points, valid, source = _lift_in_batches(uv, measured_depth, confidence, camera, config, method,
+                                             lengths.to(uv.dtype), progress)
     return LiftedKeypoints(points, valid, source, measured_depth, lengths.cpu(), counts, estimated, scale,
                            method=method, source_names=dict(SOURCE_NAMES),
                            hand_bone_lengths=lengths.cpu().expand(2, -1).clone(),

@@ -375,6 +375,13 @@ def _write_csv_pieces(writers: list[outputs.TrajectoryCsvWriter] | None, piece: 
         )
 
 
+def _take(holder: Any, name: str) -> Any:
+    """``holder.name``, set to None on the way: the caller passes on its only reference."""
+    value = getattr(holder, name)
+    setattr(holder, name, None)
+    return value
+
+
 def finish_outputs(out_dir: Path, spool: outputs.FrameArrays, metadata: dict[str, Any]) -> None:
     """Move the streamed CSVs, keypoints3d.npz (from the spooled arrays) and metadata.json into
     ``out_dir`` as a whole: into a staging folder, then renamed into ``out_dir``
@@ -547,10 +554,12 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
         lifted.measured_depth = lifted.residual_px = lifted.residual_depth_m = None
 
     tick = time.perf_counter()
-    frames = smoothed_frames(lifted.points, lifted.valid, timestamps, cfg, resample_rate,
-                             source=lifted.source, joint_sigma_m=lifted.sigma_m)
-    if not keep_arrays:
-        lifted.points = lifted.valid = lifted.sigma_m = None
+    if keep_arrays:
+        frames = smoothed_frames(lifted.points, lifted.valid, timestamps, cfg, resample_rate,
+                                 source=lifted.source, joint_sigma_m=lifted.sigma_m)
+    else:  # the only references handed over: the stage frees the joints once it has the per-frame poses
+        frames = smoothed_frames(_take(lifted, "points"), _take(lifted, "valid"), timestamps, cfg, resample_rate,
+                                 source=lifted.source, joint_sigma_m=_take(lifted, "sigma_m"))
     tally = OutputTally()
     writers = None
     if spool is not None:

@@ -374,6 +374,9 @@ def smoothed_frames(
 
     # stage 4: position, orientation and aperture per frame (camera frame), hands first (2, F, ...)
     per_frame, template, template_frames, method = _per_frame(points, valid, variance, cfg)
+    # the joints are not needed past stage 4: freed here when the caller handed them over
+    # (run_process with keep_arrays=False), before the filters' per-frame state is built
+    del points, valid, variance, source, joint_sigma_m
     raw_rotation_h, rotation_valid_h = per_frame["rotation"], per_frame["rotation_ok"]
     outliers_h = torch.zeros_like(rotation_valid_h)
     if cfg.trajectory.orientation_outlier_window_s > 0:
