@@ -4,7 +4,9 @@ Two kernels, both on ``--frames`` frames x 2 hands x 21 keypoints (default 100k)
 (``time.process_time``, one torch thread: other processes on a shared machine do not inflate
 them) or ``--clock wall`` (use it with ``--device cuda``):
 
-* **exact ITP** (``kernels.itp.lift_hands``, ``mode="exact"``) in chunks of ``--chunk`` frames,
+* **exact ITP** (``kernels.itp.lift_hands``, ``mode="exact"``) in chunks of ``--chunk`` frames
+  (default the pipeline's ``batch_frames``: larger chunks make temporaries the allocator maps
+  fresh from the kernel on every call, page faults included),
   against ``tests/itp_reference.reference_exact`` (plain Python, one hand at a time) on
   ``--loop-frames`` frames;
 * **the fit's energy**: the sum of ``kernels.handfit``'s terms as the fit evaluates it in every
@@ -20,7 +22,7 @@ outputs: a kernel near it is bounded by memory bandwidth, not by its arithmetic.
 
     .venv/bin/python scripts/bench_kernel_ratios.py
     .venv/bin/python scripts/bench_kernel_ratios.py --frames 1000000 --device cuda --clock wall
-    .venv/bin/python scripts/bench_kernel_ratios.py --only itp
+    .venv/bin/python scripts/bench_kernel_ratios.py --only itp --profile 12
 """
 
 from __future__ import annotations
@@ -106,6 +108,63 @@ def bench_itp(args, device, dtype) -> dict:
         reference_exact(uv, z, [1.0] * 21, camera, lengths_list, limits_list, margin=margin, agreement=itp.depth_agreement_m)
     loop = (clock() - tick) / args.loop_frames * args.frames
     return {"kernel_s": kernel, "loop_s": loop, "copy_s": copy_seconds(nbytes, device), "bytes": nbytes}
+
+
+def profile_itp(args, device, dtype, rows: int) -> None:
+    """torch.profiler of one ITP call on ``--chunk`` frames (ops by own CPU time, with shapes), and
+    what one pass over a ``(5, 2 * chunk)`` chain-step array costs per element for the op kinds
+    the solve is made of: what bounds the kernel."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from bench_kernels import CAMERA, frame_batch, make_pool
+
+    config = load_processing_config()
+    itp = config.itp
+    lengths, limits = bone_lengths_tensor(config.hand).to(device, dtype), angle_limits_tensor(config.hand).to(device, dtype)
+    pool_uv, pool_points = make_pool(512, 0, config)
+    uv, depth = frame_batch(pool_uv, pool_points, 0, args.chunk, device, dtype, torch.Generator().manual_seed(0))
+    confidence = torch.ones_like(depth)
+    call = lambda: lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact",  # noqa: E731
+                              angle_margin_rad=math.radians(itp.angle_margin_deg), min_confidence=itp.min_confidence,
+                              depth_agreement_m=itp.depth_agreement_m)
+    call()
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        call()
+    events = prof.key_averages(group_by_input_shape=True)
+    total = sum(e.self_cpu_time_total for e in events)
+    print(f"\nprofile of one exact ITP call on {args.chunk} frames: {len(events)} op kinds, "
+          f"{sum(e.count for e in events)} op calls, {total / 1e3:.1f} ms own CPU time under the profiler")
+    for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[:rows]:
+        print(f"  {e.key:22s} x{e.count:<4d} {e.self_cpu_time_total / 1e3:7.2f} ms ({100 * e.self_cpu_time_total / total:4.1f}%)  "
+              f"{str(e.input_shapes)[:60]}")
+    n = 5 * 2 * args.chunk
+    a = torch.rand(5, 2 * args.chunk, dtype=dtype, device=device)
+    b = torch.rand_like(a)
+    random_mask, constant_mask = a > 0.5, torch.ones_like(a, dtype=torch.bool)
+    kinds = {"mul": lambda: a * b, "where, random mask": lambda: torch.where(random_mask, a, b),
+             "where, constant mask": lambda: torch.where(constant_mask, a, b), "sqrt": lambda: torch.sqrt(a),
+             "atan2": lambda: torch.atan2(a, b), "copy": lambda: b.copy_(a)}
+    print(f"one pass over a (5, {2 * args.chunk}) chain-step array, ns per element:")
+    print("  " + ", ".join(f"{name} {timed(f, device, 50) / n * 1e9:.2f}" for name, f in kinds.items()))
+    import resource
+
+    print("page faults and system time per 100k frames by chunk size (getrusage):")
+    big_uv, big_depth = frame_batch(pool_uv, pool_points, 0, 10_000, device, dtype, torch.Generator().manual_seed(1))
+    for chunk in sorted({500, 2048, args.chunk, 5000, 10_000}):
+        uv, depth = big_uv[:chunk], big_depth[:chunk]
+        confidence = torch.ones_like(depth)
+        call()
+        repeat = max(1, 40_000 // chunk)
+        before, tick = resource.getrusage(resource.RUSAGE_SELF), time.process_time()
+        for _ in range(repeat):
+            lift_hands(uv, depth, confidence, CAMERA, lengths, limits, mode="exact",
+                       angle_margin_rad=math.radians(itp.angle_margin_deg), min_confidence=itp.min_confidence,
+                       depth_agreement_m=itp.depth_agreement_m)
+        after, seconds = resource.getrusage(resource.RUSAGE_SELF), (time.process_time() - tick) / repeat
+        scale = 1e5 / chunk / repeat
+        print(f"  chunks of {chunk:5d}: {seconds / chunk * 1e5:.3f} s per 100k frames, "
+              f"{(after.ru_minflt - before.ru_minflt) * scale:7.0f} minor faults, "
+              f"{(after.ru_stime - before.ru_stime) * scale:.3f} s system time")
 
 
 # ---------------------------------------------------------------------------- the fit's energy
@@ -255,7 +314,8 @@ def main() -> None:
     global clock
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=100_000)
-    parser.add_argument("--chunk", type=int, default=10_000, help="ITP frames per kernel call")
+    parser.add_argument("--chunk", type=int, default=load_processing_config().batch_frames,
+                        help="ITP frames per kernel call (default: the pipeline's batch_frames)")
     parser.add_argument("--loop-frames", type=int, default=300, help="frames the loop references run on")
     parser.add_argument("--energy-chunk", type=int, default=handfit.FitWeights().chunk_frames,
                         help="frames per energy evaluation (the fit's chunk_frames; 0 = all at once)")
@@ -264,6 +324,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--clock", default="cpu", choices=("cpu", "wall"))
     parser.add_argument("--only", default=None, choices=("itp", "energy"), help="run one of the two kernels")
+    parser.add_argument("--profile", type=int, default=0, metavar="N",
+                        help="also profile one ITP call (the N ops with the most own time) and time its op kinds")
     args = parser.parse_args()
     if args.clock == "wall":
         clock = time.perf_counter
@@ -285,6 +347,8 @@ def main() -> None:
     for name, seconds, data in rows:
         print(f"{name:24s} {seconds:9.3f} {data['loop_s']:9.1f} {data['loop_s'] / seconds:12.0f} "
               f"{data['copy_s']:9.4f} {seconds / data['copy_s']:12.1f} {data['bytes'] / 1e6:7.0f}")
+    if args.profile:
+        profile_itp(args, device, dtype, args.profile)
     if args.only == "itp":
         return
     kernel_total, loop_total = energy["check"]
