@@ -46,9 +46,11 @@ from pathlib import Path
 
 
 #: the stages whose own peak RSS ``--stages`` measures: functions of the pipeline and trajectory
-#: modules, those each version of the code has (called once, or once per piece of the output)
+#: modules, those each version of the code has (called once, or once per piece of the output);
+#: the trajectory stage's parts (stage 4, the filters of kernels/kalman.py) are nested in it
 STAGES = ("load_keypoints", "_gather_keypoints", "fill_gaps_in_chunks", "measure_session_depths", "lift_measured",
-          "trajectories_from_keypoints", "smoothed_frames", "resample_frames", "_write_csv_pieces", "_npz_arrays",
+          "trajectories_from_keypoints", "smoothed_frames", "joint_variance", "_per_frame", "select_psd",
+          "rotation_smoother", "smooth_channels", "resample_frames", "_write_csv_pieces", "_npz_arrays",
           "write_outputs", "finish_outputs")
 
 
@@ -64,24 +66,38 @@ def _status_mb(field: str) -> float:
 
 
 def watch_stages(module) -> list[dict]:
-    """Wrap the :data:`STAGES` functions of ``module``; each call appends its name, the RSS it
-    started from and its own peak RSS (MB) to the returned list."""
+    """Wrap the :data:`STAGES` functions of ``module`` and of the trajectory module; each call
+    appends its name, its depth of nesting, the RSS it started from and its own peak RSS (MB) to
+    the returned list. A stage resets the kernel's high-water mark when it starts; the mark
+    reached so far is first folded into the enclosing stage's peak, so nested stages keep every
+    enclosing figure right."""
     import functools
+    import itertools
+
+    from handtraj.tensorpipe.process import trajectory
 
     records: list[dict] = []
+    open_stages: list[dict] = []
+    entered = itertools.count()
 
     def wrap(name, function):
         @functools.wraps(function)
         def stage(*args, **kwargs):
-            start = _status_mb("VmRSS")
+            if open_stages:
+                open_stages[-1]["peak_mb"] = max(open_stages[-1]["peak_mb"], _status_mb("VmHWM"))
+            record = {"stage": name, "depth": len(open_stages), "order": next(entered), "start_mb": _status_mb("VmRSS"),
+                      "peak_mb": 0.0}
+            open_stages.append(record)
             Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
             try:
                 return function(*args, **kwargs)
             finally:
-                records.append({"stage": name, "start_mb": start, "peak_mb": _status_mb("VmHWM")})
+                open_stages.pop()
+                record["peak_mb"] = max(record["peak_mb"], _status_mb("VmHWM"))
+                if open_stages:
+                    open_stages[-1]["peak_mb"] = max(open_stages[-1]["peak_mb"], record["peak_mb"])
+                records.append(record)
         return stage
-
-    from handtraj.tensorpipe.process import trajectory
 
     for name in STAGES:
         for owner in (module, trajectory):  # each module calls the name it holds
@@ -93,8 +109,9 @@ def watch_stages(module) -> list[dict]:
 def stage_summary(records: list[dict]) -> list[dict]:
     """One row per stage in the order first called: calls, the highest RSS it started from and its highest peak."""
     rows: dict[str, dict] = {}
-    for r in records:
-        row = rows.setdefault(r["stage"], {"stage": r["stage"], "calls": 0, "start_mb": 0.0, "peak_mb": 0.0})
+    for r in sorted(records, key=lambda r: r["order"]):
+        row = rows.setdefault(r["stage"], {"stage": r["stage"], "calls": 0, "start_mb": 0.0, "peak_mb": 0.0,
+                                           "depth": r.get("depth", 0)})
         row["calls"] += 1
         row["start_mb"] = max(row["start_mb"], r["start_mb"])
         row["peak_mb"] = max(row["peak_mb"], r["peak_mb"])
@@ -281,7 +298,7 @@ def main() -> None:
         print(f"{session.name:28s} {read['frames']:7d} {read['read_s']:8.2f} {proc['process_s']:10.2f} "
               f"{proc['process_s'] / read['read_s']:7.1f} {read['rss_mb']:8.0f} {proc['rss_mb']:8.0f}  {stages}")
         for record in stage_summary(proc.get("stages", [])):
-            print(f"    stage {record['stage']:28s} x{record['calls']:<3d} starts at {record['start_mb']:6.0f} MB, "
+            print(f"    {'  ' * record['depth']}stage {record['stage']:28s} x{record['calls']:<3d} starts at {record['start_mb']:6.0f} MB, "
                   f"its peak {record['peak_mb']:6.0f} MB (+{record['peak_mb'] - record['start_mb']:.0f})")
         if args.baseline_tree is not None:
             base = run_child("process", session, **opts, tree=args.baseline_tree, keep=keep / "baseline")
