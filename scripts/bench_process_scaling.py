@@ -107,13 +107,14 @@ def watch_stages(module) -> list[dict]:
 
 
 def stage_summary(records: list[dict]) -> list[dict]:
-    """One row per stage in the order first called: calls, the highest RSS it started from and its highest peak."""
+    """One row per stage in the order first called: calls, the RSS its first call started from, its highest peak."""
     rows: dict[str, dict] = {}
     for r in sorted(records, key=lambda r: r["order"]):
         row = rows.setdefault(r["stage"], {"stage": r["stage"], "calls": 0, "start_mb": 0.0, "peak_mb": 0.0,
                                            "depth": r.get("depth", 0)})
+        if not row["calls"]:
+            row["start_mb"] = r["start_mb"]  # where its first call started
         row["calls"] += 1
-        row["start_mb"] = max(row["start_mb"], r["start_mb"])
         row["peak_mb"] = max(row["peak_mb"], r["peak_mb"])
     return list(rows.values())
 

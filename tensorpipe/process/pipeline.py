@@ -24,6 +24,13 @@ Stages (thesis 4.3, with the fixes SPEC.md asks for):
 7. **Upsample** to ``upsample.rate_hz``: positions linear or cubic, rotations by slerp.
 8. **Frame**: ``output.camera_to_target`` (4x4) applied to positions and orientations.
 
+Memory: with ``keep_arrays=False`` (the CLI, ``batch``) nothing of what is written is kept for the
+whole session: each per-frame array of keypoints3d.npz goes to a ``.npy`` file in a staging folder
+inside OUT as soon as it is final (:class:`outputs.FrameArrays`), the output clock is computed and
+written to the CSVs a piece at a time (:func:`trajectory.output_chunks`), and the files are the
+bytes of the in-memory run. What the stages themselves need whole (the 2D keypoints, joint depths
+and lifted joints until the per-frame poses exist, the filters' state) stays in memory.
+
 Python API for tensors (no files): :func:`lift_keypoints` (``[F, 2, 21, 3]`` keypoints + depth maps
 -> 3D keypoints) and :func:`trajectories_from_keypoints` (3D keypoints + timestamps ->
 :class:`Trajectories`). :func:`run_process` is the whole command.
