@@ -275,15 +275,8 @@ def _psd(config: ProcessingConfig) -> tuple[int, float, float]:
     return 2, f.acceleration_psd, f.angular_acceleration_psd
 
 
-#: frames per piece of stage 4's per-frame fits (their temporaries are ~2.5 kB per frame)
-PER_FRAME_CHUNK = 8192
-
-
 def _per_frame(points: Tensor, valid: Tensor, variance: Tensor, cfg: ProcessingConfig):
     """Stage 4: position, orientation, aperture and their variances per frame, hands first.
-
-    The palm template and palmar side come from all frames; the per-frame fits then run
-    ``PER_FRAME_CHUNK`` frames at a time (each frame's numbers do not depend on the others).
 
     Returns a dict of ``(2, F, ...)`` tensors (position, position_var, rotation, rotation_var,
     rotation_valid, aperture, aperture_var), the palm template, its frame count and the method used per hand.
@@ -297,46 +290,37 @@ def _per_frame(points: Tensor, valid: Tensor, variance: Tensor, cfg: ProcessingC
     sign = palmar_sign(P, V, torch.tensor(PALMAR_SIGN, dtype=points.dtype, device=points.device))
     axes, axes_ok = palm_axes(template, sign)
     have_palm = axes_ok & torch.isfinite(template).all(-1).all(-1)  # (2,)
+    fit_rotation, centre, fit_var, fit_ok = fit_palm(
+        P[:, :, palm_idx], var[:, :, palm_idx], torch.nan_to_num(template).unsqueeze(1), torch.nan_to_num(axes).unsqueeze(1))
+    fit_ok = fit_ok & have_palm.unsqueeze(-1)
+
+    triple_rotation, triple_ok = frames_from_keypoints(P, traj.orientation_keypoints)
+    tri = list(traj.orientation_keypoints)
+    tri_points = P[:, :, tri]
+    tri_var = rotation_variance(tri_points - tri_points.mean(-2, keepdim=True), var[:, :, tri])
+
     want_palm = traj.orientation_method == "palm" or traj.position == "palm_centre"
     use_palm = have_palm if want_palm else torch.zeros_like(have_palm)
     method = tuple("palm" if (traj.orientation_method == "palm" and bool(use_palm[h])) else "triple" for h in range(2))
     palm_rows = torch.tensor([m == "palm" for m in method], device=points.device)[:, None]
+    rotation = torch.where(palm_rows[..., None, None], fit_rotation, triple_rotation)
+    rotation_ok = torch.where(palm_rows, fit_ok, triple_ok)
+    rotation_var = torch.where(palm_rows, fit_var, tri_var)
 
-    def frames_of(P: Tensor, V: Tensor, var: Tensor) -> dict[str, Tensor]:
-        fit_rotation, centre, fit_var, fit_ok = fit_palm(
-            P[:, :, palm_idx], var[:, :, palm_idx], torch.nan_to_num(template).unsqueeze(1), torch.nan_to_num(axes).unsqueeze(1))
-        fit_ok = fit_ok & have_palm.unsqueeze(-1)
-
-        triple_rotation, triple_ok = frames_from_keypoints(P, traj.orientation_keypoints)
-        tri = list(traj.orientation_keypoints)
-        tri_points = P[:, :, tri]
-        tri_var = rotation_variance(tri_points - tri_points.mean(-2, keepdim=True), var[:, :, tri])
-
-        rotation = torch.where(palm_rows[..., None, None], fit_rotation, triple_rotation)
-        rotation_ok = torch.where(palm_rows, fit_ok, triple_ok)
-        rotation_var = torch.where(palm_rows, fit_var, tri_var)
-
-        if traj.position == "palm_centre":
-            palm_var = var[:, :, [palm_idx[r] for r in (0, 2, 3, 4, 5)]]
-            centre_var = 1.0 / torch.where(torch.isfinite(palm_var), 1.0 / palm_var, 0.0).sum(-1)
-            use = use_palm[:, None] & fit_ok
-            position = torch.where(use[..., None], centre, float("nan"))
-            position_var = torch.where(use, centre_var, float("inf"))
-        else:
-            k = traj.position_keypoint
-            position = torch.where(V[:, :, k, None], P[:, :, k], float("nan"))
-            position_var = var[:, :, k]
-        ap, ap_ok = hand_aperture(P, V)
-        ap_var = torch.where(ap_ok, var[:, :, 4] + var[:, :, 8], float("inf"))
-        return dict(position=position, position_var=position_var, rotation=rotation, rotation_var=rotation_var,
-                    rotation_ok=rotation_ok & torch.isfinite(rotation_var), aperture=ap, aperture_var=ap_var)
-
-    F = P.shape[1]
-    if F <= PER_FRAME_CHUNK:
-        return frames_of(P, V, var), template, frames, method
-    pieces = [frames_of(P[:, a:a + PER_FRAME_CHUNK], V[:, a:a + PER_FRAME_CHUNK], var[:, a:a + PER_FRAME_CHUNK])
-              for a in range(0, F, PER_FRAME_CHUNK)]
-    values = {key: torch.cat([piece[key] for piece in pieces], dim=1) for key in pieces[0]}
+    if traj.position == "palm_centre":
+        palm_var = var[:, :, [palm_idx[r] for r in (0, 2, 3, 4, 5)]]
+        centre_var = 1.0 / torch.where(torch.isfinite(palm_var), 1.0 / palm_var, 0.0).sum(-1)
+        use = use_palm[:, None] & fit_ok
+        position = torch.where(use[..., None], centre, float("nan"))
+        position_var = torch.where(use, centre_var, float("inf"))
+    else:
+        k = traj.position_keypoint
+        position = torch.where(V[:, :, k, None], P[:, :, k], float("nan"))
+        position_var = var[:, :, k]
+    ap, ap_ok = hand_aperture(P, V)
+    ap_var = torch.where(ap_ok, var[:, :, 4] + var[:, :, 8], float("inf"))
+    values = dict(position=position, position_var=position_var, rotation=rotation, rotation_var=rotation_var,
+                  rotation_ok=rotation_ok & torch.isfinite(rotation_var), aperture=ap, aperture_var=ap_var)
     return values, template, frames, method
 
 

@@ -65,15 +65,13 @@ def _same_outputs(a, b):
 
 @pytest.mark.parametrize("lifting", ["itp", "naive", "fit"])
 def test_streamed_run_writes_what_the_whole_session_run_writes(tmp_path, session_dir, monkeypatch, lifting):
-    """keep_arrays=False (the CLI): per-frame arrays spooled to disk in small pieces, stage 4 in
-    pieces of 7 frames, the output clock computed and written 64 samples at a time; the files are
-    those of the in-memory run."""
+    """keep_arrays=False (the CLI): per-frame arrays spooled to disk in small pieces, the output
+    clock computed and written 64 samples at a time; the files are those of the in-memory run."""
     from handtraj.tensorpipe.process import trajectory
 
     whole = pipeline.run_process(session_dir, tmp_path / "whole", lifting=lifting)
     monkeypatch.setattr(pipeline, "SPOOL_CHUNK_FRAMES", 7)
     monkeypatch.setattr(trajectory, "OUTPUT_CHUNK_SAMPLES", 64)
-    monkeypatch.setattr(trajectory, "PER_FRAME_CHUNK", 7)
     streamed = pipeline.run_process(session_dir, tmp_path / "streamed", lifting=lifting, keep_arrays=False)
     assert streamed.trajectories is None and streamed.stages is None and streamed.keypoints is None
     assert whole.metadata["counts"][HAND]["samples"] > 3 * 64  # several pieces

@@ -162,18 +162,3 @@ def test_output_that_does_not_stream_comes_in_one_piece(scene):
     pieces = list(output_chunks(frames, cfg, samples=64))
     assert len(pieces) == 1
     _assert_same_samples(pieces, resample_frames(frames, cfg)[2])
-
-
-def test_per_frame_fits_in_pieces_are_the_whole_session_fits(scene, monkeypatch):
-    """Stage 4 in pieces of 7 frames (the palm template still from all frames): the same bits."""
-    from handtraj.tensorpipe.process import trajectory
-
-    rng = np.random.default_rng(3)
-    noisy = torch.from_numpy(scene.points) + torch.from_numpy(rng.normal(0, 0.004, scene.points.shape))
-    valid = torch.from_numpy(rng.uniform(size=noisy.shape[:-1]) > 0.1)
-    whole = trajectory.smoothed_frames(noisy, valid, scene.t)
-    monkeypatch.setattr(trajectory, "PER_FRAME_CHUNK", 7)
-    pieces = trajectory.smoothed_frames(noisy, valid, scene.t)
-    for name in ("position", "quaternion", "valid", "aperture", "position_s", "quaternion_s", "rotation",
-                 "position_var", "rotation_var"):
-        torch.testing.assert_close(getattr(pieces, name), getattr(whole, name), rtol=0, atol=0, equal_nan=True, msg=name)
