@@ -41,6 +41,7 @@ from __future__ import annotations
 import logging
 import os
 import platform
+import sys
 import tempfile
 import time
 import warnings
@@ -126,7 +127,11 @@ class _Notes:
     def warn(self, message: str) -> None:
         self.messages.append(message)
         log.info("%s", message)  # the CLI prints them once, in its summary
-        warnings.warn(message, ProcessWarning, stacklevel=3)
+        # attributed to the first caller outside this module (the stages call this at any depth)
+        frame, level = sys._getframe(1), 2  # stacklevel 2 is the caller of warn()
+        while frame is not None and frame.f_globals.get("__name__") == __name__:
+            frame, level = frame.f_back, level + 1
+        warnings.warn(message, ProcessWarning, stacklevel=level)
 
 
 def resolve_config(
