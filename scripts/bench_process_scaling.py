@@ -6,10 +6,15 @@ peak memory (max RSS) is its own:
 
 1. the read pass: ``np.load`` of every depth ``.npy`` listed in ``frames.csv`` (run twice, the
    first to warm the page cache; the second is timed), the least any processing must do;
-2. ``run_process`` (default settings, exact ITP, CPU), timed inside the child, so interpreter and
-   torch import are left out; its stage timings come from ``metadata.json``;
+2. ``run_process`` (default settings, exact ITP, CPU) as the CLI calls it (``keep_arrays=False``
+   where the code has it), timed inside the child, so interpreter and torch import are left out;
+   its stage timings come from ``metadata.json``;
 3. with ``--profile``: the same under cProfile, printing the functions with the most cumulative
-   and own time.
+   and own time;
+4. with ``--stages``: the same with the peak RSS of each top-level stage of ``run_process``
+   (the functions of :data:`STAGES` that the pipeline module has): the kernel's peak counter is
+   reset (``/proc/self/clear_refs``, Linux) when a stage starts and read when it ends, so each
+   figure is that stage's own high-water mark, printed with the RSS it started from.
 
 Printed per session: frames, read s, process s, process / read, peak RSS of each, and the ratio
 of the longest session's peak RSS to the shortest's.
@@ -40,8 +45,78 @@ import time
 from pathlib import Path
 
 
+#: the stages whose own peak RSS ``--stages`` measures: functions of the pipeline and trajectory
+#: modules, those each version of the code has (called once, or once per piece of the output);
+#: the trajectory stage's parts (stage 4, the filters of kernels/kalman.py) are nested in it
+STAGES = ("load_keypoints", "_gather_keypoints", "fill_gaps_in_chunks", "measure_session_depths", "lift_measured",
+          "trajectories_from_keypoints", "smoothed_frames", "joint_variance", "_per_frame", "select_psd",
+          "rotation_smoother", "smooth_channels", "resample_frames", "_write_csv_pieces", "_npz_arrays",
+          "write_outputs", "finish_outputs")
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _status_mb(field: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def watch_stages(module) -> list[dict]:
+    """Wrap the :data:`STAGES` functions of ``module`` and of the trajectory module; each call
+    appends its name, its depth of nesting, the RSS it started from and its own peak RSS (MB) to
+    the returned list. A stage resets the kernel's high-water mark when it starts; the mark
+    reached so far is first folded into the enclosing stage's peak, so nested stages keep every
+    enclosing figure right."""
+    import functools
+    import itertools
+
+    from handtraj.tensorpipe.process import trajectory
+
+    records: list[dict] = []
+    open_stages: list[dict] = []
+    entered = itertools.count()
+
+    def wrap(name, function):
+        @functools.wraps(function)
+        def stage(*args, **kwargs):
+            if open_stages:
+                open_stages[-1]["peak_mb"] = max(open_stages[-1]["peak_mb"], _status_mb("VmHWM"))
+            record = {"stage": name, "depth": len(open_stages), "order": next(entered), "start_mb": _status_mb("VmRSS"),
+                      "peak_mb": 0.0}
+            open_stages.append(record)
+            Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
+            try:
+                return function(*args, **kwargs)
+            finally:
+                open_stages.pop()
+                record["peak_mb"] = max(record["peak_mb"], _status_mb("VmHWM"))
+                if open_stages:
+                    open_stages[-1]["peak_mb"] = max(open_stages[-1]["peak_mb"], record["peak_mb"])
+                records.append(record)
+        return stage
+
+    for name in STAGES:
+        for owner in (module, trajectory):  # each module calls the name it holds
+            if hasattr(owner, name):
+                setattr(owner, name, wrap(name, getattr(owner, name)))
+    return records
+
+
+def stage_summary(records: list[dict]) -> list[dict]:
+    """One row per stage in the order first called: calls, the RSS its first call started from, its highest peak."""
+    rows: dict[str, dict] = {}
+    for r in sorted(records, key=lambda r: r["order"]):
+        row = rows.setdefault(r["stage"], {"stage": r["stage"], "calls": 0, "start_mb": 0.0, "peak_mb": 0.0,
+                                           "depth": r.get("depth", 0)})
+        if not row["calls"]:
+            row["start_mb"] = r["start_mb"]  # where its first call started
+        row["calls"] += 1
+        row["peak_mb"] = max(row["peak_mb"], r["peak_mb"])
+    return list(rows.values())
 
 
 def child_read(session: Path) -> dict:
@@ -59,12 +134,16 @@ def child_read(session: Path) -> dict:
     return {"frames": len(files), "read_s": time.perf_counter() - tick, "rss_mb": peak_rss_mb(), "pixels": total}
 
 
-def child_process(session: Path, profile: int, lifting: str | None, keep: Path | None) -> dict:
+def child_process(session: Path, profile: int, lifting: str | None, keep: Path | None, stages: bool = False,
+                  config: Path | None = None) -> dict:
+    import inspect
     import warnings
 
+    from handtraj.tensorpipe.process import pipeline
     from handtraj.tensorpipe.process.pipeline import ProcessWarning, run_process
 
     warnings.simplefilter("ignore", ProcessWarning)
+    records = watch_stages(pipeline) if stages else None
     with tempfile.TemporaryDirectory() as tmp:
         out = keep if keep is not None else Path(tmp) / "out"
         if profile:
@@ -74,9 +153,16 @@ def child_process(session: Path, profile: int, lifting: str | None, keep: Path |
             profiler = cProfile.Profile()
             profiler.enable()
         tick = time.perf_counter()
-        result = run_process(session, out, lifting=lifting, force=True)
+        # as the CLI runs it: without the whole-session arrays in the result (where the code has that)
+        lean = {"keep_arrays": False} if "keep_arrays" in inspect.signature(run_process).parameters else {}
+        result = run_process(session, out, lifting=lifting, config=config, force=True, **lean)
         seconds = time.perf_counter() - tick
         report = {"process_s": seconds, "rss_mb": peak_rss_mb(), "timing_s": result.metadata["timing_s"]}
+        if records is not None:
+            # resetting the kernel's high-water mark resets getrusage's too: the run's peak is the
+            # largest of the stages' peaks and what followed the last one
+            report["stages"] = records
+            report["rss_mb"] = max([_status_mb("VmHWM")] + [r["peak_mb"] for r in records])
         if profile:
             profiler.disable()
             stats = pstats.Stats(profiler)
@@ -90,7 +176,8 @@ def child_process(session: Path, profile: int, lifting: str | None, keep: Path |
 
 
 def run_child(kind: str, session: Path, profile: int = 0, *, lifting: str | None = None, threads: int = 1,
-              tree: Path | None = None, keep: Path | None = None) -> dict:
+              tree: Path | None = None, keep: Path | None = None, stages: bool = False,
+              config: Path | None = None) -> dict:
     env = dict(os.environ)
     if tree is not None:
         shim = Path(tempfile.mkdtemp(prefix="handtraj_baseline_")) / "handtraj"
@@ -99,10 +186,21 @@ def run_child(kind: str, session: Path, profile: int = 0, *, lifting: str | None
             (shim / top).symlink_to(tree.resolve() / top)
         env["PYTHONPATH"] = str(shim.parent) + os.pathsep + env.get("PYTHONPATH", "")
     done = subprocess.run([sys.executable, __file__, "--child", kind, str(session), str(profile), lifting or "",
-                           str(threads), str(keep or "")], capture_output=True, text=True, check=False, env=env)
+                           str(threads), str(keep or ""), "1" if stages else "", str(config or "")], capture_output=True, text=True, check=False, env=env)
     if done.returncode != 0:
         raise SystemExit(f"{kind} on {session} failed:\n{done.stderr[-3000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def same_outputs(a: Path, b: Path) -> bool:
+    """The trajectory CSVs byte for byte, keypoints3d.npz member by member (names, order, bytes: the
+    archive also holds each member's write time, which differs between any two runs)."""
+    import zipfile
+
+    if any((a / n).read_bytes() != (b / n).read_bytes() for n in ("trajectory_left.csv", "trajectory_right.csv")):
+        return False
+    with zipfile.ZipFile(a / "keypoints3d.npz") as za, zipfile.ZipFile(b / "keypoints3d.npz") as zb:
+        return za.namelist() == zb.namelist() and all(za.read(m) == zb.read(m) for m in za.namelist())
 
 
 def simulated(work: Path, duration: float) -> Path:
@@ -159,13 +257,14 @@ def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
         kind, session, profile = sys.argv[2], Path(sys.argv[3]), int(sys.argv[4])
         lifting, threads, keep = sys.argv[5] or None, int(sys.argv[6]), Path(sys.argv[7]) if sys.argv[7] else None
+        stages, config = bool(sys.argv[8]), Path(sys.argv[9]) if sys.argv[9] else None
         if kind == "read":
             print(json.dumps(child_read(session)))
             return
         import torch
 
         torch.set_num_threads(threads)
-        print(json.dumps(child_process(session, profile, lifting, keep)))
+        print(json.dumps(child_process(session, profile, lifting, keep, stages, config)))
         return
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sessions", nargs="*", type=Path, default=None)
@@ -174,39 +273,44 @@ def main() -> None:
     parser.add_argument("--profile", nargs="?", type=int, const=25, default=0,
                         help="cProfile the process run of the longest session; show N functions (25)")
     parser.add_argument("--lifting", default=None, help="lifting method (default: the config's)")
+    parser.add_argument("--config", type=Path, default=None, help="YAML laid over the default settings")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads in the children (1)")
     parser.add_argument("--baseline-tree", type=Path, default=None,
                         help="also run process on the code in this folder (kernels/, tensorpipe/, configs/)")
+    parser.add_argument("--stages", action="store_true",
+                        help="also print each pipeline stage's own peak RSS (Linux /proc) for every session")
     parser.add_argument("--repeat", nargs="*", type=int, default=[],
                         help="also the last session played N times in a row (hard links), for each N")
     args = parser.parse_args()
-    opts = {"lifting": args.lifting, "threads": args.threads}
+    opts = {"lifting": args.lifting, "threads": args.threads, "config": args.config}
     args.work.mkdir(parents=True, exist_ok=True)
     sessions = args.sessions or [simulated(args.work, d) for d in args.durations]
     sessions += [repeated(args.work, sessions[-1], n) for n in args.repeat]
     print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} (shared machine: ratios within this run); "
-          f"lifting {args.lifting or 'default'}, {args.threads} torch thread(s)")
+          f"lifting {args.lifting or 'default'}, {args.threads} torch thread(s), config {args.config or 'default'}")
     print(f"{'session':28s} {'frames':>7s} {'read s':>8s} {'process s':>10s} {'x read':>7s} "
           f"{'read MB':>8s} {'proc MB':>8s}  stages (s)")
     rows = []
     for session in sessions:
         read = run_child("read", session)
         keep = Path(tempfile.mkdtemp(prefix="handtraj_scaling_out_"))
-        proc = run_child("process", session, **opts, keep=keep / "current")
+        proc = run_child("process", session, **opts, keep=keep / "current", stages=args.stages)
         stages = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in proc["timing_s"].items() if k != "total_s")
         print(f"{session.name:28s} {read['frames']:7d} {read['read_s']:8.2f} {proc['process_s']:10.2f} "
               f"{proc['process_s'] / read['read_s']:7.1f} {read['rss_mb']:8.0f} {proc['rss_mb']:8.0f}  {stages}")
+        for record in stage_summary(proc.get("stages", [])):
+            print(f"    {'  ' * record['depth']}stage {record['stage']:28s} x{record['calls']:<3d} starts at {record['start_mb']:6.0f} MB, "
+                  f"its peak {record['peak_mb']:6.0f} MB (+{record['peak_mb'] - record['start_mb']:.0f})")
         if args.baseline_tree is not None:
             base = run_child("process", session, **opts, tree=args.baseline_tree, keep=keep / "baseline")
             stages = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in base["timing_s"].items() if k != "total_s")
             print(f"{'  baseline tree':28s} {'':7s} {'':8s} {base['process_s']:10.2f} "
                   f"{base['process_s'] / read['read_s']:7.1f} {'':8s} {base['rss_mb']:8.0f}  {stages}")
-            same = all((keep / "current" / name).read_bytes() == (keep / "baseline" / name).read_bytes()
-                       for name in ("trajectory_left.csv", "trajectory_right.csv", "keypoints3d.npz"))
+            same = same_outputs(keep / "current", keep / "baseline")
             ratios = ", ".join(f"{k[:-2]} {base['timing_s'][k] / v:.2f}x" for k, v in proc["timing_s"].items()
                                if k in base["timing_s"] and v > 0)
             print(f"{'  baseline / current':28s} process {base['process_s'] / proc['process_s']:.2f}x; {ratios}; "
-                  f"trajectory CSVs and keypoints3d.npz {'byte-identical' if same else 'DIFFER'}")
+                  f"trajectory CSVs and keypoints3d.npz members {'byte-identical' if same else 'DIFFER'}")
         shutil.rmtree(keep, ignore_errors=True)
         rows.append((session, read, proc))
     if len(rows) > 1:
