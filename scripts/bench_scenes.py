@@ -238,7 +238,7 @@ def main(argv=None) -> int:
             "## Accuracy on scenes as hard as real hands (`scripts/bench_scenes.py`)\n\n"
             "Per scene and lifting method: joint error (mm) of visible and occluded joints, bone-length error of the "
             "lengths the run used (metadata.json) against the person's true bones, time per frame and hand of the "
-            "whole `process` run, and the output trajectory against the truth at the frame times: position against "
+            "whole `process` run (one torch thread, its default), and the output trajectory against the truth at the frame times: position against "
             "the true keypoint 5 next to the lifting's own per-frame error of keypoint 5, orientation against the "
             "truth's palm frame with each hand's constant offset removed. Synthetic scenes: 2 moving hands, "
             f"{args.duration:g} s, nominal noise (`*-low-0.95m`: the low level at 0.95 m), each its own person (per-bone "
