@@ -937,17 +937,21 @@ class OnlineHandFit:
         compile: solve full windows with :func:`compiled_energy` (about 10x faster per step once
             compiled; call :meth:`warm_up` before the first frame, or the first full window waits
             for the compilation).
+        background: run the one-off length fit on a worker thread; the steps go on with the table
+            lengths until it is done (live: no step takes the whole calibration fit, ~0.5 s).
     """
 
     def __init__(self, camera: PinholeCamera, prior_lengths: Tensor, angle_limits: Tensor,
                  weights: FitWeights = FitWeights(iterations=10), handedness: Tensor | None = None,
-                 window: int = 6, calibration_frames: int = 150, compile: bool = False) -> None:
+                 window: int = 6, calibration_frames: int = 150, compile: bool = False,
+                 background: bool = False) -> None:
         if window < 3:
             raise ValueError(f"window must be >= 3 frames, got {window}")
         self.camera, self.prior_lengths, self.angle_limits = camera, prior_lengths, angle_limits
         self.weights, self.handedness, self.window = weights, handedness, window
-        self.calibration_frames, self.compile = calibration_frames, compile
+        self.calibration_frames, self.compile, self.background = calibration_frames, compile, background
         self.lengths: Tensor | None = None  # (H, E) once calibrated
+        self._pending = None  # concurrent.futures.Future of a background calibration
         self._recent: list[tuple[Tensor, Tensor, Tensor, float, Tensor | None]] = []
         self._calibration: list[tuple[Tensor, Tensor, Tensor, float]] = []
 
@@ -966,7 +970,9 @@ class OnlineHandFit:
         previous_depth = self._recent[-1][4] if self._recent else None
         self._recent.append((uv, confidence, measured_depth, float(timestamp), previous_depth))
         self._recent = self._recent[-self.window:]
-        if not self.calibrated:
+        if self._pending is not None and self._pending.done():
+            self.lengths, self._pending = self._pending.result(), None  # re-raises the worker's error
+        if not self.calibrated and self._pending is None:
             self._calibration.append((uv, confidence, measured_depth, float(timestamp)))
         stack = lambda i: torch.stack([frame[i] for frame in self._recent])  # noqa: E731
         times = torch.tensor([frame[3] for frame in self._recent], dtype=torch.float64)
@@ -980,8 +986,16 @@ class OnlineHandFit:
         newest = result.points[-1, ..., 2]
         self._recent[-1] = self._recent[-1][:4] + (torch.where(result.valid[-1], newest, float("nan")),)
         fitted = int(sum(bool(frame[1].gt(0).any()) for frame in self._calibration))
-        if not self.calibrated and fitted >= self.calibration_frames:
-            self._calibrate()
+        if not self.calibrated and self._pending is None and fitted >= self.calibration_frames:
+            frames, self._calibration = self._calibration, []
+            if self.background:
+                from concurrent.futures import ThreadPoolExecutor
+
+                worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="handfit-calibration")
+                self._pending = worker.submit(self._calibration_fit, frames)
+                worker.shutdown(wait=False)  # the thread ends with its one task
+            else:
+                self.lengths = self._calibration_fit(frames)
         return HandFit(*(x[-1:] if x.dim() > 0 and x.shape[0] == len(self._recent) else x for x in result))
 
     def warm_up(self, hands: int, dtype: torch.dtype = torch.float64) -> bool:
@@ -1018,11 +1032,10 @@ class OnlineHandFit:
             self.compile = False
         return self.compile
 
-    def _calibrate(self) -> None:
-        frames = self._calibration
+    def _calibration_fit(self, frames: list[tuple[Tensor, Tensor, Tensor, float]]) -> Tensor:
+        """``(H, E)`` lengths of the offline fit of ``frames`` (as :func:`fit_hands` calibrates them)."""
         stack = lambda i: torch.stack([frame[i] for frame in frames])  # noqa: E731
         times = torch.tensor([frame[3] for frame in frames], dtype=torch.float64)
         offline = fit_hands(stack(0), stack(1), stack(2), times, self.camera, self.prior_lengths, self.angle_limits,
                             replace(self.weights, iterations=FitWeights().iterations), handedness=self.handedness)
-        self.lengths = offline.lengths
-        self._calibration = []
+        return offline.lengths

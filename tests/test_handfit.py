@@ -261,6 +261,28 @@ def test_online_fit_follows_the_offline_fit_and_freezes_the_lengths():
     assert max(errors) < 3e-3
 
 
+def test_online_fit_calibrates_in_the_background_to_the_same_lengths():
+    """background=True: the length fit runs on a worker thread while the steps go on with the
+    table lengths; once it is done the lengths are those of the synchronous calibration."""
+    from handtraj.kernels.handfit import OnlineHandFit
+
+    truth = moving_hand(TABLE * 1.1, 16, seed=5)
+    uv, confidence, depth = observations(truth)
+    weights = FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, bone_sigma_m=0.001, iterations=10)
+    fits = [OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0), weights,
+                          handedness=torch.ones(1), window=4, calibration_frames=8, background=background)
+            for background in (False, True)]
+    for f in range(9):
+        for online in fits:
+            online.step(uv[f], confidence[f], depth[f], f / 15.0)
+    sync, background = fits
+    assert sync.calibrated and background._pending is not None
+    background._pending.result()  # wait for the worker
+    background.step(uv[9], confidence[9], depth[9], 9 / 15.0)
+    assert background.calibrated
+    torch.testing.assert_close(background.lengths, sync.lengths)
+
+
 def test_compiled_online_fit_matches_the_plain_one():
     """OnlineHandFit(compile=True): full windows solved with the torch.compile'd energy reach the
     same joints as the plain energy on exact data (and the energies agree to float rounding)."""

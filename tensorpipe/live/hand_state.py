@@ -216,7 +216,7 @@ class OnlineLift:
         limits = angle_limits_tensor(config.hand, config.itp.angle_margin_deg, torch.float64, "cpu")
         self.fit = OnlineHandFit(camera, prior, limits, replace(fit_weights(config), iterations=fit.iterations),
                                  handedness=HANDEDNESS.double(), window=fit.window,
-                                 calibration_frames=fit.calibration_frames, compile=fit.compile)
+                                 calibration_frames=fit.calibration_frames, compile=fit.compile, background=True)
 
     def warm_up(self) -> bool:
         """Compile the solve before the first frame when ``fit.compile`` (see ``OnlineHandFit.warm_up``);
