@@ -218,6 +218,11 @@ class OnlineLift:
                                  handedness=HANDEDNESS.double(), window=fit.window,
                                  calibration_frames=fit.calibration_frames, compile=fit.compile, background=True)
 
+    @property
+    def compiles(self) -> bool:
+        """The online fit's energy is (to be) compiled (``fit.compile``)."""
+        return self.fit.compile
+
     def warm_up(self) -> bool:
         """Compile the solve before the first frame when ``fit.compile`` (see ``OnlineHandFit.warm_up``);
         True when the compiled solve is in use."""
