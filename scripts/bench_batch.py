@@ -37,7 +37,7 @@ def make_sessions(work: Path, count: int, frames: int) -> list[Path]:
 
     paths = []
     for seed in range(count):
-        path = work / "lab" / f"session_{seed:03d}"
+        path = work / f"lab_{frames}" / f"session_{seed:03d}"  # sessions of another length are not reused
         if not (path / "session.json").is_file():
             write_scene_session(path, make_scene(frames=frames, seed=seed), pixel_noise=0.5, seed=seed, rgb=False)
         paths.append(path)
