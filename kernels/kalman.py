@@ -227,12 +227,19 @@ class _Channels:
 
 
 def _channels(z, variance, t, psd, order, initial_mean=None, initial_covariance=None,
-              derivative_prior_std=(1.0, 10.0)) -> _Channels:
+              derivative_prior_std=(1.0, 10.0), shape: tuple[int, ...] | None = None) -> _Channels:
+    """``shape``: the channels' ``(*B, T)`` when ``z`` and ``variance`` are only broadcastable to
+    it (same number of dimensions; e.g. one input for many candidates): the per-step arrays then
+    keep the inputs' own, smaller shape and the recursion broadcasts them. Default: ``z.shape``."""
     _check_order(order)
     z64, var64 = _np(z), _np(variance)
-    if z64.ndim < 1 or var64.shape != z64.shape:
-        raise ValueError(f"z and variance must have one shape (*, T), got {tuple(z64.shape)} / {tuple(var64.shape)}")
-    shape, lead = z64.shape, z64.ndim - 1
+    if shape is None:
+        if z64.ndim < 1 or var64.shape != z64.shape:
+            raise ValueError(f"z and variance must have one shape (*, T), got {tuple(z64.shape)} / {tuple(var64.shape)}")
+        shape = z64.shape
+    elif not (z64.ndim == var64.ndim == len(shape)) or np.broadcast_shapes(z64.shape, var64.shape, shape) != tuple(shape):
+        raise ValueError(f"z and variance must broadcast to {tuple(shape)}, got {tuple(z64.shape)} / {tuple(var64.shape)}")
+    shape, lead = tuple(shape), len(shape) - 1
     with np.errstate(invalid="ignore"):
         measured = np.isfinite(z64) & np.isfinite(var64) & (var64 > 0)
     dt = _time_steps(t, shape)
@@ -274,16 +281,17 @@ def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = Non
     """The Kalman recursion over the steps of ``c``; ``store=False`` keeps only the likelihood;
     ``robust``: the likelihood's Huber threshold on each innovation's NIS (:func:`_huber`)."""
     T, n = c.z.shape[0], c.x.shape[0]
+    batch = c.x.shape[1:]  # the channels; c.z and the other per-step inputs may be smaller (broadcast)
     mask = c.measured.astype(np.float64)
     # the innovations and their variances before any gate, for the likelihood: kept for a block of
     # steps at a time, so that a search over many candidates needs no (T, candidates) arrays
     block = T if store else min(T, _LIKELIHOOD_BLOCK)
-    innovations, variances = np.empty((block, *c.z.shape[1:])), np.empty((block, *c.z.shape[1:]))
-    log_likelihood = np.zeros(c.z.shape[1:])
+    innovations, variances = np.empty((block, *batch)), np.empty((block, *batch))
+    log_likelihood = np.zeros(batch)
     if store:
         means, covs = np.empty((T, *c.x.shape)), np.empty((T, *c.P.shape))
         pmeans, pcovs = np.empty_like(means), np.empty_like(covs)
-    accepted = np.ones(c.z.shape, dtype=bool) if gate is not None and store else None
+    accepted = np.ones((T, *batch), dtype=bool) if gate is not None and store else None
     steps = [list(d) for d in c.f]
     x, P = c.x, c.P
     for k in range(T):
@@ -533,10 +541,11 @@ def _candidates_log_likelihood(z, variance, t, psd_grid, noise_scales, order, de
     G, S = psd_grid.numel(), noise_scales.numel()
     zc, vc = _np(z), _np(variance)
     shape = (G, S, *zc.shape)
+    # the measurements once for all candidates, the variances once per scale: no (T, G, S, ...)
+    # input arrays (the recursion broadcasts them over the candidates)
     variances = vc * _np(noise_scales).reshape(1, S, *([1] * zc.ndim))
     psd = np.broadcast_to(_np(psd_grid).reshape(G, 1, *([1] * (zc.ndim - 1))), shape[:-1])
-    c = _channels(np.broadcast_to(zc, shape), np.broadcast_to(variances, shape), t, psd, order,
-                  derivative_prior_std=derivative_prior_std)
+    c = _channels(zc[None, None], variances, t, psd, order, derivative_prior_std=derivative_prior_std, shape=shape)
     ll = _forward(c, gate, None if gate_dim is None else gate_dim % zc.ndim + 2, store=False, robust=robust).log_likelihood
     return torch.from_numpy(np.asarray(ll))
 

@@ -49,7 +49,8 @@ from pathlib import Path
 #: modules, those each version of the code has (called once, or once per piece of the output);
 #: the trajectory stage's parts (stage 4, the filters of kernels/kalman.py) are nested in it
 STAGES = ("load_keypoints", "_gather_keypoints", "fill_gaps_in_chunks", "measure_session_depths", "lift_measured",
-          "trajectories_from_keypoints", "smoothed_frames", "joint_variance", "_per_frame", "select_psd",
+          "trajectories_from_keypoints", "smoothed_frames", "joint_variance", "_per_frame", "select_psd", "select_noise",
+          "rotation_log_likelihood",
           "rotation_smoother", "smooth_channels", "resample_frames", "_write_csv_pieces", "_npz_arrays",
           "write_outputs", "finish_outputs")
 
