@@ -190,9 +190,17 @@ def _predict_covariance(P: np.ndarray, fk: list, Q: np.ndarray) -> np.ndarray:
     return Pp + Q
 
 
-def _symmetrised(P: np.ndarray) -> np.ndarray:
-    """``(T, n, n, *B)`` covariances made exactly symmetric."""
-    return 0.5 * (P + P.swapaxes(1, 2))
+#: steps per block where a pass over stored steps works a block at a time (symmetrising, gains)
+_STEP_BLOCK = 4096
+
+
+def _symmetrise_(P: np.ndarray) -> np.ndarray:
+    """``(T, n, n, *B)`` covariances made exactly symmetric, in place (a block of steps at a time:
+    no whole-length temporaries)."""
+    for k0 in range(0, P.shape[0], _STEP_BLOCK):
+        part = P[k0:k0 + _STEP_BLOCK]
+        part[...] = 0.5 * (part + part.swapaxes(1, 2))
+    return P
 
 
 def _smoother_gains_np(Pf: np.ndarray, Pp: np.ndarray, f: list[np.ndarray]) -> np.ndarray:
@@ -205,6 +213,17 @@ def _smoother_gains_np(Pf: np.ndarray, Pp: np.ndarray, f: list[np.ndarray]) -> n
     # G^T = Pp^-1 (F Pf), Pp and Pf symmetric
     G = np.linalg.solve(Pp_b, F @ Pf_b).swapaxes(-1, -2)
     return _steps_first(G, lead)
+
+
+def _gains_backwards(Pf: np.ndarray, Pp: np.ndarray, f: list[np.ndarray]):
+    """``(k, G[k])`` for ``k = T-2 .. 0`` (:func:`_smoother_gains_np`), the gains solved for a block
+    of steps at a time as the backward pass reaches it (no ``(T, n, n, *B)`` gain array)."""
+    T = Pf.shape[0]
+    for k1 in range(T - 1, 0, -_STEP_BLOCK):
+        k0 = max(0, k1 - _STEP_BLOCK)
+        G = _smoother_gains_np(Pf[k0:k1 + 1], Pp[k0:k1 + 1], [d[k0:k1 + 1] for d in f])
+        for k in range(k1 - 1, k0 - 1, -1):
+            yield k, G[k - k0]
 
 
 def _backward_covariance(Ps: np.ndarray, Pf: np.ndarray, Pp_next: np.ndarray, G: np.ndarray) -> np.ndarray:
@@ -323,8 +342,8 @@ def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = Non
             means[k], covs[k], pmeans[k], pcovs[k] = x, P, xp, Pp
     result = _Forward(log_likelihood, accepted=accepted)
     if store:
-        result.mean, result.covariance = means, _symmetrised(covs)
-        result.predicted_mean, result.predicted_covariance = pmeans, _symmetrised(pcovs)
+        result.mean, result.covariance = means, _symmetrise_(covs)
+        result.predicted_mean, result.predicted_covariance = pmeans, _symmetrise_(pcovs)
     return result
 
 
@@ -348,22 +367,23 @@ def _huber(nis: np.ndarray, threshold: float) -> np.ndarray:
     return np.where(nis <= threshold, nis, 2.0 * np.sqrt(threshold * nis) - threshold)
 
 
-def _backward(fwd: _Forward, f: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Rauch-Tung-Striebel pass over a stored forward result: smoothed ``(T, n, *B)``, ``(T, n, n, *B)``."""
+def _backward(fwd: _Forward, f: list[np.ndarray], full: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Rauch-Tung-Striebel pass over a stored forward result: smoothed ``(T, n, *B)``, ``(T, n, n, *B)``;
+    with ``full=False`` only their first components ``(T, *B)``, ``(T, *B)`` (value and variance)
+    are kept per step."""
     xf, Pf, xp, Pp = fwd.mean, fwd.covariance, fwd.predicted_mean, fwd.predicted_covariance
     T = xf.shape[0]
-    xs, Ps = np.empty_like(xf), np.empty_like(Pf)
-    xs[-1], Ps[-1] = xf[-1], Pf[-1]
+    xs, Ps = (np.empty_like(xf), np.empty_like(Pf)) if full else (np.empty_like(xf[:, 0]), np.empty_like(Pf[:, 0, 0]))
+    x, P = xf[-1], Pf[-1]
+    xs[-1], Ps[-1] = (x, P) if full else (x[0], P[0, 0])
     if T < 2:
         return xs, Ps
-    G = _smoother_gains_np(Pf, Pp, f)
-    x, P = xf[-1], Pf[-1]
-    for k in range(T - 2, -1, -1):
-        Gk = G[k]
+    for k, Gk in _gains_backwards(Pf, Pp, f):
         x = xf[k] + np.einsum("ia...,a...->i...", Gk, x - xp[k + 1])
         P = _backward_covariance(P, Pf[k], Pp[k + 1], Gk)
-        xs[k], Ps[k] = x, P
-    return xs, _symmetrised(Ps)
+        xs[k], Ps[k] = (x, P) if full else (x[0], P[0, 0])
+    # symmetric to rounding already; made exact (P[0, 0] is its own mirror)
+    return xs, (_symmetrise_(Ps) if full else Ps)
 
 
 def _torch(a: np.ndarray, like: Tensor, dtype=None) -> Tensor:
@@ -458,8 +478,9 @@ def smooth_channels(
     c = _channels(z, variance, t, psd, order, derivative_prior_std=derivative_prior_std)
     lead = z.dim() - 1
     fwd = _forward(c, gate, None if gate_dim is None else gate_dim % z.dim())
-    mean, covariance = (fwd.mean, fwd.covariance) if causal else _backward(fwd, c.f)
-    return _torch(_steps_last(mean[:, 0], lead), z), _torch(_steps_last(covariance[:, 0, 0], lead), z)
+    value, value_variance = (fwd.mean[:, 0], fwd.covariance[:, 0, 0]) if causal else _backward(fwd, c.f, full=False)
+    del fwd, c
+    return _torch(_steps_last(value, lead), z), _torch(_steps_last(value_variance, lead), z)
 
 
 def psd_grid(psd: float, span: float, points: int = 9) -> Tensor:
@@ -760,22 +781,93 @@ def rotation_smoother(
     if q.dim() < 2 or q.shape[-1] != 4 or variance.shape != q.shape[:-1]:
         raise ValueError(f"q must be (*, T, 4) with variance (*, T), got {tuple(q.shape)} / {tuple(variance.shape)}")
     n = order
+    r = _rotation_inputs(q, variance, t, psd, order, derivative_prior_std, initial)
+    B, N, T, lead = r.batch, r.rot.shape[-1], r.T, len(r.batch)
+    if B != tuple(q.shape[:-2]):
+        raise ValueError(f"psd must be a scalar or broadcast to q's batch shape {tuple(q.shape[:-2])}, got {B}")
+    targets, mask, variances = (_expand_channels(a, c, B) for a, c in ((r.targets, 1), (r.mask, 0), (r.variances, 0)))
+    f_rot, p_rot = np.empty((T, *r.rot.shape)), np.empty((T, *r.rot.shape))
+    f_rates, p_rates = np.empty((T, *r.rates.shape)), np.empty((T, *r.rates.shape))
+    f_cov, p_cov = np.empty((T, *r.P.shape)), np.empty((T, *r.P.shape))
+    innovations_sq, innovation_variances, used = np.empty(mask.shape), np.empty(mask.shape), mask
+    if gate is not None:
+        used = np.empty(mask.shape)
+    steps = [list(d) for d in r.f]
+    rot, rates, P = r.rot, r.rates, r.P
+    for k in range(T):
+        fk = [None] + [steps[d][k] for d in range(1, n)]
+        rot, rates, P, rot_p, rates_p, Pp, squared, S, m = _rotation_step(rot, rates, P, fk, r.unit_noise[k] * r.psd,
+                                                                         variances[k], mask[k], targets[k], gate)
+        if gate is not None:
+            used[k] = m
+        innovations_sq[k], innovation_variances[k] = squared, S
+        f_rot[k], f_rates[k], f_cov[k], p_rot[k], p_rates[k], p_cov[k] = rot, rates, P, rot_p, rates_p, Pp
+    log_likelihood = torch.from_numpy(np.asarray(-0.5 * _rotation_scores(innovations_sq, innovation_variances, used,
+                                                                         robust).sum(0)).reshape(B)).to(q.device)
+    del innovations_sq, innovation_variances, used, targets, mask, variances
+    unit = lambda a: a / np.sqrt((a * a).sum(1, keepdims=True))  # noqa: E731
+    out = lambda a: _torch(_steps_last(a.reshape(*a.shape[:-1], *B), lead), q)  # noqa: E731
+    if causal or T < 2:
+        return RotationResult(out(unit(f_rot)), out(f_rates), out(f_cov[:, 0, 0]), out(f_cov), log_likelihood)
+    # the backward pass: the forward states, their predictions and covariances (symmetrised in
+    # place), gains a block of steps at a time; of the smoothed covariance only the variance is kept
+    Pf, Pp_all = _symmetrise_(f_cov), _symmetrise_(p_cov)
+    s_rot, s_rates, s_var = np.empty_like(f_rot), np.empty_like(f_rates), np.empty((T, N))
+    s_rot[-1], s_rates[-1], s_var[-1] = f_rot[-1], f_rates[-1], Pf[-1, 0, 0]
+    rot, rates, P = f_rot[-1], f_rates[-1], Pf[-1]
+    delta = np.empty((n, *rates.shape[1:]))
+    for k, Gk in _gains_backwards(Pf, Pp_all, r.f):
+        # error of the smoothed next state against the prediction, as (n, 3): rotation vector, rates
+        delta[0] = _np_difference(p_rot[k + 1], rot)
+        delta[1:] = rates - p_rates[k + 1]
+        correction = np.einsum("ijn,jcn->icn", Gk, delta)  # (n, 3, N)
+        rot = _np_q_mul(f_rot[k], _np_exp(correction[0]))
+        rates = f_rates[k] + correction[1:]
+        P = _backward_covariance(P, Pf[k], Pp_all[k + 1], Gk)
+        s_rot[k], s_rates[k], s_var[k] = rot, rates, P[0, 0]
+    del f_rot, f_rates, p_rot, p_rates, Pf, Pp_all, f_cov, p_cov
+    return RotationResult(out(unit(s_rot)), out(s_rates), out(s_var), log_likelihood=log_likelihood)
+
+
+@dataclass
+class _RotationInputs:
+    """:func:`rotation_smoother`'s prior and per-step inputs, component first, channels last."""
+
+    batch: tuple  # B, the channels' shape
+    T: int
+    rot: np.ndarray  # (4, N) prior quaternion, N = prod(B)
+    rates: np.ndarray  # (n-1, 3, N)
+    P: np.ndarray  # (n, n, N)
+    f: list  # diagonals of F, (T, N) or (T, 1) each
+    unit_noise: np.ndarray  # (T, n, n, N or 1)
+    psd: np.ndarray  # (1, 1, N)
+    targets: np.ndarray  # (T, 4, *Bq) measured quaternions (identity where missing), Bq broadcastable to B
+    mask: np.ndarray  # (T, *Bq) 1.0 where measured
+    variances: np.ndarray  # (T, *Bq) 1 where missing
+
+
+def _rotation_inputs(q, variance, t, psd, order, derivative_prior_std, initial=None) -> _RotationInputs:
+    """The channels ``B`` are ``q``'s batch shape broadcast with ``psd``'s (one measured sequence
+    for many PSD candidates); the measurements keep ``q``'s own batch shape."""
+    n = order
     q64, var64 = _np(q), _np(variance)
     shape = q64.shape[:-1]
+    B = tuple(np.broadcast_shapes(shape[:-1], np.shape(_np(psd))))
+    full = (*B, shape[-1])
     lead = len(shape) - 1
     with np.errstate(invalid="ignore"):
         measured = np.isfinite(q64).all(-1) & np.isfinite(var64) & (var64 > 0)
     q64 = np.where(measured[..., None], q64, np.array([1.0, 0.0, 0.0, 0.0]))
     q64 = q64 / np.linalg.norm(q64, axis=-1, keepdims=True)
-    dt = _time_steps(t, shape)
+    dt = _time_steps(t, full)
     f = _diagonals(dt, order)
     unit_noise = _unit_noise(dt, order)
-    psd = np.broadcast_to(_np(psd), shape[:-1])[None, None]
+    psd = np.broadcast_to(_np(psd), B)[None, None]
     # prior: the first measured rotation (identity where none) with its variance
     first = np.argmax(measured, axis=-1)
-    rot = np.take_along_axis(q64, first[..., None, None], -2)[..., 0, :]
-    rates = np.zeros((*shape[:-1], n - 1, 3))
-    P = np.zeros((*shape[:-1], n, n))
+    rot = np.broadcast_to(np.take_along_axis(q64, first[..., None, None], -2)[..., 0, :], (*B, 4))
+    rates = np.zeros((*B, n - 1, 3))
+    P = np.zeros((*B, n, n))
     P[..., 0, 0] = np.take_along_axis(np.where(measured, var64, 1.0), first[..., None], -1)[..., 0]
     for i in range(1, n):
         P[..., i, i] = float(derivative_prior_std[i - 1]) ** 2
@@ -786,71 +878,94 @@ def rotation_smoother(
         rates = np.broadcast_to(_np(initial.rates[..., -1, :, :]), rates.shape)
         P = np.broadcast_to(_np(initial.covariance[..., -1, :, :]), P.shape)
     # component first, the channels flattened last (module notes)
-    B = shape[:-1]
-    N, T = int(np.prod(B, dtype=np.int64)), shape[-1]
     flat = lambda a, c: a.reshape(*a.shape[:c], -1)  # noqa: E731
     channels_last = lambda a, c: np.ascontiguousarray(flat(np.moveaxis(a, list(range(len(B))), list(range(-len(B), 0))), c))  # noqa: E731
     rot, rates, P = channels_last(rot, 1), channels_last(rates, 2), channels_last(P, 2)
     per_step = lambda a, c: flat(a if all(d == 1 for d in a.shape[c:]) else np.broadcast_to(a, (*a.shape[:c], *B)), c)  # noqa: E731
-    f = [per_step(d, 1) for d in f]
-    unit_noise = per_step(unit_noise, 3)
-    psd = flat(psd, 2)
-    targets = flat(_steps_first(q64, lead), 2)  # (T, 4, N)
-    mask = flat(_steps_first(measured, lead).astype(np.float64), 1)
-    variances = flat(_steps_first(np.where(measured, var64, 1.0), lead), 1)
-    f_rot, p_rot = np.empty((T, *rot.shape)), np.empty((T, *rot.shape))
-    f_rates, p_rates = np.empty((T, *rates.shape)), np.empty((T, *rates.shape))
-    f_cov, p_cov = np.empty((T, *P.shape)), np.empty((T, *P.shape))
-    innovations_sq, innovation_variances, used = np.empty(mask.shape), np.empty(mask.shape), mask
+    return _RotationInputs(B, shape[-1], rot, rates, P, [per_step(d, 1) for d in f], per_step(unit_noise, 3),
+                           flat(psd, 2), _steps_first(q64, lead), _steps_first(measured, lead).astype(np.float64),
+                           _steps_first(np.where(measured, var64, 1.0), lead))
+
+
+def _rotation_step(rot, rates, P, fk, noise, variance, m, target, gate):
+    """One forward step of the error-state filter over channels ``N`` (component first): the
+    predictions ``rot_p (4, N)``, ``rates_p (n-1, 3, N)``, ``Pp (n, n, N)``, the update, the
+    squared innovation and its variance ``S``, and the mask the gate left."""
+    n = P.shape[0]
+    increment = fk[1] * rates[0]  # the rates' integral over the step
+    if n == 3:
+        increment = increment + fk[2] * rates[1]
+    rot_p = _np_q_mul(rot, _np_exp(increment))
+    rates_p = _predict_state(rates, fk[:n - 1])
+    Pp = _predict_covariance(P, fk, noise)
+    S = Pp[0, 0] + variance
+    K = Pp[:, 0] / S  # (n, *B), the same on each axis
+    innovation = _np_difference(rot_p, target) * m  # (3, *B)
+    squared = np.add.reduce(innovation * innovation, 0)
     if gate is not None:
-        used = np.empty(mask.shape)
-    steps = [list(d) for d in f]
-    for k in range(T):
-        fk = [None] + [steps[d][k] for d in range(1, n)]
-        increment = fk[1] * rates[0]  # the rates' integral over the step
-        if n == 3:
-            increment = increment + fk[2] * rates[1]
-        rot_p = _np_q_mul(rot, _np_exp(increment))
-        rates_p = _predict_state(rates, fk[:n - 1])
-        Pp = _predict_covariance(P, fk, unit_noise[k] * psd)
-        S = Pp[0, 0] + variances[k]
-        K = Pp[:, 0] / S  # (n, *B), the same on each axis
-        m = mask[k]
-        innovation = _np_difference(rot_p, targets[k]) * m  # (3, *B)
-        squared = np.add.reduce(innovation * innovation, 0)
-        if gate is not None:
-            m = m * (squared / S <= gate)
-            innovation, squared = innovation * m, squared * m
-            used[k] = m
-        innovations_sq[k], innovation_variances[k] = squared, S
-        rot = _np_q_mul(rot_p, _np_exp(K[0] * innovation))
-        rates = rates_p + K[1:, None] * innovation[None]
-        P = Pp - K[:, None] * K[None] * (S * m)
-        f_rot[k], f_rates[k], f_cov[k], p_rot[k], p_rates[k], p_cov[k] = rot, rates, P, rot_p, rates_p, Pp
-    nis = innovations_sq / innovation_variances
-    scores = used * 3 * np.log(innovation_variances) + (nis if robust is None else _huber(nis, robust))
-    log_likelihood = torch.from_numpy(np.asarray(-0.5 * scores.sum(0)).reshape(B)).to(q.device)
-    unit = lambda r: r / np.sqrt((r * r).sum(1, keepdims=True))  # noqa: E731
-    out = lambda a: _torch(_steps_last(a.reshape(*a.shape[:-1], *B), lead), q)  # noqa: E731
-    if causal or T < 2:
-        return RotationResult(out(unit(f_rot)), out(f_rates), out(f_cov[:, 0, 0]), out(f_cov), log_likelihood)
-    Pf, Pp_all = _symmetrised(f_cov), _symmetrised(p_cov)
-    G = _smoother_gains_np(Pf, Pp_all, f)
-    s_rot, s_rates, s_cov = np.empty_like(f_rot), np.empty_like(f_rates), np.empty_like(Pf)
-    s_rot[-1], s_rates[-1], s_cov[-1] = f_rot[-1], f_rates[-1], Pf[-1]
-    rot, rates, P = f_rot[-1], f_rates[-1], Pf[-1]
-    delta = np.empty((n, *rates.shape[1:]))
-    for k in range(T - 2, -1, -1):
-        # error of the smoothed next state against the prediction, as (n, 3): rotation vector, rates
-        delta[0] = _np_difference(p_rot[k + 1], rot)
-        delta[1:] = rates - p_rates[k + 1]
-        Gk = G[k]
-        correction = np.einsum("ijn,jcn->icn", Gk, delta)  # (n, 3, N)
-        rot = _np_q_mul(f_rot[k], _np_exp(correction[0]))
-        rates = f_rates[k] + correction[1:]
-        P = _backward_covariance(P, Pf[k], Pp_all[k + 1], Gk)
-        s_rot[k], s_rates[k], s_cov[k] = rot, rates, P
-    return RotationResult(out(unit(s_rot)), out(s_rates), out(s_cov[:, 0, 0]), log_likelihood=log_likelihood)
+        m = m * (squared / S <= gate)
+        innovation, squared = innovation * m, squared * m
+    rot = _np_q_mul(rot_p, _np_exp(K[0] * innovation))
+    rates = rates_p + K[1:, None] * innovation[None]
+    P = Pp - K[:, None] * K[None] * (S * m)
+    return rot, rates, P, rot_p, rates_p, Pp, squared, S, m
+
+
+def _rotation_scores(squared, S, used, robust):
+    """Per step, minus twice the log-likelihood of the 3-vector innovations (constants left out)."""
+    nis = squared / S
+    return used * 3 * np.log(S) + (nis if robust is None else _huber(nis, robust))
+
+
+def rotation_log_likelihood(
+    q: Tensor, variance: Tensor, t: Tensor, psd: Tensor | float, order: int = 2,
+    derivative_prior_std: tuple[float, ...] = (5.0, 50.0), gate: float | None = None, robust: float | None = None,
+) -> Tensor:
+    """The forward pass's log-likelihood of :func:`rotation_smoother`, and nothing else: for a PSD
+    search, one measured sequence against many candidates with no per-step state kept (the
+    innovations are scored a block of steps at a time).
+
+    Args:
+        q, variance, t, order, derivative_prior_std, gate, robust: as :func:`rotation_smoother`.
+        psd: ``(*P)`` PSDs, broadcast with ``q``'s batch ``(*Q)`` (e.g. ``(G, 2)`` candidates
+            for ``q (2, T, 4)``).
+
+    Returns:
+        ``(*B,)`` float64, ``B`` = ``Q`` and ``P`` broadcast; equal to ``rotation_smoother(q`` and
+        ``variance`` expanded to ``B, ..., causal=True).log_likelihood``.
+    """
+    _check_order(order)
+    if q.dim() < 2 or q.shape[-1] != 4 or variance.shape != q.shape[:-1]:
+        raise ValueError(f"q must be (*, T, 4) with variance (*, T), got {tuple(q.shape)} / {tuple(variance.shape)}")
+    r = _rotation_inputs(q, variance, t, psd, order, derivative_prior_std)
+    B, N, T = r.batch, r.rot.shape[-1], r.T
+    block = min(T, _LIKELIHOOD_BLOCK)
+    # scores of a block of steps below their running sum (row 0): the steps are summed in the order
+    # of one (T, N) sum
+    squared_b, S_b, used_b = np.empty((block, N)), np.empty((block, N)), np.empty((block, N))
+    scores = np.zeros((block + 1, N))
+    steps = [list(d) for d in r.f]
+    rot, rates, P = r.rot, r.rates, r.P
+    for k0 in range(0, T, block):
+        k1 = min(T, k0 + block)
+        targets, mask, variances = (_expand_channels(a[k0:k1], c, B) for a, c in ((r.targets, 1), (r.mask, 0), (r.variances, 0)))
+        for k in range(k0, k1):
+            fk = [None] + [steps[d][k] for d in range(1, order)]
+            b = k - k0
+            rot, rates, P, _, _, _, squared, S, m = _rotation_step(rot, rates, P, fk, r.unit_noise[k] * r.psd,
+                                                                   variances[b], mask[b], targets[b], gate)
+            squared_b[b], S_b[b], used_b[b] = squared, S, m
+        scores[1:k1 - k0 + 1] = _rotation_scores(squared_b[:k1 - k0], S_b[:k1 - k0], used_b[:k1 - k0], robust)
+        scores[0] = scores[:k1 - k0 + 1].sum(0) if k0 else scores[1:k1 - k0 + 1].sum(0)
+    return torch.from_numpy(np.asarray(-0.5 * scores[0]).reshape(B)).to(q.device)
+
+
+def _expand_channels(a: np.ndarray, c: int, B: tuple) -> np.ndarray:
+    """``(K, *comp, *Bq)`` per-step inputs (``c`` component dimensions) -> ``(K, *comp, N)``
+    contiguous, ``Bq`` broadcast to the channels ``B``, ``N = prod(B)``."""
+    K, comp, Bq = a.shape[0], a.shape[1:1 + c], a.shape[1 + c:]
+    pad = (1,) * (len(B) - len(Bq))
+    return np.ascontiguousarray(np.broadcast_to(a.reshape(K, *comp, *pad, *Bq), (K, *comp, *B))).reshape(K, *comp, -1)
 
 
 def steady_state_lag_s(

@@ -48,7 +48,8 @@ from handtraj.kernels.gripper import aperture as hand_aperture
 from handtraj.kernels.gripper import grasp_state
 from handtraj.kernels.hand_model import NUM_KEYPOINTS
 from handtraj.kernels.itp import SOURCE_NAMES
-from handtraj.kernels.kalman import most_likely_pair, noise_grid, psd_grid, rotation_smoother, select_noise, smooth_channels
+from handtraj.kernels.kalman import (most_likely_pair, noise_grid, psd_grid, rotation_log_likelihood, rotation_smoother,
+                                     select_noise, smooth_channels)
 from handtraj.kernels.one_euro import one_euro, one_euro_rotation
 from handtraj.kernels.palm import PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palmar_sign, rotation_variance
 from handtraj.kernels.orientation import (
@@ -448,9 +449,9 @@ def smoothed_frames(
             # wrist flap away); the PSD alone, under the same Huber likelihood
             rgrid = psd_grid(psd_rotation, cfg.filter.psd_search)
             G = rgrid.numel()
-            trial = rotation_smoother(q_meas.expand(G, *q_meas.shape), rot_var.expand(G, *rot_var.shape), t_cpu,
-                                      rgrid[:, None].expand(G, 2), order, causal=True, robust=gate)
-            psd_rotation_h, scale_rotation_h = most_likely_pair(trial.log_likelihood[:, None], rgrid, ones[:1])
+            # the forward pass's likelihood of each candidate, no per-frame state kept
+            trial = rotation_log_likelihood(q_meas, rot_var, t_cpu, rgrid[:, None].expand(G, 2), order, robust=gate)
+            psd_rotation_h, scale_rotation_h = most_likely_pair(trial[:, None], rgrid, ones[:1])
         psd_used = {"position": psd_position_h.tolist(), "orientation": psd_rotation_h.tolist(),
                     "aperture": psd_aperture_h.tolist(),
                     "noise_scale": {"position": scale_position_h.tolist(), "orientation": scale_rotation_h.tolist(),
