@@ -37,6 +37,8 @@ PALM_CENTRE_ROWS = (0, 2, 3, 4, 5)
 #: sign of ``v(0,5) x v(0,17)`` as the palmar normal of an anatomical (left, right) hand (mirror
 #: images); used only where the fingers' flexion does not decide (:func:`palmar_sign`)
 PALMAR_SIGN = (-1.0, 1.0)
+#: frames per block where a session-long fit works a block at a time (:func:`estimate_palm_template`)
+_FRAME_BLOCK = 4096
 #: finger joints past the MCPs (PIP, DIP, tip of index..little): they flex towards the palm
 _FLEXING = (6, 7, 8, 10, 11, 12, 14, 15, 16, 18, 19, 20)
 
@@ -137,10 +139,15 @@ def estimate_palm_template(points: Tensor, valid: Tensor, iterations: int = 3, m
     index = first[..., None, None, None].expand(*first.shape, 1, *points.shape[-2:])
     template = torch.gather(torch.nan_to_num(centred), -3, index)[..., 0, :, :]
     weights = complete.unsqueeze(-1).to(points.dtype).expand(valid.shape)
+    aligned = torch.empty_like(centred)
     for _ in range(iterations):
-        # rotate every frame onto the template: inverse of the template -> frame fit
-        R, _, ok = weighted_kabsch(template.unsqueeze(-3), centred, weights)
-        aligned = (torch.nan_to_num(centred) @ torch.nan_to_num(R)).masked_fill(~(ok & complete)[..., None, None], float("nan"))
+        # rotate every frame onto the template: inverse of the template -> frame fit, a block of
+        # frames at a time (the fit's temporaries are ~20 arrays of the block's size)
+        for start in range(0, centred.shape[-3], _FRAME_BLOCK):
+            part = slice(start, start + _FRAME_BLOCK)
+            R, _, ok = weighted_kabsch(template.unsqueeze(-3), centred[..., part, :, :], weights[..., part, :])
+            aligned[..., part, :, :] = (torch.nan_to_num(centred[..., part, :, :]) @ torch.nan_to_num(R)).masked_fill(
+                ~(ok & complete[..., part])[..., None, None], float("nan"))
         template = torch.nan_to_num(torch.nanmedian(aligned.movedim(-3, -1), dim=-1).values)  # 0 where no frame
         template = template - template.mean(-2, keepdim=True)
     enough = frames >= min_frames

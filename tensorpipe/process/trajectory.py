@@ -263,12 +263,15 @@ def joint_variance(
         lookup = torch.full((max(SOURCE_NAMES) + 1,), fallback, dtype=torch.float64)
         for code, name in SOURCE_NAMES.items():
             lookup[code] = table.get(name, fallback)
-        sigma = lookup.to(valid.device)[source.long().clamp(0, max(SOURCE_NAMES))]
+        index = source.long().clamp_(0, max(SOURCE_NAMES))
+        sigma = lookup.to(valid.device)[index]
+        del index
     if joint_sigma_m is not None:
+        if joint_sigma_m.shape != valid.shape:
+            raise ValueError(f"joint_sigma_m must have shape {tuple(valid.shape)}, got {tuple(joint_sigma_m.shape)}")
         given = joint_sigma_m.to(device=valid.device, dtype=torch.float64)
-        if given.shape != valid.shape:
-            raise ValueError(f"joint_sigma_m must have shape {tuple(valid.shape)}, got {tuple(given.shape)}")
         sigma = torch.where(torch.isfinite(given) & (given > 0), given, sigma)
+        del given
     return torch.where(valid, sigma ** 2, float("inf"))
 
 
@@ -277,6 +280,23 @@ def _psd(config: ProcessingConfig) -> tuple[int, float, float]:
     if f.model == "ca":
         return 3, f.jerk_psd, f.angular_jerk_psd
     return 2, f.acceleration_psd, f.angular_acceleration_psd
+
+
+#: frames per block for the per-frame kernels of stage 4 (their temporaries scale with the block)
+FRAME_BLOCK = 4096
+
+
+def _in_frame_blocks(function, *per_frame: Tensor):
+    """``function`` of per-frame tensors ``(2, F, ...)`` (hands first) called on blocks of
+    :data:`FRAME_BLOCK` frames, its tensors (or tuple of tensors) joined along the frames again:
+    the same values, with temporaries the size of a block instead of the session."""
+    F = per_frame[0].shape[1]
+    if F <= FRAME_BLOCK:
+        return function(*per_frame)
+    parts = [function(*(a[:, start:start + FRAME_BLOCK] for a in per_frame)) for start in range(0, F, FRAME_BLOCK)]
+    if isinstance(parts[0], Tensor):
+        return torch.cat(parts, 1)
+    return tuple(torch.cat(column, 1) for column in zip(*parts))
 
 
 def _per_frame(points: Tensor, valid: Tensor, variance: Tensor, cfg: ProcessingConfig):
@@ -294,14 +314,14 @@ def _per_frame(points: Tensor, valid: Tensor, variance: Tensor, cfg: ProcessingC
     sign = palmar_sign(P, V, torch.tensor(PALMAR_SIGN, dtype=points.dtype, device=points.device))
     axes, axes_ok = palm_axes(template, sign)
     have_palm = axes_ok & torch.isfinite(template).all(-1).all(-1)  # (2,)
-    fit_rotation, centre, fit_var, fit_ok = fit_palm(
-        P[:, :, palm_idx], var[:, :, palm_idx], torch.nan_to_num(template).unsqueeze(1), torch.nan_to_num(axes).unsqueeze(1))
+    fit_rotation, centre, fit_var, fit_ok = _in_frame_blocks(
+        lambda p, v: fit_palm(p, v, torch.nan_to_num(template).unsqueeze(1), torch.nan_to_num(axes).unsqueeze(1)),
+        P[:, :, palm_idx], var[:, :, palm_idx])
     fit_ok = fit_ok & have_palm.unsqueeze(-1)
 
-    triple_rotation, triple_ok = frames_from_keypoints(P, traj.orientation_keypoints)
+    triple_rotation, triple_ok = _in_frame_blocks(lambda p: frames_from_keypoints(p, traj.orientation_keypoints), P)
     tri = list(traj.orientation_keypoints)
-    tri_points = P[:, :, tri]
-    tri_var = rotation_variance(tri_points - tri_points.mean(-2, keepdim=True), var[:, :, tri])
+    tri_var = _in_frame_blocks(lambda p, v: rotation_variance(p - p.mean(-2, keepdim=True), v), P[:, :, tri], var[:, :, tri])
 
     want_palm = traj.orientation_method == "palm" or traj.position == "palm_centre"
     use_palm = have_palm if want_palm else torch.zeros_like(have_palm)
