@@ -289,6 +289,55 @@ def _coordinates_mode(config: OpenPoseJsonConfig, session: Any) -> str:
     return "registered"
 
 
+#: files parsed and checked at a time by :func:`read_openpose_folder`
+_FILE_BLOCK = 4096
+
+
+def _read_block(items, number_to_position, config, image_w, image_h, keypoints, reasons, kinds, people_counts,
+                refuse) -> None:
+    """One block of ``(frame number, file)`` of :func:`read_openpose_folder`: its hands into
+    ``keypoints``, its refusals into ``reasons`` / ``kinds`` / ``people_counts``."""
+    chosen_hands: list[tuple[int, Path, str, Any]] = []  # (position, path, hand name, array or problem text)
+    for number, path in items:
+        position = number_to_position.get(number)
+        if position is None:
+            continue
+        try:
+            frame = read_openpose_json(path)
+        except OpenPoseJsonError as exc:
+            chosen_hands.append((position, path, "", exc))
+            continue
+        people_counts[str(min(len(frame.people), 2)) if len(frame.people) < 2 else "2+"] += 1
+        chosen = select_person(frame.people, config.person_rule)
+        if chosen is None:
+            continue  # "people": [] is a normal "nobody seen", not an error
+        person = frame.people[chosen]
+        for name in HAND_NAMES:
+            if name in person.problems:
+                chosen_hands.append((position, path, name, person.problems[name]))
+            elif person.hand(name) is not None:
+                chosen_hands.append((position, path, name, person.hand(name)))
+    arrays = [entry[3] for entry in chosen_hands if isinstance(entry[3], np.ndarray)]
+    checks = iter(check_hands(np.stack(arrays), image_w, image_h, config.outside_margin_px) if arrays else [])
+    for position, path, name, item in chosen_hands:
+        if isinstance(item, OpenPoseJsonError):
+            log.warning("%s", item)
+            reasons.setdefault(position, []).append(f"both: {item}")
+            kinds["unreadable_file"] += 1
+        elif isinstance(item, str):
+            log.warning("%s: %s", path, item)
+            refuse(position, name, f"{path.name}: {item}", "bad_array")
+        else:
+            why = next(checks)
+            if why == "no keypoint found (all 0,0,0)":
+                continue  # OpenPose's plain "hand not found"
+            if why is not None:
+                log.warning("%s: %s hand: %s", path, name, why)
+                refuse(position, name, f"{path.name}: {why}", "non_finite" if "finite" in why else "outside_image")
+                continue
+            keypoints[position, HAND_NAMES.index(name)] = item
+
+
 def read_openpose_folder(
     folder: str | Path,
     session: Any = None,
@@ -341,47 +390,13 @@ def read_openpose_folder(
         reasons.setdefault(position, []).append(f"{hand}: {why}")
         kinds[kind] += 1
 
-    # Parse every file first, then check all hands in one vectorised pass (check_hands), then go
-    # through the files again in their order, so reasons and log lines come out as file by file.
-    chosen_hands: list[tuple[int, Path, str, Any]] = []  # (position, path, hand name, array or problem text)
-    for number, path in files.items():
-        position = number_to_position.get(number)
-        if position is None:
-            continue
-        try:
-            frame = read_openpose_json(path)
-        except OpenPoseJsonError as exc:
-            chosen_hands.append((position, path, "", exc))
-            continue
-        people_counts[str(min(len(frame.people), 2)) if len(frame.people) < 2 else "2+"] += 1
-        chosen = select_person(frame.people, config.person_rule)
-        if chosen is None:
-            continue  # "people": [] is a normal "nobody seen", not an error
-        person = frame.people[chosen]
-        for name in HAND_NAMES:
-            if name in person.problems:
-                chosen_hands.append((position, path, name, person.problems[name]))
-            elif person.hand(name) is not None:
-                chosen_hands.append((position, path, name, person.hand(name)))
-    arrays = [entry[3] for entry in chosen_hands if isinstance(entry[3], np.ndarray)]
-    checks = iter(check_hands(np.stack(arrays), image_w, image_h, config.outside_margin_px) if arrays else [])
-    for position, path, name, item in chosen_hands:
-        if isinstance(item, OpenPoseJsonError):
-            log.warning("%s", item)
-            reasons.setdefault(position, []).append(f"both: {item}")
-            kinds["unreadable_file"] += 1
-        elif isinstance(item, str):
-            log.warning("%s: %s", path, item)
-            refuse(position, name, f"{path.name}: {item}", "bad_array")
-        else:
-            why = next(checks)
-            if why == "no keypoint found (all 0,0,0)":
-                continue  # OpenPose's plain "hand not found"
-            if why is not None:
-                log.warning("%s: %s hand: %s", path, name, why)
-                refuse(position, name, f"{path.name}: {why}", "non_finite" if "finite" in why else "outside_image")
-                continue
-            keypoints[position, HAND_NAMES.index(name)] = item
+    # Parse a block of files, then check all its hands in one vectorised pass (check_hands), then go
+    # through the block's files again in their order, so reasons and log lines come out as file by
+    # file; block by block, the parsed hands in memory are a block's, not the session's
+    items = list(files.items())
+    for start in range(0, len(items), _FILE_BLOCK):
+        _read_block(items[start:start + _FILE_BLOCK], number_to_position, config, image_w, image_h, keypoints,
+                    reasons, kinds, people_counts, refuse)
 
     if mode == "color":
         keypoints, map_reasons, map_counts = map_color_keypoints(keypoints, session, calibration)
