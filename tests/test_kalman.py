@@ -392,3 +392,62 @@ def test_likelihood_in_blocks_equals_the_whole_sum():
     whole = kalman._forward(c, 16.3, 1, store=True, robust=10.83).log_likelihood
     blocks = kalman._forward(c, 16.3, 1, store=False, robust=10.83).log_likelihood
     np.testing.assert_allclose(blocks, whole, rtol=1e-12)
+
+
+def _gappy_rotations(rng, T, dtype, device):
+    q = quaternion_exp(torch.from_numpy(rng.normal(0, 0.05, (2, T, 3)).cumsum(1)))
+    q = q * torch.where(torch.from_numpy(rng.random((2, T, 1)) < 0.3), -1.0, 1.0).double()  # either sign
+    q[:, rng.random(T) < 0.15] = float("nan")
+    var = torch.full((2, T), 0.03 ** 2, dtype=torch.float64)
+    var[:, rng.random(T) < 0.05] = float("inf")
+    return q.to(dtype=dtype, device=device), var.to(dtype=dtype, device=device)
+
+
+@pytest.mark.parametrize("order", [2, 3])
+def test_rotation_log_likelihood_is_the_forward_pass_likelihood(order, dtype, device, monkeypatch):
+    """The likelihood-only pass over PSD candidates gives, bit for bit, the causal filter's
+    likelihood on the expanded input, also when it scores its steps in several blocks."""
+    import handtraj.kernels.kalman as kalman
+
+    monkeypatch.setattr(kalman, "_LIKELIHOOD_BLOCK", 64)
+    rng = np.random.default_rng(order)
+    T = 300
+    t = torch.from_numpy(irregular_times(rng, T)).to(device)
+    q, var = _gappy_rotations(rng, T, dtype, device)
+    grid = psd_grid(30.0, 30.0).to(device)
+    G = grid.numel()
+    for options in ({}, {"robust": 16.3}, {"gate": 16.3, "robust": 16.3}):
+        ours = kalman.rotation_log_likelihood(q, var, t, grid[:, None].expand(G, 2), order, **options)
+        full = rotation_smoother(q.expand(G, *q.shape), var.expand(G, *var.shape), t, grid[:, None].expand(G, 2), order,
+                                 causal=True, **options).log_likelihood
+        assert ours.shape == (G, 2) and ours.dtype == torch.float64 and ours.device.type == device.type
+        assert torch.equal(ours, full), options
+
+
+def test_smoothers_in_blocks_equal_one_pass(monkeypatch):
+    """Gains solved and covariances symmetrised a block of steps at a time, and only the first
+    components kept by smooth_channels: the same bits as with one block for the whole session."""
+    import handtraj.kernels.kalman as kalman
+
+    rng = np.random.default_rng(5)
+    T = 500
+    t = torch.from_numpy(irregular_times(rng, T))
+    z = torch.from_numpy(np.cumsum(rng.normal(0, 0.01, (2, 3, T)), -1))
+    z[:, :, rng.random(T) < 0.2] = float("nan")
+    var = torch.full((2, 3, T), 0.005 ** 2, dtype=torch.float64)
+    q, rvar = _gappy_rotations(rng, T, torch.float64, torch.device("cpu"))
+
+    def run():
+        value, value_var = smooth_channels(z, var, t, 4.0, gate=16.3, gate_dim=1)
+        filtered = kalman_filter(z, var, t, 4.0, gate=16.3, gate_dim=1)
+        smoothed = rts_smoother(filtered)
+        rot = rotation_smoother(q, rvar, t, 30.0)
+        return [value, value_var, filtered.covariance, smoothed.mean, smoothed.covariance, rot.quaternion, rot.rates,
+                rot.variance]
+
+    one = run()
+    monkeypatch.setattr(kalman, "_STEP_BLOCK", 37)
+    for a, b in zip(one, run()):
+        assert torch.equal(a, b)
+    # the variance kept alone is the full smoother's covariance [0, 0]
+    assert torch.equal(one[1], one[4][..., 0, 0])

@@ -137,6 +137,31 @@ def test_bad_files_mark_the_hand_missing_and_the_run_goes_on(tmp_path):
     assert result.counts["missing_by_reason"] == {"unreadable_file": 2, "bad_array": 1, "outside_image": 1, "non_finite": 1}
 
 
+def test_files_read_in_blocks_give_the_one_pass_result(tmp_path, monkeypatch, caplog):
+    """Files are parsed and checked a block at a time: blocks of 2 files give the same keypoints,
+    reasons, counts and log lines (in file order) as one block."""
+    from handtraj.tensorpipe.keypoints import openpose_json
+
+    openpose_file(tmp_path, 0, [person(hand_values(100, 200), hand_values(300, 200))])
+    openpose_file(tmp_path, 1, [])
+    (tmp_path / "clip_000000000002_keypoints.json").write_text('{"version":1.3,"people":[{', encoding="utf-8")
+    openpose_file(tmp_path, 3, [person(hand_values(100, 200)[:60], hand_values(300, 200))])
+    openpose_file(tmp_path, 4, [person(hand_values(100, 200), hand_values(900, 200))])
+    openpose_file(tmp_path, 5, [person(hand_values(120, 210), hand_values(320, 190))])
+
+    def read():
+        caplog.clear()
+        result = read_openpose_folder(tmp_path)
+        return result, [r.getMessage() for r in caplog.records]
+
+    one, one_log = read()
+    monkeypatch.setattr(openpose_json, "_FILE_BLOCK", 2)
+    blocks, blocks_log = read()
+    np.testing.assert_array_equal(blocks.keypoints, one.keypoints)
+    assert blocks.reasons == one.reasons and blocks.counts == one.counts and blocks_log == one_log
+    assert len(one_log) == 3 and len(one.reasons) == 3
+
+
 def test_duplicate_frame_numbers_are_refused(tmp_path):
     openpose_file(tmp_path, 7, [], prefix="a")
     openpose_file(tmp_path, 7, [], prefix="b")

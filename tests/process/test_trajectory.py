@@ -171,3 +171,28 @@ def test_output_that_does_not_stream_comes_in_one_piece(scene):
     pieces = list(output_chunks(frames, cfg, samples=64))
     assert len(pieces) == 1
     _assert_same_samples(pieces, resample_frames(frames, cfg)[2])
+
+
+def test_stage_4_in_frame_blocks_is_the_whole_session_bit_for_bit(scene, dtype, device, monkeypatch):
+    """The per-frame kernels of stage 4 (palm template alignment, palm fit, triple frames and their
+    variances) run on blocks of frames: blocks of 7 frames give the whole-session call's bits."""
+    import dataclasses
+
+    from handtraj.kernels import palm
+    from handtraj.tensorpipe.process import trajectory
+
+    points = torch.from_numpy(scene.points).to(device=device, dtype=dtype)
+    valid = torch.ones(points.shape[:-1], dtype=torch.bool, device=device)
+    valid[10:13, 1] = False
+    valid[20:22, 0, 5] = False
+    cfg = load_processing_config(overrides={"filter": {"psd_search": 1}})
+    whole = trajectory.smoothed_frames(points, valid, scene.t, cfg)
+    monkeypatch.setattr(trajectory, "FRAME_BLOCK", 7)
+    monkeypatch.setattr(palm, "_FRAME_BLOCK", 7)
+    blocks = trajectory.smoothed_frames(points, valid, scene.t, cfg)
+    for field in dataclasses.fields(whole):
+        a, b = getattr(whole, field.name), getattr(blocks, field.name)
+        if isinstance(a, torch.Tensor):
+            torch.testing.assert_close(b, a, rtol=0, atol=0, equal_nan=True, msg=field.name)
+        else:
+            assert a == b, field.name
