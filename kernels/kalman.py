@@ -30,8 +30,12 @@ The recursion over time is a Python loop (it is sequential by nature), but each 
 of elementwise numpy operations over all channels at once (hands x axes x PSD candidates): the
 integrator chain's ``F`` is upper triangular with constant diagonals, so ``F P F^T`` is shifted
 rows and columns added, the update a rank-one correction, and no tiny matrix is multiplied
-(section "elementwise recursion"). The smoother gains ``G_k`` need no recursion and are solved for
-all steps in one batched call. Internally float64 numpy on the CPU (a sequential recursion of tiny
+(section "elementwise recursion"). The smoother gains ``G_k`` need no recursion and are solved in
+batched calls, a block of steps at a time as the backward pass reaches them. Memory: a smoother
+stores per step only what its backward pass reads (filtered and predicted states and
+covariances, float64 arrays allocated once); a likelihood-only pass (the noise searches:
+:func:`select_noise`, :func:`select_psd`, :func:`rotation_log_likelihood`) stores nothing per step
+and per candidate, its measurements broadcast over the candidates. Internally float64 numpy on the CPU (a sequential recursion of tiny
 operations is slower on a GPU); results come back in the input's dtype and device.
 """
 
