@@ -58,12 +58,16 @@ def palmar_sign(points: Tensor, valid: Tensor, default: Tensor | float, min_offs
     Returns:
         ``(*,)`` +1 or -1: the palmar normal is ``sign * v(0,5) x v(0,17)``.
     """
-    normal = torch.linalg.cross(points[..., 5, :] - points[..., 0, :], points[..., 17, :] - points[..., 0, :], dim=-1)
-    normal = normal / torch.linalg.vector_norm(normal, dim=-1, keepdim=True)
     flexing = list(_FLEXING)
-    offset = ((points[..., flexing, :] - points[..., :1, :]) * normal.unsqueeze(-2)).sum(-1)  # (*, F, 12)
-    ok = valid[..., flexing] & valid[..., [0]] & valid[..., [5]] & valid[..., [17]] & torch.isfinite(offset)
-    median = torch.nanmedian(torch.where(ok, offset, float("nan")).flatten(-2), dim=-1).values
+    offsets = points.new_empty((*points.shape[:-2], len(flexing)))  # (*, F, 12), NaN where not decided
+    for start in range(0, points.shape[-3], _FRAME_BLOCK):  # block-sized temporaries
+        p, v = points[..., start:start + _FRAME_BLOCK, :, :], valid[..., start:start + _FRAME_BLOCK, :]
+        normal = torch.linalg.cross(p[..., 5, :] - p[..., 0, :], p[..., 17, :] - p[..., 0, :], dim=-1)
+        normal = normal / torch.linalg.vector_norm(normal, dim=-1, keepdim=True)
+        offset = ((p[..., flexing, :] - p[..., :1, :]) * normal.unsqueeze(-2)).sum(-1)
+        ok = v[..., flexing] & v[..., [0]] & v[..., [5]] & v[..., [17]] & torch.isfinite(offset)
+        offsets[..., start:start + _FRAME_BLOCK, :] = torch.where(ok, offset, float("nan"))
+    median = torch.nanmedian(offsets.flatten(-2), dim=-1).values
     default = torch.as_tensor(default, dtype=points.dtype, device=points.device).expand(median.shape)
     decided = torch.isfinite(median) & (median.abs() >= min_offset_m)
     return torch.where(decided, torch.sign(median), default)
@@ -148,7 +152,9 @@ def estimate_palm_template(points: Tensor, valid: Tensor, iterations: int = 3, m
             R, _, ok = weighted_kabsch(template.unsqueeze(-3), centred[..., part, :, :], weights[..., part, :])
             aligned[..., part, :, :] = (torch.nan_to_num(centred[..., part, :, :]) @ torch.nan_to_num(R)).masked_fill(
                 ~(ok & complete[..., part])[..., None, None], float("nan"))
-        template = torch.nan_to_num(torch.nanmedian(aligned.movedim(-3, -1), dim=-1).values)  # 0 where no frame
+        # the median over the frames one palm point at a time (the sort's copies a sixth the size)
+        template = torch.nan_to_num(torch.stack([torch.nanmedian(aligned[..., j, :].movedim(-2, -1), dim=-1).values
+                                                 for j in range(aligned.shape[-2])], -2))  # 0 where no frame
         template = template - template.mean(-2, keepdim=True)
     enough = frames >= min_frames
     return torch.where(enough[..., None, None], template, float("nan")), frames
