@@ -37,6 +37,8 @@ PALM_CENTRE_ROWS = (0, 2, 3, 4, 5)
 #: sign of ``v(0,5) x v(0,17)`` as the palmar normal of an anatomical (left, right) hand (mirror
 #: images); used only where the fingers' flexion does not decide (:func:`palmar_sign`)
 PALMAR_SIGN = (-1.0, 1.0)
+#: frames per block where a session-long fit works a block at a time (:func:`estimate_palm_template`)
+_FRAME_BLOCK = 4096
 #: finger joints past the MCPs (PIP, DIP, tip of index..little): they flex towards the palm
 _FLEXING = (6, 7, 8, 10, 11, 12, 14, 15, 16, 18, 19, 20)
 
@@ -56,12 +58,16 @@ def palmar_sign(points: Tensor, valid: Tensor, default: Tensor | float, min_offs
     Returns:
         ``(*,)`` +1 or -1: the palmar normal is ``sign * v(0,5) x v(0,17)``.
     """
-    normal = torch.linalg.cross(points[..., 5, :] - points[..., 0, :], points[..., 17, :] - points[..., 0, :], dim=-1)
-    normal = normal / torch.linalg.vector_norm(normal, dim=-1, keepdim=True)
     flexing = list(_FLEXING)
-    offset = ((points[..., flexing, :] - points[..., :1, :]) * normal.unsqueeze(-2)).sum(-1)  # (*, F, 12)
-    ok = valid[..., flexing] & valid[..., [0]] & valid[..., [5]] & valid[..., [17]] & torch.isfinite(offset)
-    median = torch.nanmedian(torch.where(ok, offset, float("nan")).flatten(-2), dim=-1).values
+    offsets = points.new_empty((*points.shape[:-2], len(flexing)))  # (*, F, 12), NaN where not decided
+    for start in range(0, points.shape[-3], _FRAME_BLOCK):  # block-sized temporaries
+        p, v = points[..., start:start + _FRAME_BLOCK, :, :], valid[..., start:start + _FRAME_BLOCK, :]
+        normal = torch.linalg.cross(p[..., 5, :] - p[..., 0, :], p[..., 17, :] - p[..., 0, :], dim=-1)
+        normal = normal / torch.linalg.vector_norm(normal, dim=-1, keepdim=True)
+        offset = ((p[..., flexing, :] - p[..., :1, :]) * normal.unsqueeze(-2)).sum(-1)
+        ok = v[..., flexing] & v[..., [0]] & v[..., [5]] & v[..., [17]] & torch.isfinite(offset)
+        offsets[..., start:start + _FRAME_BLOCK, :] = torch.where(ok, offset, float("nan"))
+    median = torch.nanmedian(offsets.flatten(-2), dim=-1).values
     default = torch.as_tensor(default, dtype=points.dtype, device=points.device).expand(median.shape)
     decided = torch.isfinite(median) & (median.abs() >= min_offset_m)
     return torch.where(decided, torch.sign(median), default)
@@ -137,11 +143,18 @@ def estimate_palm_template(points: Tensor, valid: Tensor, iterations: int = 3, m
     index = first[..., None, None, None].expand(*first.shape, 1, *points.shape[-2:])
     template = torch.gather(torch.nan_to_num(centred), -3, index)[..., 0, :, :]
     weights = complete.unsqueeze(-1).to(points.dtype).expand(valid.shape)
+    aligned = torch.empty_like(centred)
     for _ in range(iterations):
-        # rotate every frame onto the template: inverse of the template -> frame fit
-        R, _, ok = weighted_kabsch(template.unsqueeze(-3), centred, weights)
-        aligned = (torch.nan_to_num(centred) @ torch.nan_to_num(R)).masked_fill(~(ok & complete)[..., None, None], float("nan"))
-        template = torch.nan_to_num(torch.nanmedian(aligned.movedim(-3, -1), dim=-1).values)  # 0 where no frame
+        # rotate every frame onto the template: inverse of the template -> frame fit, a block of
+        # frames at a time (the fit's temporaries are ~20 arrays of the block's size)
+        for start in range(0, centred.shape[-3], _FRAME_BLOCK):
+            part = slice(start, start + _FRAME_BLOCK)
+            R, _, ok = weighted_kabsch(template.unsqueeze(-3), centred[..., part, :, :], weights[..., part, :])
+            aligned[..., part, :, :] = (torch.nan_to_num(centred[..., part, :, :]) @ torch.nan_to_num(R)).masked_fill(
+                ~(ok & complete[..., part])[..., None, None], float("nan"))
+        # the median over the frames one palm point at a time (the sort's copies a sixth the size)
+        template = torch.nan_to_num(torch.stack([torch.nanmedian(aligned[..., j, :].movedim(-2, -1), dim=-1).values
+                                                 for j in range(aligned.shape[-2])], -2))  # 0 where no frame
         template = template - template.mean(-2, keepdim=True)
     enough = frames >= min_frames
     return torch.where(enough[..., None, None], template, float("nan")), frames

@@ -48,7 +48,8 @@ from handtraj.kernels.gripper import aperture as hand_aperture
 from handtraj.kernels.gripper import grasp_state
 from handtraj.kernels.hand_model import NUM_KEYPOINTS
 from handtraj.kernels.itp import SOURCE_NAMES
-from handtraj.kernels.kalman import most_likely_pair, noise_grid, psd_grid, rotation_smoother, select_noise, smooth_channels
+from handtraj.kernels.kalman import (most_likely_pair, noise_grid, psd_grid, rotation_log_likelihood, rotation_smoother,
+                                     select_noise, smooth_channels)
 from handtraj.kernels.one_euro import one_euro, one_euro_rotation
 from handtraj.kernels.palm import PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palmar_sign, rotation_variance
 from handtraj.kernels.orientation import (
@@ -262,12 +263,15 @@ def joint_variance(
         lookup = torch.full((max(SOURCE_NAMES) + 1,), fallback, dtype=torch.float64)
         for code, name in SOURCE_NAMES.items():
             lookup[code] = table.get(name, fallback)
-        sigma = lookup.to(valid.device)[source.long().clamp(0, max(SOURCE_NAMES))]
+        index = source.long().clamp_(0, max(SOURCE_NAMES))
+        sigma = lookup.to(valid.device)[index]
+        del index
     if joint_sigma_m is not None:
+        if joint_sigma_m.shape != valid.shape:
+            raise ValueError(f"joint_sigma_m must have shape {tuple(valid.shape)}, got {tuple(joint_sigma_m.shape)}")
         given = joint_sigma_m.to(device=valid.device, dtype=torch.float64)
-        if given.shape != valid.shape:
-            raise ValueError(f"joint_sigma_m must have shape {tuple(valid.shape)}, got {tuple(given.shape)}")
         sigma = torch.where(torch.isfinite(given) & (given > 0), given, sigma)
+        del given
     return torch.where(valid, sigma ** 2, float("inf"))
 
 
@@ -276,6 +280,23 @@ def _psd(config: ProcessingConfig) -> tuple[int, float, float]:
     if f.model == "ca":
         return 3, f.jerk_psd, f.angular_jerk_psd
     return 2, f.acceleration_psd, f.angular_acceleration_psd
+
+
+#: frames per block for the per-frame kernels of stage 4 (their temporaries scale with the block)
+FRAME_BLOCK = 4096
+
+
+def _in_frame_blocks(function, *per_frame: Tensor):
+    """``function`` of per-frame tensors ``(2, F, ...)`` (hands first) called on blocks of
+    :data:`FRAME_BLOCK` frames, its tensors (or tuple of tensors) joined along the frames again:
+    the same values, with temporaries the size of a block instead of the session."""
+    F = per_frame[0].shape[1]
+    if F <= FRAME_BLOCK:
+        return function(*per_frame)
+    parts = [function(*(a[:, start:start + FRAME_BLOCK] for a in per_frame)) for start in range(0, F, FRAME_BLOCK)]
+    if isinstance(parts[0], Tensor):
+        return torch.cat(parts, 1)
+    return tuple(torch.cat(column, 1) for column in zip(*parts))
 
 
 def _per_frame(points: Tensor, valid: Tensor, variance: Tensor, cfg: ProcessingConfig):
@@ -293,14 +314,14 @@ def _per_frame(points: Tensor, valid: Tensor, variance: Tensor, cfg: ProcessingC
     sign = palmar_sign(P, V, torch.tensor(PALMAR_SIGN, dtype=points.dtype, device=points.device))
     axes, axes_ok = palm_axes(template, sign)
     have_palm = axes_ok & torch.isfinite(template).all(-1).all(-1)  # (2,)
-    fit_rotation, centre, fit_var, fit_ok = fit_palm(
-        P[:, :, palm_idx], var[:, :, palm_idx], torch.nan_to_num(template).unsqueeze(1), torch.nan_to_num(axes).unsqueeze(1))
+    fit_rotation, centre, fit_var, fit_ok = _in_frame_blocks(
+        lambda p, v: fit_palm(p, v, torch.nan_to_num(template).unsqueeze(1), torch.nan_to_num(axes).unsqueeze(1)),
+        P[:, :, palm_idx], var[:, :, palm_idx])
     fit_ok = fit_ok & have_palm.unsqueeze(-1)
 
-    triple_rotation, triple_ok = frames_from_keypoints(P, traj.orientation_keypoints)
+    triple_rotation, triple_ok = _in_frame_blocks(lambda p: frames_from_keypoints(p, traj.orientation_keypoints), P)
     tri = list(traj.orientation_keypoints)
-    tri_points = P[:, :, tri]
-    tri_var = rotation_variance(tri_points - tri_points.mean(-2, keepdim=True), var[:, :, tri])
+    tri_var = _in_frame_blocks(lambda p, v: rotation_variance(p - p.mean(-2, keepdim=True), v), P[:, :, tri], var[:, :, tri])
 
     want_palm = traj.orientation_method == "palm" or traj.position == "palm_centre"
     use_palm = have_palm if want_palm else torch.zeros_like(have_palm)
@@ -448,9 +469,9 @@ def smoothed_frames(
             # wrist flap away); the PSD alone, under the same Huber likelihood
             rgrid = psd_grid(psd_rotation, cfg.filter.psd_search)
             G = rgrid.numel()
-            trial = rotation_smoother(q_meas.expand(G, *q_meas.shape), rot_var.expand(G, *rot_var.shape), t_cpu,
-                                      rgrid[:, None].expand(G, 2), order, causal=True, robust=gate)
-            psd_rotation_h, scale_rotation_h = most_likely_pair(trial.log_likelihood[:, None], rgrid, ones[:1])
+            # the forward pass's likelihood of each candidate, no per-frame state kept
+            trial = rotation_log_likelihood(q_meas, rot_var, t_cpu, rgrid[:, None].expand(G, 2), order, robust=gate)
+            psd_rotation_h, scale_rotation_h = most_likely_pair(trial[:, None], rgrid, ones[:1])
         psd_used = {"position": psd_position_h.tolist(), "orientation": psd_rotation_h.tolist(),
                     "aperture": psd_aperture_h.tolist(),
                     "noise_scale": {"position": scale_position_h.tolist(), "orientation": scale_rotation_h.tolist(),
