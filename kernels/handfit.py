@@ -870,7 +870,12 @@ def fit_hands(
         chunk = problem(rows)
         r, d = rays_out[rows], depth_out[rows]
         if not first_pass_done:
-            r, d, _ = _minimise(chunk, r, d, log_lengths, weights, False, energy_fn)
+            # the calibration's first solve (no flexion prior, half the iterations) on this chunk:
+            # from the measured depths, the flexion prior can tip a whole hand into a worse basin
+            # that no later step leaves (the first 1024 frames of a 10-minute session came out at
+            # 24.9 mm, against 18.0 mm when the same frames were solved as a session of their own)
+            r, d, _ = _minimise(problem(rows, False), r, d, log_lengths, replace(weights, iterations=weights.iterations // 2),
+                                False, energy_fn)
         # 3. the joints the data did not place start again from their chains (a first fit can
         #    settle on a finger's mirror solution, which no small step leaves), then the final fit
         d = _chain_start(r, d, _unplaced(_points(r, d, chunk), chunk, weights), chunk, lengths_m)
