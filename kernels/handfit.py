@@ -53,6 +53,7 @@ pixels; OpenCV camera frame.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 from typing import NamedTuple
@@ -423,9 +424,7 @@ def _energy(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, log_scale
     return total
 
 
-_COMPILED: dict[str, object] = {}
-
-
+@functools.cache
 def compiled_energy():
     """:func:`_energy` through ``torch.compile`` (inductor), built once per process.
 
@@ -436,9 +435,7 @@ def compiled_energy():
     shape is solved many times; it needs the C++ compiler inductor uses (:meth:`OnlineHandFit.warm_up`
     falls back to the plain energy where it fails).
     """
-    if "energy" not in _COMPILED:
-        _COMPILED["energy"] = torch.compile(_energy, dynamic=False)
-    return _COMPILED["energy"]
+    return torch.compile(_energy, dynamic=False)
 
 
 def _minimise(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, w: FitWeights,

@@ -29,8 +29,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-
 from handtraj.tensorpipe.config import load_processing_config  # noqa: E402
 from handtraj.tensorpipe.keypoints.store import load_keypoints  # noqa: E402
 from handtraj.tensorpipe.machine import describe_machine  # noqa: E402
@@ -66,7 +64,7 @@ def main(argv=None) -> int:
     keypoints = _gather_keypoints(load_keypoints(source, session=session), len(session), order, str(source))
     base = load_processing_config()
     tick = time.perf_counter()
-    measured, _ = measure_session_depths(session, order, keypoints, base, torch.device("cpu"), torch.float64)[:2]
+    measured, _ = measure_session_depths(session, order, keypoints, base, torch.device("cpu"), torch.float64)
     print(f"session {session_dir}: {len(order)} frames over {session.timestamps[order][-1] - session.timestamps[order][0]:.0f} s; "
           f"depth at the keypoints in {time.perf_counter() - tick:.1f} s")
     t_all = session.timestamps[order].astype(np.float64)

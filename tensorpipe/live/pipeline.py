@@ -159,11 +159,10 @@ class LivePipeline:
 
         torch.set_num_threads(self.settings.pipeline.torch_threads)
         warm_up_solver()  # before the first frame is captured
-        if hasattr(self.lift, "warm_up"):
-            if getattr(self.lift, "compiles", False) and self.settings.pipeline.print_every_s > 0:
-                print("live: compiling the online fit for its window (once per process; 20-60 s the first time)",
-                      file=sys.stderr, flush=True)
-            self.lift.warm_up()
+        if self.lift.compiles and self.settings.pipeline.print_every_s > 0:
+            print("live: compiling the online fit for its window (once per process; 20-60 s the first time)",
+                  file=sys.stderr, flush=True)
+        self.lift.warm_up()
         work = {"detect": self._detect, "lift": self._lift, "smooth": self._smooth, "publish": self._publish}
         threads = {name: Stage(name, self.queues[name], work[name],
                                downstream=(self.queues[after],) if after else ())

@@ -363,16 +363,6 @@ def smoothed_frames(
     session frame's pose (raw and filtered), the input of :func:`resample_frames` and
     :func:`output_chunks`.
 
-    Args:
-        points: ``(F, 2, 21, 3)`` metres, camera frame, NaN where invalid.
-        valid: ``(F, 2, 21)`` bool.
-        timestamps: ``(F,)`` seconds, strictly increasing (real frame times, not an assumed rate).
-        config: settings (object, YAML path or None for the defaults).
-        resample_rate_hz: the uniform clock's rate when ``config.resample.rate_hz`` is None
-            (``run_process`` passes the session's nominal rate); default: the median frame rate.
-        source: ``(F, 2, 21)`` the lifting's ``kernels.itp`` SOURCE_* codes (measurement noise).
-        joint_sigma_m: ``(F, 2, 21)`` the lifting's per-joint sigma in metres, when it has one.
-
     Returns:
         :class:`FrameTrajectories`.
     """
