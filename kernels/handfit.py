@@ -525,12 +525,27 @@ def _chunks(frames: int, size: int, overlap: int) -> list[tuple[int, int]]:
     return [(s, min(s + size, frames)) for s in starts if s < frames]
 
 
-def _calibration_frames(active: Tensor, size: int) -> Tensor:
-    """Up to ``size`` frame indices spread evenly over the frames where any hand is fitted."""
+#: frames of one contiguous run of the calibration sample (:func:`_calibration_frames`)
+CALIBRATION_RUN_FRAMES = 128
+
+
+def _calibration_frames(active: Tensor, size: int, run: int = CALIBRATION_RUN_FRAMES) -> Tensor:
+    """Up to ``size`` frame indices where any hand is fitted: runs of ``run`` consecutive ones,
+    spread evenly over the session.
+
+    Consecutive, because the calibration reads the motion off the frames (the motion prior's
+    scale, :func:`_motion_acceleration`, and the motion prior itself): single frames spread over
+    a long session are seconds apart, and a hand's 3-5 Hz shake leaves no trace in their second
+    differences (a 150 s shake: 6-7 m/s^2 from every other frame against 17-20 from consecutive
+    ones, and its joints 6 mm worse).
+    """
     candidates = torch.nonzero(active.any(-1)).flatten()
     if candidates.numel() <= size:
         return candidates
-    pick = torch.linspace(0, candidates.numel() - 1, size, device=candidates.device).round().long()
+    runs = max(size // run, 1)
+    length = size // runs
+    starts = torch.linspace(0, candidates.numel() - length, runs, device=candidates.device).round().long()
+    pick = (starts.unsqueeze(-1) + torch.arange(length, device=candidates.device)).flatten()
     return candidates[pick]
 
 
