@@ -261,6 +261,20 @@ def test_online_fit_follows_the_offline_fit_and_freezes_the_lengths():
     assert max(errors) < 3e-3
 
 
+def test_calibration_sample_is_runs_of_consecutive_frames_over_the_session():
+    from handtraj.kernels.handfit import _calibration_frames
+
+    active = torch.ones(5000, 2, dtype=torch.bool)
+    active[1000:1100] = False  # no hand there: no run is placed across it here
+    rows = _calibration_frames(active, 1024, run=128)
+    assert rows.numel() == 1024 and bool(active[rows].any(-1).all())
+    runs = rows.view(8, 128)
+    assert bool((runs.diff(dim=-1) == 1).all())  # each run consecutive frames
+    assert int(runs[0, 0]) == 0 and int(runs[-1, -1]) == 4999  # from the session's start to its end
+    short = torch.ones(700, 1, dtype=torch.bool)
+    assert torch.equal(_calibration_frames(short, 1024), torch.arange(700))
+
+
 def test_online_fit_calibrates_in_the_background_to_the_same_lengths():
     """background=True: the length fit runs on a worker thread while the steps go on with the
     table lengths; once it is done the lengths are those of the synchronous calibration."""
