@@ -13,7 +13,8 @@ fit:                      # the online lifting fit (kernels.handfit.OnlineHandFi
   window: 6               # frames solved together (motion prior); >= 3
   calibration_frames: 150 # frames with the hand seen before the bone lengths are fitted and frozen
   compile: true           # torch.compile the fit's energy for the window's shape, before the first frame (~20-60 s
-                          # once per process; a step then takes ~16 ms instead of ~54 ms); false: plain torch
+                          # once per process; scripts/bench_live.py: the lift then takes ~12 ms a frame instead
+                          # of ~60 ms); false: plain torch
 
 palm:
   calibration_frames: 150 # complete palm frames the person's palm template is built from, then frozen
