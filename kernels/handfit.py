@@ -124,6 +124,8 @@ class HandFit(NamedTuple):
         sigma_m: ``(F, H, 21)`` a 1-sigma position uncertainty per joint from its evidence, metres (NaN invalid).
         lengths: ``(H, E)`` fitted edge lengths, metres (``EDGES`` order).
         fitted: ``(F, H)`` bool, hand-frames that had enough evidence to be fitted.
+        motion_sigma_m_s2: ``(H,)`` the motion prior's scale per hand the fit used, m/s^2.
+        handedness: ``(H,)`` +1 / -1 the palm side the flexion prior used (0: none).
     """
 
     points: Tensor
@@ -134,6 +136,12 @@ class HandFit(NamedTuple):
     sigma_m: Tensor
     lengths: Tensor
     fitted: Tensor
+    motion_sigma_m_s2: Tensor
+    handedness: Tensor
+
+
+#: the :class:`HandFit` fields with frames first
+PER_FRAME_FIELDS = ("points", "valid", "evidence", "residual_px", "residual_depth_m", "sigma_m", "fitted")
 
 
 def edge_lengths_from_bones(bone_lengths: Tensor, palm_spans: Tensor) -> Tensor:
@@ -743,9 +751,6 @@ def _moment_lengths(problem: _Problem, sigma_m: float, fitted_points: Tensor, fi
     chosen_sq = length_sq[best, hands]  # (H, E)
     chosen_usable = usable[best, hands]
     log_moment = 0.5 * torch.log(chosen_sq.clamp(min=1e-10))
-    log_scale = scale[best, hands]
-    log_scale = torch.where(torch.isfinite(log_scale), log_scale, (fitted_log - problem.log_prior).median(-1).values)
-    prior = problem.log_prior + log_scale.unsqueeze(-1)
     # var(log L) = var(L^2) / (4 L^4 n), plus what the uncertain noise level does to it: the
     # chosen 2D noise is known to about NOISE_LEVEL_UNCERTAINTY_PX, and d log L / d sigma^2 =
     # -mean_px / (2 L^2) is largest for the short bones, which the noise inflates most
@@ -759,9 +764,51 @@ def _moment_lengths(problem: _Problem, sigma_m: float, fitted_points: Tensor, fi
     systematic = 2 * w.offset_sigma_m ** 2 / chosen_sq.clamp(min=1e-10)
     systematic[..., NUM_KEYPOINTS - 1:] = 0.0
     var_log = (sampling + level + systematic).clamp(min=1e-8)
-    prior_var = w.length_log_sigma ** 2
+    # the person's scale is itself a measurement: the long edges' median, weighted by what each
+    # edge says about it (its own variance plus the per-edge freedom), known to about (pi / 2) /
+    # (sum of weights) (a median's efficiency), and weighed against the scale prior. Taken as
+    # exact, a short or self-occluded clip whose palm joints sit on their own fingers set the
+    # prior of every bone (HandSplay, 38 frames: 0.58 x the table for a hand of 0.84)
+    ratio = log_ratio[best, hands]  # (H, E)
+    edge_weight = torch.where(chosen_usable & long_edges, 1 / (var_log + w.length_log_sigma ** 2), 0.0)
+    log_scale, scale_var = _scale_posterior(ratio, edge_weight, w.scale_log_sigma)
+    fallback = edge_weight.sum(-1) <= 0
+    log_scale = torch.where(fallback, (fitted_log - problem.log_prior).median(-1).values, log_scale)
+    scale_var = torch.where(fallback, 0.0, scale_var)
+    prior = problem.log_prior + log_scale.unsqueeze(-1)
+    prior_var = w.length_log_sigma ** 2 + scale_var.unsqueeze(-1)
     combined = (log_moment / var_log + prior / prior_var) / (1 / var_log + 1 / prior_var)
     return torch.where(chosen_usable, combined, prior), sigma_px
+
+
+def _scale_posterior(log_ratio: Tensor, weight: Tensor, prior_sigma: float) -> tuple[Tensor, Tensor]:
+    """A hand's log scale from its edges' log ratios to the table, weighed against a zero-mean prior.
+
+    The edges' weighted median (robust: one edge on an occluder does not move it), taken as a
+    measurement of variance ``(pi / 2) / sum(weight)`` (a median's efficiency against the mean's),
+    combined with the prior ``N(0, prior_sigma^2)``.
+
+    Args:
+        log_ratio: ``(H, E)`` log(edge length / table length). weight: ``(H, E)`` each edge's
+            precision as a measurement of the scale (0: not used). prior_sigma: the scale prior's sd (log).
+
+    Returns:
+        ``log_scale (H,)`` posterior means and ``variance (H,)`` (the prior's where no edge has weight).
+    """
+    observed = _weighted_median(torch.where(weight > 0, log_ratio, 0.0), weight)
+    precision = weight.sum(-1) / (math.pi / 2)
+    total = precision + 1 / prior_sigma ** 2
+    return observed * precision / total, 1 / total
+
+
+def _weighted_median(values: Tensor, weights: Tensor) -> Tensor:
+    """``(..., N)`` values and non-negative weights -> ``(...)`` weighted medians (0 where all weights are 0)."""
+    order = torch.sort(values, dim=-1)
+    ranked = torch.gather(weights, -1, order.indices)
+    cumulative = ranked.cumsum(-1)
+    half = 0.5 * cumulative[..., -1:]
+    index = (cumulative < half).sum(-1, keepdim=True).clamp(max=values.shape[-1] - 1)
+    return torch.gather(order.values, -1, index).squeeze(-1)
 
 
 def fit_hands(
@@ -776,6 +823,7 @@ def fit_hands(
     init_depth: Tensor | None = None,
     lengths: Tensor | None = None,
     handedness: Tensor | None = None,
+    motion_sigma: Tensor | None = None,
     compiled: bool = False,
 ) -> HandFit:
     """Fit the hand model to every frame and hand at once (see the module docstring).
@@ -794,8 +842,12 @@ def fit_hands(
         lengths: ``(H, E)`` metres to use as they are (frozen); None = fit them.
         handedness: ``(H,)`` +1 for a right hand, -1 for a left one: fingers then flex towards
             the palm (:func:`flexion_energy`); None = no such prior (mirror solutions stay open).
-            When the lengths are fitted, the side the fingers are seen to flex to overrides the
-            label (:func:`_observed_handedness`).
+            Unless ``motion_sigma`` is given too, the side the fingers are seen to flex to
+            overrides the label (:func:`_observed_handedness`).
+        motion_sigma: ``(H,)`` m/s^2, the motion prior's scale per hand (a previous fit's
+            ``HandFit.motion_sigma_m_s2``); None = read off the detections
+            (:func:`_motion_acceleration`). With ``lengths`` and ``motion_sigma`` both given the
+            calibration solve is skipped (:class:`OnlineHandFit`'s frames).
         compiled: evaluate the energy through :func:`compiled_energy` (for many solves of one shape).
 
     Returns:
@@ -834,7 +886,10 @@ def fit_hands(
         if hands.shape != (H,):
             raise ValueError(f"handedness must have shape ({H},) (+1 right, -1 left), got {tuple(hands.shape)}")
 
-    motion_sigma = None  # (H,) the motion prior's scale per hand, once the calibration gave the 2D noise
+    if motion_sigma is not None:
+        motion_sigma = torch.as_tensor(motion_sigma, dtype=dtype, device=device).expand(H).clone()
+    calibrate = lengths is None or motion_sigma is None
+    # motion_sigma None: the motion prior's scale per hand, once the calibration gave the 2D noise
 
     def problem(rows: Tensor, with_hands: bool = True) -> _Problem:
         return _Problem(observed_px[rows], weight[rows], measured[rows], has_depth[rows], timestamps[rows],
@@ -845,31 +900,36 @@ def fit_hands(
     depth_out = start_z / z_unit
     chunks = _chunks(F, weights.chunk_frames, weights.chunk_overlap)
     first_pass_done = False
+    free_lengths = lengths is None
     if lengths is not None:
         log_lengths = torch.log(torch.as_tensor(lengths, dtype=dtype, device=device).expand(H, -1))
     else:
-        # 1. a first fit with the lengths free tells which measured depths are the joints' own
-        #    surfaces and how noisy the detections and depths are (its residuals); on frames spread
-        #    over the session when it is longer than one chunk
         log_lengths = log_prior.expand(H, -1).clone()
-        rows = _calibration_frames(active, weights.chunk_frames) if len(chunks) > 1 else torch.arange(F, device=device)
-        if rows.numel() > 0:
-            # (without the flexion prior: which side is the palm is read off these frames below)
-            # (half the iterations: what this solve gives, the evidence classes and the residuals,
-            # settles before the slow temporal modes that the final solve must converge)
-            r, d, fitted_log = _minimise(problem(rows, False), start_rays[rows], depth_out[rows], log_lengths,
-                                         replace(weights, iterations=weights.iterations // 2), True)
-            if len(chunks) == 1:
-                rays_out, depth_out, first_pass_done = r, d, True
-            if hands is not None:
-                hands = _observed_handedness(_points(r, d, problem(rows, False)), active[rows], hands)
-            # 2. the lengths themselves by the method of moments, which the joint fit cannot give:
-            #    a length fitted to noisy endpoints comes out long by about the noise (|d + n|^2 =
-            #    |d|^2 + tr cov n on average), most of all for the 2-3 cm finger-tip bones
-            calibration = problem(rows)
-            points = _points(r, d, calibration)
-            sigma_m = _residual_depth_noise(points, calibration, weights)
-            log_lengths, sigma_px = _moment_lengths(calibration, sigma_m, points, fitted_log, weights)
+    rows = _calibration_frames(active, weights.chunk_frames) if len(chunks) > 1 else torch.arange(F, device=device)
+    if calibrate and rows.numel() > 0:
+        # 1. a first fit (the lengths free unless given) tells which measured depths are the
+        #    joints' own surfaces and how noisy the detections and depths are (its residuals); on
+        #    frames spread over the session when it is longer than one chunk
+        # (without the flexion prior: which side is the palm is read off these frames below)
+        # (half the iterations: what this solve gives, the evidence classes and the residuals,
+        # settles before the slow temporal modes that the final solve must converge)
+        r, d, fitted_log = _minimise(problem(rows, False), start_rays[rows], depth_out[rows], log_lengths,
+                                     replace(weights, iterations=weights.iterations // 2), free_lengths)
+        if len(chunks) == 1:
+            rays_out, depth_out, first_pass_done = r, d, True
+        if hands is not None:
+            hands = _observed_handedness(_points(r, d, problem(rows, False)), active[rows], hands)
+        # 2. the lengths themselves by the method of moments, which the joint fit cannot give:
+        #    a length fitted to noisy endpoints comes out long by about the noise (|d + n|^2 =
+        #    |d|^2 + tr cov n on average), most of all for the 2-3 cm finger-tip bones; and the
+        #    detections' 2D noise, which sets the motion prior's scale (also for given lengths)
+        calibration = problem(rows)
+        points = _points(r, d, calibration)
+        sigma_m = _residual_depth_noise(points, calibration, weights)
+        moment_log, sigma_px = _moment_lengths(calibration, sigma_m, points, fitted_log, weights)
+        if free_lengths:
+            log_lengths = moment_log
+        if motion_sigma is None:
             motion_sigma = _motion_acceleration(calibration, points, sigma_px, weights.acceleration_sigma_m_s2)
     lengths_m = torch.exp(log_lengths)
 
@@ -905,6 +965,10 @@ def fit_hands(
                     motion_sigma)
     points = _points(rays_out, depth_out, base)
     result = _summarise(points, rays_out, base, observed, torch.exp(log_lengths), weights)
+    used_sigma = motion_sigma if motion_sigma is not None else torch.full((H,), weights.acceleration_sigma_m_s2)
+    used_hands = hands if hands is not None else torch.zeros(H)
+    result = result._replace(motion_sigma_m_s2=used_sigma.to(device=device, dtype=out_dtype),
+                             handedness=used_hands.to(device=device, dtype=out_dtype))
     return result._replace(**{name: getattr(result, name).to(out_dtype) for name in
                               ("points", "residual_px", "residual_depth_m", "sigma_m", "lengths")})
 
@@ -933,6 +997,8 @@ def _summarise(points: Tensor, rays_px: Tensor, problem: _Problem, observed: Ten
         sigma_m=torch.where(valid, sigma, nan),
         lengths=lengths,
         fitted=problem.active,
+        motion_sigma_m_s2=torch.zeros(0),  # set by fit_hands
+        handedness=torch.zeros(0),
     )
 
 
@@ -968,6 +1034,9 @@ class OnlineHandFit:
         self.weights, self.handedness, self.window = weights, handedness, window
         self.calibration_frames, self.compile, self.background = calibration_frames, compile, background
         self.lengths: Tensor | None = None  # (H, E) once calibrated
+        # (H,) the motion prior's scale, and (H,) the palm side, from the calibration (the
+        # weights' floor and the given labels until then)
+        self.motion_sigma: Tensor | None = None
         self._pending = None  # concurrent.futures.Future of a background calibration
         self._recent: list[tuple[Tensor, Tensor, Tensor, float, Tensor | None]] = []
         self._calibration: list[tuple[Tensor, Tensor, Tensor, float]] = []
@@ -988,7 +1057,8 @@ class OnlineHandFit:
         self._recent.append((uv, confidence, measured_depth, float(timestamp), previous_depth))
         self._recent = self._recent[-self.window:]
         if self._pending is not None and self._pending.done():
-            self.lengths, self._pending = self._pending.result(), None  # re-raises the worker's error
+            self._adopt(self._pending.result())  # re-raises the worker's error
+            self._pending = None
         if not self.calibrated and self._pending is None:
             self._calibration.append((uv, confidence, measured_depth, float(timestamp)))
         stack = lambda i: torch.stack([frame[i] for frame in self._recent])  # noqa: E731
@@ -996,10 +1066,12 @@ class OnlineHandFit:
         start = torch.stack([frame[4] if frame[4] is not None else torch.full_like(frame[2], float("nan"))
                              for frame in self._recent])
         lengths = self.lengths if self.calibrated else self.prior_lengths.expand(uv.shape[0], -1)
+        motion = self.motion_sigma if self.calibrated else self._floor(uv.shape[0])
         # compiled for the full window only: one shape, one compilation
         compiled = self.compile and len(self._recent) == self.window
         result = fit_hands(stack(0), stack(1), stack(2), times, self.camera, self.prior_lengths, self.angle_limits,
-                           self.weights, init_depth=start, lengths=lengths, handedness=self.handedness, compiled=compiled)
+                           self.weights, init_depth=start, lengths=lengths, handedness=self.handedness,
+                           motion_sigma=motion, compiled=compiled)
         newest = result.points[-1, ..., 2]
         self._recent[-1] = self._recent[-1][:4] + (torch.where(result.valid[-1], newest, float("nan")),)
         fitted = int(sum(bool(frame[1].gt(0).any()) for frame in self._calibration))
@@ -1012,8 +1084,9 @@ class OnlineHandFit:
                 self._pending = worker.submit(self._calibration_fit, frames)
                 worker.shutdown(wait=False)  # the thread ends with its one task
             else:
-                self.lengths = self._calibration_fit(frames)
-        return HandFit(*(x[-1:] if x.dim() > 0 and x.shape[0] == len(self._recent) else x for x in result))
+                self._adopt(self._calibration_fit(frames))
+        # the per-frame fields of the newest frame (by name: a window of H frames has the lengths' shape)
+        return result._replace(**{name: getattr(result, name)[-1:] for name in PER_FRAME_FIELDS})
 
     def warm_up(self, hands: int, dtype: torch.dtype = torch.float64) -> bool:
         """Compile the full window's solve before the first frame (with ``compile``), on a made-up window.
@@ -1040,7 +1113,7 @@ class OnlineHandFit:
                 measured = (depth + 0.002 * joints).expand(self.window, hands, -1)
                 times = torch.arange(self.window, dtype=torch.float64) / 30.0 + depth
                 fit_hands(uv, confidence, measured, times, camera, self.prior_lengths, self.angle_limits, self.weights,
-                          lengths=lengths, handedness=self.handedness, compiled=True)
+                          lengths=lengths, handedness=self.handedness, motion_sigma=self._floor(hands), compiled=True)
         except Exception as exc:  # inductor's failures have no common base class
             import warnings
 
@@ -1049,10 +1122,19 @@ class OnlineHandFit:
             self.compile = False
         return self.compile
 
-    def _calibration_fit(self, frames: list[tuple[Tensor, Tensor, Tensor, float]]) -> Tensor:
-        """``(H, E)`` lengths of the offline fit of ``frames`` (as :func:`fit_hands` calibrates them)."""
+    def _floor(self, hands: int) -> Tensor:
+        return torch.full((hands,), self.weights.acceleration_sigma_m_s2, dtype=self.prior_lengths.dtype)
+
+    def _adopt(self, calibration: HandFit) -> None:
+        """Freeze what the calibration fit found: the lengths, the motion prior's scale, the palm side."""
+        self.lengths, self.motion_sigma = calibration.lengths, calibration.motion_sigma_m_s2
+        if self.handedness is not None:
+            self.handedness = torch.where(calibration.handedness != 0, calibration.handedness,
+                                          torch.as_tensor(self.handedness).to(calibration.handedness))
+
+    def _calibration_fit(self, frames: list[tuple[Tensor, Tensor, Tensor, float]]) -> HandFit:
+        """The offline fit of ``frames`` (as :func:`fit_hands` calibrates a session)."""
         stack = lambda i: torch.stack([frame[i] for frame in frames])  # noqa: E731
         times = torch.tensor([frame[3] for frame in frames], dtype=torch.float64)
-        offline = fit_hands(stack(0), stack(1), stack(2), times, self.camera, self.prior_lengths, self.angle_limits,
-                            replace(self.weights, iterations=FitWeights().iterations), handedness=self.handedness)
-        return offline.lengths
+        return fit_hands(stack(0), stack(1), stack(2), times, self.camera, self.prior_lengths, self.angle_limits,
+                         replace(self.weights, iterations=FitWeights().iterations), handedness=self.handedness)

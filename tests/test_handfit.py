@@ -336,3 +336,83 @@ def test_kernel_defaults_are_the_configured_defaults():
     configured = fit_weights(CONFIG)
     for name, value in vars(FitWeights()).items():
         assert getattr(configured, name) == pytest.approx(value), name
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_weighted_median_matches_a_plain_reference(dtype):
+    from handtraj.kernels.handfit import _weighted_median
+
+    rng = np.random.default_rng(11)
+    values = rng.normal(size=(5, 9))
+    weights = rng.uniform(0, 2, size=(5, 9))
+    weights[1, :4] = 0  # zero weights take no part
+    got = _weighted_median(torch.as_tensor(values, dtype=dtype), torch.as_tensor(weights, dtype=dtype))
+    for row, (v, w) in enumerate(zip(values, weights)):
+        order = np.argsort(v)
+        cumulative = np.cumsum(w[order])
+        expected = v[order][np.searchsorted(cumulative, 0.5 * cumulative[-1])]
+        assert float(got[row]) == pytest.approx(expected, abs=1e-6)
+
+
+def test_the_person_scale_is_weighed_against_its_prior_by_what_the_edges_say():
+    """Many consistent edges set the scale; a few uncertain ones move it part of the way; none
+    leave the prior (0, its variance)."""
+    from handtraj.kernels.handfit import _scale_posterior
+
+    ratio = torch.full((3, 6), math.log(0.85), dtype=torch.float64)
+    weight = torch.tensor([[1e4] * 6, [5.0] * 6, [0.0] * 6], dtype=torch.float64)
+    scale, variance = _scale_posterior(ratio, weight, 0.15)
+    assert math.exp(float(scale[0])) == pytest.approx(0.85, abs=0.005)
+    assert 0.85 < math.exp(float(scale[1])) < 1.0
+    assert float(scale[2]) == 0.0 and float(variance[2]) == pytest.approx(0.15 ** 2)
+    assert float(variance[0]) < float(variance[1]) < float(variance[2])
+    # robust: one edge far off (a palm joint on its own finger) does not carry the scale away
+    ratio[0, 0] = math.log(0.4)
+    assert math.exp(float(_scale_posterior(ratio, weight, 0.15)[0][0])) == pytest.approx(0.85, abs=0.005)
+
+
+def test_a_smaller_person_is_measured_within_five_percent_per_long_bone():
+    person = TABLE * 0.85
+    truth = moving_hand(person, 40, seed=8)
+    uv, confidence, depth = observations(truth)
+    rng = np.random.default_rng(3)
+    uv = uv + torch.as_tensor(rng.normal(0, 1.0, uv.shape))
+    depth = depth + torch.as_tensor(rng.normal(0, 0.005, depth.shape))
+    result = run_fit(uv, confidence, depth, 40, weights=FitWeights())
+    ratio = result.lengths[0, :20].numpy() / person[1:]
+    long_bones = person[1:] >= 0.04
+    assert np.abs(ratio[long_bones] - 1).max() < 0.05, ratio
+
+
+def test_given_lengths_still_read_the_motion_scale_and_the_palm_side():
+    """Frozen lengths (a measured hand, the online fit) skip the length fit, not the calibration
+    of the motion prior and of the palm side: both come out as without them."""
+    truth = moving_hand(TABLE, 30, seed=9)
+    uv, confidence, depth = observations(truth)
+    t = torch.arange(30, dtype=torch.float64) / 15.0
+    limits = angle_limits_tensor(CONFIG.hand, 5.0)
+    free = fit_hands(uv, confidence, depth, t, CAMERA, edges_of(TABLE), limits, EXACT, handedness=-torch.ones(1))
+    given = fit_hands(uv, confidence, depth, t, CAMERA, edges_of(TABLE), limits, EXACT,
+                      lengths=free.lengths, handedness=-torch.ones(1))
+    assert float(free.handedness[0]) == 1.0 and float(given.handedness[0]) == 1.0  # a right hand, mislabelled
+    torch.testing.assert_close(given.motion_sigma_m_s2, free.motion_sigma_m_s2, rtol=0.05, atol=0.0)
+    reused = fit_hands(uv, confidence, depth, t, CAMERA, edges_of(TABLE), limits, EXACT, lengths=free.lengths,
+                       handedness=free.handedness, motion_sigma=torch.tensor([3.0]))
+    assert float(reused.motion_sigma_m_s2[0]) == 3.0
+
+
+def test_online_fit_adopts_the_calibrated_motion_scale_and_returns_whole_lengths():
+    from handtraj.kernels.handfit import OnlineHandFit
+
+    truth = np.stack([moving_hand(TABLE, 14, seed=10), moving_hand(TABLE, 14, seed=12)], axis=1)  # two hands
+    p = torch.as_tensor(truth)
+    uv, confidence, depth = project(p, CAMERA), torch.ones(p.shape[:-1], dtype=torch.float64), p[..., 2].clone()
+    online = OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0),
+                           FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, bone_sigma_m=0.001, iterations=10),
+                           handedness=torch.ones(2), window=4, calibration_frames=10)
+    for f in range(14):
+        frame = online.step(uv[f], confidence[f], depth[f], f / 15.0)
+        # a window of 2 frames has as many rows as hands: the per-hand fields stay whole
+        assert frame.points.shape == (1, 2, 21, 3) and frame.lengths.shape == (2, NUM_EDGES)
+    assert online.calibrated and online.motion_sigma.shape == (2,)
+    assert float(frame.motion_sigma_m_s2[0]) == pytest.approx(float(online.motion_sigma[0]))
