@@ -33,7 +33,9 @@ priors
 
 Solved by L-BFGS with a strong-Wolfe line search over all unknowns at once (autograd gives the
 gradient; every term is a batched tensor expression, no loop over frames), starting from each
-joint's measured depth (or exact ITP's where that depth is implausible):
+joint's measured depth (or exact ITP's where that depth is implausible; a hand-frame whose depths
+lie beyond the hand's reach of its neighbours' starts from theirs, :func:`_hand_depth`, and a
+detection no hand could reach is taken as missing, :func:`_stray_detections`):
 
 1. a first fit with the lengths free classifies every measured depth (own surface, occluder,
    background) and gives the depth noise;
@@ -362,7 +364,8 @@ def acceleration_energy(points: Tensor, timestamps: Tensor, active: Tensor, sigm
     """Smooth motion on the real clock: Cauchy loss on the joints' second differences over time.
 
     Args:
-        points: ``(F, H, 21, 3)`` frames first, time order. timestamps: ``(F,)`` seconds, increasing.
+        points: ``(F, H, 21, 3)`` frames first, time order. timestamps: ``(F,)`` seconds, increasing
+            (a triple with a repeated or decreasing time has no term).
         active: ``(F, H)`` bool, frames where the hand is fitted (a term needs three active frames).
         sigma_m_s2: acceleration scale, or a tensor broadcasting against ``(H, 21)`` (per hand: ``(H, 1)``).
 
@@ -373,13 +376,18 @@ def acceleration_energy(points: Tensor, timestamps: Tensor, active: Tensor, sigm
         return points.new_zeros((0,) + points.shape[1:-1])
     dt0 = (timestamps[1:-1] - timestamps[:-2]).to(points)
     dt1 = (timestamps[2:] - timestamps[1:-1]).to(points)
+    # a repeated or out-of-order timestamp says nothing about the motion: no term (and a safe
+    # step, so no infinity reaches the gradient through the masked term)
+    forward = (dt0 > 0) & (dt1 > 0)
+    dt0, dt1 = torch.where(forward, dt0, 1.0), torch.where(forward, dt1, 1.0)
     shape = (-1,) + (1,) * (points.dim() - 1)
     v0 = (points[1:-1] - points[:-2]) / dt0.view(shape)
     v1 = (points[2:] - points[1:-1]) / dt1.view(shape)
     acceleration = 2 * (v1 - v0) / (dt0 + dt1).view(shape)
     # Cauchy: most of a hand's motion is smooth, with heavy-tailed bursts (a clap, a flick)
     energy = torch.log1p(0.5 * (acceleration ** 2).sum(-1) / sigma_m_s2 ** 2)
-    both = (active[:-2] & active[1:-1] & active[2:]).unsqueeze(-1)
+    forward = forward.view(-1, *([1] * (active.dim() - 1)))
+    both = (active[:-2] & active[1:-1] & active[2:] & forward).unsqueeze(-1)
     return torch.where(both, energy, torch.zeros_like(energy))
 
 
@@ -503,11 +511,56 @@ def _check(uv: Tensor, confidence: Tensor, measured_depth: Tensor, timestamps: T
         raise ValueError(f"timestamps must have shape ({uv.shape[0]},), got {tuple(timestamps.shape)}")
 
 
+#: frames on each side of the running median that checks a frame's hand depth (:func:`_hand_depth`)
+HAND_DEPTH_WINDOW = 3
+
+
+def _hand_depth(measured: Tensor, has_depth: Tensor, reach_m: float) -> Tensor:
+    """``(F, H, 1)`` each hand's depth per frame: the median of its measured joints, unless that
+    lies beyond the hand's reach of the running median over ``HAND_DEPTH_WINDOW`` frames either
+    side (then the running median).
+
+    One frame whose depth at the hand reads the wall behind it (a depth frame out of step with the
+    colour, a burst of multipath) has a median metres away; the fit would start that hand there,
+    where every robust term is flat, and keep it (a 1.7 m spike in one frame). A hand cannot move
+    that far in a few frames, so its neighbours say where it is. NaN where no frame near has depth.
+    """
+    nan = torch.full_like(measured, float("nan"))
+    median = torch.nanmedian(torch.where(has_depth, measured, nan), dim=-1).values  # (F, H)
+    if median.shape[0] < 3:
+        return median.unsqueeze(-1)
+    k = HAND_DEPTH_WINDOW
+    padded = torch.nn.functional.pad(median.T.unsqueeze(0), (k, k), value=float("nan"))[0]  # (H, F + 2k)
+    running = torch.nanmedian(padded.unfold(-1, 2 * k + 1, 1), dim=-1).values.T  # (F, H)
+    outlier = torch.isfinite(running) & ~((median - running).abs() <= reach_m)
+    return torch.where(outlier, running, median).unsqueeze(-1)
+
+
+def _stray_detections(observed_px: Tensor, observed: Tensor, measured: Tensor, has_depth: Tensor, focal: Tensor,
+                      reach_m: float) -> Tensor:
+    """``(F, H, 21)`` bool: detections farther from the median of their hand's detections than
+    twice ``reach_m`` at the hand's depth (:func:`_hand_depth`); none where the hand has no depth.
+
+    Twice: a detector that mixes up the hands puts part of one hand's keypoints on the other,
+    and the median can fall among the wrong ones, 0.3-0.45 m from the right ones (simulated
+    hand swaps at 1.5 m); only points no hand could reach are taken out.
+
+    Args:
+        observed_px: ``(F, H, 21, 2)`` normalised coordinates x focal lengths. observed: ``(F, H, 21)``.
+        measured: ``(F, H, 21)`` metres, NaN where not ``has_depth``. focal: ``(2,)`` pixels.
+    """
+    points = torch.where(observed.unsqueeze(-1), observed_px, float("nan"))
+    centre = torch.nanmedian(points, dim=-2, keepdim=True).values  # (F, H, 1, 2)
+    distance_m = torch.linalg.vector_norm((points - centre) / focal, dim=-1) * _hand_depth(measured, has_depth, reach_m)
+    return observed & (distance_m > 2 * reach_m)  # NaN (no depth) compares False
+
+
 def _initial_depth(measured: Tensor, has_depth: Tensor, init_depth: Tensor | None, reach_m: float) -> Tensor:
     """Start depth per joint: its measurement where it lies within the hand's reach of the hand's
-    median measured depth, else the given start (e.g. exact ITP), else that median."""
+    depth in that frame (:func:`_hand_depth`), else the given start (e.g. exact ITP) where it
+    does, else that depth."""
     nan = torch.full_like(measured, float("nan"))
-    median = torch.nanmedian(torch.where(has_depth, measured, nan), dim=-1, keepdim=True).values
+    median = _hand_depth(measured, has_depth, reach_m)
     near = has_depth & ((measured - median).abs() <= reach_m)
     start = torch.where(near, measured, nan)
     if init_depth is not None:
@@ -661,9 +714,11 @@ def _motion_acceleration(problem: _Problem, points: Tensor, sigma_px: Tensor, fl
         return floor
     dt0 = (t[1:-1] - t[:-2]).view(-1, 1, 1)
     dt1 = (t[2:] - t[1:-1]).view(-1, 1, 1)
+    forward = (dt0 > 0) & (dt1 > 0)  # (F - 2, 1, 1): a repeated or out-of-order time has no sample
+    dt0, dt1 = torch.where(forward, dt0, 1.0), torch.where(forward, dt1, 1.0)
     u = problem.observed_px
     seen = (problem.weight > 0) & problem.active.unsqueeze(-1)
-    ok = seen[:-2] & seen[1:-1] & seen[2:]
+    ok = seen[:-2] & seen[1:-1] & seen[2:] & forward
     a = 2 * ((u[2:] - u[1:-1]) / dt1.unsqueeze(-1) - (u[1:-1] - u[:-2]) / dt0.unsqueeze(-1)) / (dt0 + dt1).unsqueeze(-1)
     # white 2D noise of sigma per axis: var(a) per axis = sigma^2 (2 / (dt0 + dt1))^2 (1/dt0^2 + (1/dt0 + 1/dt1)^2 + 1/dt1^2)
     gain = (2 / (dt0 + dt1)) ** 2 * (1 / dt0 ** 2 + (1 / dt0 + 1 / dt1) ** 2 + 1 / dt1 ** 2)
@@ -869,10 +924,19 @@ def fit_hands(
     observed_px = torch.where(observed.unsqueeze(-1), rays[..., :2] / rays[..., 2:] * focal, 0.0)
     weight = torch.where(observed, confidence.clamp(0, 1), 0.0).to(dtype)
     has_depth = observed & torch.isfinite(measured_depth) & (measured_depth > 0)
+    reach = 1.3 * float(prior_lengths[:NUM_KEYPOINTS - 1].max() + prior_lengths[1:4].sum())
+    # a detection farther from its hand's other detections than a hand reaches (a corrupt file, a
+    # detector's stray point) is not of this hand: it would start the joint there, where its robust
+    # losses are flat, and keep it metres away; it is taken as missing
+    stray = _stray_detections(observed_px, observed, torch.where(has_depth, measured_depth, float("nan")), has_depth,
+                              focal, reach)
+    observed = observed & ~stray
+    observed_px = torch.where(observed.unsqueeze(-1), observed_px, 0.0)
+    weight = torch.where(observed, weight, 0.0)
+    has_depth = has_depth & observed
     measured = torch.where(has_depth, measured_depth, 0.0).to(dtype)
     active = (observed.sum(-1) >= weights.min_keypoints) & (has_depth.sum(-1) >= weights.min_depths)
 
-    reach = 1.3 * float(prior_lengths[:NUM_KEYPOINTS - 1].max() + prior_lengths[1:4].sum())
     start_z = _initial_depth(torch.where(has_depth, measured, float("nan")), has_depth, init_depth, reach)
     start_z = torch.where(active.unsqueeze(-1), start_z, torch.ones_like(start_z))
     typical_z = float(torch.nanmedian(start_z[active])) if bool(active.any()) else 1.0

@@ -416,3 +416,48 @@ def test_online_fit_adopts_the_calibrated_motion_scale_and_returns_whole_lengths
         assert frame.points.shape == (1, 2, 21, 3) and frame.lengths.shape == (2, NUM_EDGES)
     assert online.calibrated and online.motion_sigma.shape == (2,)
     assert float(frame.motion_sigma_m_s2[0]) == pytest.approx(float(online.motion_sigma[0]))
+
+
+def test_a_repeated_or_out_of_order_timestamp_costs_nothing():
+    """A repeated time (a frame stored twice) divided by zero in the motion prior and made the
+    whole fit NaN; such triples have no motion term now."""
+    truth = moving_hand(TABLE, 12, seed=13)
+    uv, confidence, depth = observations(truth)
+    t = torch.arange(12, dtype=torch.float64) / 15.0
+    t[6] = t[5]  # repeated
+    t[9], t[10] = t[10].clone(), t[9].clone()  # out of order
+    limits = angle_limits_tensor(CONFIG.hand, 5.0)
+    result = fit_hands(uv, confidence, depth, t, CAMERA, edges_of(TABLE), limits, EXACT,
+                       lengths=edges_of(TABLE).expand(1, -1), handedness=torch.ones(1))
+    assert bool(result.valid.all()) and bool(torch.isfinite(result.points).all())
+    error = (result.points[:, 0] - torch.as_tensor(truth)).norm(dim=-1)
+    assert float(error.max()) < 3e-3
+    times = t.to(torch.float32)
+    points = torch.as_tensor(truth, dtype=torch.float32).unsqueeze(1).requires_grad_(True)
+    energy = acceleration_energy(points, times, torch.ones(12, 1, dtype=torch.bool), 5.0)
+    assert bool((energy[4:6] == 0).all()) and bool((energy[8:10] == 0).all())  # the triples holding them
+    energy.sum().backward()
+    assert bool(torch.isfinite(points.grad).all())
+
+
+def test_a_frame_whose_depth_reads_the_wall_does_not_move_the_hand_there():
+    """Every depth of one hand-frame 2 m behind it (a depth frame out of step): the fit starts
+    that frame from its neighbours' depth and places it by its 2D, bones and motion."""
+    truth = moving_hand(TABLE, 15, seed=14)
+    uv, confidence, depth = observations(truth)
+    depth[7] = 3.0
+    depth[7, 0, :3] = float("nan")  # and a few joints without depth, so the wall is the majority
+    result = run_fit(uv, confidence, depth, 15, lengths=edges_of(TABLE).expand(1, -1))
+    error = (result.points[7, 0] - torch.as_tensor(truth[7])).norm(dim=-1)
+    assert float(error.max()) < 0.05  # placed by the model (no depth of its own), not 2 m off
+    assert bool((result.evidence[7, 0, 3:] == 4).all())  # EVIDENCE_BACKGROUND: the wall behind
+
+
+def test_a_detection_no_hand_could_reach_is_taken_as_missing():
+    truth = moving_hand(TABLE, 10, seed=15)
+    uv, confidence, depth = observations(truth)
+    uv[4, 0, 8] = torch.tensor([1e6, -1e6], dtype=uv.dtype)  # a corrupt file's keypoint
+    result = run_fit(uv, confidence, depth, 10, lengths=edges_of(TABLE).expand(1, -1))
+    assert not bool(result.valid[4, 0, 8]) and bool(result.valid[4, 0, :8].all())
+    error = (result.points[:, 0] - torch.as_tensor(truth)).norm(dim=-1)
+    assert float(torch.nan_to_num(error, nan=0.0).max()) < 3e-3
