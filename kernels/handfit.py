@@ -146,6 +146,13 @@ class HandFit(NamedTuple):
 PER_FRAME_FIELDS = ("points", "valid", "evidence", "residual_px", "residual_depth_m", "sigma_m", "fitted")
 
 
+def _frame_of(fit: HandFit, index: int) -> HandFit:
+    """One frame of ``fit`` (frames axis kept, length 1); the per-hand fields whole (by name: a window
+    of ``H`` frames has the lengths' shape)."""
+    stop = index + 1 if index != -1 else None
+    return fit._replace(**{name: getattr(fit, name)[index:stop] for name in PER_FRAME_FIELDS})
+
+
 def edge_lengths_from_bones(bone_lengths: Tensor, palm_spans: Tensor) -> Tensor:
     """``(*, 21)`` bone lengths (entry 0 unused) and ``(*, 4)`` palm spans -> ``(*, E)`` edge lengths."""
     return torch.cat((bone_lengths[..., 1:], palm_spans), dim=-1)
@@ -1086,17 +1093,27 @@ class OnlineHandFit:
             for the compilation).
         background: run the one-off length fit on a worker thread; the steps go on with the table
             lengths until it is done (live: no step takes the whole calibration fit, ~0.5 s).
+        lag: frames a result waits for (fixed-lag smoothing): :meth:`step` returns the frame
+            ``lag`` steps back, solved with the frames after it as well. A frame seen from both
+            sides in time is placed nearer to where the offline fit puts it (one frame: the
+            joints' median distance to the offline fit's 6.6 -> 5.6 mm at 10 iterations,
+            4.5 -> 2.9 at 20, on a simulated 8 s traction), at ``lag`` frame periods of latency.
     """
 
     def __init__(self, camera: PinholeCamera, prior_lengths: Tensor, angle_limits: Tensor,
                  weights: FitWeights = FitWeights(iterations=10), handedness: Tensor | None = None,
                  window: int = 6, calibration_frames: int = 150, compile: bool = False,
-                 background: bool = False) -> None:
+                 background: bool = False, lag: int = 0) -> None:
         if window < 3:
             raise ValueError(f"window must be >= 3 frames, got {window}")
+        if not 0 <= lag < window:
+            raise ValueError(f"lag must be in [0, window), got {lag} for a window of {window}")
         self.camera, self.prior_lengths, self.angle_limits = camera, prior_lengths, angle_limits
         self.weights, self.handedness, self.window = weights, handedness, window
         self.calibration_frames, self.compile, self.background = calibration_frames, compile, background
+        self.lag = lag
+        self._steps = 0
+        self._last: HandFit | None = None  # the last window's solve
         self.lengths: Tensor | None = None  # (H, E) once calibrated
         # (H,) the motion prior's scale, and (H,) the palm side, from the calibration (the
         # weights' floor and the given labels until then)
@@ -1109,14 +1126,17 @@ class OnlineHandFit:
     def calibrated(self) -> bool:
         return self.lengths is not None
 
-    def step(self, uv: Tensor, confidence: Tensor, measured_depth: Tensor, timestamp: float) -> HandFit:
+    def step(self, uv: Tensor, confidence: Tensor, measured_depth: Tensor, timestamp: float) -> HandFit | None:
         """One frame: ``uv (H, 21, 2)``, ``confidence (H, 21)``, ``measured_depth (H, 21)`` metres, its time in seconds.
 
         Returns:
-            :class:`HandFit` of this frame alone (``points (1, H, 21, 3)`` ...).
+            :class:`HandFit` of one frame (``points (1, H, 21, 3)`` ...): this one, or with ``lag``
+            the one ``lag`` steps before it (None for the first ``lag`` steps; :meth:`flush`
+            gives the last ones at the end).
         """
         if uv.dim() != 3 or uv.shape[-2:] != (NUM_KEYPOINTS, 2):
             raise ValueError(f"uv must have shape (H, 21, 2), got {tuple(uv.shape)}")
+        self._steps += 1
         previous_depth = self._recent[-1][4] if self._recent else None
         self._recent.append((uv, confidence, measured_depth, float(timestamp), previous_depth))
         self._recent = self._recent[-self.window:]
@@ -1136,8 +1156,10 @@ class OnlineHandFit:
         result = fit_hands(stack(0), stack(1), stack(2), times, self.camera, self.prior_lengths, self.angle_limits,
                            self.weights, init_depth=start, lengths=lengths, handedness=self.handedness,
                            motion_sigma=motion, compiled=compiled)
-        newest = result.points[-1, ..., 2]
-        self._recent[-1] = self._recent[-1][:4] + (torch.where(result.valid[-1], newest, float("nan")),)
+        # every frame of the window starts the next solve from where this one left it
+        depth = torch.where(result.valid, result.points[..., 2], float("nan"))
+        self._recent = [frame[:4] + (depth[i],) for i, frame in enumerate(self._recent)]
+        self._last = result
         fitted = int(sum(bool(frame[1].gt(0).any()) for frame in self._calibration))
         if not self.calibrated and self._pending is None and fitted >= self.calibration_frames:
             frames, self._calibration = self._calibration, []
@@ -1149,8 +1171,16 @@ class OnlineHandFit:
                 worker.shutdown(wait=False)  # the thread ends with its one task
             else:
                 self._adopt(self._calibration_fit(frames))
-        # the per-frame fields of the newest frame (by name: a window of H frames has the lengths' shape)
-        return result._replace(**{name: getattr(result, name)[-1:] for name in PER_FRAME_FIELDS})
+        if self._steps <= self.lag:
+            return None
+        return _frame_of(result, -1 - self.lag)
+
+    def flush(self) -> list[HandFit]:
+        """At the end of the stream: the ``lag`` frames :meth:`step` still holds, oldest first, from the last solve."""
+        if self._last is None or self.lag == 0:
+            return []
+        held = min(self.lag, self._steps)
+        return [_frame_of(self._last, i) for i in range(-held, 0)]
 
     def warm_up(self, hands: int, dtype: torch.dtype = torch.float64) -> bool:
         """Compile the full window's solve before the first frame (with ``compile``), on a made-up window.

@@ -19,14 +19,14 @@ poses sent to a loopback UDP socket that this script reads.
    live per-hand stage (palm template from the first frames, causal filter carried frame to
    frame) against the same offline output: what the online fit adds is the difference to 2.
 
-4. ``--fit-sweep 10x6,30x6``: the online fit alone (iterations x window) on the first
-   ``--sweep-frames`` frames, bones calibrated after half of them: its joints after calibration
-   against the offline fit's joints and the truth, and its time per frame.
+4. ``--fit-sweep 10x6,30x6,20x6x1``: the online fit alone (iterations x window [x lag]) on the
+   first ``--sweep-frames`` frames, bones calibrated after half of them: its joints after
+   calibration against the offline fit's joints and the truth, and its time per frame.
 
 The reference in the same run: the offline ``process`` throughput (frames/s) on the same session.
 
     .venv/bin/python scripts/bench_live.py [--duration 10] [--session SESSION [--offline OUT]] [--fit-iterations 10]
-        [--fit-sweep 10x6,30x6,10x12 [--sweep-frames 120] [--only-sweep]]
+        [--fit-lag 1] [--fit-sweep 10x6,30x6,10x12,20x6x1 [--sweep-frames 120] [--only-sweep]]
 """
 
 from __future__ import annotations
@@ -117,7 +117,7 @@ def smoothing_only(offline: Path, config, settings) -> dict:
     return out
 
 
-def fit_sweep(session: Path, offline: Path, config, variants: list[tuple[int, int]], frames: int) -> dict:
+def fit_sweep(session: Path, offline: Path, config, variants: list[tuple[int, ...]], frames: int) -> dict:
     import torch
 
     from handtraj.tensorpipe.live.detection import StoredKeypoints, joint_depths
@@ -139,13 +139,19 @@ def fit_sweep(session: Path, offline: Path, config, variants: list[tuple[int, in
     rows = [p for *_, p in data[half:]]
     offline_truth = 1e3 * np.linalg.norm(lifted["keypoints"][rows] - truth["keypoints3d"][rows], axis=-1)[lifted["valid"][rows]]
     out = {}
-    for iterations, window in variants:
-        settings = load_live_settings(overrides={"fit": {"iterations": iterations, "window": window, "calibration_frames": half}})
+    for iterations, window, *lag in variants:
+        lag = lag[0] if lag else 0
+        settings = load_live_settings(overrides={"fit": {"iterations": iterations, "window": window, "lag": lag,
+                                                         "calibration_frames": half}})
         lift = OnlineLift(replay.camera, config, settings.fit)
         lift.warm_up()
         seconds, to_offline, to_truth = [], [], []
-        for k, (t, keypoints, depth, position) in enumerate(data):
+        for k, (t, keypoints, depth, _) in enumerate(data):
             result = lift.step(t, keypoints, depth)
+            if result is None:  # the lag's first frames
+                continue
+            k -= lag  # the frame this result is of
+            position = data[k][3]
             seconds.append(result.seconds)
             if k >= half:
                 points, valid = result.points.numpy(), result.valid.numpy()
@@ -153,10 +159,10 @@ def fit_sweep(session: Path, offline: Path, config, variants: list[tuple[int, in
                 to_offline.append(np.linalg.norm(points - lifted["keypoints"][position], axis=-1)[both])
                 to_truth.append(np.linalg.norm(points - truth["keypoints3d"][position], axis=-1)[valid])
         to_offline, to_truth = 1e3 * np.concatenate(to_offline), 1e3 * np.concatenate(to_truth)
-        print(f"   {iterations} iterations, window {window}: {1e3 * np.median(seconds):.0f} ms/frame; joints after "
+        print(f"   {iterations} iterations, window {window}, lag {lag}: {1e3 * np.median(seconds):.0f} ms/frame; joints after "
               f"calibration: to the offline fit median {np.median(to_offline):.1f} mm, to the truth {np.median(to_truth):.1f} mm "
               f"(offline fit to the truth {np.median(offline_truth):.1f} mm)", flush=True)
-        out[f"{iterations}x{window}"] = {"ms_per_frame": 1e3 * float(np.median(seconds)),
+        out[f"{iterations}x{window}x{lag}"] = {"ms_per_frame": 1e3 * float(np.median(seconds)),
                                          "to_offline_mm": float(np.median(to_offline)), "to_truth_mm": float(np.median(to_truth))}
     return out
 
@@ -175,8 +181,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--offline", type=Path, default=None,
                         help="an existing `process` output of --session with filter.zero_phase: false (skips the reference run)")
     parser.add_argument("--fit-iterations", type=int, default=None)
+    parser.add_argument("--fit-lag", type=int, default=None, help="frames the online fit waits for (fit.lag)")
     parser.add_argument("--json", type=Path, default=None, help="also write the numbers here")
-    parser.add_argument("--fit-sweep", type=str, default=None, help="online fit variants ITERATIONSxWINDOW,...")
+    parser.add_argument("--fit-sweep", type=str, default=None, help="online fit variants ITERATIONSxWINDOW[xLAG],...")
     parser.add_argument("--sweep-frames", type=int, default=120)
     parser.add_argument("--only-sweep", action="store_true", help="with --offline: run part 4 only")
     args = parser.parse_args(argv)
@@ -190,7 +197,9 @@ def main(argv: list[str] | None = None) -> int:
     config = load_processing_config(overrides={"filter": {"zero_phase": False}})
     overrides = {"pipeline": {"print_every_s": 0.0}}
     if args.fit_iterations:
-        overrides["fit"] = {"iterations": args.fit_iterations}
+        overrides.setdefault("fit", {})["iterations"] = args.fit_iterations
+    if args.fit_lag is not None:
+        overrides.setdefault("fit", {})["lag"] = args.fit_lag
     settings = load_live_settings(overrides=overrides)
     print(f"live settings: pipeline {vars(settings.pipeline)}, fit {vars(settings.fit)}, palm {vars(settings.palm)}")
 

@@ -461,3 +461,28 @@ def test_a_detection_no_hand_could_reach_is_taken_as_missing():
     assert not bool(result.valid[4, 0, 8]) and bool(result.valid[4, 0, :8].all())
     error = (result.points[:, 0] - torch.as_tensor(truth)).norm(dim=-1)
     assert float(torch.nan_to_num(error, nan=0.0).max()) < 3e-3
+
+
+def test_online_fit_with_a_lag_returns_every_frame_once_in_order():
+    """lag=2: nothing for the first two steps, then the frame two steps back (solved with the
+    frames after it as well); flush gives the last two; together every frame once, in order."""
+    from handtraj.kernels.handfit import OnlineHandFit
+
+    truth = moving_hand(TABLE, 12, seed=16)
+    uv, confidence, depth = observations(truth)
+    online = OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0),
+                           FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, bone_sigma_m=0.001, iterations=20),
+                           handedness=torch.ones(1), window=5, calibration_frames=6, lag=2)
+    frames = []
+    for f in range(12):
+        result = online.step(uv[f], confidence[f], depth[f], f / 15.0)
+        assert (result is None) == (f < 2)
+        if result is not None:
+            frames.append(result)
+    frames += online.flush()
+    assert len(frames) == 12
+    for f, result in enumerate(frames):
+        assert result.points.shape == (1, 1, 21, 3)
+        assert float((result.points[0, 0] - torch.as_tensor(truth[f])).norm(dim=-1).max()) < 3e-3
+    with pytest.raises(ValueError, match="lag"):
+        OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0), window=4, lag=4)

@@ -216,7 +216,8 @@ class OnlineLift:
         limits = angle_limits_tensor(config.hand, config.itp.angle_margin_deg, torch.float64, "cpu")
         self.fit = OnlineHandFit(camera, prior, limits, replace(fit_weights(config), iterations=fit.iterations),
                                  handedness=HANDEDNESS.double(), window=fit.window,
-                                 calibration_frames=fit.calibration_frames, compile=fit.compile, background=True)
+                                 calibration_frames=fit.calibration_frames, compile=fit.compile, background=True,
+                                 lag=fit.lag)
 
     @property
     def compiles(self) -> bool:
@@ -228,14 +229,28 @@ class OnlineLift:
         True when the compiled solve is in use."""
         return self.fit.warm_up(hands=2, dtype=torch.float64)
 
-    def step(self, t: float, keypoints: Tensor, measured_depth: Tensor) -> LiftedFrame:
-        """``keypoints (2, 21, 3)`` pixels + confidence (NaN / 0 missing), ``measured_depth (2, 21)`` m, at ``t`` s."""
+    @property
+    def lag(self) -> int:
+        """Frames a lifted frame waits for (``fit.lag``): :meth:`step` returns the frame this many steps back."""
+        return self.fit.lag
+
+    def step(self, t: float, keypoints: Tensor, measured_depth: Tensor) -> LiftedFrame | None:
+        """``keypoints (2, 21, 3)`` pixels + confidence (NaN / 0 missing), ``measured_depth (2, 21)`` m, at ``t`` s.
+
+        Returns the lifted frame ``lag`` steps back (None for the first ``lag`` steps; :meth:`flush` at the end)."""
         tick = time.perf_counter()
         keypoints = keypoints.double()
         fitted = self.fit.step(keypoints[..., :2], keypoints[..., 2], measured_depth.double(), t)
+        return None if fitted is None else self._lifted(fitted, time.perf_counter() - tick)
+
+    def flush(self) -> list[LiftedFrame]:
+        """The frames the lag still holds at the end of the stream, oldest first."""
+        return [self._lifted(fitted, 0.0) for fitted in self.fit.flush()]
+
+    def _lifted(self, fitted, seconds: float) -> LiftedFrame:
         points, valid = fitted.points[0].double(), fitted.valid[0]
         return LiftedFrame(points, valid & torch.isfinite(points).all(-1), fitted.sigma_m[0].double(),
-                           self.fit.calibrated, time.perf_counter() - tick)
+                           self.fit.calibrated, seconds)
 
 
 class HandState:

@@ -16,6 +16,7 @@ every stage (:mod:`.latency`).
 
 from __future__ import annotations
 
+import collections
 import logging
 import sys
 import threading
@@ -95,6 +96,7 @@ class LivePipeline:
         self._first_capture: float | None = None
         self._last_publish: float | None = None
         self._lock = threading.Lock()
+        self._lift_waiting: collections.deque = collections.deque()  # frames in the lift's lag, oldest first
 
     # ------------------------------------------------------------------ stages
     def _capture(self) -> None:
@@ -124,10 +126,27 @@ class LivePipeline:
 
     def _lift(self, item):
         frame, keypoints, depth = item
+        # with a lag the fit returns an earlier frame, solved with the ones after it: the frames
+        # wait here in order until their solution comes (frames dropped before this stage never
+        # entered the fit's window, so the order holds)
+        self._lift_waiting.append(frame)
         lifted = self.lift.step(frame.timestamp_s, keypoints, depth)
+        if lifted is None:
+            return ()
         self.latency.duration("lift", lifted.seconds)
+        return [self._lifted(self._lift_waiting.popleft(), lifted)]
+
+    def _lifted(self, frame, lifted):
         self.latency.note("lift", frame.captured)
-        return [(self.queues["smooth"], (frame, lifted))]
+        return self.queues["smooth"], (frame, lifted)
+
+    def _lift_finish(self) -> None:
+        """End of stream: the frames the lag still holds go on (before the end marker)."""
+        for lifted in self.lift.flush():
+            if not self._lift_waiting:
+                break
+            queue, value = self._lifted(self._lift_waiting.popleft(), lifted)
+            queue.put(value)
 
     def _smooth(self, item):
         frame, lifted = item
@@ -164,8 +183,9 @@ class LivePipeline:
                   file=sys.stderr, flush=True)
         self.lift.warm_up()
         work = {"detect": self._detect, "lift": self._lift, "smooth": self._smooth, "publish": self._publish}
+        finish = {"lift": self._lift_finish}
         threads = {name: Stage(name, self.queues[name], work[name],
-                               downstream=(self.queues[after],) if after else ())
+                               downstream=(self.queues[after],) if after else (), finish=finish.get(name))
                    for name, after in zip(STAGE_NAMES, STAGE_NAMES[1:] + (None,))}
         for thread in threads.values():
             thread.start()
