@@ -235,7 +235,7 @@ def cmd_cache(args) -> int:
 
     leap_dir = bench_scenes.leap_folder()
     captured = {}
-    original = pipeline.trajectories_from_keypoints
+    original = pipeline.smoothed_frames  # what run_process hands the lifted joints to
 
     def capture(points, valid, timestamps, cfg, resample_rate, source=None, joint_sigma_m=None):
         captured.update(points=points.double().numpy(), valid=valid.numpy(), timestamps=np.asarray(timestamps),
@@ -244,7 +244,7 @@ def cmd_cache(args) -> int:
                         sigma=np.full(valid.shape, np.nan) if joint_sigma_m is None else joint_sigma_m.double().numpy())
         return original(points, valid, timestamps, cfg, resample_rate, source=source, joint_sigma_m=joint_sigma_m)
 
-    pipeline.trajectories_from_keypoints = capture
+    pipeline.smoothed_frames = capture
     for scene in args.scenes:
         name = scene if scene.startswith("leap-") else f"{scene}_{args.duration:g}s"
         target = args.work / "inputs" / f"{name}_{args.lifting}.npz"
