@@ -632,6 +632,85 @@ def select_noise(
     return psd.to(z.device), scale.to(z.device)
 
 
+def residual_line_test(
+    residual: Tensor, variance: Tensor, t: Tensor, p: float = 1e-3, block: int = 128, clip: float | None = None,
+    pool_dims: tuple[int, ...] = (),
+) -> Tensor:
+    """Did a smoother remove motion as noise? A test of its residuals ``z - x_smoothed`` against
+    the measurement noise it assumed, in the frequency domain.
+
+    Under the smoother's own model the residual is the measurement noise less its estimate: at any
+    frequency its spectrum is ``(1 - H)^2 (S_motion + R) = R^2 / (S_motion + R) <= R`` (the
+    Wiener smoother ``H = S_motion / (S_motion + R)``), so the residuals normalised by ``sqrt(R)``
+    have a Lomb-Scargle periodogram (``scipy.signal.lombscargle``, on the real sample times)
+    whose ordinates are exponential of mean at most 1 (Scargle 1982: Fisher's test for a hidden
+    periodicity, the noise variance known). A motion the model calls noise (e.g. a fast
+    oscillation sampled a few times per cycle: no integrator chain predicts it, so the likelihood
+    takes it for noise) leaves a line far above that: the largest ordinate's false-alarm
+    probability ``1 - (1 - exp(-I_max))^M`` over the ``M`` ordinates tested is below ``p``.
+    Errors the input carries from frame to frame within the assumed variance do not trigger it
+    (their spectrum stays near ``R``), nor do outliers once clipped at the gate.
+
+    Each channel's measured samples are taken in blocks of about ``block`` samples (a motion that
+    lasts a few seconds of a long session shows in its blocks), each block at the frequencies
+    ``k / span``, ``k = 1 .. L / 2`` (``span`` its duration, ``L`` its samples: up to the mean
+    Nyquist frequency, about independent ordinates); ``M`` counts them all.
+
+    Args:
+        residual: ``(*, T)`` measurement minus smoothed value, NaN where not measured.
+        variance: ``(*, T)`` the measurement variance the smoother used (inf / NaN: not measured).
+        t: ``(T,)`` seconds, non-decreasing.
+        p: false-alarm probability of the test per channel group.
+        block: samples per block (blocks of ``block`` to ``2 block - 1`` samples).
+        clip: normalised residuals are clipped to ``[-clip, clip]`` first (e.g. the square root of
+            the outlier gate's 1-dof threshold); None = not clipped.
+        pool_dims: dimensions of ``residual[..., T]`` (non-negative, before T) tested as one group
+            (e.g. the three axes of one rotation): ``M`` is their total and the verdict is shared.
+
+    Returns:
+        ``(*,)`` bool, True where the residuals reject the smoother's noise model (a line above
+        the noise); channels with fewer than 8 measured samples are not rejected.
+    """
+    from scipy.signal import lombscargle
+
+    r, v, times = _np(residual), _np(variance), _np(t).reshape(-1)
+    if r.shape != v.shape or r.ndim < 1 or times.shape != r.shape[-1:]:
+        raise ValueError(f"residual and variance must have one shape (*, T) and t (T,), got {tuple(r.shape)} / "
+                         f"{tuple(v.shape)} / {tuple(times.shape)}")
+    if not 0 < p < 1 or block < 8:
+        raise ValueError(f"residual_line_test needs 0 < p < 1 and block >= 8, got {p}, {block}")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        y = r / np.sqrt(v)
+    ok = np.isfinite(y)
+    if clip is not None:
+        y = np.clip(y, -clip, clip)
+    channels, ok_flat = y.reshape(-1, y.shape[-1]), ok.reshape(-1, y.shape[-1])
+    peak = np.zeros(channels.shape[0])  # largest ordinate per channel
+    count = np.zeros(channels.shape[0])  # ordinates tested per channel
+    for c in range(channels.shape[0]):  # a few channels (hands x axes), a block of samples at a time
+        seq, at = channels[c, ok_flat[c]], times[ok_flat[c]]
+        n = seq.size
+        if n < 8:
+            continue
+        k = max(1, n // block)
+        bounds = np.round(np.linspace(0, n, k + 1)).astype(np.int64)
+        for lo, hi in zip(bounds[:-1], bounds[1:]):
+            span = at[hi - 1] - at[lo]
+            if span <= 0:
+                continue
+            frequencies = 2 * np.pi * np.arange(1, (hi - lo) // 2 + 1) / span
+            ordinates = lombscargle(at[lo:hi], seq[lo:hi], frequencies, normalize=False)
+            peak[c] = max(peak[c], float(ordinates.max()))
+            count[c] += ordinates.size
+    peak, count = peak.reshape(r.shape[:-1]), count.reshape(r.shape[:-1])
+    for d in pool_dims:
+        peak = np.broadcast_to(peak.max(d, keepdims=True), peak.shape)
+        count = np.broadcast_to(count.sum(d, keepdims=True), count.shape)
+    # false-alarm probability of the largest of `count` exponential ordinates, computed stably
+    false_alarm = np.where(count > 0, -np.expm1(count * np.log1p(-np.exp(-np.maximum(peak, 1e-12)))), 1.0)
+    return torch.from_numpy(np.asarray(false_alarm < p)).to(residual.device)
+
+
 # ---------------------------------------------------------------------------- rotations
 def _q_mul(a: Tensor, b: Tensor) -> Tensor:
     """Hamilton product of ``(*, 4)`` quaternions (w, x, y, z), in few torch calls (hot loop)."""

@@ -77,6 +77,7 @@ VARIANTS = {
     "rts causal": {"filter": {"zero_phase": False}},
     "rts ca": {"filter": {"model": "ca"}},
     "rts given-noise": {"filter": {"noise_search": 1.0}},  # the lifting's sigma as given (no noise search)
+    "rts no-line-test": {"filter": {"line_test_p": 0.0}},  # the most likely pair, its residuals not tested
     "one-euro": {"filter": {"method": "one-euro"}},
     "butterworth": {"filter": {"method": "butterworth"}},
     "thesis": "thesis",  # the preset: causal Butterworth 1 Hz, triple (0, 9, 12)

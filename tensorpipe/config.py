@@ -477,6 +477,10 @@ class FilterConfig:
     #: jointly with the PSDs (most likely pair; the lifting's kept unless a likelihood-ratio test
     #: rejects it at p = 0.001); orientations keep the palm fit's sigma; 1 = the lifting's as given
     noise_search: float = 10.0
+    #: rts offline: false-alarm probability of the test that the smoother's residuals hold no line
+    #: above the noise it assumed (kernels.kalman.residual_line_test); where they do, the channel
+    #: steps towards following its input; 0 = off
+    line_test_p: float = 1e-3
     #: one-euro (causal, Casiez et al. 2012): cut-off at rest, its rise per unit of speed, the speed's cut-off
     one_euro_min_cutoff_hz: float = 1.0
     one_euro_beta: float = 15.0  #: Hz per m/s (positions, aperture)
@@ -493,6 +497,7 @@ class FilterConfig:
         require(self.outlier_gate is None or self.outlier_gate > 0, f"filter.outlier_gate must be positive or null, got {self.outlier_gate}")
         require(self.psd_search >= 1, f"filter.psd_search must be >= 1 (1 = the fixed PSDs), got {self.psd_search}")
         require(self.noise_search >= 1, f"filter.noise_search must be >= 1 (1 = the lifting's sigma), got {self.noise_search}")
+        require(0 <= self.line_test_p < 1, f"filter.line_test_p must be in [0, 1) (0 = off), got {self.line_test_p}")
         for name in ("one_euro_min_cutoff_hz", "one_euro_derivative_cutoff_hz"):
             require(getattr(self, name) > 0, f"filter.{name} must be positive, got {getattr(self, name)}")
         for name in ("one_euro_beta", "one_euro_angular_beta"):

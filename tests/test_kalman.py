@@ -17,6 +17,7 @@ from handtraj.kernels.kalman import (
     noise_grid,
     psd_grid,
     quaternion_exp,
+    residual_line_test,
     rotation_difference,
     rotation_smoother,
     rts_smoother,
@@ -451,3 +452,45 @@ def test_smoothers_in_blocks_equal_one_pass(monkeypatch):
         assert torch.equal(a, b)
     # the variance kept alone is the full smoother's covariance [0, 0]
     assert torch.equal(one[1], one[4][..., 0, 0])
+
+
+def test_residual_line_test_keeps_residuals_of_the_assumed_noise(device, dtype):
+    """White residuals of the assumed variance (or less: a smoother's residuals under its own
+    model), on irregular times, are rejected at about the test's false-alarm rate or less."""
+    rng = np.random.default_rng(31)
+    t = irregular_times(rng, 300, rate_hz=12.0, jitter=0.6)
+    sigma = 0.01 * (1 + rng.uniform(0, 1, (200, 300)))  # a per-sample variance
+    residual = torch.from_numpy(rng.normal(0, 1, sigma.shape) * sigma).to(device=device, dtype=dtype)
+    variance = torch.from_numpy(sigma ** 2).to(device=device, dtype=dtype)
+    t = torch.from_numpy(t)
+    rejected = residual_line_test(residual, variance, t, p=0.02)
+    assert rejected.shape == (200,) and rejected.dtype == torch.bool and rejected.device.type == device.type
+    assert float(rejected.double().mean()) <= 0.05
+    assert not bool(residual_line_test(0.5 * residual, variance, t, p=0.02).any())
+
+
+def test_residual_line_test_finds_a_removed_oscillation(device, dtype):
+    """A 3.7 Hz oscillation at 12 stored frames/s (what a smoother removes when it calls it noise)
+    of 1.5 sigma stands out from the assumed noise in every block of a long session; within a
+    variance ten times larger it does not; outliers clipped at the gate are no line."""
+    rng = np.random.default_rng(32)
+    t = irregular_times(rng, 1000, rate_hz=12.0, jitter=0.6)
+    line = 0.015 * np.sin(2 * np.pi * 3.7 * t)
+    noise = rng.normal(0, 0.01, t.shape)
+    variance = torch.full((1, t.size), 0.01 ** 2, dtype=dtype, device=device)
+    as_tensor = lambda a: torch.from_numpy(a[None]).to(device=device, dtype=dtype)  # noqa: E731
+    tt = torch.from_numpy(t)
+    assert bool(residual_line_test(as_tensor(line + noise), variance, tt)[0])
+    assert not bool(residual_line_test(as_tensor(line + noise), 10 * variance, tt)[0])
+    # the oscillation in only 150 samples of 1000 (a few seconds of the session) still shows
+    burst = np.where((t > 30) & (t < 42.5), line, 0.0)
+    assert bool(residual_line_test(as_tensor(burst + noise), variance, tt)[0])
+    spikes = noise.copy()
+    spikes[rng.choice(t.size, 5, replace=False)] = 0.5  # 50 sigma
+    assert bool(residual_line_test(as_tensor(spikes), variance, tt)[0])
+    assert not bool(residual_line_test(as_tensor(spikes), variance, tt, clip=math.sqrt(10.83))[0])
+    # missing samples (NaN residual or infinite variance) are left out; too few: not rejected
+    gappy = as_tensor(line + noise)
+    gappy[0, ::4] = float("nan")
+    assert bool(residual_line_test(gappy, variance, tt)[0])
+    assert not bool(residual_line_test(as_tensor(line + noise)[:, :7], variance[:, :7], tt[:7])[0])

@@ -21,7 +21,10 @@ Butterworth filter and cubic upsampling, which then come in one piece):
    hand's process noise (per axis for positions) and measurement-noise scale are the most likely
    pair of a log grid around the configured PSD (``filter.psd_search``) and of the lifting's
    sigma (``filter.noise_search``: positions from the lifting's joint sigma down, kept unless a
-   likelihood-ratio test rejects it; orientations keep the palm fit's), under a Huber likelihood. The forward filter alone with
+   likelihood-ratio test rejects it; orientations keep the palm fit's), under a Huber likelihood;
+   then each position axis (and the aperture) whose smoother residuals hold a line above the
+   noise assumed (``filter.line_test_p``, :func:`~handtraj.kernels.kalman.residual_line_test`)
+   steps towards following its input. The forward filter alone with
    ``filter.zero_phase: false`` (online use; configured PSDs, the lifting's sigma). ``one-euro``: the causal One Euro filter
    (kernels/one_euro.py) on the same raw frames, positions per coordinate, orientations on SO(3).
    ``butterworth`` filters on the uniform clock (after stage 6), zero-phase or the thesis' lfilter.
@@ -48,8 +51,8 @@ from handtraj.kernels.gripper import aperture as hand_aperture
 from handtraj.kernels.gripper import grasp_state
 from handtraj.kernels.hand_model import NUM_KEYPOINTS
 from handtraj.kernels.itp import SOURCE_NAMES
-from handtraj.kernels.kalman import (most_likely_pair, noise_grid, psd_grid, rotation_log_likelihood, rotation_smoother,
-                                     select_noise, smooth_channels)
+from handtraj.kernels.kalman import (most_likely_pair, noise_grid, psd_grid, residual_line_test, rotation_log_likelihood,
+                                     rotation_smoother, select_noise, smooth_channels)
 from handtraj.kernels.one_euro import one_euro, one_euro_rotation
 from handtraj.kernels.palm import PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palmar_sign, rotation_variance
 from handtraj.kernels.orientation import (
@@ -348,6 +351,43 @@ def _per_frame(points: Tensor, valid: Tensor, variance: Tensor, cfg: ProcessingC
     return values, template, frames, method
 
 
+def _until_residuals_pass(smooth, residual, variance, t: Tensor, psd: Tensor, scale: Tensor, grid: Tensor,
+                          scales: Tensor, p: float, clip: float, pool_dims: tuple[int, ...] = ()):
+    """Smooth, then step each channel whose residuals fail :func:`residual_line_test` towards
+    following its input, one grid step per round (its PSD up ``grid``; at the top, its noise scale
+    down ``scales``), until every channel passes or has no step left.
+
+    Args:
+        smooth: ``(psd (*B,), scale (*B,)) -> smoothed``; residual: ``smoothed -> (*B, [3,] T)``
+            residual; variance: ``scale -> `` the variance the residual is tested against;
+            t: ``(T,)`` seconds.
+        psd, scale: ``(*B,)`` the most likely pair (float64, CPU); grid: ``(G,)`` PSDs; scales:
+            ``(S,)`` noise scales, ascending, ending at 1.
+        pool_dims: passed to the test (the rotation's three axes share a verdict).
+
+    Returns:
+        ``(smoothed, psd, scale, steps)`` with the channels' final PSD, scale and the number of
+        steps each took (0: passed as chosen).
+    """
+    log_grid, log_scales = grid.log(), scales.log()
+    psd_index = torch.argmin((psd.log()[..., None] - log_grid).abs(), -1)
+    scale_index = torch.argmin((scale.log()[..., None] - log_scales).abs(), -1)
+    steps = torch.zeros_like(psd_index)
+    while True:
+        smoothed = smooth(psd, scale)
+        rejected = residual_line_test(residual(smoothed), variance(scale), t, p, clip=clip, pool_dims=pool_dims)
+        if pool_dims:
+            rejected = rejected.select(pool_dims[0], 0)
+        up = rejected & (psd_index < grid.numel() - 1)
+        down = rejected & ~up & (scale_index > 0)
+        if not bool((up | down).any()):
+            return smoothed, psd, scale, steps
+        psd_index, scale_index = psd_index + up.long(), scale_index - down.long()
+        steps = steps + (up | down).long()
+        psd = torch.where(up, grid[psd_index], psd)
+        scale = torch.where(down, scales[scale_index], scale)
+
+
 def smoothed_frames(
     points: Tensor,
     valid: Tensor,
@@ -462,19 +502,48 @@ def smoothed_frames(
             # the forward pass's likelihood of each candidate, no per-frame state kept
             trial = rotation_log_likelihood(q_meas, rot_var, t_cpu, rgrid[:, None].expand(G, 2), order, robust=gate)
             psd_rotation_h, scale_rotation_h = most_likely_pair(trial[:, None], rgrid, ones[:1])
+        scale_position_h = scale_position_h[:, None].expand(2, 3).clone()  # per axis from here on
+        smooth_position = lambda psd, scale: smooth_channels(  # noqa: E731
+            z, pos_var * scale[..., None], t_cpu, psd, order, causal, gate=gate, gate_dim=1)[0]
+        # no gate on rotations: flipped frames are already dropped (rotation_outliers), and the
+        # per-frame rotation variance from the palm fit is a lower bound (palm joints err together)
+        smooth_rotation = lambda psd, scale: rotation_smoother(  # noqa: E731
+            q_meas, rot_var * scale[:, None], t_cpu, psd, order, causal).quaternion
+        smooth_aperture = lambda psd, scale: smooth_channels(  # noqa: E731
+            ap_z, ap_var * scale[:, None], t_cpu, psd, order, causal, gate=ap_gate)[0]
+        steps = {"position": torch.zeros(2, 3, dtype=torch.int64), "aperture": torch.zeros(2, dtype=torch.int64)}
+        if not causal and cfg.filter.line_test_p > 0 and cfg.filter.psd_search * cfg.filter.noise_search > 1:
+            # positions and aperture: what the smoother removes must look like the noise it
+            # assumed: where its residuals hold a line far above that noise
+            # (kernels.kalman.residual_line_test; e.g. a 3-4 Hz flap sampled ~3 times per cycle,
+            # which no integrator chain predicts, so the likelihood calls it noise) the channel
+            # steps towards following its input (PSD up the grid, then the noise scale down to
+            # a hundredth of the variance) until its residuals pass; at the grid's end it follows
+            # the input
+            follow = noise_grid(max(cfg.filter.noise_search, 10.0))
+            clip = math.sqrt(10.83)  # the gate's p = 0.001 at 1 dof: outliers are the gate's, not lines
+            p_line = cfg.filter.line_test_p
+            smoothed, psd_position_h, scale_position_h, steps["position"] = _until_residuals_pass(
+                smooth_position, lambda x: z - x, lambda scale: pos_var * scale[..., None], t_cpu, psd_position_h,
+                scale_position_h, psd_grid(psd_position, cfg.filter.psd_search), follow, p_line, clip)
+            ap_s, psd_aperture_h, scale_aperture_h, steps["aperture"] = _until_residuals_pass(
+                smooth_aperture, lambda a: ap_z - a, lambda scale: ap_var * scale[:, None], t_cpu, psd_aperture_h,
+                scale_aperture_h, psd_grid(psd_position, cfg.filter.psd_search), follow, p_line, clip)
+        else:
+            smoothed = smooth_position(psd_position_h, scale_position_h)
+            ap_s = smooth_aperture(psd_aperture_h, scale_aperture_h)
+        # rotations are not tested: the test's null needs the assumed variance to be an upper end of
+        # the white noise (the lifting's joint sigma is), and the palm fit's rotation variance is a
+        # lower one (it treats the palm joints' errors as independent): residuals above it are
+        # that noise, and following them made the 1.5-3 Hz grab's orientation worse (16 -> 19 deg)
+        quaternion_s = smooth_rotation(psd_rotation_h, scale_rotation_h)
         psd_used = {"position": psd_position_h.tolist(), "orientation": psd_rotation_h.tolist(),
                     "aperture": psd_aperture_h.tolist(),
                     "noise_scale": {"position": scale_position_h.tolist(), "orientation": scale_rotation_h.tolist(),
-                                    "aperture": scale_aperture_h.tolist()}}
-        pos_var = pos_var * scale_position_h[:, None, None]
-        rot_var = rot_var * scale_rotation_h[:, None]
-        ap_var = ap_var * scale_aperture_h[:, None]
-        smoothed, _ = smooth_channels(z, pos_var, t_cpu, psd_position_h, order, causal, gate=gate, gate_dim=1)
+                                    "aperture": scale_aperture_h.tolist()},
+                    "line_test_steps": {k: v.tolist() for k, v in steps.items()}}
         position_s = smoothed.movedim(1, -1).to(dtype=dtype, device=device)
-        # no gate on rotations: flipped frames are already dropped (rotation_outliers), and the
-        # per-frame rotation variance from the palm fit is a lower bound (palm joints err together)
-        quaternion_s = rotation_smoother(q_meas, rot_var, t_cpu, psd_rotation_h, order, causal).quaternion.to(dtype=dtype, device=device)
-        ap_s, _ = smooth_channels(ap_z, ap_var, t_cpu, psd_aperture_h, order, causal, gate=ap_gate)
+        quaternion_s = quaternion_s.to(dtype=dtype, device=device)
         aperture_s = ap_s.to(dtype=dtype, device=device)
     elif method_in_effect == "one-euro" and F > 1:
         f = cfg.filter

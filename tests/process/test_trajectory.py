@@ -128,10 +128,11 @@ def test_rts_reports_the_process_noise_it_chose(scene):
         # positions: the lifting's sigma is the upper end; orientations keep the palm fit's
         low, high = (f.noise_search ** -2, 1.0) if key == "position" else (1.0, 1.0)
         scales = np.asarray(chosen["noise_scale"][key])
-        assert scales.shape == (2,) and np.all((scales >= low * 0.999) & (scales <= high * 1.001))
+        assert scales.shape == ((2, 3) if key == "position" else (2,))  # positions: per axis (line test)
+        assert np.all((scales >= low * 0.999) & (scales <= high * 1.001))
     causal = trajectories_from_keypoints(noisy, valid, scene.t, load_processing_config(overrides={"filter": {"zero_phase": False}}))
     assert causal.filter_psd["position"] == [[f.acceleration_psd] * 3] * 2
-    assert causal.filter_psd["noise_scale"]["position"] == [1.0, 1.0]
+    assert causal.filter_psd["noise_scale"]["position"] == [[1.0] * 3] * 2
 
 
 def _assert_same_samples(pieces, whole):
@@ -196,3 +197,30 @@ def test_stage_4_in_frame_blocks_is_the_whole_session_bit_for_bit(scene, dtype, 
             torch.testing.assert_close(b, a, rtol=0, atol=0, equal_nan=True, msg=field.name)
         else:
             assert a == b, field.name
+
+
+def test_rts_follows_a_fast_motion_it_would_call_noise(scene):
+    """A 3.7 Hz, 20 mm flap stored at ~12 of 30 frames/s (3 samples a cycle), 8 mm of white noise
+    on joints claimed at 10 mm: the most likely constant-velocity model calls the flap noise and
+    smooths it away (worse than its input); its residuals then hold a line far above the noise it
+    assumed, and the stage steps that axis's PSD up until they do not: better than its input."""
+    rng = np.random.default_rng(5)
+    t = np.concatenate(([0.0], np.cumsum((1 + 0.6 * rng.uniform(-1, 1, 95)) / 12.0)))
+    pose = torch.from_numpy(scene.points[0]).double()  # (2, 21, 3), one still pose of both hands
+    flap = 0.02 * np.sin(2 * np.pi * 3.7 * t)
+    truth = pose[None].repeat(t.size, 1, 1, 1)
+    truth[..., 1] += torch.from_numpy(flap)[:, None, None]
+    noisy = truth + torch.from_numpy(rng.normal(0, 0.008, truth.shape))
+    valid = torch.ones(truth.shape[:-1], dtype=torch.bool)
+    sigma = torch.full(valid.shape, 0.01, dtype=torch.float64)
+    errors = {}
+    for p in (0.0, 1e-3):
+        cfg = load_processing_config(overrides={"filter": {"line_test_p": p}})
+        stages = trajectories_from_keypoints(noisy, valid, t, cfg, 30.0, joint_sigma_m=sigma)  # 30 Hz camera
+        out = np.stack([output_at_frames(stages.output, t, hand) for hand in (0, 1)], 1)
+        errors[p] = np.linalg.norm(out - truth[:, :, 5].numpy(), axis=-1)[3:-3].mean()
+        steps = np.asarray(stages.filter_psd["line_test_steps"]["position"])
+        assert steps.shape == (2, 3) and (bool((steps[:, 1] > 0).all()) if p else not steps.any())
+    raw = np.linalg.norm(noisy[:, :, 5].numpy() - truth[:, :, 5].numpy(), axis=-1)[3:-3].mean()
+    assert errors[0.0] > 1.05 * raw  # the untested most likely model smooths the flap away
+    assert errors[1e-3] < 0.8 * raw
