@@ -634,7 +634,18 @@ def select_noise(
 
 def residual_line_test(
     residual: Tensor, variance: Tensor, t: Tensor, p: float = 1e-3, block: int = 128, clip: float | None = None,
-    pool_dims: tuple[int, ...] = (),
+    pool_dims: tuple[int, ...] = (), oversample: int = 4,
+) -> Tensor:
+    """``residual_line_false_alarm(...) < p`` (:func:`residual_line_false_alarm`): ``(*,)`` bool,
+    True where the residuals reject the smoother's noise model at level ``p``."""
+    if not 0 < p < 1:
+        raise ValueError(f"residual_line_test needs 0 < p < 1, got {p}")
+    return residual_line_false_alarm(residual, variance, t, block, clip, pool_dims, oversample) < p
+
+
+def residual_line_false_alarm(
+    residual: Tensor, variance: Tensor, t: Tensor, block: int = 128, clip: float | None = None,
+    pool_dims: tuple[int, ...] = (), oversample: int = 4,
 ) -> Tensor:
     """Did a smoother remove motion as noise? A test of its residuals ``z - x_smoothed`` against
     the measurement noise it assumed, in the frequency domain.
@@ -647,29 +658,31 @@ def residual_line_test(
     periodicity, the noise variance known). A motion the model calls noise (e.g. a fast
     oscillation sampled a few times per cycle: no integrator chain predicts it, so the likelihood
     takes it for noise) leaves a line far above that: the largest ordinate's false-alarm
-    probability ``1 - (1 - exp(-I_max))^M`` over the ``M`` ordinates tested is below ``p``.
+    probability ``1 - (1 - exp(-I_max))^M`` over the ``M`` ordinates tested is small.
     Errors the input carries from frame to frame within the assumed variance do not trigger it
     (their spectrum stays near ``R``), nor do outliers once clipped at the gate.
 
     Each channel's measured samples are taken in blocks of about ``block`` samples (a motion that
     lasts a few seconds of a long session shows in its blocks), each block at the frequencies
-    ``k / span``, ``k = 1 .. L / 2`` (``span`` its duration, ``L`` its samples: up to the mean
-    Nyquist frequency, about independent ordinates); ``M`` counts them all.
+    ``k / (oversample span)``, ``k = 1 .. oversample L / 2`` (``span`` its duration, ``L`` its
+    samples: up to the mean Nyquist frequency; oversampled so that a line between the ``1 / span``
+    grid points keeps its height); ``M`` counts every ordinate evaluated (conservative: the
+    oversampled ones are not independent).
 
     Args:
         residual: ``(*, T)`` measurement minus smoothed value, NaN where not measured.
         variance: ``(*, T)`` the measurement variance the smoother used (inf / NaN: not measured).
         t: ``(T,)`` seconds, non-decreasing.
-        p: false-alarm probability of the test per channel group.
         block: samples per block (blocks of ``block`` to ``2 block - 1`` samples).
         clip: normalised residuals are clipped to ``[-clip, clip]`` first (e.g. the square root of
             the outlier gate's 1-dof threshold); None = not clipped.
         pool_dims: dimensions of ``residual[..., T]`` (non-negative, before T) tested as one group
-            (e.g. the three axes of one rotation): ``M`` is their total and the verdict is shared.
+            (e.g. the three axes of one point): ``M`` is their total and the verdict is shared.
+        oversample: frequencies per ``1 / span``.
 
     Returns:
-        ``(*,)`` bool, True where the residuals reject the smoother's noise model (a line above
-        the noise); channels with fewer than 8 measured samples are not rejected.
+        ``(*,)`` float64 false-alarm probability of the largest ordinate under the assumed noise
+        (small: a line above it); 1 for channels with fewer than 8 measured samples.
     """
     from scipy.signal import lombscargle
 
@@ -677,8 +690,8 @@ def residual_line_test(
     if r.shape != v.shape or r.ndim < 1 or times.shape != r.shape[-1:]:
         raise ValueError(f"residual and variance must have one shape (*, T) and t (T,), got {tuple(r.shape)} / "
                          f"{tuple(v.shape)} / {tuple(times.shape)}")
-    if not 0 < p < 1 or block < 8:
-        raise ValueError(f"residual_line_test needs 0 < p < 1 and block >= 8, got {p}, {block}")
+    if block < 8 or oversample < 1:
+        raise ValueError(f"residual_line_false_alarm needs block >= 8 and oversample >= 1, got {block}, {oversample}")
     with np.errstate(invalid="ignore", divide="ignore"):
         y = r / np.sqrt(v)
     ok = np.isfinite(y)
@@ -698,7 +711,7 @@ def residual_line_test(
             span = at[hi - 1] - at[lo]
             if span <= 0:
                 continue
-            frequencies = 2 * np.pi * np.arange(1, (hi - lo) // 2 + 1) / span
+            frequencies = 2 * np.pi * np.arange(1, oversample * ((hi - lo) // 2) + 1) / (oversample * span)
             ordinates = lombscargle(at[lo:hi], seq[lo:hi], frequencies, normalize=False)
             peak[c] = max(peak[c], float(ordinates.max()))
             count[c] += ordinates.size
@@ -708,7 +721,7 @@ def residual_line_test(
         count = np.broadcast_to(count.sum(d, keepdims=True), count.shape)
     # false-alarm probability of the largest of `count` exponential ordinates, computed stably
     false_alarm = np.where(count > 0, -np.expm1(count * np.log1p(-np.exp(-np.maximum(peak, 1e-12)))), 1.0)
-    return torch.from_numpy(np.asarray(false_alarm < p)).to(residual.device)
+    return torch.from_numpy(np.asarray(false_alarm, dtype=np.float64)).to(residual.device)
 
 
 # ---------------------------------------------------------------------------- rotations

@@ -22,9 +22,9 @@ Butterworth filter and cubic upsampling, which then come in one piece):
    pair of a log grid around the configured PSD (``filter.psd_search``) and of the lifting's
    sigma (``filter.noise_search``: positions from the lifting's joint sigma down, kept unless a
    likelihood-ratio test rejects it; orientations keep the palm fit's), under a Huber likelihood;
-   then each position axis (and the aperture) whose smoother residuals hold a line above the
-   noise assumed (``filter.line_test_p``, :func:`~handtraj.kernels.kalman.residual_line_test`)
-   steps towards following its input. The forward filter alone with
+   then where a hand's smoother residuals hold a line above the noise assumed
+   (``filter.line_test_p``, :func:`~handtraj.kernels.kalman.residual_line_false_alarm`), its
+   position axes (and aperture) step towards following their input (:func:`_until_residuals_pass`). The forward filter alone with
    ``filter.zero_phase: false`` (online use; configured PSDs, the lifting's sigma). ``one-euro``: the causal One Euro filter
    (kernels/one_euro.py) on the same raw frames, positions per coordinate, orientations on SO(3).
    ``butterworth`` filters on the uniform clock (after stage 6), zero-phase or the thesis' lfilter.
@@ -51,7 +51,7 @@ from handtraj.kernels.gripper import aperture as hand_aperture
 from handtraj.kernels.gripper import grasp_state
 from handtraj.kernels.hand_model import NUM_KEYPOINTS
 from handtraj.kernels.itp import SOURCE_NAMES
-from handtraj.kernels.kalman import (most_likely_pair, noise_grid, psd_grid, residual_line_test, rotation_log_likelihood,
+from handtraj.kernels.kalman import (most_likely_pair, noise_grid, psd_grid, residual_line_false_alarm, rotation_log_likelihood,
                                      rotation_smoother, select_noise, smooth_channels)
 from handtraj.kernels.one_euro import one_euro, one_euro_rotation
 from handtraj.kernels.palm import PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palmar_sign, rotation_variance
@@ -351,41 +351,51 @@ def _per_frame(points: Tensor, valid: Tensor, variance: Tensor, cfg: ProcessingC
     return values, template, frames, method
 
 
+#: false-alarm probability at which a channel already stepped is done: its residuals' largest
+#: ordinate at most the median largest ordinate of the assumed noise alone
+LINE_TEST_EXIT_P = 0.5
+
+
 def _until_residuals_pass(smooth, residual, variance, t: Tensor, psd: Tensor, scale: Tensor, grid: Tensor,
                           scales: Tensor, p: float, clip: float, pool_dims: tuple[int, ...] = ()):
-    """Smooth, then step each channel whose residuals fail :func:`residual_line_test` towards
-    following its input, one grid step per round (its PSD up ``grid``; at the top, its noise scale
-    down ``scales``), until every channel passes or has no step left.
+    """Smooth; where the residuals of a channel group (``pool_dims``: e.g. the three axes of one
+    hand) hold a line above the noise assumed (:func:`residual_line_false_alarm` below ``p``),
+    step each channel of the group towards following its input, one grid step per round (its PSD
+    up ``grid``; at the top, its noise scale down ``scales``), until its own residuals look like
+    that noise alone (false alarm at least :data:`LINE_TEST_EXIT_P`: their largest ordinate no
+    larger than the median largest ordinate of the noise; "not significant" would leave a found
+    line mostly in place) or it has no step left. A group whose residuals pass is left as chosen.
 
     Args:
-        smooth: ``(psd (*B,), scale (*B,)) -> smoothed``; residual: ``smoothed -> (*B, [3,] T)``
-            residual; variance: ``scale -> `` the variance the residual is tested against;
+        smooth: ``(psd (*B,), scale (*B,)) -> smoothed``; residual: ``smoothed -> (*B, T)``
+            residual; variance: ``scale -> (*B, T)`` the variance the residual is tested against;
             t: ``(T,)`` seconds.
         psd, scale: ``(*B,)`` the most likely pair (float64, CPU); grid: ``(G,)`` PSDs; scales:
             ``(S,)`` noise scales, ascending, ending at 1.
-        pool_dims: passed to the test (the rotation's three axes share a verdict).
+        pool_dims: dimensions of ``*B`` tested together for the first verdict.
 
     Returns:
         ``(smoothed, psd, scale, steps)`` with the channels' final PSD, scale and the number of
-        steps each took (0: passed as chosen).
+        steps each took (0: as chosen).
     """
-    log_grid, log_scales = grid.log(), scales.log()
-    psd_index = torch.argmin((psd.log()[..., None] - log_grid).abs(), -1)
-    scale_index = torch.argmin((scale.log()[..., None] - log_scales).abs(), -1)
+    psd_index = torch.argmin((psd.log()[..., None] - grid.log()).abs(), -1)
+    scale_index = torch.argmin((scale.log()[..., None] - scales.log()).abs(), -1)
     steps = torch.zeros_like(psd_index)
+    smoothed = smooth(psd, scale)
+    r, v = residual(smoothed), variance(scale)
+    found = residual_line_false_alarm(r, v, t, clip=clip, pool_dims=pool_dims) < p
     while True:
-        smoothed = smooth(psd, scale)
-        rejected = residual_line_test(residual(smoothed), variance(scale), t, p, clip=clip, pool_dims=pool_dims)
-        if pool_dims:
-            rejected = rejected.select(pool_dims[0], 0)
-        up = rejected & (psd_index < grid.numel() - 1)
-        down = rejected & ~up & (scale_index > 0)
+        stepping = found & (residual_line_false_alarm(r, v, t, clip=clip) < LINE_TEST_EXIT_P)
+        up = stepping & (psd_index < grid.numel() - 1)
+        down = stepping & ~up & (scale_index > 0)
         if not bool((up | down).any()):
             return smoothed, psd, scale, steps
         psd_index, scale_index = psd_index + up.long(), scale_index - down.long()
         steps = steps + (up | down).long()
         psd = torch.where(up, grid[psd_index], psd)
         scale = torch.where(down, scales[scale_index], scale)
+        smoothed = smooth(psd, scale)
+        r, v = residual(smoothed), variance(scale)
 
 
 def smoothed_frames(
@@ -514,18 +524,18 @@ def smoothed_frames(
         steps = {"position": torch.zeros(2, 3, dtype=torch.int64), "aperture": torch.zeros(2, dtype=torch.int64)}
         if not causal and cfg.filter.line_test_p > 0 and cfg.filter.psd_search * cfg.filter.noise_search > 1:
             # positions and aperture: what the smoother removes must look like the noise it
-            # assumed: where its residuals hold a line far above that noise
-            # (kernels.kalman.residual_line_test; e.g. a 3-4 Hz flap sampled ~3 times per cycle,
-            # which no integrator chain predicts, so the likelihood calls it noise) the channel
-            # steps towards following its input (PSD up the grid, then the noise scale down to
-            # a hundredth of the variance) until its residuals pass; at the grid's end it follows
-            # the input
+            # assumed. Where a hand's residuals (its three axes together) hold a line far above
+            # that noise (kernels.kalman.residual_line_false_alarm below filter.line_test_p; e.g.
+            # a 3-4 Hz flap sampled ~3 times per cycle, which no integrator chain predicts, so the
+            # likelihood calls it noise), each of its axes steps towards following its input (PSD
+            # up the grid, then the noise scale down to a hundredth of the variance) until its
+            # residuals look like that noise alone; at the grid's end it follows the input
             follow = noise_grid(max(cfg.filter.noise_search, 10.0))
             clip = math.sqrt(10.83)  # the gate's p = 0.001 at 1 dof: outliers are the gate's, not lines
             p_line = cfg.filter.line_test_p
             smoothed, psd_position_h, scale_position_h, steps["position"] = _until_residuals_pass(
                 smooth_position, lambda x: z - x, lambda scale: pos_var * scale[..., None], t_cpu, psd_position_h,
-                scale_position_h, psd_grid(psd_position, cfg.filter.psd_search), follow, p_line, clip)
+                scale_position_h, psd_grid(psd_position, cfg.filter.psd_search), follow, p_line, clip, pool_dims=(1,))
             ap_s, psd_aperture_h, scale_aperture_h, steps["aperture"] = _until_residuals_pass(
                 smooth_aperture, lambda a: ap_z - a, lambda scale: ap_var * scale[:, None], t_cpu, psd_aperture_h,
                 scale_aperture_h, psd_grid(psd_position, cfg.filter.psd_search), follow, p_line, clip)

@@ -203,7 +203,7 @@ def test_rts_follows_a_fast_motion_it_would_call_noise(scene):
     """A 3.7 Hz, 20 mm flap stored at ~12 of 30 frames/s (3 samples a cycle), 8 mm of white noise
     on joints claimed at 10 mm: the most likely constant-velocity model calls the flap noise and
     smooths it away (worse than its input); its residuals then hold a line far above the noise it
-    assumed, and the stage steps that axis's PSD up until they do not: better than its input."""
+    assumed, and the stage steps that axis's PSD up until they look like it: better than its input."""
     rng = np.random.default_rng(5)
     t = np.concatenate(([0.0], np.cumsum((1 + 0.6 * rng.uniform(-1, 1, 95)) / 12.0)))
     pose = torch.from_numpy(scene.points[0]).double()  # (2, 21, 3), one still pose of both hands
