@@ -26,6 +26,10 @@ the camera's frame times:
   (its axes are not ours: x distal, z palmar), constant offset removed per hand and session;
 - lag: the time shift that best aligns the output position with the truth (target <= 50 ms causal);
 - step: the largest step between consecutive 100 Hz output samples (deg), beside the truth's;
+- checks (last lines): per variant and input over all scenes, the largest |lag| (lags at the
+  search window's 300 ms end are listed apart: no shift in the window fits, e.g. a lifted input
+  whose error is mostly carried from frame to frame) and every scene with a flipped frame (a step
+  over 30 deg while the truth's largest is below 30);
 - z pos / z rot: how honest the stage's per-frame measurement sigmas are (the lifting's
   ``joint_sigma_m`` for the position point, the palm fit's rotation sigma): the per-frame error over
   its sigma per axis, as a robust RMS (median of the chi-square-3 statistic over its median 0.79,
@@ -343,6 +347,7 @@ def main() -> None:
     head = (f"{'scene':22s} {'input':9s} {'variant':11s} {'frame':6s} {'pos mm':>6s} {'in mm':>6s} {'ratio':>5s} "
             f"{'rot med':>7s} {'p95':>5s} {'-off med':>8s} {'p95':>5s} {'sensor':>6s} {'p95':>5s} {'lag ms':>6s} "
             f"{'step':>5s} {'z pos':>5s} {'z rot':>5s} {'s':>4s}")
+    results = []  # (scene, input, variant, row, truth's largest step) for the closing checks
     with tempfile.TemporaryDirectory() as work:
         for scene, session, truth_npz, is_leap in scene_sessions(args, Path(work)):
             rng = np.random.default_rng(args.seed)
@@ -373,6 +378,34 @@ def main() -> None:
                           f"{r['ratio']:5.2f} {r['rot_median']:7.1f} {r['rot_p95']:5.1f} {r['off_median']:8.1f} "
                           f"{r['off_p95']:5.1f} {r['sensor_median']:6.1f} {r['sensor_p95']:5.1f} {r['lag_ms']:6.0f} "
                           f"{r['max_step_deg']:5.1f} {r['z_pos']:5.2f} {r['z_rot']:5.2f} {r['seconds']:4.1f}", flush=True)
+                    results.append((scene, kind, name, r, truth_steps(truth_npz)))
+    print_checks(results)
+
+
+#: the lag search's window (best_lag_s): a lag at its end is no measurement
+LAG_WINDOW_S = (-0.05, 0.3)
+#: the no-flipped-frame rule: no step over this between 100 Hz samples unless the truth turns that fast
+FLIP_DEG = 30.0
+
+
+def print_checks(results: list) -> None:
+    """The targets on lag and flipped frames, per variant and input, over all scenes: the largest
+    |lag| (ms; lags at the search window's end are listed apart: the shift found nothing there) and
+    every scene whose output steps more than FLIP_DEG between 100 Hz samples while the truth does not."""
+    print(f"\nchecks: causal lag target <= 50 ms; no step > {FLIP_DEG:g} deg between 100 Hz samples unless the truth's is")
+    for name in dict.fromkeys(r[2] for r in results):
+        for kind in dict.fromkeys(r[1] for r in results):
+            rows = [r for r in results if r[2] == name and r[1] == kind]
+            lags = [(scene, r["lag_ms"]) for scene, _, _, r, _ in rows if np.isfinite(r["lag_ms"])]
+            at_end = [scene for scene, lag in lags if lag >= 1000 * LAG_WINDOW_S[1] - 5]
+            inside = [(scene, lag) for scene, lag in lags if scene not in at_end]
+            worst = max(inside, key=lambda x: abs(x[1])) if inside else ("-", float("nan"))
+            flips = [f"{scene} {r['max_step_deg']:.1f} (truth {truth:.1f})" for scene, _, _, r, truth in rows
+                     if r["max_step_deg"] > FLIP_DEG and truth <= FLIP_DEG]
+            steps = max(((r["max_step_deg"], scene) for scene, _, _, r, _ in rows), default=(float("nan"), "-"))
+            print(f"  {name:16s} {kind:9s} |lag| max {abs(worst[1]):4.0f} ms ({worst[0]})"
+                  f"{'; at the window end: ' + ', '.join(at_end) if at_end else ''}; largest step {steps[0]:.1f} deg "
+                  f"({steps[1]}); flipped: {', '.join(flips) if flips else 'none'}")
 
 
 if __name__ == "__main__":
