@@ -632,6 +632,41 @@ def select_noise(
     return psd.to(z.device), scale.to(z.device)
 
 
+def lomb_scargle(t: np.ndarray, y: np.ndarray, frequency_step_hz: np.ndarray, frequencies: int) -> np.ndarray:
+    """Lomb-Scargle periodogram of many short series at once (Lomb 1976, Scargle 1982), at the
+    frequencies ``f_m = m df``, ``m = 1 .. frequencies``, of each series' own step ``df``.
+
+    ``P(f) = ((sum y cos w(t - tau))^2 / sum cos^2 w(t - tau) + (sum y sin w(t - tau))^2 /
+    sum sin^2 w(t - tau)) / 2``, ``w = 2 pi f``, ``tan 2 w tau = sum sin 2wt / sum cos 2wt``: for
+    independent ``y`` of unit variance each ordinate is exponential of mean 1. In complex form,
+    with ``z = exp(i w t)``, ``Z2 = sum z^2`` and ``Y = sum y z exp(-i arg(Z2) / 2)``:
+    ``P = Re(Y)^2 / (L + |Z2|) + Im(Y)^2 / (L - |Z2|)``. The powers ``z_m = z_1^m`` are built one
+    frequency at a time over every series and sample at once (no trig per frequency). The same as
+    ``scipy.signal.lombscargle(t, y, 2 pi f, normalize=False)`` one series at a time (tested),
+    much faster on many short blocks.
+
+    Args:
+        t: ``(K, L)`` sample times (s) of ``K`` series; y: ``(K, L)`` values (not centred).
+        frequency_step_hz: ``(K,)`` > 0. frequencies: ``M``.
+
+    Returns:
+        ``(K, M)`` ordinates.
+    """
+    L = t.shape[-1]
+    # times from each series' start keep the powers' phases small (the periodogram is the same)
+    step = np.exp(2j * np.pi * frequency_step_hz[:, None] * (t - t[:, :1]))  # (K, L)
+    z = np.ones_like(step)
+    Z2 = np.empty((t.shape[0], frequencies), dtype=np.complex128)
+    Y = np.empty_like(Z2)
+    for m in range(frequencies):
+        z *= step
+        Z2[:, m] = (z * z).sum(-1)
+        Y[:, m] = (z * y).sum(-1)
+    modulus = np.abs(Z2)
+    Y *= np.exp(-0.5j * np.angle(Z2))
+    return Y.real ** 2 / np.maximum(L + modulus, 1e-300) + Y.imag ** 2 / np.maximum(L - modulus, 1e-300)
+
+
 def residual_line_test(
     residual: Tensor, variance: Tensor, t: Tensor, p: float = 1e-3, block: int = 128, clip: float | None = None,
     pool_dims: tuple[int, ...] = (), oversample: int = 4,
@@ -653,7 +688,7 @@ def residual_line_false_alarm(
     Under the smoother's own model the residual is the measurement noise less its estimate: at any
     frequency its spectrum is ``(1 - H)^2 (S_motion + R) = R^2 / (S_motion + R) <= R`` (the
     Wiener smoother ``H = S_motion / (S_motion + R)``), so the residuals normalised by ``sqrt(R)``
-    have a Lomb-Scargle periodogram (``scipy.signal.lombscargle``, on the real sample times)
+    have a Lomb-Scargle periodogram (:func:`lomb_scargle`, on the real sample times)
     whose ordinates are exponential of mean at most 1 (Scargle 1982: Fisher's test for a hidden
     periodicity, the noise variance known). A motion the model calls noise (e.g. a fast
     oscillation sampled a few times per cycle: no integrator chain predicts it, so the likelihood
@@ -684,8 +719,6 @@ def residual_line_false_alarm(
         ``(*,)`` float64 false-alarm probability of the largest ordinate under the assumed noise
         (small: a line above it); 1 for channels with fewer than 8 measured samples.
     """
-    from scipy.signal import lombscargle
-
     r, v, times = _np(residual), _np(variance), _np(t).reshape(-1)
     if r.shape != v.shape or r.ndim < 1 or times.shape != r.shape[-1:]:
         raise ValueError(f"residual and variance must have one shape (*, T) and t (T,), got {tuple(r.shape)} / "
@@ -700,21 +733,22 @@ def residual_line_false_alarm(
     channels, ok_flat = y.reshape(-1, y.shape[-1]), ok.reshape(-1, y.shape[-1])
     peak = np.zeros(channels.shape[0])  # largest ordinate per channel
     count = np.zeros(channels.shape[0])  # ordinates tested per channel
-    for c in range(channels.shape[0]):  # a few channels (hands x axes), a block of samples at a time
+    for c in range(channels.shape[0]):  # a few channels (hands x axes); their blocks at once
         seq, at = channels[c, ok_flat[c]], times[ok_flat[c]]
         n = seq.size
         if n < 8:
             continue
         k = max(1, n // block)
-        bounds = np.round(np.linspace(0, n, k + 1)).astype(np.int64)
-        for lo, hi in zip(bounds[:-1], bounds[1:]):
-            span = at[hi - 1] - at[lo]
-            if span <= 0:
-                continue
-            frequencies = 2 * np.pi * np.arange(1, oversample * ((hi - lo) // 2) + 1) / (oversample * span)
-            ordinates = lombscargle(at[lo:hi], seq[lo:hi], frequencies, normalize=False)
-            peak[c] = max(peak[c], float(ordinates.max()))
-            count[c] += ordinates.size
+        L = n // k  # k blocks of L samples (fewer than k samples between them left out)
+        index = np.round(np.linspace(0, n - L, k)).astype(np.int64)[:, None] + np.arange(L)
+        block_t, block_y = at[index], seq[index]  # (k, L)
+        span = block_t[:, -1] - block_t[:, 0]
+        usable = span > 0
+        if not usable.any():
+            continue
+        ordinates = lomb_scargle(block_t[usable], block_y[usable], 1.0 / (oversample * span[usable]),
+                                 oversample * (L // 2))
+        peak[c], count[c] = ordinates.max(), ordinates.size
     peak, count = peak.reshape(r.shape[:-1]), count.reshape(r.shape[:-1])
     for d in pool_dims:
         peak = np.broadcast_to(peak.max(d, keepdims=True), peak.shape)

@@ -12,6 +12,7 @@ import torch
 from handtraj.kernels.orientation import quaternion_multiply
 from handtraj.kernels.kalman import (
     kalman_filter,
+    lomb_scargle,
     most_likely_pair,
     motion_model,
     noise_grid,
@@ -494,3 +495,18 @@ def test_residual_line_test_finds_a_removed_oscillation(device, dtype):
     gappy[0, ::4] = float("nan")
     assert bool(residual_line_test(gappy, variance, tt)[0])
     assert not bool(residual_line_test(as_tensor(line + noise)[:, :7], variance[:, :7], tt[:7])[0])
+
+
+def test_lomb_scargle_equals_scipy_per_series():
+    """The batched periodogram is scipy.signal.lombscargle's (unnormalised) one series at a time,
+    on irregular times far from 0 and uncentred values."""
+    from scipy.signal import lombscargle
+
+    rng = np.random.default_rng(33)
+    t = 500.0 + np.cumsum(rng.uniform(0.02, 0.1, (4, 90)), -1)
+    y = 0.3 + rng.normal(size=(4, 90))
+    step = 1.0 / (3 * (t[:, -1] - t[:, 0]))
+    ours = lomb_scargle(t, y, step, 120)
+    reference = np.stack([lombscargle(t[k], y[k], 2 * np.pi * step[k] * np.arange(1, 121), normalize=False)
+                          for k in range(4)])
+    np.testing.assert_allclose(ours, reference, rtol=1e-9, atol=1e-9)
