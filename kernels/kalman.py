@@ -19,6 +19,9 @@ instead of being filled with made-up measurements.
 
 :func:`kalman_filter` is the causal, online form (each output uses only the past);
 :func:`rts_smoother` the zero-phase offline form (Rauch, Tung & Striebel 1965).
+:func:`select_noise` picks the most likely process and measurement noise;
+:func:`residual_line_false_alarm` checks a smoother's residuals against the noise it assumed (a
+line in their Lomb-Scargle periodogram, :func:`lomb_scargle`, is motion it removed as noise).
 :func:`rotation_smoother` is the error-state ("multiplicative") form of the same filter on SO(3):
 the mean is a unit quaternion (w, x, y, z) with body-frame angular velocity (and acceleration),
 the error a rotation vector (exp / log maps written out here in a few torch calls each: they run
