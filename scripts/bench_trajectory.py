@@ -392,7 +392,8 @@ def print_checks(results: list) -> None:
     """The targets on lag and flipped frames, per variant and input, over all scenes: the largest
     |lag| (ms; lags at the search window's end are listed apart: the shift found nothing there) and
     every scene whose output steps more than FLIP_DEG between 100 Hz samples while the truth does not."""
-    print(f"\nchecks: causal lag target <= 50 ms; no step > {FLIP_DEG:g} deg between 100 Hz samples unless the truth's is")
+    print(f"\nchecks: causal lag target <= 50 ms; no step > {FLIP_DEG:g} deg between 100 Hz samples "
+          "unless the truth's is")
     for name in dict.fromkeys(r[2] for r in results):
         for kind in dict.fromkeys(r[1] for r in results):
             rows = [r for r in results if r[2] == name and r[1] == kind]

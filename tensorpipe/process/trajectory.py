@@ -24,8 +24,8 @@ Butterworth filter and cubic upsampling, which then come in one piece):
    likelihood-ratio test rejects it; orientations keep the palm fit's), under a Huber likelihood;
    then where a hand's smoother residuals hold a line above the noise assumed
    (``filter.line_test_p``, :func:`~handtraj.kernels.kalman.residual_line_false_alarm`), its
-   position axes (and aperture) step towards following their input (:func:`_until_residuals_pass`). The forward filter alone with
-   ``filter.zero_phase: false`` (online use; configured PSDs, the lifting's sigma). ``one-euro``: the causal One Euro filter
+   position axes (and aperture) step towards following their input (:func:`_until_residuals_pass`).
+   The forward filter alone with ``filter.zero_phase: false`` (online use; configured PSDs, the lifting's sigma). ``one-euro``: the causal One Euro filter
    (kernels/one_euro.py) on the same raw frames, positions per coordinate, orientations on SO(3).
    ``butterworth`` filters on the uniform clock (after stage 6), zero-phase or the thesis' lfilter.
 6. **Resample** onto a uniform clock from the real timestamps; gaps up to ``resample.max_gap_s``
@@ -51,8 +51,8 @@ from handtraj.kernels.gripper import aperture as hand_aperture
 from handtraj.kernels.gripper import grasp_state
 from handtraj.kernels.hand_model import NUM_KEYPOINTS
 from handtraj.kernels.itp import SOURCE_NAMES
-from handtraj.kernels.kalman import (most_likely_pair, noise_grid, psd_grid, residual_line_false_alarm, rotation_log_likelihood,
-                                     rotation_smoother, select_noise, smooth_channels)
+from handtraj.kernels.kalman import (most_likely_pair, noise_grid, psd_grid, residual_line_false_alarm,
+                                     rotation_log_likelihood, rotation_smoother, select_noise, smooth_channels)
 from handtraj.kernels.one_euro import one_euro, one_euro_rotation
 from handtraj.kernels.palm import PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palmar_sign, rotation_variance
 from handtraj.kernels.orientation import (
