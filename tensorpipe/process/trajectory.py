@@ -25,8 +25,8 @@ Butterworth filter and cubic upsampling, which then come in one piece):
    then where a hand's smoother residuals hold a line above the noise assumed
    (``filter.line_test_p``, :func:`~handtraj.kernels.kalman.residual_line_false_alarm`), its
    position axes (and aperture) step towards following their input (:func:`_until_residuals_pass`).
-   The forward filter alone with ``filter.zero_phase: false`` (online use; configured PSDs, the lifting's sigma). ``one-euro``: the causal One Euro filter
-   (kernels/one_euro.py) on the same raw frames, positions per coordinate, orientations on SO(3).
+   The forward filter alone with ``filter.zero_phase: false`` (online use; configured PSDs, the
+   lifting's sigma). ``one-euro``: the causal One Euro filter (kernels/one_euro.py) on the same raw frames, positions per coordinate, orientations on SO(3).
    ``butterworth`` filters on the uniform clock (after stage 6), zero-phase or the thesis' lfilter.
 6. **Resample** onto a uniform clock from the real timestamps; gaps up to ``resample.max_gap_s``
    are interpolated, longer ones split the trajectory.
