@@ -19,6 +19,9 @@ instead of being filled with made-up measurements.
 
 :func:`kalman_filter` is the causal, online form (each output uses only the past);
 :func:`rts_smoother` the zero-phase offline form (Rauch, Tung & Striebel 1965).
+:func:`select_noise` picks the most likely process and measurement noise;
+:func:`residual_line_false_alarm` checks a smoother's residuals against the noise it assumed (a
+line in their Lomb-Scargle periodogram, :func:`lomb_scargle`, is motion it removed as noise).
 :func:`rotation_smoother` is the error-state ("multiplicative") form of the same filter on SO(3):
 the mean is a unit quaternion (w, x, y, z) with body-frame angular velocity (and acceleration),
 the error a rotation vector (exp / log maps written out here in a few torch calls each: they run
@@ -630,6 +633,132 @@ def select_noise(
                                     robust)
     psd, scale = most_likely_pair(ll, grid, noise_scales, psd_pool_dims, noise_pool_dims, keep_given)
     return psd.to(z.device), scale.to(z.device)
+
+
+def lomb_scargle(t: np.ndarray, y: np.ndarray, frequency_step_hz: np.ndarray, frequencies: int) -> np.ndarray:
+    """Lomb-Scargle periodogram of many short series at once (Lomb 1976, Scargle 1982), at the
+    frequencies ``f_m = m df``, ``m = 1 .. frequencies``, of each series' own step ``df``.
+
+    ``P(f) = ((sum y cos w(t - tau))^2 / sum cos^2 w(t - tau) + (sum y sin w(t - tau))^2 /
+    sum sin^2 w(t - tau)) / 2``, ``w = 2 pi f``, ``tan 2 w tau = sum sin 2wt / sum cos 2wt``: for
+    independent ``y`` of unit variance each ordinate is exponential of mean 1. In complex form,
+    with ``z = exp(i w t)``, ``Z2 = sum z^2`` and ``Y = sum y z exp(-i arg(Z2) / 2)``:
+    ``P = Re(Y)^2 / (L + |Z2|) + Im(Y)^2 / (L - |Z2|)``. The powers ``z_m = z_1^m`` are built one
+    frequency at a time over every series and sample at once (no trig per frequency). The same as
+    ``scipy.signal.lombscargle(t, y, 2 pi f, normalize=False)`` one series at a time (tested),
+    much faster on many short blocks.
+
+    Args:
+        t: ``(K, L)`` sample times (s) of ``K`` series; y: ``(K, L)`` values (not centred).
+        frequency_step_hz: ``(K,)`` > 0. frequencies: ``M``.
+
+    Returns:
+        ``(K, M)`` ordinates.
+    """
+    L = t.shape[-1]
+    # times from each series' start keep the powers' phases small (the periodogram is the same)
+    step = np.exp(2j * np.pi * frequency_step_hz[:, None] * (t - t[:, :1]))  # (K, L)
+    z = np.ones_like(step)
+    Z2 = np.empty((t.shape[0], frequencies), dtype=np.complex128)
+    Y = np.empty_like(Z2)
+    for m in range(frequencies):
+        z *= step
+        Z2[:, m] = (z * z).sum(-1)
+        Y[:, m] = (z * y).sum(-1)
+    modulus = np.abs(Z2)
+    Y *= np.exp(-0.5j * np.angle(Z2))
+    return Y.real ** 2 / np.maximum(L + modulus, 1e-300) + Y.imag ** 2 / np.maximum(L - modulus, 1e-300)
+
+
+def residual_line_test(
+    residual: Tensor, variance: Tensor, t: Tensor, p: float = 1e-3, block: int = 128, clip: float | None = None,
+    pool_dims: tuple[int, ...] = (), oversample: int = 4,
+) -> Tensor:
+    """``residual_line_false_alarm(...) < p`` (:func:`residual_line_false_alarm`): ``(*,)`` bool,
+    True where the residuals reject the smoother's noise model at level ``p``."""
+    if not 0 < p < 1:
+        raise ValueError(f"residual_line_test needs 0 < p < 1, got {p}")
+    return residual_line_false_alarm(residual, variance, t, block, clip, pool_dims, oversample) < p
+
+
+def residual_line_false_alarm(
+    residual: Tensor, variance: Tensor, t: Tensor, block: int = 128, clip: float | None = None,
+    pool_dims: tuple[int, ...] = (), oversample: int = 4,
+) -> Tensor:
+    """Did a smoother remove motion as noise? A test of its residuals ``z - x_smoothed`` against
+    the measurement noise it assumed, in the frequency domain.
+
+    Under the smoother's own model the residual is the measurement noise less its estimate: at any
+    frequency its spectrum is ``(1 - H)^2 (S_motion + R) = R^2 / (S_motion + R) <= R`` (the
+    Wiener smoother ``H = S_motion / (S_motion + R)``), so the residuals normalised by ``sqrt(R)``
+    have a Lomb-Scargle periodogram (:func:`lomb_scargle`, on the real sample times)
+    whose ordinates are exponential of mean at most 1 (Scargle 1982: Fisher's test for a hidden
+    periodicity, the noise variance known). A motion the model calls noise (e.g. a fast
+    oscillation sampled a few times per cycle: no integrator chain predicts it, so the likelihood
+    takes it for noise) leaves a line far above that: the largest ordinate's false-alarm
+    probability ``1 - (1 - exp(-I_max))^M`` over the ``M`` ordinates tested is small.
+    Errors the input carries from frame to frame within the assumed variance do not trigger it
+    (their spectrum stays near ``R``), nor do outliers once clipped at the gate.
+
+    Each channel's measured samples are taken in blocks of about ``block`` samples (a motion that
+    lasts a few seconds of a long session shows in its blocks), each block at the frequencies
+    ``k / (oversample span)``, ``k = 1 .. oversample L / 2`` (``span`` its duration, ``L`` its
+    samples: up to the mean Nyquist frequency; oversampled so that a line between the ``1 / span``
+    grid points keeps its height); ``M`` counts every ordinate evaluated (conservative: the
+    oversampled ones are not independent).
+
+    Args:
+        residual: ``(*, T)`` measurement minus smoothed value, NaN where not measured.
+        variance: ``(*, T)`` the measurement variance the smoother used (inf / NaN: not measured).
+        t: ``(T,)`` seconds, non-decreasing.
+        block: samples per block (blocks of ``block`` to ``2 block - 1`` samples).
+        clip: normalised residuals are clipped to ``[-clip, clip]`` first (e.g. the square root of
+            the outlier gate's 1-dof threshold); None = not clipped.
+        pool_dims: dimensions of ``residual[..., T]`` (non-negative, before T) tested as one group
+            (e.g. the three axes of one point): ``M`` is their total and the verdict is shared.
+        oversample: frequencies per ``1 / span``.
+
+    Returns:
+        ``(*,)`` float64 false-alarm probability of the largest ordinate under the assumed noise
+        (small: a line above it); 1 for channels with fewer than 8 measured samples.
+    """
+    r, v, times = _np(residual), _np(variance), _np(t).reshape(-1)
+    if r.shape != v.shape or r.ndim < 1 or times.shape != r.shape[-1:]:
+        raise ValueError(f"residual and variance must have one shape (*, T) and t (T,), got {tuple(r.shape)} / "
+                         f"{tuple(v.shape)} / {tuple(times.shape)}")
+    if block < 8 or oversample < 1:
+        raise ValueError(f"residual_line_false_alarm needs block >= 8 and oversample >= 1, got {block}, {oversample}")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        y = r / np.sqrt(v)
+    ok = np.isfinite(y)
+    if clip is not None:
+        y = np.clip(y, -clip, clip)
+    channels, ok_flat = y.reshape(-1, y.shape[-1]), ok.reshape(-1, y.shape[-1])
+    peak = np.zeros(channels.shape[0])  # largest ordinate per channel
+    count = np.zeros(channels.shape[0])  # ordinates tested per channel
+    for c in range(channels.shape[0]):  # a few channels (hands x axes); their blocks at once
+        seq, at = channels[c, ok_flat[c]], times[ok_flat[c]]
+        n = seq.size
+        if n < 8:
+            continue
+        k = max(1, n // block)
+        L = n // k  # k blocks of L samples (fewer than k samples between them left out)
+        index = np.round(np.linspace(0, n - L, k)).astype(np.int64)[:, None] + np.arange(L)
+        block_t, block_y = at[index], seq[index]  # (k, L)
+        span = block_t[:, -1] - block_t[:, 0]
+        usable = span > 0
+        if not usable.any():
+            continue
+        ordinates = lomb_scargle(block_t[usable], block_y[usable], 1.0 / (oversample * span[usable]),
+                                 oversample * (L // 2))
+        peak[c], count[c] = ordinates.max(), ordinates.size
+    peak, count = peak.reshape(r.shape[:-1]), count.reshape(r.shape[:-1])
+    for d in pool_dims:
+        peak = np.broadcast_to(peak.max(d, keepdims=True), peak.shape)
+        count = np.broadcast_to(count.sum(d, keepdims=True), count.shape)
+    # false-alarm probability of the largest of `count` exponential ordinates, computed stably
+    false_alarm = np.where(count > 0, -np.expm1(count * np.log1p(-np.exp(-np.maximum(peak, 1e-12)))), 1.0)
+    return torch.from_numpy(np.asarray(false_alarm, dtype=np.float64)).to(residual.device)
 
 
 # ---------------------------------------------------------------------------- rotations
