@@ -118,6 +118,13 @@ def smoothing_only(offline: Path, config, settings) -> dict:
 
 
 def fit_sweep(session: Path, offline: Path, config, variants: list[tuple[int, ...]], frames: int) -> dict:
+    from handtraj.tensorpipe.machine import torch_threads
+
+    with torch_threads(load_live_settings().pipeline.torch_threads):  # as the live lift stage runs it
+        return _fit_sweep(session, offline, config, variants, frames)
+
+
+def _fit_sweep(session: Path, offline: Path, config, variants: list[tuple[int, ...]], frames: int) -> dict:
     import torch
 
     from handtraj.tensorpipe.live.detection import StoredKeypoints, joint_depths
