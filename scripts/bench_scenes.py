@@ -10,7 +10,9 @@ noise of configs/simulate.yaml, each simulated person with their own bone propor
 - ``traction-low-0.95m``, ``periodic-low-0.95m``: hands at 0.95 m with the ``low`` noise level
   (sub-pixel to 1 px detector noise, half the ToF noise): the regime of a good detector close up;
 - ``leap-*``: the five real Leap Motion recordings (real motion and real finger proportions of a
-  real hand, one hand) in front of the simulated Kinect at 1.2 m (``tensorpipe simulate --leap``).
+  real hand, one hand) in front of the simulated Kinect at 1.2 m (``tensorpipe simulate --leap``);
+  ``leap-confidence-demo-low``, ``leap-brian-low``: two of them at the ``low`` noise level, real
+  motion in the held-out set's regime.
 
 For each lifting method named on the command line (passed through to ``tensorpipe process
 --lifting`` unchanged; a name the pipeline rejects gives an "unavailable" row) the session is
@@ -76,7 +78,9 @@ SYNTHETIC = {
     "periodic-low-0.95m": {"motion": "periodic", "seed": 112, "scene": {"distance_m": 0.95}, "noise": "low"},
 }
 LEAP = ("confidence-demo", "brian", "test-paddle-rightwards", "pinch", "HandSplay-110fps")
-SCENES = list(SYNTHETIC) + [f"leap-{name}" for name in LEAP]
+#: Leap recordings also at the held-out set's noise regime (a detector's 1-2 px: the low level), real motion
+LEAP_LOW = ("confidence-demo", "brian")
+SCENES = list(SYNTHETIC) + [f"leap-{name}" for name in LEAP] + [f"leap-{name}-low" for name in LEAP_LOW]
 DOCS = REPO / "docs" / "benchmarks.md"
 BEGIN, END = "<!-- scenes:begin -->", "<!-- scenes:end -->"
 
@@ -243,7 +247,8 @@ def main(argv=None) -> int:
             "truth's palm frame with each hand's constant offset removed. Synthetic scenes: 2 moving hands, "
             f"{args.duration:g} s, nominal noise (`*-low-0.95m`: the low level at 0.95 m), each its own person (per-bone "
             "proportions); `leap-*`: real Leap "
-            "Motion recordings (one real hand) at 1.2 m, the Kinect 35 deg above the hand (`leap:` in configs/simulate.yaml). "
+            "Motion recordings (one real hand) at 1.2 m, the Kinect 35 deg above the hand (`leap:` in configs/simulate.yaml), "
+            "`leap-*-low` at the low noise level. "
             "See the script's docstring for the scene list.\n\n"
             f"Machine: {machine} (shared with other jobs while measured; times are indicative).\n\n"
             f"    {command}\n\n" + text)
@@ -259,10 +264,12 @@ def scene_session(scene: str, session: Path, duration_s: float, leap_dir: Path) 
         shutil.rmtree(session)
     tick = time.perf_counter()
     if scene.startswith("leap-"):
-        path = leap_dir / f"{scene[5:]}.json.lz"
+        name, low = (scene[5:-4], True) if scene.endswith("-low") else (scene[5:], False)
+        path = leap_dir / f"{name}.json.lz"
         if not path.exists():
             raise FileNotFoundError(f"Leap recording {path} not found (set HANDTRAJ_SHARED_DATA)")
-        config = load_simulation_config(overrides={"seed": 200 + LEAP.index(scene[5:])})
+        overrides = {"seed": 200 + LEAP.index(name) + (50 if low else 0)}
+        config = load_simulation_config(overrides=merge_overrides(NOISE_LEVELS["low"], overrides) if low else overrides)
         result = simulate_session(session, config, leap=path)
     else:
         settings = dict(SYNTHETIC[scene])
