@@ -206,6 +206,15 @@ def test_bad_arguments_are_refused_with_a_message(tmp_path, capsys):
     assert "session.json" in capsys.readouterr().err
 
 
+def test_a_fit_lag_outside_the_window_is_refused():
+    from handtraj.tensorpipe.config import ConfigError
+    from handtraj.tensorpipe.live.settings import load_live_settings
+
+    assert load_live_settings(overrides={"fit": {"lag": 2}}).fit.lag == 2
+    with pytest.raises(ConfigError, match="fit.lag"):
+        load_live_settings(overrides={"fit": {"lag": 6, "window": 6}})
+
+
 def test_rerun_view_writes_a_recording(tmp_path):
     pytest.importorskip("rerun")
     from handtraj.tensorpipe.live.rerun_view import RerunSink
