@@ -827,12 +827,16 @@ def _moment_lengths(problem: _Problem, sigma_m: float, fitted_points: Tensor, fi
     systematic[..., NUM_KEYPOINTS - 1:] = 0.0
     var_log = (sampling + level + systematic).clamp(min=1e-8)
     # the person's scale is itself a measurement: the long edges' median, weighted by what each
-    # edge says about it (its own variance plus the per-edge freedom), known to about (pi / 2) /
-    # (sum of weights) (a median's efficiency), and weighed against the scale prior. Taken as
-    # exact, a short or self-occluded clip whose palm joints sit on their own fingers set the
-    # prior of every bone (HandSplay, 38 frames: 0.58 x the table for a hand of 0.84)
+    # edge says about it, known to about (pi / 2) / (sum of weights) (a median's efficiency), and
+    # weighed against the scale prior. Taken as exact, a short or self-occluded clip whose palm
+    # joints sit on their own fingers set the prior of every bone (HandSplay, 38 frames: 0.58 x
+    # the table for a hand of 0.84). An edge's weight is what more frames sharpen (sampling and
+    # noise level) plus the per-edge freedom, which holds its systematic offset too: with that
+    # counted again, a long session's scale stayed a third of the way to the table and the joints
+    # of every 12 s simulated session came out 0.1-0.6 mm worse
     ratio = log_ratio[best, hands]  # (H, E)
-    edge_weight = torch.where(chosen_usable & long_edges, 1 / (var_log + w.length_log_sigma ** 2), 0.0)
+    edge_weight = torch.where(chosen_usable & long_edges,
+                              1 / ((sampling + level).clamp(min=1e-8) + w.length_log_sigma ** 2), 0.0)
     log_scale, scale_var = _scale_posterior(ratio, edge_weight, w.scale_log_sigma)
     fallback = edge_weight.sum(-1) <= 0
     log_scale = torch.where(fallback, (fitted_log - problem.log_prior).median(-1).values, log_scale)
