@@ -520,6 +520,96 @@ def bone_vectors(points: Tensor) -> Tensor:
     return bones
 
 
+def bone_length_samples(
+    points: Tensor,
+    valid: Tensor,
+    *,
+    prior: Tensor | None = None,
+    prior_tolerance: float = 0.5,
+    min_length_m: float = 0.005,
+    max_length_m: float = 0.15,
+) -> Tensor:
+    """The plausible bone-length samples of :func:`estimate_bone_lengths`, before its robust step.
+
+    A sample counts when both ends of the bone are valid and its length is within
+    ``[min_length_m, max_length_m]`` and, with a ``prior``, within ``prior * (1 ± prior_tolerance)``.
+    Every sample depends on its own hand only, so a long session can be measured a block of frames
+    at a time and the samples' columns concatenated (:func:`robust_bone_lengths` takes them).
+
+    Args:
+        points: ``(*, 21, 3)`` metres, camera frame. valid: ``(*, 21)`` bool.
+        prior: optional ``(21,)`` metres.
+
+    Returns:
+        ``samples (N, 21)`` metres (``N`` = the hands of ``*``), NaN where a bone gave no sample
+        (always in column 0, the wrist has no bone).
+    """
+    if points.dim() < 2 or points.shape[-2:] != (NUM_KEYPOINTS, 3):
+        raise ValueError(f"points must have shape (*, 21, 3), got {tuple(points.shape)}")
+    if valid.shape != points.shape[:-1]:
+        raise ValueError(f"valid must have shape {tuple(points.shape[:-1])}, got {tuple(valid.shape)}")
+    flat = points.reshape(-1, NUM_KEYPOINTS, 3)
+    flat_valid = valid.reshape(-1, NUM_KEYPOINTS).to(torch.bool)
+    parents = torch.tensor([max(p, 0) for p in PARENT], device=points.device)
+    lengths = torch.linalg.vector_norm(bone_vectors(flat), dim=-1)  # (N, 21)
+    usable = flat_valid & flat_valid[:, parents] & torch.isfinite(lengths)
+    usable &= (lengths >= min_length_m) & (lengths <= max_length_m)
+    usable[:, 0] = False
+    if prior is not None:
+        prior = torch.as_tensor(prior, dtype=points.dtype, device=points.device)
+        if prior.shape != (NUM_KEYPOINTS,):
+            raise ValueError(f"prior must have shape (21,), got {tuple(prior.shape)}")
+        usable &= (lengths - prior).abs() <= prior_tolerance * prior
+    return torch.where(usable, lengths, torch.full_like(lengths, float("nan")))
+
+
+def robust_bone_lengths(
+    samples: Tensor | list[Tensor],
+    *,
+    mad_threshold: float = 3.0,
+    min_rejection_m: float = 0.002,
+    min_samples: int = 10,
+) -> tuple[Tensor, Tensor]:
+    """The robust step of :func:`estimate_bone_lengths`: per bone, samples further than
+    ``mad_threshold`` robust standard deviations (1.4826 MAD, at least ``min_rejection_m``) from
+    the median are rejected, and the median of the rest is the length (the lower middle one of
+    an even count, as ``torch.median``).
+
+    Args:
+        samples: ``(N, 21)`` metres, NaN = no sample (:func:`bone_length_samples`), or a list of
+            21 one-dimensional tensors, each bone's samples without NaN (a long session's samples
+            gathered block by block take ``2 * 20`` numbers per frame at most, not ``(N, 21)``).
+
+    Returns:
+        ``lengths (21,)`` metres (NaN for bone 0 and bones with fewer than ``min_samples``
+        accepted samples) and ``counts (21,)`` int64 accepted samples.
+    """
+    if isinstance(samples, Tensor):
+        if samples.dim() != 2 or samples.shape[-1] != NUM_KEYPOINTS:
+            raise ValueError(f"samples must have shape (N, 21), got {tuple(samples.shape)}")
+        columns = [samples[:, j][torch.isfinite(samples[:, j])] for j in range(NUM_KEYPOINTS)]
+    else:
+        if len(samples) != NUM_KEYPOINTS:
+            raise ValueError(f"samples must be 21 columns, got {len(samples)}")
+        columns = list(samples)
+    dtype, device = columns[0].dtype, columns[0].device
+    lengths = torch.full((NUM_KEYPOINTS,), float("nan"), dtype=dtype, device=device)
+    counts = torch.zeros(NUM_KEYPOINTS, dtype=torch.int64, device=device)
+    for j in range(1, NUM_KEYPOINTS):  # one robust median per bone (20), over all its samples at once
+        column = columns[j]
+        if column.numel() == 0:
+            continue
+        median = column.median()
+        spread = 1.4826 * (column - median).abs().median()
+        # The floor keeps near-identical samples (spread ~ 0) instead of rejecting them on rounding.
+        threshold = torch.clamp(mad_threshold * spread, min=min_rejection_m)
+        inlier = column[(column - median).abs() <= threshold]
+        counts[j] = inlier.numel()
+        if inlier.numel() >= min_samples:
+            lengths[j] = inlier.median()
+    return lengths, counts
+
+
 def estimate_bone_lengths(
     points: Tensor,
     valid: Tensor,
@@ -540,6 +630,7 @@ def estimate_bone_lengths(
     end measured on the occluder gives a wildly wrong length). Samples further than
     ``mad_threshold`` robust standard deviations (1.4826 MAD), and at least ``min_rejection_m``,
     from the median are rejected, and the median of the rest is the length.
+    (:func:`bone_length_samples` then :func:`robust_bone_lengths`.)
 
     Args:
         points: ``(*, 21, 3)`` metres, camera frame.
@@ -550,33 +641,10 @@ def estimate_bone_lengths(
         ``lengths (21,)`` metres (NaN for bone 0 and bones with fewer than ``min_samples``
         accepted samples) and ``counts (21,)`` int64 accepted samples.
     """
-    if points.dim() < 2 or points.shape[-2:] != (NUM_KEYPOINTS, 3):
-        raise ValueError(f"points must have shape (*, 21, 3), got {tuple(points.shape)}")
-    if valid.shape != points.shape[:-1]:
-        raise ValueError(f"valid must have shape {tuple(points.shape[:-1])}, got {tuple(valid.shape)}")
-    flat = points.reshape(-1, NUM_KEYPOINTS, 3)
-    flat_valid = valid.reshape(-1, NUM_KEYPOINTS).to(torch.bool)
-    parents = torch.tensor([max(p, 0) for p in PARENT], device=points.device)
-    lengths = torch.linalg.vector_norm(bone_vectors(flat), dim=-1)  # (N, 21)
-    usable = flat_valid & flat_valid[:, parents] & torch.isfinite(lengths)
-    usable &= (lengths >= min_length_m) & (lengths <= max_length_m)
-    usable[:, 0] = False
-    if prior is not None:
-        prior = torch.as_tensor(prior, dtype=points.dtype, device=points.device)
-        if prior.shape != (NUM_KEYPOINTS,):
-            raise ValueError(f"prior must have shape (21,), got {tuple(prior.shape)}")
-        usable &= (lengths - prior).abs() <= prior_tolerance * prior
-    samples = torch.where(usable, lengths, torch.full_like(lengths, float("nan")))
-    median = torch.nanmedian(samples, dim=0).values
-    spread = 1.4826 * torch.nanmedian((samples - median).abs(), dim=0).values
-    # The floor keeps near-identical samples (spread ~ 0) instead of rejecting them on rounding.
-    threshold = torch.clamp(mad_threshold * spread, min=min_rejection_m)
-    inlier = usable & ((samples - median).abs() <= threshold)
-    counts = inlier.sum(0)
-    robust = torch.nanmedian(torch.where(inlier, lengths, torch.full_like(lengths, float("nan"))), dim=0).values
-    robust = torch.where(counts >= min_samples, robust, torch.full_like(robust, float("nan")))
-    robust[0] = float("nan")
-    return robust, counts
+    samples = bone_length_samples(points, valid, prior=prior, prior_tolerance=prior_tolerance,
+                                  min_length_m=min_length_m, max_length_m=max_length_m)
+    return robust_bone_lengths(samples, mad_threshold=mad_threshold, min_rejection_m=min_rejection_m,
+                               min_samples=min_samples)
 
 
 def estimate_hand_scale(
@@ -625,7 +693,7 @@ def estimate_hand_scale(
 
 __all__ = [
     "estimate_hand_scale",
-    "LiftResult", "lift_hands", "estimate_bone_lengths", "joint_angle", "bone_vectors", "SOURCE_NAMES",
+    "LiftResult", "lift_hands", "estimate_bone_lengths", "bone_length_samples", "robust_bone_lengths", "joint_angle", "bone_vectors", "SOURCE_NAMES",
     "SOURCE_MISSING", "SOURCE_MEASURED", "SOURCE_CONSTRAINED", "SOURCE_FUSED", "SOURCE_CLOSEST_POINT",
     "SOURCE_NO_ANGLE", "SOURCE_WRIST_FROM_PALM", "PALM_MCP", "MODES",
 ]

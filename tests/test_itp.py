@@ -21,10 +21,13 @@ from handtraj.kernels.itp import (
     SOURCE_MISSING,
     SOURCE_NO_ANGLE,
     SOURCE_WRIST_FROM_PALM,
+    bone_length_samples,
+    bone_vectors,
     estimate_bone_lengths,
     estimate_hand_scale,
     joint_angle,
     lift_hands,
+    robust_bone_lengths,
 )
 from handtraj.tensorpipe.config import load_processing_config
 from handtraj.tensorpipe.hand import (
@@ -489,6 +492,41 @@ def test_estimate_bone_lengths_needs_enough_samples():
     hands = torch.tensor(np.stack([synthetic_hand(np.random.default_rng(i), LENGTHS, [[0, 0, 0]] * 5) for i in range(5)]))
     lengths, counts = estimate_bone_lengths(hands, torch.ones(5, 21, dtype=torch.bool), min_samples=10)
     assert torch.isnan(lengths).all() and (counts[1:] == 5).all()
+
+
+def _nanmedian_bone_lengths(points, valid, prior, mad_threshold=3.0, min_rejection_m=0.002, min_samples=10):
+    """The robust step written as whole-array ``nanmedian`` over (N, 21) (the reference)."""
+    samples = bone_length_samples(points, valid, prior=prior)
+    lengths = torch.linalg.vector_norm(bone_vectors(points.reshape(-1, 21, 3)), dim=-1)
+    median = torch.nanmedian(samples, dim=0).values
+    spread = 1.4826 * torch.nanmedian((samples - median).abs(), dim=0).values
+    inlier = torch.isfinite(samples) & ((samples - median).abs() <= torch.clamp(mad_threshold * spread, min=min_rejection_m))
+    counts = inlier.sum(0)
+    robust = torch.nanmedian(torch.where(inlier, lengths, float("nan")), dim=0).values
+    robust = torch.where(counts >= min_samples, robust, float("nan"))
+    robust[0] = float("nan")
+    return robust, counts
+
+
+def test_bone_lengths_gathered_block_by_block_are_the_whole_estimate(dtype, device):
+    rng = np.random.default_rng(7)
+    hands = np.stack([synthetic_hand(rng, LENGTHS * 1.05, [[rng.uniform(0, 60)] * 3] * 5) for _ in range(301)])
+    noisy = hands + rng.normal(0, 0.003, hands.shape)
+    points = torch.tensor(noisy, dtype=dtype, device=device).reshape(301, 1, 21, 3)
+    valid = torch.tensor(rng.random((301, 1, 21)) > 0.2, device=device)
+    prior = torch.as_tensor(LENGTHS, dtype=dtype, device=device)
+    whole = estimate_bone_lengths(points, valid, prior=prior)
+    columns = [[] for _ in range(21)]
+    for start in range(0, 301, 37):  # blocks of frames, only each bone's plausible samples kept
+        samples = bone_length_samples(points[start:start + 37], valid[start:start + 37], prior=prior)
+        for j in range(21):
+            columns[j].append(samples[:, j][torch.isfinite(samples[:, j])])
+    blocks = robust_bone_lengths([torch.cat(c) for c in columns])
+    reference = _nanmedian_bone_lengths(points, valid, prior)
+    for got in (blocks, reference):
+        torch.testing.assert_close(got[0], whole[0], rtol=0, atol=0, equal_nan=True)
+        assert torch.equal(got[1], whole[1])
+    assert bool((whole[1][1:] >= 10).all())
 
 
 # ---------------------------------------------------------------------------- hand model tensors

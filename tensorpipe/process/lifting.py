@@ -34,7 +34,7 @@ from handtraj.kernels.camera import PinholeCamera
 from handtraj.kernels.depth import extract_windows
 from handtraj.kernels.handfit import EVIDENCE_NAMES, FitWeights, edge_lengths_from_bones, fit_hands, table_palm_spans
 from handtraj.kernels.hand_model import NUM_KEYPOINTS, PARENT
-from handtraj.kernels.itp import SOURCE_NAMES, estimate_bone_lengths, estimate_hand_scale, lift_hands
+from handtraj.kernels.itp import SOURCE_NAMES, bone_length_samples, estimate_hand_scale, lift_hands, robust_bone_lengths
 from handtraj.tensorpipe.config import LIFTING_METHODS, ProcessingConfig
 from handtraj.tensorpipe.hand import angle_limits_tensor, bone_lengths_tensor, keypoint_depths
 
@@ -108,29 +108,51 @@ def itp_lift(uv: Tensor, measured_depth: Tensor, confidence: Tensor, camera: Pin
     )
 
 
+def _blocks(frames: int, size: int) -> range:
+    return range(0, frames, max(int(size), 1))
+
+
+def _block_inputs(uv: Tensor, measured_depth: Tensor, confidence: Tensor, rows: slice, dtype: torch.dtype,
+                  device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """One block of frames of the lifting's inputs in the working dtype and device (a session's
+    inputs are converted a block at a time: the same numbers, no whole-session copy)."""
+    return (uv[rows].to(device=device, dtype=dtype), measured_depth[rows].to(device=device, dtype=dtype),
+            confidence[rows].to(device=device, dtype=dtype))
+
+
 def _lift_in_batches(uv: Tensor, measured_depth: Tensor, confidence: Tensor, camera: PinholeCamera,
                      config: ProcessingConfig, method: str, bone_lengths: Tensor | None = None,
-                     progress: Callable[[int], None] | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """:func:`itp_lift` ``config.batch_frames`` frames at a time, each batch written into the
-    whole-session result (no list of pieces to concatenate: one copy of the result in memory).
+                     progress: Callable[[int], None] | None = None, dtype: torch.dtype | None = None,
+                     device: torch.device | None = None, with_sigma: bool = False
+                     ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """:func:`itp_lift` ``config.batch_frames`` frames at a time, each batch converted to ``dtype``
+    on ``device`` (default: ``uv``'s) and written into the whole-session result (no list of pieces
+    to concatenate, no whole-session copy of the inputs: one copy of the result in memory).
 
-    Returns ``points (F, 2, 21, 3)`` (``uv``'s dtype), ``valid (F, 2, 21)``, ``source (F, 2, 21)`` int8.
+    Returns ``points (F, 2, 21, 3)`` (``dtype``), ``valid (F, 2, 21)``, ``source (F, 2, 21)`` int8
+    and, with ``with_sigma``, ``sigma (F, 2, 21)`` (:func:`_itp_sigma`; else None).
     """
+    dtype = dtype or uv.dtype
+    device = torch.device(device) if device is not None else uv.device
     F = uv.shape[0]
-    points = uv.new_zeros((F, *uv.shape[1:-1], 3))
-    valid = torch.zeros(uv.shape[:-1], dtype=torch.bool, device=uv.device)
-    source = torch.zeros(uv.shape[:-1], dtype=torch.int8, device=uv.device)
-    for start in range(0, F, config.batch_frames):
-        stop = start + config.batch_frames
-        piece = itp_lift(uv[start:stop], measured_depth[start:stop], confidence[start:stop], camera, config, method,
+    points = torch.zeros((F, *uv.shape[1:-1], 3), dtype=dtype, device=device)
+    valid = torch.zeros(uv.shape[:-1], dtype=torch.bool, device=device)
+    source = torch.zeros(uv.shape[:-1], dtype=torch.int8, device=device)
+    sigma = torch.zeros(uv.shape[:-1], dtype=dtype, device=device) if with_sigma else None
+    for start in _blocks(F, config.batch_frames):
+        rows = slice(start, start + config.batch_frames)
+        piece = itp_lift(*_block_inputs(uv, measured_depth, confidence, rows, dtype, device), camera, config, method,
                          bone_lengths)
-        points[start:stop], valid[start:stop], source[start:stop] = piece.points, piece.valid, piece.source
+        points[rows], valid[rows], source[rows] = piece.points, piece.valid, piece.source
+        if sigma is not None:
+            sigma[rows] = _itp_sigma(piece.source, piece.valid, config, dtype)
         if progress is not None:
             progress(piece.points.shape[0])
-    return points, valid, source
+    return points, valid, source, sigma
 
 
-def estimate_person(uv: Tensor, measured: Tensor, confidence: Tensor, camera: PinholeCamera, config: ProcessingConfig
+def estimate_person(uv: Tensor, measured: Tensor, confidence: Tensor, camera: PinholeCamera, config: ProcessingConfig,
+                    dtype: torch.dtype | None = None, device: str | torch.device | None = None
                     ) -> tuple[Tensor, Tensor, Tensor, float | None]:
     """Bone lengths of this person for the ITP methods, from the naive joints.
 
@@ -138,31 +160,53 @@ def estimate_person(uv: Tensor, measured: Tensor, confidence: Tensor, camera: Pi
     per-bone estimates from surface depths are biased bone by bone, their median ratio is not), or
     every bone's own median with ``itp.bone_length_model: per_bone``.
 
+    A first pass over the session, ``batch_frames`` frames at a time: each block's naive joints
+    give their bone-length samples (:func:`kernels.itp.bone_length_samples`) and only the plausible
+    samples are kept (at most 2 x 20 numbers per frame, not the joints); the robust medians over
+    all of them (:func:`kernels.itp.robust_bone_lengths`) are exactly the whole-session estimate.
+
+    Args:
+        uv, measured, confidence: as :func:`lift_measured` (any float dtype; ``dtype``, default
+            ``uv``'s, is the one the naive joints are computed in).
+
     Returns:
         ``lengths (21,)`` metres, ``counts (21,)`` samples per bone used, ``used (21,)`` bool and the
         hand scale (None unless ``scaled_prior`` with estimation on).
     """
-    configured = bone_lengths_tensor(config.hand, torch.float64, uv.device)
+    dtype = dtype or uv.dtype
+    device = torch.device(device) if device is not None else uv.device
+    configured = bone_lengths_tensor(config.hand, torch.float64, device)
     none = torch.zeros(NUM_KEYPOINTS, dtype=torch.int64), torch.zeros(NUM_KEYPOINTS, dtype=torch.bool)
     if not config.itp.estimate_bone_lengths:
         return configured, none[0], none[1], None
     if uv.shape[0] == 0:
         return configured, none[0], none[1], None
-    points, measured_valid, _ = _lift_in_batches(uv, measured, confidence, camera, config, "naive")
-    points = points.double()
-    if config.itp.bone_length_model == "per_bone":
-        estimated, counts = estimate_bone_lengths(points, measured_valid, prior=configured)
-        use = torch.isfinite(estimated)
-        return torch.where(use, estimated, configured), counts.cpu(), use.cpu(), None
+    per_bone = config.itp.bone_length_model == "per_bone"
     # a joint whose measured depth differs from the wrist's by more than the largest hand's chain
     # between them cannot be that joint (an occluder in front, the background behind): no vote
-    reach = torch.zeros(NUM_KEYPOINTS, dtype=torch.float64, device=uv.device)
+    reach = torch.zeros(NUM_KEYPOINTS, dtype=torch.float64, device=device)
     for joint in range(1, NUM_KEYPOINTS):  # parents come first in keypoint order
         reach[joint] = reach[PARENT[joint]] + configured[joint]
-    largest = HAND_SCALE_RANGE[1] * reach.to(points.dtype)
-    wrist_z = points[..., :1, 2]
-    measured_valid = measured_valid & measured_valid[..., :1] & ((points[..., 2] - wrist_z).abs() <= largest)
-    estimated, counts = estimate_bone_lengths(points, measured_valid, prior=configured)
+    largest = HAND_SCALE_RANGE[1] * reach
+    columns: list[list[Tensor]] = [[] for _ in range(NUM_KEYPOINTS)]
+    for start in _blocks(uv.shape[0], config.batch_frames):
+        rows = slice(start, start + config.batch_frames)
+        piece = itp_lift(*_block_inputs(uv, measured, confidence, rows, dtype, device), camera, config, "naive")
+        points, measured_valid = piece.points.double(), piece.valid
+        if not per_bone:
+            wrist_z = points[..., :1, 2]
+            measured_valid = measured_valid & measured_valid[..., :1] & ((points[..., 2] - wrist_z).abs() <= largest)
+        samples = bone_length_samples(points, measured_valid, prior=configured)
+        for j in range(1, NUM_KEYPOINTS):
+            columns[j].append(samples[:, j][torch.isfinite(samples[:, j])])
+        del piece, points, measured_valid, samples
+    empty = configured.new_zeros(0)
+    joined = [torch.cat(c) if c else empty for c in columns]
+    del columns
+    estimated, counts = robust_bone_lengths(joined)
+    if per_bone:
+        use = torch.isfinite(estimated)
+        return torch.where(use, estimated, configured), counts.cpu(), use.cpu(), None
     scale, used = estimate_hand_scale(estimated, counts, configured, scale_range=HAND_SCALE_RANGE)
     counts = torch.where(used, counts, torch.zeros_like(counts))
     return configured * scale, counts.cpu(), used.cpu(), float(scale)
@@ -176,8 +220,8 @@ def _itp_sigma(source: Tensor, valid: Tensor, config: ProcessingConfig, dtype: t
 
 
 def _lift_fit(uv: Tensor, measured_depth: Tensor, confidence: Tensor, timestamps: Tensor, camera: PinholeCamera,
-              config: ProcessingConfig, bone_lengths: Tensor | None) -> LiftedKeypoints:
-    dtype, device = uv.dtype, uv.device
+              config: ProcessingConfig, bone_lengths: Tensor | None, dtype: torch.dtype,
+              device: torch.device) -> LiftedKeypoints:
     table = bone_lengths_tensor(config.hand, dtype, device)
     prior = edge_lengths_from_bones(table, table_palm_spans(table))
     frozen = None
@@ -185,9 +229,16 @@ def _lift_fit(uv: Tensor, measured_depth: Tensor, confidence: Tensor, timestamps
         given = torch.as_tensor(bone_lengths, dtype=dtype, device=device)
         given = torch.where(torch.isfinite(given), given, table)
         frozen = edge_lengths_from_bones(given, table_palm_spans(given)).expand(uv.shape[1], -1)
-    # exact ITP of the thesis gives the start where a joint's own depth is implausible (an occluder)
-    start = itp_lift(uv, measured_depth, confidence, camera, config, "itp", bone_lengths)
-    init_depth = torch.where(start.valid, start.points[..., 2], float("nan"))
+    # exact ITP of the thesis gives the start where a joint's own depth is implausible (an occluder),
+    # batch_frames frames at a time (each hand's ITP is its own: the same numbers as one call)
+    init_depth = torch.empty(uv.shape[:-1], dtype=dtype, device=device)
+    for first in _blocks(uv.shape[0], config.batch_frames):
+        rows = slice(first, first + config.batch_frames)
+        start = itp_lift(*_block_inputs(uv, measured_depth, confidence, rows, dtype, device), camera, config, "itp",
+                         bone_lengths)
+        init_depth[rows] = torch.where(start.valid, start.points[..., 2], float("nan"))
+        del start
+    uv, measured_depth, confidence = (x.to(device=device, dtype=dtype) for x in (uv, measured_depth, confidence))
     result = fit_hands(uv, confidence, measured_depth, timestamps, camera, prior,
                        angle_limits_tensor(config.hand, config.itp.angle_margin_deg, dtype, device),
                        fit_weights(config), init_depth=init_depth, lengths=frozen, handedness=HANDEDNESS.to(dtype))
@@ -220,8 +271,16 @@ def lift_measured(
     timestamps: Tensor | np.ndarray | None = None,
     bone_lengths: Tensor | None = None,
     progress: Callable[[int], None] | None = None,
+    dtype: torch.dtype | None = None,
+    device: str | torch.device | None = None,
 ) -> LiftedKeypoints:
     """Lift 2D keypoints whose joint depths are already measured, by ``config.lifting.method``.
+
+    The ITP methods work ``config.batch_frames`` frames at a time: a first pass for the person's
+    bone lengths (:func:`estimate_person`, which keeps only the bone samples), then the lift, each
+    block's inputs converted to ``dtype`` on ``device`` on the way (so the inputs may be views of
+    the float32 keypoints: the memory is the results', not copies of the inputs). The fit takes
+    the whole session (:func:`kernels.handfit.fit_hands` solves it in overlapping chunks).
 
     Args:
         uv: ``(F, 2, 21, 2)`` pixels (column, row), NaN where missing; frames in time order.
@@ -232,14 +291,17 @@ def lift_measured(
         timestamps: ``(F,)`` seconds (the fit's motion prior); None = frames 1/15 s apart.
         bone_lengths: ``(21,)`` metres to use as they are; None = estimate from these frames.
         progress: called with the number of frames done.
+        dtype, device: of the work and of the result; None = ``uv``'s.
 
     Returns:
-        :class:`LiftedKeypoints` on ``uv``'s device and dtype.
+        :class:`LiftedKeypoints` on ``device`` in ``dtype``.
     """
     method = config.lifting.method
+    dtype = dtype or uv.dtype
+    device = torch.device(device) if device is not None else uv.device
     F = uv.shape[0]
     if bone_lengths is not None:
-        lengths = torch.as_tensor(bone_lengths, dtype=torch.float64, device=uv.device)
+        lengths = torch.as_tensor(bone_lengths, dtype=torch.float64, device=device)
         if lengths.shape != (NUM_KEYPOINTS,):
             raise ValueError(f"bone_lengths must have shape (21,), got {tuple(lengths.shape)}")
         if bool((torch.isfinite(lengths[1:]) & (lengths[1:] <= 0)).any()):
@@ -247,23 +309,23 @@ def lift_measured(
     if method == "fit":
         if timestamps is None:
             timestamps = torch.arange(F, dtype=torch.float64) / 15.0
-        t = torch.as_tensor(np.asarray(timestamps, dtype=np.float64), device=uv.device)
-        lifted = _lift_fit(uv, measured_depth, confidence, t, camera, config, bone_lengths)
+        t = torch.as_tensor(np.asarray(timestamps, dtype=np.float64), device=device)
+        lifted = _lift_fit(uv, measured_depth, confidence, t, camera, config, bone_lengths, dtype, device)
         if progress is not None:
             progress(F)
         return lifted
     if bone_lengths is None:
-        lengths, counts, estimated, scale = estimate_person(uv, measured_depth, confidence, camera, config)
+        lengths, counts, estimated, scale = estimate_person(uv, measured_depth, confidence, camera, config, dtype, device)
     else:
         counts = torch.zeros(NUM_KEYPOINTS, dtype=torch.int64)
         estimated = torch.zeros(NUM_KEYPOINTS, dtype=torch.bool)
         scale = None
-    points, valid, source = _lift_in_batches(uv, measured_depth, confidence, camera, config, method,
-                                             lengths.to(uv.dtype), progress)
+    points, valid, source, sigma = _lift_in_batches(uv, measured_depth, confidence, camera, config, method,
+                                                    lengths.to(dtype), progress, dtype, device, with_sigma=True)
+    measured_depth = measured_depth.to(device=device, dtype=dtype)
     return LiftedKeypoints(points, valid, source, measured_depth, lengths.cpu(), counts, estimated, scale,
                            method=method, source_names=dict(SOURCE_NAMES),
-                           hand_bone_lengths=lengths.cpu().expand(2, -1).clone(),
-                           sigma_m=_itp_sigma(source, valid, config, uv.dtype))
+                           hand_bone_lengths=lengths.cpu().expand(2, -1).clone(), sigma_m=sigma)
 
 
 def lift_keypoints(

@@ -358,8 +358,7 @@ def _spool_rows(spool: outputs.FrameArrays | None, name: str, values: Tensor | n
 def _spool_lifted(spool: outputs.FrameArrays | None, lifted: LiftedKeypoints) -> None:
     _spool_rows(spool, "keypoints", lifted.points, np.float32)
     _spool_rows(spool, "valid", lifted.valid, bool)
-    _spool_rows(spool, "source", lifted.source, np.int8)
-    _spool_rows(spool, "measured_depth", lifted.measured_depth, np.float32)
+    _spool_rows(spool, "source", lifted.source, np.int8)  # (measured_depth: spooled after the depth stage)
     for name in ("residual_px", "residual_depth_m", "sigma_m"):
         _spool_rows(spool, f"joint_{name}", getattr(lifted, name), np.float32)
 
@@ -579,13 +578,15 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
         notes.warn(f"{session_dir}: no valid depth at any keypoint (depth all 0 / outside {cfg.depth.min_m}-"
                    f"{cfg.depth.max_m} m); every trajectory is invalid")
 
+    _spool_rows(spool, "measured_depth", measured, np.float32)
+
     tick = time.perf_counter()
-    uv = keypoints_used[..., :2].to(device=device, dtype=dtype)
-    confidence = keypoints_used[..., 2].to(device=device, dtype=dtype)
-    del keypoints_used
+    # views of the float32 keypoints: the lifting converts them a block of frames at a time
+    uv, confidence = keypoints_used[..., :2], keypoints_used[..., 2]
     with _progress_bar(order.size, progress, f"lifting ({cfg.lifting.method})") as bar:
-        lifted = lift_measured(uv, measured, confidence, session.camera, cfg, timestamps, progress=bar.update)
-    del uv, confidence, measured
+        lifted = lift_measured(uv, measured, confidence, session.camera, cfg, timestamps, progress=bar.update,
+                               dtype=dtype, device=device)
+    del uv, confidence, keypoints_used, measured
     timing["lift_s"] = time.perf_counter() - tick
     _spool_lifted(spool, lifted)
     if not keep_arrays:  # on disk now; the trajectory stage needs only points, masks, sources and sigmas

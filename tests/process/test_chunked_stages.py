@@ -80,3 +80,29 @@ def test_streamed_run_writes_what_the_whole_session_run_writes(tmp_path, session
 
 
 HAND = "right"
+
+
+@pytest.mark.parametrize("lifting,model", [("itp", "scaled_prior"), ("itp", "per_bone"), ("naive", "scaled_prior"),
+                                           ("fit", "scaled_prior")])
+def test_lifting_in_small_blocks_writes_the_same_files(tmp_path, session_dir, lifting, model):
+    """The lifting's per-frame work (the person estimate's first pass, ITP, the fit's ITP start)
+    runs batch_frames frames at a time, the inputs converted block by block: 4-frame blocks write
+    the files one block of the whole session writes."""
+    from dataclasses import replace
+
+    cfg = load_processing_config(overrides={"itp": {"bone_length_model": model}})
+    one = pipeline.run_process(session_dir, tmp_path / "one", lifting=lifting, config=cfg, keep_arrays=False)
+    small = pipeline.run_process(session_dir, tmp_path / "small", lifting=lifting, config=replace(cfg, batch_frames=4),
+                                 keep_arrays=False)
+    assert one.metadata["counts"]["frames"] > 4 * 4
+    for meta in (one.metadata, small.metadata):
+        meta["settings"].pop("batch_frames")
+    assert one.metadata["bone_lengths"] == small.metadata["bone_lengths"]
+    for name in ("trajectory_left.csv", "trajectory_right.csv"):
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "small" / name).read_bytes(), name
+    import zipfile
+
+    with zipfile.ZipFile(tmp_path / "one" / "keypoints3d.npz") as a, zipfile.ZipFile(tmp_path / "small" / "keypoints3d.npz") as b:
+        assert a.namelist() == b.namelist()
+        for member in a.namelist():
+            assert a.read(member) == b.read(member), member
