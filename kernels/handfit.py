@@ -811,18 +811,33 @@ def fit_hands(
     if init_depth is not None:
         init_depth = init_depth.to(dtype)
     observed = torch.isfinite(uv).all(-1) & (confidence >= weights.min_confidence)
-    rays = pixel_rays(torch.where(observed.unsqueeze(-1), uv, torch.zeros_like(uv)), camera).to(dtype)
-    confidence, measured_depth = confidence.to(dtype), measured_depth.to(dtype)
     focal = torch.tensor([camera.fx, camera.fy], dtype=dtype, device=device)
-    observed_px = torch.where(observed.unsqueeze(-1), rays[..., :2] / rays[..., 2:] * focal, 0.0)
-    weight = torch.where(observed, confidence.clamp(0, 1), 0.0).to(dtype)
-    has_depth = observed & torch.isfinite(measured_depth) & (measured_depth > 0)
-    measured = torch.where(has_depth, measured_depth, 0.0).to(dtype)
+    # the session's float32 working arrays are built chunk_frames frames at a time (every step is
+    # per joint and frame: the numbers of one whole-session expression, without its float64
+    # temporaries), and the inputs dropped once used (where fit_hands holds their only reference)
+    blocks = [slice(first, first + weights.chunk_frames) for first in range(0, F, max(weights.chunk_frames, 1))]
+    observed_px = torch.empty(uv.shape, dtype=dtype, device=device)
+    weight = torch.empty(uv.shape[:-1], dtype=dtype, device=device)
+    measured = torch.empty_like(weight)
+    has_depth = torch.empty_like(observed)
+    for rows in blocks:
+        seen = observed[rows]
+        rays = pixel_rays(torch.where(seen.unsqueeze(-1), uv[rows], torch.zeros_like(uv[rows])), camera).to(dtype)
+        observed_px[rows] = torch.where(seen.unsqueeze(-1), rays[..., :2] / rays[..., 2:] * focal, 0.0)
+        weight[rows] = torch.where(seen, confidence[rows].to(dtype).clamp(0, 1), 0.0).to(dtype)
+        depth = measured_depth[rows].to(dtype)
+        has_depth[rows] = seen & torch.isfinite(depth) & (depth > 0)
+        measured[rows] = torch.where(has_depth[rows], depth, 0.0).to(dtype)
+    del uv, confidence, measured_depth
     active = (observed.sum(-1) >= weights.min_keypoints) & (has_depth.sum(-1) >= weights.min_depths)
 
     reach = 1.3 * float(prior_lengths[:NUM_KEYPOINTS - 1].max() + prior_lengths[1:4].sum())
-    start_z = _initial_depth(torch.where(has_depth, measured, float("nan")), has_depth, init_depth, reach)
-    start_z = torch.where(active.unsqueeze(-1), start_z, torch.ones_like(start_z))
+    start_z = torch.empty_like(measured)
+    for rows in blocks:
+        z = _initial_depth(torch.where(has_depth[rows], measured[rows], float("nan")), has_depth[rows],
+                           None if init_depth is None else init_depth[rows], reach)
+        start_z[rows] = torch.where(active[rows].unsqueeze(-1), z, torch.ones_like(z))
+    del init_depth
     typical_z = float(torch.nanmedian(start_z[active])) if bool(active.any()) else 1.0
     z_unit = torch.tensor(typical_z / float(camera.fx), dtype=dtype, device=device)
     start_rays = _initial_rays(observed_px, observed)
@@ -841,8 +856,9 @@ def fit_hands(
                         active[rows], focal, z_unit, limits, log_prior, hands if with_hands else None, motion_sigma)
 
     energy_fn = compiled_energy() if compiled else _energy
-    rays_out = start_rays.clone()
+    rays_out = start_rays  # (written in place chunk by chunk, after the calibration has read its rows)
     depth_out = start_z / z_unit
+    del start_z
     chunks = _chunks(F, weights.chunk_frames, weights.chunk_overlap)
     first_pass_done = False
     if lengths is not None:
@@ -901,12 +917,36 @@ def fit_hands(
         rays_out[rows], depth_out[rows] = r, d
         previous_stop = stop
 
-    base = _Problem(observed_px, weight, measured, has_depth, timestamps, active, focal, z_unit, limits, log_prior, hands,
-                    motion_sigma)
-    points = _points(rays_out, depth_out, base)
-    result = _summarise(points, rays_out, base, observed, torch.exp(log_lengths), weights)
-    return result._replace(**{name: getattr(result, name).to(out_dtype) for name in
-                              ("points", "residual_px", "residual_depth_m", "sigma_m", "lengths")})
+    return _summarise_in_blocks(rays_out, depth_out, problem, observed, torch.exp(log_lengths), weights, out_dtype)
+
+
+def _summarise_in_blocks(rays_px: Tensor, depth_units: Tensor, problem, observed: Tensor, lengths: Tensor,
+                         w: FitWeights, out_dtype: torch.dtype) -> HandFit:
+    """:func:`_summarise` of the whole session ``w.chunk_frames`` frames at a time, each block
+    converted to ``out_dtype`` straight into the result (every output is per joint and frame: the
+    same numbers as one whole-session call, without its float32 temporaries next to the result).
+
+    ``problem(rows)`` is the session's :class:`_Problem` over the frames ``rows`` (a slice)."""
+    F, H = rays_px.shape[:2]
+    device = rays_px.device
+    out = HandFit(
+        points=torch.empty((F, H, NUM_KEYPOINTS, 3), dtype=out_dtype, device=device),
+        valid=torch.empty((F, H, NUM_KEYPOINTS), dtype=torch.bool, device=device),
+        evidence=torch.empty((F, H, NUM_KEYPOINTS), dtype=torch.int8, device=device),
+        residual_px=torch.empty((F, H, NUM_KEYPOINTS), dtype=out_dtype, device=device),
+        residual_depth_m=torch.empty((F, H, NUM_KEYPOINTS), dtype=out_dtype, device=device),
+        sigma_m=torch.empty((F, H, NUM_KEYPOINTS), dtype=out_dtype, device=device),
+        lengths=lengths.to(out_dtype),
+        fitted=torch.empty((F, H), dtype=torch.bool, device=device),
+    )
+    for start in range(0, F, max(w.chunk_frames, 1)):
+        rows = slice(start, start + w.chunk_frames)
+        block = problem(rows)
+        piece = _summarise(_points(rays_px[rows], depth_units[rows], block), rays_px[rows], block, observed[rows],
+                           lengths, w)
+        for name in ("points", "valid", "evidence", "residual_px", "residual_depth_m", "sigma_m", "fitted"):
+            getattr(out, name)[rows] = getattr(piece, name)
+    return out
 
 
 def _summarise(points: Tensor, rays_px: Tensor, problem: _Problem, observed: Tensor, lengths: Tensor, w: FitWeights) -> HandFit:

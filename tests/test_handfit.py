@@ -29,7 +29,7 @@ from handtraj.kernels.handfit import (
     reprojection_energy,
     table_palm_spans,
 )
-from handtraj.kernels.handfit import _motion_acceleration, _Problem
+from handtraj.kernels.handfit import _motion_acceleration, _points, _Problem, _summarise, _summarise_in_blocks
 from handtraj.kernels.hand_model import NUM_KEYPOINTS, PARENT
 from handtraj.tensorpipe.config import load_processing_config
 from handtraj.tensorpipe.hand import angle_limits_tensor, bone_lengths_tensor
@@ -235,6 +235,37 @@ def test_long_sessions_are_solved_in_chunks_that_meet():
     result = run_fit(uv, confidence, depth, 70, weights=weights)
     error = (result.points[:, 0] - torch.as_tensor(truth)).norm(dim=-1)
     assert float(error.max()) < 3e-3
+
+
+def test_the_result_is_summarised_in_blocks_with_the_numbers_of_one_call(dtype):
+    """fit_hands assembles its outputs chunk_frames frames at a time, converted to the inputs'
+    dtype on the way: the same numbers as one whole-session _summarise."""
+    g = torch.Generator().manual_seed(3)
+    F, H = 23, 2
+    rays = torch.randn(F, H, 21, 2, generator=g) * 50
+    depth = 1 + torch.rand(F, H, 21, generator=g)
+    observed = torch.rand(F, H, 21, generator=g) > 0.2
+    has_depth = observed & (torch.rand(F, H, 21, generator=g) > 0.3)
+    measured = torch.where(has_depth, depth * 0.01 + torch.randn(F, H, 21, generator=g) * 0.01, 0.0)
+    active = torch.rand(F, H, generator=g) > 0.1
+    focal = torch.tensor([CAMERA.fx, CAMERA.fy])
+
+    def problem(rows):
+        return _Problem(rays[rows] + torch.randn(2, generator=torch.Generator().manual_seed(0)), torch.ones(F, H, 21)[rows],
+                        measured[rows], has_depth[rows], torch.arange(F, dtype=torch.float64)[rows], active[rows], focal,
+                        torch.tensor(0.01), torch.zeros(21, 2), torch.zeros(26), None)
+
+    weights = FitWeights(chunk_frames=5)
+    lengths = torch.rand(H, 26, generator=g)
+    session = problem(slice(None))
+    whole = _summarise(_points(rays, depth, session), rays, session, observed, lengths, weights)
+    blocks = _summarise_in_blocks(rays, depth, problem, observed, lengths, weights, dtype)
+    for name in whole._fields:
+        expected = getattr(whole, name)
+        got = getattr(blocks, name)
+        expected = expected.to(dtype) if expected.is_floating_point() else expected
+        assert got.dtype == expected.dtype, name
+        torch.testing.assert_close(got, expected, rtol=0, atol=0, equal_nan=True, msg=name)
 
 
 def test_bad_shapes_are_refused():

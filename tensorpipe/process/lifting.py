@@ -219,6 +219,21 @@ def _itp_sigma(source: Tensor, valid: Tensor, config: ProcessingConfig, dtype: t
     return torch.where(valid, sigma, float("nan"))
 
 
+def _itp_start_depth(uv: Tensor, measured_depth: Tensor, confidence: Tensor, camera: PinholeCamera,
+                     config: ProcessingConfig, bone_lengths: Tensor | None, dtype: torch.dtype,
+                     device: torch.device) -> Tensor:
+    """The fit's start where a joint's own depth is implausible (an occluder): exact ITP's depth
+    ``(F, 2, 21)``, NaN where it placed nothing, ``batch_frames`` frames at a time (each hand's
+    ITP is its own: the numbers of one whole-session call)."""
+    depth = torch.empty(uv.shape[:-1], dtype=dtype, device=device)
+    for first in _blocks(uv.shape[0], config.batch_frames):
+        rows = slice(first, first + config.batch_frames)
+        start = itp_lift(*_block_inputs(uv, measured_depth, confidence, rows, dtype, device), camera, config, "itp",
+                         bone_lengths)
+        depth[rows] = torch.where(start.valid, start.points[..., 2], float("nan"))
+    return depth
+
+
 def _lift_fit(uv: Tensor, measured_depth: Tensor, confidence: Tensor, timestamps: Tensor, camera: PinholeCamera,
               config: ProcessingConfig, bone_lengths: Tensor | None, dtype: torch.dtype,
               device: torch.device) -> LiftedKeypoints:
@@ -229,19 +244,14 @@ def _lift_fit(uv: Tensor, measured_depth: Tensor, confidence: Tensor, timestamps
         given = torch.as_tensor(bone_lengths, dtype=dtype, device=device)
         given = torch.where(torch.isfinite(given), given, table)
         frozen = edge_lengths_from_bones(given, table_palm_spans(given)).expand(uv.shape[1], -1)
-    # exact ITP of the thesis gives the start where a joint's own depth is implausible (an occluder),
-    # batch_frames frames at a time (each hand's ITP is its own: the same numbers as one call)
-    init_depth = torch.empty(uv.shape[:-1], dtype=dtype, device=device)
-    for first in _blocks(uv.shape[0], config.batch_frames):
-        rows = slice(first, first + config.batch_frames)
-        start = itp_lift(*_block_inputs(uv, measured_depth, confidence, rows, dtype, device), camera, config, "itp",
-                         bone_lengths)
-        init_depth[rows] = torch.where(start.valid, start.points[..., 2], float("nan"))
-        del start
-    uv, measured_depth, confidence = (x.to(device=device, dtype=dtype) for x in (uv, measured_depth, confidence))
-    result = fit_hands(uv, confidence, measured_depth, timestamps, camera, prior,
-                       angle_limits_tensor(config.hand, config.itp.angle_margin_deg, dtype, device),
-                       fit_weights(config), init_depth=init_depth, lengths=frozen, handedness=HANDEDNESS.to(dtype))
+    measured_depth = measured_depth.to(device=device, dtype=dtype)
+    # the converted inputs and the ITP start are fit_hands' only references: it drops each once it
+    # has its float32 working copy (a long session's memory)
+    result = fit_hands(uv.to(device=device, dtype=dtype), confidence.to(device=device, dtype=dtype), measured_depth,
+                       timestamps, camera, prior, angle_limits_tensor(config.hand, config.itp.angle_margin_deg, dtype, device),
+                       fit_weights(config), init_depth=_itp_start_depth(uv, measured_depth, confidence, camera, config,
+                                                                        bone_lengths, dtype, device),
+                       lengths=frozen, handedness=HANDEDNESS.to(dtype))
     lengths = result.lengths  # (H, E): bones first, indexed j - 1
     per_hand = torch.cat((torch.full_like(lengths[:, :1], float("nan")), lengths[:, :NUM_KEYPOINTS - 1]), dim=-1)
     fitted = result.fitted.any(0).to(dtype)  # hands fitted anywhere weigh the mean

@@ -246,6 +246,8 @@ def _gather_keypoints(keypoint_set, session_len: int, order: np.ndarray, source:
     full = torch.full((session_len, 2, NUM_KEYPOINTS, 3), float("nan"), dtype=torch.float32)
     full[..., 2] = 0.0
     full[torch.from_numpy(rows)] = keypoint_set.keypoints.to(torch.float32).cpu()
+    if order.size == session_len and bool((order == np.arange(session_len)).all()):
+        return full  # frames already in time order (the usual case): no second whole-session copy
     return full[torch.from_numpy(order)]
 
 
