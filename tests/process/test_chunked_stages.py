@@ -106,3 +106,34 @@ def test_lifting_in_small_blocks_writes_the_same_files(tmp_path, session_dir, li
         assert a.namelist() == b.namelist()
         for member in a.namelist():
             assert a.read(member) == b.read(member), member
+
+
+@pytest.mark.parametrize("method", ["itp", "naive", "fit"])
+def test_lift_measured_on_float32_views_equals_the_converted_inputs(method, dtype, device):
+    """The pipeline hands the lifting views of its float32 keypoints and a working dtype; the
+    blocks are converted on the way: the result is the one of whole converted inputs."""
+    from dataclasses import replace
+
+    from handtraj.kernels.camera import PinholeCamera
+    from handtraj.tensorpipe.process.lifting import lift_measured
+
+    g = torch.Generator().manual_seed(5)
+    frames = 40
+    keypoints = torch.empty(frames, 2, 21, 3)
+    keypoints[..., 0] = 200 + 60 * torch.rand(frames, 2, 21, generator=g)
+    keypoints[..., 1] = 150 + 60 * torch.rand(frames, 2, 21, generator=g)
+    keypoints[..., 2] = torch.rand(frames, 2, 21, generator=g)
+    measured = (0.9 + 0.2 * torch.rand(frames, 2, 21, generator=g)).to(device=device, dtype=dtype)
+    measured[torch.rand(frames, 2, 21, generator=g) < 0.2] = float("nan")
+    # (a few fit iterations: the equality is what is tested, not the fit)
+    cfg = replace(load_processing_config(overrides={"lifting": {"method": method}, "fit": {"iterations": 6}}),
+                  batch_frames=7)
+    camera = PinholeCamera.thesis_kinect_v2()
+    t = np.arange(frames) / 15.0
+    views = lift_measured(keypoints[..., :2], measured, keypoints[..., 2], camera, cfg, t, dtype=dtype, device=device)
+    whole = lift_measured(keypoints[..., :2].to(device=device, dtype=dtype), measured,
+                          keypoints[..., 2].to(device=device, dtype=dtype), camera, cfg, t)
+    assert views.points.dtype == dtype and views.points.device.type == torch.device(device).type
+    for name in ("points", "valid", "source", "sigma_m", "bone_lengths", "bone_length_samples"):
+        torch.testing.assert_close(getattr(views, name), getattr(whole, name), rtol=0, atol=0, equal_nan=True, msg=name)
+    assert views.bone_length_scale == whole.bone_length_scale
