@@ -109,6 +109,7 @@ def itp_lift(uv: Tensor, measured_depth: Tensor, confidence: Tensor, camera: Pin
 
 
 def _blocks(frames: int, size: int) -> range:
+    """The first frame of every block of ``size`` frames."""
     return range(0, frames, max(int(size), 1))
 
 
@@ -167,7 +168,7 @@ def estimate_person(uv: Tensor, measured: Tensor, confidence: Tensor, camera: Pi
 
     Args:
         uv, measured, confidence: as :func:`lift_measured` (any float dtype; ``dtype``, default
-            ``uv``'s, is the one the naive joints are computed in).
+            ``uv``'s, is the one the naive joints are computed in, on ``device``, default ``uv``'s).
 
     Returns:
         ``lengths (21,)`` metres, ``counts (21,)`` samples per bone used, ``used (21,)`` bool and the
