@@ -246,6 +246,8 @@ def _gather_keypoints(keypoint_set, session_len: int, order: np.ndarray, source:
     full = torch.full((session_len, 2, NUM_KEYPOINTS, 3), float("nan"), dtype=torch.float32)
     full[..., 2] = 0.0
     full[torch.from_numpy(rows)] = keypoint_set.keypoints.to(torch.float32).cpu()
+    if order.size == session_len and bool((order == np.arange(session_len)).all()):
+        return full  # frames already in time order (the usual case): no second whole-session copy
     return full[torch.from_numpy(order)]
 
 
@@ -358,8 +360,7 @@ def _spool_rows(spool: outputs.FrameArrays | None, name: str, values: Tensor | n
 def _spool_lifted(spool: outputs.FrameArrays | None, lifted: LiftedKeypoints) -> None:
     _spool_rows(spool, "keypoints", lifted.points, np.float32)
     _spool_rows(spool, "valid", lifted.valid, bool)
-    _spool_rows(spool, "source", lifted.source, np.int8)
-    _spool_rows(spool, "measured_depth", lifted.measured_depth, np.float32)
+    _spool_rows(spool, "source", lifted.source, np.int8)  # (measured_depth: spooled after the depth stage)
     for name in ("residual_px", "residual_depth_m", "sigma_m"):
         _spool_rows(spool, f"joint_{name}", getattr(lifted, name), np.float32)
 
@@ -579,13 +580,15 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
         notes.warn(f"{session_dir}: no valid depth at any keypoint (depth all 0 / outside {cfg.depth.min_m}-"
                    f"{cfg.depth.max_m} m); every trajectory is invalid")
 
+    _spool_rows(spool, "measured_depth", measured, np.float32)
+
     tick = time.perf_counter()
-    uv = keypoints_used[..., :2].to(device=device, dtype=dtype)
-    confidence = keypoints_used[..., 2].to(device=device, dtype=dtype)
-    del keypoints_used
+    # views of the float32 keypoints: the lifting converts them a block of frames at a time
+    uv, confidence = keypoints_used[..., :2], keypoints_used[..., 2]
     with _progress_bar(order.size, progress, f"lifting ({cfg.lifting.method})") as bar:
-        lifted = lift_measured(uv, measured, confidence, session.camera, cfg, timestamps, progress=bar.update)
-    del uv, confidence, measured
+        lifted = lift_measured(uv, measured, confidence, session.camera, cfg, timestamps, progress=bar.update,
+                               dtype=dtype, device=device)
+    del uv, confidence, keypoints_used, measured
     timing["lift_s"] = time.perf_counter() - tick
     _spool_lifted(spool, lifted)
     if not keep_arrays:  # on disk now; the trajectory stage needs only points, masks, sources and sigmas

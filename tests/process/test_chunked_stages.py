@@ -80,3 +80,60 @@ def test_streamed_run_writes_what_the_whole_session_run_writes(tmp_path, session
 
 
 HAND = "right"
+
+
+@pytest.mark.parametrize("lifting,model", [("itp", "scaled_prior"), ("itp", "per_bone"), ("naive", "scaled_prior"),
+                                           ("fit", "scaled_prior")])
+def test_lifting_in_small_blocks_writes_the_same_files(tmp_path, session_dir, lifting, model):
+    """The lifting's per-frame work (the person estimate's first pass, ITP, the fit's ITP start)
+    runs batch_frames frames at a time, the inputs converted block by block: 4-frame blocks write
+    the files one block of the whole session writes."""
+    from dataclasses import replace
+
+    cfg = load_processing_config(overrides={"itp": {"bone_length_model": model}})
+    one = pipeline.run_process(session_dir, tmp_path / "one", lifting=lifting, config=cfg, keep_arrays=False)
+    small = pipeline.run_process(session_dir, tmp_path / "small", lifting=lifting, config=replace(cfg, batch_frames=4),
+                                 keep_arrays=False)
+    assert one.metadata["counts"]["frames"] > 4 * 4
+    for meta in (one.metadata, small.metadata):
+        meta["settings"].pop("batch_frames")
+    assert one.metadata["bone_lengths"] == small.metadata["bone_lengths"]
+    for name in ("trajectory_left.csv", "trajectory_right.csv"):
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "small" / name).read_bytes(), name
+    import zipfile
+
+    with zipfile.ZipFile(tmp_path / "one" / "keypoints3d.npz") as a, zipfile.ZipFile(tmp_path / "small" / "keypoints3d.npz") as b:
+        assert a.namelist() == b.namelist()
+        for member in a.namelist():
+            assert a.read(member) == b.read(member), member
+
+
+@pytest.mark.parametrize("method", ["itp", "naive", "fit"])
+def test_lift_measured_on_float32_views_equals_the_converted_inputs(method, dtype, device):
+    """The pipeline hands the lifting views of its float32 keypoints and a working dtype; the
+    blocks are converted on the way: the result is the one of whole converted inputs."""
+    from dataclasses import replace
+
+    from handtraj.kernels.camera import PinholeCamera
+    from handtraj.tensorpipe.process.lifting import lift_measured
+
+    g = torch.Generator().manual_seed(5)
+    frames = 40
+    keypoints = torch.empty(frames, 2, 21, 3)
+    keypoints[..., 0] = 200 + 60 * torch.rand(frames, 2, 21, generator=g)
+    keypoints[..., 1] = 150 + 60 * torch.rand(frames, 2, 21, generator=g)
+    keypoints[..., 2] = torch.rand(frames, 2, 21, generator=g)
+    measured = (0.9 + 0.2 * torch.rand(frames, 2, 21, generator=g)).to(device=device, dtype=dtype)
+    measured[torch.rand(frames, 2, 21, generator=g) < 0.2] = float("nan")
+    # (a few fit iterations: the equality is what is tested, not the fit)
+    cfg = replace(load_processing_config(overrides={"lifting": {"method": method}, "fit": {"iterations": 6}}),
+                  batch_frames=7)
+    camera = PinholeCamera.thesis_kinect_v2()
+    t = np.arange(frames) / 15.0
+    views = lift_measured(keypoints[..., :2], measured, keypoints[..., 2], camera, cfg, t, dtype=dtype, device=device)
+    whole = lift_measured(keypoints[..., :2].to(device=device, dtype=dtype), measured,
+                          keypoints[..., 2].to(device=device, dtype=dtype), camera, cfg, t)
+    assert views.points.dtype == dtype and views.points.device.type == torch.device(device).type
+    for name in ("points", "valid", "source", "sigma_m", "bone_lengths", "bone_length_samples"):
+        torch.testing.assert_close(getattr(views, name), getattr(whole, name), rtol=0, atol=0, equal_nan=True, msg=name)
+    assert views.bone_length_scale == whole.bone_length_scale
