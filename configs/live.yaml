@@ -13,8 +13,8 @@ fit:                      # the online lifting fit (kernels.handfit.OnlineHandFi
   window: 6               # frames solved together (motion prior); >= 3
   calibration_frames: 150 # frames with the hand seen before the bone lengths are fitted and frozen
   lag: 1                  # frames a pose waits for (fixed lag): each frame is solved with the next one seen too,
-                          # nearer the offline fit (joints 6.6 -> 5.7 mm from it at 10 iterations), one frame
-                          # period (33 ms at 30 fps) later; 0 = the newest frame at once
+                          # nearer the offline fit (scripts/bench_live.py --fit-sweep 10x6x0,10x6x1: joints
+                          # 11.3 -> 10.3 mm from it), one frame period (33 ms at 30 fps) later; 0 = at once
   compile: true           # torch.compile the fit's energy for the window's shape, before the first frame (~20-60 s
                           # once per process; scripts/bench_live.py: the lift then takes ~12 ms a frame instead
                           # of ~60 ms); false: plain torch

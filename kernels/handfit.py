@@ -1090,7 +1090,7 @@ def _summarise_in_blocks(rays_px: Tensor, depth_units: Tensor, problem, observed
         block = problem(rows)
         piece = _summarise(_points(rays_px[rows], depth_units[rows], block), rays_px[rows], block, observed[rows],
                            lengths, w)
-        for name in ("points", "valid", "evidence", "residual_px", "residual_depth_m", "sigma_m", "fitted"):
+        for name in PER_FRAME_FIELDS:
             getattr(out, name)[rows] = getattr(piece, name)
     return out
 
@@ -1147,8 +1147,8 @@ class OnlineHandFit:
         lag: frames a result waits for (fixed-lag smoothing): :meth:`step` returns the frame
             ``lag`` steps back, solved with the frames after it as well. A frame seen from both
             sides in time is placed nearer to where the offline fit puts it (one frame: the
-            joints' median distance to the offline fit's 6.6 -> 5.6 mm at 10 iterations,
-            4.5 -> 2.9 at 20, on a simulated 8 s traction), at ``lag`` frame periods of latency.
+            joints' median distance to the offline fit 6.5 -> 5.7 mm at 10 iterations, 4.5 ->
+            3.1 at 20, on a simulated 8 s traction), at ``lag`` frame periods of latency.
     """
 
     def __init__(self, camera: PinholeCamera, prior_lengths: Tensor, angle_limits: Tensor,
