@@ -149,6 +149,17 @@ def _violation(theta: Tensor, low: Tensor, high: Tensor) -> Tensor:
     return torch.where(torch.isnan(low) | torch.isnan(high), torch.zeros_like(violation), violation)
 
 
+def _finite(value: Tensor) -> Tensor:
+    """``torch.isfinite`` as one ``abs`` and one comparison (NaN and inf compare False), which is
+    2-3x faster than ``isfinite`` on CPU (float inputs only)."""
+    return value.abs() < float("inf")
+
+
+def _positive_finite(value: Tensor) -> Tensor:
+    """``isfinite(value) & (value > 0)`` in two comparisons (NaN compares False)."""
+    return (value > 0) & (value < float("inf"))
+
+
 class _Step(NamedTuple):
     """Everything one chain step needs about ``n`` joints of ``M`` hands, as dot products.
 
@@ -168,6 +179,12 @@ class _Step(NamedTuple):
     measured: Tensor
     measured_ok: Tensor
     agreement: float
+    # chain-independent terms the exact solve takes precomputed (None: computed from the above)
+    length_sq: Tensor | None = None  # length * length
+    twice_ray_parent: Tensor | None = None  # 2 * ray_parent
+    seen_limit: Tensor | None = None  # measured - agreement
+    unmeasured: Tensor | None = None  # ~measured_ok
+    tested: bool = False  # True: no NaN row in low / high (the violation needs no NaN masking)
 
     def widen(self) -> "_Step":
         """The same step with a leading candidate dimension on every tensor (``(1, n, M)``: the
@@ -192,49 +209,63 @@ def _pick(first_ok: Tensor, second_ok: Tensor, first_score: Tensor, second_score
 
 
 def _solve_exact(step: _Step) -> tuple[Tensor, Tensor]:
-    """Exact step: the two roots of ``|z r - P1| = l`` and the documented choice; ``z, source (*, n)``."""
+    """Exact step: the two roots of ``|z r - P1| = l`` and the documented choice; ``z, source (*, n)``
+    (``z`` NaN where the chosen depth is not in front of the camera).
+
+    The two roots run stacked along a new leading dimension ``(2, *, n)`` (near, far), so every
+    op of the choice serves both (the call count, not the arithmetic, bounds this kernel)."""
     a, b = step.ray_sq, step.ray_parent
-    disc = b * b - a * (step.parent_sq - step.length * step.length)
+    length_sq = step.length * step.length if step.length_sq is None else step.length_sq
+    disc = b * b - a * (step.parent_sq - length_sq)
     has_roots = disc >= 0
     sq = torch.sqrt(torch.clamp(disc, min=0))
-    near, far = (b - sq) / a, (b + sq) / a
-    near_ok, far_ok = has_roots & (near > 0), has_roots & (far > 0)
+    roots = torch.stack((b - sq, b + sq)) / a  # (2, *, n): near, far
+    exists = has_roots & (roots > 0)
 
     if step.previous_sq is None:
-        near_violation = far_violation = torch.zeros_like(near)
-        near_tie, far_tie = (near - step.parent_z).abs(), (far - step.parent_z).abs()
+        violation = None
+        tie = (roots - step.parent_z).abs()
+        feasible = exists
     else:
-        near_tie = step.theta(near, step.link_sq(near))
-        far_tie = step.theta(far, step.link_sq(far))
-        near_violation = _violation(near_tie, step.low, step.high)
-        far_violation = _violation(far_tie, step.low, step.high)
-    near_feasible, far_feasible = near_ok & (near_violation == 0), far_ok & (far_violation == 0)
+        twice_ray_parent = 2 * step.ray_parent if step.twice_ray_parent is None else step.twice_ray_parent
+        link_sq = (step.ray_sq * roots - twice_ray_parent) * roots + step.parent_sq
+        tie = _angle_from_dots(step.previous_sq, link_sq, step.previous_ray * roots - step.previous_parent)
+        if step.tested:  # every range finite: no NaN row to zero
+            violation = torch.clamp(step.low - tie, min=0) + torch.clamp(tie - step.high, min=0)
+        else:
+            violation = _violation(tie, step.low, step.high)
+        feasible = exists & (violation == 0)
 
     zm, ok, agreement = step.measured, step.measured_ok, step.agreement
-    near_distance, far_distance = (near - zm).abs(), (far - zm).abs()
-    near_agrees, far_agrees = near_feasible & ok & (near_distance <= agreement), far_feasible & ok & (far_distance <= agreement)
-    near_unseen, far_unseen = near_feasible & (~ok | (near >= zm - agreement)), far_feasible & (~ok | (far >= zm - agreement))
-    any_unseen = near_unseen | far_unseen
-    near_preferred = torch.where(any_unseen, near_unseen, near_feasible)
-    far_preferred = torch.where(any_unseen, far_unseen, far_feasible)
+    seen_limit = zm - agreement if step.seen_limit is None else step.seen_limit
+    unmeasured = ~ok if step.unmeasured is None else step.unmeasured
+    distance = (roots - zm).abs()
+    agrees = feasible & ok & (distance <= agreement)
+    unseen = feasible & (unmeasured | (roots >= seen_limit))
+    # boolean selects as logic (a bool torch.where costs several times an & or |); unseen is a
+    # subset of feasible, so where(any_unseen, unseen, feasible) = unseen | (feasible & ~any_unseen)
+    preferred = unseen | (feasible & ~(unseen[0] | unseen[1]))
 
-    any_agrees = near_agrees | far_agrees
-    any_feasible = near_feasible | far_feasible
-    any_exists = near_ok | far_ok
-    take_far = torch.where(
-        any_agrees,
-        _pick(near_agrees, far_agrees, near_distance, far_distance),
-        torch.where(
-            any_feasible,
-            _pick(near_preferred, far_preferred, near_tie, far_tie),
-            _pick(near_ok, far_ok, near_violation, far_violation),
-        ),
+    any_agrees = agrees[0] | agrees[1]
+    any_feasible = feasible[0] | feasible[1]
+    any_exists = exists[0] | exists[1]
+    if violation is None:  # no angle test: every existing root is feasible
+        fallback = exists[1] & ~exists[0]
+    else:
+        fallback = _pick(exists[0], exists[1], violation[0], violation[1])
+    # where(any_agrees, agreeing pick, where(any_feasible, preferred pick, fallback)); each pick
+    # implies its own condition (an agreeing / preferred root exists)
+    take_far = _pick(agrees[0], agrees[1], distance[0], distance[1]) | (
+        ~any_agrees & (_pick(preferred[0], preferred[1], tie[0], tie[1]) | (~any_feasible & fallback))
     )
-    z = torch.where(take_far, far, near)
-    source = torch.where(any_agrees, SOURCE_FUSED, torch.where(any_feasible, SOURCE_CONSTRAINED, SOURCE_NO_ANGLE))
+    z = torch.where(take_far, roots[1], roots[0])
     z = torch.where(any_exists, z, b / a)  # no real root: the closest point to the parent on the ray
-    source = torch.where(any_exists, source, SOURCE_CLOSEST_POINT)
-    return torch.where(z > 0, z, torch.full_like(z, float("nan"))), source
+    source = torch.where(
+        any_exists,
+        torch.where(any_agrees, SOURCE_FUSED, torch.where(any_feasible, SOURCE_CONSTRAINED, SOURCE_NO_ANGLE)),
+        SOURCE_CLOSEST_POINT,
+    )
+    return z, source
 
 
 def _masked_argmin(score: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
@@ -334,10 +365,15 @@ def _keypoint_major_rays(uv: Tensor, present: Tensor, camera: PinholeCamera, key
     if camera.has_distortion:
         rays = pixel_rays(torch.where(present.unsqueeze(-1), uv, torch.zeros_like(uv)), camera)
         return keypoint_major(rays[..., 0]), keypoint_major(rays[..., 1])
-    K = camera.matrix(uv.dtype, uv.device)
-    present_km = keypoint_major(present)
-    u = torch.where(present_km, keypoint_major(uv[..., 0]), 0.0)
-    v = torch.where(present_km, keypoint_major(uv[..., 1]), 0.0)
+    return _pinhole_rays(keypoint_major(uv[..., 0]), keypoint_major(uv[..., 1]), keypoint_major(present), camera)
+
+
+def _pinhole_rays(u: Tensor, v: Tensor, present: Tensor, camera: PinholeCamera) -> tuple[Tensor, Tensor]:
+    """kornia's ``(u - cx) / fx, (v - cy) / fy`` for undistorted pixels, any shape (pixel (0, 0)
+    where not ``present``)."""
+    K = camera.matrix(u.dtype, u.device)
+    u = torch.where(present, u, 0.0)
+    v = torch.where(present, v, 0.0)
     return (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
 
 
@@ -409,32 +445,45 @@ def lift_hands(
     shared_lengths = bone_lengths[:, None] if bone_lengths.dim() == 1 else None
     bone_lengths = torch.broadcast_to(bone_lengths, lead + (NUM_KEYPOINTS,))
 
-    # (an .all(-1) over the pair of coordinates is a slow two-element reduction per keypoint)
-    present = torch.isfinite(uv[..., 0]) & torch.isfinite(uv[..., 1]) & (confidence >= min_confidence)
-    measured_ok = torch.isfinite(measured_depth) & (measured_depth > 0)
     nan = float("nan")
-
-    def hands_rays() -> Tensor:
-        """``(*, 21, 3)`` rays through the pixels (a missing keypoint's through pixel (0, 0))."""
-        return pixel_rays(torch.where(present.unsqueeze(-1), uv, torch.zeros_like(uv)), camera)
-
     if mode == "naive":
-        rays = hands_rays()
-        valid = present & measured_ok
+        # (an .all(-1) over the pair of coordinates is a slow two-element reduction per keypoint)
+        present = _finite(uv[..., 0]) & _finite(uv[..., 1]) & (confidence >= min_confidence)
+        valid = present & _positive_finite(measured_depth)
+        rays = pixel_rays(torch.where(present.unsqueeze(-1), uv, torch.zeros_like(uv)), camera)
         points = torch.where(valid.unsqueeze(-1), rays * measured_depth.unsqueeze(-1), nan)
         source = torch.where(valid, SOURCE_MEASURED, SOURCE_MISSING).to(torch.int8)
         return LiftResult(points, valid, source)
 
-    # ---- wrist: measured, else from the palm MCPs, else missing
-    wrist_measured = present[..., 0] & measured_ok[..., 0]
-    wrist_z = torch.where(wrist_measured, measured_depth[..., 0], nan)
+    # The chain walk runs keypoint-major: every per-keypoint tensor is (21, M) over the M hands, so
+    # the rows of one chain step (keypoints 1+p, 5+p, ..., 17+p) are contiguous runs of M values and
+    # every elementwise op vectorises (hands-major slices with a stride of 4 keypoints do not).
+    hands = lead.numel()
+
+    def keypoint_major(value: Tensor) -> Tensor:
+        return value.reshape(hands, -1).t().contiguous()
+
+    uv_km = keypoint_major(uv)  # (42, M): u and v of keypoint k in rows 2k and 2k + 1
+    u_km, v_km = uv_km[0::2], uv_km[1::2]
+    depth_km = keypoint_major(measured_depth)
+    present_km = _finite(u_km) & _finite(v_km) & (keypoint_major(confidence) >= min_confidence)
+    measured_ok_km = _positive_finite(depth_km)
+
+    def hands_major(value: Tensor) -> Tensor:
+        return value.t().reshape(*lead, NUM_KEYPOINTS)
+
+    # ---- wrist: measured, else from the palm MCPs, else missing; (M,) over the hands
+    wrist_measured = present_km[0] & measured_ok_km[0]
+    wrist_z = torch.where(wrist_measured, depth_km[0], nan)
     wrist_from_palm = torch.zeros_like(wrist_measured)
-    needs_palm = present[..., 0] & ~measured_ok[..., 0]
+    needs_palm = present_km[0] & ~measured_ok_km[0]
     if bool(needs_palm.any()):  # rare: skip the palm solve when every wrist was measured
-        palm_depth, palm_ok = _wrist_from_palm(hands_rays(), measured_depth, present & measured_ok, bone_lengths,
-                                               depth_agreement_m)
-        wrist_from_palm = needs_palm & palm_ok
-        wrist_z = torch.where(wrist_from_palm, palm_depth, wrist_z)
+        present = hands_major(present_km)
+        rays = pixel_rays(torch.where(present.unsqueeze(-1), uv, torch.zeros_like(uv)), camera)
+        palm_depth, palm_ok = _wrist_from_palm(rays, measured_depth, present & hands_major(measured_ok_km),
+                                               bone_lengths, depth_agreement_m)
+        wrist_from_palm = needs_palm & palm_ok.reshape(hands)
+        wrist_z = torch.where(wrist_from_palm, palm_depth.reshape(hands), wrist_z)
     wrist_valid = wrist_measured | wrist_from_palm
     wrist_source = torch.where(
         wrist_measured, SOURCE_MEASURED, torch.where(wrist_from_palm, SOURCE_WRIST_FROM_PALM, SOURCE_MISSING)
@@ -442,74 +491,91 @@ def lift_hands(
 
     low = (angle_limits[:, 0] - angle_margin_rad).unsqueeze(-1)  # (21, 1): broadcasts over hands
     high = (angle_limits[:, 1] + angle_margin_rad).unsqueeze(-1)
-    measured_ok = measured_ok & fuse_measured
+    # rows of a chain step whose range is NaN (no test): one look at the 21 rows per call
+    untested = (torch.isnan(low) | torch.isnan(high))[:, 0].tolist()
 
-    # The chain walk runs keypoint-major: every per-keypoint tensor is (21, M) over the M hands, so
-    # the rows of one chain step (keypoints 1+p, 5+p, ..., 17+p) are contiguous runs of M values and
-    # every elementwise op vectorises (hands-major slices with a stride of 4 keypoints do not).
-    def keypoint_major(value: Tensor) -> Tensor:
-        return value.reshape(-1, NUM_KEYPOINTS).t().contiguous()
-
-    hands = wrist_z.numel()
     wrist_z_km, wrist_valid_km = wrist_z.reshape(1, hands), wrist_valid.reshape(1, hands)
-    present_km, depth_km, depth_ok_km = keypoint_major(present), keypoint_major(measured_depth), keypoint_major(measured_ok)
+    depth_ok_km = measured_ok_km & fuse_measured
     lengths_km = keypoint_major(bone_lengths) if shared_lengths is None else shared_lengths
     # Rays have z = 1, so a joint is its depth times its ray and every dot product the solve needs
     # is a combination of ray dot products: the chain walk carries depths only.
-    rx, ry = _keypoint_major_rays(uv, present, camera, keypoint_major)
+    if camera.has_distortion:
+        rx, ry = _keypoint_major_rays(uv, hands_major(present_km), camera, keypoint_major)
+    else:
+        rx, ry = _pinhole_rays(u_km, v_km, present_km, camera)
     ray_sq = rx * rx + ry * ry + 1
 
-    def ray_dot(i: slice, j: slice) -> Tensor:
-        return rx[i] * rx[j] + ry[i] * ry[j] + 1
+    # Everything that does not depend on the depths placed so far, for all chain steps at once:
+    # (5 fingers, 4 steps, M) views of the keypoint-major rows 1..20 (step p of finger f is row
+    # 1 + 4 f + p), and the ray dot products of each joint with its parent's and grandparent's ray.
+    def chains(value: Tensor) -> Tensor:
+        return value[1:].reshape(len(FINGER_CHAINS), 4, -1)
 
-    fingers = len(FINGER_CHAINS)
-    parent_z = wrist_z_km.expand(fingers, hands)
-    parent_valid = wrist_valid_km.expand(fingers, hands)
-    grand_z = None
-    steps_z, steps_valid, steps_source = [], [], []
+    cx, cy = chains(rx), chains(ry)
+    # joint . parent: the wrist's ray for step 0, the previous step's otherwise
+    joint_wrist = cx * rx[0] + cy * ry[0] + 1  # (5, 4, M): every joint's ray with the wrist's
+    joint_parent_inner = cx[:, 1:] * cx[:, :-1] + cy[:, 1:] * cy[:, :-1] + 1  # (5, 3, M): steps 1-3
+    joint_grand_inner = cx[:, 2:] * cx[:, :-2] + cy[:, 2:] * cy[:, :-2] + 1  # (5, 2, M): steps 2-3
+    ray_sq_chain = chains(ray_sq)
+    exact = mode == "exact"
+    if exact:
+        lengths_chain = chains(lengths_km)
+        length_sq_chain = lengths_chain * lengths_chain
+        seen_limit_chain = chains(depth_km) - depth_agreement_m
+        unmeasured_chain = ~chains(depth_ok_km)
+
+    # outputs, keypoint-major; each step writes its 5 rows
+    depth_out = torch.empty((NUM_KEYPOINTS, hands), dtype=dtype, device=device)
+    valid_out = torch.empty((NUM_KEYPOINTS, hands), dtype=torch.bool, device=device)
+    source_out = torch.empty((NUM_KEYPOINTS, hands), dtype=torch.int8, device=device)
+    depth_out[0], valid_out[0], source_out[0] = wrist_z, wrist_valid, wrist_source
+
+    parent_z = wrist_z_km.expand(len(FINGER_CHAINS), hands)
+    parent_valid = wrist_valid_km.expand(len(FINGER_CHAINS), hands)
+    parent_sq_ray = ray_sq[:1]
+    grand_z = parent_sq = previous_sq = previous_ray = previous_parent = None
     for position in range(4):  # the only loop: along the finger chains, all fingers at once
         joints = slice(1 + position, NUM_KEYPOINTS, 4)  # keypoints 1+p, 5+p, ..., 17+p
-        parents = slice(0, 1) if position == 0 else slice(position, NUM_KEYPOINTS, 4)  # the wrist broadcasts
-        joint_parent = ray_dot(joints, parents)
-        parent_sq_ray = ray_sq[parents]
-        if grand_z is None:
-            previous_sq = previous_ray = previous_parent = None
-        else:
-            grands = slice(0, 1) if position == 1 else slice(position - 1, NUM_KEYPOINTS, 4)
-            parent_grand = ray_dot(parents, grands)
-            grand_sq_ray = ray_sq[grands]
-            # A = P1 - P0 with P1 = z1 r1, P0 = z0 r0
-            previous_sq = (parent_z * parent_sq_ray - 2 * grand_z * parent_grand) * parent_z + grand_z * grand_z * grand_sq_ray
-            previous_ray = parent_z * joint_parent - grand_z * ray_dot(joints, grands)
-            previous_parent = parent_z * (parent_z * parent_sq_ray - grand_z * parent_grand)
-        zm, zm_ok = depth_km[joints], depth_ok_km[joints]
-        length = lengths_km[joints]
+        joint_parent = joint_wrist[:, 0] if position == 0 else joint_parent_inner[:, position - 1]
+        ray_parent = parent_z * joint_parent
+        if position > 0:
+            # A = P1 - P0 with P1 = z1 r1, P0 = z0 r0; P0 . P0 is the previous step's P1 . P1
+            parent_grand = joint_wrist[:, 0] if position == 1 else joint_parent_inner[:, position - 2]
+            joint_grand = joint_wrist[:, 1] if position == 1 else joint_grand_inner[:, position - 2]
+            scaled_parent = parent_z * parent_sq_ray
+            grand_parent = grand_z * parent_grand
+            previous_sq = (scaled_parent - 2 * grand_parent) * parent_z + parent_sq
+            previous_ray = ray_parent - grand_z * joint_grand
+            previous_parent = parent_z * (scaled_parent - grand_parent)
+        parent_sq = parent_z * parent_z * parent_sq_ray
         step = _Step(
-            ray_sq=ray_sq[joints], ray_parent=parent_z * joint_parent, parent_sq=parent_z * parent_z * parent_sq_ray,
-            parent_z=parent_z, length=length,
+            ray_sq=ray_sq_chain[:, position], ray_parent=ray_parent, parent_sq=parent_sq,
+            parent_z=parent_z, length=lengths_km[joints],
             previous_sq=previous_sq, previous_ray=previous_ray, previous_parent=previous_parent,
             low=low[joints], high=high[joints],
-            measured=zm, measured_ok=zm_ok, agreement=depth_agreement_m,
+            measured=depth_km[joints], measured_ok=depth_ok_km[joints], agreement=depth_agreement_m,
         )
-        z, source = _solve_exact(step) if mode == "exact" else _solve_sweep(step, sweep_step_m)
-        valid = present_km[joints] & parent_valid & torch.isfinite(z)
+        if exact:
+            step = step._replace(
+                length_sq=length_sq_chain[:, position], seen_limit=seen_limit_chain[:, position],
+                unmeasured=unmeasured_chain[:, position], tested=not any(untested[joints]),
+            )
+            z, source = _solve_exact(step)
+        else:
+            z, source = _solve_sweep(step, sweep_step_m)
+        # (the sweep's z is NaN or a candidate > 0; the exact z is checked for z > 0 here)
+        valid = present_km[joints] & parent_valid & _positive_finite(z)
         z = torch.where(valid, z, nan)
-        steps_z.append(z)
-        steps_valid.append(valid)
-        steps_source.append(torch.where(valid, source, SOURCE_MISSING))
-        grand_z, parent_z, parent_valid = parent_z, z, valid
+        depth_out[joints] = z
+        valid_out[joints] = valid
+        source_out[joints] = torch.where(valid, source, SOURCE_MISSING)
+        grand_z, parent_z, parent_valid, parent_sq_ray = parent_z, z, valid, ray_sq_chain[:, position]
 
-    def hands_major(wrist: Tensor, steps: list[Tensor]) -> Tensor:
-        # (5 fingers, 4 steps, M) in finger-major order is keypoints 1..20
-        rows = torch.cat((wrist, torch.stack(steps, dim=1).reshape(NUM_KEYPOINTS - 1, hands)))
-        return rows.t().reshape(*lead, NUM_KEYPOINTS)
-
-    depth = hands_major(wrist_z_km, steps_z).reshape(hands, NUM_KEYPOINTS)
-    valid = hands_major(wrist_valid_km, steps_valid)
-    source = hands_major(wrist_source.reshape(1, hands).to(torch.int8), [s.to(torch.int8) for s in steps_source])
     # ray * depth with the ray's z = 1: (x z, y z, z); NaN depth where not valid
+    depth = depth_out.t()
     points = torch.stack((rx.t() * depth, ry.t() * depth, depth), dim=-1)  # (M, 21, 3)
-    return LiftResult(points.reshape(*lead, NUM_KEYPOINTS, 3), valid, source)
+    return LiftResult(points.reshape(*lead, NUM_KEYPOINTS, 3), valid_out.t().reshape(*lead, NUM_KEYPOINTS),
+                      source_out.t().reshape(*lead, NUM_KEYPOINTS))
 
 
 def bone_vectors(points: Tensor) -> Tensor:
