@@ -88,6 +88,8 @@ SOURCE_CLOSEST_POINT = 4
 SOURCE_NO_ANGLE = 5
 SOURCE_WRIST_FROM_PALM = 6
 # 7-12 are reserved (never reused, so files that hold them keep their meaning)
+# _solve_exact builds its codes arithmetically from these values
+assert (SOURCE_CONSTRAINED, SOURCE_FUSED, SOURCE_CLOSEST_POINT, SOURCE_NO_ANGLE) == (2, 3, 4, 5)
 
 SOURCE_NAMES = {
     SOURCE_MISSING: "missing",
@@ -260,11 +262,9 @@ def _solve_exact(step: _Step) -> tuple[Tensor, Tensor]:
     )
     z = torch.where(take_far, roots[1], roots[0])
     z = torch.where(any_exists, z, b / a)  # no real root: the closest point to the parent on the ray
-    source = torch.where(
-        any_exists,
-        torch.where(any_agrees, SOURCE_FUSED, torch.where(any_feasible, SOURCE_CONSTRAINED, SOURCE_NO_ANGLE)),
-        SOURCE_CLOSEST_POINT,
-    )
+    # where(any_exists, where(any_agrees, FUSED, where(any_feasible, CONSTRAINED, NO_ANGLE)),
+    # CLOSEST_POINT) as int8 arithmetic (agrees implies feasible implies exists): 4 + e - 3 f + a
+    source = any_exists.to(torch.int8) + any_agrees.to(torch.int8) - 3 * any_feasible.to(torch.int8) + SOURCE_CLOSEST_POINT
     return z, source
 
 
@@ -466,7 +466,8 @@ def lift_hands(
     uv_km = keypoint_major(uv)  # (42, M): u and v of keypoint k in rows 2k and 2k + 1
     u_km, v_km = uv_km[0::2], uv_km[1::2]
     depth_km = keypoint_major(measured_depth)
-    present_km = _finite(u_km) & _finite(v_km) & (keypoint_major(confidence) >= min_confidence)
+    finite_uv = _finite(uv_km)
+    present_km = finite_uv[0::2] & finite_uv[1::2] & keypoint_major(confidence >= min_confidence)
     measured_ok_km = _positive_finite(depth_km)
 
     def hands_major(value: Tensor) -> Tensor:
@@ -495,7 +496,7 @@ def lift_hands(
     untested = (torch.isnan(low) | torch.isnan(high))[:, 0].tolist()
 
     wrist_z_km, wrist_valid_km = wrist_z.reshape(1, hands), wrist_valid.reshape(1, hands)
-    depth_ok_km = measured_ok_km & fuse_measured
+    depth_ok_km = measured_ok_km if fuse_measured else torch.zeros_like(measured_ok_km)
     lengths_km = keypoint_major(bone_lengths) if shared_lengths is None else shared_lengths
     # Rays have z = 1, so a joint is its depth times its ray and every dot product the solve needs
     # is a combination of ray dot products: the chain walk carries depths only.
@@ -568,7 +569,7 @@ def lift_hands(
         z = torch.where(valid, z, nan)
         depth_out[joints] = z
         valid_out[joints] = valid
-        source_out[joints] = torch.where(valid, source, SOURCE_MISSING)
+        source_out[joints] = source * valid  # SOURCE_MISSING (0) where not valid
         grand_z, parent_z, parent_valid, parent_sq_ray = parent_z, z, valid, ray_sq_chain[:, position]
 
     # ray * depth with the ray's z = 1: (x z, y z, z); NaN depth where not valid
