@@ -20,9 +20,15 @@ them) or ``--clock wall`` (use it with ``--device cuda``):
 The bandwidth reference is ``dst.copy_(src)`` of a buffer as large as the kernel's inputs plus
 outputs: a kernel near it is bounded by memory bandwidth, not by its arithmetic.
 
+``--baseline-tree DIR`` also times ``DIR/kernels/itp.py`` (e.g. a ``git worktree add --detach`` of
+an earlier commit; it is imported in place of this tree's module, its own imports resolve to this
+tree) on the same chunks, each chunk run by both in turn, and checks that both give the same
+points, masks and sources bit for bit (else the largest point difference).
+
     .venv/bin/python scripts/bench_kernel_ratios.py
     .venv/bin/python scripts/bench_kernel_ratios.py --frames 1000000 --device cuda --clock wall
     .venv/bin/python scripts/bench_kernel_ratios.py --only itp --profile 12
+    .venv/bin/python scripts/bench_kernel_ratios.py --only itp --baseline-tree /tmp/base
 """
 
 from __future__ import annotations
@@ -76,6 +82,17 @@ def copy_seconds(nbytes: int, device: torch.device, repeat: int = 5) -> float:
 
 
 # ---------------------------------------------------------------------------- exact ITP
+def load_baseline_itp(tree: Path):
+    """``tree``'s ``kernels/itp.py`` as a module of this package (its relative imports resolve here)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("handtraj.kernels._baseline_itp", tree / "kernels" / "itp.py")
+    module = importlib.util.module_from_spec(spec)
+    module.__package__ = "handtraj.kernels"
+    spec.loader.exec_module(module)
+    return module
+
+
 def bench_itp(args, device, dtype) -> dict:
     from bench_kernels import CAMERA, frame_batch, make_pool
 
@@ -85,19 +102,37 @@ def bench_itp(args, device, dtype) -> dict:
     margin = math.radians(itp.angle_margin_deg) if hasattr(itp, "angle_margin_deg") else 0.0
     pool_uv, pool_points = make_pool(512, 0, config)
     rng = torch.Generator().manual_seed(0)
-    kernel = 0.0
+    baseline = load_baseline_itp(args.baseline_tree) if args.baseline_tree else None
+    kernel = baseline_s = 0.0
     nbytes = 0
-    for start in range(0, args.frames, args.chunk):
+    identical, max_difference = True, 0.0
+    for index, start in enumerate(range(0, args.frames, args.chunk)):
         count = min(args.chunk, args.frames - start)
         uv, depth = frame_batch(pool_uv, pool_points, start, count, device, dtype, rng)
         confidence = torch.ones_like(depth)
-        sync(device)
-        tick = clock()
-        result = lift_hands(uv, depth, confidence, CAMERA, lengths.to(device, dtype), limits.to(device, dtype),
-                            mode="exact", angle_margin_rad=margin, min_confidence=itp.min_confidence,
-                            depth_agreement_m=itp.depth_agreement_m)
-        sync(device)
-        kernel += clock() - tick
+        inputs = (uv, depth, confidence, CAMERA, lengths.to(device, dtype), limits.to(device, dtype))
+        options = dict(mode="exact", angle_margin_rad=margin, min_confidence=itp.min_confidence,
+                       depth_agreement_m=itp.depth_agreement_m)
+        runs = [("current", lift_hands)] + ([("baseline", baseline.lift_hands)] if baseline else [])
+        for name, function in runs if index % 2 == 0 else runs[::-1]:  # alternate who runs first
+            sync(device)
+            tick = clock()
+            out = function(*inputs, **options)
+            sync(device)
+            if name == "current":
+                kernel += clock() - tick
+                result = out
+            else:
+                baseline_s += clock() - tick
+                other = out
+        if baseline:
+            same = (torch.equal(result.valid, other.valid) and torch.equal(result.source, other.source)
+                    and torch.equal(torch.isnan(result.points), torch.isnan(other.points))
+                    and torch.equal(torch.nan_to_num(result.points), torch.nan_to_num(other.points)))
+            identical &= same
+            if not same:
+                difference = (torch.nan_to_num(result.points) - torch.nan_to_num(other.points)).abs().max().item()
+                max_difference = max(max_difference, difference)
         nbytes += sum(t.numel() * t.element_size() for t in (uv, depth, confidence, result.points))
     camera = (CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy)
     hands = [(pool_uv[i % len(pool_uv)].tolist(), pool_points[i % len(pool_uv), :, 2].tolist())
@@ -107,7 +142,10 @@ def bench_itp(args, device, dtype) -> dict:
     for uv, z in hands:
         reference_exact(uv, z, [1.0] * 21, camera, lengths_list, limits_list, margin=margin, agreement=itp.depth_agreement_m)
     loop = (clock() - tick) / args.loop_frames * args.frames
-    return {"kernel_s": kernel, "loop_s": loop, "copy_s": copy_seconds(nbytes, device), "bytes": nbytes}
+    report = {"kernel_s": kernel, "loop_s": loop, "copy_s": copy_seconds(nbytes, device), "bytes": nbytes}
+    if baseline:
+        report["baseline"] = {"kernel_s": baseline_s, "identical": identical, "max_difference": max_difference}
+    return report
 
 
 def profile_itp(args, device, dtype, rows: int) -> None:
@@ -326,6 +364,8 @@ def main() -> None:
     parser.add_argument("--only", default=None, choices=("itp", "energy"), help="run one of the two kernels")
     parser.add_argument("--profile", type=int, default=0, metavar="N",
                         help="also profile one ITP call (the N ops with the most own time) and time its op kinds")
+    parser.add_argument("--baseline-tree", type=Path, default=None, metavar="DIR",
+                        help="also time DIR/kernels/itp.py on the same chunks and compare its outputs")
     args = parser.parse_args()
     if args.clock == "wall":
         clock = time.perf_counter
@@ -347,6 +387,14 @@ def main() -> None:
     for name, seconds, data in rows:
         print(f"{name:24s} {seconds:9.3f} {data['loop_s']:9.1f} {data['loop_s'] / seconds:12.0f} "
               f"{data['copy_s']:9.4f} {seconds / data['copy_s']:12.1f} {data['bytes'] / 1e6:7.0f}")
+    if args.only in (None, "itp") and "baseline" in itp:
+        base = itp["baseline"]
+        seconds = base["kernel_s"]
+        print(f"{'exact ITP, baseline tree':24s} {seconds:9.3f} {itp['loop_s']:9.1f} {itp['loop_s'] / seconds:12.0f} "
+              f"{itp['copy_s']:9.4f} {seconds / itp['copy_s']:12.1f} {itp['bytes'] / 1e6:7.0f}")
+        outputs = "bit-identical" if base["identical"] else f"differ, largest point difference {base['max_difference']:.3g} m"
+        print(f"baseline tree {args.baseline_tree}: {seconds / itp['kernel_s']:.2f}x the current kernel's time; "
+              f"outputs {outputs}")
     if args.profile:
         profile_itp(args, device, dtype, args.profile)
     if args.only == "itp":
