@@ -107,6 +107,11 @@ assert FINGER_CHAINS == tuple(tuple(range(1 + 4 * f, 5 + 4 * f)) for f in range(
 #: MCP joints of the four fingers: with the wrist, the nearly rigid palm.
 PALM_MCP = (5, 9, 13, 17)
 MODES = ("exact", "sweep", "naive")
+#: hands per chain walk on CPU (:func:`lift_hands`), the pipeline's 2048 frames x 2 hands: larger
+#: calls run in blocks, so the walk's temporaries (about 50 arrays of 5 x 4096 values) stay the
+#: same size (no fresh pages mapped from the kernel per temporary, docs/benchmarks.md) and memory
+#: does not grow with the call. Every hand is solved on its own: results do not depend on it.
+CPU_BLOCK_HANDS = 4096
 
 
 class LiftResult(NamedTuple):
@@ -216,27 +221,33 @@ def _solve_exact(step: _Step) -> tuple[Tensor, Tensor]:
 
     The two roots run stacked along a new leading dimension ``(2, *, n)`` (near, far), so every
     op of the choice serves both (the call count, not the arithmetic, bounds this kernel)."""
+    # Temporaries are updated in place (the same operations, so the same numbers): every op then
+    # writes into an array that is already in cache instead of a fresh one.
     a, b = step.ray_sq, step.ray_parent
     length_sq = step.length * step.length if step.length_sq is None else step.length_sq
-    disc = b * b - a * (step.parent_sq - length_sq)
+    disc = step.parent_sq - length_sq
+    disc = (b * b).sub_(disc.mul_(a))  # b b - a (P1 . P1 - l l)
     has_roots = disc >= 0
-    sq = torch.sqrt(torch.clamp(disc, min=0))
-    roots = torch.stack((b - sq, b + sq)) / a  # (2, *, n): near, far
-    exists = has_roots & (roots > 0)
+    sq = disc.clamp_(min=0).sqrt_()
+    roots = torch.stack((b - sq, b + sq)).div_(a)  # (2, *, n): near, far
+    exists = (roots > 0).logical_and_(has_roots)
 
     if step.previous_sq is None:
         violation = None
-        tie = (roots - step.parent_z).abs()
+        tie = (roots - step.parent_z).abs_()
         feasible = exists
     else:
         twice_ray_parent = 2 * step.ray_parent if step.twice_ray_parent is None else step.twice_ray_parent
-        link_sq = (step.ray_sq * roots - twice_ray_parent) * roots + step.parent_sq
-        tie = _angle_from_dots(step.previous_sq, link_sq, step.previous_ray * roots - step.previous_parent)
+        # eq. 4.7 as in _angle_from_dots: atan2(sqrt(max(|A|^2 |l|^2 - (A . l)^2, 0)), A . l)
+        link_sq = (step.ray_sq * roots).sub_(twice_ray_parent).mul_(roots).add_(step.parent_sq)
+        dot = (step.previous_ray * roots).sub_(step.previous_parent)
+        cross = link_sq.mul_(step.previous_sq).sub_(dot * dot).clamp_(min=0).sqrt_()
+        tie = torch.atan2(cross, dot)
         if step.tested:  # every range finite: no NaN row to zero
-            violation = torch.clamp(step.low - tie, min=0) + torch.clamp(tie - step.high, min=0)
+            violation = (step.low - tie).clamp_(min=0).add_((tie - step.high).clamp_(min=0))
         else:
             violation = _violation(tie, step.low, step.high)
-        feasible = exists & (violation == 0)
+        feasible = (violation == 0).logical_and_(exists)
 
     zm, ok, agreement = step.measured, step.measured_ok, step.agreement
     seen_limit = zm - agreement if step.seen_limit is None else step.seen_limit
@@ -455,10 +466,40 @@ def lift_hands(
         source = torch.where(valid, SOURCE_MEASURED, SOURCE_MISSING).to(torch.int8)
         return LiftResult(points, valid, source)
 
+    low = (angle_limits[:, 0] - angle_margin_rad).unsqueeze(-1)  # (21, 1): broadcasts over hands
+    high = (angle_limits[:, 1] + angle_margin_rad).unsqueeze(-1)
+    # rows of a chain step whose range is NaN (no test): one look at the 21 rows per call
+    untested = (torch.isnan(low) | torch.isnan(high))[:, 0].tolist()
+
+    # On CPU the hands run in blocks of CPU_BLOCK_HANDS (each hand is solved on its own, so the
+    # result does not depend on the blocks): the temporaries stay the same size for any call.
+    hands = lead.numel()
+    block = CPU_BLOCK_HANDS if device.type == "cpu" else max(hands, 1)
+    points = torch.empty((hands, NUM_KEYPOINTS, 3), dtype=dtype, device=device)
+    valid = torch.empty((hands, NUM_KEYPOINTS), dtype=torch.bool, device=device)
+    source = torch.empty((hands, NUM_KEYPOINTS), dtype=torch.int8, device=device)
+    inputs = (uv.reshape(hands, NUM_KEYPOINTS, 2), measured_depth.reshape(hands, NUM_KEYPOINTS),
+              confidence.reshape(hands, NUM_KEYPOINTS), bone_lengths.reshape(hands, NUM_KEYPOINTS))
+    for start in range(0, hands, block):
+        part = slice(start, start + block)
+        _walk_chains(*(value[part] for value in inputs), shared_lengths, camera, low, high, untested, mode=mode,
+                     sweep_step_m=sweep_step_m, min_confidence=min_confidence, depth_agreement_m=depth_agreement_m,
+                     fuse_measured=fuse_measured, out_points=points[part], out_valid=valid[part], out_source=source[part])
+    return LiftResult(points.reshape(*lead, NUM_KEYPOINTS, 3), valid.reshape(*lead, NUM_KEYPOINTS),
+                      source.reshape(*lead, NUM_KEYPOINTS))
+
+
+def _walk_chains(uv, measured_depth, confidence, bone_lengths, shared_lengths, camera, low, high, untested, *, mode,
+                 sweep_step_m, min_confidence, depth_agreement_m, fuse_measured, out_points, out_valid, out_source) -> None:
+    """The wrist and the chain walk of :func:`lift_hands` for ``M`` hands, hands-major inputs
+    ``uv (M, 21, 2)``, ``measured_depth``, ``confidence``, ``bone_lengths (M, 21)`` (``shared_lengths``
+    ``(21, 1)`` or None), ``low``, ``high (21, 1)`` with the margin, ``untested``: the 21 rows whose
+    range is NaN. Writes ``out_points (M, 21, 3)``, ``out_valid``, ``out_source (M, 21)``."""
     # The chain walk runs keypoint-major: every per-keypoint tensor is (21, M) over the M hands, so
     # the rows of one chain step (keypoints 1+p, 5+p, ..., 17+p) are contiguous runs of M values and
     # every elementwise op vectorises (hands-major slices with a stride of 4 keypoints do not).
-    hands = lead.numel()
+    hands = uv.shape[0]
+    dtype, device, nan = uv.dtype, uv.device, float("nan")
 
     def keypoint_major(value: Tensor) -> Tensor:
         return value.reshape(hands, -1).t().contiguous()
@@ -471,7 +512,7 @@ def lift_hands(
     measured_ok_km = _positive_finite(depth_km)
 
     def hands_major(value: Tensor) -> Tensor:
-        return value.t().reshape(*lead, NUM_KEYPOINTS)
+        return value.t()
 
     # ---- wrist: measured, else from the palm MCPs, else missing; (M,) over the hands
     wrist_measured = present_km[0] & measured_ok_km[0]
@@ -489,11 +530,6 @@ def lift_hands(
     wrist_source = torch.where(
         wrist_measured, SOURCE_MEASURED, torch.where(wrist_from_palm, SOURCE_WRIST_FROM_PALM, SOURCE_MISSING)
     )
-
-    low = (angle_limits[:, 0] - angle_margin_rad).unsqueeze(-1)  # (21, 1): broadcasts over hands
-    high = (angle_limits[:, 1] + angle_margin_rad).unsqueeze(-1)
-    # rows of a chain step whose range is NaN (no test): one look at the 21 rows per call
-    untested = (torch.isnan(low) | torch.isnan(high))[:, 0].tolist()
 
     wrist_z_km, wrist_valid_km = wrist_z.reshape(1, hands), wrist_valid.reshape(1, hands)
     depth_ok_km = measured_ok_km if fuse_measured else torch.zeros_like(measured_ok_km)
@@ -574,9 +610,11 @@ def lift_hands(
 
     # ray * depth with the ray's z = 1: (x z, y z, z); NaN depth where not valid
     depth = depth_out.t()
-    points = torch.stack((rx.t() * depth, ry.t() * depth, depth), dim=-1)  # (M, 21, 3)
-    return LiftResult(points.reshape(*lead, NUM_KEYPOINTS, 3), valid_out.t().reshape(*lead, NUM_KEYPOINTS),
-                      source_out.t().reshape(*lead, NUM_KEYPOINTS))
+    torch.stack((rx.t() * depth, ry.t() * depth, depth), dim=-1, out=out_points)  # (M, 21, 3)
+    out_valid.copy_(valid_out.t())
+    out_source.copy_(source_out.t())
+
+
 
 
 def bone_vectors(points: Tensor) -> Tensor:
