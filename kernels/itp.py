@@ -475,26 +475,25 @@ def lift_hands(
     # result does not depend on the blocks): the temporaries stay the same size for any call.
     hands = lead.numel()
     block = CPU_BLOCK_HANDS if device.type == "cpu" else max(hands, 1)
-    points = torch.empty((hands, NUM_KEYPOINTS, 3), dtype=dtype, device=device)
-    valid = torch.empty((hands, NUM_KEYPOINTS), dtype=torch.bool, device=device)
-    source = torch.empty((hands, NUM_KEYPOINTS), dtype=torch.int8, device=device)
     inputs = (uv.reshape(hands, NUM_KEYPOINTS, 2), measured_depth.reshape(hands, NUM_KEYPOINTS),
               confidence.reshape(hands, NUM_KEYPOINTS), bone_lengths.reshape(hands, NUM_KEYPOINTS))
-    for start in range(0, hands, block):
-        part = slice(start, start + block)
-        _walk_chains(*(value[part] for value in inputs), shared_lengths, camera, low, high, untested, mode=mode,
-                     sweep_step_m=sweep_step_m, min_confidence=min_confidence, depth_agreement_m=depth_agreement_m,
-                     fuse_measured=fuse_measured, out_points=points[part], out_valid=valid[part], out_source=source[part])
+    parts = [
+        _walk_chains(*(value[start:start + block] for value in inputs), shared_lengths, camera, low, high, untested,
+                     mode=mode, sweep_step_m=sweep_step_m, min_confidence=min_confidence,
+                     depth_agreement_m=depth_agreement_m, fuse_measured=fuse_measured)
+        for start in range(0, max(hands, 1), block)
+    ]
+    points, valid, source = parts[0] if len(parts) == 1 else (torch.cat(field) for field in zip(*parts))
     return LiftResult(points.reshape(*lead, NUM_KEYPOINTS, 3), valid.reshape(*lead, NUM_KEYPOINTS),
                       source.reshape(*lead, NUM_KEYPOINTS))
 
 
 def _walk_chains(uv, measured_depth, confidence, bone_lengths, shared_lengths, camera, low, high, untested, *, mode,
-                 sweep_step_m, min_confidence, depth_agreement_m, fuse_measured, out_points, out_valid, out_source) -> None:
+                 sweep_step_m, min_confidence, depth_agreement_m, fuse_measured) -> tuple[Tensor, Tensor, Tensor]:
     """The wrist and the chain walk of :func:`lift_hands` for ``M`` hands, hands-major inputs
     ``uv (M, 21, 2)``, ``measured_depth``, ``confidence``, ``bone_lengths (M, 21)`` (``shared_lengths``
     ``(21, 1)`` or None), ``low``, ``high (21, 1)`` with the margin, ``untested``: the 21 rows whose
-    range is NaN. Writes ``out_points (M, 21, 3)``, ``out_valid``, ``out_source (M, 21)``."""
+    range is NaN. Returns ``points (M, 21, 3)``, ``valid``, ``source (M, 21)``."""
     # The chain walk runs keypoint-major: every per-keypoint tensor is (21, M) over the M hands, so
     # the rows of one chain step (keypoints 1+p, 5+p, ..., 17+p) are contiguous runs of M values and
     # every elementwise op vectorises (hands-major slices with a stride of 4 keypoints do not).
@@ -502,7 +501,7 @@ def _walk_chains(uv, measured_depth, confidence, bone_lengths, shared_lengths, c
     dtype, device, nan = uv.dtype, uv.device, float("nan")
 
     def keypoint_major(value: Tensor) -> Tensor:
-        return value.reshape(hands, -1).t().contiguous()
+        return value.flatten(1).t().contiguous()
 
     uv_km = keypoint_major(uv)  # (42, M): u and v of keypoint k in rows 2k and 2k + 1
     u_km, v_km = uv_km[0::2], uv_km[1::2]
@@ -610,9 +609,8 @@ def _walk_chains(uv, measured_depth, confidence, bone_lengths, shared_lengths, c
 
     # ray * depth with the ray's z = 1: (x z, y z, z); NaN depth where not valid
     depth = depth_out.t()
-    torch.stack((rx.t() * depth, ry.t() * depth, depth), dim=-1, out=out_points)  # (M, 21, 3)
-    out_valid.copy_(valid_out.t())
-    out_source.copy_(source_out.t())
+    points = torch.stack((rx.t() * depth, ry.t() * depth, depth), dim=-1)  # (M, 21, 3)
+    return points, valid_out.t().contiguous(), source_out.t().contiguous()
 
 
 
