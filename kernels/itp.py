@@ -7,9 +7,10 @@ makes with the parent's bone (eq. 4.7, ``atan2(|a x b|, a . b)``, 0 = straight) 
 joint's range. The depth under an occluded finger is the depth of whatever occludes it, so the
 measured depth of a finger joint is used only as *evidence* to pick between constrained solutions.
 
-Every frame, hand, finger and candidate is one masked tensor operation; the only Python loop is
-the 4 steps along the finger chain. Rays are scaled to z = 1, so a joint is its depth times its
-ray and the walk carries depths and ray dot products only. Three modes:
+Every frame, hand, finger and candidate is one masked tensor operation; the only Python loops are
+the 4 steps along the finger chain and, on CPU, blocks of ``CPU_BLOCK_HANDS`` hands. Rays are
+scaled to z = 1, so a joint is its depth times its ray and the walk carries depths and ray dot
+products only. Three modes:
 
 ``sweep``  the thesis: candidate depths ``z1 - l + k * step`` (``numpy.arange(z1 - l, z1 + l, step)``);
            among candidates whose angle passes, the one whose bone length is closest to ``l``.
@@ -188,7 +189,6 @@ class _Step(NamedTuple):
     agreement: float
     # chain-independent terms the exact solve takes precomputed (None: computed from the above)
     length_sq: Tensor | None = None  # length * length
-    twice_ray_parent: Tensor | None = None  # 2 * ray_parent
     seen_limit: Tensor | None = None  # measured - agreement
     unmeasured: Tensor | None = None  # ~measured_ok
     tested: bool = False  # True: no NaN row in low / high (the violation needs no NaN masking)
@@ -217,10 +217,10 @@ def _pick(first_ok: Tensor, second_ok: Tensor, first_score: Tensor, second_score
 
 def _solve_exact(step: _Step) -> tuple[Tensor, Tensor]:
     """Exact step: the two roots of ``|z r - P1| = l`` and the documented choice; ``z, source (*, n)``
-    (``z`` NaN where the chosen depth is not in front of the camera).
+    (``source`` int8; ``z`` may be <= 0, behind the camera: the caller drops it).
 
-    The two roots run stacked along a new leading dimension ``(2, *, n)`` (near, far), so every
-    op of the choice serves both (the call count, not the arithmetic, bounds this kernel)."""
+    The two roots run stacked along a new leading dimension ``(2, *, n)`` (near, far), so one op
+    serves both (every op is a pass over all the hands' arrays: fewer ops, less time)."""
     # Temporaries are updated in place (the same operations, so the same numbers): every op then
     # writes into an array that is already in cache instead of a fresh one.
     a, b = step.ray_sq, step.ray_parent
@@ -237,9 +237,8 @@ def _solve_exact(step: _Step) -> tuple[Tensor, Tensor]:
         tie = (roots - step.parent_z).abs_()
         feasible = exists
     else:
-        twice_ray_parent = 2 * step.ray_parent if step.twice_ray_parent is None else step.twice_ray_parent
-        # eq. 4.7 as in _angle_from_dots: atan2(sqrt(max(|A|^2 |l|^2 - (A . l)^2, 0)), A . l)
-        link_sq = (step.ray_sq * roots).sub_(twice_ray_parent).mul_(roots).add_(step.parent_sq)
+        # _Step.link_sq and eq. 4.7 as in _angle_from_dots: atan2(sqrt(max(|A|^2 |l|^2 - (A . l)^2, 0)), A . l)
+        link_sq = (step.ray_sq * roots).sub_(2 * step.ray_parent).mul_(roots).add_(step.parent_sq)
         dot = (step.previous_ray * roots).sub_(step.previous_parent)
         cross = link_sq.mul_(step.previous_sq).sub_(dot * dot).clamp_(min=0).sqrt_()
         tie = torch.atan2(cross, dot)
@@ -275,7 +274,8 @@ def _solve_exact(step: _Step) -> tuple[Tensor, Tensor]:
     z = torch.where(any_exists, z, b / a)  # no real root: the closest point to the parent on the ray
     # where(any_exists, where(any_agrees, FUSED, where(any_feasible, CONSTRAINED, NO_ANGLE)),
     # CLOSEST_POINT) as int8 arithmetic (agrees implies feasible implies exists): 4 + e - 3 f + a
-    source = any_exists.to(torch.int8) + any_agrees.to(torch.int8) - 3 * any_feasible.to(torch.int8) + SOURCE_CLOSEST_POINT
+    int8 = torch.int8
+    source = any_exists.to(int8) + any_agrees.to(int8) - 3 * any_feasible.to(int8) + SOURCE_CLOSEST_POINT
     return z, source
 
 

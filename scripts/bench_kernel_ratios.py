@@ -392,7 +392,8 @@ def main() -> None:
         seconds = base["kernel_s"]
         print(f"{'exact ITP, baseline tree':24s} {seconds:9.3f} {itp['loop_s']:9.1f} {itp['loop_s'] / seconds:12.0f} "
               f"{itp['copy_s']:9.4f} {seconds / itp['copy_s']:12.1f} {itp['bytes'] / 1e6:7.0f}")
-        outputs = "bit-identical" if base["identical"] else f"differ, largest point difference {base['max_difference']:.3g} m"
+        outputs = ("bit-identical" if base["identical"]
+                   else f"differ, largest point difference {base['max_difference']:.3g} m")
         print(f"baseline tree {args.baseline_tree}: {seconds / itp['kernel_s']:.2f}x the current kernel's time; "
               f"outputs {outputs}")
     if args.profile:
