@@ -12,9 +12,10 @@ fit:                      # the online lifting fit (kernels.handfit.OnlineHandFi
   iterations: 10          # L-BFGS iterations per frame (warm started from the previous frame)
   window: 6               # frames solved together (motion prior); >= 3
   calibration_frames: 150 # frames with the hand seen before the bone lengths are fitted and frozen
-  lag: 1                  # frames a pose waits for (fixed lag): each frame is solved with the next one seen too,
-                          # nearer the offline fit (scripts/bench_live.py --fit-sweep 10x6x0,10x6x1: joints
-                          # 11.3 -> 10.3 mm from it), one frame period (33 ms at 30 fps) later; 0 = at once
+  lag: 0                  # frames a pose waits for (fixed lag); 1: each frame is also solved with the next one,
+                          # its joints nearer the offline fit and the truth (scripts/bench_live.py --fit-sweep
+                          # 10x6x0,10x6x1: 10.9 -> 10.3 mm and 16.8 -> 15.7 mm) one frame period (33 ms at
+                          # 30 fps) later: camera to UDP p95 124 ms against the 100 ms target on 2 shared cores
   compile: true           # torch.compile the fit's energy for the window's shape, before the first frame (~20-60 s
                           # once per process; scripts/bench_live.py: the lift then takes ~12 ms a frame instead
                           # of ~60 ms); false: plain torch
