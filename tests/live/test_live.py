@@ -30,11 +30,11 @@ def session(tmp_path_factory):
     simulate_session(out, config)
     return out
 
-def _settings(port: int, **pipeline):
+def _settings(port: int, lag: int = 0, **pipeline):
     from handtraj.tensorpipe.live.settings import load_live_settings
 
     return load_live_settings(overrides={"udp": {"port": port}, "pipeline": {"print_every_s": 0.0, **pipeline},
-                                         "fit": {"iterations": 3, "calibration_frames": 8},
+                                         "fit": {"iterations": 3, "calibration_frames": 8, "lag": lag},
                                          "palm": {"calibration_frames": 8, "min_frames": 2}})
 
 
@@ -44,12 +44,15 @@ def _config():
     return load_processing_config(overrides={"filter": {"zero_phase": False}})
 
 
-def test_replayed_session_arrives_on_udp_with_the_schema_and_near_the_truth(session):
+@pytest.mark.parametrize("lag", [0, 1])
+def test_replayed_session_arrives_on_udp_with_the_schema_and_near_the_truth(session, lag):
+    """Every frame once, in order, near the truth; with fit.lag 1 the lift stage holds each frame
+    until the next one is solved and flushes the last at the end of the stream."""
     from handtraj.tensorpipe.live.cli import run_live
 
     receiver = PoseReceiver()
     # lossless and unpaced: every frame is lifted, whatever the machine's load
-    result = run_live(_settings(receiver.port, when_full="wait"), _config(), replay=session,
+    result = run_live(_settings(receiver.port, lag, when_full="wait"), _config(), replay=session,
                       keypoints=session / "openpose_json", ros=False, max_frames=FRAMES, paced=False)
     messages = receiver.close()
     assert result.frames == FRAMES and result.stop_reason == "end of source"
