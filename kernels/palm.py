@@ -43,6 +43,31 @@ _FRAME_BLOCK = 4096
 _FLEXING = (6, 7, 8, 10, 11, 12, 14, 15, 16, 18, 19, 20)
 
 
+def palmar_offsets(points: Tensor, valid: Tensor) -> Tensor:
+    """The finger joints' signed offsets from the palm plane, the evidence of :func:`palmar_sign`.
+
+    Per frame, each finger joint past the MCPs (PIP, DIP, tip) against the plane through the wrist
+    and the index and little MCPs, along its unit normal ``v(0,5) x v(0,17)``. Frame by frame, so a
+    block of frames gives that block's rows of the whole session's offsets, bit for bit.
+
+    Args:
+        points: ``(*, F, 21, 3)`` keypoints, metres. valid: ``(*, F, 21)`` bool.
+
+    Returns:
+        ``(*, F, 12)`` metres, NaN where a joint or the plane is missing.
+    """
+    flexing = list(_FLEXING)
+    offsets = points.new_empty((*points.shape[:-2], len(flexing)))  # (*, F, 12), NaN where not decided
+    for start in range(0, points.shape[-3], _FRAME_BLOCK):  # block-sized temporaries
+        p, v = points[..., start:start + _FRAME_BLOCK, :, :], valid[..., start:start + _FRAME_BLOCK, :]
+        normal = torch.linalg.cross(p[..., 5, :] - p[..., 0, :], p[..., 17, :] - p[..., 0, :], dim=-1)
+        normal = normal / torch.linalg.vector_norm(normal, dim=-1, keepdim=True)
+        offset = ((p[..., flexing, :] - p[..., :1, :]) * normal.unsqueeze(-2)).sum(-1)
+        ok = v[..., flexing] & v[..., [0]] & v[..., [5]] & v[..., [17]] & torch.isfinite(offset)
+        offsets[..., start:start + _FRAME_BLOCK, :] = torch.where(ok, offset, float("nan"))
+    return offsets
+
+
 def palmar_sign(points: Tensor, valid: Tensor, default: Tensor | float, min_offset_m: float = 0.005) -> Tensor:
     """Which side of the palm plane the palm faces, from where the fingers flex over a session.
 
@@ -58,19 +83,43 @@ def palmar_sign(points: Tensor, valid: Tensor, default: Tensor | float, min_offs
     Returns:
         ``(*,)`` +1 or -1: the palmar normal is ``sign * v(0,5) x v(0,17)``.
     """
-    flexing = list(_FLEXING)
-    offsets = points.new_empty((*points.shape[:-2], len(flexing)))  # (*, F, 12), NaN where not decided
-    for start in range(0, points.shape[-3], _FRAME_BLOCK):  # block-sized temporaries
-        p, v = points[..., start:start + _FRAME_BLOCK, :, :], valid[..., start:start + _FRAME_BLOCK, :]
-        normal = torch.linalg.cross(p[..., 5, :] - p[..., 0, :], p[..., 17, :] - p[..., 0, :], dim=-1)
-        normal = normal / torch.linalg.vector_norm(normal, dim=-1, keepdim=True)
-        offset = ((p[..., flexing, :] - p[..., :1, :]) * normal.unsqueeze(-2)).sum(-1)
-        ok = v[..., flexing] & v[..., [0]] & v[..., [5]] & v[..., [17]] & torch.isfinite(offset)
-        offsets[..., start:start + _FRAME_BLOCK, :] = torch.where(ok, offset, float("nan"))
+    offsets = palmar_offsets(points, valid)
     median = torch.nanmedian(offsets.flatten(-2), dim=-1).values
     default = torch.as_tensor(default, dtype=points.dtype, device=points.device).expand(median.shape)
     decided = torch.isfinite(median) & (median.abs() >= min_offset_m)
     return torch.where(decided, torch.sign(median), default)
+
+
+def palmar_counts(offsets: Tensor, min_offset_m: float = 0.005) -> Tensor:
+    """What :func:`palmar_sign` needs to know of a block of :func:`palmar_offsets`, as counts that
+    add up over blocks: ``(*, 3)`` int64, the offsets known, those below ``min_offset_m`` and those
+    at or below ``-min_offset_m``. :func:`palmar_sign_from_counts` of their sum over a session's
+    blocks is :func:`palmar_sign` of the session, exactly, without its offsets in memory.
+
+    Args:
+        offsets: ``(*, F, 12)`` (:func:`palmar_offsets`). min_offset_m: > 0, as :func:`palmar_sign`'s.
+    """
+    if not min_offset_m > 0:
+        raise ValueError(f"min_offset_m must be positive, got {min_offset_m}")
+    flat = offsets.flatten(-2)
+    known = ~torch.isnan(flat)
+    return torch.stack((known.sum(-1), (known & (flat < min_offset_m)).sum(-1),
+                        (known & (flat <= -min_offset_m)).sum(-1)), -1)
+
+
+def palmar_sign_from_counts(counts: Tensor, default: Tensor | float, dtype: torch.dtype = torch.float64) -> Tensor:
+    """:func:`palmar_sign` from the session's :func:`palmar_counts` ``(*, 3)``: ``(*,)`` +1 or -1.
+
+    The median :func:`palmar_sign` takes is the lower one, the ``k = (n - 1) // 2``-th smallest of
+    the ``n`` known offsets; it is at least ``m`` exactly when at most ``k`` offsets lie below
+    ``m``, and at most ``-m`` exactly when more than ``k`` lie at or below ``-m``.
+    """
+    n, below, low = counts.unbind(-1)
+    k = torch.div(n - 1, 2, rounding_mode="floor")
+    positive = (n > 0) & (below <= k)
+    negative = (n > 0) & (low >= k + 1)
+    default = torch.as_tensor(default, dtype=dtype, device=counts.device).expand(n.shape)
+    return torch.where(positive, 1.0, torch.where(negative, -1.0, default)).to(dtype)
 
 
 def weighted_kabsch(source: Tensor, target: Tensor, weights: Tensor, rank_tolerance: float = 1e-3):
@@ -136,25 +185,49 @@ def estimate_palm_template(points: Tensor, valid: Tensor, iterations: int = 3, m
     """
     if points.shape[-2:] != (len(PALM_KEYPOINTS), 3) or valid.shape != points.shape[:-1]:
         raise ValueError(f"points must be (*, F, 6, 3) with valid (*, F, 6), got {tuple(points.shape)} / {tuple(valid.shape)}")
-    complete = valid.all(-1) & torch.isfinite(points).all(-1).all(-1)  # (*, F)
+    complete = palm_complete(points, valid)  # (*, F)
+    return template_from_centred(points - points.mean(-2, keepdim=True), complete, iterations, min_frames)
+
+
+def palm_complete(points: Tensor, valid: Tensor) -> Tensor:
+    """``(*, F)`` bool: the frames of ``(*, F, 6, 3)`` palm points whose six points are all valid
+    and finite, those :func:`estimate_palm_template` builds the template from."""
+    return valid.all(-1) & torch.isfinite(points).all(-1).all(-1)
+
+
+def template_from_centred(centred: Tensor, complete: Tensor, iterations: int = 3, min_frames: int = 5):
+    """:func:`estimate_palm_template` from the frames' centred palm points (``points -
+    points.mean(-2, keepdim=True)``, ``(*, F, 6, 3)``) and which are complete (``(*, F)``,
+    :func:`palm_complete`). Only the complete frames count and their order only picks the start,
+    so the complete frames alone, in time order (padded with incomplete rows where the hands'
+    counts differ), give the template of the whole session bit for bit. Working memory: one
+    aligned copy of ``centred`` and block-sized temporaries.
+
+    Returns:
+        ``template (*, 6, 3)`` (NaN where fewer than ``min_frames`` complete frames) and
+        ``frames (*,)`` int64.
+    """
     frames = complete.sum(-1)
-    centred = points - points.mean(-2, keepdim=True)
-    first = torch.argmax(complete.to(torch.int8), dim=-1)
-    index = first[..., None, None, None].expand(*first.shape, 1, *points.shape[-2:])
-    template = torch.gather(torch.nan_to_num(centred), -3, index)[..., 0, :, :]
-    weights = complete.unsqueeze(-1).to(points.dtype).expand(valid.shape)
-    aligned = torch.empty_like(centred)
+    F = centred.shape[-3]
+    first = torch.argmax(complete.to(torch.int8), dim=-1) if F else torch.zeros(complete.shape[:-1], dtype=torch.int64)
+    index = first[..., None, None, None].expand(*first.shape, 1, *centred.shape[-2:])
+    template = (torch.nan_to_num(torch.gather(centred, -3, index)[..., 0, :, :]) if F
+                else centred.new_zeros((*centred.shape[:-3], *centred.shape[-2:])))
+    # aligned frames, point and coordinate first: the median runs over a contiguous last axis
+    aligned = centred.new_empty((*centred.shape[:-3], *centred.shape[-2:], F))
     for _ in range(iterations):
         # rotate every frame onto the template: inverse of the template -> frame fit, a block of
         # frames at a time (the fit's temporaries are ~20 arrays of the block's size)
-        for start in range(0, centred.shape[-3], _FRAME_BLOCK):
+        for start in range(0, F, _FRAME_BLOCK):
             part = slice(start, start + _FRAME_BLOCK)
-            R, _, ok = weighted_kabsch(template.unsqueeze(-3), centred[..., part, :, :], weights[..., part, :])
-            aligned[..., part, :, :] = (torch.nan_to_num(centred[..., part, :, :]) @ torch.nan_to_num(R)).masked_fill(
-                ~(ok & complete[..., part])[..., None, None], float("nan"))
+            c, done = centred[..., part, :, :], complete[..., part]
+            w = done.unsqueeze(-1).to(centred.dtype).expand(c.shape[:-1])
+            R, _, ok = weighted_kabsch(template.unsqueeze(-3), c, w)
+            aligned[..., part] = (torch.nan_to_num(c) @ torch.nan_to_num(R)).masked_fill(
+                ~(ok & done)[..., None, None], float("nan")).movedim(-3, -1)
         # the median over the frames one palm point at a time (the sort's copies a sixth the size)
-        template = torch.nan_to_num(torch.stack([torch.nanmedian(aligned[..., j, :].movedim(-2, -1), dim=-1).values
-                                                 for j in range(aligned.shape[-2])], -2))  # 0 where no frame
+        template = torch.nan_to_num(torch.stack([torch.nanmedian(aligned[..., j, :, :], dim=-1).values
+                                                 for j in range(aligned.shape[-3])], -2))  # 0 where no frame
         template = template - template.mean(-2, keepdim=True)
     enough = frames >= min_frames
     return torch.where(enough[..., None, None], template, float("nan")), frames

@@ -54,7 +54,8 @@ from handtraj.kernels.itp import SOURCE_NAMES
 from handtraj.kernels.kalman import (most_likely_pair, noise_grid, psd_grid, residual_line_false_alarm,
                                      rotation_log_likelihood, rotation_smoother, select_noise, smooth_channels)
 from handtraj.kernels.one_euro import one_euro, one_euro_rotation
-from handtraj.kernels.palm import PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palmar_sign, rotation_variance
+from handtraj.kernels.palm import (PALM_KEYPOINTS, PALMAR_SIGN, fit_palm, palm_axes, palm_complete, palmar_counts,
+                                   palmar_offsets, palmar_sign_from_counts, rotation_variance, template_from_centred)
 from handtraj.kernels.orientation import (
     frames_from_keypoints,
     quaternion_multiply,
@@ -285,69 +286,125 @@ def _psd(config: ProcessingConfig) -> tuple[int, float, float]:
     return 2, f.acceleration_psd, f.angular_acceleration_psd
 
 
-#: frames per block for the per-frame kernels of stage 4 (their temporaries scale with the block)
+#: frames per block of stage 4: the lifted joints are read, masked and turned into per-frame
+#: poses this many frames at a time (every temporary over the 21 joints scales with the block)
 FRAME_BLOCK = 4096
 
 
-def _in_frame_blocks(function, *per_frame: Tensor):
-    """``function`` of per-frame tensors ``(2, F, ...)`` (hands first) called on blocks of
-    :data:`FRAME_BLOCK` frames, its tensors (or tuple of tensors) joined along the frames again:
-    the same values, with temporaries the size of a block instead of the session."""
-    F = per_frame[0].shape[1]
-    if F <= FRAME_BLOCK:
-        return function(*per_frame)
-    parts = [function(*(a[:, start:start + FRAME_BLOCK] for a in per_frame)) for start in range(0, F, FRAME_BLOCK)]
-    if isinstance(parts[0], Tensor):
-        return torch.cat(parts, 1)
-    return tuple(torch.cat(column, 1) for column in zip(*parts))
+def _joint_blocks(points: Tensor, valid: Tensor, cfg: ProcessingConfig, source: Tensor | None,
+                  joint_sigma_m: Tensor | None, start: int, stop: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Frames ``[start, stop)`` of the lifted joints as stage 4 uses them, hands first: points
+    ``(2, B, 21, 3)`` NaN where not valid, valid ``(2, B, 21)`` (and finite), their measurement
+    variances ``(2, B, 21)`` in the points' dtype (:func:`joint_variance`). Frame by frame, so
+    each block is those rows of the whole session's arrays, bit for bit."""
+    p, v = points[start:stop], valid[start:stop]
+    v = v & torch.isfinite(p).all(-1)
+    p = torch.where(v.unsqueeze(-1), p, float("nan"))
+    variance = joint_variance(v, cfg, None if source is None else source[start:stop],
+                              None if joint_sigma_m is None else joint_sigma_m[start:stop])
+    return p.movedim(0, 1), v.movedim(0, 1), variance.movedim(0, 1).to(p.dtype)
 
 
-def _per_frame(points: Tensor, valid: Tensor, variance: Tensor, cfg: ProcessingConfig):
+def _session_palm(points: Tensor, valid: Tensor, cfg: ProcessingConfig, source: Tensor | None,
+                  joint_sigma_m: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    """Stage 4's first pass, the session-wide estimates: the person's palm template and which
+    side of it is palmar (kernels/palm.py), read a block of frames at a time.
+
+    The palmar side comes from counts of the finger joints' offsets (:func:`palmar_counts`, the
+    exact decision of :func:`palmar_sign`'s median); the template needs every complete frame's
+    palm points (a median over them), so only those are kept: the centred six palm points of the
+    complete frames, ``(2, C, 6, 3)`` for ``C`` complete frames, not the session's 21 joints.
+
+    Returns:
+        ``template (2, 6, 3)`` (NaN: not estimated), ``frames (2,)`` int64, ``sign (2,)``.
+    """
+    F, dtype, device = points.shape[0], points.dtype, points.device
+    palm_idx = list(PALM_KEYPOINTS)
+    counts = torch.zeros(2, 3, dtype=torch.int64, device=device)
+    complete_blocks = []
+    for start in range(0, F, FRAME_BLOCK):
+        P, V, _ = _joint_blocks(points, valid, cfg, None, None, start, start + FRAME_BLOCK)
+        counts += palmar_counts(palmar_offsets(P, V))
+        complete_blocks.append(palm_complete(P[:, :, palm_idx], V[:, :, palm_idx]))
+    complete = torch.cat(complete_blocks, 1)  # (2, F) bool
+    del complete_blocks
+    n = complete.sum(-1)
+    rows = max(int(n.max()), 1)
+    centred = torch.full((2, rows, len(palm_idx), 3), float("nan"), dtype=dtype, device=device)
+    filled = torch.zeros(2, rows, dtype=torch.bool, device=device)
+    at = [0, 0]
+    for start in range(0, F, FRAME_BLOCK):
+        done = complete[:, start:start + FRAME_BLOCK]
+        if not bool(done.any()):
+            continue
+        P, V, _ = _joint_blocks(points, valid, cfg, None, None, start, start + FRAME_BLOCK)
+        palm = P[:, :, palm_idx]
+        palm = palm - palm.mean(-2, keepdim=True)
+        for h in range(2):
+            c = int(done[h].sum())
+            centred[h, at[h]:at[h] + c] = palm[h][done[h]]
+            filled[h, at[h]:at[h] + c] = True
+            at[h] += c
+    template, frames = template_from_centred(centred, filled)
+    sign = palmar_sign_from_counts(counts, torch.tensor(PALMAR_SIGN, dtype=dtype, device=device), dtype)
+    return template, frames, sign
+
+
+def _per_frame(points: Tensor, valid: Tensor, cfg: ProcessingConfig, source: Tensor | None = None,
+               joint_sigma_m: Tensor | None = None):
     """Stage 4: position, orientation, aperture and their variances per frame, hands first.
 
+    Two passes over the lifted joints ``(F, 2, 21, ...)``, :data:`FRAME_BLOCK` frames at a time
+    (:func:`_joint_blocks`): the session-wide palm estimates (:func:`_session_palm`), then the
+    per-frame poses, so no array over the session's 21 joints is made beside the inputs.
+
     Returns a dict of ``(2, F, ...)`` tensors (position, position_var, rotation, rotation_var,
-    rotation_valid, aperture, aperture_var), the palm template, its frame count and the method used per hand.
+    rotation_ok, aperture, aperture_var), the palm template, its frame count and the method used per hand.
     """
     traj = cfg.trajectory
-    P = points.movedim(0, 1)  # (2, F, 21, 3)
-    V = valid.movedim(0, 1)
-    var = variance.movedim(0, 1).to(points.dtype)
+    F, dtype, device = points.shape[0], points.dtype, points.device
     palm_idx = list(PALM_KEYPOINTS)
-    template, frames = estimate_palm_template(P[:, :, palm_idx], V[:, :, palm_idx])
-    sign = palmar_sign(P, V, torch.tensor(PALMAR_SIGN, dtype=points.dtype, device=points.device))
+    template, frames, sign = _session_palm(points, valid, cfg, source, joint_sigma_m)
     axes, axes_ok = palm_axes(template, sign)
     have_palm = axes_ok & torch.isfinite(template).all(-1).all(-1)  # (2,)
-    fit_rotation, centre, fit_var, fit_ok = _in_frame_blocks(
-        lambda p, v: fit_palm(p, v, torch.nan_to_num(template).unsqueeze(1), torch.nan_to_num(axes).unsqueeze(1)),
-        P[:, :, palm_idx], var[:, :, palm_idx])
-    fit_ok = fit_ok & have_palm.unsqueeze(-1)
-
-    triple_rotation, triple_ok = _in_frame_blocks(lambda p: frames_from_keypoints(p, traj.orientation_keypoints), P)
-    tri = list(traj.orientation_keypoints)
-    tri_var = _in_frame_blocks(lambda p, v: rotation_variance(p - p.mean(-2, keepdim=True), v), P[:, :, tri], var[:, :, tri])
-
     want_palm = traj.orientation_method == "palm" or traj.position == "palm_centre"
     use_palm = have_palm if want_palm else torch.zeros_like(have_palm)
     method = tuple("palm" if (traj.orientation_method == "palm" and bool(use_palm[h])) else "triple" for h in range(2))
-    palm_rows = torch.tensor([m == "palm" for m in method], device=points.device)[:, None]
-    rotation = torch.where(palm_rows[..., None, None], fit_rotation, triple_rotation)
-    rotation_ok = torch.where(palm_rows, fit_ok, triple_ok)
-    rotation_var = torch.where(palm_rows, fit_var, tri_var)
+    palm_rows = torch.tensor([m == "palm" for m in method], device=device)[:, None]
+    tri = list(traj.orientation_keypoints)
+    template_b, axes_b = torch.nan_to_num(template).unsqueeze(1), torch.nan_to_num(axes).unsqueeze(1)
 
-    if traj.position == "palm_centre":
-        palm_var = var[:, :, [palm_idx[r] for r in (0, 2, 3, 4, 5)]]
-        centre_var = 1.0 / torch.where(torch.isfinite(palm_var), 1.0 / palm_var, 0.0).sum(-1)
-        use = use_palm[:, None] & fit_ok
-        position = torch.where(use[..., None], centre, float("nan"))
-        position_var = torch.where(use, centre_var, float("inf"))
-    else:
-        k = traj.position_keypoint
-        position = torch.where(V[:, :, k, None], P[:, :, k], float("nan"))
-        position_var = var[:, :, k]
-    ap, ap_ok = hand_aperture(P, V)
-    ap_var = torch.where(ap_ok, var[:, :, 4] + var[:, :, 8], float("inf"))
-    values = dict(position=position, position_var=position_var, rotation=rotation, rotation_var=rotation_var,
-                  rotation_ok=rotation_ok & torch.isfinite(rotation_var), aperture=ap, aperture_var=ap_var)
+    def empty(*tail, kind=dtype):
+        return torch.empty((2, F, *tail), dtype=kind, device=device)
+
+    values = dict(position=empty(3), position_var=empty(), rotation=empty(3, 3), rotation_var=empty(),
+                  rotation_ok=empty(kind=torch.bool), aperture=empty(), aperture_var=empty())
+    for start in range(0, F, FRAME_BLOCK):
+        P, V, var = _joint_blocks(points, valid, cfg, source, joint_sigma_m, start, start + FRAME_BLOCK)
+        fit_rotation, centre, fit_var, fit_ok = fit_palm(P[:, :, palm_idx], var[:, :, palm_idx], template_b, axes_b)
+        fit_ok = fit_ok & have_palm.unsqueeze(-1)
+        triple_rotation, triple_ok = frames_from_keypoints(P, traj.orientation_keypoints)
+        p_tri = P[:, :, tri]
+        tri_var = rotation_variance(p_tri - p_tri.mean(-2, keepdim=True), var[:, :, tri])
+        rotation = torch.where(palm_rows[..., None, None], fit_rotation, triple_rotation)
+        rotation_ok = torch.where(palm_rows, fit_ok, triple_ok)
+        rotation_var = torch.where(palm_rows, fit_var, tri_var)
+        if traj.position == "palm_centre":
+            palm_var = var[:, :, [palm_idx[r] for r in (0, 2, 3, 4, 5)]]
+            centre_var = 1.0 / torch.where(torch.isfinite(palm_var), 1.0 / palm_var, 0.0).sum(-1)
+            use = use_palm[:, None] & fit_ok
+            position = torch.where(use[..., None], centre, float("nan"))
+            position_var = torch.where(use, centre_var, float("inf"))
+        else:
+            k = traj.position_keypoint
+            position = torch.where(V[:, :, k, None], P[:, :, k], float("nan"))
+            position_var = var[:, :, k]
+        ap, ap_ok = hand_aperture(P, V)
+        ap_var = torch.where(ap_ok, var[:, :, 4] + var[:, :, 8], float("inf"))
+        block = dict(position=position, position_var=position_var, rotation=rotation, rotation_var=rotation_var,
+                     rotation_ok=rotation_ok & torch.isfinite(rotation_var), aperture=ap, aperture_var=ap_var)
+        for name, value in block.items():
+            values[name][:, start:start + FRAME_BLOCK] = value
     return values, template, frames, method
 
 
@@ -436,15 +493,15 @@ def smoothed_frames(
         rate = 1.0 / float(torch.median(torch.diff(t_src))) if F > 1 else 15.0
     check_rates(cfg, rate)
     dtype, device = points.dtype, points.device
-    valid = valid & torch.isfinite(points).all(-1)
-    points = torch.where(valid.unsqueeze(-1), points, float("nan"))
-    variance = joint_variance(valid, cfg, source, joint_sigma_m)
+    if joint_sigma_m is not None and joint_sigma_m.shape != valid.shape:
+        raise ValueError(f"joint_sigma_m must have shape {tuple(valid.shape)}, got {tuple(joint_sigma_m.shape)}")
 
-    # stage 4: position, orientation and aperture per frame (camera frame), hands first (2, F, ...)
-    per_frame, template, template_frames, method = _per_frame(points, valid, variance, cfg)
+    # stage 4: position, orientation and aperture per frame (camera frame), hands first (2, F, ...),
+    # the joints read (masked, their variances built) a block of frames at a time
+    per_frame, template, template_frames, method = _per_frame(points, valid, cfg, source, joint_sigma_m)
     # the joints are not needed past stage 4: freed here when the caller handed them over
     # (run_process with keep_arrays=False), before the filters' per-frame state is built
-    del points, valid, variance, source, joint_sigma_m
+    del points, valid, source, joint_sigma_m
     raw_rotation_h, rotation_valid_h = per_frame["rotation"], per_frame["rotation_ok"]
     outliers_h = torch.zeros_like(rotation_valid_h)
     if cfg.trajectory.orientation_outlier_window_s > 0:
