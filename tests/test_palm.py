@@ -169,3 +169,58 @@ def test_rotation_variance_is_the_kabsch_fits_own_scatter():
     predicted = float(rotation_variance(torch.from_numpy(template), torch.full((len(template),), sigma ** 2, dtype=torch.float64)))
     assert bool(ok.all())
     assert predicted == pytest.approx(empirical, rel=0.1)
+
+
+def test_template_from_the_complete_frames_alone_is_the_sessions_bit_for_bit(dtype, device):
+    """template_from_centred on just the complete frames' centred palm points (the streamed
+    trajectory stage keeps only those, hands padded to one length) gives estimate_palm_template
+    of the whole session, bits and frame counts."""
+    from handtraj.kernels.palm import palm_complete, template_from_centred
+
+    rng = np.random.default_rng(7)
+    palm = right_hand()[list(PALM_KEYPOINTS)]
+    F = 80
+    rotations = Rotation.random(2 * F, random_state=8)
+    frames = np.stack([rotations[f].apply(palm) for f in range(2 * F)]).reshape(2, F, 6, 3)
+    frames = frames + rng.normal(0, 0.002, frames.shape)
+    valid = rng.random((2, F, 6)) > 0.08
+    valid[1, :30] = False  # the hands' complete counts differ
+    points = as_tensor(np.where(valid[..., None], frames, np.nan), dtype, device)
+    valid = torch.from_numpy(valid).to(device)
+    whole, count = estimate_palm_template(points, valid)
+    complete = palm_complete(points, valid)
+    n = complete.sum(-1)
+    centred = torch.full((2, int(n.max()), 6, 3), float("nan"), dtype=dtype, device=device)
+    kept = torch.zeros(centred.shape[:2], dtype=torch.bool, device=device)
+    for h in range(2):
+        centred[h, :n[h]] = (points - points.mean(-2, keepdim=True))[h][complete[h]]
+        kept[h, :n[h]] = True
+    compact, compact_count = template_from_centred(centred, kept)
+    assert torch.equal(compact_count, count) and bool(torch.isfinite(whole).all())
+    torch.testing.assert_close(compact, whole, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("shift_m", [0.0, 0.005, -0.005, 0.02, -0.02, 0.0049])
+def test_palmar_sign_from_block_counts_is_the_median_decision(dtype, device, shift_m):
+    """palmar_counts summed over blocks of palmar_offsets decide as palmar_sign's median does,
+    with offsets on the threshold, an even number of them and a hand never seen."""
+    from handtraj.kernels.palm import palmar_counts, palmar_offsets, palmar_sign_from_counts
+
+    rng = np.random.default_rng(11)
+    F = 50
+    points = np.stack([right_hand(rng.uniform(-20, 40)) for _ in range(2 * F)]).reshape(2, F, 21, 3)
+    points[..., 6:, 1] += rng.normal(0, 0.002, points[..., 6:, 1].shape)
+    points = as_tensor(points, dtype, device)
+    # move every flexing joint to the plane's side so the median lands on the threshold
+    offsets = palmar_offsets(points, torch.ones(points.shape[:-1], dtype=torch.bool, device=device))
+    normal_shift = shift_m - torch.nanmedian(offsets.flatten(-2), -1).values
+    points[..., 6:, 1] += normal_shift[:, None, None].to(dtype)
+    valid = torch.from_numpy(rng.random((2, F, 21)) > 0.1).to(device)
+    valid[0, :, 6] = False  # an odd count of offsets for one hand
+    default = torch.tensor(PALMAR_SIGN, dtype=dtype, device=device)
+    for v in (valid, torch.zeros_like(valid)):
+        expected = palmar_sign(points, v, default)
+        counts = sum(palmar_counts(palmar_offsets(points[:, s:s + 7], v[:, s:s + 7])) for s in range(0, F, 7))
+        assert torch.equal(palmar_sign_from_counts(counts, default, dtype), expected)
+    with pytest.raises(ValueError, match="min_offset_m"):
+        palmar_counts(offsets, 0.0)

@@ -224,3 +224,42 @@ def test_rts_follows_a_fast_motion_it_would_call_noise(scene):
     raw = np.linalg.norm(noisy[:, :, 5].numpy() - truth[:, :, 5].numpy(), axis=-1)[3:-3].mean()
     assert errors[0.0] > 1.05 * raw  # the untested most likely model smooths the flap away
     assert errors[1e-3] < 0.8 * raw
+
+
+def test_blocked_stage_4_is_the_whole_session_stage(scene, dtype, device, monkeypatch):
+    """Stage 4 in blocks of 5 frames (masking, joint variances, poses; the palm template from the
+    complete frames' palm points, the palmar side from counts) equals the whole-session form:
+    the session's masked joints and variances, estimate_palm_template and palmar_sign on them."""
+    from handtraj.kernels import palm
+    from handtraj.kernels.itp import SOURCE_CLOSEST_POINT
+    from handtraj.tensorpipe.process import trajectory
+
+    points = torch.from_numpy(scene.points).to(device=device, dtype=dtype).clone()
+    valid = torch.ones(points.shape[:-1], dtype=torch.bool, device=device)
+    valid[10:13, 1] = False
+    valid[20:22, 0, 5] = False
+    points[30, 0, 9] = float("nan")  # valid but not finite: masked like a missing joint
+    source = torch.full(valid.shape, SOURCE_MEASURED, dtype=torch.int8, device=device)
+    source[::3, :, 12] = SOURCE_CLOSEST_POINT
+    sigma = torch.full(valid.shape, float("nan"), dtype=torch.float64, device=device)
+    sigma[::2] = 0.004
+    cfg = load_processing_config(overrides={"filter": {"psd_search": 1}})
+    monkeypatch.setattr(trajectory, "FRAME_BLOCK", 5)
+    values, template, frames, method = trajectory._per_frame(points, valid, cfg, source, sigma)
+
+    ok = valid & torch.isfinite(points).all(-1)
+    masked = torch.where(ok.unsqueeze(-1), points, float("nan")).movedim(0, 1)
+    variance = joint_variance(ok, cfg, source, sigma).movedim(0, 1).to(dtype)
+    index = list(palm.PALM_KEYPOINTS)
+    whole_template, whole_frames = palm.estimate_palm_template(masked[:, :, index], ok.movedim(0, 1)[:, :, index])
+    torch.testing.assert_close(template, whole_template, rtol=0, atol=0, equal_nan=True)
+    assert torch.equal(frames, whole_frames) and method == ("palm", "palm")
+    sign = palm.palmar_sign(masked, ok.movedim(0, 1), torch.tensor(palm.PALMAR_SIGN, dtype=dtype, device=device))
+    axes, _ = palm.palm_axes(template, sign)
+    rotation, _, rotation_var, _ = palm.fit_palm(masked[:, :, index], variance[:, :, index],
+                                                 template.unsqueeze(1), axes.unsqueeze(1))
+    torch.testing.assert_close(values["rotation"], rotation, rtol=0, atol=0, equal_nan=True)
+    torch.testing.assert_close(values["rotation_var"], rotation_var, rtol=0, atol=0, equal_nan=True)
+    k = cfg.trajectory.position_keypoint
+    torch.testing.assert_close(values["position"], masked[:, :, k], rtol=0, atol=0, equal_nan=True)
+    torch.testing.assert_close(values["position_var"], variance[:, :, k], rtol=0, atol=0, equal_nan=True)
