@@ -250,6 +250,9 @@ class _Channels:
     psd: np.ndarray  # (1, 1, *B)
     x: np.ndarray  # (n, *B) prior mean
     P: np.ndarray  # (n, n, *B) prior covariance
+    #: broadcastable to ``B``: the step's variance is ``variance[k] * variance_scale`` where
+    #: measured (1 elsewhere), formed one step at a time (many candidates' scales of one input)
+    variance_scale: np.ndarray | None = None
 
 
 def _channels(z, variance, t, psd, order, initial_mean=None, initial_covariance=None,
@@ -325,7 +328,8 @@ def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = Non
         xp = _predict_state(x, fk)
         Pp = _predict_covariance(P, fk, c.unit_noise[k] * c.psd)
         Pp00 = Pp[0, 0]
-        S = Pp00 + c.variance[k]
+        r = c.variance[k] if c.variance_scale is None else np.where(c.measured[k], c.variance[k] * c.variance_scale, 1.0)
+        S = Pp00 + r
         m = mask[k]
         innovation = (c.z[k] - xp[0]) * m
         b = k % block
@@ -339,7 +343,7 @@ def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = Non
             # locks out the real motion the way a hard reject can after a run of refused samples
             pooled = nis if gate_dim is None else nis.sum(gate_dim, keepdims=True)
             inflate = np.maximum(pooled / gate, 1.0) ** 2
-            S = Pp00 + c.variance[k] * inflate
+            S = Pp00 + r * inflate
             if accepted is not None:
                 accepted[k] = inflate == 1.0
         K = Pp[:, 0] / S
@@ -571,9 +575,23 @@ def _candidates_log_likelihood(z, variance, t, psd_grid, noise_scales, order, de
     shape = (G, S, *zc.shape)
     # the measurements once for all candidates, the variances once per scale: no (T, G, S, ...)
     # input arrays (the recursion broadcasts them over the candidates)
-    variances = vc * _np(noise_scales).reshape(1, S, *([1] * zc.ndim))
+    scales = _np(noise_scales)
     psd = np.broadcast_to(_np(psd_grid).reshape(G, 1, *([1] * (zc.ndim - 1))), shape[:-1])
-    c = _channels(zc[None, None], variances, t, psd, order, derivative_prior_std=derivative_prior_std, shape=shape)
+    with np.errstate(invalid="ignore", over="ignore", under="ignore"):
+        usable = np.isfinite(vc) & (vc > 0)
+        # a scale that keeps which variances are usable (none overflows or underflows): the scaled
+        # variances are formed a step at a time in the recursion, not as (S, *, T) arrays
+        per_step = all(np.array_equal(usable, np.isfinite(vc * s) & (vc * s > 0)) for s in scales)
+    if per_step:
+        c = _channels(zc[None, None], vc[None, None], t, psd, order, derivative_prior_std=derivative_prior_std,
+                      shape=shape)
+        c.variance_scale = scales.reshape(1, S, *([1] * (zc.ndim - 1)))
+        # the prior's variance is the first measured one's, scaled as the measurements are
+        first_measured = (np.isfinite(zc) & usable).any(-1)
+        c.P[0, 0] = np.where(first_measured, c.P[0, 0] * c.variance_scale, c.P[0, 0])
+    else:
+        variances = vc * scales.reshape(1, S, *([1] * zc.ndim))
+        c = _channels(zc[None, None], variances, t, psd, order, derivative_prior_std=derivative_prior_std, shape=shape)
     ll = _forward(c, gate, None if gate_dim is None else gate_dim % zc.ndim + 2, store=False, robust=robust).log_likelihood
     return torch.from_numpy(np.asarray(ll))
 

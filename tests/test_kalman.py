@@ -510,3 +510,30 @@ def test_lomb_scargle_equals_scipy_per_series():
     reference = np.stack([lombscargle(t[k], y[k], 2 * np.pi * step[k] * np.arange(1, 121), normalize=False)
                           for k in range(4)])
     np.testing.assert_allclose(ours, reference, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("gate", [None, 16.27])
+def test_candidates_scaled_a_step_at_a_time_give_the_materialised_likelihoods_bit_for_bit(gate):
+    """The noise search forms each candidate scale's variances one step at a time in the
+    recursion (no (S, *, T) arrays): its log-likelihoods are those of the scaled variances built
+    whole, bit for bit, with missing frames, a channel never measured and a robust likelihood."""
+    from handtraj.kernels import kalman
+
+    rng = np.random.default_rng(5)
+    T = 300
+    t = np.cumsum(rng.uniform(0.05, 0.09, T))
+    z = np.cumsum(rng.normal(0, 0.01, (2, 3, T)), -1) + rng.normal(0, 0.004, (2, 3, T))
+    variance = np.full((2, 3, T), 0.004 ** 2) * rng.uniform(0.5, 2.0, (2, 3, T))
+    z[:, :, 40:55] = np.nan
+    variance[0, 1, 100:120] = np.inf
+    z[1, 2] = np.nan  # never measured: the prior keeps its unscaled unit variance
+    grid, scales = kalman.psd_grid(0.5, 30.0), kalman.noise_grid(10.0)
+    G, S = grid.numel(), scales.numel()
+    fast = kalman._candidates_log_likelihood(torch.from_numpy(z), torch.from_numpy(variance), torch.from_numpy(t), grid,
+                                             scales, 2, (1.0, 10.0), gate, 1 if gate else None, robust=10.83)
+    variances = variance * scales.numpy().reshape(1, S, 1, 1, 1)
+    psd = np.broadcast_to(grid.numpy().reshape(G, 1, 1, 1), (G, S, 2, 3))
+    c = kalman._channels(z[None, None], variances, torch.from_numpy(t), psd, 2, shape=(G, S, 2, 3, T))
+    whole = kalman._forward(c, gate, 3 if gate else None, store=False, robust=10.83).log_likelihood
+    assert np.isfinite(fast.numpy()).all()
+    np.testing.assert_array_equal(fast.numpy(), whole)
