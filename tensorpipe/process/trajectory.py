@@ -374,10 +374,14 @@ def _per_frame(points: Tensor, valid: Tensor, cfg: ProcessingConfig, source: Ten
     tri = list(traj.orientation_keypoints)
     template_b, axes_b = torch.nan_to_num(template).unsqueeze(1), torch.nan_to_num(axes).unsqueeze(1)
 
-    def empty(*tail, kind=dtype):
+    def empty(*tail, kind=dtype, frames_major=False):
+        if frames_major:  # the memory order of a (2, F) view of the (F, 2, 21) joints (written so to the npz)
+            return torch.empty((F, 2, *tail), dtype=kind, device=device).movedim(0, 1)
         return torch.empty((2, F, *tail), dtype=kind, device=device)
 
-    values = dict(position=empty(3), position_var=empty(), rotation=empty(3, 3), rotation_var=empty(),
+    keypoint = traj.position != "palm_centre"
+    values = dict(position=empty(3, frames_major=keypoint), position_var=empty(frames_major=keypoint),
+                  rotation=empty(3, 3), rotation_var=empty(),
                   rotation_ok=empty(kind=torch.bool), aperture=empty(), aperture_var=empty())
     for start in range(0, F, FRAME_BLOCK):
         P, V, var = _joint_blocks(points, valid, cfg, source, joint_sigma_m, start, start + FRAME_BLOCK)

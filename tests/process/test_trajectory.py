@@ -263,3 +263,5 @@ def test_blocked_stage_4_is_the_whole_session_stage(scene, dtype, device, monkey
     k = cfg.trajectory.position_keypoint
     torch.testing.assert_close(values["position"], masked[:, :, k], rtol=0, atol=0, equal_nan=True)
     torch.testing.assert_close(values["position_var"], variance[:, :, k], rtol=0, atol=0, equal_nan=True)
+    # frames first in memory, as the whole-session views of the joints are (keypoints3d.npz's layout)
+    assert values["position"].movedim(0, 1).is_contiguous() and values["position_var"].movedim(0, 1).is_contiguous()
