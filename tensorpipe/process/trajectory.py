@@ -305,8 +305,7 @@ def _joint_blocks(points: Tensor, valid: Tensor, cfg: ProcessingConfig, source: 
     return p.movedim(0, 1), v.movedim(0, 1), variance.movedim(0, 1).to(p.dtype)
 
 
-def _session_palm(points: Tensor, valid: Tensor, cfg: ProcessingConfig, source: Tensor | None,
-                  joint_sigma_m: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+def _session_palm(points: Tensor, valid: Tensor, cfg: ProcessingConfig) -> tuple[Tensor, Tensor, Tensor]:
     """Stage 4's first pass, the session-wide estimates: the person's palm template and which
     side of it is palmar (kernels/palm.py), read a block of frames at a time.
 
@@ -364,7 +363,7 @@ def _per_frame(points: Tensor, valid: Tensor, cfg: ProcessingConfig, source: Ten
     traj = cfg.trajectory
     F, dtype, device = points.shape[0], points.dtype, points.device
     palm_idx = list(PALM_KEYPOINTS)
-    template, frames, sign = _session_palm(points, valid, cfg, source, joint_sigma_m)
+    template, frames, sign = _session_palm(points, valid, cfg)
     axes, axes_ok = palm_axes(template, sign)
     have_palm = axes_ok & torch.isfinite(template).all(-1).all(-1)  # (2,)
     want_palm = traj.orientation_method == "palm" or traj.position == "palm_centre"
