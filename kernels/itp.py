@@ -613,12 +613,13 @@ def _walk_chains(uv, measured_depth, confidence, bone_lengths, shared_lengths, c
     return points, valid_out.t().contiguous(), source_out.t().contiguous()
 
 
+#: each joint's parent index, the wrist its own (a gather index; the wrist's bone is masked)
+_PARENT_INDEX = [max(p, 0) for p in PARENT]
 
 
 def bone_vectors(points: Tensor) -> Tensor:
     """``(*, 21, 3)`` joints to ``(*, 21, 3)`` bones ``points[j] - points[PARENT[j]]`` (entry 0 NaN)."""
-    parents = torch.tensor([max(p, 0) for p in PARENT], device=points.device)
-    bones = points - points[..., parents, :]
+    bones = points - points[..., _PARENT_INDEX, :]
     bones[..., 0, :] = float("nan")
     return bones
 
@@ -653,9 +654,8 @@ def bone_length_samples(
         raise ValueError(f"valid must have shape {tuple(points.shape[:-1])}, got {tuple(valid.shape)}")
     flat = points.reshape(-1, NUM_KEYPOINTS, 3)
     flat_valid = valid.reshape(-1, NUM_KEYPOINTS).to(torch.bool)
-    parents = torch.tensor([max(p, 0) for p in PARENT], device=points.device)
     lengths = torch.linalg.vector_norm(bone_vectors(flat), dim=-1)  # (N, 21)
-    usable = flat_valid & flat_valid[:, parents] & torch.isfinite(lengths)
+    usable = flat_valid & flat_valid[:, _PARENT_INDEX] & torch.isfinite(lengths)
     usable &= (lengths >= min_length_m) & (lengths <= max_length_m)
     usable[:, 0] = False
     if prior is not None:
