@@ -73,6 +73,10 @@ fit:                        # hand-model fit (lifting.method: fit); noise scales
   min_depths: 2             # ... and this many measured depths among them
   iterations: 80            # L-BFGS iterations of the final solve (the calibration solve: half); the
                             # motion prior couples frames, its slow temporal modes need them
+  length_iterations: 1      # rounds refining the lengths: a fit at frozen lengths, then the moments of
+                            # the joints it places on their own surfaces (a joint hidden 1-3 cm behind
+                            # a surface no longer counts); 0 = the first (lengths free) fit's moments
+  length_tolerance_log: 0.01  # ... until no edge changes by more than this (log units, 1 %)
   chunk_frames: 1024        # frames solved at once; longer sessions in overlapping chunks
   chunk_overlap: 16
 

@@ -41,6 +41,9 @@ detection no hand could reach is taken as missing, :func:`_stray_detections`):
    background) and gives the depth noise;
 2. the lengths are estimated by the method of moments from the joints on their own surfaces (the
    fit itself would make short bones long by the noise, :func:`_moment_lengths`) and frozen;
+   ``length_iterations`` rounds then alternate a fit at the frozen lengths with the moments of
+   the joints that fit places on their own surfaces (:func:`_refine_lengths`: a joint hidden just
+   behind a surface, where the first fit sat it, no longer counts);
 3. the joints the data do not place restart from their finger chains with the anatomical root
    (:func:`_chain_start`), and the final fit runs.
 
@@ -110,6 +113,8 @@ class FitWeights:
     min_keypoints: int = 5
     min_depths: int = 2
     iterations: int = 80
+    length_iterations: int = 1
+    length_tolerance_log: float = 0.01
     chunk_frames: int = 1024
     chunk_overlap: int = 16
 
@@ -848,6 +853,32 @@ def _moment_lengths(problem: _Problem, sigma_m: float, fitted_points: Tensor, fi
     return torch.where(chosen_usable, combined, prior), sigma_px
 
 
+def _refine_lengths(calibration: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor,
+                    w: FitWeights) -> tuple[Tensor, Tensor, Tensor]:
+    """Alternate a fit at frozen lengths with the moments of the joints it places on their own surfaces.
+
+    Step 2b of :func:`fit_hands`: at most ``w.length_iterations`` rounds, stopping once no edge
+    changes by more than ``w.length_tolerance_log``; each round re-places the unplaced joints from
+    their chains (:func:`_chain_start`) before its fit.
+
+    Returns:
+        the last fit's ``rays_px``, ``depth_units`` and the lengths ``(H, E)`` (log metres).
+    """
+    for _ in range(w.length_iterations):
+        depth_units = _chain_start(rays_px, depth_units, _unplaced(_points(rays_px, depth_units, calibration), calibration, w),
+                                   calibration, torch.exp(log_lengths))
+        rays_px, depth_units, _ = _minimise(calibration, rays_px, depth_units, log_lengths,
+                                            replace(w, iterations=w.iterations // 2), False)
+        points = _points(rays_px, depth_units, calibration)
+        sigma_m = _residual_depth_noise(points, calibration, w)
+        updated, _ = _moment_lengths(calibration, sigma_m, points, log_lengths, w)
+        change = float((updated - log_lengths).abs().max()) if updated.numel() else 0.0
+        log_lengths = updated
+        if change < w.length_tolerance_log:
+            break
+    return rays_px, depth_units, log_lengths
+
+
 def _scale_posterior(log_ratio: Tensor, weight: Tensor, prior_sigma: float) -> tuple[Tensor, Tensor]:
     """A hand's log scale from its edges' log ratios to the table, weighed against a zero-mean prior.
 
@@ -1027,6 +1058,18 @@ def fit_hands(
             log_lengths = moment_log
         if motion_sigma is None:
             motion_sigma = _motion_acceleration(calibration, points, sigma_px, weights.acceleration_sigma_m_s2)
+        if free_lengths and weights.length_iterations > 0:
+            # 2b. the first fit let the lengths bend to the measured depths, so a joint hidden behind
+            #     a surface 1-3 cm in front (a wrist behind its own palm, a finger behind the next)
+            #     sat on that surface and counted as its own; its edges' moments came out short
+            #     (a Leap hand seen from above: metacarpals 0.6x). With the lengths frozen such a
+            #     joint is pushed behind its occluder and classified as occluded, so alternating a
+            #     fit at the current lengths with the moments of the joints it finds on their own
+            #     surfaces (an EM: classes, then lengths) drops those samples; until the lengths
+            #     change by less than length_tolerance_log
+            r, d, log_lengths = _refine_lengths(problem(rows), r, d, log_lengths, weights)
+            if len(chunks) == 1:
+                rays_out, depth_out = r, d
     lengths_m = torch.exp(log_lengths)
 
     previous_stop = 0

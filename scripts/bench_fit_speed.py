@@ -54,6 +54,8 @@ def main(argv=None) -> int:
     parser.add_argument("--repeat", type=int, default=2, help="runs per length and method (the best is kept)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1: as `tensorpipe process` runs)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/bench_fit_speed"))
+    parser.add_argument("--fit-variant", action="append", default=[], metavar="KEY=VALUE[,KEY=VALUE]",
+                        help="also time the fit with these fit.* settings (repeatable), e.g. length_iterations=0")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     print(f"machine: {describe_machine()}; torch threads {torch.get_num_threads()}")
@@ -77,8 +79,12 @@ def main(argv=None) -> int:
         uv, confidence = keypoints[:n, ..., :2].double(), keypoints[:n, ..., 2].double()
         hands = int((torch.isfinite(uv).all(-1) & (confidence > 0)).any(-1).any(0).sum())
         naive_s = None
-        for method in METHODS:
-            cfg = replace(base, lifting=replace(base.lifting, method=method))
+        runs = [(method, replace(base, lifting=replace(base.lifting, method=method))) for method in METHODS]
+        for variant in args.fit_variant:
+            settings = dict(item.split("=", 1) for item in variant.split(","))
+            fit = replace(base.fit, **{key: type(getattr(base.fit, key))(value) for key, value in settings.items()})
+            runs.append((f"fit [{variant}]", replace(base, lifting=replace(base.lifting, method="fit"), fit=fit)))
+        for method, cfg in runs:
             best, lifted = float("inf"), None
             for _ in range(args.repeat):
                 tick = time.perf_counter()

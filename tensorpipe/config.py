@@ -337,6 +337,11 @@ class FitConfig:
     #: L-BFGS iterations of the final solve; the calibration solve (lengths free) runs half as many.
     #: The motion prior couples the frames, and those slow temporal modes need about this many
     iterations: int = 80
+    #: rounds of the lengths' refinement (a fit at frozen lengths, then the moments of the joints it
+    #: places on their own surfaces; 0 = the first fit's moments), stopping once no edge changes
+    #: by more than length_tolerance_log
+    length_iterations: int = 1
+    length_tolerance_log: float = 0.01
     #: frames solved at once (memory); longer sessions in chunks overlapping by chunk_overlap
     chunk_frames: int = 1024
     chunk_overlap: int = 16
@@ -352,6 +357,9 @@ class FitConfig:
         require(1 <= self.min_keypoints <= 21, "fit.min_keypoints must be within 1..21")
         require(1 <= self.min_depths <= 21, "fit.min_depths must be within 1..21")
         require(0 <= self.iterations <= 10000, "fit.iterations must be within 0..10000")
+        require(0 <= self.length_iterations <= 100, "fit.length_iterations must be within 0..100")
+        require(math.isfinite(self.length_tolerance_log) and self.length_tolerance_log >= 0,
+                f"fit.length_tolerance_log must be 0 or a positive number, got {self.length_tolerance_log!r}")
         require(16 <= self.chunk_frames <= 1_000_000, "fit.chunk_frames must be within 16..1000000")
         require(0 <= self.chunk_overlap < self.chunk_frames // 2, "fit.chunk_overlap must be below chunk_frames / 2")
 

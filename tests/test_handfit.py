@@ -519,3 +519,25 @@ def test_online_fit_with_a_lag_returns_every_frame_once_in_order():
         assert float((result.points[0, 0] - torch.as_tensor(truth[f])).norm(dim=-1).max()) < 3e-3
     with pytest.raises(ValueError, match="lag"):
         OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0), window=4, lag=4)
+
+
+def test_refining_the_lengths_drops_a_wrist_hidden_behind_a_surface():
+    # a wrist behind a surface 5 cm in front in 30 of 40 frames: the first fit (lengths free) sits
+    # it on that surface and counts it as its own, so its metacarpals' moments come out long; the
+    # refinement's fit at frozen lengths pushes it behind and leaves those samples out
+    rng = np.random.default_rng(0)
+    person = TABLE.copy()
+    person[1:] *= np.exp(rng.normal(0, 0.1, 20))
+    truth = moving_hand(person, 40, seed=10)
+    uv, confidence, depth = observations(truth)
+    uv = uv + torch.as_tensor(rng.normal(0, 1.0, uv.shape))
+    depth = depth + torch.as_tensor(rng.normal(0, 0.004, depth.shape))
+    depth[:30, 0, 0] -= 0.05
+    metacarpals, wrist = [], []
+    for rounds in (0, 3):
+        result = run_fit(uv, confidence, depth, 40, weights=FitWeights(length_iterations=rounds))
+        ratio = result.lengths[0, [4, 8, 12, 16]].numpy() / person[[5, 9, 13, 17]]
+        metacarpals.append(float(np.abs(ratio - 1).mean()))
+        wrist.append(float((result.points[:, 0, 0] - torch.as_tensor(truth[:, 0])).norm(dim=-1).mean()))
+    assert metacarpals[1] < metacarpals[0] - 0.01, metacarpals
+    assert wrist[1] < 0.9 * wrist[0], wrist
