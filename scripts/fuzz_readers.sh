@@ -6,5 +6,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export HANDTRAJ_FUZZ_EXAMPLES="${1:-100000}"
+export HANDTRAJ_FUZZ_RANDOM=1   # new inputs each campaign (the suite itself draws a fixed set)
 exec .venv/bin/python -m pytest -q -p no:cacheprovider tests/test_fuzz_readers.py --hypothesis-show-statistics \
     ${2:+-k "$2"}

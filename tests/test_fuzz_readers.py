@@ -6,7 +6,9 @@ cv2.error, ...) is a bug that would end a run with a traceback.
 
 The normal suite runs ``HANDTRAJ_FUZZ_EXAMPLES`` (default 100) examples per reader (a quarter
 for the config YAML, whose reader parses the bundled defaults each time);
-``scripts/fuzz_readers.sh`` runs the large campaign (e.g. 100,000 per reader).
+``scripts/fuzz_readers.sh`` runs the large campaign (e.g. 100,000 per reader). The suite draws
+the same examples on every run (``derandomize``: a CI failure reproduces on any machine); the
+campaign draws new ones each time (``HANDTRAJ_FUZZ_RANDOM=1``) and prints the failing input.
 """
 
 from __future__ import annotations
@@ -37,10 +39,12 @@ from handtraj.tensorpipe.session import (  # noqa: E402
 from handtraj.tensorpipe.calibration import read_opencv_calibration  # noqa: E402
 
 EXAMPLES = int(os.environ.get("HANDTRAJ_FUZZ_EXAMPLES", "100"))
+FIXED = os.environ.get("HANDTRAJ_FUZZ_RANDOM", "0") != "1"
 _HEALTH = [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.function_scoped_fixture]
-FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=None, suppress_health_check=_HEALTH)
+FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=None, suppress_health_check=_HEALTH, derandomize=FIXED)
 #: the config reader parses the bundled defaults on every call (~0.1 s): a quarter of the examples
-FUZZ_SLOW = settings(max_examples=max(1, EXAMPLES // 4), deadline=None, database=None, suppress_health_check=_HEALTH)
+FUZZ_SLOW = settings(max_examples=max(1, EXAMPLES // 4), deadline=None, database=None, suppress_health_check=_HEALTH,
+                     derandomize=FIXED)
 VICON_FIXTURE = Path(__file__).parent / "evaluate" / "data" / "nexus_gaps.csv"
 WORK = Path(tempfile.mkdtemp(prefix="handtraj-fuzz-"))
 
