@@ -175,4 +175,13 @@ output:
   camera_to_target: null    # 4x4 rigid transform camera -> target (e.g. a hand-eye calibration), metres
   frame_name: camera        # name of the target frame; must be set (e.g. robot_base) with camera_to_target
 
+tracking:                   # left/right consistency of the 2D hands before lifting (keypoints from any
+                            # source: OpenPose and the embedded detector both swap hands between frames)
+  enabled: true
+  max_gap_s: 0.5            # an identity unseen for longer has no position to compare with
+  switch_margin: 0.5        # swap only when cheaper by this many hand sizes (distance to the last position)
+  unknown_cost: 1.0         # cost of giving a hand an identity that has no recent position
+  duplicate_fraction: 0.35  # centres closer than this many hand sizes may be one hand reported twice ...
+  duplicate_keypoint_fraction: 0.15  # ... when its keypoints (in order or mirrored) lie this close (median)
+
 batch_frames: 2048

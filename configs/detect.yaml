@@ -45,4 +45,5 @@ tracking:                   # left/right consistency pass
   max_gap_s: 0.5
   switch_margin: 0.5
   unknown_cost: 1.0
-  duplicate_fraction: 0.35
+  duplicate_fraction: 0.35        # centres closer than this many hand sizes may be one hand reported twice ...
+  duplicate_keypoint_fraction: 0.15  # ... when its keypoints (in order or mirrored) lie this close (median)

@@ -574,6 +574,27 @@ class OutputConfig:
 
 
 @dataclass(frozen=True)
+class TrackingConfig:
+    """Left/right consistency of the 2D hands (``tensorpipe.keypoints.tracking``): the ``tracking``
+    section of ``configs/detect.yaml`` (the embedded detector) and of ``configs/default.yaml``
+    (``process``, on keypoints from any source: OpenPose swaps hands too)."""
+
+    enabled: bool = True
+    max_gap_s: float = 0.5  #: an identity unseen for longer has no position to compare with
+    switch_margin: float = 0.5  #: swap only when cheaper by this many hand sizes
+    unknown_cost: float = 1.0  #: cost (hand sizes) of giving a hand an identity without a position
+    duplicate_fraction: float = 0.35  #: centres closer than this many hand sizes may be one hand ...
+    #: ... when their keypoints (in order, or mirrored) lie within this many hand sizes (median)
+    duplicate_keypoint_fraction: float = 0.15
+
+    def __post_init__(self) -> None:
+        require(self.max_gap_s > 0, "tracking.max_gap_s must be positive")
+        require(self.switch_margin >= 0 and self.unknown_cost > 0, "tracking costs must be positive")
+        require(0 < self.duplicate_fraction < 1, "tracking.duplicate_fraction must be in (0, 1)")
+        require(0 < self.duplicate_keypoint_fraction < 1, "tracking.duplicate_keypoint_fraction must be in (0, 1)")
+
+
+@dataclass(frozen=True)
 class ProcessingConfig:
     """Everything ``tensorpipe process`` uses; defaults in ``configs/default.yaml``."""
 
@@ -588,6 +609,7 @@ class ProcessingConfig:
     upsample: UpsampleConfig = field(default_factory=UpsampleConfig)
     gripper: GripperConfig = field(default_factory=GripperConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
     batch_frames: int = 2048  #: frames loaded and lifted at a time (bounded memory)
 
     def __post_init__(self) -> None:

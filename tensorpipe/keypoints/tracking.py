@@ -27,28 +27,8 @@ from typing import Optional
 
 import numpy as np
 
+from handtraj.tensorpipe.config import TrackingConfig  # noqa: F401  (re-exported: configs/detect.yaml's section)
 from handtraj.tensorpipe.keypoints.store import valid_mask
-
-
-def _require(condition: bool, message: str) -> None:
-    if not condition:
-        raise ValueError(message)
-
-
-@dataclass(frozen=True)
-class TrackingConfig:
-    """Settings of the consistency pass (``configs/detect.yaml``, section ``tracking``)."""
-
-    enabled: bool = True
-    max_gap_s: float = 0.5  #: an identity unseen for longer has no position to compare with
-    switch_margin: float = 0.5  #: swap only when cheaper by this many hand sizes
-    unknown_cost: float = 1.0  #: cost (hand sizes) of giving a hand an identity without a position
-    duplicate_fraction: float = 0.35  #: centres closer than this many hand sizes are one hand
-
-    def __post_init__(self) -> None:
-        _require(self.max_gap_s > 0, "tracking.max_gap_s must be positive")
-        _require(self.switch_margin >= 0 and self.unknown_cost > 0, "tracking costs must be positive")
-        _require(0 < self.duplicate_fraction < 1, "tracking.duplicate_fraction must be in (0, 1)")
 
 
 @dataclass
@@ -98,10 +78,36 @@ def hand_centres_and_sizes(keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return centre, size
 
 
+#: keypoint k of a hand against keypoint MIRROR[k] of the other: the same fingers of a mirrored
+#: hand (thumb <-> little, index <-> ring), as a left-hand model reads a right hand
+_MIRROR = np.array([0] + list(range(17, 21)) + list(range(13, 17)) + list(range(9, 13)) + list(range(5, 9))
+                   + list(range(1, 5)))
+
+
+def _same_keypoints(hands: np.ndarray, tolerance_px: float) -> bool:
+    """Whether the two ``(2, 21, 3)`` hands are one hand reported twice: the median distance of the
+    keypoints both have, in the same order or mirrored (:data:`_MIRROR`), within ``tolerance_px``.
+
+    Two hands close together (a clap, one hand over the other) have close centres too, but their
+    keypoints lie a finger's width or more apart; two reports of one hand only by the detector's
+    jitter. Fewer than 3 keypoints in common: decided by the centres alone (True).
+    """
+    valid = valid_mask(hands)
+    best = np.inf
+    for order in (slice(None), _MIRROR):
+        other, other_valid = hands[1, order], valid[1, order]
+        both = valid[0] & other_valid
+        if both.sum() < 3:
+            return True
+        best = min(best, float(np.median(np.linalg.norm(hands[0, both, :2] - other[both, :2], axis=-1))))
+    return best < tolerance_px
+
+
 def enforce_consistency(
     keypoints: np.ndarray,
     timestamps: Optional[np.ndarray] = None,
     config: TrackingConfig = TrackingConfig(),
+    inplace: bool = False,
 ) -> TrackingResult:
     """Fix left/right swaps and duplicated hands over a sequence.
 
@@ -109,11 +115,14 @@ def enforce_consistency(
         keypoints: ``(F, 2, 21, 3)`` (left, right) pixels + confidence, frames in time order.
         timestamps: ``(F,)`` seconds; default: 30 Hz frame numbers.
         config: thresholds.
+        inplace: correct a float32 ``keypoints`` array in place (no whole-session copy); the
+            result's ``keypoints`` is then that array.
 
     Returns:
         A :class:`TrackingResult`; reasons are keyed by row ``0..F-1``.
     """
-    keypoints = np.array(keypoints, dtype=np.float32, copy=True)
+    if not (inplace and isinstance(keypoints, np.ndarray) and keypoints.dtype == np.float32):
+        keypoints = np.array(keypoints, dtype=np.float32, copy=True)
     if keypoints.ndim != 4 or keypoints.shape[1:] != (2, 21, 3):
         raise ValueError(f"keypoints must have shape (F, 2, 21, 3), got {keypoints.shape}")
     frames = keypoints.shape[0]
@@ -147,7 +156,8 @@ def enforce_consistency(
         segment[f] = segment_id
         if present.all():
             size = float(np.mean(sizes[f]))
-            if np.linalg.norm(centres[f, 0] - centres[f, 1]) < config.duplicate_fraction * size:
+            if (np.linalg.norm(centres[f, 0] - centres[f, 1]) < config.duplicate_fraction * size
+                    and _same_keypoints(keypoints[f], config.duplicate_keypoint_fraction * size)):
                 # one hand reported twice: keep the copy that fits its identity best
                 fit = [cost(centres[f, h], sizes[f, h], h, now) for h in (0, 1)]
                 drop = 0 if (fit[0], -confidence[f, 0]) > (fit[1], -confidence[f, 1]) else 1

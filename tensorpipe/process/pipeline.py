@@ -61,6 +61,7 @@ from handtraj.tensorpipe import __version__
 from handtraj.tensorpipe.config import LIFTING_METHODS, ConfigError, ProcessingConfig, load_processing_config, to_mapping
 from handtraj.tensorpipe.hand import fill_short_gaps
 from handtraj.tensorpipe.keypoints.store import KeypointSet, list_stores, load_keypoints
+from handtraj.tensorpipe.keypoints.tracking import enforce_consistency
 from handtraj.tensorpipe.machine import torch_threads
 from handtraj.tensorpipe.output_guard import STAGING_PREFIX
 from handtraj.tensorpipe.session import Session
@@ -509,6 +510,15 @@ def _run_process(
     keypoints2d = _gather_keypoints(keypoint_set, len(session), order, keypoint_source)
     keypoint_info = {"source": keypoint_source, "backend": keypoint_set.backend, "settings": keypoint_set.settings,
                      "frames": len(keypoint_set)}
+    # left/right identities by continuity before anything is lifted: a frame whose hands the
+    # detector swapped would otherwise put each hand where the other is (corrected in place)
+    tracked = enforce_consistency(keypoints2d.numpy(), timestamps, cfg.tracking, inplace=True)
+    keypoint_info["tracking"] = tracked.counts()
+    if tracked.frames_corrected:
+        log.info(f"{keypoint_source}: the left/right consistency pass exchanged the hands in "
+                   f"{int(tracked.swapped.sum())} frame(s) and dropped a second copy of one hand in "
+                   f"{int(tracked.duplicates_removed.sum())} (tracking in the settings)")
+    del tracked
     del keypoint_set  # the store's whole-session keypoints: only the gathered copy goes on
     timing["load_s"] = time.perf_counter() - tick
     if order.size == 1:

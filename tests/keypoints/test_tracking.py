@@ -104,3 +104,33 @@ def test_centres_and_sizes_against_a_loop():
 def test_bad_shape():
     with pytest.raises(ValueError, match="shape"):
         enforce_consistency(np.zeros((3, 21, 3)))
+
+
+def test_two_hands_close_together_are_not_taken_for_one():
+    # a clap, one hand over the other: the centres meet but the keypoints lie a finger apart
+    truth = two_hands()
+    detected = truth.copy()
+    detected[12, 0, :, :2] = detected[12, 1, :, :2] + np.array([10.0, -8.0], dtype=np.float32)
+    result = enforce_consistency(detected)
+    assert result.duplicates_removed.sum() == 0
+    assert np.isfinite(result.keypoints[12, :, :, 0]).all()
+
+
+def test_a_right_hand_read_by_the_left_model_is_a_duplicate():
+    # OpenPose's left box on the right hand: the same points with the fingers' order mirrored
+    from handtraj.tensorpipe.keypoints.tracking import _MIRROR
+
+    truth = two_hands()
+    detected = truth.copy()
+    detected[12, 0] = detected[12, 1][_MIRROR] + np.array([1.5, -1.0, 0.0], dtype=np.float32)
+    result = enforce_consistency(detected)
+    assert result.duplicates_removed.nonzero()[0].tolist() == [12]
+
+
+def test_in_place_correction_uses_the_callers_array():
+    truth = two_hands()
+    detected = truth.copy()
+    detected[5] = detected[5, ::-1]
+    result = enforce_consistency(detected, inplace=True)
+    assert result.keypoints is detected
+    assert same(detected, truth)

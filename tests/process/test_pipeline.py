@@ -399,3 +399,22 @@ def test_hand_scale_is_estimated_from_the_long_bones(tmp_path):
     # the fit's own per-hand lengths: every bone, the same overall size
     fitted = run_process(session, None).metadata["bone_lengths"]
     assert fitted["model"] == "per_hand_fit" and abs(fitted["scale"] / 1.08 - 1) < 0.05
+
+
+def test_swapped_hands_in_the_keypoints_are_exchanged_back_before_lifting(tmp_path, scene):
+    """OpenPose (and any detector) swaps left and right in single frames; process keeps identities by continuity."""
+    path = tmp_path / "swaps"
+    write_scene_session(path, scene)
+    hands = np.concatenate([scene.uv, np.full(scene.uv.shape[:-1] + (1,), 0.9)], axis=-1)
+    swapped = hands.copy()
+    frames = [7, 23, 41]
+    swapped[frames] = swapped[frames][:, ::-1]
+    write_keypoints(path, swapped, np.arange(len(scene.t)), "swapped", {})
+    result = run_process(path, None, keypoints=path / "keypoints" / "swapped.npz")
+    assert result.metadata["keypoints"]["tracking"]["tracking_swaps"] == len(frames)
+    error = np.linalg.norm(result.keypoints.points.numpy() - scene.points, axis=-1)
+    assert np.nanmax(error[frames]) < 0.03  # each hand where it is, not where the other one is (~0.2 m away)
+    off = run_process(path, None, keypoints=path / "keypoints" / "swapped.npz",
+                      config=load_processing_config(overrides={"tracking": {"enabled": False}}))
+    assert off.metadata["keypoints"]["tracking"]["tracking_swaps"] == 0
+    assert np.nanmax(np.linalg.norm(off.keypoints.points.numpy() - scene.points, axis=-1)[frames]) > 0.1
