@@ -103,6 +103,80 @@ def _same_keypoints(hands: np.ndarray, tolerance_px: float) -> bool:
     return best < tolerance_px
 
 
+class IdentityTracker:
+    """The per-frame decisions of :func:`enforce_consistency`, one frame at a time (causal: no
+    majority pass), for a live stream.
+
+    Args:
+        config: thresholds (``enabled: false``: frames pass unchanged).
+    """
+
+    def __init__(self, config: TrackingConfig = TrackingConfig()) -> None:
+        self.config = config
+        self.last_pos = np.full((2, 2), np.nan)
+        self.last_time = np.full(2, -np.inf)
+        self.swaps = 0
+        self.duplicates = 0
+
+    def tracked(self, now: float) -> bool:
+        """Whether any identity has a recent position (within ``max_gap_s`` of ``now``)."""
+        return bool((now - self.last_time <= self.config.max_gap_s).any())
+
+    def _cost(self, position: np.ndarray, size: float, identity: int, now: float) -> float:
+        c = self.config
+        if now - self.last_time[identity] > c.max_gap_s or not np.isfinite(self.last_pos[identity]).all():
+            return c.unknown_cost
+        return float(np.linalg.norm(position - self.last_pos[identity]) / size)
+
+    def step(self, hands: np.ndarray, now: float, centres: np.ndarray | None = None,
+             sizes: np.ndarray | None = None, confidence: np.ndarray | None = None) -> tuple[bool, int | None]:
+        """Correct one frame's ``(2, 21, 3)`` float32 (left, right) hands in place.
+
+        Args:
+            hands: the frame's keypoints (pixels + confidence).
+            now: its time, seconds.
+            centres, sizes, confidence: ``(2, 2)``, ``(2,)``, ``(2,)`` of :func:`hand_centres_and_sizes`
+                and the summed confidences, when computed for many frames at once.
+
+        Returns:
+            ``(swapped, dropped)``: whether left and right were exchanged, and which hand (0 left,
+            1 right, in the labels before the exchange) was dropped as a second copy of the other.
+        """
+        c = self.config
+        if not c.enabled:
+            return False, None
+        if centres is None:
+            centres, sizes = hand_centres_and_sizes(hands)
+            confidence = np.where(valid_mask(hands), hands[..., 2], 0).sum(axis=-1)
+        centres, sizes = np.array(centres, dtype=np.float64), np.array(sizes, dtype=np.float64)
+        present = np.isfinite(sizes)
+        dropped = None
+        if not present.any():
+            return False, None
+        if present.all():
+            size = float(np.mean(sizes))
+            if (np.linalg.norm(centres[0] - centres[1]) < c.duplicate_fraction * size
+                    and _same_keypoints(hands, c.duplicate_keypoint_fraction * size)):
+                # one hand reported twice: keep the copy that fits its identity best
+                fit = [self._cost(centres[h], sizes[h], h, now) for h in (0, 1)]
+                dropped = 0 if (fit[0], -confidence[0]) > (fit[1], -confidence[1]) else 1
+                hands[dropped] = (np.nan, np.nan, 0.0)
+                present[dropped] = False
+                self.duplicates += 1
+        keep = sum(self._cost(centres[h], sizes[h], h, now) for h in (0, 1) if present[h])
+        swap = sum(self._cost(centres[h], sizes[h], 1 - h, now) for h in (0, 1) if present[h])
+        swapped = swap + c.switch_margin < keep
+        if swapped:
+            hands[:] = hands[::-1].copy()
+            centres, present = centres[::-1], present[::-1]
+            self.swaps += 1
+        for h in (0, 1):
+            if present[h]:
+                self.last_pos[h] = centres[h]
+                self.last_time[h] = now
+        return swapped, dropped
+
+
 def enforce_consistency(
     keypoints: np.ndarray,
     timestamps: Optional[np.ndarray] = None,
@@ -135,49 +209,20 @@ def enforce_consistency(
 
     centres, sizes = hand_centres_and_sizes(keypoints)  # (F, 2, 2), (F, 2)
     confidence = np.where(valid_mask(keypoints), keypoints[..., 2], 0).sum(axis=-1)  # (F, 2)
-    last_pos = np.full((2, 2), np.nan)
-    last_time = np.full(2, -np.inf)
+    tracker = IdentityTracker(config)
     segment = np.full(frames, -1)
     segment_id = -1
-
-    def cost(position: np.ndarray, size: float, identity: int, now: float) -> float:
-        if now - last_time[identity] > config.max_gap_s or not np.isfinite(last_pos[identity]).all():
-            return config.unknown_cost
-        return float(np.linalg.norm(position - last_pos[identity]) / size)
-
     for f in range(frames):
-        present = np.isfinite(sizes[f])
-        if not present.any():
+        if not np.isfinite(sizes[f]).any():
             continue
-        now = times[f]
-        tracked = now - last_time <= config.max_gap_s
-        if not tracked.any():
+        if not tracker.tracked(times[f]):
             segment_id += 1
         segment[f] = segment_id
-        if present.all():
-            size = float(np.mean(sizes[f]))
-            if (np.linalg.norm(centres[f, 0] - centres[f, 1]) < config.duplicate_fraction * size
-                    and _same_keypoints(keypoints[f], config.duplicate_keypoint_fraction * size)):
-                # one hand reported twice: keep the copy that fits its identity best
-                fit = [cost(centres[f, h], sizes[f, h], h, now) for h in (0, 1)]
-                drop = 0 if (fit[0], -confidence[f, 0]) > (fit[1], -confidence[f, 1]) else 1
-                keypoints[f, drop] = (np.nan, np.nan, 0.0)
-                present[drop] = False
-                duplicates[f] = True
-                reasons.setdefault(f, []).append(
-                    f"{('left', 'right')[drop]}: dropped, a second copy of the {('left', 'right')[1 - drop]} hand")
-        keep = sum(cost(centres[f, h], sizes[f, h], h, now) for h in (0, 1) if present[h])
-        swap = sum(cost(centres[f, h], sizes[f, h], 1 - h, now) for h in (0, 1) if present[h])
-        if swap + config.switch_margin < keep:
-            swapped[f] = True
-            keypoints[f] = keypoints[f, ::-1].copy()
-            centres[f] = centres[f, ::-1].copy()
-            sizes[f] = sizes[f, ::-1].copy()
-            present = present[::-1].copy()
-        for h in (0, 1):
-            if present[h]:
-                last_pos[h] = centres[f, h]
-                last_time[h] = now
+        swapped[f], drop = tracker.step(keypoints[f], times[f], centres[f], sizes[f], confidence[f])
+        if drop is not None:
+            duplicates[f] = True
+            reasons.setdefault(f, []).append(
+                f"{('left', 'right')[drop]}: dropped, a second copy of the {('left', 'right')[1 - drop]} hand")
 
     # majority: a segment mostly swapped means its start was wrong, not the detector
     for s in range(segment_id + 1):

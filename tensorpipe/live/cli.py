@@ -175,7 +175,8 @@ def run_live(settings, config, *, replay=None, device_name="kinect", keypoints=N
     lift = OnlineLift(source.camera, config, settings.fit)
     hands = [HandState(h, config, settings.palm) for h in range(2)]
     pipeline = LivePipeline(source, provider, lift, hands, config.depth, settings, sinks, recording,
-                            on_status=print_status if settings.pipeline.print_every_s else None)
+                            on_status=print_status if settings.pipeline.print_every_s else None,
+                            tracking=config.tracking)
     result = pipeline.run()
     result.source = {"replay": str(replay) if replay else None, "device": None if replay else device_name,
                      "keypoints": getattr(provider, "source", None), "paced": paced, "speed": speed}

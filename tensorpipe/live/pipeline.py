@@ -62,6 +62,8 @@ class LiveResult:
     stop_reason: str
     recording: dict[str, Any] | None = None
     errors: list[str] = field(default_factory=list)
+    #: the causal left/right consistency pass on the detections (``process``'s, without its majority pass)
+    identities: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return dict(vars(self))
@@ -82,8 +84,13 @@ class LivePipeline:
     """
 
     def __init__(self, source, keypoints, lift, hands, depth_config, settings, sinks=(), recording=None,
-                 on_status: Callable[[str], None] | None = None) -> None:
+                 on_status: Callable[[str], None] | None = None, tracking=None) -> None:
+        from handtraj.tensorpipe.keypoints.tracking import IdentityTracker, TrackingConfig
+
         self.source, self.keypoints, self.lift, self.hands = source, keypoints, lift, list(hands)
+        # each hand keeps its identity by continuity, as process does (a detector swaps left and
+        # right in single frames; the lift would move each hand to where the other is)
+        self.identities = IdentityTracker(tracking if tracking is not None else TrackingConfig())
         self.depth_config, self.settings, self.sinks, self.recording = depth_config, settings, list(sinks), recording
         self.on_status = on_status
         self.latency = LatencyLog()
@@ -119,6 +126,7 @@ class LivePipeline:
 
         tick = time.perf_counter()
         keypoints = self.keypoints.keypoints(frame)
+        self.identities.step(keypoints, frame.timestamp_s)
         depth = joint_depths(frame.depth_m, keypoints, self.source.camera, self.depth_config)
         self.latency.duration("detect", time.perf_counter() - tick)
         self.latency.note("detect", frame.captured)
@@ -234,6 +242,7 @@ class LivePipeline:
             elapsed_s=elapsed,
             rate_hz={hand: (n / elapsed if elapsed > 0 else 0.0) for hand, n in self.published.items()},
             stop_reason=reason, recording=recording, errors=errors,
+            identities={"swaps": self.identities.swaps, "duplicates_removed": self.identities.duplicates},
         )
 
     def status_line(self) -> str:

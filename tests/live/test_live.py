@@ -246,3 +246,43 @@ def test_ros_sink_publishes_poses_where_rclpy_is_importable():
     sink.publish({**message, "valid": False, "position": None, "quaternion": None})  # not published
     sink.close()
     assert sink.counters() == {"sent": 1}
+
+
+class SwappingKeypoints:
+    """The stored keypoints with left and right exchanged in a few frames, as a detector does."""
+
+    def __init__(self, path, session, frames) -> None:
+        from handtraj.tensorpipe.live.detection import StoredKeypoints
+
+        self.inner = StoredKeypoints(path, session)
+        self.frames, self.source = set(frames), "swapping"
+
+    def keypoints(self, frame):
+        hands = self.inner.keypoints(frame)
+        return hands[::-1].copy() if frame.position in self.frames else hands
+
+
+def test_a_frame_with_swapped_hands_is_exchanged_back(session):
+    from handtraj.tensorpipe.live.cli import run_live
+    from handtraj.tensorpipe.session import Session
+
+    receiver = PoseReceiver()
+    swapping = SwappingKeypoints(session / "openpose_json", Session.open(session), frames=(7, 11))
+    result = run_live(_settings(receiver.port, when_full="wait"), _config(), replay=session, ros=False,
+                      max_frames=FRAMES, paced=False, keypoints=session / "openpose_json", keypoint_provider=swapping)
+    receiver.close()
+    # the simulated detections themselves swap now and then: at least the two made here
+    assert result.identities["swaps"] >= 2
+    off = load_processing_config_without_tracking()
+    receiver = PoseReceiver()
+    swapping = SwappingKeypoints(session / "openpose_json", Session.open(session), frames=(7, 11))
+    untracked = run_live(_settings(receiver.port, when_full="wait"), off, replay=session, ros=False,
+                         max_frames=FRAMES, paced=False, keypoints=session / "openpose_json", keypoint_provider=swapping)
+    receiver.close()
+    assert untracked.identities["swaps"] == 0
+
+
+def load_processing_config_without_tracking():
+    from handtraj.tensorpipe.config import load_processing_config
+
+    return load_processing_config(overrides={"filter": {"zero_phase": False}, "tracking": {"enabled": False}})
