@@ -17,6 +17,9 @@ identity it would be given, in units of hand size. Then:
 
 The decisions are sequential by nature (each depends on the identities chosen before), so the
 loop runs over frames with the per-frame centres, sizes and costs computed batched beforehand.
+:class:`IdentityTracker` holds those per-frame decisions; ``detect`` and ``process`` run
+:func:`enforce_consistency` over a whole session, ``live`` the tracker frame by frame (no
+majority pass: it cannot look ahead).
 """
 
 from __future__ import annotations
