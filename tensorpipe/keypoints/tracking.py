@@ -24,6 +24,7 @@ majority pass: it cannot look ahead).
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass, field
 from typing import Optional
@@ -110,36 +111,41 @@ class IdentityTracker:
     """The per-frame decisions of :func:`enforce_consistency`, one frame at a time (causal: no
     majority pass), for a live stream.
 
+    The state is each identity's last centre and time; a frame's decision is a few scalar
+    distances, computed in plain floats (a session of an hour is ~50k frames: numpy's per-call
+    overhead on 2-vectors would be most of the pass).
+
     Args:
         config: thresholds (``enabled: false``: frames pass unchanged).
     """
 
     def __init__(self, config: TrackingConfig = TrackingConfig()) -> None:
         self.config = config
-        self.last_pos = np.full((2, 2), np.nan)
-        self.last_time = np.full(2, -np.inf)
+        self.last_pos = [(math.nan, math.nan), (math.nan, math.nan)]
+        self.last_time = [-math.inf, -math.inf]
         self.swaps = 0
         self.duplicates = 0
 
     def tracked(self, now: float) -> bool:
         """Whether any identity has a recent position (within ``max_gap_s`` of ``now``)."""
-        return bool((now - self.last_time <= self.config.max_gap_s).any())
+        return any(now - t <= self.config.max_gap_s for t in self.last_time)
 
-    def _cost(self, position: np.ndarray, size: float, identity: int, now: float) -> float:
+    def _cost(self, x: float, y: float, size: float, identity: int, now: float) -> float:
         c = self.config
-        if now - self.last_time[identity] > c.max_gap_s or not np.isfinite(self.last_pos[identity]).all():
+        lx, ly = self.last_pos[identity]
+        if now - self.last_time[identity] > c.max_gap_s or math.isnan(lx) or math.isnan(ly):
             return c.unknown_cost
-        return float(np.linalg.norm(position - self.last_pos[identity]) / size)
+        return math.hypot(x - lx, y - ly) / size
 
-    def step(self, hands: np.ndarray, now: float, centres: np.ndarray | None = None,
-             sizes: np.ndarray | None = None, confidence: np.ndarray | None = None) -> tuple[bool, int | None]:
-        """Correct one frame's ``(2, 21, 3)`` float32 (left, right) hands in place.
+    def step(self, hands: np.ndarray, now: float, centres=None, sizes=None, confidence=None) -> tuple[bool, int | None]:
+        """Correct one frame's ``(2, 21, 3)`` (left, right) hands in place.
 
         Args:
             hands: the frame's keypoints (pixels + confidence).
             now: its time, seconds.
-            centres, sizes, confidence: ``(2, 2)``, ``(2,)``, ``(2,)`` of :func:`hand_centres_and_sizes`
-                and the summed confidences, when computed for many frames at once.
+            centres, sizes, confidence: ``(2, 2)``, ``(2,)``, ``(2,)`` (nested sequences of floats
+                welcome) of :func:`hand_centres_and_sizes` and the summed confidences, when computed
+                for many frames at once.
 
         Returns:
             ``(swapped, dropped)``: whether left and right were exchanged, and which hand (0 left,
@@ -151,31 +157,33 @@ class IdentityTracker:
         if centres is None:
             centres, sizes = hand_centres_and_sizes(hands)
             confidence = np.where(valid_mask(hands), hands[..., 2], 0).sum(axis=-1)
-        centres, sizes = np.array(centres, dtype=np.float64), np.array(sizes, dtype=np.float64)
-        present = np.isfinite(sizes)
-        dropped = None
-        if not present.any():
+        (x0, y0), (x1, y1) = (tuple(map(float, centres[0])), tuple(map(float, centres[1])))
+        s0, s1 = float(sizes[0]), float(sizes[1])
+        present = [not math.isnan(s0), not math.isnan(s1)]
+        if not (present[0] or present[1]):
             return False, None
-        if present.all():
-            size = float(np.mean(sizes))
-            if (np.linalg.norm(centres[0] - centres[1]) < c.duplicate_fraction * size
+        xy, size_of = [(x0, y0), (x1, y1)], [s0, s1]
+        dropped = None
+        if present[0] and present[1]:
+            size = 0.5 * (s0 + s1)
+            if (math.hypot(x0 - x1, y0 - y1) < c.duplicate_fraction * size
                     and _same_keypoints(hands, c.duplicate_keypoint_fraction * size)):
                 # one hand reported twice: keep the copy that fits its identity best
-                fit = [self._cost(centres[h], sizes[h], h, now) for h in (0, 1)]
-                dropped = 0 if (fit[0], -confidence[0]) > (fit[1], -confidence[1]) else 1
+                fit = [self._cost(*xy[h], size_of[h], h, now) for h in (0, 1)]
+                dropped = 0 if (fit[0], -float(confidence[0])) > (fit[1], -float(confidence[1])) else 1
                 hands[dropped] = (np.nan, np.nan, 0.0)
                 present[dropped] = False
                 self.duplicates += 1
-        keep = sum(self._cost(centres[h], sizes[h], h, now) for h in (0, 1) if present[h])
-        swap = sum(self._cost(centres[h], sizes[h], 1 - h, now) for h in (0, 1) if present[h])
+        keep = sum(self._cost(*xy[h], size_of[h], h, now) for h in (0, 1) if present[h])
+        swap = sum(self._cost(*xy[h], size_of[h], 1 - h, now) for h in (0, 1) if present[h])
         swapped = swap + c.switch_margin < keep
         if swapped:
             hands[:] = hands[::-1].copy()
-            centres, present = centres[::-1], present[::-1]
+            xy, present = xy[::-1], present[::-1]
             self.swaps += 1
         for h in (0, 1):
             if present[h]:
-                self.last_pos[h] = centres[h]
+                self.last_pos[h] = xy[h]
                 self.last_time[h] = now
         return swapped, dropped
 
@@ -212,11 +220,13 @@ def enforce_consistency(
 
     centres, sizes = hand_centres_and_sizes(keypoints)  # (F, 2, 2), (F, 2)
     confidence = np.where(valid_mask(keypoints), keypoints[..., 2], 0).sum(axis=-1)  # (F, 2)
+    present_any = np.isfinite(sizes).any(axis=-1).tolist()
+    centres, sizes, confidence, times = centres.tolist(), sizes.tolist(), confidence.tolist(), times.tolist()
     tracker = IdentityTracker(config)
     segment = np.full(frames, -1)
     segment_id = -1
     for f in range(frames):
-        if not np.isfinite(sizes[f]).any():
+        if not present_any[f]:
             continue
         if not tracker.tracked(times[f]):
             segment_id += 1
