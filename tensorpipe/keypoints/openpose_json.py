@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import re
 from collections import Counter
 from dataclasses import dataclass, field
@@ -227,7 +228,8 @@ class OpenPoseFolderResult:
     """A folder matched to session frames.
 
     Attributes:
-        keypoints: ``(F, 2, 21, 3)`` float32 registered-frame pixels (after any colour mapping).
+        keypoints: ``(F, 2, 21, 3)`` float32 registered-frame pixels (after any colour mapping); a
+            numpy array, or the ``allocate``'d array (a file) :func:`read_openpose_folder` was given.
         positions: ``(F,)`` session positions (every frame of the session, or the files' numbers
             when read without a session).
         reasons: position -> reasons for missing hands.
@@ -248,7 +250,8 @@ class OpenPoseFolderResult:
     def to_keypoint_set(self) -> KeypointSet:
         import torch
 
-        return KeypointSet(self.positions, torch.from_numpy(self.keypoints), "openpose-json", self.settings,
+        keypoints = self.keypoints if not isinstance(self.keypoints, np.ndarray) else torch.from_numpy(self.keypoints)
+        return KeypointSet(self.positions, keypoints, "openpose-json", self.settings,
                            self.reasons, self.counts, self.source)
 
 
@@ -259,24 +262,48 @@ def list_openpose_files(folder: str | Path, recursive: bool = True) -> dict[int,
         KeypointStoreError: the folder is missing, holds no such file, or two files share a number.
     """
     folder = Path(folder)
+    numbers, names = _list_files(folder, recursive)
+    return {int(n): folder / name for n, name in zip(numbers, names)}
+
+
+def _list_files(folder: Path, recursive: bool) -> tuple[np.ndarray, list[str]]:
+    """:func:`list_openpose_files` in compact form: the frame numbers ``(N,)`` int64 and each
+    file's path relative to ``folder``, in the order of the paths (a long session's 45780 files as
+    one array and short strings, not a dict of ``Path`` objects).
+
+    Raises:
+        KeypointStoreError: as :func:`list_openpose_files`.
+    """
     if not folder.is_dir():
         raise KeypointStoreError(f"OpenPose folder {folder} does not exist")
-    files = sorted(folder.rglob(f"*{FILE_SUFFIX}") if recursive else folder.glob(f"*{FILE_SUFFIX}"))
-    by_number: dict[int, Path] = {}
-    for path in files:
-        number = frame_number(path)
+    found = folder.rglob(f"*{FILE_SUFFIX}") if recursive else folder.glob(f"*{FILE_SUFFIX}")
+    names = [str(path.relative_to(folder)) for path in found]
+    # the order of sorted Path objects (part by part); within one folder that is the names' order
+    if any(os.sep in name for name in names):
+        names.sort(key=lambda name: Path(name).parts)
+    else:
+        names.sort()
+    numbers = np.full(len(names), -1, dtype=np.int64)
+    for k, name in enumerate(names):
+        number = frame_number(name)
         if number is None:
-            log.warning("%s: no frame number in the file name; skipped", path)
-            continue
-        if number in by_number:
-            raise KeypointStoreError(
-                f"{folder}: {by_number[number].name} and {path.name} both claim frame {number}; "
-                "keep one OpenPose run per folder"
-            )
-        by_number[number] = path
-    if not by_number:
+            log.warning("%s: no frame number in the file name; skipped", folder / name)
+        else:
+            numbers[k] = number
+    keep = numbers >= 0
+    numbers = numbers[keep]
+    names = [name for name, kept in zip(names, keep) if kept]
+    if not names:
         raise KeypointStoreError(f"{folder}: no OpenPose *{FILE_SUFFIX} files with a frame number")
-    return by_number
+    _, first = np.unique(numbers, return_index=True)
+    if first.size != numbers.size:  # the first file (in path order) whose number an earlier one has
+        repeat = int(np.setdiff1d(np.arange(numbers.size), first)[0])
+        earlier = int(np.flatnonzero(numbers == numbers[repeat])[0])
+        raise KeypointStoreError(
+            f"{folder}: {Path(names[earlier]).name} and {Path(names[repeat]).name} both claim frame "
+            f"{int(numbers[repeat])}; keep one OpenPose run per folder"
+        )
+    return numbers, names
 
 
 def _coordinates_mode(config: OpenPoseJsonConfig, session: Any) -> str:
@@ -293,15 +320,13 @@ def _coordinates_mode(config: OpenPoseJsonConfig, session: Any) -> str:
 _FILE_BLOCK = 4096
 
 
-def _read_block(items, number_to_position, config, image_w, image_h, keypoints, reasons, kinds, people_counts,
-                refuse) -> None:
-    """One block of ``(frame number, file)`` of :func:`read_openpose_folder`: its hands into
-    ``keypoints``, its refusals into ``reasons`` / ``kinds`` / ``people_counts``."""
+def _read_block(items, config, image_w, image_h, keypoints, reasons, kinds, people_counts, refuse) -> None:
+    """One block of ``(session position, file)`` of :func:`read_openpose_folder`: its hands into
+    ``keypoints`` (one write for the block: an array, or a file's rows), its refusals into
+    ``reasons`` / ``kinds`` / ``people_counts``."""
     chosen_hands: list[tuple[int, Path, str, Any]] = []  # (position, path, hand name, array or problem text)
-    for number, path in items:
-        position = number_to_position.get(number)
-        if position is None:
-            continue
+    accepted: list[tuple[int, int, np.ndarray]] = []  # (position, hand, keypoints) to write
+    for position, path in items:
         try:
             frame = read_openpose_json(path)
         except OpenPoseJsonError as exc:
@@ -335,7 +360,14 @@ def _read_block(items, number_to_position, config, image_w, image_h, keypoints, 
                 log.warning("%s: %s hand: %s", path, name, why)
                 refuse(position, name, f"{path.name}: {why}", "non_finite" if "finite" in why else "outside_image")
                 continue
-            keypoints[position, HAND_NAMES.index(name)] = item
+            accepted.append((position, HAND_NAMES.index(name), item))
+    if accepted:
+        keypoints[np.array([a[0] for a in accepted]), np.array([a[1] for a in accepted])] = np.stack(
+            [a[2] for a in accepted])
+
+
+#: a missing keypoint row (x, y, confidence) as the store writes it
+_MISSING = np.array([np.nan, np.nan, 0.0], dtype=np.float32)
 
 
 def read_openpose_folder(
@@ -343,6 +375,7 @@ def read_openpose_folder(
     session: Any = None,
     config: OpenPoseJsonConfig = OpenPoseJsonConfig(),
     calibration: Any = None,
+    allocate: Any = None,
 ) -> OpenPoseFolderResult:
     """Read a folder of OpenPose files into rows for every frame of ``session``.
 
@@ -353,6 +386,10 @@ def read_openpose_folder(
         config: see :class:`OpenPoseJsonConfig`.
         calibration: a :class:`~handtraj.tensorpipe.keypoints.color_mapping.ColorCalibration` for
             ``coordinates: color`` (default: the one the session's manifest names).
+        allocate: ``(name, shape, dtype, fill) -> array`` for the keypoints (``tensorpipe process``
+            passes ``spool.WorkSpool.allocator()``: a file written a block of files at a time, so a
+            long session's keypoints are not held in memory); None = a numpy array. Colour
+            coordinates are mapped in memory (an array either way).
 
     Returns:
         An :class:`OpenPoseFolderResult`; frames without a usable hand are missing (NaN, conf 0)
@@ -361,7 +398,7 @@ def read_openpose_folder(
     folder = Path(folder)
     if session is not None and not hasattr(session, "frame_indices"):
         session = Session.open(session)
-    files = list_openpose_files(folder, config.recursive)
+    file_numbers, file_names = _list_files(folder, config.recursive)
     mode = _coordinates_mode(config, session)
     if mode == "color" and session is None:
         raise KeypointStoreError(f"{folder}: colour coordinates need the session (depth and calibration) to map them")
@@ -371,7 +408,7 @@ def read_openpose_folder(
         numbers = session.frame_indices if config.match_by == "index" else positions
         width, height = session.camera.width, session.camera.height
     else:
-        numbers = np.array(sorted(files), dtype=np.int64)
+        numbers = np.sort(file_numbers)
         positions = numbers.copy()
         width, height = 512, 424
     if mode == "color":
@@ -380,8 +417,17 @@ def read_openpose_folder(
     else:
         image_w, image_h = width, height
 
-    number_to_position = {int(n): int(p) for n, p in zip(numbers, positions)}
-    keypoints = empty_keypoints(len(positions))
+    # frame number -> session position by a sorted lookup (frame indices and positions increase)
+    numbers = np.asarray(numbers, dtype=np.int64)
+    lookup = np.argsort(numbers, kind="stable")
+    at = np.searchsorted(numbers[lookup], file_numbers).clip(0, max(numbers.size - 1, 0))
+    matched = (numbers[lookup][at] == file_numbers) if numbers.size else np.zeros(file_numbers.size, dtype=bool)
+    file_positions = np.where(matched, positions[lookup][at] if numbers.size else -1, -1)
+    del lookup, at
+    if allocate is None:
+        keypoints = empty_keypoints(len(positions))
+    else:
+        keypoints = allocate("openpose_keypoints", (len(positions), 2, NUM_KEYPOINTS, 3), np.float32, _MISSING)
     reasons: dict[int, list[str]] = {}
     kinds: Counter[str] = Counter()
     people_counts: Counter[str] = Counter()
@@ -393,12 +439,14 @@ def read_openpose_folder(
     # Parse a block of files, then check all its hands in one vectorised pass (check_hands), then go
     # through the block's files again in their order, so reasons and log lines come out as file by
     # file; block by block, the parsed hands in memory are a block's, not the session's
-    items = list(files.items())
-    for start in range(0, len(items), _FILE_BLOCK):
-        _read_block(items[start:start + _FILE_BLOCK], number_to_position, config, image_w, image_h, keypoints,
-                    reasons, kinds, people_counts, refuse)
+    for start in range(0, len(file_names), _FILE_BLOCK):
+        items = [(int(file_positions[k]), folder / file_names[k])
+                 for k in range(start, min(start + _FILE_BLOCK, len(file_names))) if file_positions[k] >= 0]
+        _read_block(items, config, image_w, image_h, keypoints, reasons, kinds, people_counts, refuse)
 
     if mode == "color":
+        if allocate is not None:
+            keypoints = keypoints.numpy()
         keypoints, map_reasons, map_counts = map_color_keypoints(keypoints, session, calibration)
         for position, texts in map_reasons.items():
             reasons.setdefault(position, []).extend(texts)
@@ -407,8 +455,11 @@ def read_openpose_folder(
     if mode == "registered" and kinds["outside_image"] > 0 and kinds["outside_image"] >= 0.5 * sum(people_counts.values()):
         log.warning("%s: most hands lie outside the %dx%d registered frame; if OpenPose ran on the 1920x1080 "
                     "colour images, use --coordinates color", folder, width, height)
-    frames_without_file = sorted(int(n) for n in numbers if int(n) not in files)
-    files_without_frame = [files[n] for n in sorted(files) if n not in number_to_position]
+    frames_without_file = np.sort(numbers[~np.isin(numbers, file_numbers)]).tolist()
+    unmatched = np.flatnonzero(~matched)
+    files_without_frame = [folder / file_names[k] for k in unmatched[np.argsort(file_numbers[unmatched], kind="stable")]]
+    total_files = len(file_names)
+    del file_names, file_numbers, file_positions, matched, unmatched
     if frames_without_file:
         log.warning("%s: %d session frames have no OpenPose file (first: %s)", folder, len(frames_without_file),
                     frames_without_file[:5])
@@ -416,8 +467,8 @@ def read_openpose_folder(
         log.warning("%s: %d files match no session frame (first: %s)", folder, len(files_without_frame),
                     [p.name for p in files_without_frame[:5]])
     counts = {
-        "files": len(files),
-        "files_matched": len(files) - len(files_without_frame),
+        "files": total_files,
+        "files_matched": total_files - len(files_without_frame),
         "frames_without_file": len(frames_without_file),
         "files_without_frame": len(files_without_frame),
         "files_by_people": dict(people_counts),

@@ -226,7 +226,7 @@ def _looks_like_openpose_folder(folder: Path) -> bool:
     return next(folder.rglob("*_keypoints.json"), None) is not None
 
 
-def load_keypoints(path: str | Path, session: Any = None) -> KeypointSet:
+def load_keypoints(path: str | Path, session: Any = None, allocate: Any = None) -> KeypointSet:
     """Load 2D keypoints as a :class:`KeypointSet` (``keypoints`` is a ``(F, 2, 21, 3)`` tensor).
 
     Args:
@@ -238,6 +238,9 @@ def load_keypoints(path: str | Path, session: Any = None) -> KeypointSet:
               ``session``'s frames by the frame number in the file names).
         session: a ``Session`` or session folder; needed to match an OpenPose folder to frames
             (without it, file frame numbers are taken as session positions).
+        allocate: for an OpenPose folder, where its keypoints go (see
+            :func:`~handtraj.tensorpipe.keypoints.openpose_json.read_openpose_folder`; ``process``
+            passes its working spool's, and ``keypoints`` is then a file-backed ``DiskRows``).
 
     Raises:
         KeypointStoreError: nothing readable at ``path``.
@@ -259,9 +262,9 @@ def load_keypoints(path: str | Path, session: Any = None) -> KeypointSet:
             )
         return _read_store(stores[0])
     if path.name == STORE_FOLDER and (path.parent / "session.json").is_file():
-        return load_keypoints(path.parent, session)
+        return load_keypoints(path.parent, session, allocate)
     if _looks_like_openpose_folder(path):
-        result = read_openpose_folder(path, session=session, config=OpenPoseJsonConfig())
+        result = read_openpose_folder(path, session=session, config=OpenPoseJsonConfig(), allocate=allocate)
         return result.to_keypoint_set()
     raise KeypointStoreError(
         f"{path}: neither a keypoint store, a session folder nor a folder of OpenPose *_keypoints.json files"

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -38,8 +38,16 @@ from handtraj.kernels.itp import SOURCE_NAMES, bone_length_samples, estimate_han
 from handtraj.tensorpipe.config import LIFTING_METHODS, ProcessingConfig
 from handtraj.tensorpipe.hand import angle_limits_tensor, bone_lengths_tensor, keypoint_depths
 
+from .spool import DiskRows, whole
+
+#: ``allocate(name, shape, dtype, fill=None)`` -> an array the stages write their whole-session
+#: results into a block at a time: None = tensors in memory; ``spool.WorkSpool.allocator()`` = files
+Allocate = Callable[..., Any]
+
 #: hands are ordered (left, right): the fit's handedness signs (kernels.handfit.palm_side_bend)
 HANDEDNESS = torch.tensor([-1.0, 1.0])
+#: frames per block where a whole-session array is scanned or copied (the result is frame by frame)
+BLOCK_ROWS = 8192
 #: plausible person / model hand size (adult hand length 0.16-0.22 m against the model's 0.19 m, with margin)
 HAND_SCALE_RANGE = (0.8, 1.25)
 
@@ -121,14 +129,27 @@ def _block_inputs(uv: Tensor, measured_depth: Tensor, confidence: Tensor, rows: 
             confidence[rows].to(device=device, dtype=dtype))
 
 
-def _lift_in_batches(uv: Tensor, measured_depth: Tensor, confidence: Tensor, camera: PinholeCamera,
-                     config: ProcessingConfig, method: str, bone_lengths: Tensor | None = None,
+def _allocator(allocate: Allocate | None, device: torch.device) -> Allocate:
+    """``allocate``, or whole-session tensors on ``device`` (zeros, or ``fill``)."""
+    if allocate is not None:
+        return allocate
+
+    def in_memory(name, shape, dtype, fill=None):
+        if fill is None:
+            return torch.zeros(shape, dtype=dtype, device=device)
+        return torch.full(shape, fill, dtype=dtype, device=device)
+    return in_memory
+
+
+def _lift_in_batches(uv: Tensor | DiskRows, measured_depth: Tensor | DiskRows, confidence: Tensor | DiskRows,
+                     camera: PinholeCamera, config: ProcessingConfig, method: str, bone_lengths: Tensor | None = None,
                      progress: Callable[[int], None] | None = None, dtype: torch.dtype | None = None,
-                     device: torch.device | None = None, with_sigma: bool = False
+                     device: torch.device | None = None, with_sigma: bool = False, allocate: Allocate | None = None
                      ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
     """:func:`itp_lift` ``config.batch_frames`` frames at a time, each batch converted to ``dtype``
     on ``device`` (default: ``uv``'s) and written into the whole-session result (no list of pieces
-    to concatenate, no whole-session copy of the inputs: one copy of the result in memory).
+    to concatenate, no whole-session copy of the inputs: one copy of the result in memory, or on
+    disk with ``allocate``; see :func:`lift_measured`).
 
     Returns ``points (F, 2, 21, 3)`` (``dtype``), ``valid (F, 2, 21)``, ``source (F, 2, 21)`` int8
     and, with ``with_sigma``, ``sigma (F, 2, 21)`` (:func:`_itp_sigma`; else None).
@@ -136,10 +157,11 @@ def _lift_in_batches(uv: Tensor, measured_depth: Tensor, confidence: Tensor, cam
     dtype = dtype or uv.dtype
     device = torch.device(device) if device is not None else uv.device
     F = uv.shape[0]
-    points = torch.zeros((F, *uv.shape[1:-1], 3), dtype=dtype, device=device)
-    valid = torch.zeros(uv.shape[:-1], dtype=torch.bool, device=device)
-    source = torch.zeros(uv.shape[:-1], dtype=torch.int8, device=device)
-    sigma = torch.zeros(uv.shape[:-1], dtype=dtype, device=device) if with_sigma else None
+    alloc = _allocator(allocate, device)
+    points = alloc("points", (F, *uv.shape[1:-1], 3), dtype)
+    valid = alloc("valid", tuple(uv.shape[:-1]), torch.bool)
+    source = alloc("source", tuple(uv.shape[:-1]), torch.int8)
+    sigma = alloc("sigma", tuple(uv.shape[:-1]), dtype) if with_sigma else None
     for start in _blocks(F, config.batch_frames):
         rows = slice(start, start + config.batch_frames)
         piece = itp_lift(*_block_inputs(uv, measured_depth, confidence, rows, dtype, device), camera, config, method,
@@ -235,9 +257,9 @@ def _itp_start_depth(uv: Tensor, measured_depth: Tensor, confidence: Tensor, cam
     return depth
 
 
-def _lift_fit(uv: Tensor, measured_depth: Tensor, confidence: Tensor, timestamps: Tensor, camera: PinholeCamera,
-              config: ProcessingConfig, bone_lengths: Tensor | None, dtype: torch.dtype,
-              device: torch.device) -> LiftedKeypoints:
+def _lift_fit(uv: Tensor | DiskRows, measured_depth: Tensor | DiskRows, confidence: Tensor | DiskRows,
+              timestamps: Tensor, camera: PinholeCamera, config: ProcessingConfig, bone_lengths: Tensor | None,
+              dtype: torch.dtype, device: torch.device, allocate: Allocate | None = None) -> LiftedKeypoints:
     table = bone_lengths_tensor(config.hand, dtype, device)
     prior = edge_lengths_from_bones(table, table_palm_spans(table))
     frozen = None
@@ -245,10 +267,14 @@ def _lift_fit(uv: Tensor, measured_depth: Tensor, confidence: Tensor, timestamps
         given = torch.as_tensor(bone_lengths, dtype=dtype, device=device)
         given = torch.where(torch.isfinite(given), given, table)
         frozen = edge_lengths_from_bones(given, table_palm_spans(given)).expand(uv.shape[1], -1)
-    measured_depth = measured_depth.to(device=device, dtype=dtype)
+    on_disk = isinstance(measured_depth, DiskRows)
+    if not on_disk:
+        measured_depth = measured_depth.to(device=device, dtype=dtype)
     # the converted inputs and the ITP start are fit_hands' only references: it drops each once it
-    # has its float32 working copy (a long session's memory)
-    result = fit_hands(uv.to(device=device, dtype=dtype), confidence.to(device=device, dtype=dtype), measured_depth,
+    # has its float32 working copy (a long session's memory); inputs on disk are read whole here
+    # (fit_hands takes the session at once) and the ITP start a block at a time
+    result = fit_hands(whole(uv).to(device=device, dtype=dtype), whole(confidence).to(device=device, dtype=dtype),
+                       whole(measured_depth).to(device=device, dtype=dtype),
                        timestamps, camera, prior, angle_limits_tensor(config.hand, config.itp.angle_margin_deg, dtype, device),
                        fit_weights(config), init_depth=_itp_start_depth(uv, measured_depth, confidence, camera, config,
                                                                         bone_lengths, dtype, device),
@@ -266,17 +292,27 @@ def _lift_fit(uv: Tensor, measured_depth: Tensor, confidence: Tensor, timestamps
     scale = None
     if bone_lengths is None and bool(fitted.any()):
         scale = float(torch.exp(torch.nanmean(torch.log(mean[1:] / table[1:]))))
+    arrays = {name: getattr(result, name) for name in ("points", "valid", "evidence", "residual_px",
+                                                         "residual_depth_m", "sigma_m")}
+    del result
+    if allocate is not None:  # the fit's whole-session result to disk, a block at a time, then dropped
+        for name in arrays:
+            value, arrays[name] = arrays[name], None
+            arrays[name] = allocate(name, tuple(value.shape), value.dtype)
+            for start in range(0, value.shape[0], BLOCK_ROWS):
+                arrays[name][start:start + BLOCK_ROWS] = value[start:start + BLOCK_ROWS]
+            del value
     return LiftedKeypoints(
-        result.points, result.valid, result.evidence, measured_depth, mean.cpu(), counts, estimated, scale,
+        arrays["points"], arrays["valid"], arrays["evidence"], measured_depth, mean.cpu(), counts, estimated, scale,
         method="fit", source_names=dict(EVIDENCE_NAMES), hand_bone_lengths=per_hand.cpu(),
-        residual_px=result.residual_px, residual_depth_m=result.residual_depth_m, sigma_m=result.sigma_m,
+        residual_px=arrays["residual_px"], residual_depth_m=arrays["residual_depth_m"], sigma_m=arrays["sigma_m"],
     )
 
 
 def lift_measured(
-    uv: Tensor,
-    measured_depth: Tensor,
-    confidence: Tensor,
+    uv: Tensor | DiskRows,
+    measured_depth: Tensor | DiskRows,
+    confidence: Tensor | DiskRows,
     camera: PinholeCamera,
     config: ProcessingConfig,
     timestamps: Tensor | np.ndarray | None = None,
@@ -284,6 +320,7 @@ def lift_measured(
     progress: Callable[[int], None] | None = None,
     dtype: torch.dtype | None = None,
     device: str | torch.device | None = None,
+    allocate: Allocate | None = None,
 ) -> LiftedKeypoints:
     """Lift 2D keypoints whose joint depths are already measured, by ``config.lifting.method``.
 
@@ -292,6 +329,12 @@ def lift_measured(
     block's inputs converted to ``dtype`` on ``device`` on the way (so the inputs may be views of
     the float32 keypoints: the memory is the results', not copies of the inputs). The fit takes
     the whole session (:func:`kernels.handfit.fit_hands` solves it in overlapping chunks).
+
+    With ``allocate`` (``spool.WorkSpool.allocator()``) the per-frame results (points, valid,
+    source, sigma; the fit's residuals) are :class:`~spool.DiskRows` written a block at a time (the
+    fit's copied there as soon as it returns) instead of whole-session tensors, and the inputs may
+    be :class:`~spool.DiskRows` too (read a block at a time; the fit reads them whole): the same
+    numbers, on disk.
 
     Args:
         uv: ``(F, 2, 21, 2)`` pixels (column, row), NaN where missing; frames in time order.
@@ -321,7 +364,7 @@ def lift_measured(
         if timestamps is None:
             timestamps = torch.arange(F, dtype=torch.float64) / 15.0
         t = torch.as_tensor(np.asarray(timestamps, dtype=np.float64), device=device)
-        lifted = _lift_fit(uv, measured_depth, confidence, t, camera, config, bone_lengths, dtype, device)
+        lifted = _lift_fit(uv, measured_depth, confidence, t, camera, config, bone_lengths, dtype, device, allocate)
         if progress is not None:
             progress(F)
         return lifted
@@ -332,8 +375,10 @@ def lift_measured(
         estimated = torch.zeros(NUM_KEYPOINTS, dtype=torch.bool)
         scale = None
     points, valid, source, sigma = _lift_in_batches(uv, measured_depth, confidence, camera, config, method,
-                                                    lengths.to(dtype), progress, dtype, device, with_sigma=True)
-    measured_depth = measured_depth.to(device=device, dtype=dtype)
+                                                    lengths.to(dtype), progress, dtype, device, with_sigma=True,
+                                                    allocate=allocate)
+    if not isinstance(measured_depth, DiskRows):
+        measured_depth = measured_depth.to(device=device, dtype=dtype)
     return LiftedKeypoints(points, valid, source, measured_depth, lengths.cpu(), counts, estimated, scale,
                            method=method, source_names=dict(SOURCE_NAMES),
                            hand_bone_lengths=lengths.cpu().expand(2, -1).clone(), sigma_m=sigma)
@@ -380,11 +425,12 @@ def lift_keypoints(
 def measure_session_depths(
     session,
     positions: np.ndarray,
-    keypoints: Tensor,
+    keypoints: Tensor | DiskRows,
     config: ProcessingConfig,
     device: torch.device,
     dtype: torch.dtype,
     progress: Callable[[int], None] | None = None,
+    allocate: Allocate | None = None,
 ) -> tuple[Tensor, np.ndarray]:
     """Joint-centre depth at every keypoint, ``batch_frames`` frames at a time.
 
@@ -393,8 +439,10 @@ def measure_session_depths(
 
     Args:
         session: an open ``Session``. positions: ``(F,)`` session positions in time order.
-        keypoints: ``(F, 2, 21, 3)`` their 2D keypoints. device, dtype: of the result.
+        keypoints: ``(F, 2, 21, 3)`` their 2D keypoints (a tensor or :class:`~spool.DiskRows`,
+            read a chunk at a time). device, dtype: of the result.
         progress: called with the number of frames done after every chunk.
+        allocate: where ``measured`` goes (see :func:`lift_measured`; None: a tensor on ``device``).
 
     Returns:
         ``measured (F, 2, 21)`` metres (NaN where no surface) and ``frame_ok (F,)`` bool (False
@@ -402,9 +450,14 @@ def measure_session_depths(
     """
     F = positions.shape[0]
     size = config.depth.window_px
-    measured = torch.full((F, 2, NUM_KEYPOINTS), float("nan"), dtype=dtype, device=device)
+    measured = _allocator(allocate, device)("measured_depth", (F, 2, NUM_KEYPOINTS), dtype, float("nan"))
     frame_ok = np.ones(F, dtype=bool)
-    present = (torch.isfinite(keypoints[..., :2]).all(-1) & (keypoints[..., 2] > 0)).any(-1).any(-1).numpy()
+    present = np.zeros(F, dtype=bool)
+    for first in range(0, F, BLOCK_ROWS):
+        block = keypoints[first:first + BLOCK_ROWS]
+        present[first:first + block.shape[0]] = (
+            (torch.isfinite(block[..., :2]).all(-1) & (block[..., 2] > 0)).any(-1).any(-1).cpu().numpy())
+        del block
     todo = np.flatnonzero(present)
     step = config.batch_frames
     for start in range(0, todo.size, step):
@@ -413,7 +466,10 @@ def measure_session_depths(
         windows, ok = session.depth_windows(positions[rows], uv.reshape(rows.size, 2 * NUM_KEYPOINTS, 2), size)
         windows = windows.reshape(rows.size, 2, NUM_KEYPOINTS, size, size).to(device=device, dtype=dtype)
         depth, _ = keypoint_depths(windows, uv.to(device=device, dtype=dtype), session.camera, config.depth)
-        measured[torch.from_numpy(rows).to(device)] = depth
+        if isinstance(measured, DiskRows):
+            measured[rows] = depth
+        else:
+            measured[torch.from_numpy(rows).to(device)] = depth
         frame_ok[rows] = ok.cpu().numpy()
         if progress is not None:
             progress(rows.size)

@@ -66,6 +66,7 @@ from handtraj.tensorpipe.output_guard import STAGING_PREFIX
 from handtraj.tensorpipe.session import Session
 
 from . import outputs
+from .spool import DiskRows, WorkSpool
 from .lifting import LiftedKeypoints, lift_keypoints, lift_measured, measure_session_depths  # noqa: F401 (API)
 from .trajectory import (  # noqa: F401 (re-exported)
     Trajectories,
@@ -165,8 +166,8 @@ DEPTH_CHUNK_FRAMES = 256
 GAP_CHUNK_FRAMES = 1024
 
 
-def fill_gaps_in_chunks(keypoints2d: Tensor, timestamps: np.ndarray, cfg: ProcessingConfig,
-                        chunk: int | None = None) -> tuple[Tensor, Tensor]:
+def fill_gaps_in_chunks(keypoints2d: Tensor | DiskRows, timestamps: np.ndarray, cfg: ProcessingConfig,
+                        chunk: int | None = None, allocate=None) -> tuple[Tensor, Tensor]:
     """:func:`fill_short_gaps` over ``chunk`` frames at a time, the same result in bounded memory.
 
     A frame's fill depends only on the nearest detections before and after it, and only when they
@@ -174,19 +175,30 @@ def fill_gaps_in_chunks(keypoints2d: Tensor, timestamps: np.ndarray, cfg: Proces
     of context on both sides, so every frame sees the detections the whole-session call would.
 
     Args:
-        keypoints2d: ``(F, 2, 21, 3)`` pixels and confidence, frames in time order.
+        keypoints2d: ``(F, 2, 21, 3)`` pixels and confidence, frames in time order (a tensor, or a
+            :class:`~spool.DiskRows` read a chunk at a time).
         timestamps: ``(F,)`` seconds, increasing.
+        allocate: with a :class:`~spool.DiskRows` input, where the results go
+            (``spool.WorkSpool.allocator()``: files written a chunk at a time); None = tensors.
 
     Returns:
-        ``filled (F, 2, 21, 3)`` and ``was_filled (F, 2, 21)`` bool, as :func:`fill_short_gaps`.
+        ``filled (F, 2, 21, 3)`` and ``was_filled (F, 2, 21)`` bool, as :func:`fill_short_gaps`
+        (with ``max_gap_s <= 0`` the input itself, as there).
     """
     chunk = chunk or GAP_CHUNK_FRAMES
     frames, max_gap = keypoints2d.shape[0], cfg.itp.gap_fill_max_s
     args = (cfg.itp.gap_fill_max_s, cfg.itp.gap_fill_confidence_scale, cfg.itp.min_confidence)
+    on_disk = isinstance(keypoints2d, DiskRows)
+    if on_disk and max_gap <= 0 and frames >= 3:  # nothing is filled: the input itself, as fill_short_gaps
+        return keypoints2d, (allocate or _in_memory)("gap_filled", tuple(keypoints2d.shape[:-1]), torch.bool)
     if frames <= chunk or max_gap <= 0:
-        return fill_short_gaps(keypoints2d, torch.from_numpy(timestamps), *args)
-    filled = torch.empty_like(keypoints2d)
-    was_filled = torch.empty(keypoints2d.shape[:-1], dtype=torch.bool)
+        return fill_short_gaps(keypoints2d[:] if on_disk else keypoints2d, torch.from_numpy(timestamps), *args)
+    if allocate is not None:
+        filled = allocate("keypoints_filled", tuple(keypoints2d.shape), keypoints2d.dtype)
+        was_filled = allocate("gap_filled", tuple(keypoints2d.shape[:-1]), torch.bool)
+    else:
+        filled = torch.empty(tuple(keypoints2d.shape), dtype=keypoints2d.dtype)
+        was_filled = torch.empty(tuple(keypoints2d.shape[:-1]), dtype=torch.bool)
     for start in range(0, frames, chunk):
         stop = min(start + chunk, frames)
         lo = max(0, int(np.searchsorted(timestamps, timestamps[start] - max_gap, side="left")) - 1)
@@ -194,7 +206,26 @@ def fill_gaps_in_chunks(keypoints2d: Tensor, timestamps: np.ndarray, cfg: Proces
         part, part_filled = fill_short_gaps(keypoints2d[lo:hi], torch.from_numpy(timestamps[lo:hi]), *args)
         filled[start:stop] = part[start - lo:stop - lo]
         was_filled[start:stop] = part_filled[start - lo:stop - lo]
+        del part, part_filled
     return filled, was_filled
+
+
+def _in_memory(name: str, shape: tuple[int, ...], dtype: torch.dtype, fill=None) -> Tensor:
+    """The stages' ``allocate`` without a spool: a CPU tensor (zeros, or ``fill``)."""
+    return torch.zeros(shape, dtype=dtype) if fill is None else torch.full(shape, fill, dtype=dtype)
+
+
+def _row_blocks(values: Tensor | DiskRows, size: int = 8192):
+    """``(start, rows)`` of ``values`` ``size`` frames at a time (views of a tensor, copies from a file)."""
+    for start in range(0, int(values.shape[0]), size):
+        yield start, values[start:start + size]
+
+
+def _hands_present(keypoints2d: Tensor | DiskRows) -> Tensor:
+    """``(F, 2)`` bool: a hand with at least one detected keypoint, read a block of frames at a time."""
+    parts = [(torch.isfinite(block[..., :2]).all(-1) & (block[..., 2] > 0)).any(-1)
+             for _, block in _row_blocks(keypoints2d)]
+    return torch.cat(parts) if parts else torch.zeros((0, 2), dtype=torch.bool)
 
 
 # ---------------------------------------------------------------------------- whole command
@@ -232,8 +263,12 @@ def _default_keypoints(session_dir: Path, manifest: dict, notes: _Notes) -> Path
     return session_dir  # load_keypoints says what to run
 
 
-def _gather_keypoints(keypoint_set, session_len: int, order: np.ndarray, source: str) -> Tensor:
-    """Keypoints ``(F, 2, 21, 3)`` for the session positions ``order``; frames without a row are missing."""
+def _gather_keypoints(keypoint_set, session_len: int, order: np.ndarray, source: str,
+                      allocate=None) -> Tensor | DiskRows:
+    """Keypoints ``(F, 2, 21, 3)`` float32 for the session positions ``order``; frames without a row
+    are missing. ``allocate`` (``spool.WorkSpool.allocator()``) puts them into a file, written a block
+    of frames at a time; a set already on disk with a row per session position in time order
+    (what the OpenPose reader writes for ``process``) is used as it is."""
     rows = np.asarray(keypoint_set.positions, dtype=np.int64)
     if rows.size == 0:
         raise ProcessError(f"{source}: the keypoint set has no frames; run `tensorpipe detect` on the session first")
@@ -243,12 +278,35 @@ def _gather_keypoints(keypoint_set, session_len: int, order: np.ndarray, source:
             f"{source}: keypoints name session position(s) {outside[:5].tolist()} but the session has {session_len} "
             "frames; are these the keypoints of another session?"
         )
+    in_order = order.size == session_len and bool((order == np.arange(session_len)).all())
+    given = keypoint_set.keypoints
+    if isinstance(given, DiskRows) or allocate is not None:
+        if (isinstance(given, DiskRows) and given.dtype == torch.float32 and in_order
+                and rows.size == session_len and bool((rows == np.arange(session_len)).all())):
+            return given  # on disk, one row per position in time order: nothing to gather
+        row_of = np.full(session_len, -1, dtype=np.int64)
+        row_of[rows] = np.arange(rows.size)
+        full = (allocate or _in_memory)("keypoints2d", (order.size, 2, NUM_KEYPOINTS, 3), torch.float32)
+        for start in range(0, order.size, GATHER_BLOCK_FRAMES):
+            wanted = row_of[order[start:start + GATHER_BLOCK_FRAMES]]
+            block = torch.full((wanted.size, 2, NUM_KEYPOINTS, 3), float("nan"), dtype=torch.float32)
+            block[..., 2] = 0.0
+            have = np.flatnonzero(wanted >= 0)
+            if have.size:
+                picked = given[wanted[have]] if isinstance(given, DiskRows) else given[torch.from_numpy(wanted[have])]
+                block[torch.from_numpy(have)] = picked.to(torch.float32).cpu()
+            full[start:start + wanted.size] = block
+        return full
     full = torch.full((session_len, 2, NUM_KEYPOINTS, 3), float("nan"), dtype=torch.float32)
     full[..., 2] = 0.0
-    full[torch.from_numpy(rows)] = keypoint_set.keypoints.to(torch.float32).cpu()
-    if order.size == session_len and bool((order == np.arange(session_len)).all()):
+    full[torch.from_numpy(rows)] = given.to(torch.float32).cpu()
+    if in_order:
         return full  # frames already in time order (the usual case): no second whole-session copy
     return full[torch.from_numpy(order)]
+
+
+#: frames gathered at a time into a keypoint file
+GATHER_BLOCK_FRAMES = 8192
 
 
 def _bone_metadata(lifted: LiftedKeypoints, config: ProcessingConfig) -> dict[str, Any]:
@@ -309,9 +367,13 @@ def _counts(tally: OutputTally, present: Tensor, raw_valid: Tensor, outliers: Te
             frame_ok: np.ndarray) -> dict[str, Any]:
     """metadata.json's counts; ``present`` ``(F, 2)`` hands detected, ``raw_valid`` / ``outliers`` ``(F, 2)``."""
     counts: dict[str, Any] = {"frames": int(present.shape[0]), "frames_depth_unreadable": int((~frame_ok).sum())}
+    names = lifted.source_names or {}
+    tallies = torch.zeros((2, len(names)), dtype=torch.int64)
+    for _, block in _row_blocks(lifted.source):  # (in memory or on disk) a block of frames at a time
+        for k, code in enumerate(names):
+            tallies[:, k] += (block == code).sum(dim=tuple(d for d in range(block.dim()) if d != 1))
     for h, name in enumerate(HAND_NAMES):
-        names = lifted.source_names or {}
-        source_counts = {name: int((lifted.source[:, h] == code).sum()) for code, name in names.items()}
+        source_counts = {name: int(tallies[h, k]) for k, name in enumerate(names.values())}
         samples, valid = tally.samples[h], tally.valid[h]
         counts[name] = {
             "frames_detected": int(present[:, h].sum()),
@@ -347,6 +409,10 @@ def _spool_rows(spool: outputs.FrameArrays | None, name: str, values: Tensor | n
     is written whole, in that order, as before.
     """
     if spool is None or values is None:
+        return
+    if isinstance(values, DiskRows):  # C order; read a chunk at a time
+        for start in range(0, max(int(values.shape[0]), 1), SPOOL_CHUNK_FRAMES):
+            spool.append(name, values.numpy(slice(start, start + SPOOL_CHUNK_FRAMES)), dtype)
         return
     view = values.detach().cpu().numpy() if isinstance(values, Tensor) else np.asarray(values)
     layout = np.empty_like(view, dtype=dtype)  # the layout astype(dtype) gives, without the copy
@@ -490,7 +556,24 @@ def _run_process(
     cfg = resolve_config(config, lifting, preset)
     session_dir = Path(session_dir)
     out_path = outputs.prepare_output_folder(out_dir, session_dir, force) if out_dir is not None else None
+    # with keep_arrays=False the stages' per-frame working arrays live in files of a staging folder
+    # inside OUT (spool.WorkSpool), removed however the run ends
+    work = None
+    if out_path is not None and not keep_arrays:
+        work = WorkSpool(tempfile.mkdtemp(prefix=STAGING_PREFIX + "work-", dir=out_path))
+    try:
+        return _run_session(session_dir, out_path, keypoints, cfg, device, progress=progress, dtype=dtype,
+                            command=command, keep_arrays=keep_arrays, started=started, timing=timing, notes=notes,
+                            work=work)
+    finally:
+        if work is not None:
+            work.discard()
 
+
+def _run_session(session_dir, out_path, keypoints, cfg, device, *, progress, dtype, command, keep_arrays, started,
+                 timing, notes, work) -> ProcessResult:
+    """:func:`_run_process` once the output folder (and the working spool ``work``) exist."""
+    allocate = work.allocator() if work is not None else None
     tick = time.perf_counter()
     session = Session.open(session_dir)
     if len(session) == 0:
@@ -502,11 +585,11 @@ def _run_process(
     else:
         if keypoints is None:
             keypoints = _default_keypoints(session_dir, session.manifest, notes)
-        keypoint_set = load_keypoints(keypoints, session=session)
+        keypoint_set = load_keypoints(keypoints, session=session, allocate=allocate)
         keypoint_source = str(keypoint_set.source or keypoints)
     order = _session_order(np.asarray(session.timestamps, dtype=np.float64), notes, session_dir)
     timestamps = np.asarray(session.timestamps, dtype=np.float64)[order]
-    keypoints2d = _gather_keypoints(keypoint_set, len(session), order, keypoint_source)
+    keypoints2d = _gather_keypoints(keypoint_set, len(session), order, keypoint_source, allocate)
     keypoint_info = {"source": keypoint_source, "backend": keypoint_set.backend, "settings": keypoint_set.settings,
                      "frames": len(keypoint_set)}
     del keypoint_set  # the store's whole-session keypoints: only the gathered copy goes on
@@ -514,7 +597,7 @@ def _run_process(
     if order.size == 1:
         notes.warn(f"{session_dir}: a single frame; the trajectory has one sample and is not filtered")
 
-    present = (torch.isfinite(keypoints2d[..., :2]).all(-1) & (keypoints2d[..., 2] > 0)).any(-1)  # (F, 2)
+    present = _hands_present(keypoints2d)  # (F, 2)
     for h, name in enumerate(HAND_NAMES):
         if not bool(present[:, h].any()):
             notes.warn(f"{keypoint_source}: the {name} hand is never detected; its trajectory is all invalid")
@@ -529,7 +612,7 @@ def _run_process(
     try:
         stages, lifted, tally, frame_ok, gap_count, clock = _process_frames(
             session, session_dir, cfg, timestamps, order, handed_over, present, resample_rate, device, dtype,
-            progress, notes, timing, spool, keep_arrays)
+            progress, notes, timing, spool, keep_arrays, allocate)
         timing["total_s"] = time.perf_counter() - started
         metadata = _metadata(session, session_dir, cfg, timestamps, keypoint_info, lifted, stages, tally, clock,
                              present, frame_ok, gap_count, device, dtype, command, notes, timing)
@@ -550,8 +633,12 @@ def _run_process(
 
 
 def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, present, resample_rate, device, dtype,
-                    progress, notes, timing, spool, keep_arrays):
+                    progress, notes, timing, spool, keep_arrays, allocate=None):
     """Stages 1-8 of :func:`run_process`, each per-frame array spooled (and dropped) once final.
+
+    With ``allocate`` (``spool.WorkSpool.allocator()``) the stages' whole-session working arrays
+    (2D keypoints and their gap-filled copy, joint depths, the lifting's joints, masks, sources and
+    sigmas) are files, each written and read back a block of frames at a time.
 
     Returns the trajectory stages (per frame; the clocks' trajectories only with ``keep_arrays``),
     the lifting, the output tally, ``frame_ok``, the gap-filled keypoint count and
@@ -560,9 +647,9 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
     keypoints2d = handed_over.pop()  # (F, 2, 21, 3) float32
     _spool_rows(spool, "uv", keypoints2d, np.float32)
     # short 2D gaps of single keypoints (detector drops) filled before depth sampling
-    keypoints_used, gap_filled = fill_gaps_in_chunks(keypoints2d, timestamps, cfg)
+    keypoints_used, gap_filled = fill_gaps_in_chunks(keypoints2d, timestamps, cfg, allocate=allocate)
     del keypoints2d
-    gap_count = int(gap_filled.sum())
+    gap_count = sum(int(block.sum()) for _, block in _row_blocks(gap_filled))
     _spool_rows(spool, "gap_filled", gap_filled, bool)
     del gap_filled
 
@@ -570,13 +657,14 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
     with _progress_bar(order.size, progress, "depth at keypoints") as bar:
         # the depth windows' working set is proportional to the chunk, not to the session
         depth_cfg = replace(cfg, batch_frames=min(cfg.batch_frames, DEPTH_CHUNK_FRAMES))
-        measured, frame_ok = measure_session_depths(session, order, keypoints_used, depth_cfg, device, dtype, bar.update)
+        measured, frame_ok = measure_session_depths(session, order, keypoints_used, depth_cfg, device, dtype, bar.update,
+                                                    allocate=allocate)
     timing["depth_s"] = time.perf_counter() - tick
     if (~frame_ok).any():
         first = int(session.frame_indices[order[np.flatnonzero(~frame_ok)[0]]])
         notes.warn(f"{session_dir}: {int((~frame_ok).sum())} frame(s) have unreadable depth (first: frame {first}); "
                    "their keypoints are invalid")
-    if bool(present.any()) and not bool(torch.isfinite(measured).any()):
+    if bool(present.any()) and not any(bool(torch.isfinite(block).any()) for _, block in _row_blocks(measured)):
         notes.warn(f"{session_dir}: no valid depth at any keypoint (depth all 0 / outside {cfg.depth.min_m}-"
                    f"{cfg.depth.max_m} m); every trajectory is invalid")
 
@@ -584,10 +672,14 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
 
     tick = time.perf_counter()
     # views of the float32 keypoints: the lifting converts them a block of frames at a time
-    uv, confidence = keypoints_used[..., :2], keypoints_used[..., 2]
+    # (or of their file, read a block at a time)
+    if isinstance(keypoints_used, DiskRows):
+        uv, confidence = keypoints_used.select(np.s_[..., :2]), keypoints_used.select(np.s_[..., 2])
+    else:
+        uv, confidence = keypoints_used[..., :2], keypoints_used[..., 2]
     with _progress_bar(order.size, progress, f"lifting ({cfg.lifting.method})") as bar:
         lifted = lift_measured(uv, measured, confidence, session.camera, cfg, timestamps, progress=bar.update,
-                               dtype=dtype, device=device)
+                               dtype=dtype, device=device, allocate=allocate)
     del uv, confidence, keypoints_used, measured
     timing["lift_s"] = time.perf_counter() - tick
     _spool_lifted(spool, lifted)

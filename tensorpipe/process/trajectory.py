@@ -47,6 +47,7 @@ import torch
 from torch import Tensor
 
 from handtraj.tensorpipe.process.filters import lowpass_masked, smooth_quaternions
+from handtraj.tensorpipe.process.spool import frame_rows
 from handtraj.kernels.gripper import aperture as hand_aperture
 from handtraj.kernels.gripper import grasp_state
 from handtraj.kernels.hand_model import NUM_KEYPOINTS
@@ -296,12 +297,14 @@ def _joint_blocks(points: Tensor, valid: Tensor, cfg: ProcessingConfig, source: 
     """Frames ``[start, stop)`` of the lifted joints as stage 4 uses them, hands first: points
     ``(2, B, 21, 3)`` NaN where not valid, valid ``(2, B, 21)`` (and finite), their measurement
     variances ``(2, B, 21)`` in the points' dtype (:func:`joint_variance`). Frame by frame, so
-    each block is those rows of the whole session's arrays, bit for bit."""
-    p, v = points[start:stop], valid[start:stop]
+    each block is those rows of the whole session's arrays, bit for bit. The inputs are tensors
+    or the lifting's files (``spool.DiskRows``, ``run_process`` with ``keep_arrays=False``): only
+    the block's rows are read (:func:`spool.frame_rows`)."""
+    p, v = frame_rows(points, start, stop), frame_rows(valid, start, stop)
     v = v & torch.isfinite(p).all(-1)
     p = torch.where(v.unsqueeze(-1), p, float("nan"))
-    variance = joint_variance(v, cfg, None if source is None else source[start:stop],
-                              None if joint_sigma_m is None else joint_sigma_m[start:stop])
+    variance = joint_variance(v, cfg, None if source is None else frame_rows(source, start, stop),
+                              None if joint_sigma_m is None else frame_rows(joint_sigma_m, start, stop))
     return p.movedim(0, 1), v.movedim(0, 1), variance.movedim(0, 1).to(p.dtype)
 
 
@@ -469,7 +472,9 @@ def smoothed_frames(
 ) -> FrameTrajectories:
     """Stages 4-5 of :func:`trajectories_from_keypoints`: per raw frame, before any resampling.
 
-    Arguments, shapes and errors as :func:`trajectories_from_keypoints`; the result holds every
+    Arguments, shapes and errors as :func:`trajectories_from_keypoints` (``points``, ``valid``,
+    ``source`` and ``joint_sigma_m`` may also be ``spool.DiskRows``, read a block of frames at a
+    time by stage 4); the result holds every
     session frame's pose (raw and filtered), the input of :func:`resample_frames` and
     :func:`output_chunks`.
 
