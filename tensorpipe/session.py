@@ -35,6 +35,7 @@ negative on disk).
 
 from __future__ import annotations
 
+import collections.abc
 import csv
 import io
 import json
@@ -482,14 +483,62 @@ class Frame:
     depth: np.ndarray  #: (H, W) float32 metres, 0 where invalid
 
 
+class _NameTable:
+    """The file names of every frame of one part as ``frames.csv`` writes them: per stream column
+    one UTF-8 blob and ``(F + 1,)`` int64 offsets (a long session's 45780 rows as a few arrays, not
+    45780 dicts of strings). ``table[i]`` is row ``i``'s ``{column: name}``.
+
+    Args:
+        columns: the stream columns (``rgb``, ``depth``, ...); values: per column, the names in row order.
+    """
+
+    def __init__(self, columns: Sequence[str], values: Sequence[Sequence[str]]):
+        self.columns = tuple(columns)
+        self._blobs: list[bytes] = []
+        self._offsets: list[np.ndarray] = []
+        self._count = len(values[0]) if values else 0
+        for names in values:
+            encoded = [name.encode("utf-8", "surrogatepass") for name in names]
+            offsets = np.zeros(len(encoded) + 1, dtype=np.int64)
+            np.cumsum(np.fromiter(map(len, encoded), dtype=np.int64, count=len(encoded)), out=offsets[1:])
+            self._blobs.append(b"".join(encoded))
+            self._offsets.append(offsets)
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __getitem__(self, row: int) -> dict[str, str]:
+        return {column: blob[offsets[row]:offsets[row + 1]].decode("utf-8", "surrogatepass")
+                for column, blob, offsets in zip(self.columns, self._blobs, self._offsets)}
+
+
+class _ByPart(collections.abc.Sequence):
+    """Per-position values of a session made of parts: ``parts[k]`` (a sequence over that part's
+    frames, or one value for all of them) from position ``starts[k]`` on."""
+
+    def __init__(self, parts: list[Any], counts: list[int], constant: bool = False):
+        self._parts, self._constant = parts, constant
+        self._starts = np.concatenate(([0], np.cumsum(counts, dtype=np.int64)))
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def __getitem__(self, position: int) -> Any:
+        position = int(position)
+        if not 0 <= position < len(self):
+            raise IndexError(position)
+        k = int(np.searchsorted(self._starts, position, side="right")) - 1
+        return self._parts[k] if self._constant else self._parts[k][position - int(self._starts[k])]
+
+
 @dataclass(frozen=True)
 class _Part:
     folder: Path
     manifest: dict
     indices: np.ndarray
     timestamps: np.ndarray
-    files: list[dict[str, str]]
-    rows: list[int]  #: each frame's line number in frames.csv
+    files: _NameTable
+    rows: np.ndarray  #: (F,) int64 each frame's line number in frames.csv
     problems: list[str]
 
 
@@ -567,11 +616,12 @@ def _check_manifest_types(path: Path, manifest: dict) -> None:
         refuse("streams", f"a list of names from {sorted(STREAM_SUFFIXES)}")
 
 
-def _read_index(folder: Path) -> tuple[list[int], list[float], list[dict[str, str]], list[int], list[str]]:
+def _read_index(folder: Path) -> tuple[list[int], list[float], tuple[list[str], list[list[str]]], list[int], list[str]]:
     """Rows of ``frames.csv``: every complete, well-formed row; problems in words for the rest.
 
-    Returns indices, timestamps, the files of each row (column -> path as written), each row's
-    line number in ``frames.csv`` (for messages) and the problems.
+    Returns indices, timestamps, the files of the rows (the stream columns and per column the
+    paths as written, in row order), each row's line number in ``frames.csv`` (for messages) and
+    the problems.
     """
     path = folder / INDEX_NAME
     try:
@@ -599,7 +649,8 @@ def _read_index(folder: Path) -> tuple[list[int], list[float], list[dict[str, st
     if unknown:
         raise SessionError(f"{path}: header has unknown or repeated columns {sorted(set(unknown))}; "
                            f"known streams are {sorted(STREAM_SUFFIXES)}")
-    indices, stamps, files, rows = [], [], [], []
+    indices, stamps, rows = [], [], []
+    columns: list[list[str]] = [[] for _ in header[2:]]
     seen: set[int] = set()
     for number, line in enumerate(lines[1:], start=2):
         if not line.strip():
@@ -624,15 +675,18 @@ def _read_index(folder: Path) -> tuple[list[int], list[float], list[dict[str, st
         seen.add(index)
         indices.append(index)
         stamps.append(stamp)
-        files.append(dict(zip(header[2:], fields[2:])))
+        for column, name in zip(columns, fields[2:]):
+            column.append(name)
         rows.append(number)
-    return indices, stamps, files, rows, problems
+    return indices, stamps, (header[2:], columns), rows, problems
 
 
 def _load_part(folder: Path) -> _Part:
     manifest = _read_manifest(folder)
-    indices, stamps, files, rows, problems = _read_index(folder)
+    indices, stamps, (streams, columns), rows, problems = _read_index(folder)
     order = np.argsort(np.asarray(indices, dtype=np.int64), kind="stable")
+    if order.size and not bool((order == np.arange(order.size)).all()):
+        columns = [[column[i] for i in order] for column in columns]
     count = manifest.get("frame_count")
     if manifest.get("ended_cleanly") and isinstance(count, int) and count != len(indices):
         problems.append(f"{folder / MANIFEST_NAME}: frame_count {count} but {folder / INDEX_NAME} lists {len(indices)} frames")
@@ -641,8 +695,8 @@ def _load_part(folder: Path) -> _Part:
         manifest=manifest,
         indices=np.asarray(indices, dtype=np.int64)[order],
         timestamps=np.asarray(stamps, dtype=np.float64)[order],
-        files=[files[i] for i in order],
-        rows=[rows[i] for i in order],
+        files=_NameTable(streams, columns),
+        rows=np.asarray(rows, dtype=np.int64)[order],
         problems=problems,
     )
 
@@ -690,7 +744,7 @@ class Session:
         self.depth_unit = first.manifest["depth_unit"]
         self.parts = [p.folder for p in parts]
         self.problems = [msg for p in parts for msg in p.problems]
-        indices, stamps, self._files, self._folders, self._units, self._rows = [], [], [], [], [], []
+        indices, stamps = [], []
         index_offset = 0
         start0 = _parse_iso(first.manifest.get("start_time"))
         t0 = first.timestamps[0] if len(first.timestamps) else 0.0
@@ -709,10 +763,13 @@ class Session:
             stamps.append(part.timestamps + shift)
             if len(part.indices):
                 index_offset += int(part.indices[-1]) + 1
-            self._files.extend(part.files)
-            self._rows.extend(part.rows)
-            self._folders.extend([part.folder] * len(part.files))
-            self._units.extend([part.manifest["depth_unit"]] * len(part.files))
+        # per position, through the parts (no per-frame Python objects): names, frames.csv line,
+        # folder and depth unit
+        counts = [len(part.files) for part in parts]
+        self._files = _ByPart([part.files for part in parts], counts)
+        self._rows = np.concatenate([part.rows for part in parts]) if parts else np.zeros(0, np.int64)
+        self._folders = _ByPart([part.folder for part in parts], counts, constant=True)
+        self._units = _ByPart([part.manifest["depth_unit"] for part in parts], counts, constant=True)
         self.frame_indices = np.concatenate(indices) if indices else np.zeros(0, np.int64)
         self.timestamps = np.concatenate(stamps) if stamps else np.zeros(0, np.float64)
         self._shape = (self.camera.height, self.camera.width)

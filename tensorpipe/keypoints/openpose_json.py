@@ -266,6 +266,22 @@ def list_openpose_files(folder: str | Path, recursive: bool = True) -> dict[int,
     return {int(n): folder / name for n, name in zip(numbers, names)}
 
 
+def _matching_names(folder: Path, recursive: bool) -> list[str]:
+    """Paths relative to ``folder`` of every entry named ``*_keypoints.json``, as ``folder.glob``
+    (``rglob``: also in sub-folders, not through symlinked ones) finds them, in no order; the
+    folders are scanned entry by entry (``os.scandir`` / ``os.walk``), keeping the names only."""
+    if not recursive:
+        with os.scandir(folder) as entries:
+            return [entry.name for entry in entries if entry.name.endswith(FILE_SUFFIX)]
+    names: list[str] = []
+    for root, dirs, files in os.walk(folder):
+        prefix = os.path.relpath(root, folder)
+        prefix = "" if prefix == os.curdir else prefix + os.sep
+        names.extend(prefix + name for name in dirs if name.endswith(FILE_SUFFIX))
+        names.extend(prefix + name for name in files if name.endswith(FILE_SUFFIX))
+    return names
+
+
 def _list_files(folder: Path, recursive: bool) -> tuple[np.ndarray, list[str]]:
     """:func:`list_openpose_files` in compact form: the frame numbers ``(N,)`` int64 and each
     file's path relative to ``folder``, in the order of the paths (a long session's 45780 files as
@@ -276,8 +292,7 @@ def _list_files(folder: Path, recursive: bool) -> tuple[np.ndarray, list[str]]:
     """
     if not folder.is_dir():
         raise KeypointStoreError(f"OpenPose folder {folder} does not exist")
-    found = folder.rglob(f"*{FILE_SUFFIX}") if recursive else folder.glob(f"*{FILE_SUFFIX}")
-    names = [str(path.relative_to(folder)) for path in found]
+    names = _matching_names(folder, recursive)
     # the order of sorted Path objects (part by part); within one folder that is the names' order
     if any(os.sep in name for name in names):
         names.sort(key=lambda name: Path(name).parts)

@@ -38,6 +38,7 @@ from handtraj.kernels.itp import SOURCE_NAMES, bone_length_samples, estimate_han
 from handtraj.tensorpipe.config import LIFTING_METHODS, ProcessingConfig
 from handtraj.tensorpipe.hand import angle_limits_tensor, bone_lengths_tensor, keypoint_depths
 
+from . import spool
 from .spool import DiskRows, whole
 
 #: ``allocate(name, shape, dtype, fill=None)`` -> an array the stages write their whole-session
@@ -46,8 +47,6 @@ Allocate = Callable[..., Any]
 
 #: hands are ordered (left, right): the fit's handedness signs (kernels.handfit.palm_side_bend)
 HANDEDNESS = torch.tensor([-1.0, 1.0])
-#: frames per block where a whole-session array is scanned or copied (the result is frame by frame)
-BLOCK_ROWS = 8192
 #: plausible person / model hand size (adult hand length 0.16-0.22 m against the model's 0.19 m, with margin)
 HAND_SCALE_RANGE = (0.8, 1.25)
 
@@ -299,8 +298,9 @@ def _lift_fit(uv: Tensor | DiskRows, measured_depth: Tensor | DiskRows, confiden
         for name in arrays:
             value, arrays[name] = arrays[name], None
             arrays[name] = allocate(name, tuple(value.shape), value.dtype)
-            for start in range(0, value.shape[0], BLOCK_ROWS):
-                arrays[name][start:start + BLOCK_ROWS] = value[start:start + BLOCK_ROWS]
+            step = spool.BLOCK_FRAMES
+            for start in range(0, value.shape[0], step):
+                arrays[name][start:start + step] = value[start:start + step]
             del value
     return LiftedKeypoints(
         arrays["points"], arrays["valid"], arrays["evidence"], measured_depth, mean.cpu(), counts, estimated, scale,
@@ -453,8 +453,8 @@ def measure_session_depths(
     measured = _allocator(allocate, device)("measured_depth", (F, 2, NUM_KEYPOINTS), dtype, float("nan"))
     frame_ok = np.ones(F, dtype=bool)
     present = np.zeros(F, dtype=bool)
-    for first in range(0, F, BLOCK_ROWS):
-        block = keypoints[first:first + BLOCK_ROWS]
+    for first in range(0, F, spool.BLOCK_FRAMES):
+        block = keypoints[first:first + spool.BLOCK_FRAMES]
         present[first:first + block.shape[0]] = (
             (torch.isfinite(block[..., :2]).all(-1) & (block[..., 2] > 0)).any(-1).any(-1).cpu().numpy())
         del block

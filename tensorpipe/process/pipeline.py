@@ -66,6 +66,7 @@ from handtraj.tensorpipe.output_guard import STAGING_PREFIX
 from handtraj.tensorpipe.session import Session
 
 from . import outputs
+from . import spool as work_spool
 from .spool import DiskRows, WorkSpool
 from .lifting import LiftedKeypoints, lift_keypoints, lift_measured, measure_session_depths  # noqa: F401 (API)
 from .trajectory import (  # noqa: F401 (re-exported)
@@ -215,8 +216,10 @@ def _in_memory(name: str, shape: tuple[int, ...], dtype: torch.dtype, fill=None)
     return torch.zeros(shape, dtype=dtype) if fill is None else torch.full(shape, fill, dtype=dtype)
 
 
-def _row_blocks(values: Tensor | DiskRows, size: int = 8192):
-    """``(start, rows)`` of ``values`` ``size`` frames at a time (views of a tensor, copies from a file)."""
+def _row_blocks(values: Tensor | DiskRows, size: int | None = None):
+    """``(start, rows)`` of ``values`` ``size`` frames at a time (default ``spool.BLOCK_FRAMES``;
+    views of a tensor, copies from a file)."""
+    size = size or work_spool.BLOCK_FRAMES
     for start in range(0, int(values.shape[0]), size):
         yield start, values[start:start + size]
 
@@ -306,7 +309,7 @@ def _gather_keypoints(keypoint_set, session_len: int, order: np.ndarray, source:
 
 
 #: frames gathered at a time into a keypoint file
-GATHER_BLOCK_FRAMES = 8192
+GATHER_BLOCK_FRAMES = 2048
 
 
 def _bone_metadata(lifted: LiftedKeypoints, config: ProcessingConfig) -> dict[str, Any]:
@@ -398,6 +401,10 @@ NPZ_ORDER = ("t", "positions", "keypoints", "valid", "source", "uv", "measured_d
              "gap_filled")
 #: frames converted and appended to the spooled arrays at a time
 SPOOL_CHUNK_FRAMES = 8192
+#: output-clock samples resampled and written to the CSVs at a time (``keep_arrays=False``): a
+#: piece's working set (its clock, interpolations, rotations and CSV rows) scales with it, so it
+#: is kept to the size of a short session's whole output (8192 samples: 82 s at 100 Hz)
+OUTPUT_PIECE_SAMPLES = 8192
 
 
 def _spool_rows(spool: outputs.FrameArrays | None, name: str, values: Tensor | np.ndarray | None, dtype) -> None:
@@ -410,9 +417,10 @@ def _spool_rows(spool: outputs.FrameArrays | None, name: str, values: Tensor | n
     """
     if spool is None or values is None:
         return
-    if isinstance(values, DiskRows):  # C order; read a chunk at a time
-        for start in range(0, max(int(values.shape[0]), 1), SPOOL_CHUNK_FRAMES):
-            spool.append(name, values.numpy(slice(start, start + SPOOL_CHUNK_FRAMES)), dtype)
+    if isinstance(values, DiskRows):  # C order; read a block at a time
+        step = work_spool.BLOCK_FRAMES
+        for start in range(0, max(int(values.shape[0]), 1), step):
+            spool.append(name, values.numpy(slice(start, start + step)), dtype)
         return
     view = values.detach().cpu().numpy() if isinstance(values, Tensor) else np.asarray(values)
     layout = np.empty_like(view, dtype=dtype)  # the layout astype(dtype) gives, without the copy
@@ -703,7 +711,7 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
             pieces = [stages.output]
         else:
             stages = frame_stages(frames, None, None, None)
-            pieces = output_chunks(frames, cfg)
+            pieces = output_chunks(frames, cfg, OUTPUT_PIECE_SAMPLES)
         for piece in pieces:
             tally.add(piece)
             _write_csv_pieces(writers, piece)

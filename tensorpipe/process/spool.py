@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 #: frames per block when a whole :class:`DiskRows` is filled, converted or copied
-BLOCK_FRAMES = 8192
+BLOCK_FRAMES = 2048
 
 _TORCH_OF = {np.dtype(np.bool_): torch.bool, np.dtype(np.int8): torch.int8, np.dtype(np.uint8): torch.uint8,
              np.dtype(np.int16): torch.int16, np.dtype(np.int32): torch.int32, np.dtype(np.int64): torch.int64,

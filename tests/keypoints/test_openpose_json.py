@@ -266,3 +266,52 @@ def test_hostile_files_cost_their_frame_only(tmp_path):
 def test_a_frame_number_beyond_int64_is_not_a_frame_number():
     assert frame_number("clip_" + "9" * 30 + "_keypoints.json") is None
     assert frame_number("clip_" + "0" * 30 + "42_keypoints.json") == 42
+
+
+def test_reading_into_a_file_gives_the_in_memory_result(tmp_path, monkeypatch, caplog):
+    """``process`` hands the reader its work spool: the keypoints go into a file a block of files
+    at a time; a truncated and a corrupt file are still reported by file and frame and skipped."""
+    from handtraj.tensorpipe.keypoints import openpose_json
+    from handtraj.tensorpipe.process.spool import DiskRows, WorkSpool
+
+    folder = tmp_path / "json"
+    folder.mkdir()
+    openpose_file(folder, 0, [person(hand_values(100, 200), hand_values(300, 200))])
+    openpose_file(folder, 1, [])
+    (folder / "clip_000000000002_keypoints.json").write_text('{"version":1.3,"people":[{', encoding="utf-8")
+    openpose_file(folder, 3, [person(hand_values(100, 200)[:60], hand_values(300, 200))])
+    (folder / "clip_000000000004_keypoints.json").write_bytes(b"\xff\xfe\x00garbage")
+    openpose_file(folder, 5, [person(hand_values(120, 210), hand_values(320, 190))])
+
+    def read(allocate=None):
+        caplog.clear()
+        result = read_openpose_folder(folder, allocate=allocate)
+        return result, [r.getMessage() for r in caplog.records]
+
+    one, one_log = read()
+    monkeypatch.setattr(openpose_json, "_FILE_BLOCK", 2)
+    work = WorkSpool(tmp_path / "work")
+    on_disk, disk_log = read(work.allocator())
+    assert isinstance(on_disk.keypoints, DiskRows)
+    np.testing.assert_array_equal(on_disk.keypoints.numpy(), one.keypoints)
+    assert on_disk.reasons == one.reasons and on_disk.counts == one.counts and disk_log == one_log
+    assert "clip_000000000002_keypoints.json" in on_disk.reasons[2][0] and "not valid JSON" in on_disk.reasons[2][0]
+    assert "clip_000000000004_keypoints.json" in on_disk.reasons[4][0]
+    assert np.isfinite(on_disk.keypoints.numpy()[5, :, :, :2]).all()  # the run went on past them
+    assert on_disk.counts["missing_by_reason"]["unreadable_file"] == 2
+    work.discard()
+    assert not (tmp_path / "work").exists()
+
+
+def test_listing_sub_folders_keeps_the_path_order(tmp_path):
+    """Files in sub-folders are listed in the order of sorted paths (part by part), as before."""
+    from handtraj.tensorpipe.keypoints.openpose_json import list_openpose_files
+
+    (tmp_path / "b").mkdir()
+    openpose_file(tmp_path, 3, [], prefix="z")
+    openpose_file(tmp_path / "b", 1, [], prefix="a")
+    openpose_file(tmp_path, 2, [], prefix="a")
+    files = list_openpose_files(tmp_path)
+    assert list(files) == [2, 1, 3]  # a_..., b/a_..., z_... as sorted Paths
+    assert files[1] == tmp_path / "b" / "a_000000000001_keypoints.json"
+    assert list(list_openpose_files(tmp_path, recursive=False)) == [2, 3]

@@ -72,6 +72,7 @@ def test_streamed_run_writes_what_the_whole_session_run_writes(tmp_path, session
     whole = pipeline.run_process(session_dir, tmp_path / "whole", lifting=lifting)
     monkeypatch.setattr(pipeline, "SPOOL_CHUNK_FRAMES", 7)
     monkeypatch.setattr(trajectory, "OUTPUT_CHUNK_SAMPLES", 64)
+    monkeypatch.setattr(pipeline, "OUTPUT_PIECE_SAMPLES", 64)  # what run_process asks output_chunks for
     streamed = pipeline.run_process(session_dir, tmp_path / "streamed", lifting=lifting, keep_arrays=False)
     assert streamed.trajectories is None and streamed.stages is None and streamed.keypoints is None
     assert whole.metadata["counts"][HAND]["samples"] > 3 * 64  # several pieces
