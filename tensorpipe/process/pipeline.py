@@ -27,9 +27,13 @@ Stages (thesis 4.3, with the fixes SPEC.md asks for):
 Memory: with ``keep_arrays=False`` (the CLI, ``batch``) nothing of what is written is kept for the
 whole session: each per-frame array of keypoints3d.npz goes to a ``.npy`` file in a staging folder
 inside OUT as soon as it is final (:class:`outputs.FrameArrays`), the output clock is computed and
-written to the CSVs a piece at a time (:func:`trajectory.output_chunks`), and the files are the
-bytes of the in-memory run. What the stages themselves need whole (the 2D keypoints, joint depths
-and lifted joints until the per-frame poses exist, the filters' state) stays in memory.
+written to the CSVs a piece at a time (:func:`trajectory.output_chunks`, ``OUTPUT_PIECE_SAMPLES``),
+and the files are the bytes of the in-memory run. The stages' own whole-session working arrays
+(the OpenPose reader's keypoints, the gathered and gap-filled 2D keypoints, the joint depths, the
+lifting's joints, masks, sources and sigmas, float64 as computed) are files of a second staging
+folder (:class:`spool.WorkSpool`), written and read back a block of frames at a time; it is
+removed however the run ends. What stays in memory in proportion to the session: its timestamps
+and index arrays, and stage 4's per-frame poses and the filters' state (the trajectory stage).
 
 Python API for tensors (no files): :func:`lift_keypoints` (``[F, 2, 21, 3]`` keypoints + depth maps
 -> 3D keypoints) and :func:`trajectories_from_keypoints` (3D keypoints + timestamps ->
