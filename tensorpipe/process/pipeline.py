@@ -378,7 +378,7 @@ def _counts(tally: OutputTally, present: Tensor, raw_valid: Tensor, outliers: Te
     tallies = torch.zeros((2, len(names)), dtype=torch.int64)
     for _, block in _row_blocks(lifted.source):  # (in memory or on disk) a block of frames at a time
         for k, code in enumerate(names):
-            tallies[:, k] += (block == code).sum(dim=tuple(d for d in range(block.dim()) if d != 1))
+            tallies[:, k] += (block == code).sum(dim=tuple(d for d in range(block.dim()) if d != 1)).cpu()
     for h, name in enumerate(HAND_NAMES):
         source_counts = {name: int(tallies[h, k]) for k, name in enumerate(names.values())}
         samples, valid = tally.samples[h], tally.valid[h]
@@ -624,7 +624,7 @@ def _run_session(session_dir, out_path, keypoints, cfg, device, *, progress, dty
     try:
         stages, lifted, tally, frame_ok, gap_count, clock = _process_frames(
             session, session_dir, cfg, timestamps, order, handed_over, present, resample_rate, device, dtype,
-            progress, notes, timing, spool, keep_arrays, allocate)
+            progress, notes, timing, spool, keep_arrays, work)
         timing["total_s"] = time.perf_counter() - started
         metadata = _metadata(session, session_dir, cfg, timestamps, keypoint_info, lifted, stages, tally, clock,
                              present, frame_ok, gap_count, device, dtype, command, notes, timing)
@@ -645,10 +645,10 @@ def _run_session(session_dir, out_path, keypoints, cfg, device, *, progress, dty
 
 
 def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, present, resample_rate, device, dtype,
-                    progress, notes, timing, spool, keep_arrays, allocate=None):
+                    progress, notes, timing, spool, keep_arrays, work=None):
     """Stages 1-8 of :func:`run_process`, each per-frame array spooled (and dropped) once final.
 
-    With ``allocate`` (``spool.WorkSpool.allocator()``) the stages' whole-session working arrays
+    With ``work`` (a ``spool.WorkSpool``) the stages' whole-session working arrays
     (2D keypoints and their gap-filled copy, joint depths, the lifting's joints, masks, sources and
     sigmas) are files, each written and read back a block of frames at a time.
 
@@ -657,6 +657,10 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
     ``(output frame, uniform rate, output rate)``.
     """
     keypoints2d = handed_over.pop()  # (F, 2, 21, 3) float32
+    # the 2D keypoints are CPU tensors; the depths and the lifting's results are read back to the
+    # stages' device, as their tensors were
+    allocate = None if work is None else work.allocator()
+    on_device = None if work is None else work.allocator(device)
     _spool_rows(spool, "uv", keypoints2d, np.float32)
     # short 2D gaps of single keypoints (detector drops) filled before depth sampling
     keypoints_used, gap_filled = fill_gaps_in_chunks(keypoints2d, timestamps, cfg, allocate=allocate)
@@ -670,7 +674,7 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
         # the depth windows' working set is proportional to the chunk, not to the session
         depth_cfg = replace(cfg, batch_frames=min(cfg.batch_frames, DEPTH_CHUNK_FRAMES))
         measured, frame_ok = measure_session_depths(session, order, keypoints_used, depth_cfg, device, dtype, bar.update,
-                                                    allocate=allocate)
+                                                    allocate=on_device)
     timing["depth_s"] = time.perf_counter() - tick
     if (~frame_ok).any():
         first = int(session.frame_indices[order[np.flatnonzero(~frame_ok)[0]]])
@@ -691,7 +695,7 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
         uv, confidence = keypoints_used[..., :2], keypoints_used[..., 2]
     with _progress_bar(order.size, progress, f"lifting ({cfg.lifting.method})") as bar:
         lifted = lift_measured(uv, measured, confidence, session.camera, cfg, timestamps, progress=bar.update,
-                               dtype=dtype, device=device, allocate=allocate)
+                               dtype=dtype, device=device, allocate=on_device)
     del uv, confidence, keypoints_used, measured
     timing["lift_s"] = time.perf_counter() - tick
     _spool_lifted(spool, lifted)

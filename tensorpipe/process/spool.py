@@ -75,11 +75,13 @@ class DiskRows:
     Args:
         path: the ``.npy`` file (created with ``shape`` and ``dtype`` when ``shape`` is given,
             every row ``fill``, a scalar or an array of the trailing shape; else opened as it is).
+        device: where the tensors read from it go (the stage's device; the file is on disk).
     """
 
     def __init__(self, path: str | Path, shape: tuple[int, ...] | None = None, dtype: Any = None,
-                 fill: float | bool | None = None, _tail: Any = None):
+                 fill: float | bool | None = None, device: str | torch.device | None = None, _tail: Any = None):
         self.path = Path(path)
+        self._device = torch.device(device or "cpu")
         self._tail = None
         if shape is not None:
             kind = numpy_dtype(dtype)
@@ -101,7 +103,7 @@ class DiskRows:
 
     @property
     def device(self) -> torch.device:
-        return torch.device("cpu")
+        return self._device
 
     def dim(self) -> int:
         return len(self.shape)
@@ -117,7 +119,7 @@ class DiskRows:
         ``np.s_[..., 2]``) from every block it reads (read only)."""
         if self._tail is not None:
             raise ValueError("a selection of a selection is not supported")
-        return DiskRows(self.path, _tail=tail)
+        return DiskRows(self.path, device=self._device, _tail=tail)
 
     def numpy(self, rows: Any = slice(None)) -> np.ndarray:
         """Rows ``rows`` (a slice or an index array over frames) as a new array."""
@@ -127,7 +129,8 @@ class DiskRows:
         return block if self._tail is None else np.ascontiguousarray(block[self._tail])
 
     def __getitem__(self, rows: Any) -> Tensor:
-        return torch.from_numpy(self.numpy(rows))
+        block = torch.from_numpy(self.numpy(rows))
+        return block if self._device.type == "cpu" else block.to(self._device)
 
     def __setitem__(self, key: Any, values: Any) -> None:
         if self._tail is not None:
@@ -167,14 +170,16 @@ class WorkSpool:
         self.folder.mkdir(parents=True, exist_ok=True)
         self._count = 0
 
-    def array(self, name: str, shape: tuple[int, ...], dtype: Any, fill: float | bool | None = None) -> DiskRows:
-        """A new ``(F, *tail)`` file-backed array, every element ``fill`` (None: zeros)."""
+    def array(self, name: str, shape: tuple[int, ...], dtype: Any, fill: float | bool | None = None,
+              device: str | torch.device | None = None) -> DiskRows:
+        """A new ``(F, *tail)`` file-backed array, every element ``fill`` (None: zeros), read to ``device``."""
         self._count += 1
-        return DiskRows(self.folder / f"{self._count:03d}-{name}.npy", shape, dtype, fill)
+        return DiskRows(self.folder / f"{self._count:03d}-{name}.npy", shape, dtype, fill, device)
 
-    def allocator(self, prefix: str = ""):
-        """``(name, shape, dtype) -> DiskRows`` for the stages' ``allocate`` arguments."""
-        return lambda name, shape, dtype, fill=None: self.array(prefix + name, shape, dtype, fill)
+    def allocator(self, device: str | torch.device | None = None):
+        """``(name, shape, dtype, fill=None) -> DiskRows`` for the stages' ``allocate`` arguments
+        (the arrays read back to ``device``, where the stage's tensors would have been)."""
+        return lambda name, shape, dtype, fill=None: self.array(name, shape, dtype, fill, device)
 
     def discard(self) -> None:
         shutil.rmtree(self.folder, ignore_errors=True)

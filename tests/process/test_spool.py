@@ -95,9 +95,9 @@ def test_gathering_keypoints_into_a_file_equals_the_in_memory_gather(tmp_path, m
 
 
 @pytest.mark.parametrize("method", ["itp", "naive", "fit"])
-def test_lifting_from_and_into_files_equals_the_tensors(tmp_path, method, dtype):
+def test_lifting_from_and_into_files_equals_the_tensors(tmp_path, method, dtype, device):
     """The lifting reading its inputs from files and writing its results into files, a few frames
-    at a time, gives the numbers of the tensors' run."""
+    at a time, gives the numbers of the tensors' run; the files are read back to its device."""
     from dataclasses import replace
 
     from handtraj.kernels.camera import PinholeCamera
@@ -115,15 +115,18 @@ def test_lifting_from_and_into_files_equals_the_tensors(tmp_path, method, dtype)
                   batch_frames=7)
     camera = PinholeCamera.thesis_kinect_v2()
     t = np.arange(frames) / 15.0
-    whole = lift_measured(keypoints[..., :2], measured, keypoints[..., 2], camera, cfg, t, dtype=dtype)
+    whole = lift_measured(keypoints[..., :2], measured.to(device), keypoints[..., 2], camera, cfg, t, dtype=dtype,
+                          device=device)
     work = WorkSpool(tmp_path / "work")
-    kp_file, measured_file = work.array("kp", (frames, 2, 21, 3), torch.float32), work.array("m", (frames, 2, 21), dtype)
+    kp_file = work.array("kp", (frames, 2, 21, 3), torch.float32)
+    measured_file = work.array("m", (frames, 2, 21), dtype, device=device)
     kp_file[:], measured_file[:] = keypoints, measured
     files = lift_measured(kp_file.select(np.s_[..., :2]), measured_file, kp_file.select(np.s_[..., 2]), camera, cfg, t,
-                          dtype=dtype, allocate=work.allocator())
+                          dtype=dtype, device=device, allocate=work.allocator(device))
     names = ["points", "valid", "source", "sigma_m"] + (["residual_px", "residual_depth_m"] if method == "fit" else [])
     for name in names:
         assert isinstance(getattr(files, name), DiskRows), name
+        assert getattr(files, name)[0:2].device.type == torch.device(device).type, name
         torch.testing.assert_close(getattr(files, name)[:], getattr(whole, name), rtol=0, atol=0, equal_nan=True,
                                    msg=name)
     for name in ("bone_lengths", "bone_length_samples"):
