@@ -188,8 +188,12 @@ class IdentityTracker:
         return swapped, dropped
 
 
+#: frames read at a time by :func:`enforce_consistency` from keypoints that are not an array in memory
+BLOCK_FRAMES = 4096
+
+
 def enforce_consistency(
-    keypoints: np.ndarray,
+    keypoints,
     timestamps: Optional[np.ndarray] = None,
     config: TrackingConfig = TrackingConfig(),
     inplace: bool = False,
@@ -200,17 +204,22 @@ def enforce_consistency(
         keypoints: ``(F, 2, 21, 3)`` (left, right) pixels + confidence, frames in time order.
         timestamps: ``(F,)`` seconds; default: 30 Hz frame numbers.
         config: thresholds.
-        inplace: correct a float32 ``keypoints`` array in place (no whole-session copy); the
-            result's ``keypoints`` is then that array.
+        inplace: correct ``keypoints`` in place (no whole-session copy); the result's
+            ``keypoints`` is then ``keypoints`` itself. A float32 array is changed in memory; any
+            other rows object with ``shape``, ``obj[a:b]`` (an array or CPU tensor of those rows)
+            and ``obj[a:b] = rows`` (a file of rows, ``process``'s work spool) is read and written
+            :data:`BLOCK_FRAMES` frames at a time.
 
     Returns:
         A :class:`TrackingResult`; reasons are keyed by row ``0..F-1``.
     """
-    if not (inplace and isinstance(keypoints, np.ndarray) and keypoints.dtype == np.float32):
+    blocks = inplace and not isinstance(keypoints, np.ndarray) and hasattr(keypoints, "shape")
+    if not blocks and not (inplace and isinstance(keypoints, np.ndarray) and keypoints.dtype == np.float32):
         keypoints = np.array(keypoints, dtype=np.float32, copy=True)
-    if keypoints.ndim != 4 or keypoints.shape[1:] != (2, 21, 3):
-        raise ValueError(f"keypoints must have shape (F, 2, 21, 3), got {keypoints.shape}")
-    frames = keypoints.shape[0]
+    shape = tuple(keypoints.shape)
+    if len(shape) != 4 or shape[1:] != (2, 21, 3):
+        raise ValueError(f"keypoints must have shape (F, 2, 21, 3), got {shape}")
+    frames = shape[0]
     times = np.arange(frames) / 30.0 if timestamps is None else np.asarray(timestamps, dtype=np.float64)
     swapped = np.zeros(frames, dtype=bool)
     duplicates = np.zeros(frames, dtype=bool)
@@ -218,31 +227,49 @@ def enforce_consistency(
     if not config.enabled or frames == 0:
         return TrackingResult(keypoints, swapped, duplicates, reasons)
 
-    centres, sizes = hand_centres_and_sizes(keypoints)  # (F, 2, 2), (F, 2)
-    confidence = np.where(valid_mask(keypoints), keypoints[..., 2], 0).sum(axis=-1)  # (F, 2)
-    present_any = np.isfinite(sizes).any(axis=-1).tolist()
-    centres, sizes, confidence, times = centres.tolist(), sizes.tolist(), confidence.tolist(), times.tolist()
+    step = BLOCK_FRAMES if blocks else max(frames, 1)
     tracker = IdentityTracker(config)
     segment = np.full(frames, -1)
     segment_id = -1
-    for f in range(frames):
-        if not present_any[f]:
-            continue
-        if not tracker.tracked(times[f]):
-            segment_id += 1
-        segment[f] = segment_id
-        swapped[f], drop = tracker.step(keypoints[f], times[f], centres[f], sizes[f], confidence[f])
-        if drop is not None:
-            duplicates[f] = True
-            reasons.setdefault(f, []).append(
-                f"{('left', 'right')[drop]}: dropped, a second copy of the {('left', 'right')[1 - drop]} hand")
+    for first in range(0, frames, step):
+        rows = keypoints[first:first + step]
+        rows = np.array(rows, dtype=np.float32) if blocks else rows  # a copy from a file; else a view
+        centres, sizes = hand_centres_and_sizes(rows)  # (B, 2, 2), (B, 2)
+        confidence = np.where(valid_mask(rows), rows[..., 2], 0).sum(axis=-1)  # (B, 2)
+        present_any = np.isfinite(sizes).any(axis=-1).tolist()
+        centres, sizes, confidence = centres.tolist(), sizes.tolist(), confidence.tolist()
+        now = times[first:first + step].tolist()
+        changed = False
+        for i in range(len(present_any)):
+            if not present_any[i]:
+                continue
+            f = first + i
+            if not tracker.tracked(now[i]):
+                segment_id += 1
+            segment[f] = segment_id
+            swapped[f], drop = tracker.step(rows[i], now[i], centres[i], sizes[i], confidence[i])
+            changed = changed or swapped[f] or drop is not None
+            if drop is not None:
+                duplicates[f] = True
+                reasons.setdefault(f, []).append(
+                    f"{('left', 'right')[drop]}: dropped, a second copy of the {('left', 'right')[1 - drop]} hand")
+        if blocks and changed:
+            keypoints[first:first + step] = rows
 
     # majority: a segment mostly swapped means its start was wrong, not the detector
+    flip = np.zeros(frames, dtype=bool)
     for s in range(segment_id + 1):
         rows = np.flatnonzero(segment == s)
         if rows.size and swapped[rows].sum() * 2 > rows.size:
-            keypoints[rows] = keypoints[rows, ::-1].copy()
-            swapped[rows] = ~swapped[rows]
+            flip[rows] = True
+    for first in np.unique(np.flatnonzero(flip) // step) * step if flip.any() else ():
+        rows = keypoints[first:first + step]
+        rows = np.array(rows, dtype=np.float32) if blocks else rows
+        pick = flip[first:first + len(rows)]
+        rows[pick] = rows[pick][:, ::-1].copy()
+        if blocks:
+            keypoints[first:first + step] = rows
+    swapped ^= flip
     for f in np.flatnonzero(swapped):
         reasons.setdefault(int(f), []).append("both: left and right exchanged by the consistency pass")
     return TrackingResult(keypoints, swapped, duplicates, reasons)

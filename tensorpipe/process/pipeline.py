@@ -607,7 +607,9 @@ def _run_session(session_dir, out_path, keypoints, cfg, device, *, progress, dty
                      "frames": len(keypoint_set)}
     # left/right identities by continuity before anything is lifted: a frame whose hands the
     # detector swapped would otherwise put each hand where the other is (corrected in place)
-    tracked = enforce_consistency(keypoints2d.numpy(), timestamps, cfg.tracking, inplace=True)
+    # (in place: the gathered copy, in memory or in OUT's work spool, never the user's store)
+    tracked = enforce_consistency(keypoints2d.numpy() if isinstance(keypoints2d, Tensor) else keypoints2d, timestamps,
+                                  cfg.tracking, inplace=True)
     keypoint_info["tracking"] = tracked.counts()
     if tracked.frames_corrected:
         log.info(f"{keypoint_source}: the left/right consistency pass exchanged the hands in "

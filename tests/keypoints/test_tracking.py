@@ -134,3 +134,36 @@ def test_in_place_correction_uses_the_callers_array():
     result = enforce_consistency(detected, inplace=True)
     assert result.keypoints is detected
     assert same(detected, truth)
+
+
+class CopyingRows:
+    """Rows that hand out copies and take writes, like a file of rows (process's work spool)."""
+
+    def __init__(self, array):
+        self.array, self.shape, self.writes = array.copy(), array.shape, 0
+
+    def __getitem__(self, rows):
+        return self.array[rows].copy()
+
+    def __setitem__(self, rows, values):
+        self.array[rows] = values
+        self.writes += 1
+
+
+def test_rows_on_disk_are_corrected_a_block_at_a_time_like_an_array(monkeypatch):
+    import handtraj.tensorpipe.keypoints.tracking as tracking
+
+    monkeypatch.setattr(tracking, "BLOCK_FRAMES", 7)
+    truth = two_hands()
+    detected = truth.copy()
+    for f in (5, 6, 20):
+        detected[f] = detected[f, ::-1]
+    detected[:2] = detected[:2, ::-1]  # a wrong start: the majority pass flips it back
+    detected[12, 0] = detected[12, 1] + np.array([2.0, 1.0, 0.0], dtype=np.float32)
+    expected = enforce_consistency(detected)
+    rows = CopyingRows(detected)
+    result = enforce_consistency(rows, inplace=True)
+    assert result.keypoints is rows and rows.writes > 0
+    assert same(rows.array, expected.keypoints)
+    assert np.array_equal(result.swapped, expected.swapped)
+    assert np.array_equal(result.duplicates_removed, expected.duplicates_removed)

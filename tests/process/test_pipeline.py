@@ -418,3 +418,26 @@ def test_swapped_hands_in_the_keypoints_are_exchanged_back_before_lifting(tmp_pa
                       config=load_processing_config(overrides={"tracking": {"enabled": False}}))
     assert off.metadata["keypoints"]["tracking"]["tracking_swaps"] == 0
     assert np.nanmax(np.linalg.norm(off.keypoints.points.numpy() - scene.points, axis=-1)[frames]) > 0.1
+
+
+def test_swapped_hands_in_openpose_json_are_exchanged_in_the_work_spool(tmp_path, scene):
+    """As the CLI runs it (OUT given, no arrays kept): the OpenPose keypoints live in OUT's work
+    spool, corrected there a block at a time; the user's JSON files are not touched."""
+    import json
+
+    from handtraj.tensorpipe.keypoints.openpose_json import write_openpose_json
+
+    path = tmp_path / "swaps_json"
+    write_scene_session(path, scene)
+    hands = np.concatenate([scene.uv, np.full(scene.uv.shape[:-1] + (1,), 0.9)], axis=-1)
+    frames = [7, 23, 41]
+    hands[frames] = hands[frames][:, ::-1]
+    folder = path / "openpose_json"
+    for f in range(len(scene.t)):
+        write_openpose_json(folder, f, hands[f, 0], hands[f, 1], prefix="take")
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    result = run_process(path, tmp_path / "out", keypoints=folder, keep_arrays=False)
+    assert result.metadata["keypoints"]["tracking"]["tracking_swaps"] == len(frames)
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+    assert not any(p.name.startswith(".tensorpipe-staging") for p in (tmp_path / "out").iterdir())
+    assert json.loads((tmp_path / "out" / "metadata.json").read_text())["keypoints"]["tracking"]["tracking_swaps"] == 3
