@@ -24,7 +24,9 @@ the joints ``tensorpipe process`` lifts (default settings, ``fit``) are compared
    smoother, none = per frame): ``default``; ``equal`` weights; ``irls`` (Cauchy reweighting per
    frame, scale = each point's variance, c = 3, 5 rounds); ``session-scale`` (each palm point's
    variance scaled by its own median Kabsch residual over the session, 3 rounds); ``no-thumb``
-   (point 1 left out); ``sigma+2D`` (each joint's sigma inflated by the fit's own 2D residual,
+   (point 1 left out); ``anisotropic`` (weighted Procrustes with each point's covariance
+   elongated along its camera ray, the ray / across ratio per point from the session's own
+   residuals, Gauss-Newton on SO(3)); ``sigma+2D`` (each joint's sigma inflated by the fit's own 2D residual,
    ``sigma * sqrt(1 + (residual_px / 2 px)^2)``, 2 px = ``fit.pixel_sigma_px``: what the lifting's
    sigma would say if it held its reprojection misfit); ``rigidity`` (each frame's rotation
    variance scaled by its palm's reduced chi-square over the session median, at least 1);
@@ -266,6 +268,58 @@ def rigidity_fit(points, variance, template, axes):
     return rotation, centre, var * torch.nan_to_num(scale, nan=1.0), ok
 
 
+def _skew(v: torch.Tensor) -> torch.Tensor:
+    """``(*, 3)`` -> ``(*, 3, 3)`` with ``skew(v) @ u = v x u``."""
+    zero = torch.zeros_like(v[..., 0])
+    return torch.stack((torch.stack((zero, -v[..., 2], v[..., 1]), -1), torch.stack((v[..., 2], zero, -v[..., 0]), -1),
+                        torch.stack((-v[..., 1], v[..., 0], zero), -1)), -2)
+
+
+def anisotropic_fit(rounds: int = 3, steps: int = 6):
+    """Weighted Procrustes with each point's covariance elongated along its camera ray: ``sum_j
+    e_j^T W_j e_j``, ``e_j = R s_j + t - p_j``, ``W_j = (I - r r^T) / (v_j a_lat) + r r^T / (v_j
+    a_ray)``, ``r`` the point's ray (camera at the origin), ``v_j`` its variance; ``a_ray, a_lat``
+    per palm point from the session's own Kabsch residuals along and across the ray (their mean
+    over three axes 1, so the variance's size stays the lifting's), re-estimated ``rounds``
+    times. Solved by Gauss-Newton on SO(3) x R^3 from the weighted Kabsch fit (``steps`` steps)."""
+    def fit(points, variance, template, axes):
+        rotation, centre, var, ok = fit_palm(points, variance, template, axes)
+        seen, w = _weights(variance, points)
+        p = torch.nan_to_num(points)
+        ray = p / torch.linalg.vector_norm(p, dim=-1, keepdim=True).clamp_min(1e-9)
+        outer = ray.unsqueeze(-1) * ray.unsqueeze(-2)
+        eye = torch.eye(3, dtype=p.dtype, device=p.device)
+        a_ray = torch.ones(points.shape[:-3] + (1, points.shape[-2]), dtype=p.dtype, device=p.device)
+        a_lat = a_ray.clone()
+        R, t, fit_ok = weighted_kabsch(template, points, w)
+        for _ in range(rounds):
+            W = w[..., None, None] * ((eye - outer) / a_lat[..., None, None] + outer / a_ray[..., None, None])
+            R, t = torch.nan_to_num(R), torch.nan_to_num(t)
+            for _ in range(steps):
+                q = (template @ R.transpose(-1, -2))  # (*, 6, 3) rotated template
+                e = q + t.unsqueeze(-2) - p
+                J = torch.cat((-_skew(q), eye.expand(*q.shape[:-1], 3, 3)), -1)  # (*, 6, 3, 6)
+                JW = J.transpose(-1, -2) @ W
+                H = (JW @ J).sum(-3) + 1e-12 * torch.eye(6, dtype=p.dtype, device=p.device)
+                g = (JW @ e.unsqueeze(-1)).sum(-3)
+                delta = -torch.linalg.solve(H, g)[..., 0]
+                R = torch.linalg.matrix_exp(_skew(delta[..., :3])) @ R
+                t = t + delta[..., 3:]
+            # the session's residuals along and across the ray, per palm point, in the points' variances
+            e = template @ R.transpose(-1, -2) + t.unsqueeze(-2) - p
+            along = (e * ray).sum(-1)
+            z_ray = torch.where(seen & fit_ok.unsqueeze(-1), along ** 2 * w, float("nan"))
+            z_lat = torch.where(seen & fit_ok.unsqueeze(-1), ((e ** 2).sum(-1) - along ** 2) * w, float("nan"))
+            r_ray = torch.nanmedian(z_ray, dim=-2, keepdim=True).values / 0.455
+            r_lat = torch.nanmedian(z_lat, dim=-2, keepdim=True).values / 1.386
+            mean = (r_ray + r_lat) / 3  # r_lat is two axes' sum
+            a_ray = torch.nan_to_num(r_ray / mean, nan=1.0).clamp(0.05, 20.0)
+            a_lat = torch.nan_to_num(r_lat / 2 / mean, nan=1.0).clamp(0.05, 20.0)
+        R = torch.where(fit_ok[..., None, None], R, float("nan"))
+        return R @ axes, centre, var, ok & fit_ok
+    return fit
+
+
 def drop_fit(row: int):
     def fit(points, variance, template, axes):
         variance = variance.clone()
@@ -324,6 +378,7 @@ CANDIDATES = {
     "irls": (lambda d: irls_fit(), False),
     "session-scale": (lambda d: session_scale_fit(), False),
     "no-thumb": (lambda d: drop_fit(PALM.index(1)), False),
+    "anisotropic": (lambda d: anisotropic_fit(), False),
     "rigidity": (lambda d: rigidity_fit, False),
     "rotation-gate": (lambda d: "gate", False),
     "sigma+2D": (lambda d: None, True),
