@@ -19,7 +19,8 @@ the joints ``tensorpipe process`` lifts (default settings, ``fit``) are compared
    frames over 30 deg, the lag-1 autocorrelation of the error (mean of three axes, consecutive
    frames), and Spearman's rank correlation of each frame's error with the rotation sigma the
    stage gives it and with the fit's mean 2D residual of the palm points (which the stage does
-   not receive today).
+   not receive today); and the orientation PSD the default smoother's search chose per hand
+   (rad^2/s^3; ``filter.psd_search`` grid around ``filter.angular_acceleration_psd``).
 3. **Candidates, in the same run** (the stage with its palm fit replaced; rts = the default
    smoother, none = per frame): ``default``; ``equal`` weights; ``irls`` (Cauchy reweighting per
    frame, scale = each point's variance, c = 3, 5 rounds); ``session-scale`` (each palm point's
@@ -57,7 +58,7 @@ import bench_trajectory as bt
 from handtraj.kernels.palm import (PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palmar_sign,
                                    weighted_kabsch)
 from handtraj.tensorpipe.machine import describe_machine
-from handtraj.tensorpipe.process import run_process
+from handtraj.tensorpipe.process import run_process, trajectories_from_keypoints
 from handtraj.tensorpipe.process import trajectory as stage
 
 PALM = list(PALM_KEYPOINTS)
@@ -188,9 +189,12 @@ def stage_palm_fit(d: dict, h: int, variance: torch.Tensor | None = None):
 def frame_table(data: dict) -> str:
     """Table 2 (module notes) as Markdown, one row per scene."""
     lines = ["| scene | per-frame rot med / p95 | about across / normal / distal (med deg) | > 30 deg | lag-1 autocorr "
-             "| Spearman with stage sigma | with fit 2D residual |", "|---|---|---|---|---|---|---|"]
+             "| Spearman with stage sigma | with fit 2D residual | rts orientation PSD |", "|---|---|---|---|---|---|---|---|"]
     for name, d in data.items():
         R_true = bt.true_frames(d["truth"], "palm", (0, 9, 12))
+        stages = trajectories_from_keypoints(d["points"], d["valid"], d["t"], None, d["rate"], source=d["source"],
+                                             joint_sigma_m=d["sigma"])
+        psd = " / ".join(f"{stages.filter_psd['orientation'][h]:.0f}" for h in hands(d))
         ang, axes, ac, rho_s, rho_px = [], [], [], [], []
         for h in hands(d):
             R, sigma = stage_palm_fit(d, h)
@@ -207,12 +211,12 @@ def frame_table(data: dict) -> str:
             px = np.nanmean(d["residual_px"][:, h][:, PALM].numpy(), -1)[ok]
             rho_px.append(spearmanr(a, px, nan_policy="omit")[0])
         if not ang:
-            lines.append(f"| {name} | no palm template | | | | | |")
+            lines.append(f"| {name} | no palm template | | | | | | {psd} |")
             continue
         a, x = np.concatenate(ang), np.concatenate(axes)
         lines.append(f"| {name} | {np.median(a):.1f} / {np.percentile(a, 95):.1f} | "
                      f"{np.median(x[:, 0]):.1f} / {np.median(x[:, 1]):.1f} / {np.median(x[:, 2]):.1f} | "
-                     f"{100 * np.mean(a > 30):.0f} % | {np.mean(ac):.2f} | {np.mean(rho_s):.2f} | {np.mean(rho_px):.2f} |")
+                     f"{100 * np.mean(a > 30):.0f} % | {np.mean(ac):.2f} | {np.mean(rho_s):.2f} | {np.mean(rho_px):.2f} | {psd} |")
     return "\n".join(lines)
 
 
