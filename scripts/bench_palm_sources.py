@@ -57,6 +57,7 @@ from scipy.stats import spearmanr
 import bench_trajectory as bt
 from handtraj.kernels.palm import (PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palmar_sign,
                                    weighted_kabsch)
+from handtraj.tensorpipe.config import load_processing_config
 from handtraj.tensorpipe.machine import describe_machine
 from handtraj.tensorpipe.process import run_process, trajectories_from_keypoints
 from handtraj.tensorpipe.process import trajectory as stage
@@ -64,8 +65,8 @@ from handtraj.tensorpipe.process import trajectory as stage
 PALM = list(PALM_KEYPOINTS)
 #: median of the chi-square distribution with 3 degrees of freedom
 CHI3_MEDIAN = 2.366
-#: the fit's 2D noise (kernels.handfit.FitWeights.pixel_sigma_px, fit.pixel_sigma_px)
-PIXEL_SIGMA_PX = 2.0
+#: the fit's 2D noise (``fit.pixel_sigma_px``, kernels.handfit.FitWeights), the scale of ``sigma+2D``
+PIXEL_SIGMA_PX = load_processing_config().fit.pixel_sigma_px
 
 
 def lifted_scenes(args, work: Path):
