@@ -1153,6 +1153,11 @@ def _summarise(points: Tensor, rays_px: Tensor, problem: _Problem, observed: Ten
     # a joint on its own surface is known to the depth noise; one placed by the model carries the
     # bones' freedom as well (a bone's length scale, about one finger segment's 15 %, ~ 5 mm per link)
     sigma = torch.where(evidence == EVIDENCE_MEASURED, w.depth_sigma_m, 2.5 * w.depth_sigma_m).to(points.dtype)
+    # and a joint the fit put away from its detection is one whose evidence disagrees: the
+    # residual in units of the detector's noise widens it (sigma x sqrt(1 + (e / sigma_px)^2); on
+    # the trajectory stage's palm fit this ranks the frames' real orientation error, the flat
+    # sigma did not: scripts/bench_palm_sources.py)
+    sigma = sigma * torch.sqrt(1 + (torch.nan_to_num(residual_px) / w.pixel_sigma_px) ** 2).to(points.dtype)
     return HandFit(
         points=torch.where(valid.unsqueeze(-1), points, nan),
         valid=valid,

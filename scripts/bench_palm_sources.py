@@ -27,9 +27,10 @@ the joints ``tensorpipe process`` lifts (default settings, ``fit``) are compared
    variance scaled by its own median Kabsch residual over the session, 3 rounds); ``no-thumb``
    (point 1 left out); ``anisotropic`` (weighted Procrustes with each point's covariance
    elongated along its camera ray, the ray / across ratio per point from the session's own
-   residuals, Gauss-Newton on SO(3)); ``sigma+2D`` (each joint's sigma inflated by the fit's own 2D residual,
-   ``sigma * sqrt(1 + (residual_px / 2 px)^2)``, 2 px = ``fit.pixel_sigma_px``: what the lifting's
-   sigma would say if it held its reprojection misfit); ``rigidity`` (each frame's rotation
+   residuals, Gauss-Newton on SO(3)); ``flat-sigma`` (the lifting's sigma without its 2D-residual
+   factor ``sqrt(1 + (residual_px / 2 px)^2)``, 2 px = ``fit.pixel_sigma_px``: the fit's sigma
+   before it held its reprojection misfit, which this script's first run found to rank the
+   orientation error and which the fit now applies); ``rigidity`` (each frame's rotation
    variance scaled by its palm's reduced chi-square over the session median, at least 1);
    ``rotation-gate`` (the rotation smoother with the positions' outlier gate, 16.3); and three
    oracles that need the truth: ``true-template`` (the exact palm's template fitted to the
@@ -65,7 +66,7 @@ from handtraj.tensorpipe.process import trajectory as stage
 PALM = list(PALM_KEYPOINTS)
 #: median of the chi-square distribution with 3 degrees of freedom
 CHI3_MEDIAN = 2.366
-#: the fit's 2D noise (``fit.pixel_sigma_px``, kernels.handfit.FitWeights), the scale of ``sigma+2D``
+#: the fit's 2D noise (``fit.pixel_sigma_px``, kernels.handfit.FitWeights), the scale of ``flat-sigma``
 PIXEL_SIGMA_PX = load_processing_config().fit.pixel_sigma_px
 
 
@@ -376,7 +377,7 @@ def true_variance_fit(d: dict):
     return fit
 
 
-#: name -> (d -> replacement of fit_palm, or None for the stage's own; whether the joints' sigma holds the 2D residual)
+#: name -> (d -> replacement of fit_palm, or None for the stage's own; whether the 2D residual is taken out of the joints' sigma)
 CANDIDATES = {
     "default": (lambda d: None, False),
     "equal": (lambda d: equal_fit, False),
@@ -386,7 +387,7 @@ CANDIDATES = {
     "anisotropic": (lambda d: anisotropic_fit(), False),
     "rigidity": (lambda d: rigidity_fit, False),
     "rotation-gate": (lambda d: "gate", False),
-    "sigma+2D": (lambda d: None, True),
+    "flat-sigma": (lambda d: None, True),
     "true-template": (true_template_fit, False),
     "true-points": (true_points_fit, False),
     "true-variance": (true_variance_fit, False),
@@ -418,10 +419,10 @@ def candidate_rows(data: dict, names: list[str]) -> tuple[str, str]:
     for scene, d in data.items():
         truth = bt.Truth(d["truth"], d["moving"] & d["present"], d["present"], d["sensor"], 0.0)
         for name in names:
-            make, with_2d = CANDIDATES[name]
+            make, flat = CANDIDATES[name]
             sigma = d["sigma"]
-            if with_2d:
-                sigma = sigma * torch.sqrt(1 + torch.nan_to_num(d["residual_px"], nan=0.0) ** 2 / PIXEL_SIGMA_PX ** 2)
+            if flat:
+                sigma = sigma / torch.sqrt(1 + torch.nan_to_num(d["residual_px"], nan=0.0) ** 2 / PIXEL_SIGMA_PX ** 2)
             joints = bt.Joints(d["points"], d["valid"], sigma, d["source"])
             for variant, overrides in variants:
                 with palm_fit_replaced(make(d)):
