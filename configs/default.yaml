@@ -148,12 +148,12 @@ filter:
                             # it) and how much is carried from frame to frame (motion to any smoother); the lifting's
                             # kept unless a likelihood-ratio test rejects it (p = 0.001); orientations keep the palm
                             # fit's sigma; 1 = as given
-  line_test_p: 0.001         # rts offline: what the smoother removes from a hand's position (aperture) must look
+  line_test_p: 0.001         # rts offline: what the smoother removes from a hand's position (aperture, orientation) must look
                             # like the noise it assumed: where its residuals hold a line above that noise at
                             # this false-alarm probability (a motion no integrator chain predicts, e.g. a 3-4 Hz
                             # flap at ~12 stored frames/s, that the likelihood calls noise), each axis's PSD
-                            # steps up the grid (then its noise scale down) until its residuals look like
-                            # that noise alone; 0 = off
+                            # steps up the grid (then its noise scale down; orientation: its PSD only)
+                            # until its residuals look like that noise alone; 0 = off
   # one-euro: cut-off 1 Hz at rest (jitter of ~6 mm at 30 Hz down to ~2 mm), rising with speed so that
   # brisk motion (0.3 m/s, 2.5 rad/s) is followed with a cut-off of ~5-6 Hz (first-order lag ~30 ms)
   one_euro_min_cutoff_hz: 1.0

@@ -485,9 +485,9 @@ class FilterConfig:
     #: jointly with the PSDs (most likely pair; the lifting's kept unless a likelihood-ratio test
     #: rejects it at p = 0.001); orientations keep the palm fit's sigma; 1 = the lifting's as given
     noise_search: float = 10.0
-    #: rts offline: false-alarm probability of the test that a hand's position (aperture) smoother
-    #: residuals hold no line above the noise it assumed (kernels.kalman.residual_line_false_alarm);
-    #: where they do, its axes step towards following their input; 0 = off
+    #: rts offline: false-alarm probability of the test that a hand's position (aperture, orientation)
+    #: smoother residuals hold no line above the noise it assumed (kernels.kalman.residual_line_false_alarm);
+    #: where they do, its axes step towards following their input (orientation: its PSD up); 0 = off
     line_test_p: float = 1e-3
     #: one-euro (causal, Casiez et al. 2012): cut-off at rest, its rise per unit of speed, the speed's cut-off
     one_euro_min_cutoff_hz: float = 1.0

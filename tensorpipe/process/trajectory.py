@@ -24,7 +24,8 @@ Butterworth filter and cubic upsampling, which then come in one piece):
    likelihood-ratio test rejects it; orientations keep the palm fit's), under a Huber likelihood;
    then where a hand's smoother residuals hold a line above the noise assumed
    (``filter.line_test_p``, :func:`~handtraj.kernels.kalman.residual_line_false_alarm`), its
-   position axes (and aperture) step towards following their input (:func:`_until_residuals_pass`).
+   position axes (and aperture) step towards following their input (:func:`_until_residuals_pass`),
+   and its orientation's PSD up the grid (:func:`_rotation_until_residuals_pass`).
    The forward filter alone with ``filter.zero_phase: false`` (online use; configured PSDs, the
    lifting's sigma). ``one-euro``: the causal One Euro filter (kernels/one_euro.py) on the same raw frames, positions per coordinate, orientations on SO(3).
    ``butterworth`` filters on the uniform clock (after stage 6), zero-phase or the thesis' lfilter.
@@ -52,7 +53,7 @@ from handtraj.kernels.gripper import aperture as hand_aperture
 from handtraj.kernels.gripper import grasp_state
 from handtraj.kernels.hand_model import NUM_KEYPOINTS
 from handtraj.kernels.itp import SOURCE_NAMES
-from handtraj.kernels.kalman import (most_likely_pair, noise_grid, psd_grid, residual_line_false_alarm,
+from handtraj.kernels.kalman import (most_likely_pair, noise_grid, psd_grid, residual_line_false_alarm, rotation_difference,
                                      rotation_log_likelihood, rotation_smoother, select_noise, smooth_channels)
 from handtraj.kernels.one_euro import one_euro, one_euro_rotation
 from handtraj.kernels.palm import (PALM_KEYPOINTS, PALMAR_SIGN, fit_palm, palm_axes, palm_complete, palmar_counts,
@@ -461,6 +462,43 @@ def _until_residuals_pass(smooth, residual, variance, t: Tensor, psd: Tensor, sc
         r, v = residual(smoothed), variance(scale)
 
 
+def _rotation_until_residuals_pass(smooth, measured: Tensor, variance: Tensor, t: Tensor, psd: Tensor, grid: Tensor,
+                                   p: float, clip: float):
+    """:func:`_until_residuals_pass` for the rotations: per hand, the measured rotations' offsets
+    from the smoothed ones (body-frame rotation vectors, the three axes tested together) against
+    the palm fit's variance; where they hold a line above it, the hand's PSD steps up ``grid``
+    (no noise-scale steps: the variance is the palm fit's, shared by the axes).
+
+    Args:
+        smooth: ``psd (H,) -> (H, T, 4)`` quaternions; measured: ``(H, T, 4)``; variance: ``(H, T)``
+            per-axis variance (inf: not measured); t: ``(T,)``; psd: ``(H,)``; grid: ``(G,)``.
+
+    Returns:
+        ``(smoothed, psd, steps)``.
+    """
+    psd_index = torch.argmin((psd.log()[..., None] - grid.log()).abs(), -1)
+    steps = torch.zeros_like(psd_index)
+    measured_ok = torch.isfinite(variance)
+
+    def residuals(q_s: Tensor) -> tuple[Tensor, Tensor]:
+        r = rotation_difference(q_s, torch.where(measured_ok[..., None], measured, q_s))  # (H, T, 3)
+        r = torch.where(measured_ok[..., None], r, float("nan")).movedim(-1, 1)  # (H, 3, T)
+        return r, variance[:, None, :].expand_as(r)
+
+    smoothed = smooth(psd)
+    r, v = residuals(smoothed)
+    found = residual_line_false_alarm(r, v, t, clip=clip, pool_dims=(1,))[:, 0] < p
+    while True:
+        stepping = found & (residual_line_false_alarm(r, v, t, clip=clip, pool_dims=(1,))[:, 0] < LINE_TEST_EXIT_P)
+        up = stepping & (psd_index < grid.numel() - 1)
+        if not bool(up.any()):
+            return smoothed, psd, steps
+        psd_index, steps = psd_index + up.long(), steps + up.long()
+        psd = torch.where(up, grid[psd_index], psd)
+        smoothed = smooth(psd)
+        r, v = residuals(smoothed)
+
+
 def smoothed_frames(
     points: Tensor,
     valid: Tensor,
@@ -586,7 +624,8 @@ def smoothed_frames(
             q_meas, rot_var * scale[:, None], t_cpu, psd, order, causal).quaternion
         smooth_aperture = lambda psd, scale: smooth_channels(  # noqa: E731
             ap_z, ap_var * scale[:, None], t_cpu, psd, order, causal, gate=ap_gate)[0]
-        steps = {"position": torch.zeros(2, 3, dtype=torch.int64), "aperture": torch.zeros(2, dtype=torch.int64)}
+        steps = {"position": torch.zeros(2, 3, dtype=torch.int64), "aperture": torch.zeros(2, dtype=torch.int64),
+                 "orientation": torch.zeros(2, dtype=torch.int64)}
         if not causal and cfg.filter.line_test_p > 0 and cfg.filter.psd_search * cfg.filter.noise_search > 1:
             # positions and aperture: what the smoother removes must look like the noise it
             # assumed. Where a hand's residuals (its three axes together) hold a line far above
@@ -607,11 +646,19 @@ def smoothed_frames(
         else:
             smoothed = smooth_position(psd_position_h, scale_position_h)
             ap_s = smooth_aperture(psd_aperture_h, scale_aperture_h)
-        # rotations are not tested: the test's null needs the assumed variance to be an upper end of
-        # the white noise (the lifting's joint sigma is), and the palm fit's rotation variance is a
-        # lower one (it treats the palm joints' errors as independent): residuals above it are
-        # that noise, and following them made the 1.5-3 Hz grab's orientation worse (16 -> 19 deg)
-        quaternion_s = smooth_rotation(psd_rotation_h, scale_rotation_h)
+        # rotations: the same test, per hand on the three axes of the measured rotations' offsets
+        # from the smoothed ones, stepping the PSD only (the variance is the palm fit's). Its null
+        # needs the assumed variance to be an upper end of the white noise: the lifting's joint
+        # sigma widens with its reprojection residual, which makes the palm fit's rotation variance
+        # conservative on lifted joints (z rot 0.36-0.47, docs/benchmarks.md); a 1.5 Hz torsion and
+        # a 3 Hz flap were otherwise smoothed to 19 deg where the frames alone are 11 and 10 deg off
+        if not causal and cfg.filter.line_test_p > 0 and cfg.filter.psd_search * cfg.filter.noise_search > 1:
+            quaternion_s, psd_rotation_h, steps["orientation"] = _rotation_until_residuals_pass(
+                lambda psd: smooth_rotation(psd, scale_rotation_h), q_meas, rot_var * scale_rotation_h[:, None], t_cpu,
+                psd_rotation_h, psd_grid(psd_rotation, cfg.filter.psd_search), cfg.filter.line_test_p,
+                math.sqrt(10.83))
+        else:
+            quaternion_s = smooth_rotation(psd_rotation_h, scale_rotation_h)
         psd_used = {"position": psd_position_h.tolist(), "orientation": psd_rotation_h.tolist(),
                     "aperture": psd_aperture_h.tolist(),
                     "noise_scale": {"position": scale_position_h.tolist(), "orientation": scale_rotation_h.tolist(),

@@ -265,3 +265,42 @@ def test_blocked_stage_4_is_the_whole_session_stage(scene, dtype, device, monkey
     torch.testing.assert_close(values["position_var"], variance[:, :, k], rtol=0, atol=0, equal_nan=True)
     # frames first in memory, as the whole-session views of the joints are (keypoints3d.npz's layout)
     assert values["position"].movedim(0, 1).is_contiguous() and values["position_var"].movedim(0, 1).is_contiguous()
+
+
+def test_rts_follows_a_fast_turn_it_would_call_noise(scene):
+    """A 3 Hz, 25 deg wrist flap stored at ~12 frames/s, 5 mm of white noise on joints claimed at
+    10 mm (the palm fit's rotation variance an upper end of the noise, as the lifting's widened
+    sigma makes it): the most likely orientation model averages the flap away, the line test on
+    the orientation's residuals steps its PSD up, and the smoothed turn is nearer the truth."""
+    from handtraj.kernels.kalman import rotation_difference
+    from handtraj.kernels.orientation import rotation_to_quaternion
+    from handtraj.kernels.palm import palm_axes
+    from handtraj.tensorpipe.process.trajectory import smoothed_frames
+
+    rng = np.random.default_rng(7)
+    t = np.concatenate(([0.0], np.cumsum((1 + 0.6 * rng.uniform(-1, 1, 95)) / 12.0)))
+    pose = torch.from_numpy(scene.points[0]).double()  # (2, 21, 3)
+    angle = torch.from_numpy(np.radians(25.0) * np.sin(2 * np.pi * 3.0 * t))
+    wrist = pose[:, :1]
+    c, s = torch.cos(angle), torch.sin(angle)
+    zero, one = torch.zeros_like(c), torch.ones_like(c)
+    turn = torch.stack((torch.stack((c, zero, s), -1), torch.stack((zero, one, zero), -1),
+                        torch.stack((-s, zero, c), -1)), -2)  # (T, 3, 3) about the camera's y
+    truth = wrist[None] + torch.einsum("tij,hkj->thki", turn, pose - wrist)
+    noisy = truth + torch.from_numpy(rng.normal(0, 0.005, truth.shape))
+    valid = torch.ones(truth.shape[:-1], dtype=torch.bool)
+    sigma = torch.full(valid.shape, 0.01, dtype=torch.float64)
+    errors, steps = {}, {}
+    reference = smoothed_frames(truth, valid, t, load_processing_config(overrides={"filter": {"method": "none"}}))
+    for p in (0.0, 1e-3):
+        cfg = load_processing_config(overrides={"filter": {"line_test_p": p}})
+        frames = smoothed_frames(noisy, valid, t, cfg, joint_sigma_m=sigma)
+        error = rotation_difference(frames.quaternion_s, reference.quaternion).norm(dim=-1)  # (2, F)
+        errors[p] = float(np.degrees(error[:, 3:-3].mean()))
+        steps[p] = np.asarray(frames.filter_psd["line_test_steps"]["orientation"])
+    raw = float(np.degrees(rotation_difference(
+        smoothed_frames(noisy, valid, t, load_processing_config(overrides={"filter": {"method": "none"}}),
+                        joint_sigma_m=sigma).quaternion, reference.quaternion).norm(dim=-1)[:, 3:-3].mean()))
+    assert not steps[0.0].any() and bool((steps[1e-3] > 0).all()), steps
+    assert errors[0.0] > raw, (errors, raw)  # the untested most likely model averages the flap away
+    assert errors[1e-3] < errors[0.0] and errors[1e-3] < raw, (errors, raw)
