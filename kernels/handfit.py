@@ -829,7 +829,16 @@ def _moment_lengths(problem: _Problem, sigma_m: float, fitted_points: Tensor, fi
     # model (finger radius 7-11 mm, knuckles more) and detectors place joints off their centres
     # in their own way, off by about offset_sigma_m per end for one person
     # (the palm spans join two knuckles of one offset model, whose biases cancel: not for them)
-    systematic = 2 * w.offset_sigma_m ** 2 / chosen_sq.clamp(min=1e-10)
+    # an end's offset error lies along its viewing ray, so it changes the length by its component
+    # along the bone: (u . ray)^2 of it in variance, u the bone's direction (the first fit's, the
+    # mean over the frames used). A bone across the line of sight is hardly touched by it; taken
+    # as fully along (the worst case), it made every moment count a tenth of the table's prior
+    # and each bone came out the table's times one scale however long the session
+    bone = fitted_points[..., b, :] - fitted_points[..., a, :]
+    middle = 0.5 * (fitted_points[..., a, :] + fitted_points[..., b, :])
+    along_sq = ((bone * middle).sum(-1) ** 2 / ((bone ** 2).sum(-1) * (middle ** 2).sum(-1)).clamp(min=1e-18))
+    along_sq = torch.where(both, along_sq, 0.0).sum(0) / both.sum(0).clamp(min=1)  # (H, E)
+    systematic = 2 * w.offset_sigma_m ** 2 * along_sq / chosen_sq.clamp(min=1e-10)
     systematic[..., NUM_KEYPOINTS - 1:] = 0.0
     var_log = (sampling + level + systematic).clamp(min=1e-8)
     # the person's scale is itself a measurement: the long edges' median, weighted by what each

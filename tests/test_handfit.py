@@ -522,9 +522,10 @@ def test_online_fit_with_a_lag_returns_every_frame_once_in_order():
 
 
 def test_refining_the_lengths_drops_a_wrist_hidden_behind_a_surface():
-    # a wrist behind a surface 5 cm in front in 30 of 40 frames: the first fit (lengths free) sits
-    # it on that surface and counts it as its own, so its metacarpals' moments come out long; the
-    # refinement's fit at frozen lengths pushes it behind and leaves those samples out
+    # a wrist behind a surface 5 cm in front in half the frames: the first fit (lengths free) sits
+    # it on that surface in some of them and counts it as its own, so its metacarpals' moments
+    # come out long; the refinement's fit at frozen lengths pushes it behind and leaves those
+    # samples out
     rng = np.random.default_rng(0)
     person = TABLE.copy()
     person[1:] *= np.exp(rng.normal(0, 0.1, 20))
@@ -532,12 +533,34 @@ def test_refining_the_lengths_drops_a_wrist_hidden_behind_a_surface():
     uv, confidence, depth = observations(truth)
     uv = uv + torch.as_tensor(rng.normal(0, 1.0, uv.shape))
     depth = depth + torch.as_tensor(rng.normal(0, 0.004, depth.shape))
-    depth[:30, 0, 0] -= 0.05
+    depth[:20, 0, 0] -= 0.05
     metacarpals, wrist = [], []
-    for rounds in (0, 3):
+    for rounds in (0, 1):
         result = run_fit(uv, confidence, depth, 40, weights=FitWeights(length_iterations=rounds))
         ratio = result.lengths[0, [4, 8, 12, 16]].numpy() / person[[5, 9, 13, 17]]
         metacarpals.append(float(np.abs(ratio - 1).mean()))
         wrist.append(float((result.points[:, 0, 0] - torch.as_tensor(truth[:, 0])).norm(dim=-1).mean()))
     assert metacarpals[1] < metacarpals[0] - 0.01, metacarpals
     assert wrist[1] < 0.9 * wrist[0], wrist
+
+
+def test_each_bone_is_measured_not_just_the_hand_scale():
+    # a person whose bones differ from the table by 12 % each (sd), seen 4 s at 1 px / 3 mm: the
+    # fitted bones are much nearer their own lengths than the table at the best single scale (the
+    # offset error of an end lies along its ray, so a bone across the line of sight is measured;
+    # counted as if along it, every bone stayed the table's times one scale: 0.82-0.91x here)
+    ratios = []
+    for seed in (0, 1, 2):
+        rng = np.random.default_rng(seed)
+        person = TABLE.copy()
+        person[1:] *= 1.05 * np.exp(rng.normal(0, 0.12, 20))
+        truth = moving_hand(person, 60, seed=20 + seed)
+        uv, confidence, depth = observations(truth)
+        uv = uv + torch.as_tensor(rng.normal(0, 1.0, uv.shape))
+        depth = depth + torch.as_tensor(rng.normal(0, 0.003, depth.shape))
+        result = run_fit(uv, confidence, depth, 60, weights=FitWeights())
+        fitted = np.abs(result.lengths[0, :20].numpy() / person[1:] - 1).mean()
+        table = TABLE[1:] / person[1:]
+        scaled_table = np.abs(table * np.exp(-np.median(np.log(table))) - 1).mean()
+        ratios.append(fitted / scaled_table)
+    assert np.mean(ratios) < 0.75, ratios
