@@ -818,6 +818,10 @@ def summary_lines(result: ProcessResult) -> list[str]:
             f"  {name:5s}: detected in {c['frames_detected']} frames, valid {100 * c['valid_fraction']:.1f}% of samples "
             f"({c['samples_interpolated']} interpolated, {c['segments']} segment(s))"
         )
+    tracking = meta.get("keypoints", {}).get("tracking") or {}
+    if tracking.get("tracking_frames_corrected"):
+        lines.append(f"left/right consistency: {tracking['tracking_swaps']} frame(s) with the hands exchanged back, "
+                     f"{tracking['tracking_duplicates_removed']} with a second copy of a hand dropped")
     lines.append(f"bone lengths: {meta['bone_lengths']['source']}; took {meta['timing_s']['total_s']:.2f} s")
     if result.out_dir is not None:
         lines.append(f"wrote {result.out_dir}")

@@ -441,3 +441,6 @@ def test_swapped_hands_in_openpose_json_are_exchanged_in_the_work_spool(tmp_path
     assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
     assert not any(p.name.startswith(".tensorpipe-staging") for p in (tmp_path / "out").iterdir())
     assert json.loads((tmp_path / "out" / "metadata.json").read_text())["keypoints"]["tracking"]["tracking_swaps"] == 3
+    from handtraj.tensorpipe.process.pipeline import summary_lines
+
+    assert any("3 frame(s) with the hands exchanged back" in line for line in summary_lines(result))
