@@ -31,6 +31,7 @@ import torch
 
 from handtraj.tensorpipe.config import load_processing_config  # noqa: E402
 from handtraj.tensorpipe.keypoints.store import load_keypoints  # noqa: E402
+from handtraj.tensorpipe.keypoints.tracking import enforce_consistency  # noqa: E402
 from handtraj.tensorpipe.machine import describe_machine  # noqa: E402
 from handtraj.tensorpipe.process.pipeline import _gather_keypoints, lift_measured, measure_session_depths  # noqa: E402
 from handtraj.tensorpipe.session import Session  # noqa: E402
@@ -65,6 +66,9 @@ def main(argv=None) -> int:
     source = session_dir / "openpose_json" if (session_dir / "openpose_json").is_dir() else session_dir
     keypoints = _gather_keypoints(load_keypoints(source, session=session), len(session), order, str(source))
     base = load_processing_config()
+    # as process does before lifting: each hand's identity by continuity (a swapped frame puts
+    # each hand where the other is, which the joint error below would count)
+    enforce_consistency(keypoints.numpy(), session.timestamps[order].astype(np.float64), base.tracking, inplace=True)
     tick = time.perf_counter()
     measured, _ = measure_session_depths(session, order, keypoints, base, torch.device("cpu"), torch.float64)
     print(f"session {session_dir}: {len(order)} frames over {session.timestamps[order][-1] - session.timestamps[order][0]:.0f} s; "
