@@ -36,10 +36,15 @@ rows and columns added, the update a rank-one correction, and no tiny matrix is 
 (section "elementwise recursion"). The smoother gains ``G_k`` need no recursion and are solved in
 batched calls, a block of steps at a time as the backward pass reaches them. Memory: a smoother
 stores per step only what its backward pass reads (filtered and predicted states and
-covariances, float64 arrays allocated once); a likelihood-only pass (the noise searches:
-:func:`select_noise`, :func:`select_psd`, :func:`rotation_log_likelihood`) stores nothing per step
-and per candidate, its measurements broadcast over the candidates. Internally float64 numpy on the CPU (a sequential recursion of tiny
-operations is slower on a GPU); results come back in the input's dtype and device.
+covariances, float64), written a block of steps at a time into arrays its caller may supply
+(``allocate`` of :func:`smooth_channels` and :func:`rotation_smoother`: e.g. files of the work
+spool, so a long session's states are not in memory) and read back a block at a time, last block
+first, by the backward pass (the same numbers whatever holds them); a likelihood-only pass (the
+noise searches: :func:`select_noise`, :func:`select_psd`, :func:`rotation_log_likelihood`) stores
+nothing per step and per candidate, its measurements broadcast over the candidates and its
+innovations scored a block of steps at a time. Internally float64 numpy on the CPU (a sequential
+recursion of tiny operations is slower on a GPU); results come back in the input's dtype and
+device.
 """
 
 from __future__ import annotations
@@ -222,15 +227,58 @@ def _smoother_gains_np(Pf: np.ndarray, Pp: np.ndarray, f: list[np.ndarray]) -> n
     return _steps_first(G, lead)
 
 
-def _gains_backwards(Pf: np.ndarray, Pp: np.ndarray, f: list[np.ndarray]):
-    """``(k, G[k])`` for ``k = T-2 .. 0`` (:func:`_smoother_gains_np`), the gains solved for a block
-    of steps at a time as the backward pass reaches it (no ``(T, n, n, *B)`` gain array)."""
-    T = Pf.shape[0]
+#: ``allocate(name, shape, dtype)`` -> where a smoother keeps one per-step array of its forward
+#: pass for the backward pass: a ``(T, ...)`` numpy array, torch tensor or anything with the same
+#: row-slice reads and writes (``x[a:b]`` returns rows, ``x[a:b] = rows``; e.g. a file-backed
+#: ``tensorpipe.process.spool.DiskRows``). The forward pass writes every row once, a block of steps
+#: at a time; the backward pass reads them back a block at a time, last block first.
+def _step_store(allocate, name: str, shape: tuple[int, ...]):
+    """A ``(T, ...)`` float64 store from ``allocate`` (None: a numpy array)."""
+    if allocate is None:
+        return np.empty(shape)
+    return allocate(name, tuple(int(s) for s in shape), torch.float64)
+
+
+def _rows(store, k0: int, k1: int) -> np.ndarray:
+    """Steps ``[k0, k1)`` of a store as float64 numpy (a view of a numpy store)."""
+    if isinstance(store, np.ndarray):
+        return store[k0:k1]
+    rows = store[k0:k1]
+    return rows.detach().cpu().numpy() if isinstance(rows, Tensor) else np.asarray(rows)
+
+
+class _StepWriter:
+    """Rows of one per-step array, kept for a block of steps and written into its store (covariances
+    symmetrised first, :func:`_symmetrise_`) when :meth:`flush` is called."""
+
+    def __init__(self, store, row_shape: tuple[int, ...], block: int, symmetric: bool = False):
+        self.store, self.symmetric, self.start = store, symmetric, 0
+        self.buffer = np.empty((block, *row_shape))
+
+    def flush(self, stop: int) -> None:
+        """Write the rows of steps ``[start, stop)`` (buffer rows ``[0, stop - start)``)."""
+        part = self.buffer[:stop - self.start]
+        if self.symmetric:
+            _symmetrise_(part)
+        if isinstance(self.store, Tensor):
+            self.store[self.start:stop] = torch.from_numpy(part).to(self.store.device)
+        else:
+            self.store[self.start:stop] = part
+        self.start = stop
+
+
+def _backwards(stores: tuple, f: list[np.ndarray], T: int, pf: int = 1, pp: int = 3):
+    """``(k, G[k], rows, b)`` for ``k = T-2 .. 0``, a block of steps at a time: ``rows[i]`` are
+    steps ``[k0, k1]`` of ``stores[i]`` read back for the block that holds ``k`` (``b = k - k0``:
+    row ``b`` is step ``k``, row ``b + 1`` step ``k + 1``); the gains :func:`_smoother_gains_np`
+    solved for the block from its filtered (``stores[pf]``) and predicted (``stores[pp]``)
+    covariances (no ``(T, n, n, *B)`` gain array, nothing of the other blocks in memory)."""
     for k1 in range(T - 1, 0, -_STEP_BLOCK):
         k0 = max(0, k1 - _STEP_BLOCK)
-        G = _smoother_gains_np(Pf[k0:k1 + 1], Pp[k0:k1 + 1], [d[k0:k1 + 1] for d in f])
+        rows = tuple(_rows(s, k0, k1 + 1) for s in stores)
+        G = _smoother_gains_np(rows[pf], rows[pp], [d[k0:k1 + 1] for d in f])
         for k in range(k1 - 1, k0 - 1, -1):
-            yield k, G[k - k0]
+            yield k, G[k - k0], rows, k - k0
 
 
 def _backward_covariance(Ps: np.ndarray, Pf: np.ndarray, Pp_next: np.ndarray, G: np.ndarray) -> np.ndarray:
@@ -306,21 +354,33 @@ class _Forward:
 
 
 def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = None, store: bool = True,
-             robust: float | None = None) -> _Forward:
+             robust: float | None = None, allocate=None, smoother_only: bool = False) -> _Forward:
     """The Kalman recursion over the steps of ``c``; ``store=False`` keeps only the likelihood;
-    ``robust``: the likelihood's Huber threshold on each innovation's NIS (:func:`_huber`)."""
+    ``robust``: the likelihood's Huber threshold on each innovation's NIS (:func:`_huber`).
+
+    With ``store`` the filtered and predicted states and covariances go into stores of
+    ``allocate`` (:func:`_step_store`; None: numpy arrays), written a block of
+    :data:`_STEP_BLOCK` steps at a time (covariances symmetrised); ``smoother_only``: only those
+    (no likelihood, no gate decisions), what a smoother's backward pass reads."""
     T, n = c.z.shape[0], c.x.shape[0]
     batch = c.x.shape[1:]  # the channels; c.z and the other per-step inputs may be smaller (broadcast)
     mask = c.measured.astype(np.float64)
+    likelihood = not smoother_only
     # the innovations and their variances before any gate, for the likelihood: kept for a block of
     # steps at a time, so that a search over many candidates needs no (T, candidates) arrays
     block = T if store else min(T, _LIKELIHOOD_BLOCK)
-    innovations, variances = np.empty((block, *batch)), np.empty((block, *batch))
+    if likelihood:
+        innovations, variances = np.empty((block, *batch)), np.empty((block, *batch))
     log_likelihood = np.zeros(batch)
+    writers = ()
     if store:
-        means, covs = np.empty((T, *c.x.shape)), np.empty((T, *c.P.shape))
-        pmeans, pcovs = np.empty_like(means), np.empty_like(covs)
-    accepted = np.ones((T, *batch), dtype=bool) if gate is not None and store else None
+        shapes = {"filtered_mean": c.x.shape, "filtered_covariance": c.P.shape, "predicted_mean": c.x.shape,
+                  "predicted_covariance": c.P.shape}
+        stores = [_step_store(allocate, name, (T, *shape)) for name, shape in shapes.items()]
+        writers = [_StepWriter(st, shape, min(T, _STEP_BLOCK), "covariance" in name)
+                   for st, (name, shape) in zip(stores, shapes.items())]
+        means, covs, pmeans, pcovs = (w.buffer for w in writers)
+    accepted = np.ones((T, *batch), dtype=bool) if gate is not None and store and not smoother_only else None
     steps = [list(d) for d in c.f]
     x, P = c.x, c.P
     for k in range(T):
@@ -332,10 +392,11 @@ def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = Non
         S = Pp00 + r
         m = mask[k]
         innovation = (c.z[k] - xp[0]) * m
-        b = k % block
-        innovations[b], variances[b] = innovation, S
-        if b == block - 1 or k == T - 1:
-            log_likelihood += _log_likelihood(innovations[:b + 1], variances[:b + 1], mask[k - b:k + 1], robust)
+        if likelihood:
+            b = k % block
+            innovations[b], variances[b] = innovation, S
+            if b == block - 1 or k == T - 1:
+                log_likelihood += _log_likelihood(innovations[:b + 1], variances[:b + 1], mask[k - b:k + 1], robust)
         if gate is not None:
             nis = innovation * innovation / S
             # beyond the gate the measurement's variance grows with the square of its distance (a
@@ -350,11 +411,14 @@ def _forward(c: _Channels, gate: float | None = None, gate_dim: int | None = Non
         x = xp + K * innovation
         P = Pp - K[:, None] * K[None] * (S * m)
         if store:
-            means[k], covs[k], pmeans[k], pcovs[k] = x, P, xp, Pp
-    result = _Forward(log_likelihood, accepted=accepted)
+            s = k % _STEP_BLOCK
+            means[s], covs[s], pmeans[s], pcovs[s] = x, P, xp, Pp
+            if s == _STEP_BLOCK - 1 or k == T - 1:
+                for w in writers:
+                    w.flush(k + 1)
+    result = _Forward(log_likelihood if likelihood else None, accepted=accepted)
     if store:
-        result.mean, result.covariance = means, _symmetrise_(covs)
-        result.predicted_mean, result.predicted_covariance = pmeans, _symmetrise_(pcovs)
+        result.mean, result.covariance, result.predicted_mean, result.predicted_covariance = stores
     return result
 
 
@@ -381,20 +445,32 @@ def _huber(nis: np.ndarray, threshold: float) -> np.ndarray:
 def _backward(fwd: _Forward, f: list[np.ndarray], full: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Rauch-Tung-Striebel pass over a stored forward result: smoothed ``(T, n, *B)``, ``(T, n, n, *B)``;
     with ``full=False`` only their first components ``(T, *B)``, ``(T, *B)`` (value and variance)
-    are kept per step."""
-    xf, Pf, xp, Pp = fwd.mean, fwd.covariance, fwd.predicted_mean, fwd.predicted_covariance
-    T = xf.shape[0]
-    xs, Ps = (np.empty_like(xf), np.empty_like(Pf)) if full else (np.empty_like(xf[:, 0]), np.empty_like(Pf[:, 0, 0]))
-    x, P = xf[-1], Pf[-1]
+    are kept per step. The forward states are read back from their stores a block of steps at a
+    time (:func:`_backwards`)."""
+    stores = (fwd.mean, fwd.covariance, fwd.predicted_mean, fwd.predicted_covariance)
+    T = stores[0].shape[0]
+    x, P = (_rows(st, T - 1, T)[0].copy() for st in stores[:2])
+    xs, Ps = (np.empty((T, *x.shape)), np.empty((T, *P.shape))) if full else (np.empty((T, *x.shape[1:])),
+                                                                              np.empty((T, *P.shape[2:])))
     xs[-1], Ps[-1] = (x, P) if full else (x[0], P[0, 0])
     if T < 2:
         return xs, Ps
-    for k, Gk in _gains_backwards(Pf, Pp, f):
-        x = xf[k] + np.einsum("ia...,a...->i...", Gk, x - xp[k + 1])
-        P = _backward_covariance(P, Pf[k], Pp[k + 1], Gk)
+    for k, Gk, (xf, Pf, xp, Pp), b in _backwards(stores, f, T):
+        x = xf[b] + np.einsum("ia...,a...->i...", Gk, x - xp[b + 1])
+        P = _backward_covariance(P, Pf[b], Pp[b + 1], Gk)
         xs[k], Ps[k] = (x, P) if full else (x[0], P[0, 0])
     # symmetric to rounding already; made exact (P[0, 0] is its own mirror)
     return xs, (_symmetrise_(Ps) if full else Ps)
+
+
+def _first_components(fwd: _Forward) -> tuple[np.ndarray, np.ndarray]:
+    """The forward pass's values and variances ``(T, *B)`` each, read a block of steps at a time."""
+    T = fwd.mean.shape[0]
+    value, variance = np.empty((T, *fwd.mean.shape[2:])), np.empty((T, *fwd.covariance.shape[3:]))
+    for k0 in range(0, T, _STEP_BLOCK):
+        k1 = min(T, k0 + _STEP_BLOCK)
+        value[k0:k1], variance[k0:k1] = _rows(fwd.mean, k0, k1)[:, 0], _rows(fwd.covariance, k0, k1)[:, 0, 0]
+    return value, variance
 
 
 def _torch(a: np.ndarray, like: Tensor, dtype=None) -> Tensor:
@@ -476,20 +552,25 @@ def smooth_channels(
     derivative_prior_std: tuple[float, ...] = (1.0, 10.0),
     gate: float | None = None,
     gate_dim: int | None = None,
+    allocate=None,
 ) -> tuple[Tensor, Tensor]:
     """Filter (``causal``) or smooth scalar channels; the value and its variance.
 
     Args:
         z, variance, t, psd, order, derivative_prior_std, gate, gate_dim: as :func:`kalman_filter`.
         causal: forward filter only (online use; lags) instead of the RTS smoother.
+        allocate: ``(name, shape, dtype) -> store`` for the forward pass's per-step states and
+            covariances (``(T, n, *B)`` / ``(T, n, n, *B)`` float64, four of them), written and
+            read back a block of steps at a time (e.g. ``spool.WorkSpool.allocator()``: files);
+            None: numpy arrays. The result is the same, bit for bit.
 
     Returns:
         ``value (*, T)`` (first state component) and ``value_variance (*, T)``.
     """
     c = _channels(z, variance, t, psd, order, derivative_prior_std=derivative_prior_std)
     lead = z.dim() - 1
-    fwd = _forward(c, gate, None if gate_dim is None else gate_dim % z.dim())
-    value, value_variance = (fwd.mean[:, 0], fwd.covariance[:, 0, 0]) if causal else _backward(fwd, c.f, full=False)
+    fwd = _forward(c, gate, None if gate_dim is None else gate_dim % z.dim(), allocate=allocate, smoother_only=True)
+    value, value_variance = _first_components(fwd) if causal else _backward(fwd, c.f, full=False)
     del fwd, c
     return _torch(_steps_last(value, lead), z), _torch(_steps_last(value_variance, lead), z)
 
@@ -900,6 +981,7 @@ def rotation_smoother(
     gate: float | None = None,
     initial: RotationResult | None = None,
     robust: float | None = None,
+    allocate=None,
 ) -> RotationResult:
     """Error-state Kalman filter (``causal``) or RTS smoother of rotations on SO(3).
 
@@ -923,6 +1005,9 @@ def rotation_smoother(
             0 with ``derivative_prior_std``.
         robust: Huber threshold of the log-likelihood on ``|innovation|^2 / S`` (as
             :func:`select_noise`; e.g. the 3-dof gate); None = Gaussian.
+        allocate: where the forward pass keeps its per-step states (quaternions, rates and
+            covariances and their predictions, ``(T, ...)`` float64, six of them) for the
+            backward pass, as :func:`smooth_channels`'s; None: numpy arrays.
 
     Returns:
         :class:`RotationResult` in ``q``'s dtype and device; ``log_likelihood`` ``(*,)`` float64 is
@@ -936,48 +1021,72 @@ def rotation_smoother(
     B, N, T, lead = r.batch, r.rot.shape[-1], r.T, len(r.batch)
     if B != tuple(q.shape[:-2]):
         raise ValueError(f"psd must be a scalar or broadcast to q's batch shape {tuple(q.shape[:-2])}, got {B}")
-    targets, mask, variances = (_expand_channels(a, c, B) for a, c in ((r.targets, 1), (r.mask, 0), (r.variances, 0)))
-    f_rot, p_rot = np.empty((T, *r.rot.shape)), np.empty((T, *r.rot.shape))
-    f_rates, p_rates = np.empty((T, *r.rates.shape)), np.empty((T, *r.rates.shape))
-    f_cov, p_cov = np.empty((T, *r.P.shape)), np.empty((T, *r.P.shape))
-    innovations_sq, innovation_variances, used = np.empty(mask.shape), np.empty(mask.shape), mask
-    if gate is not None:
-        used = np.empty(mask.shape)
-    steps = [list(d) for d in r.f]
-    rot, rates, P = r.rot, r.rates, r.P
-    for k in range(T):
-        fk = [None] + [steps[d][k] for d in range(1, n)]
-        rot, rates, P, rot_p, rates_p, Pp, squared, S, m = _rotation_step(rot, rates, P, fk, r.unit_noise[k] * r.psd,
-                                                                         variances[k], mask[k], targets[k], gate)
-        if gate is not None:
-            used[k] = m
-        innovations_sq[k], innovation_variances[k] = squared, S
-        f_rot[k], f_rates[k], f_cov[k], p_rot[k], p_rates[k], p_cov[k] = rot, rates, P, rot_p, rates_p, Pp
-    log_likelihood = torch.from_numpy(np.asarray(-0.5 * _rotation_scores(innovations_sq, innovation_variances, used,
-                                                                         robust).sum(0)).reshape(B)).to(q.device)
-    del innovations_sq, innovation_variances, used, targets, mask, variances
+    # the forward states, their predictions and covariances (symmetrised for the backward pass),
+    # written into their stores a block of steps at a time
+    smoothing = not causal and T >= 2
+    shapes = {"rotation": r.rot.shape, "rates": r.rates.shape, "covariance": r.P.shape}
+    shapes.update({"predicted_" + name: shape for name, shape in shapes.items()})
+    stores = [_step_store(allocate, name, (T, *shape)) for name, shape in shapes.items()]
+    block = min(T, _LIKELIHOOD_BLOCK)
+    writers = [_StepWriter(st, shape, block, smoothing and "covariance" in name)
+               for st, (name, shape) in zip(stores, shapes.items())]
+    log_likelihood = torch.from_numpy(np.asarray(-0.5 * _rotation_forward(r, gate, robust, writers)).reshape(B)).to(q.device)
+    del writers
     unit = lambda a: a / np.sqrt((a * a).sum(1, keepdims=True))  # noqa: E731
     out = lambda a: _torch(_steps_last(a.reshape(*a.shape[:-1], *B), lead), q)  # noqa: E731
-    if causal or T < 2:
+    if not smoothing:
+        f_rot, f_rates, f_cov = (_rows(st, 0, T) for st in stores[:3])
         return RotationResult(out(unit(f_rot)), out(f_rates), out(f_cov[:, 0, 0]), out(f_cov), log_likelihood)
-    # the backward pass: the forward states, their predictions and covariances (symmetrised in
-    # place), gains a block of steps at a time; of the smoothed covariance only the variance is kept
-    Pf, Pp_all = _symmetrise_(f_cov), _symmetrise_(p_cov)
-    s_rot, s_rates, s_var = np.empty_like(f_rot), np.empty_like(f_rates), np.empty((T, N))
-    s_rot[-1], s_rates[-1], s_var[-1] = f_rot[-1], f_rates[-1], Pf[-1, 0, 0]
-    rot, rates, P = f_rot[-1], f_rates[-1], Pf[-1]
+    # the backward pass: the forward states read back a block of steps at a time with their gains;
+    # of the smoothed covariance only the variance is kept
+    rot, rates, P = (_rows(st, T - 1, T)[0].copy() for st in stores[:3])
+    s_rot, s_rates, s_var = np.empty((T, *rot.shape)), np.empty((T, *rates.shape)), np.empty((T, N))
+    s_rot[-1], s_rates[-1], s_var[-1] = rot, rates, P[0, 0]
     delta = np.empty((n, *rates.shape[1:]))
-    for k, Gk in _gains_backwards(Pf, Pp_all, r.f):
+    for k, Gk, (f_rot, f_rates, Pf, p_rot, p_rates, Pp), b in _backwards(stores, r.f, T, pf=2, pp=5):
         # error of the smoothed next state against the prediction, as (n, 3): rotation vector, rates
-        delta[0] = _np_difference(p_rot[k + 1], rot)
-        delta[1:] = rates - p_rates[k + 1]
+        delta[0] = _np_difference(p_rot[b + 1], rot)
+        delta[1:] = rates - p_rates[b + 1]
         correction = np.einsum("ijn,jcn->icn", Gk, delta)  # (n, 3, N)
-        rot = _np_q_mul(f_rot[k], _np_exp(correction[0]))
-        rates = f_rates[k] + correction[1:]
-        P = _backward_covariance(P, Pf[k], Pp_all[k + 1], Gk)
+        rot = _np_q_mul(f_rot[b], _np_exp(correction[0]))
+        rates = f_rates[b] + correction[1:]
+        P = _backward_covariance(P, Pf[b], Pp[b + 1], Gk)
         s_rot[k], s_rates[k], s_var[k] = rot, rates, P[0, 0]
-    del f_rot, f_rates, p_rot, p_rates, Pf, Pp_all, f_cov, p_cov
+    del stores
     return RotationResult(out(unit(s_rot)), out(s_rates), out(s_var), log_likelihood=log_likelihood)
+
+
+def _rotation_forward(r: "_RotationInputs", gate: float | None, robust: float | None, writers=()) -> np.ndarray:
+    """The error-state filter's forward pass over ``r``'s steps, a block of
+    :data:`_LIKELIHOOD_BLOCK` steps at a time: minus twice its log-likelihood ``(N,)`` (the steps'
+    scores summed in the order of one ``(T, N)`` sum: each block's scores below their running sum,
+    row 0). With ``writers`` (:class:`_StepWriter` of rotation, rates, covariance, then their
+    predictions) every step's states are kept, each block written when it ends; no other
+    per-step state (the measurements expanded to the channels a block at a time)."""
+    B, N, T = r.batch, r.rot.shape[-1], r.T
+    block = min(T, _LIKELIHOOD_BLOCK)
+    squared_b, S_b, used_b = np.empty((block, N)), np.empty((block, N)), np.empty((block, N))
+    scores = np.zeros((block + 1, N))
+    buffers = [w.buffer for w in writers]
+    steps = [list(d) for d in r.f]
+    rot, rates, P = r.rot, r.rates, r.P
+    for k0 in range(0, T, block):
+        k1 = min(T, k0 + block)
+        targets, mask, variances = (_expand_channels(a[k0:k1], c, B) for a, c in ((r.targets, 1), (r.mask, 0), (r.variances, 0)))
+        for k in range(k0, k1):
+            fk = [None] + [steps[d][k] for d in range(1, P.shape[0])]
+            b = k - k0
+            rot, rates, P, rot_p, rates_p, Pp, squared, S, m = _rotation_step(rot, rates, P, fk, r.unit_noise[k] * r.psd,
+                                                                             variances[b], mask[b], targets[b], gate)
+            squared_b[b], S_b[b], used_b[b] = squared, S, m
+            if buffers:
+                buffers[0][b], buffers[1][b], buffers[2][b] = rot, rates, P
+                buffers[3][b], buffers[4][b], buffers[5][b] = rot_p, rates_p, Pp
+        for w in writers:
+            w.flush(k1)
+        scores[1:k1 - k0 + 1] = _rotation_scores(squared_b[:k1 - k0], S_b[:k1 - k0], used_b[:k1 - k0], robust)
+        scores[0] = scores[:k1 - k0 + 1].sum(0) if k0 else scores[1:k1 - k0 + 1].sum(0)
+    return scores[0]
 
 
 @dataclass
@@ -1089,26 +1198,7 @@ def rotation_log_likelihood(
     if q.dim() < 2 or q.shape[-1] != 4 or variance.shape != q.shape[:-1]:
         raise ValueError(f"q must be (*, T, 4) with variance (*, T), got {tuple(q.shape)} / {tuple(variance.shape)}")
     r = _rotation_inputs(q, variance, t, psd, order, derivative_prior_std)
-    B, N, T = r.batch, r.rot.shape[-1], r.T
-    block = min(T, _LIKELIHOOD_BLOCK)
-    # scores of a block of steps below their running sum (row 0): the steps are summed in the order
-    # of one (T, N) sum
-    squared_b, S_b, used_b = np.empty((block, N)), np.empty((block, N)), np.empty((block, N))
-    scores = np.zeros((block + 1, N))
-    steps = [list(d) for d in r.f]
-    rot, rates, P = r.rot, r.rates, r.P
-    for k0 in range(0, T, block):
-        k1 = min(T, k0 + block)
-        targets, mask, variances = (_expand_channels(a[k0:k1], c, B) for a, c in ((r.targets, 1), (r.mask, 0), (r.variances, 0)))
-        for k in range(k0, k1):
-            fk = [None] + [steps[d][k] for d in range(1, order)]
-            b = k - k0
-            rot, rates, P, _, _, _, squared, S, m = _rotation_step(rot, rates, P, fk, r.unit_noise[k] * r.psd,
-                                                                   variances[b], mask[b], targets[b], gate)
-            squared_b[b], S_b[b], used_b[b] = squared, S, m
-        scores[1:k1 - k0 + 1] = _rotation_scores(squared_b[:k1 - k0], S_b[:k1 - k0], used_b[:k1 - k0], robust)
-        scores[0] = scores[:k1 - k0 + 1].sum(0) if k0 else scores[1:k1 - k0 + 1].sum(0)
-    return torch.from_numpy(np.asarray(-0.5 * scores[0]).reshape(B)).to(q.device)
+    return torch.from_numpy(np.asarray(-0.5 * _rotation_forward(r, gate, robust)).reshape(r.batch)).to(q.device)
 
 
 def _expand_channels(a: np.ndarray, c: int, B: tuple) -> np.ndarray:

@@ -537,3 +537,42 @@ def test_candidates_scaled_a_step_at_a_time_give_the_materialised_likelihoods_bi
     whole = kalman._forward(c, gate, 3 if gate else None, store=False, robust=10.83).log_likelihood
     assert np.isfinite(fast.numpy()).all()
     np.testing.assert_array_equal(fast.numpy(), whole)
+
+
+@pytest.mark.parametrize("order", [2, 3])
+@pytest.mark.parametrize("store", ["files", "tensors"])
+def test_smoothers_with_stored_forward_states_equal_in_memory(order, store, dtype, device, tmp_path, monkeypatch):
+    """The forward states kept in an ``allocate``'s arrays (the work spool's files, read back a
+    block at a time, or plain tensors), over several blocks: the smoothers' results bit for bit
+    as with their own numpy arrays, smoothing and filtering, with and without the gate."""
+    import handtraj.kernels.kalman as kalman
+    from handtraj.tensorpipe.process.spool import WorkSpool
+
+    monkeypatch.setattr(kalman, "_STEP_BLOCK", 53)
+    monkeypatch.setattr(kalman, "_LIKELIHOOD_BLOCK", 41)
+    rng = np.random.default_rng(17 + order)
+    T = 400
+    t = torch.from_numpy(irregular_times(rng, T)).to(device)
+    z = torch.from_numpy(np.cumsum(rng.normal(0, 0.01, (2, 3, T)), -1))
+    z[:, :, rng.random(T) < 0.2] = float("nan")
+    z = z.to(dtype=dtype, device=device)
+    var = torch.full((2, 3, T), 0.005 ** 2, dtype=dtype, device=device)
+    q, rvar = _gappy_rotations(rng, T, dtype, device)
+    if store == "files":
+        allocate = WorkSpool(tmp_path / "work").reusing_allocator()
+    else:
+        allocate = lambda name, shape, kind, fill=None: torch.empty(shape, dtype=kind)  # noqa: E731
+    for causal in (False, True):
+        for gate in (None, 16.3):
+            ours = smooth_channels(z, var, t, 4.0, order, causal, gate=gate, gate_dim=1, allocate=allocate)
+            plain = smooth_channels(z, var, t, 4.0, order, causal, gate=gate, gate_dim=1)
+            rot = rotation_smoother(q, rvar, t, 30.0, order, causal, gate=gate, allocate=allocate)
+            rot_plain = rotation_smoother(q, rvar, t, 30.0, order, causal, gate=gate)
+            for a, b in zip(ours, plain):
+                assert a.dtype == dtype and a.device.type == device.type
+                assert torch.equal(a.nan_to_num(7.0), b.nan_to_num(7.0)), (causal, gate)
+            for name in ("quaternion", "rates", "variance", "covariance", "log_likelihood"):
+                a, b = getattr(rot, name), getattr(rot_plain, name)
+                assert (a is None) == (b is None) and (a is None or torch.equal(a, b)), (name, causal, gate)
+    if store == "files":  # the re-runs reused their files
+        assert len(list((tmp_path / "work").iterdir())) == 4 + 6  # four of smooth_channels, six of rotation_smoother

@@ -719,8 +719,10 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
         frames = smoothed_frames(lifted.points, lifted.valid, timestamps, cfg, resample_rate,
                                  source=lifted.source, joint_sigma_m=lifted.sigma_m)
     else:  # the only references handed over: the stage frees the joints once it has the per-frame poses
+        # the smoothers' forward states in the work spool too (files reused by their re-runs)
         frames = smoothed_frames(_take(lifted, "points"), _take(lifted, "valid"), timestamps, cfg, resample_rate,
-                                 source=lifted.source, joint_sigma_m=_take(lifted, "sigma_m"))
+                                 source=lifted.source, joint_sigma_m=_take(lifted, "sigma_m"),
+                                 allocate=None if work is None else work.reusing_allocator())
     tally = OutputTally()
     writers = None
     if spool is not None:

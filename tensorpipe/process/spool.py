@@ -181,6 +181,21 @@ class WorkSpool:
         (the arrays read back to ``device``, where the stage's tensors would have been)."""
         return lambda name, shape, dtype, fill=None: self.array(name, shape, dtype, fill, device)
 
+    def reusing_allocator(self, device: str | torch.device | None = None):
+        """As :meth:`allocator`, but a request for a name, shape and dtype asked for before gets
+        that same array back (its old contents; not filled again): for a stage that writes every
+        row before it reads any and runs many times in turn (a smoother re-run while its noise is
+        searched), so that its files do not pile up in the spool."""
+        made: dict[tuple, DiskRows] = {}
+
+        def allocate(name, shape, dtype, fill=None):
+            key = (name, tuple(int(s) for s in shape), numpy_dtype(dtype))
+            if key not in made:
+                made[key] = self.array(name, shape, dtype, fill, device)
+            return made[key]
+
+        return allocate
+
     def discard(self) -> None:
         shutil.rmtree(self.folder, ignore_errors=True)
 

@@ -469,12 +469,16 @@ def smoothed_frames(
     resample_rate_hz: float | None = None,
     source: Tensor | None = None,
     joint_sigma_m: Tensor | None = None,
+    allocate=None,
 ) -> FrameTrajectories:
     """Stages 4-5 of :func:`trajectories_from_keypoints`: per raw frame, before any resampling.
 
     Arguments, shapes and errors as :func:`trajectories_from_keypoints` (``points``, ``valid``,
     ``source`` and ``joint_sigma_m`` may also be ``spool.DiskRows``, read a block of frames at a
-    time by stage 4); the result holds every
+    time by stage 4); ``allocate``: where the RTS smoothers keep their forward passes' per-frame
+    states for the backward pass (``kernels.kalman.smooth_channels``'s ``allocate``; e.g.
+    ``spool.WorkSpool.reusing_allocator()``: files, reused by the re-runs of the line test; None:
+    in memory); the result holds every
     session frame's pose (raw and filtered), the input of :func:`resample_frames` and
     :func:`output_chunks`.
 
@@ -579,13 +583,14 @@ def smoothed_frames(
             psd_rotation_h, scale_rotation_h = most_likely_pair(trial[:, None], rgrid, ones[:1])
         scale_position_h = scale_position_h[:, None].expand(2, 3).clone()  # per axis from here on
         smooth_position = lambda psd, scale: smooth_channels(  # noqa: E731
-            z, pos_var * scale[..., None], t_cpu, psd, order, causal, gate=gate, gate_dim=1)[0]
+            z, pos_var * scale[..., None], t_cpu, psd, order, causal, gate=gate, gate_dim=1,
+            allocate=allocate)[0]
         # no gate on rotations: flipped frames are already dropped (rotation_outliers), and the
         # per-frame rotation variance from the palm fit is a lower bound (palm joints err together)
         smooth_rotation = lambda psd, scale: rotation_smoother(  # noqa: E731
-            q_meas, rot_var * scale[:, None], t_cpu, psd, order, causal).quaternion
+            q_meas, rot_var * scale[:, None], t_cpu, psd, order, causal, allocate=allocate).quaternion
         smooth_aperture = lambda psd, scale: smooth_channels(  # noqa: E731
-            ap_z, ap_var * scale[:, None], t_cpu, psd, order, causal, gate=ap_gate)[0]
+            ap_z, ap_var * scale[:, None], t_cpu, psd, order, causal, gate=ap_gate, allocate=allocate)[0]
         steps = {"position": torch.zeros(2, 3, dtype=torch.int64), "aperture": torch.zeros(2, dtype=torch.int64)}
         if not causal and cfg.filter.line_test_p > 0 and cfg.filter.psd_search * cfg.filter.noise_search > 1:
             # positions and aperture: what the smoother removes must look like the noise it
