@@ -537,8 +537,17 @@ def _hand_depth(measured: Tensor, has_depth: Tensor, reach_m: float) -> Tensor:
     where every robust term is flat, and keep it (a 1.7 m spike in one frame). A hand cannot move
     that far in a few frames, so its neighbours say where it is. NaN where no frame near has depth.
     """
+    return _running_hand_depth(_frame_hand_depth(measured, has_depth), reach_m)
+
+
+def _frame_hand_depth(measured: Tensor, has_depth: Tensor) -> Tensor:
+    """``(F, H)`` the median of each hand's measured joints per frame (NaN: none), :func:`_hand_depth`'s first step."""
     nan = torch.full_like(measured, float("nan"))
-    median = torch.nanmedian(torch.where(has_depth, measured, nan), dim=-1).values  # (F, H)
+    return torch.nanmedian(torch.where(has_depth, measured, nan), dim=-1).values
+
+
+def _running_hand_depth(median: Tensor, reach_m: float) -> Tensor:
+    """:func:`_hand_depth` ``(F, H, 1)`` from the frames' medians ``(F, H)`` (:func:`_frame_hand_depth`)."""
     if median.shape[0] < 3:
         return median.unsqueeze(-1)
     k = HAND_DEPTH_WINDOW
@@ -561,9 +570,14 @@ def _stray_detections(observed_px: Tensor, observed: Tensor, measured: Tensor, h
         observed_px: ``(F, H, 21, 2)`` normalised coordinates x focal lengths. observed: ``(F, H, 21)``.
         measured: ``(F, H, 21)`` metres, NaN where not ``has_depth``. focal: ``(2,)`` pixels.
     """
+    return _stray_at(observed_px, observed, _hand_depth(measured, has_depth, reach_m), focal, reach_m)
+
+
+def _stray_at(observed_px: Tensor, observed: Tensor, hand_depth: Tensor, focal: Tensor, reach_m: float) -> Tensor:
+    """:func:`_stray_detections` of frames whose hand depth ``(F, H, 1)`` is known (per frame)."""
     points = torch.where(observed.unsqueeze(-1), observed_px, float("nan"))
     centre = torch.nanmedian(points, dim=-2, keepdim=True).values  # (F, H, 1, 2)
-    distance_m = torch.linalg.vector_norm((points - centre) / focal, dim=-1) * _hand_depth(measured, has_depth, reach_m)
+    distance_m = torch.linalg.vector_norm((points - centre) / focal, dim=-1) * hand_depth
     return observed & (distance_m > 2 * reach_m)  # NaN (no depth) compares False
 
 
@@ -923,6 +937,8 @@ def fit_hands(
     handedness: Tensor | None = None,
     motion_sigma: Tensor | None = None,
     compiled: bool = False,
+    out: dict | None = None,
+    allocate=None,
 ) -> HandFit:
     """Fit the hand model to every frame and hand at once (see the module docstring).
 
@@ -947,9 +963,24 @@ def fit_hands(
             (:func:`_motion_acceleration`). With ``lengths`` and ``motion_sigma`` both given the
             calibration solve is skipped (:class:`OnlineHandFit`'s frames).
         compiled: evaluate the energy through :func:`compiled_energy` (for many solves of one shape).
+        out: where the per-frame results go (a sink), one array per name of
+            :data:`PER_FRAME_FIELDS` with :class:`HandFit`'s shapes and dtypes (``x[a:b] = rows``;
+            e.g. a file-backed ``tensorpipe.process.spool.DiskRows``): each block of
+            ``weights.chunk_frames`` frames is summarised and written as soon as no later chunk
+            changes it (its overlap blended), so the whole-session result is never in memory;
+            None: tensors, returned.
+        allocate: ``(name, shape, dtype) -> array`` for the whole-session float32 working
+            arrays (detections, weights, depths and masks, the start and the solution: ~1.3 kB per
+            frame; e.g. ``spool.WorkSpool.allocator()``: files, read and written a block or a
+            chunk of frames at a time); None: tensors.
+
+    ``uv``, ``confidence``, ``measured_depth`` and ``init_depth`` may also be arrays read a block
+    of frames at a time (``x[a:b]`` a tensor of their dtype and device, as a ``DiskRows`` or a
+    converting view of one): only their float32 working copies are whole-session.
 
     Returns:
-        :class:`HandFit` in ``uv``'s dtype and device.
+        :class:`HandFit` in ``uv``'s dtype and device; with ``out``, its per-frame fields are the
+        arrays of ``out``. The same numbers, bit for bit, whatever the inputs and the sink.
     """
     timestamps = torch.as_tensor(timestamps, device=uv.device)
     _check(uv, confidence, measured_depth, timestamps, init_depth)
@@ -958,52 +989,76 @@ def fit_hands(
     # in the inputs' dtype
     out_dtype, dtype, device = uv.dtype, torch.float32, uv.device
     timestamps = timestamps.to(torch.float64)
-    if init_depth is not None:
-        init_depth = init_depth.to(dtype)
-    observed = torch.isfinite(uv).all(-1) & (confidence >= weights.min_confidence)
     focal = torch.tensor([camera.fx, camera.fy], dtype=dtype, device=device)
     # the session's float32 working arrays are built chunk_frames frames at a time (every step is
     # per joint and frame: the numbers of one whole-session expression, without its float64
-    # temporaries), and the inputs dropped once used (where fit_hands holds their only reference)
+    # temporaries), the inputs read a block at a time and dropped once used (where fit_hands
+    # holds their only reference)
     blocks = [slice(first, first + weights.chunk_frames) for first in range(0, F, max(weights.chunk_frames, 1))]
-    observed_px = torch.empty(uv.shape, dtype=dtype, device=device)
-    weight = torch.empty(uv.shape[:-1], dtype=dtype, device=device)
-    measured = torch.empty_like(weight)
-    has_depth = torch.empty_like(observed)
+    if allocate is None:
+        def allocate(name, shape, kind, fill=None):
+            return torch.empty(shape, dtype=kind, device=device)
+    joints = tuple(uv.shape[:-1])
+    observed = allocate("fit_observed", joints, torch.bool)
+    observed_px = allocate("fit_observed_px", tuple(uv.shape), dtype)
+    weight = allocate("fit_weight", joints, dtype)
+    measured = allocate("fit_measured", joints, dtype)
+    has_depth = allocate("fit_has_depth", joints, torch.bool)
+    uv_rows = confidence_rows = measured_rows = None
     for rows in blocks:
-        seen = observed[rows]
-        rays = pixel_rays(torch.where(seen.unsqueeze(-1), uv[rows], torch.zeros_like(uv[rows])), camera).to(dtype)
+        uv_rows, confidence_rows = uv[rows], confidence[rows]
+        seen = torch.isfinite(uv_rows).all(-1) & (confidence_rows >= weights.min_confidence)
+        rays = pixel_rays(torch.where(seen.unsqueeze(-1), uv_rows, torch.zeros_like(uv_rows)), camera).to(dtype)
+        measured_rows = measured_depth[rows].to(dtype)
+        observed[rows] = seen
         observed_px[rows] = torch.where(seen.unsqueeze(-1), rays[..., :2] / rays[..., 2:] * focal, 0.0)
-        weight[rows] = torch.where(seen, confidence[rows].to(dtype).clamp(0, 1), 0.0).to(dtype)
-        measured[rows] = measured_depth[rows].to(dtype)
-        has_depth[rows] = seen & torch.isfinite(measured[rows]) & (measured[rows] > 0)
-    del uv, confidence, measured_depth
+        weight[rows] = torch.where(seen, confidence_rows.to(dtype).clamp(0, 1), 0.0).to(dtype)
+        measured[rows] = measured_rows
+        has_depth[rows] = seen & torch.isfinite(measured_rows) & (measured_rows > 0)
+    del uv, confidence, measured_depth, uv_rows, confidence_rows, measured_rows
     reach = 1.3 * float(prior_lengths[:NUM_KEYPOINTS - 1].max() + prior_lengths[1:4].sum())
+
+    def hand_depth_now() -> Tensor:
+        """(F, H, 1) :func:`_hand_depth` of the session (its running median looks across blocks)."""
+        median = torch.empty((F, H), dtype=dtype, device=device)
+        for rows in blocks:
+            median[rows] = _frame_hand_depth(torch.where(has_depth[rows], measured[rows], float("nan")), has_depth[rows])
+        return _running_hand_depth(median, reach)
+
     # a detection farther from its hand's other detections than a hand reaches (a corrupt file, a
     # detector's stray point) is not of this hand: it would start the joint there, where its robust
     # losses are flat, and keep it metres away; it is taken as missing (a running median over
-    # frames: on the whole session; the masks then applied in place)
-    stray = _stray_detections(observed_px, observed, torch.where(has_depth, measured, float("nan")), has_depth,
-                              focal, reach)
-    observed = observed & ~stray
-    observed_px.masked_fill_(stray.unsqueeze(-1), 0.0)
-    weight.masked_fill_(stray, 0.0)
-    has_depth &= observed
-    measured.masked_fill_(~has_depth, 0.0)
-    del stray
-    active = (observed.sum(-1) >= weights.min_keypoints) & (has_depth.sum(-1) >= weights.min_depths)
+    # frames: on the whole session; the masks then applied a block at a time)
+    hand_depth = hand_depth_now()
+    active = torch.empty((F, H), dtype=torch.bool, device=device)
+    for rows in blocks:
+        seen, px, w_rows, depth_ok = observed[rows], observed_px[rows], weight[rows], has_depth[rows]
+        stray = _stray_at(px, seen, hand_depth[rows], focal, reach)
+        seen = seen & ~stray
+        depth_ok = depth_ok & seen
+        observed[rows], observed_px[rows] = seen, px.masked_fill_(stray.unsqueeze(-1), 0.0)
+        weight[rows], has_depth[rows] = w_rows.masked_fill_(stray, 0.0), depth_ok
+        measured[rows] = measured[rows].masked_fill_(~depth_ok, 0.0)
+        active[rows] = (seen.sum(-1) >= weights.min_keypoints) & (depth_ok.sum(-1) >= weights.min_depths)
 
-    start_z = torch.empty_like(measured)
-    # the hand's depth per frame on the whole session (its running median looks across blocks)
-    hand_depth = _hand_depth(torch.where(has_depth, measured, float("nan")), has_depth, reach)
+    # the start: depths (then in units of z_unit, in place) and rays, a block at a time
+    depth_out = allocate("fit_depth", joints, dtype)
+    hand_depth = hand_depth_now()
     for rows in blocks:
         z = _initial_depth(torch.where(has_depth[rows], measured[rows], float("nan")), has_depth[rows],
-                           None if init_depth is None else init_depth[rows], reach, hand_depth[rows])
-        start_z[rows] = torch.where(active[rows].unsqueeze(-1), z, torch.ones_like(z))
-    del init_depth
-    typical_z = float(torch.nanmedian(start_z[active])) if bool(active.any()) else 1.0
+                           None if init_depth is None else init_depth[rows].to(dtype), reach, hand_depth[rows])
+        depth_out[rows] = torch.where(active[rows].unsqueeze(-1), z, torch.ones_like(z))
+    del init_depth, hand_depth
+    if bool(active.any()):  # the active hands' start depths, in frame order (one whole-session index)
+        typical_z = float(torch.nanmedian(torch.cat([depth_out[rows][active[rows]] for rows in blocks])))
+    else:
+        typical_z = 1.0
     z_unit = torch.tensor(typical_z / float(camera.fx), dtype=dtype, device=device)
-    start_rays = _initial_rays(observed_px, observed)
+    rays_out = allocate("fit_rays", tuple(observed_px.shape), dtype)
+    for rows in blocks:
+        depth_out[rows] = depth_out[rows] / z_unit
+        rays_out[rows] = _initial_rays(observed_px[rows], observed[rows])
+    start_rays = rays_out
     log_prior = torch.log(prior_lengths.to(dtype=dtype, device=device))
     limits = angle_limits.to(dtype=dtype, device=device)
     hands = None
@@ -1022,9 +1077,7 @@ def fit_hands(
                         active[rows], focal, z_unit, limits, log_prior, hands if with_hands else None, motion_sigma)
 
     energy_fn = compiled_energy() if compiled else _energy
-    rays_out = start_rays  # (written in place chunk by chunk, after the calibration has read its rows)
-    depth_out = start_z / z_unit
-    del start_z
+    # rays_out and depth_out are written in place chunk by chunk, after the calibration has read its rows
     chunks = _chunks(F, weights.chunk_frames, weights.chunk_overlap)
     first_pass_done = False
     free_lengths = lengths is None
@@ -1072,11 +1125,17 @@ def fit_hands(
                 rays_out, depth_out = r, d
     lengths_m = torch.exp(log_lengths)
 
+    # the result, chunk_frames frames at a time: into the sink as soon as no later chunk changes them
+    summary = _Summary(rays_out, depth_out, problem, observed, torch.exp(log_lengths), weights, out_dtype, out)
     previous_stop = 0
-    for start, stop in chunks:
+    for index, (start, stop) in enumerate(chunks):
+        # the frames before the next chunk's are final once this chunk is solved (and blended)
+        final = chunks[index + 1][0] if index + 1 < len(chunks) else F
         rows = torch.arange(start, stop, device=device)
         if not bool(active[rows].any()):
             previous_stop = stop
+            if out is not None:
+                summary.up_to(final)
             continue
         chunk = problem(rows)
         r, d = rays_out[rows], depth_out[rows]
@@ -1099,43 +1158,76 @@ def fit_hands(
             d[:overlap] = (1 - blend) * depth_out[start:start + overlap] + blend * d[:overlap]
         rays_out[rows], depth_out[rows] = r, d
         previous_stop = stop
+        if out is not None:
+            summary.up_to(final)
 
-    result = _summarise_in_blocks(rays_out, depth_out, problem, observed, torch.exp(log_lengths), weights, out_dtype)
+    result = summary.up_to(F)
     used_sigma = motion_sigma if motion_sigma is not None else torch.full((H,), weights.acceleration_sigma_m_s2)
     used_hands = hands if hands is not None else torch.zeros(H)
     return result._replace(motion_sigma_m_s2=used_sigma.to(device=device, dtype=out_dtype),
                            handedness=used_hands.to(device=device, dtype=out_dtype))
 
 
-def _summarise_in_blocks(rays_px: Tensor, depth_units: Tensor, problem, observed: Tensor, lengths: Tensor,
-                         w: FitWeights, out_dtype: torch.dtype) -> HandFit:
+class _Summary:
     """:func:`_summarise` of the whole session ``w.chunk_frames`` frames at a time, each block
     converted to ``out_dtype`` straight into the result (every output is per joint and frame: the
     same numbers as one whole-session call, without its float32 temporaries next to the result).
 
-    ``problem(rows)`` is the session's :class:`_Problem` over the frames ``rows`` (a slice)."""
-    F, H = rays_px.shape[:2]
-    device = rays_px.device
-    out = HandFit(
-        points=torch.empty((F, H, NUM_KEYPOINTS, 3), dtype=out_dtype, device=device),
-        valid=torch.empty((F, H, NUM_KEYPOINTS), dtype=torch.bool, device=device),
-        evidence=torch.empty((F, H, NUM_KEYPOINTS), dtype=torch.int8, device=device),
-        residual_px=torch.empty((F, H, NUM_KEYPOINTS), dtype=out_dtype, device=device),
-        residual_depth_m=torch.empty((F, H, NUM_KEYPOINTS), dtype=out_dtype, device=device),
-        sigma_m=torch.empty((F, H, NUM_KEYPOINTS), dtype=out_dtype, device=device),
-        lengths=lengths.to(out_dtype),
-        fitted=torch.empty((F, H), dtype=torch.bool, device=device),
-        motion_sigma_m_s2=torch.zeros(0),  # set by fit_hands
-        handedness=torch.zeros(0),
-    )
-    for start in range(0, F, max(w.chunk_frames, 1)):
-        rows = slice(start, start + w.chunk_frames)
-        block = problem(rows)
-        piece = _summarise(_points(rays_px[rows], depth_units[rows], block), rays_px[rows], block, observed[rows],
-                           lengths, w)
-        for name in PER_FRAME_FIELDS:
-            getattr(out, name)[rows] = getattr(piece, name)
-    return out
+    ``problem(rows)`` is the session's :class:`_Problem` over the frames ``rows`` (a slice);
+    ``out``: the arrays the blocks go into (``fit_hands``' sink; None: new tensors). The solution
+    ``rays_px`` / ``depth_units`` is read when a block is summarised (:meth:`up_to`)."""
+
+    def __init__(self, rays_px: Tensor, depth_units: Tensor, problem, observed: Tensor, lengths: Tensor,
+                 w: FitWeights, out_dtype: torch.dtype, out: dict | None = None):
+        F, H = rays_px.shape[:2]
+        device = rays_px.device
+        self.rays_px, self.depth_units, self.problem, self.observed, self.lengths, self.w = (
+            rays_px, depth_units, problem, observed, lengths, w)
+        if out is not None:
+            missing = [name for name in PER_FRAME_FIELDS if name not in out]
+            if missing:
+                raise ValueError(f"out needs an array for every per-frame field; missing {missing}")
+            arrays = {name: out[name] for name in PER_FRAME_FIELDS}
+        else:
+            arrays = dict(
+                points=torch.empty((F, H, NUM_KEYPOINTS, 3), dtype=out_dtype, device=device),
+                valid=torch.empty((F, H, NUM_KEYPOINTS), dtype=torch.bool, device=device),
+                evidence=torch.empty((F, H, NUM_KEYPOINTS), dtype=torch.int8, device=device),
+                residual_px=torch.empty((F, H, NUM_KEYPOINTS), dtype=out_dtype, device=device),
+                residual_depth_m=torch.empty((F, H, NUM_KEYPOINTS), dtype=out_dtype, device=device),
+                sigma_m=torch.empty((F, H, NUM_KEYPOINTS), dtype=out_dtype, device=device),
+                fitted=torch.empty((F, H), dtype=torch.bool, device=device),
+            )
+        self.result = HandFit(**arrays, lengths=lengths.to(out_dtype),
+                              motion_sigma_m_s2=torch.zeros(0),  # set by fit_hands
+                              handedness=torch.zeros(0))
+        self.frames, self.done, self.out_dtype = F, 0, out_dtype
+
+    def up_to(self, final: int) -> HandFit:
+        """Summarise and write every block of frames that lies before ``final`` (all at the
+        session's end); the result (complete once ``final`` is the frame count)."""
+        step = max(self.w.chunk_frames, 1)
+        while self.done < self.frames and (self.done + step <= final or final >= self.frames):
+            rows = slice(self.done, self.done + step)
+            block = self.problem(rows)
+            piece = _summarise(_points(self.rays_px[rows], self.depth_units[rows], block), self.rays_px[rows], block,
+                               self.observed[rows], self.lengths, self.w)
+            for name in PER_FRAME_FIELDS:
+                value = getattr(piece, name)
+                target = getattr(self.result, name)
+                if isinstance(target, Tensor):
+                    target[rows] = value
+                else:  # a sink's array: the rows in its dtype, as a tensor's assignment converts them
+                    target[rows] = value.to(self.out_dtype if value.is_floating_point() else value.dtype)
+            self.done = min(self.frames, self.done + step)
+        return self.result
+
+
+def _summarise_in_blocks(rays_px: Tensor, depth_units: Tensor, problem, observed: Tensor, lengths: Tensor,
+                         w: FitWeights, out_dtype: torch.dtype) -> HandFit:
+    """:func:`_summarise` of the whole session a block of ``w.chunk_frames`` frames at a time
+    (:class:`_Summary`), into new tensors of ``out_dtype``."""
+    return _Summary(rays_px, depth_units, problem, observed, lengths, w, out_dtype).up_to(rays_px.shape[0])
 
 
 def _summarise(points: Tensor, rays_px: Tensor, problem: _Problem, observed: Tensor, lengths: Tensor, w: FitWeights) -> HandFit:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -29,7 +30,7 @@ from handtraj.kernels.handfit import (
     reprojection_energy,
     table_palm_spans,
 )
-from handtraj.kernels.handfit import _motion_acceleration, _points, _Problem, _summarise, _summarise_in_blocks
+from handtraj.kernels.handfit import PER_FRAME_FIELDS, _motion_acceleration, _points, _Problem, _summarise, _summarise_in_blocks
 from handtraj.kernels.hand_model import NUM_KEYPOINTS, PARENT
 from handtraj.tensorpipe.config import load_processing_config
 from handtraj.tensorpipe.hand import angle_limits_tensor, bone_lengths_tensor
@@ -541,3 +542,46 @@ def test_refining_the_lengths_drops_a_wrist_hidden_behind_a_surface():
         wrist.append(float((result.points[:, 0, 0] - torch.as_tensor(truth[:, 0])).norm(dim=-1).mean()))
     assert metacarpals[1] < metacarpals[0] - 0.01, metacarpals
     assert wrist[1] < 0.9 * wrist[0], wrist
+
+
+def test_a_sink_and_inputs_read_in_blocks_give_the_numbers_of_the_returned_fit(dtype, device, tmp_path):
+    """fit_hands reading its inputs a block of frames at a time (files of the work spool), keeping
+    its float32 working arrays in files (``allocate``) and writing its per-frame results into a
+    sink chunk by chunk (each block once no later chunk blends it; chunks without a hand skipped)
+    gives, bit for bit, the fit it returns from tensors."""
+    from handtraj.tensorpipe.process.spool import DiskRows, WorkSpool
+
+    F = 100
+    truth = moving_hand(TABLE, F, seed=9)
+    uv, confidence, depth = observations(truth, dtype, device)
+    uv[36:80], confidence[36:80] = float("nan"), 0.0  # frames 36-79: no hand (whole chunks skipped)
+    depth[5, 0, 8] = depth[5, 0, 8] - 0.05  # an occluder in front of one joint
+    uv[12, 0, 16, 0] = uv[12, 0, 16, 0] + 600  # a stray detection, no hand reaches it
+    start = depth.clone()
+    start[::7] = float("nan")
+    weights = replace(EXACT, iterations=20, chunk_frames=24, chunk_overlap=6)
+    t = torch.arange(F, dtype=torch.float64, device=device) / 15.0
+    limits = angle_limits_tensor(CONFIG.hand, 5.0).to(uv)
+    common = dict(handedness=torch.ones(1))
+    plain = fit_hands(uv, confidence, depth, t, CAMERA, edges_of(TABLE).to(uv), limits, weights, init_depth=start,
+                      **common)
+    work = WorkSpool(tmp_path / "work")
+    files = [work.array(name, tuple(x.shape), x.dtype, device=device) for name, x in
+             (("uv", uv), ("confidence", confidence), ("depth", depth), ("start", start))]
+    for file, x in zip(files, (uv, confidence, depth, start)):
+        file[0:F] = x
+    sink = {name: work.array(name, tuple(getattr(plain, name).shape), getattr(plain, name).dtype, device=device)
+            for name in PER_FRAME_FIELDS}
+    got = fit_hands(*files[:3], t, CAMERA, edges_of(TABLE).to(uv), limits, weights, init_depth=files[3], out=sink,
+                    allocate=work.allocator(device), **common)
+    assert not bool(plain.valid[12, 0, 16])  # (the stray detection was taken out)
+    for name in plain._fields:
+        value = getattr(got, name)
+        if name in PER_FRAME_FIELDS:
+            assert value is sink[name] and isinstance(value, DiskRows)
+            value = value[:]
+        expected = getattr(plain, name).cpu()
+        assert value.dtype == expected.dtype, name
+        torch.testing.assert_close(value.cpu(), expected, rtol=0, atol=0, equal_nan=True, msg=name)
+    with pytest.raises(ValueError, match="missing"):
+        fit_hands(uv, confidence, depth, t, CAMERA, edges_of(TABLE).to(uv), limits, weights, out={"points": sink["points"]})

@@ -243,11 +243,13 @@ def _itp_sigma(source: Tensor, valid: Tensor, config: ProcessingConfig, dtype: t
 
 def _itp_start_depth(uv: Tensor, measured_depth: Tensor, confidence: Tensor, camera: PinholeCamera,
                      config: ProcessingConfig, bone_lengths: Tensor | None, dtype: torch.dtype,
-                     device: torch.device) -> Tensor:
+                     device: torch.device, allocate: Allocate | None = None) -> Tensor | DiskRows:
     """The fit's start where a joint's own depth is implausible (an occluder): exact ITP's depth
     ``(F, 2, 21)``, NaN where it placed nothing, ``batch_frames`` frames at a time (each hand's
-    ITP is its own: the numbers of one whole-session call)."""
-    depth = torch.empty(uv.shape[:-1], dtype=dtype, device=device)
+    ITP is its own: the numbers of one whole-session call); into an array of ``allocate`` when
+    given (else a tensor)."""
+    depth = (allocate("fit_start_depth", tuple(uv.shape[:-1]), dtype) if allocate is not None
+             else torch.empty(uv.shape[:-1], dtype=dtype, device=device))
     for first in _blocks(uv.shape[0], config.batch_frames):
         rows = slice(first, first + config.batch_frames)
         start = itp_lift(*_block_inputs(uv, measured_depth, confidence, rows, dtype, device), camera, config, "itp",
@@ -269,21 +271,37 @@ def _lift_fit(uv: Tensor | DiskRows, measured_depth: Tensor | DiskRows, confiden
     on_disk = isinstance(measured_depth, DiskRows)
     if not on_disk:
         measured_depth = measured_depth.to(device=device, dtype=dtype)
-    # the converted inputs and the ITP start are fit_hands' only references: it drops each once it
-    # has its float32 working copy (a long session's memory); inputs on disk are read whole here
-    # (fit_hands takes the session at once) and the ITP start a block at a time
-    result = fit_hands(whole(uv).to(device=device, dtype=dtype), whole(confidence).to(device=device, dtype=dtype),
-                       whole(measured_depth).to(device=device, dtype=dtype),
-                       timestamps, camera, prior, angle_limits_tensor(config.hand, config.itp.angle_margin_deg, dtype, device),
-                       fit_weights(config), init_depth=_itp_start_depth(uv, measured_depth, confidence, camera, config,
-                                                                        bone_lengths, dtype, device),
-                       lengths=frozen, handedness=HANDEDNESS.to(dtype))
+    F, H = uv.shape[:2]
+    limits = angle_limits_tensor(config.hand, config.itp.angle_margin_deg, dtype, device)
+    start = _itp_start_depth(uv, measured_depth, confidence, camera, config, bone_lengths, dtype, device, allocate)
+    if allocate is None:
+        # the converted inputs and the ITP start are fit_hands' only references: it drops each once
+        # it has its float32 working copy (a long session's memory)
+        inputs = [whole(x).to(device=device, dtype=dtype) for x in (uv, confidence, measured_depth)]
+        sink = None
+    else:
+        # the inputs (files or tensors) read and converted a block of frames at a time, the fit's
+        # float32 working arrays in files too, and the result written into files chunk by chunk
+        # as the fit finishes it (fit_hands' sink)
+        inputs = [spool.Converted(x, dtype, device) for x in (uv, confidence, measured_depth)]
+        joint = (F, H, NUM_KEYPOINTS)
+        sink = {name: allocate(name, shape, kind) for name, shape, kind in (
+            ("points", (*joint, 3), dtype), ("valid", joint, torch.bool), ("evidence", joint, torch.int8),
+            ("residual_px", joint, dtype), ("residual_depth_m", joint, dtype), ("sigma_m", joint, dtype),
+            ("fitted", (F, H), torch.bool))}
+    result = fit_hands(*inputs, timestamps, camera, prior, limits, fit_weights(config), init_depth=start,
+                       lengths=frozen, handedness=HANDEDNESS.to(dtype), out=sink, allocate=allocate)
+    del inputs, start
     lengths = result.lengths  # (H, E): bones first, indexed j - 1
     per_hand = torch.cat((torch.full_like(lengths[:, :1], float("nan")), lengths[:, :NUM_KEYPOINTS - 1]), dim=-1)
-    fitted = result.fitted.any(0).to(dtype)  # hands fitted anywhere weigh the mean
+    fitted_frames = whole(result.fitted)  # (F, H)
+    fitted = fitted_frames.any(0).to(dtype)  # hands fitted anywhere weigh the mean
     weights = fitted / fitted.sum() if bool(fitted.any()) else torch.full_like(fitted, 1 / len(fitted))
     mean = (per_hand * weights[:, None]).sum(0)
-    counts = (result.valid[..., 1:] & result.fitted[..., None]).sum(dim=(0, 1)).cpu().long()
+    counts = torch.zeros(NUM_KEYPOINTS - 1, dtype=torch.int64)
+    for first, valid in spool.blocks(result.valid):
+        rows = fitted_frames[first:first + valid.shape[0]]
+        counts += (valid[..., 1:] & rows[..., None]).sum(dim=(0, 1)).cpu().long()
     counts = torch.cat((torch.zeros(1, dtype=torch.int64), counts))
     estimated = torch.zeros(NUM_KEYPOINTS, dtype=torch.bool)
     if bone_lengths is None and bool(fitted.any()):
@@ -293,15 +311,7 @@ def _lift_fit(uv: Tensor | DiskRows, measured_depth: Tensor | DiskRows, confiden
         scale = float(torch.exp(torch.nanmean(torch.log(mean[1:] / table[1:]))))
     arrays = {name: getattr(result, name) for name in ("points", "valid", "evidence", "residual_px",
                                                          "residual_depth_m", "sigma_m")}
-    del result
-    if allocate is not None:  # the fit's whole-session result to disk, a block at a time, then dropped
-        for name in arrays:
-            value, arrays[name] = arrays[name], None
-            arrays[name] = allocate(name, tuple(value.shape), value.dtype)
-            step = spool.BLOCK_FRAMES
-            for start in range(0, value.shape[0], step):
-                arrays[name][start:start + step] = value[start:start + step]
-            del value
+    del result, fitted_frames
     return LiftedKeypoints(
         arrays["points"], arrays["valid"], arrays["evidence"], measured_depth, mean.cpu(), counts, estimated, scale,
         method="fit", source_names=dict(EVIDENCE_NAMES), hand_bone_lengths=per_hand.cpu(),

@@ -142,6 +142,25 @@ class DiskRows:
         _write(self.path, key, values)
 
 
+class Converted:
+    """Rows of a tensor or :class:`DiskRows` read converted: ``x[rows]`` is ``values[rows]`` in
+    ``dtype`` on ``device`` (a block's conversion, never the whole array's); ``shape``, ``dtype``,
+    ``device`` and ``dim()`` are the converted tensor's."""
+
+    def __init__(self, values: Tensor | DiskRows, dtype: torch.dtype, device: str | torch.device):
+        self.values, self.dtype, self.device = values, dtype, torch.device(device)
+        self.shape = tuple(values.shape)
+
+    def dim(self) -> int:
+        return len(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows: Any) -> Tensor:
+        return self.values[rows].to(device=self.device, dtype=self.dtype)
+
+
 def frame_rows(values: Tensor | DiskRows, start: int, stop: int) -> Tensor:
     """Frames ``[start, stop)`` of a tensor (a view) or of a :class:`DiskRows` (read from disk)."""
     return values[start:stop]
@@ -208,4 +227,4 @@ def in_memory(name: str, shape: tuple[int, ...], dtype: Any, fill: float | bool 
     return torch.full(shape, fill, dtype=kind)
 
 
-__all__ = ["BLOCK_FRAMES", "DiskRows", "WorkSpool", "blocks", "frame_rows", "in_memory", "numpy_dtype", "whole"]
+__all__ = ["BLOCK_FRAMES", "Converted", "DiskRows", "WorkSpool", "blocks", "frame_rows", "in_memory", "numpy_dtype", "whole"]
