@@ -733,6 +733,11 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
             pieces = [stages.output]
         else:
             stages = frame_stages(frames, None, None, None)
+            # the raw per-frame arrays to their files first, then dropped (the metadata needs only
+            # the masks): not in memory next to the output pieces
+            _spool_frames(spool, stages)
+            for name in ("raw_position", "raw_rotation", "raw_aperture", "raw_position_sigma", "raw_rotation_sigma"):
+                setattr(stages, name, None)
             pieces = output_chunks(frames, cfg, OUTPUT_PIECE_SAMPLES)
         for piece in pieces:
             tally.add(piece)
@@ -744,7 +749,8 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
         for writer in writers or ():
             writer._abandon()
         raise
-    _spool_frames(spool, stages)
+    if keep_arrays:
+        _spool_frames(spool, stages)
     timing["trajectory_s"] = time.perf_counter() - tick
     for h, name in enumerate(HAND_NAMES):
         if bool(present[:, h].any()) and not tally.valid[h]:
