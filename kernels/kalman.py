@@ -139,6 +139,14 @@ def _steps_first(a: np.ndarray, lead: int) -> np.ndarray:
     return np.ascontiguousarray(a.transpose(list(range(lead, a.ndim)) + list(range(lead))))
 
 
+def _steps_first_copy(a: np.ndarray, lead: int) -> np.ndarray:
+    """:func:`_steps_first` into a new array, always (never a view of ``a``)."""
+    view = a.transpose(list(range(lead, a.ndim)) + list(range(lead)))
+    out = np.empty(view.shape, dtype=a.dtype)
+    np.copyto(out, view)
+    return out
+
+
 def _steps_last(a: np.ndarray, lead: int) -> np.ndarray:
     """``(T, *c, *B)`` -> ``(*B, T, *c)``, ``lead = len(B)`` (inverse of :func:`_steps_first`)."""
     c = a.ndim - lead
@@ -337,8 +345,13 @@ def _channels(z, variance, t, psd, order, initial_mean=None, initial_covariance=
     else:
         x = np.moveaxis(np.broadcast_to(_np(initial_mean), (*shape[:-1], order)), -1, 0).copy()
         P = np.moveaxis(np.broadcast_to(_np(initial_covariance), (*shape[:-1], order, order)), (-2, -1), (0, 1)).copy()
-    return _Channels(_steps_first(np.where(measured, z64, 0.0), lead), _steps_first(np.where(measured, var64, 1.0), lead),
-                     _steps_first(measured, lead), f, _unit_noise(dt, order), psd, x, P)
+    # step first, the missing samples' values replaced in place (no whole-length temporaries)
+    measured_k = _steps_first(measured, lead)
+    # (broadcast to the measured mask's shape, as np.where would; never the caller's memory)
+    z_k, var_k = (_steps_first_copy(np.broadcast_to(a, measured.shape), lead) for a in (z64, var64))
+    np.copyto(z_k, 0.0, where=~measured_k)
+    np.copyto(var_k, 1.0, where=~measured_k)
+    return _Channels(z_k, var_k, measured_k, f, _unit_noise(dt, order), psd, x, P)
 
 
 @dataclass

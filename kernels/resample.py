@@ -47,18 +47,28 @@ class Bracket:
     interpolated: Tensor
 
 
-def uniform_clock(start_s: float, stop_s: float, rate_hz: float) -> Tensor:
-    """``start_s, start_s + 1/rate, ...`` up to ``stop_s`` (inclusive within 1e-9 s).
-
-    Returns:
-        ``(N,)`` float64 seconds, ``N >= 1`` when ``stop_s >= start_s``.
-    """
+def clock_length(start_s: float, stop_s: float, rate_hz: float) -> int:
+    """The number of samples of :func:`uniform_clock` ``(start_s, stop_s, rate_hz)``."""
     if not rate_hz > 0:
         raise ValueError(f"rate must be positive, got {rate_hz!r}")
     if not (np.isfinite(start_s) and np.isfinite(stop_s)):
         raise ValueError(f"clock bounds must be finite, got {start_s!r}..{stop_s!r}")
-    count = int(np.floor((stop_s - start_s) * rate_hz + 1e-9)) + 1 if stop_s >= start_s else 0
-    return start_s + torch.arange(count, dtype=torch.float64) / rate_hz
+    return int(np.floor((stop_s - start_s) * rate_hz + 1e-9)) + 1 if stop_s >= start_s else 0
+
+
+def uniform_clock(start_s: float, stop_s: float, rate_hz: float, samples: tuple[int, int] | None = None) -> Tensor:
+    """``start_s, start_s + 1/rate, ...`` up to ``stop_s`` (inclusive within 1e-9 s).
+
+    Args:
+        samples: ``[lo, hi)``: only those samples of the clock (the same values as slicing the
+            whole clock, without it).
+
+    Returns:
+        ``(N,)`` float64 seconds, ``N >= 1`` when ``stop_s >= start_s``.
+    """
+    count = clock_length(start_s, stop_s, rate_hz)
+    lo, hi = (0, count) if samples is None else (max(0, int(samples[0])), min(count, int(samples[1])))
+    return start_s + torch.arange(lo, max(lo, hi), dtype=torch.float64) / rate_hz
 
 
 def _check_times(t_src: Tensor) -> None:

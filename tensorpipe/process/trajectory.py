@@ -66,7 +66,7 @@ from handtraj.kernels.orientation import (
     rotation_to_quaternion,
     rotation_to_rpy,
 )
-from handtraj.kernels.resample import bracket, resample_positions, resample_rotations, uniform_clock
+from handtraj.kernels.resample import bracket, clock_length, resample_positions, resample_rotations, uniform_clock
 from handtraj.tensorpipe.config import ConfigError, ProcessingConfig, load_processing_config
 
 
@@ -704,6 +704,15 @@ def clocks(frames: FrameTrajectories, config: ProcessingConfig) -> tuple[Tensor,
     return clock, uniform_clock(float(clock[0]), float(clock[-1]), config.upsample.rate_hz)
 
 
+def _output_clock(frames: FrameTrajectories, config: ProcessingConfig, clock: Tensor,
+                  samples: tuple[int, int] | None = None) -> Tensor | int:
+    """The output clock of :func:`clocks` from the uniform ``clock``: its samples ``[lo, hi)``
+    (the same values; only the range made), or with ``samples`` None its length."""
+    if samples is None:
+        return clock_length(float(clock[0]), float(clock[-1]), config.upsample.rate_hz)
+    return uniform_clock(float(clock[0]), float(clock[-1]), config.upsample.rate_hz, samples)
+
+
 def streams_in_time(config: ProcessingConfig) -> bool:
     """True when every output sample depends only on frames near it (the default): linear or
     slerp interpolation after the raw-frame filters. The Butterworth filter and cubic upsampling
@@ -730,23 +739,25 @@ def resample_frames(frames: FrameTrajectories, config: ProcessingConfig, out_ran
         filtered ones cover just the uniform samples used.
     """
     cfg = config
-    clock, out_clock = clocks(frames, cfg)
     rate, gap = frames.rate_hz, cfg.resample.max_gap_s
     step_gap = 1.0 / rate + 1e-6
     t_src = frames.t
     if out_range is None:
-        f_lo, f_hi, u_lo, u_hi, o_lo, o_hi = 0, t_src.numel(), 0, clock.numel(), 0, out_clock.numel()
+        clock, out_clock = clocks(frames, cfg)
+        f_lo, f_hi, u_lo, u_hi = 0, t_src.numel(), 0, clock.numel()
     else:
         if not streams_in_time(cfg):
             raise ValueError("out_range needs a configuration whose output streams in time (streams_in_time)")
-        o_lo, o_hi = out_range
+        # the uniform clock whole (frames' rate), the output clock only over the range asked for
+        clock = uniform_clock(float(frames.t[0]), float(frames.t[-1]), frames.rate_hz)
+        out_clock = _output_clock(frames, cfg, clock, out_range)
         # neighbours of every sample, with a second's margin (any margin >= the kernels' 1e-9 s does)
-        u_lo = max(0, int(torch.searchsorted(clock, out_clock[o_lo] - step_gap - 1.0)) - 1)
-        u_hi = min(clock.numel(), int(torch.searchsorted(clock, out_clock[o_hi - 1] + step_gap + 1.0)) + 1)
+        u_lo = max(0, int(torch.searchsorted(clock, out_clock[0] - step_gap - 1.0)) - 1)
+        u_hi = min(clock.numel(), int(torch.searchsorted(clock, out_clock[-1] + step_gap + 1.0)) + 1)
         f_lo = max(0, int(torch.searchsorted(t_src, clock[u_lo] - gap - 1.0)) - 1)
         f_hi = min(t_src.numel(), int(torch.searchsorted(t_src, clock[u_hi - 1] + gap + 1.0)) + 1)
     frame_part = slice(f_lo, f_hi)
-    t_src, clock, out_clock = t_src[frame_part], clock[u_lo:u_hi], out_clock[o_lo:o_hi]
+    t_src, clock = t_src[frame_part], clock[u_lo:u_hi]
     position_h, hand_valid = frames.position[:, frame_part], frames.valid[:, frame_part]
     raw_quaternion_h, aperture_h = frames.quaternion[:, frame_part], frames.aperture[:, frame_part]
     aperture_ok = frames.aperture_ok[:, frame_part]
@@ -824,7 +835,7 @@ def output_chunks(frames: FrameTrajectories, config: ProcessingConfig,
     if not streams_in_time(config):
         yield resample_frames(frames, config)[2]
         return
-    total = clocks(frames, config)[1].numel()
+    total = _output_clock(frames, config, uniform_clock(float(frames.t[0]), float(frames.t[-1]), frames.rate_hz))
     grasp = torch.zeros(2, dtype=torch.bool, device=frames.position.device)
     for start in range(0, total, samples):
         piece = resample_frames(frames, config, (start, min(start + samples, total)), grasp)[2]
