@@ -719,8 +719,10 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
         frames = smoothed_frames(lifted.points, lifted.valid, timestamps, cfg, resample_rate,
                                  source=lifted.source, joint_sigma_m=lifted.sigma_m)
     else:  # the only references handed over: the stage frees the joints once it has the per-frame poses
+        # the smoothers' forward states in the work spool too (files reused by their re-runs)
         frames = smoothed_frames(_take(lifted, "points"), _take(lifted, "valid"), timestamps, cfg, resample_rate,
-                                 source=lifted.source, joint_sigma_m=_take(lifted, "sigma_m"))
+                                 source=lifted.source, joint_sigma_m=_take(lifted, "sigma_m"),
+                                 allocate=None if work is None else work.reusing_allocator())
     tally = OutputTally()
     writers = None
     if spool is not None:
@@ -731,6 +733,11 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
             pieces = [stages.output]
         else:
             stages = frame_stages(frames, None, None, None)
+            # the raw per-frame arrays to their files first, then dropped (the metadata needs only
+            # the masks): not in memory next to the output pieces
+            _spool_frames(spool, stages)
+            for name in ("raw_position", "raw_rotation", "raw_aperture", "raw_position_sigma", "raw_rotation_sigma"):
+                setattr(stages, name, None)
             pieces = output_chunks(frames, cfg, OUTPUT_PIECE_SAMPLES)
         for piece in pieces:
             tally.add(piece)
@@ -742,7 +749,8 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
         for writer in writers or ():
             writer._abandon()
         raise
-    _spool_frames(spool, stages)
+    if keep_arrays:
+        _spool_frames(spool, stages)
     timing["trajectory_s"] = time.perf_counter() - tick
     for h, name in enumerate(HAND_NAMES):
         if bool(present[:, h].any()) and not tally.valid[h]:

@@ -142,6 +142,25 @@ class DiskRows:
         _write(self.path, key, values)
 
 
+class Converted:
+    """Rows of a tensor or :class:`DiskRows` read converted: ``x[rows]`` is ``values[rows]`` in
+    ``dtype`` on ``device`` (a block's conversion, never the whole array's); ``shape``, ``dtype``,
+    ``device`` and ``dim()`` are the converted tensor's."""
+
+    def __init__(self, values: Tensor | DiskRows, dtype: torch.dtype, device: str | torch.device):
+        self.values, self.dtype, self.device = values, dtype, torch.device(device)
+        self.shape = tuple(values.shape)
+
+    def dim(self) -> int:
+        return len(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows: Any) -> Tensor:
+        return self.values[rows].to(device=self.device, dtype=self.dtype)
+
+
 def frame_rows(values: Tensor | DiskRows, start: int, stop: int) -> Tensor:
     """Frames ``[start, stop)`` of a tensor (a view) or of a :class:`DiskRows` (read from disk)."""
     return values[start:stop]
@@ -181,6 +200,21 @@ class WorkSpool:
         (the arrays read back to ``device``, where the stage's tensors would have been)."""
         return lambda name, shape, dtype, fill=None: self.array(name, shape, dtype, fill, device)
 
+    def reusing_allocator(self, device: str | torch.device | None = None):
+        """As :meth:`allocator`, but a request for a name, shape and dtype asked for before gets
+        that same array back (its old contents; not filled again): for a stage that writes every
+        row before it reads any and runs many times in turn (a smoother re-run while its noise is
+        searched), so that its files do not pile up in the spool."""
+        made: dict[tuple, DiskRows] = {}
+
+        def allocate(name, shape, dtype, fill=None):
+            key = (name, tuple(int(s) for s in shape), numpy_dtype(dtype))
+            if key not in made:
+                made[key] = self.array(name, shape, dtype, fill, device)
+            return made[key]
+
+        return allocate
+
     def discard(self) -> None:
         shutil.rmtree(self.folder, ignore_errors=True)
 
@@ -193,4 +227,4 @@ def in_memory(name: str, shape: tuple[int, ...], dtype: Any, fill: float | bool 
     return torch.full(shape, fill, dtype=kind)
 
 
-__all__ = ["BLOCK_FRAMES", "DiskRows", "WorkSpool", "blocks", "frame_rows", "in_memory", "numpy_dtype", "whole"]
+__all__ = ["BLOCK_FRAMES", "Converted", "DiskRows", "WorkSpool", "blocks", "frame_rows", "in_memory", "numpy_dtype", "whole"]

@@ -67,7 +67,7 @@ from handtraj.kernels.orientation import (
     rotation_to_quaternion,
     rotation_to_rpy,
 )
-from handtraj.kernels.resample import bracket, resample_positions, resample_rotations, uniform_clock
+from handtraj.kernels.resample import bracket, clock_length, resample_positions, resample_rotations, uniform_clock
 from handtraj.tensorpipe.config import ConfigError, ProcessingConfig, load_processing_config
 
 
@@ -507,12 +507,16 @@ def smoothed_frames(
     resample_rate_hz: float | None = None,
     source: Tensor | None = None,
     joint_sigma_m: Tensor | None = None,
+    allocate=None,
 ) -> FrameTrajectories:
     """Stages 4-5 of :func:`trajectories_from_keypoints`: per raw frame, before any resampling.
 
     Arguments, shapes and errors as :func:`trajectories_from_keypoints` (``points``, ``valid``,
     ``source`` and ``joint_sigma_m`` may also be ``spool.DiskRows``, read a block of frames at a
-    time by stage 4); the result holds every
+    time by stage 4); ``allocate``: where the RTS smoothers keep their forward passes' per-frame
+    states for the backward pass (``kernels.kalman.smooth_channels``'s ``allocate``; e.g.
+    ``spool.WorkSpool.reusing_allocator()``: files, reused by the re-runs of the line test; None:
+    in memory); the result holds every
     session frame's pose (raw and filtered), the input of :func:`resample_frames` and
     :func:`output_chunks`.
 
@@ -606,10 +610,10 @@ def smoothed_frames(
             scale_position_h = scale_position_h[:, 0]
             psd_aperture_h, scale_aperture_h = select_noise(ap_z, ap_var, t_cpu, grid, scales, order, gate=ap_gate,
                                                             robust=ap_gate, keep_given=ap_gate)
-            # rotations: the palm fit's sigma as given (it treats the palm joints' errors as
-            # independent, so it is no upper end of the white noise, and above it a noise cannot be
-            # told from a fast turn sampled a few times per cycle: a larger scale smooths a 3 Hz
-            # wrist flap away); the PSD alone, under the same Huber likelihood
+            # rotations: the palm fit's sigma as given, the PSD alone, under the same Huber
+            # likelihood (a noise scale searched with it, down from the sigma, made the slow scenes'
+            # and the Leap recordings' orientation worse while it helped the fast ones: the line
+            # test below does the latter without the former)
             rgrid = psd_grid(psd_rotation, cfg.filter.psd_search)
             G = rgrid.numel()
             # the forward pass's likelihood of each candidate, no per-frame state kept
@@ -617,13 +621,15 @@ def smoothed_frames(
             psd_rotation_h, scale_rotation_h = most_likely_pair(trial[:, None], rgrid, ones[:1])
         scale_position_h = scale_position_h[:, None].expand(2, 3).clone()  # per axis from here on
         smooth_position = lambda psd, scale: smooth_channels(  # noqa: E731
-            z, pos_var * scale[..., None], t_cpu, psd, order, causal, gate=gate, gate_dim=1)[0]
+            z, pos_var * scale[..., None], t_cpu, psd, order, causal, gate=gate, gate_dim=1,
+            allocate=allocate)[0]
         # no gate on rotations: flipped frames are already dropped (rotation_outliers), and the
-        # per-frame rotation variance from the palm fit is a lower bound (palm joints err together)
+        # palm fit's rotation variance treats the palm joints' errors as independent (they err
+        # together), so a gate on it would reject real turns
         smooth_rotation = lambda psd, scale: rotation_smoother(  # noqa: E731
-            q_meas, rot_var * scale[:, None], t_cpu, psd, order, causal).quaternion
+            q_meas, rot_var * scale[:, None], t_cpu, psd, order, causal, allocate=allocate).quaternion
         smooth_aperture = lambda psd, scale: smooth_channels(  # noqa: E731
-            ap_z, ap_var * scale[:, None], t_cpu, psd, order, causal, gate=ap_gate)[0]
+            ap_z, ap_var * scale[:, None], t_cpu, psd, order, causal, gate=ap_gate, allocate=allocate)[0]
         steps = {"position": torch.zeros(2, 3, dtype=torch.int64), "aperture": torch.zeros(2, dtype=torch.int64),
                  "orientation": torch.zeros(2, dtype=torch.int64)}
         if not causal and cfg.filter.line_test_p > 0 and cfg.filter.psd_search * cfg.filter.noise_search > 1:
@@ -746,6 +752,15 @@ def clocks(frames: FrameTrajectories, config: ProcessingConfig) -> tuple[Tensor,
     return clock, uniform_clock(float(clock[0]), float(clock[-1]), config.upsample.rate_hz)
 
 
+def _output_clock(frames: FrameTrajectories, config: ProcessingConfig, clock: Tensor,
+                  samples: tuple[int, int] | None = None) -> Tensor | int:
+    """The output clock of :func:`clocks` from the uniform ``clock``: its samples ``[lo, hi)``
+    (the same values; only the range made), or with ``samples`` None its length."""
+    if samples is None:
+        return clock_length(float(clock[0]), float(clock[-1]), config.upsample.rate_hz)
+    return uniform_clock(float(clock[0]), float(clock[-1]), config.upsample.rate_hz, samples)
+
+
 def streams_in_time(config: ProcessingConfig) -> bool:
     """True when every output sample depends only on frames near it (the default): linear or
     slerp interpolation after the raw-frame filters. The Butterworth filter and cubic upsampling
@@ -772,23 +787,25 @@ def resample_frames(frames: FrameTrajectories, config: ProcessingConfig, out_ran
         filtered ones cover just the uniform samples used.
     """
     cfg = config
-    clock, out_clock = clocks(frames, cfg)
     rate, gap = frames.rate_hz, cfg.resample.max_gap_s
     step_gap = 1.0 / rate + 1e-6
     t_src = frames.t
     if out_range is None:
-        f_lo, f_hi, u_lo, u_hi, o_lo, o_hi = 0, t_src.numel(), 0, clock.numel(), 0, out_clock.numel()
+        clock, out_clock = clocks(frames, cfg)
+        f_lo, f_hi, u_lo, u_hi = 0, t_src.numel(), 0, clock.numel()
     else:
         if not streams_in_time(cfg):
             raise ValueError("out_range needs a configuration whose output streams in time (streams_in_time)")
-        o_lo, o_hi = out_range
+        # the uniform clock whole (frames' rate), the output clock only over the range asked for
+        clock = uniform_clock(float(frames.t[0]), float(frames.t[-1]), frames.rate_hz)
+        out_clock = _output_clock(frames, cfg, clock, out_range)
         # neighbours of every sample, with a second's margin (any margin >= the kernels' 1e-9 s does)
-        u_lo = max(0, int(torch.searchsorted(clock, out_clock[o_lo] - step_gap - 1.0)) - 1)
-        u_hi = min(clock.numel(), int(torch.searchsorted(clock, out_clock[o_hi - 1] + step_gap + 1.0)) + 1)
+        u_lo = max(0, int(torch.searchsorted(clock, out_clock[0] - step_gap - 1.0)) - 1)
+        u_hi = min(clock.numel(), int(torch.searchsorted(clock, out_clock[-1] + step_gap + 1.0)) + 1)
         f_lo = max(0, int(torch.searchsorted(t_src, clock[u_lo] - gap - 1.0)) - 1)
         f_hi = min(t_src.numel(), int(torch.searchsorted(t_src, clock[u_hi - 1] + gap + 1.0)) + 1)
     frame_part = slice(f_lo, f_hi)
-    t_src, clock, out_clock = t_src[frame_part], clock[u_lo:u_hi], out_clock[o_lo:o_hi]
+    t_src, clock = t_src[frame_part], clock[u_lo:u_hi]
     position_h, hand_valid = frames.position[:, frame_part], frames.valid[:, frame_part]
     raw_quaternion_h, aperture_h = frames.quaternion[:, frame_part], frames.aperture[:, frame_part]
     aperture_ok = frames.aperture_ok[:, frame_part]
@@ -866,7 +883,7 @@ def output_chunks(frames: FrameTrajectories, config: ProcessingConfig,
     if not streams_in_time(config):
         yield resample_frames(frames, config)[2]
         return
-    total = clocks(frames, config)[1].numel()
+    total = _output_clock(frames, config, uniform_clock(float(frames.t[0]), float(frames.t[-1]), frames.rate_hz))
     grasp = torch.zeros(2, dtype=torch.bool, device=frames.position.device)
     for start in range(0, total, samples):
         piece = resample_frames(frames, config, (start, min(start + samples, total)), grasp)[2]
