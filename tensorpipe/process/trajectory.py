@@ -466,37 +466,52 @@ def _rotation_until_residuals_pass(smooth, measured: Tensor, variance: Tensor, t
                                    p: float, clip: float):
     """:func:`_until_residuals_pass` for the rotations: per hand, the measured rotations' offsets
     from the smoothed ones (body-frame rotation vectors, the three axes tested together) against
-    the palm fit's variance; where they hold a line above it, the hand's PSD steps up ``grid``
-    (no noise-scale steps: the variance is the palm fit's, shared by the axes).
+    the palm fit's variance; where they hold a line above it, the hand's PSD goes up ``grid`` to
+    the first value whose residuals look like that noise alone (found by bisection: each try is a
+    whole smoother pass, and following more never adds a line), or the grid's top. No noise-scale
+    steps: the variance is the palm fit's, shared by the axes.
 
     Args:
         smooth: ``psd (H,) -> (H, T, 4)`` quaternions; measured: ``(H, T, 4)``; variance: ``(H, T)``
             per-axis variance (inf: not measured); t: ``(T,)``; psd: ``(H,)``; grid: ``(G,)``.
 
     Returns:
-        ``(smoothed, psd, steps)``.
+        ``(smoothed, psd, steps)``: steps = grid steps each hand's PSD went up (0: as chosen).
     """
-    psd_index = torch.argmin((psd.log()[..., None] - grid.log()).abs(), -1)
-    steps = torch.zeros_like(psd_index)
+    chosen = torch.argmin((psd.log()[..., None] - grid.log()).abs(), -1)
     measured_ok = torch.isfinite(variance)
 
-    def residuals(q_s: Tensor) -> tuple[Tensor, Tensor]:
+    def false_alarm(q_s: Tensor) -> Tensor:
         r = rotation_difference(q_s, torch.where(measured_ok[..., None], measured, q_s))  # (H, T, 3)
         r = torch.where(measured_ok[..., None], r, float("nan")).movedim(-1, 1)  # (H, 3, T)
-        return r, variance[:, None, :].expand_as(r)
+        return residual_line_false_alarm(r, variance[:, None, :].expand_as(r), t, clip=clip, pool_dims=(1,))[:, 0]
 
     smoothed = smooth(psd)
-    r, v = residuals(smoothed)
-    found = residual_line_false_alarm(r, v, t, clip=clip, pool_dims=(1,))[:, 0] < p
-    while True:
-        stepping = found & (residual_line_false_alarm(r, v, t, clip=clip, pool_dims=(1,))[:, 0] < LINE_TEST_EXIT_P)
-        up = stepping & (psd_index < grid.numel() - 1)
-        if not bool(up.any()):
-            return smoothed, psd, steps
-        psd_index, steps = psd_index + up.long(), steps + up.long()
-        psd = torch.where(up, grid[psd_index], psd)
-        smoothed = smooth(psd)
-        r, v = residuals(smoothed)
+    found = false_alarm(smoothed) < p
+    if not bool(found.any()):
+        return smoothed, psd, torch.zeros_like(chosen)
+    # bisection on the grid index, per hand: lo fails the exit test, hi passes it (or is the top);
+    # the smoothing at each hand's hi is kept, so the answer needs no pass of its own
+    top = grid.numel() - 1
+    lo = chosen.clone()
+    hi = torch.where(found, torch.full_like(chosen, top), chosen)
+    at_hi, have = smoothed.clone(), ~found  # hands without a line keep the first smoothing
+    while bool(((hi - lo) > 1).any()):
+        narrowing = (hi - lo) > 1
+        mid = torch.where(narrowing, (lo + hi) // 2, hi)
+        trial = smooth(grid[mid])
+        passes = false_alarm(trial) >= LINE_TEST_EXIT_P
+        to_hi = narrowing & passes
+        hi = torch.where(to_hi, mid, hi)
+        lo = torch.where(narrowing & ~passes, mid, lo)
+        at_hi = torch.where(to_hi[:, None, None], trial, at_hi)
+        have = have | to_hi
+    final = torch.where(found, hi, chosen)
+    psd = grid[final]
+    if not bool(have.all()):  # a hand whose answer is the grid's top, never tried
+        at_hi = torch.where(have[:, None, None], at_hi, smooth(psd))
+    smoothed = at_hi
+    return smoothed, psd, final - chosen
 
 
 def smoothed_frames(
