@@ -43,7 +43,9 @@ detection no hand could reach is taken as missing, :func:`_stray_detections`):
    fit itself would make short bones long by the noise, :func:`_moment_lengths`) and frozen;
    ``length_iterations`` rounds then alternate a fit at the frozen lengths with the moments of
    the joints that fit places on their own surfaces (:func:`_refine_lengths`: a joint hidden just
-   behind a surface, where the first fit sat it, no longer counts);
+   behind a surface, where the first fit sat it, no longer counts); and how often each joint is
+   hidden behind its measured surface in those fits sets its depth mixture's prior odds
+   (:func:`_occlusion_prior`: a joint hidden in most frames has its occluder branch made likelier);
 3. the joints the data do not place restart from their finger chains with the anatomical root
    (:func:`_chain_start`), and the final fit runs.
 
@@ -133,6 +135,8 @@ class HandFit(NamedTuple):
         fitted: ``(F, H)`` bool, hand-frames that had enough evidence to be fitted.
         motion_sigma_m_s2: ``(H,)`` the motion prior's scale per hand the fit used, m/s^2.
         handedness: ``(H,)`` +1 / -1 the palm side the flexion prior used (0: none).
+        occluder_k: ``(H, 21)`` the depth mixture's switch point per hand and joint the fit used
+            (:func:`_occlusion_prior`; ``weights.occluder_sigmas`` where not estimated).
     """
 
     points: Tensor
@@ -145,6 +149,7 @@ class HandFit(NamedTuple):
     fitted: Tensor
     motion_sigma_m_s2: Tensor
     handedness: Tensor
+    occluder_k: Tensor | None = None
 
 
 #: the :class:`HandFit` fields with frames first
@@ -228,7 +233,8 @@ def depth_energy(z: Tensor, measured: Tensor, has_depth: Tensor, sigma_m: float,
         measured: ``(*, 21)`` measured joint-centre depths, metres (finite where ``has_depth``).
         has_depth: ``(*, 21)`` bool.
         sigma_m: depth noise of a surface that is the joint.
-        occluder_sigmas: residual (joint behind the surface) at which "occluder" becomes likelier.
+        occluder_sigmas: residual (joint behind the surface) at which "occluder" becomes likelier;
+            a float or a tensor broadcast with ``z`` (e.g. ``(H, 21)`` per hand and joint).
         background_sigmas: residual (joint in front of the surface) at which "background" does.
 
     Returns:
@@ -236,7 +242,8 @@ def depth_energy(z: Tensor, measured: Tensor, has_depth: Tensor, sigma_m: float,
         ``k^2 / 2 + log 2`` on each side (robust: a far surface stops pulling).
     """
     r = (z - measured) / sigma_m
-    k = torch.where(r > 0, torch.as_tensor(occluder_sigmas, dtype=z.dtype), torch.as_tensor(background_sigmas, dtype=z.dtype))
+    k = torch.where(r > 0, torch.as_tensor(occluder_sigmas, dtype=z.dtype, device=z.device),
+                    torch.as_tensor(background_sigmas, dtype=z.dtype, device=z.device))
     eps = torch.exp(-0.5 * k * k)
     energy = -torch.log(torch.exp(-0.5 * r * r) + eps) + torch.log1p(eps)
     return torch.where(has_depth, energy, torch.zeros_like(energy))
@@ -421,12 +428,51 @@ class _Problem:
     log_prior: Tensor  # (E,)
     handedness: Tensor | None  # (H,) +1 right, -1 left; None: no flexion-side prior
     acceleration_sigma: Tensor | None = None  # (H,) m/s^2 per hand; None: the weights' own
+    occluder_k: Tensor | None = None  # (H, 21) occluder_sigmas per hand and joint; None: the weights' own
 
 
 def _points(rays_px: Tensor, depth_units: Tensor, problem: _Problem) -> Tensor:
     z = depth_units * problem.z_unit
     xy = rays_px / problem.focal * z.unsqueeze(-1)
     return torch.cat((xy, z.unsqueeze(-1)), dim=-1)
+
+
+def _occluder_k(problem: _Problem, w: FitWeights) -> Tensor | float:
+    """The residual (in depth sigmas, joint behind its surface) at which "occluder" becomes likelier
+    than "own surface": ``(H, 21)`` per hand and joint (:func:`_occlusion_prior`) or the weights' one."""
+    return w.occluder_sigmas if problem.occluder_k is None else problem.occluder_k
+
+
+#: how often a joint is hidden that ``FitWeights.occluder_sigmas`` is the mixture's switch point for
+#: (``configs/default.yaml``: fingers over the palm, by a surface within ~10 cm in front: p ~ 0.3)
+OCCLUSION_RATE = 0.3
+#: pseudo-frames at OCCLUSION_RATE with which a session's own rate is shrunk (few frames: the default)
+OCCLUSION_PSEUDO_FRAMES = 4.0
+
+
+def _occlusion_prior(rays_px: Tensor, depth_units: Tensor, problem: _Problem, w: FitWeights) -> Tensor:
+    """``(H, 21)`` each joint's switch point between "own surface" and "occluder", from how often a
+    fit of the session's frames finds it behind its measured surface.
+
+    The depth mixture's weights are the prior odds of a joint being hidden; ``occluder_sigmas``
+    holds them for a joint hidden in ``OCCLUSION_RATE`` of frames. A session's own rate per hand
+    and joint (occluded over measured frames, shrunk towards that rate by
+    ``OCCLUSION_PSEUDO_FRAMES``) moves the switch point by the log odds:
+    ``k^2 = k0^2 - 2 log(odds(rate) / odds(OCCLUSION_RATE))``. Only downwards: a fit counts as its
+    own surface every hidden joint it left sitting on its occluder, so the rate it finds is a lower
+    bound and can say a joint is hidden more often than the default, never less (a wrist behind its
+    own palm, seen from above, is hidden in most frames; k 2 -> ~1).
+    """
+    points = _points(rays_px, depth_units, problem)
+    residual = (points[..., 2] - problem.measured) / w.depth_sigma_m
+    measured = problem.has_depth & problem.active.unsqueeze(-1)
+    hidden = measured & (residual > w.occluder_sigmas)
+    rate = (hidden.sum(0).to(points.dtype) + OCCLUSION_RATE * OCCLUSION_PSEUDO_FRAMES) / (
+        measured.sum(0).to(points.dtype) + OCCLUSION_PSEUDO_FRAMES)
+    rate = rate.clamp(OCCLUSION_RATE, 0.98)
+    odds = rate / (1 - rate) / (OCCLUSION_RATE / (1 - OCCLUSION_RATE))
+    k_sq = (w.occluder_sigmas ** 2 - 2 * torch.log(odds)).clamp(min=0.25)
+    return torch.sqrt(k_sq)  # (H, 21), at most occluder_sigmas
 
 
 def _energy(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, log_scale: Tensor, problem: _Problem,
@@ -436,7 +482,7 @@ def _energy(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, log_scale
     lengths = torch.exp(log_lengths)  # (H, E)
     total = reprojection_energy(rays_px, problem.observed_px, problem.weight, w.pixel_sigma_px).sum()
     total = total + depth_energy(points[..., 2], problem.measured, problem.has_depth, depth_sigma_m,
-                                 w.occluder_sigmas, w.background_sigmas).sum()
+                                 _occluder_k(problem, w), w.background_sigmas).sum()
     total = total + torch.where(active, edge_energy(points, lengths, w.bone_sigma_m), 0.0).sum()
     total = total + torch.where(active, angle_energy(points, problem.limits, w.angle_sigma_rad), 0.0).sum()
     if w.palm_flatness_m > 0:
@@ -689,7 +735,7 @@ def _chain_start(rays_px: Tensor, depth_units: Tensor, replace_joint: Tensor, pr
 def _unplaced(points: Tensor, problem: _Problem, w: FitWeights) -> Tensor:
     """``(F, H, 21)`` joints whose measured depth is not their own surface (occluded, missing, background)."""
     residual = (points[..., 2] - problem.measured) / w.depth_sigma_m
-    own = problem.has_depth & (residual <= w.occluder_sigmas) & (residual >= -w.background_sigmas)
+    own = problem.has_depth & (residual <= _occluder_k(problem, w)) & (residual >= -w.background_sigmas)
     return ~own
 
 
@@ -712,7 +758,7 @@ def _residual_depth_noise(points: Tensor, problem: _Problem, w: FitWeights) -> f
     is their own surface; ``w.depth_sigma_m`` when fewer than 20 such joints."""
     residual = (points[..., 2] - problem.measured) / w.depth_sigma_m
     own = problem.has_depth & problem.active.unsqueeze(-1)
-    own = own & (residual <= w.occluder_sigmas) & (residual >= -w.background_sigmas)
+    own = own & (residual <= _occluder_k(problem, w)) & (residual >= -w.background_sigmas)
     values = (points[..., 2] - problem.measured)[own]
     if values.numel() < 20:
         return w.depth_sigma_m
@@ -792,7 +838,7 @@ def _moment_lengths(problem: _Problem, sigma_m: float, fitted_points: Tensor, fi
     measured_points = rays * z.unsqueeze(-1)
     residual = (fitted_points[..., 2] - problem.measured) / w.depth_sigma_m
     own = (problem.weight > 0) & problem.has_depth & problem.active.unsqueeze(-1)
-    own = own & (residual <= w.occluder_sigmas) & (residual >= -w.background_sigmas)
+    own = own & (residual <= _occluder_k(problem, w)) & (residual >= -w.background_sigmas)
     lateral = 2 * (z / problem.focal.mean()) ** 2  # one end's lateral variance per px^2 of 2D noise
     along = sigma_m ** 2 * (rays ** 2).sum(-1)  # one end's variance from depth noise
     a = [e[0] for e in EDGES]
@@ -948,6 +994,7 @@ def fit_hands(
     compiled: bool = False,
     out: dict | None = None,
     allocate=None,
+    occluder_k: Tensor | None = None,
 ) -> HandFit:
     """Fit the hand model to every frame and hand at once (see the module docstring).
 
@@ -972,6 +1019,9 @@ def fit_hands(
             (:func:`_motion_acceleration`). With ``lengths`` and ``motion_sigma`` both given the
             calibration solve is skipped (:class:`OnlineHandFit`'s frames).
         compiled: evaluate the energy through :func:`compiled_energy` (for many solves of one shape).
+        occluder_k: ``(H, 21)`` the depth mixture's switch point per hand and joint to use as it is
+            (a previous fit's ``HandFit.occluder_k``); None = estimated in the calibration
+            (:func:`_occlusion_prior`), or ``weights.occluder_sigmas`` where nothing calibrates.
         out: where the per-frame results go (a sink), one array per name of
             :data:`PER_FRAME_FIELDS` with :class:`HandFit`'s shapes and dtypes (``x[a:b] = rows``;
             e.g. a file-backed ``tensorpipe.process.spool.DiskRows``): each block of
@@ -1081,9 +1131,12 @@ def fit_hands(
     calibrate = lengths is None or motion_sigma is None
     # motion_sigma None: the motion prior's scale per hand, once the calibration gave the 2D noise
 
+    occ_k = None if occluder_k is None else torch.as_tensor(occluder_k, dtype=dtype, device=device).expand(H, -1)
+
     def problem(rows: Tensor, with_hands: bool = True) -> _Problem:
         return _Problem(observed_px[rows], weight[rows], measured[rows], has_depth[rows], timestamps[rows],
-                        active[rows], focal, z_unit, limits, log_prior, hands if with_hands else None, motion_sigma)
+                        active[rows], focal, z_unit, limits, log_prior, hands if with_hands else None, motion_sigma,
+                        occ_k)
 
     energy_fn = compiled_energy() if compiled else _energy
     # rays_out and depth_out are written in place chunk by chunk, after the calibration has read its rows
@@ -1132,6 +1185,11 @@ def fit_hands(
             r, d, log_lengths = _refine_lengths(problem(rows), r, d, log_lengths, weights)
             if len(chunks) == 1:
                 rays_out, depth_out = r, d
+        if occ_k is None:
+            # 2c. how often each joint is hidden, from the last of these fits: a joint hidden in
+            #     most frames (a wrist behind its own palm and fingers, seen from above) has its
+            #     depth mixture's occluder branch made likelier (_occlusion_prior) for the final fit
+            occ_k = _occlusion_prior(r, d, problem(rows), weights)
     lengths_m = torch.exp(log_lengths)
 
     # the result, chunk_frames frames at a time: into the sink as soon as no later chunk changes them
@@ -1173,8 +1231,10 @@ def fit_hands(
     result = summary.up_to(F)
     used_sigma = motion_sigma if motion_sigma is not None else torch.full((H,), weights.acceleration_sigma_m_s2)
     used_hands = hands if hands is not None else torch.zeros(H)
+    used_k = occ_k if occ_k is not None else torch.full((H, NUM_KEYPOINTS), weights.occluder_sigmas)
     return result._replace(motion_sigma_m_s2=used_sigma.to(device=device, dtype=out_dtype),
-                           handedness=used_hands.to(device=device, dtype=out_dtype))
+                           handedness=used_hands.to(device=device, dtype=out_dtype),
+                           occluder_k=used_k.to(device=device, dtype=out_dtype))
 
 
 class _Summary:
@@ -1246,9 +1306,10 @@ def _summarise(points: Tensor, rays_px: Tensor, problem: _Problem, observed: Ten
     residual_depth = points[..., 2] - problem.measured
     r = residual_depth / w.depth_sigma_m
     evidence = torch.full(valid.shape, EVIDENCE_UNMEASURED, dtype=torch.int8, device=points.device)
-    evidence = torch.where(problem.has_depth & (r > w.occluder_sigmas), EVIDENCE_OCCLUDED, evidence)
+    k = _occluder_k(problem, w)
+    evidence = torch.where(problem.has_depth & (r > k), EVIDENCE_OCCLUDED, evidence)
     evidence = torch.where(problem.has_depth & (r < -w.background_sigmas), EVIDENCE_BACKGROUND, evidence)
-    core = problem.has_depth & (r <= w.occluder_sigmas) & (r >= -w.background_sigmas)
+    core = problem.has_depth & (r <= k) & (r >= -w.background_sigmas)
     evidence = torch.where(core, EVIDENCE_MEASURED, evidence).to(torch.int8)
     evidence = torch.where(valid, evidence, torch.zeros_like(evidence))
     # a joint on its own surface is known to the depth noise; one placed by the model carries the
@@ -1318,6 +1379,7 @@ class OnlineHandFit:
         # (H,) the motion prior's scale, and (H,) the palm side, from the calibration (the
         # weights' floor and the given labels until then)
         self.motion_sigma: Tensor | None = None
+        self.occluder_k: Tensor | None = None  # (H, 21) once calibrated
         self._pending = None  # concurrent.futures.Future of a background calibration
         self._recent: list[tuple[Tensor, Tensor, Tensor, float, Tensor | None]] = []
         self._calibration: list[tuple[Tensor, Tensor, Tensor, float]] = []
@@ -1351,11 +1413,13 @@ class OnlineHandFit:
                              for frame in self._recent])
         lengths = self.lengths if self.calibrated else self.prior_lengths.expand(uv.shape[0], -1)
         motion = self.motion_sigma if self.calibrated else self._floor(uv.shape[0])
+        # always a tensor, so a compiled solve keeps one signature before and after calibrating
+        occluder = self.occluder_k if self.occluder_k is not None else self._default_k(uv.shape[0], uv.dtype)
         # compiled for the full window only: one shape, one compilation
         compiled = self.compile and len(self._recent) == self.window
         result = fit_hands(stack(0), stack(1), stack(2), times, self.camera, self.prior_lengths, self.angle_limits,
                            self.weights, init_depth=start, lengths=lengths, handedness=self.handedness,
-                           motion_sigma=motion, compiled=compiled)
+                           motion_sigma=motion, compiled=compiled, occluder_k=occluder)
         # every frame of the window starts the next solve from where this one left it
         depth = torch.where(result.valid, result.points[..., 2], float("nan"))
         self._recent = [frame[:4] + (depth[i],) for i, frame in enumerate(self._recent)]
@@ -1407,7 +1471,8 @@ class OnlineHandFit:
                 measured = (depth + 0.002 * joints).expand(self.window, hands, -1)
                 times = torch.arange(self.window, dtype=torch.float64) / 30.0 + depth
                 fit_hands(uv, confidence, measured, times, camera, self.prior_lengths, self.angle_limits, self.weights,
-                          lengths=lengths, handedness=self.handedness, motion_sigma=self._floor(hands), compiled=True)
+                          lengths=lengths, handedness=self.handedness, motion_sigma=self._floor(hands), compiled=True,
+                          occluder_k=self._default_k(hands, dtype))
         except Exception as exc:  # inductor's failures have no common base class
             import warnings
 
@@ -1416,12 +1481,17 @@ class OnlineHandFit:
             self.compile = False
         return self.compile
 
+    def _default_k(self, hands: int, dtype: torch.dtype) -> Tensor:
+        return torch.full((hands, NUM_KEYPOINTS), self.weights.occluder_sigmas, dtype=dtype)
+
     def _floor(self, hands: int) -> Tensor:
         return torch.full((hands,), self.weights.acceleration_sigma_m_s2, dtype=self.prior_lengths.dtype)
 
     def _adopt(self, calibration: HandFit) -> None:
-        """Freeze what the calibration fit found: the lengths, the motion prior's scale, the palm side."""
+        """Freeze what the calibration fit found: the lengths, the motion prior's scale, the palm
+        side, how often each joint is hidden (the depth mixture's switch points)."""
         self.lengths, self.motion_sigma = calibration.lengths, calibration.motion_sigma_m_s2
+        self.occluder_k = calibration.occluder_k
         if self.handedness is not None:
             self.handedness = torch.where(calibration.handedness != 0, calibration.handedness,
                                           torch.as_tensor(self.handedness).to(calibration.handedness))

@@ -262,7 +262,7 @@ def test_the_result_is_summarised_in_blocks_with_the_numbers_of_one_call(dtype):
     whole = _summarise(_points(rays, depth, session), rays, session, observed, lengths, weights)
     blocks = _summarise_in_blocks(rays, depth, problem, observed, lengths, weights, dtype)
     for name in whole._fields:
-        if name in ("motion_sigma_m_s2", "handedness"):  # set by fit_hands, not by _summarise
+        if name in ("motion_sigma_m_s2", "handedness", "occluder_k"):  # set by fit_hands, not by _summarise
             continue
         expected = getattr(whole, name)
         got = getattr(blocks, name)
@@ -608,3 +608,43 @@ def test_a_sink_and_inputs_read_in_blocks_give_the_numbers_of_the_returned_fit(d
         torch.testing.assert_close(value.cpu(), expected, rtol=0, atol=0, equal_nan=True, msg=name)
     with pytest.raises(ValueError, match="missing"):
         fit_hands(uv, confidence, depth, t, CAMERA, edges_of(TABLE).to(uv), limits, weights, out={"points": sink["points"]})
+
+
+def test_a_joint_hidden_in_most_frames_gets_a_likelier_occluder():
+    # the depth mixture's switch point per joint from how often a fit finds it behind its measured
+    # surface: the log odds against the default's rate, shrunk by pseudo-frames, never raised
+    from handtraj.kernels.handfit import OCCLUSION_PSEUDO_FRAMES, OCCLUSION_RATE, _occlusion_prior
+
+    F, H = 40, 1
+    w = FitWeights()
+    z_unit = torch.tensor(0.01)
+    measured = torch.full((F, H, 21), 0.9, dtype=torch.float64)
+    depth = measured.clone()
+    depth[:30, 0, 0] += 0.05  # the wrist 5 cm behind its surface in 30 of 40 frames: hidden
+    depth[:4, 0, 9] += 0.05  # the middle MCP in 4 of 40 frames
+    problem = _Problem(torch.zeros(F, H, 21, 2, dtype=torch.float64), torch.ones(F, H, 21, dtype=torch.float64),
+                       measured, torch.ones(F, H, 21, dtype=torch.bool), torch.arange(F, dtype=torch.float64),
+                       torch.ones(F, H, dtype=torch.bool), torch.tensor([500.0, 500.0], dtype=torch.float64), z_unit,
+                       torch.zeros(21, 2), torch.zeros(26), None)
+    k = _occlusion_prior(torch.zeros(F, H, 21, 2, dtype=torch.float64), depth / z_unit, problem, w)
+    rate = (30 + OCCLUSION_RATE * OCCLUSION_PSEUDO_FRAMES) / (F + OCCLUSION_PSEUDO_FRAMES)
+    odds = rate / (1 - rate) / (OCCLUSION_RATE / (1 - OCCLUSION_RATE))
+    assert float(k[0, 0]) == pytest.approx(math.sqrt(w.occluder_sigmas ** 2 - 2 * math.log(odds)))
+    assert float(k[0, 0]) < 1.0
+    assert float(k[0, 9]) == pytest.approx(w.occluder_sigmas)  # hidden less often than the default assumes: kept
+    assert torch.all(k <= w.occluder_sigmas)
+
+
+def test_the_online_fit_adopts_the_calibrated_occluder_switch_points():
+    from handtraj.kernels.handfit import OnlineHandFit
+
+    truth = moving_hand(TABLE, 24, seed=4)
+    uv, confidence, depth = observations(truth)
+    depth[:, 0, 0] -= 0.06  # the wrist always behind a surface 6 cm in front
+    limits = angle_limits_tensor(CONFIG.hand, 5.0)
+    online = OnlineHandFit(CAMERA, edges_of(TABLE), limits, replace(EXACT, iterations=20), handedness=torch.ones(1),
+                           window=4, calibration_frames=12)
+    for f in range(24):
+        online.step(uv[f], confidence[f], depth[f], f / 15.0)
+    assert online.calibrated and online.occluder_k is not None
+    assert float(online.occluder_k[0, 0]) < EXACT.occluder_sigmas
