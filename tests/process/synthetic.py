@@ -46,6 +46,20 @@ class Scene:
     bone_lengths: np.ndarray
 
 
+def random_lifting_inputs(frames: int, dtype: torch.dtype, seed: int = 5) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random detections and depths for comparing two forms of the lifting (not a hand):
+    ``(F, 2, 21, 3)`` float32 pixels + confidence and ``(F, 2, 21)`` joint depths in ``dtype``,
+    metres, a fifth of them missing (NaN); CPU."""
+    g = torch.Generator().manual_seed(seed)
+    keypoints = torch.empty(frames, 2, 21, 3)
+    keypoints[..., 0] = 200 + 60 * torch.rand(frames, 2, 21, generator=g)
+    keypoints[..., 1] = 150 + 60 * torch.rand(frames, 2, 21, generator=g)
+    keypoints[..., 2] = torch.rand(frames, 2, 21, generator=g)
+    measured = (0.9 + 0.2 * torch.rand(frames, 2, 21, generator=g)).to(dtype)
+    measured[torch.rand(frames, 2, 21, generator=g) < 0.2] = float("nan")
+    return keypoints, measured
+
+
 def local_hand(bone_lengths: np.ndarray, mirror: bool) -> np.ndarray:
     """``(21, 3)`` keypoints in the hand's frame: fingers along +z, spread in y, flexing towards -x."""
     spread = np.radians([40.0, 12.0, 0.0, -10.0, -20.0])  # thumb out to the side

@@ -118,14 +118,11 @@ def test_lift_measured_on_float32_views_equals_the_converted_inputs(method, dtyp
     from handtraj.kernels.camera import PinholeCamera
     from handtraj.tensorpipe.process.lifting import lift_measured
 
-    g = torch.Generator().manual_seed(5)
+    from .synthetic import random_lifting_inputs
+
     frames = 40
-    keypoints = torch.empty(frames, 2, 21, 3)
-    keypoints[..., 0] = 200 + 60 * torch.rand(frames, 2, 21, generator=g)
-    keypoints[..., 1] = 150 + 60 * torch.rand(frames, 2, 21, generator=g)
-    keypoints[..., 2] = torch.rand(frames, 2, 21, generator=g)
-    measured = (0.9 + 0.2 * torch.rand(frames, 2, 21, generator=g)).to(device=device, dtype=dtype)
-    measured[torch.rand(frames, 2, 21, generator=g) < 0.2] = float("nan")
+    keypoints, measured = random_lifting_inputs(frames, dtype)
+    measured = measured.to(device)
     # (a few fit iterations: the equality is what is tested, not the fit)
     cfg = replace(load_processing_config(overrides={"lifting": {"method": method}, "fit": {"iterations": 6}}),
                   batch_frames=7)

@@ -103,14 +103,10 @@ def test_lifting_from_and_into_files_equals_the_tensors(tmp_path, method, dtype,
     from handtraj.kernels.camera import PinholeCamera
     from handtraj.tensorpipe.process.lifting import lift_measured
 
-    g = torch.Generator().manual_seed(5)
+    from .synthetic import random_lifting_inputs
+
     frames = 40
-    keypoints = torch.empty(frames, 2, 21, 3)
-    keypoints[..., 0] = 200 + 60 * torch.rand(frames, 2, 21, generator=g)
-    keypoints[..., 1] = 150 + 60 * torch.rand(frames, 2, 21, generator=g)
-    keypoints[..., 2] = torch.rand(frames, 2, 21, generator=g)
-    measured = (0.9 + 0.2 * torch.rand(frames, 2, 21, generator=g)).to(dtype)
-    measured[torch.rand(frames, 2, 21, generator=g) < 0.2] = float("nan")
+    keypoints, measured = random_lifting_inputs(frames, dtype)
     cfg = replace(load_processing_config(overrides={"lifting": {"method": method}, "fit": {"iterations": 6}}),
                   batch_frames=7)
     camera = PinholeCamera.thesis_kinect_v2()
