@@ -1173,6 +1173,7 @@ def fit_hands(
             log_lengths = moment_log
         if motion_sigma is None:
             motion_sigma = _motion_acceleration(calibration, points, sigma_px, weights.acceleration_sigma_m_s2)
+        calibration = problem(rows)  # now with the motion prior's scale
         if free_lengths and weights.length_iterations > 0:
             # 2b. the first fit let the lengths bend to the measured depths, so a joint hidden behind
             #     a surface 1-3 cm in front (a wrist behind its own palm, a finger behind the next)
@@ -1182,14 +1183,14 @@ def fit_hands(
             #     fit at the current lengths with the moments of the joints it finds on their own
             #     surfaces (an EM: classes, then lengths) drops those samples; until the lengths
             #     change by less than length_tolerance_log
-            r, d, log_lengths = _refine_lengths(problem(rows), r, d, log_lengths, weights)
+            r, d, log_lengths = _refine_lengths(calibration, r, d, log_lengths, weights)
             if len(chunks) == 1:
                 rays_out, depth_out = r, d
         if occ_k is None:
             # 2c. how often each joint is hidden, from the last of these fits: a joint hidden in
             #     most frames (a wrist behind its own palm and fingers, seen from above) has its
             #     depth mixture's occluder branch made likelier (_occlusion_prior) for the final fit
-            occ_k = _occlusion_prior(r, d, problem(rows), weights)
+            occ_k = _occlusion_prior(r, d, calibration, weights)
     lengths_m = torch.exp(log_lengths)
 
     # the result, chunk_frames frames at a time: into the sink as soon as no later chunk changes them

@@ -31,7 +31,7 @@ from typing import Optional
 
 import numpy as np
 
-from handtraj.tensorpipe.config import TrackingConfig  # noqa: F401  (re-exported: configs/detect.yaml's section)
+from handtraj.tensorpipe.config import TrackingConfig  # also imported from here (keypoints.detect)
 from handtraj.tensorpipe.keypoints.store import valid_mask
 
 
@@ -262,7 +262,7 @@ def enforce_consistency(
         rows = np.flatnonzero(segment == s)
         if rows.size and swapped[rows].sum() * 2 > rows.size:
             flip[rows] = True
-    for first in np.unique(np.flatnonzero(flip) // step) * step if flip.any() else ():
+    for first in np.unique(np.flatnonzero(flip) // step) * step:
         rows = keypoints[first:first + step]
         rows = np.array(rows, dtype=np.float32) if blocks else rows
         pick = flip[first:first + len(rows)]

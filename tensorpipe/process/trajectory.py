@@ -506,12 +506,10 @@ def _rotation_until_residuals_pass(smooth, measured: Tensor, variance: Tensor, t
         lo = torch.where(narrowing & ~passes, mid, lo)
         at_hi = torch.where(to_hi[:, None, None], trial, at_hi)
         have = have | to_hi
-    final = torch.where(found, hi, chosen)
-    psd = grid[final]
+    psd = torch.where(found, grid[hi], psd)
     if not bool(have.all()):  # a hand whose answer is the grid's top, never tried
         at_hi = torch.where(have[:, None, None], at_hi, smooth(psd))
-    smoothed = at_hi
-    return smoothed, psd, final - chosen
+    return at_hi, psd, hi - chosen
 
 
 def smoothed_frames(
