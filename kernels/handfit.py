@@ -1293,13 +1293,6 @@ class _Summary:
         return self.result
 
 
-def _summarise_in_blocks(rays_px: Tensor, depth_units: Tensor, problem, observed: Tensor, lengths: Tensor,
-                         w: FitWeights, out_dtype: torch.dtype) -> HandFit:
-    """:func:`_summarise` of the whole session a block of ``w.chunk_frames`` frames at a time
-    (:class:`_Summary`), into new tensors of ``out_dtype``."""
-    return _Summary(rays_px, depth_units, problem, observed, lengths, w, out_dtype).up_to(rays_px.shape[0])
-
-
 def _summarise(points: Tensor, rays_px: Tensor, problem: _Problem, observed: Tensor, lengths: Tensor, w: FitWeights) -> HandFit:
     nan = float("nan")
     valid = observed & problem.active.unsqueeze(-1)

@@ -30,7 +30,7 @@ from handtraj.kernels.handfit import (
     reprojection_energy,
     table_palm_spans,
 )
-from handtraj.kernels.handfit import PER_FRAME_FIELDS, _motion_acceleration, _points, _Problem, _summarise, _summarise_in_blocks
+from handtraj.kernels.handfit import PER_FRAME_FIELDS, _motion_acceleration, _points, _Problem, _summarise, _Summary
 from handtraj.kernels.hand_model import NUM_KEYPOINTS, PARENT
 from handtraj.tensorpipe.config import load_processing_config
 from handtraj.tensorpipe.hand import angle_limits_tensor, bone_lengths_tensor
@@ -260,7 +260,7 @@ def test_the_result_is_summarised_in_blocks_with_the_numbers_of_one_call(dtype):
     lengths = torch.rand(H, 26, generator=g)
     session = problem(slice(None))
     whole = _summarise(_points(rays, depth, session), rays, session, observed, lengths, weights)
-    blocks = _summarise_in_blocks(rays, depth, problem, observed, lengths, weights, dtype)
+    blocks = _Summary(rays, depth, problem, observed, lengths, weights, dtype).up_to(F)
     for name in whole._fields:
         if name in ("motion_sigma_m_s2", "handedness", "occluder_k"):  # set by fit_hands, not by _summarise
             continue
