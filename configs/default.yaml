@@ -73,6 +73,9 @@ fit:                        # hand-model fit (lifting.method: fit); noise scales
   min_depths: 2             # ... and this many measured depths among them
   iterations: 80            # L-BFGS iterations of the final solve (the calibration solve: half); the
                             # motion prior couples frames, its slow temporal modes need them
+  far_wrist_start: true     # calibrate each hand also from its wrist behind the knuckles (a hand pointing
+                            # at the camera hides the wrist behind its fingers, whose surface the wrist
+                            # would start and stay on) and keep per hand the start with the lower energy
   length_iterations: 1      # rounds refining the lengths: a fit at frozen lengths, then the moments of
                             # the joints it places on their own surfaces (a joint hidden 1-3 cm behind
                             # a surface no longer counts); 0 = the first (lengths free) fit's moments

@@ -46,6 +46,11 @@ detection no hand could reach is taken as missing, :func:`_stray_detections`):
    behind a surface, where the first fit sat it, no longer counts); and how often each joint is
    hidden behind its measured surface in those fits sets its depth mixture's prior odds
    (:func:`_occlusion_prior`: a joint hidden in most frames has its occluder branch made likelier);
+   Steps 1-2 run twice (``far_wrist_start``): from the measured depths and from the wrist
+   behind its knuckles (:func:`_far_wrist_depth`); per hand the start whose fit has the lower
+   energy is kept. A hand held out to the camera hides its wrist behind its own fingers; started
+   on their surface, the wrist stays there, in front of the knuckles (the palm's mirror, which
+   fits the 2D, the bones and that depth; a Leap hand seen from above: wrist 6-9 cm off);
 3. the joints the data do not place restart from their finger chains with the anatomical root
    (:func:`_chain_start`), and the final fit runs.
 
@@ -115,6 +120,7 @@ class FitWeights:
     min_keypoints: int = 5
     min_depths: int = 2
     iterations: int = 80
+    far_wrist_start: bool = True
     length_iterations: int = 1
     length_tolerance_log: float = 0.01
     chunk_frames: int = 1024
@@ -473,6 +479,84 @@ def _occlusion_prior(rays_px: Tensor, depth_units: Tensor, problem: _Problem, w:
     odds = rate / (1 - rate) / (OCCLUSION_RATE / (1 - OCCLUSION_RATE))
     k_sq = (w.occluder_sigmas ** 2 - 2 * torch.log(odds)).clamp(min=0.25)
     return torch.sqrt(k_sq)  # (H, 21), at most occluder_sigmas
+
+
+class _Calibration(NamedTuple):
+    """What :func:`fit_hands`' calibration (steps 1-2) found from one start."""
+
+    rays_px: Tensor  # (F, H, 21, 2) the last calibration fit, over its frames
+    depth_units: Tensor  # (F, H, 21)
+    log_lengths: Tensor  # (H, E) log metres
+    handedness: Tensor | None  # (H,)
+    motion_sigma: Tensor  # (H,) m/s^2
+    occluder_k: Tensor  # (H, 21)
+    energy: Tensor  # (H,) of the last fit, per hand (:func:`_frame_energy` summed over its frames)
+
+    def choose(self, pick: Tensor, other: "_Calibration") -> "_Calibration":
+        """Per hand ``other``'s where ``pick (H,)``, else this one's."""
+        def one(name: str, mine: Tensor | None, theirs: Tensor | None) -> Tensor | None:
+            if mine is None:
+                return None
+            axis = 1 if name in ("rays_px", "depth_units") else 0  # frames first, or per hand
+            shape = [1] * mine.dim()
+            shape[axis] = -1
+            return torch.where(pick.view(shape), theirs, mine)
+        return _Calibration(*(one(name, a, b) for name, a, b in zip(self._fields, self, other)))
+
+
+def _frame_energy(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, problem: _Problem, w: FitWeights) -> Tensor:
+    """``(F, H)`` :func:`_energy` at frozen lengths per hand-frame (an acceleration term counts to its middle frame)."""
+    points = _points(rays_px, depth_units, problem)
+    active = problem.active
+    lengths = torch.exp(log_lengths)
+    total = reprojection_energy(rays_px, problem.observed_px, problem.weight, w.pixel_sigma_px).sum(-1)
+    total = total + depth_energy(points[..., 2], problem.measured, problem.has_depth, w.depth_sigma_m,
+                                 _occluder_k(problem, w), w.background_sigmas).sum(-1)
+    per_hand = edge_energy(points, lengths, w.bone_sigma_m).sum(-1) + angle_energy(points, problem.limits, w.angle_sigma_rad).sum(-1)
+    if w.palm_flatness_m > 0:
+        per_hand = per_hand + palm_flatness_energy(points, w.palm_flatness_m).sum(-1)
+    if problem.handedness is not None:
+        per_hand = per_hand + flexion_energy(points, problem.handedness, w.hyperextension_rad, w.angle_sigma_rad).sum(-1)
+    total = total + torch.where(active, per_hand, 0.0)
+    sigma_a = w.acceleration_sigma_m_s2 if problem.acceleration_sigma is None else problem.acceleration_sigma.view(-1, 1)
+    if points.shape[0] >= 3:
+        motion = acceleration_energy(points, problem.timestamps, problem.active, sigma_a).sum(-1)  # (F - 2, H)
+        total = total + torch.nn.functional.pad(motion, (0, 0, 1, 1))
+    return total
+
+
+def _far_wrist_depth(observed_px: Tensor, observed: Tensor, depth_units: Tensor, focal: Tensor, z_unit: Tensor,
+                     prior_lengths: Tensor) -> Tensor:
+    """Start depths with the wrist behind its knuckles: the far root of its metacarpals.
+
+    The wrist lies on its ray at its metacarpal's length from each knuckle (at its start depth),
+    a quadratic in ``z`` with two mirror roots; the far one per knuckle, their median over the
+    four. The thumb's CMC, a few cm from the wrist, starts beside it. Hand-frames without the
+    wrist or a knuckle in 2D keep their start.
+
+    Args:
+        observed_px: ``(F, H, 21, 2)`` the detections (normalised coordinates x focal lengths).
+        observed: ``(F, H, 21)`` bool. depth_units: ``(F, H, 21)`` the start (units of ``z_unit``).
+        focal: ``(2,)``. z_unit: metres per depth unit. prior_lengths: ``(E,)`` metres.
+
+    Returns:
+        ``(F, H, 21)`` depth units.
+    """
+    rays = torch.cat((observed_px / focal, torch.ones_like(observed_px[..., :1])), dim=-1)  # z = 1 rays
+    knuckles = [5, 9, 13, 17]  # PARENT[k] == 0: bone k - 1 is the wrist's metacarpal to k
+    knuckle_points = rays[..., knuckles, :] * (depth_units[..., knuckles] * z_unit).unsqueeze(-1)
+    wrist_ray = rays[..., :1, :]
+    a = (wrist_ray ** 2).sum(-1)
+    b = (wrist_ray * knuckle_points).sum(-1)
+    c = (knuckle_points ** 2).sum(-1) - prior_lengths[[k - 1 for k in knuckles]] ** 2
+    far = (b + torch.sqrt((b * b - a * c).clamp(min=0))) / a  # (F, H, 4) metres; the closest point if it misses
+    far = torch.where(observed[..., knuckles] & observed[..., :1], far, float("nan"))
+    wrist = torch.nanmedian(far, dim=-1).values / z_unit
+    known = torch.isfinite(wrist)
+    depth_units = depth_units.clone()
+    for joint in (0, 1):
+        depth_units[..., joint] = torch.where(known, wrist, depth_units[..., joint])
+    return depth_units
 
 
 def _energy(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, log_scale: Tensor, problem: _Problem,
@@ -931,9 +1015,12 @@ def _refine_lengths(calibration: _Problem, rays_px: Tensor, depth_units: Tensor,
     their chains (:func:`_chain_start`) before its fit.
 
     Returns:
-        the last fit's ``rays_px``, ``depth_units`` and the lengths ``(H, E)`` (log metres).
+        the last fit's ``rays_px``, ``depth_units``, the lengths ``(H, E)`` (log metres) and the
+        lengths that fit was solved at.
     """
+    solved_at = log_lengths
     for _ in range(w.length_iterations):
+        solved_at = log_lengths
         depth_units = _chain_start(rays_px, depth_units, _unplaced(_points(rays_px, depth_units, calibration), calibration, w),
                                    calibration, torch.exp(log_lengths))
         rays_px, depth_units, _ = _minimise(calibration, rays_px, depth_units, log_lengths,
@@ -945,7 +1032,7 @@ def _refine_lengths(calibration: _Problem, rays_px: Tensor, depth_units: Tensor,
         log_lengths = updated
         if change < w.length_tolerance_log:
             break
-    return rays_px, depth_units, log_lengths
+    return rays_px, depth_units, log_lengths, solved_at
 
 
 def _scale_posterior(log_ratio: Tensor, weight: Tensor, prior_sigma: float) -> tuple[Tensor, Tensor]:
@@ -1133,10 +1220,64 @@ def fit_hands(
 
     occ_k = None if occluder_k is None else torch.as_tensor(occluder_k, dtype=dtype, device=device).expand(H, -1)
 
-    def problem(rows: Tensor, with_hands: bool = True) -> _Problem:
+    def problem(rows: Tensor, with_hands: bool = True, hands_now=None, motion_now=None) -> _Problem:
+        """The session's problem over ``rows``; the palm sides and motion scales those of the final
+        solve unless given (the calibration's own while it runs)."""
+        hands_now = hands if hands_now is None else hands_now
+        motion_now = motion_sigma if motion_now is None else motion_now
         return _Problem(observed_px[rows], weight[rows], measured[rows], has_depth[rows], timestamps[rows],
-                        active[rows], focal, z_unit, limits, log_prior, hands if with_hands else None, motion_sigma,
-                        occ_k)
+                        active[rows], focal, z_unit, limits, log_prior, hands_now if with_hands else None,
+                        motion_now, occ_k)
+
+    def calibration_fit(rows: Tensor, start_depth: Tensor) -> _Calibration:
+        """Steps 1-2 below on the frames ``rows``, from ``start_depth`` (depth units)."""
+        # 1. a first fit (the lengths free unless given) tells which measured depths are the
+        #    joints' own surfaces and how noisy the detections and depths are (its residuals); on
+        #    frames spread over the session when it is longer than one chunk
+        # (without the flexion prior: which side is the palm is read off these frames below)
+        # (half the iterations: what this solve gives, the evidence classes and the residuals,
+        # settles before the slow temporal modes that the final solve must converge)
+        first = problem(rows, False)
+        r, d, fitted_log = _minimise(first, start_rays[rows], start_depth, log_lengths,
+                                     replace(weights, iterations=weights.iterations // 2), free_lengths)
+        hands_c, motion_c, log_c = hands, motion_sigma, log_lengths
+        if hands_c is not None:
+            hands_c = _observed_handedness(_points(r, d, first), active[rows], hands_c)
+        # 2. the lengths themselves by the method of moments, which the joint fit cannot give:
+        #    a length fitted to noisy endpoints comes out long by about the noise (|d + n|^2 =
+        #    |d|^2 + tr cov n on average), most of all for the 2-3 cm finger-tip bones; and the
+        #    detections' 2D noise, which sets the motion prior's scale (also for given lengths)
+        calibration = problem(rows, True, hands_c)
+        points = _points(r, d, calibration)
+        sigma_m = _residual_depth_noise(points, calibration, weights)
+        moment_log, sigma_px = _moment_lengths(calibration, sigma_m, points, fitted_log, weights)
+        if free_lengths:
+            log_c = moment_log
+        if motion_c is None:
+            motion_c = _motion_acceleration(calibration, points, sigma_px, weights.acceleration_sigma_m_s2)
+        calibration = problem(rows, True, hands_c, motion_c)  # now with the motion prior's scale
+        if free_lengths and weights.length_iterations > 0:
+            # 2b. the first fit let the lengths bend to the measured depths, so a joint hidden behind
+            #     a surface 1-3 cm in front (a wrist behind its own palm, a finger behind the next)
+            #     sat on that surface and counted as its own; its edges' moments came out short
+            #     (a Leap hand seen from above: metacarpals 0.6x). With the lengths frozen such a
+            #     joint is pushed behind its occluder and classified as occluded, so alternating a
+            #     fit at the current lengths with the moments of the joints it finds on their own
+            #     surfaces (an EM: classes, then lengths) drops those samples; until the lengths
+            #     change by less than length_tolerance_log
+            r, d, log_c, solved_at = _refine_lengths(calibration, r, d, log_c, weights)
+        else:
+            solved_at = fitted_log
+        # the energy the start is judged by: of the last fit at the lengths it was solved at,
+        # before the occlusion odds (which would favour the start that hides more joints)
+        energy = _frame_energy(r, d, solved_at, calibration, weights).sum(0)
+        k_c = occ_k
+        if k_c is None:
+            # 2c. how often each joint is hidden, from the last of these fits: a joint hidden in
+            #     most frames (a wrist behind its own palm and fingers, seen from above) has its
+            #     depth mixture's occluder branch made likelier (_occlusion_prior) for the final fit
+            k_c = _occlusion_prior(r, d, calibration, weights)
+        return _Calibration(r, d, log_c, hands_c, motion_c, k_c, energy)
 
     energy_fn = compiled_energy() if compiled else _energy
     # rays_out and depth_out are written in place chunk by chunk, after the calibration has read its rows
@@ -1149,48 +1290,29 @@ def fit_hands(
         log_lengths = log_prior.expand(H, -1).clone()
     rows = _calibration_frames(active, weights.chunk_frames) if len(chunks) > 1 else torch.arange(F, device=device)
     if calibrate and rows.numel() > 0:
-        # 1. a first fit (the lengths free unless given) tells which measured depths are the
-        #    joints' own surfaces and how noisy the detections and depths are (its residuals); on
-        #    frames spread over the session when it is longer than one chunk
-        # (without the flexion prior: which side is the palm is read off these frames below)
-        # (half the iterations: what this solve gives, the evidence classes and the residuals,
-        # settles before the slow temporal modes that the final solve must converge)
-        r, d, fitted_log = _minimise(problem(rows, False), start_rays[rows], depth_out[rows], log_lengths,
-                                     replace(weights, iterations=weights.iterations // 2), free_lengths)
+        start = depth_out[rows]
+        result = calibration_fit(rows, start)
+        far = None
+        if weights.far_wrist_start:
+            # a wrist hidden behind its own fingers (a hand pointing at the camera) starts on the
+            # fingers' surface, in front of its knuckles, and the fit keeps it there: the mirror
+            # of the true palm, which the data alone hardly tell apart. Each hand is calibrated
+            # a second time from the wrist behind its knuckles (_far_wrist_depth), and the start
+            # whose fit has the lower energy is kept, per hand
+            far = _far_wrist_depth(observed_px[rows], observed[rows], start, focal, z_unit, prior_lengths.to(dtype))
+            other = calibration_fit(rows, far)
+            pick = other.energy < result.energy  # (H,)
+            result = result.choose(pick, other)
+            if len(chunks) > 1 and bool(pick.any()):
+                # the chunks' own first solves start from the far wrist too, for the hands it won
+                for block in blocks:
+                    here = depth_out[block]
+                    alternative = _far_wrist_depth(observed_px[block], observed[block], here, focal, z_unit,
+                                                   prior_lengths.to(dtype))
+                    depth_out[block] = torch.where(pick.view(1, -1, 1), alternative, here)
         if len(chunks) == 1:
-            rays_out, depth_out, first_pass_done = r, d, True
-        if hands is not None:
-            hands = _observed_handedness(_points(r, d, problem(rows, False)), active[rows], hands)
-        # 2. the lengths themselves by the method of moments, which the joint fit cannot give:
-        #    a length fitted to noisy endpoints comes out long by about the noise (|d + n|^2 =
-        #    |d|^2 + tr cov n on average), most of all for the 2-3 cm finger-tip bones; and the
-        #    detections' 2D noise, which sets the motion prior's scale (also for given lengths)
-        calibration = problem(rows)
-        points = _points(r, d, calibration)
-        sigma_m = _residual_depth_noise(points, calibration, weights)
-        moment_log, sigma_px = _moment_lengths(calibration, sigma_m, points, fitted_log, weights)
-        if free_lengths:
-            log_lengths = moment_log
-        if motion_sigma is None:
-            motion_sigma = _motion_acceleration(calibration, points, sigma_px, weights.acceleration_sigma_m_s2)
-        calibration = problem(rows)  # now with the motion prior's scale
-        if free_lengths and weights.length_iterations > 0:
-            # 2b. the first fit let the lengths bend to the measured depths, so a joint hidden behind
-            #     a surface 1-3 cm in front (a wrist behind its own palm, a finger behind the next)
-            #     sat on that surface and counted as its own; its edges' moments came out short
-            #     (a Leap hand seen from above: metacarpals 0.6x). With the lengths frozen such a
-            #     joint is pushed behind its occluder and classified as occluded, so alternating a
-            #     fit at the current lengths with the moments of the joints it finds on their own
-            #     surfaces (an EM: classes, then lengths) drops those samples; until the lengths
-            #     change by less than length_tolerance_log
-            r, d, log_lengths = _refine_lengths(calibration, r, d, log_lengths, weights)
-            if len(chunks) == 1:
-                rays_out, depth_out = r, d
-        if occ_k is None:
-            # 2c. how often each joint is hidden, from the last of these fits: a joint hidden in
-            #     most frames (a wrist behind its own palm and fingers, seen from above) has its
-            #     depth mixture's occluder branch made likelier (_occlusion_prior) for the final fit
-            occ_k = _occlusion_prior(r, d, calibration, weights)
+            rays_out, depth_out, first_pass_done = result.rays_px, result.depth_units, True
+        log_lengths, hands, motion_sigma, occ_k = result.log_lengths, result.handedness, result.motion_sigma, result.occluder_k
     lengths_m = torch.exp(log_lengths)
 
     # the result, chunk_frames frames at a time: into the sink as soon as no later chunk changes them

@@ -48,6 +48,15 @@ def simulated(work: Path, seconds: float) -> Path:
     return session
 
 
+def _setting(default, text: str):
+    """``text`` as the type of the setting's default (``bool("false")`` would be True)."""
+    if isinstance(default, bool):
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise SystemExit(f"--fit-variant: {text!r} is not a boolean (true / false)")
+        return text.lower() in ("true", "1")
+    return type(default)(text)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--session", type=Path, default=None, help="a session with openpose_json/ (default: simulate)")
@@ -86,7 +95,7 @@ def main(argv=None) -> int:
         runs = [(method, replace(base, lifting=replace(base.lifting, method=method))) for method in METHODS]
         for variant in args.fit_variant:
             settings = dict(item.split("=", 1) for item in variant.split(","))
-            fit = replace(base.fit, **{key: type(getattr(base.fit, key))(value) for key, value in settings.items()})
+            fit = replace(base.fit, **{key: _setting(getattr(base.fit, key), value) for key, value in settings.items()})
             runs.append((f"fit [{variant}]", replace(base, lifting=replace(base.lifting, method="fit"), fit=fit)))
         for method, cfg in runs:
             best, lifted = float("inf"), None

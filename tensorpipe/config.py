@@ -337,6 +337,10 @@ class FitConfig:
     #: L-BFGS iterations of the final solve; the calibration solve (lengths free) runs half as many.
     #: The motion prior couples the frames, and those slow temporal modes need about this many
     iterations: int = 80
+    #: calibrate each hand a second time from its wrist behind the knuckles (a hand pointing at the
+    #: camera hides its wrist behind its fingers, whose surface the wrist would otherwise start and
+    #: stay on) and keep, per hand, the start whose fit has the lower energy
+    far_wrist_start: bool = True
     #: rounds of the lengths' refinement (a fit at frozen lengths, then the moments of the joints it
     #: places on their own surfaces; 0 = the first fit's moments), stopping once no edge changes
     #: by more than length_tolerance_log

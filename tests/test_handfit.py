@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from handtraj.kernels.camera import PinholeCamera, project
+from handtraj.kernels.camera import PinholeCamera, pixel_rays, project
 from handtraj.kernels.handfit import (
     ANGLE_JOINTS,
     EDGES,
@@ -30,7 +30,17 @@ from handtraj.kernels.handfit import (
     reprojection_energy,
     table_palm_spans,
 )
-from handtraj.kernels.handfit import PER_FRAME_FIELDS, _motion_acceleration, _points, _Problem, _summarise, _Summary
+from handtraj.kernels.handfit import (
+    PER_FRAME_FIELDS,
+    _energy,
+    _far_wrist_depth,
+    _frame_energy,
+    _motion_acceleration,
+    _points,
+    _Problem,
+    _summarise,
+    _Summary,
+)
 from handtraj.kernels.hand_model import NUM_KEYPOINTS, PARENT
 from handtraj.tensorpipe.config import load_processing_config
 from handtraj.tensorpipe.hand import angle_limits_tensor, bone_lengths_tensor
@@ -58,6 +68,19 @@ def moving_hand(bones: np.ndarray, frames: int, seed: int = 0) -> np.ndarray:
     for f in range(frames):
         turn = rotation_matrix([0, 1, 0], 0.15 * math.sin(f / 6)) @ base
         wrist = np.array([0.05 * math.sin(f / 9), 0.03 * math.cos(f / 7), 0.9 + 0.03 * math.sin(f / 11)])
+        out.append(synthetic_hand(rng, bones, FLEXION, wrist=wrist, palm_rotation=turn))
+    return np.stack(out)
+
+
+def pointing_hand(bones: np.ndarray, frames: int, seed: int = 0) -> np.ndarray:
+    """``(F, 21, 3)`` like :func:`moving_hand`, its fingers pointing at the camera: the wrist ~7 cm
+    behind the knuckles, the finger tips ~10 cm in front of them (a hand held out to the camera)."""
+    rng = np.random.default_rng(seed)
+    base = rotation_matrix([0, 0, 1], 0.3) @ rotation_matrix([1, 0, 0], -1.0)
+    out = []
+    for f in range(frames):
+        turn = rotation_matrix([0, 1, 0], 0.15 * math.sin(f / 6)) @ base
+        wrist = np.array([0.05 * math.sin(f / 9), 0.03 * math.cos(f / 7), 1.0 + 0.03 * math.sin(f / 11)])
         out.append(synthetic_hand(rng, bones, FLEXION, wrist=wrist, palm_rotation=turn))
     return np.stack(out)
 
@@ -648,3 +671,73 @@ def test_the_online_fit_adopts_the_calibrated_occluder_switch_points():
         online.step(uv[f], confidence[f], depth[f], f / 15.0)
     assert online.calibrated and online.occluder_k is not None
     assert float(online.occluder_k[0, 0]) < EXACT.occluder_sigmas
+
+
+# ---------------------------------------------------------------------------- the far wrist start
+def test_far_wrist_depth_is_the_wrist_behind_its_knuckles(dtype, device):
+    truth = pointing_hand(TABLE, 5)
+    assert (truth[:, 0, 2] > truth[:, [5, 9, 13, 17], 2].max(-1) + 0.03).all()  # the wrist behind
+    uv, _, depth = observations(truth, dtype, device)
+    rays = pixel_rays(uv, CAMERA).to(dtype)
+    focal = torch.tensor([CAMERA.fx, CAMERA.fy], dtype=dtype, device=device)
+    observed_px = rays[..., :2] / rays[..., 2:] * focal
+    z_unit = torch.tensor(0.002, dtype=dtype, device=device)
+    start = depth.clone()
+    start[..., [0, 1]] -= 0.08  # started on the fingers' surface, in front
+    observed = torch.ones(depth.shape, dtype=torch.bool, device=device)
+    prior = edges_of(TABLE).to(dtype=dtype, device=device)
+    result = _far_wrist_depth(observed_px, observed, start / z_unit, focal, z_unit, prior) * z_unit
+    tolerance = 1e-4 if dtype == torch.float32 else 1e-9
+    assert torch.allclose(result[..., 0], depth[..., 0], atol=tolerance)  # exact bones: the true wrist
+    assert torch.allclose(result[..., 1], depth[..., 0], atol=tolerance)  # the CMC starts beside it
+    assert torch.allclose(result[..., 2:], start[..., 2:], atol=tolerance)  # the rest as started
+    # a hand-frame without its wrist in 2D keeps its start
+    observed[1, 0, 0] = False
+    result = _far_wrist_depth(observed_px, observed, start / z_unit, focal, z_unit, prior) * z_unit
+    assert torch.allclose(result[1], start[1], atol=tolerance)
+
+
+def test_frame_energy_is_the_energy_split_over_hand_frames():
+    truth = np.stack((moving_hand(TABLE, 6, seed=1), pointing_hand(TABLE, 6, seed=2)), axis=1)  # (F, 2, 21, 3)
+    rng = np.random.default_rng(3)
+    points = torch.as_tensor(truth + rng.normal(0, 0.005, truth.shape))
+    uv = project(torch.as_tensor(truth), CAMERA) + torch.as_tensor(rng.normal(0, 1.0, truth.shape[:-1] + (2,)))
+    focal = torch.tensor([CAMERA.fx, CAMERA.fy], dtype=torch.float64)
+    centre = torch.tensor([CAMERA.cx, CAMERA.cy], dtype=torch.float64)
+    z_unit = torch.tensor(0.002, dtype=torch.float64)
+    active = torch.ones(6, 2, dtype=torch.bool)
+    active[0, 1] = False
+    problem = _Problem(uv - centre, torch.ones(6, 2, 21, dtype=torch.float64), torch.as_tensor(truth[..., 2]),
+                       torch.rand(6, 2, 21, generator=torch.Generator().manual_seed(0)) > 0.2,
+                       torch.arange(6, dtype=torch.float64) / 30, active, focal, z_unit,
+                       angle_limits_tensor(CONFIG.hand, 5.0), torch.log(edges_of(TABLE)), torch.ones(2))
+    rays_px = points[..., :2] / points[..., 2:] * focal
+    depth_units = points[..., 2] / z_unit
+    log_lengths = torch.log(edges_of(TABLE)).expand(2, -1)
+    weights = FitWeights()
+    per_frame = _frame_energy(rays_px, depth_units, log_lengths, problem, weights)
+    assert per_frame.shape == (6, 2)
+    total = _energy(rays_px, depth_units, log_lengths, torch.zeros(2, dtype=torch.float64), problem, weights,
+                    weights.depth_sigma_m, False)
+    assert float(per_frame.sum()) == pytest.approx(float(total), rel=1e-12)
+
+
+def test_a_wrist_hidden_behind_its_fingers_is_placed_behind_its_knuckles():
+    # a hand held out to the camera: at the wrist's and CMC's pixels the camera sees the fingers,
+    # 10 cm in front of them. Started there, the fit keeps the palm's mirror (the wrist in front
+    # of the knuckles, the metacarpals' other root), which fits the 2D, the bones and that depth;
+    # the second start behind the knuckles has the lower energy and is kept
+    truth = pointing_hand(TABLE, 30)
+    uv, confidence, depth = observations(truth)
+    rng = np.random.default_rng(1)
+    uv = uv + torch.as_tensor(rng.normal(0, 1.0, uv.shape))
+    depth = depth + torch.as_tensor(rng.normal(0, 0.004, depth.shape))
+    depth[:, 0, [0, 1]] = torch.as_tensor(truth[:, [12], 2] + 0.01)  # the fingers' surface
+    wrist_error = {}
+    for far in (False, True):
+        result = run_fit(uv, confidence, depth, 30, weights=FitWeights(far_wrist_start=far))
+        wrist_error[far] = float((result.points[:, 0, 0] - torch.as_tensor(truth[:, 0])).norm(dim=-1).mean())
+        if far:
+            assert (result.evidence[:, 0, [0, 1]] == EVIDENCE_OCCLUDED).float().mean() > 0.9
+    assert wrist_error[True] < 0.006, wrist_error
+    assert wrist_error[False] > 0.05, wrist_error  # the start matters: without it, the mirror
