@@ -734,10 +734,12 @@ def test_a_wrist_hidden_behind_its_fingers_is_placed_behind_its_knuckles():
     depth = depth + torch.as_tensor(rng.normal(0, 0.004, depth.shape))
     depth[:, 0, [0, 1]] = torch.as_tensor(truth[:, [12], 2] + 0.01)  # the fingers' surface
     wrist_error = {}
-    for far in (False, True):
-        result = run_fit(uv, confidence, depth, 30, weights=FitWeights(far_wrist_start=far))
-        wrist_error[far] = float((result.points[:, 0, 0] - torch.as_tensor(truth[:, 0])).norm(dim=-1).mean())
+    # (one session, and the same in chunks: each chunk's first solve starts from the far wrist too)
+    for far, chunk in ((False, 1024), (True, 1024), (True, 12)):
+        weights = FitWeights(far_wrist_start=far, chunk_frames=chunk, chunk_overlap=4)
+        result = run_fit(uv, confidence, depth, 30, weights=weights)
+        wrist_error[far, chunk] = float((result.points[:, 0, 0] - torch.as_tensor(truth[:, 0])).norm(dim=-1).mean())
         if far:
             assert (result.evidence[:, 0, [0, 1]] == EVIDENCE_OCCLUDED).float().mean() > 0.9
-    assert wrist_error[True] < 0.006, wrist_error
-    assert wrist_error[False] > 0.05, wrist_error  # the start matters: without it, the mirror
+    assert wrist_error[True, 1024] < 0.006 and wrist_error[True, 12] < 0.006, wrist_error
+    assert wrist_error[False, 1024] > 0.05, wrist_error  # the start matters: without it, the mirror
