@@ -596,6 +596,10 @@ def compiled_energy():
     return torch.compile(_energy, dynamic=False)
 
 
+#: fresh starts of L-BFGS after a failed line search, within the iteration budget (:func:`_minimise`)
+LINE_SEARCH_RESTARTS = 3
+
+
 def _minimise(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, w: FitWeights,
               free_lengths: bool, energy_fn=None) -> tuple[Tensor, Tensor, Tensor]:
     """L-BFGS from the given start.
@@ -624,19 +628,32 @@ def _minimise(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengt
         return start_log + length_step * length_unit, start_scale + scale_step * scale_unit
 
     variables = [rays_px, depth_units] + ([length_step, scale_step] if free_lengths else [])
-    if w.iterations > 0:
-        optimiser = torch.optim.LBFGS(variables, lr=1.0, max_iter=w.iterations, history_size=20,
+
+    def closure() -> Tensor:
+        for variable in variables:
+            variable.grad = None
+        log_lengths, log_scale = lengths_now()
+        energy = energy_fn(rays_px.to(work), depth_units.to(work), log_lengths.to(work), log_scale.to(work),
+                           problem, w, w.depth_sigma_m, free_lengths)
+        energy.backward()
+        return energy
+
+    # The strong-Wolfe line search can find no step (t = 0) where the energy has a kink along the
+    # search direction (a joint started on its parent: a bone's |p_a - p_b| at 0), and L-BFGS then
+    # stops with the budget unspent, the start hardly moved (a 104-frame session stayed at 60x the
+    # energy it reaches). A fresh optimiser (no history: a scaled gradient step) goes on from there
+    # with what is left of the iterations.
+    remaining = w.iterations
+    for _ in range(1 + LINE_SEARCH_RESTARTS):
+        if remaining <= 0:
+            break
+        optimiser = torch.optim.LBFGS(variables, lr=1.0, max_iter=remaining, history_size=20,
                                       line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
-
-        def closure() -> Tensor:
-            optimiser.zero_grad()
-            log_lengths, log_scale = lengths_now()
-            energy = energy_fn(rays_px.to(work), depth_units.to(work), log_lengths.to(work), log_scale.to(work),
-                               problem, w, w.depth_sigma_m, free_lengths)
-            energy.backward()
-            return energy
-
         optimiser.step(closure)
+        state = optimiser.state[variables[0]]
+        remaining -= int(state.get("n_iter", remaining))
+        if state.get("t", 1.0) != 0:  # converged or the budget spent
+            break
     return rays_px.detach().to(work), depth_units.detach().to(work), lengths_now()[0].detach().to(work)
 
 

@@ -743,3 +743,33 @@ def test_a_wrist_hidden_behind_its_fingers_is_placed_behind_its_knuckles():
             assert (result.evidence[:, 0, [0, 1]] == EVIDENCE_OCCLUDED).float().mean() > 0.9
     assert wrist_error[True, 1024] < 0.006 and wrist_error[True, 12] < 0.006, wrist_error
     assert wrist_error[False, 1024] > 0.05, wrist_error  # the start matters: without it, the mirror
+
+
+def test_a_failed_line_search_restarts_the_solver_with_the_iterations_left(monkeypatch):
+    # L-BFGS stops when its strong-Wolfe line search finds no step (t = 0: a kink along the search
+    # direction), with the budget unspent; the solve goes on from there with a fresh optimiser.
+    # Here the first optimiser is made to fail after 3 iterations.
+    made, used = [], []
+
+    class FailsFirst(torch.optim.LBFGS):
+        def __init__(self, params, **settings):
+            made.append(settings["max_iter"])
+            self.fails = len(made) == 1
+            if self.fails:
+                settings["max_iter"] = 3
+            super().__init__(params, **settings)
+
+        def step(self, closure):
+            loss = super().step(closure)
+            if self.fails:
+                self.state[self._params[0]]["t"] = 0.0
+                used.append(self.state[self._params[0]]["n_iter"])
+            return loss
+
+    truth = moving_hand(TABLE, 12)
+    uv, confidence, depth = observations(truth)
+    monkeypatch.setattr(torch.optim, "LBFGS", FailsFirst)
+    result = run_fit(uv, confidence, depth, 12, weights=replace(EXACT, far_wrist_start=False, length_iterations=0))
+    assert made[:2] == [EXACT.iterations // 2, EXACT.iterations // 2 - used[0]]  # the first solve: the rest of its budget
+    error = (result.points[:, 0] - torch.as_tensor(truth)).norm(dim=-1)
+    assert float(error.max()) < 0.002
