@@ -37,6 +37,9 @@ PALM_CENTRE_ROWS = (0, 2, 3, 4, 5)
 #: sign of ``v(0,5) x v(0,17)`` as the palmar normal of an anatomical (left, right) hand (mirror
 #: images); used only where the fingers' flexion does not decide (:func:`palmar_sign`)
 PALMAR_SIGN = (-1.0, 1.0)
+#: a frame counts towards the palm template with at least this many of the six palm points valid
+#: (three fix a rotation; four leave one to spare against a wrong point)
+TEMPLATE_MIN_POINTS = 4
 #: frames per block where a session-long fit works a block at a time (:func:`estimate_palm_template`)
 _FRAME_BLOCK = 4096
 #: finger joints past the MCPs (PIP, DIP, tip of index..little): they flex towards the palm
@@ -165,72 +168,93 @@ def weighted_kabsch(source: Tensor, target: Tensor, weights: Tensor, rank_tolera
     return torch.where(valid[..., None, None], R, nan), torch.where(valid[..., None], t, nan), valid
 
 
-def estimate_palm_template(points: Tensor, valid: Tensor, iterations: int = 3, min_frames: int = 5):
-    """A person's palm shape from a session: the median of all complete frames after aligning them.
+def estimate_palm_template(points: Tensor, valid: Tensor, iterations: int = 3, min_frames: int = 5,
+                           min_points: int | None = None):
+    """A person's palm shape from a session: the median of its frames after aligning them.
 
-    Generalised Procrustes: the complete frames (all six palm points valid) are centred and
-    rotated onto the current template by Kabsch, and the template becomes their coordinate-wise
-    median (robust to frames with a wrong point), ``iterations`` times, starting from the first
-    complete frame.
+    Generalised Procrustes with missing points: every frame with at least ``min_points`` of the
+    six palm points (:func:`palm_usable`) is carried onto the current template by weighted Kabsch
+    on the points both have, and each template point becomes the coordinate-wise median of the
+    aligned frames that have it (robust to frames with a wrong point), ``iterations`` times. A
+    hand whose wrist or thumb CMC is hidden in most frames (a pinch, a hand held out to the
+    camera) still gets its template from the frames that miss one or two points.
 
     Args:
         points: ``(*, F, 6, 3)`` the palm points (:data:`PALM_KEYPOINTS`) over frames, metres.
         valid: ``(*, F, 6)`` bool.
         iterations: Procrustes rounds.
-        min_frames: fewer complete frames give no template.
+        min_frames: fewer usable frames, or a point seen in fewer of them, give no template.
+        min_points: a frame counts with at least this many valid points (default
+            :data:`TEMPLATE_MIN_POINTS`).
 
     Returns:
         ``template (*, 6, 3)`` centred on its centroid (NaN where not estimated) and
-        ``frames (*,)`` int64, the complete frames used.
+        ``frames (*,)`` int64, the usable frames.
     """
     if points.shape[-2:] != (len(PALM_KEYPOINTS), 3) or valid.shape != points.shape[:-1]:
         raise ValueError(f"points must be (*, F, 6, 3) with valid (*, F, 6), got {tuple(points.shape)} / {tuple(valid.shape)}")
-    complete = palm_complete(points, valid)  # (*, F)
-    return template_from_centred(points - points.mean(-2, keepdim=True), complete, iterations, min_frames)
+    usable = palm_usable(points, valid, min_points)  # (*, F)
+    seen = valid & torch.isfinite(points).all(-1)
+    return template_from_frames(torch.where(seen.unsqueeze(-1), points, float("nan")), usable, iterations, min_frames)
 
 
-def palm_complete(points: Tensor, valid: Tensor) -> Tensor:
-    """``(*, F)`` bool: the frames of ``(*, F, 6, 3)`` palm points whose six points are all valid
-    and finite, those :func:`estimate_palm_template` builds the template from."""
-    return valid.all(-1) & torch.isfinite(points).all(-1).all(-1)
+def palm_usable(points: Tensor, valid: Tensor, min_points: int | None = None) -> Tensor:
+    """``(*, F)`` bool: the frames of ``(*, F, 6, 3)`` palm points with at least ``min_points``
+    (default :data:`TEMPLATE_MIN_POINTS`) valid and finite points, those
+    :func:`estimate_palm_template` builds the template from."""
+    least = TEMPLATE_MIN_POINTS if min_points is None else min_points
+    return (valid & torch.isfinite(points).all(-1)).sum(-1) >= least
 
 
-def template_from_centred(centred: Tensor, complete: Tensor, iterations: int = 3, min_frames: int = 5):
-    """:func:`estimate_palm_template` from the frames' centred palm points (``points -
-    points.mean(-2, keepdim=True)``, ``(*, F, 6, 3)``) and which are complete (``(*, F)``,
-    :func:`palm_complete`). Only the complete frames count and their order only picks the start,
-    so the complete frames alone, in time order (padded with incomplete rows where the hands'
-    counts differ), give the template of the whole session bit for bit. Working memory: one
-    aligned copy of ``centred`` and block-sized temporaries.
+def template_from_frames(points: Tensor, usable: Tensor, iterations: int = 3, min_frames: int = 5):
+    """:func:`estimate_palm_template` from the frames' palm points (``(*, F, 6, 3)``, NaN where a
+    point is missing) and which frames count (``(*, F)``, :func:`palm_usable`). Only the usable
+    frames count and their order only picks the start (the first frame with all six points, else
+    the first with the most), so the usable frames alone, in time order (padded with unusable rows
+    where the hands' counts differ), give the template of the whole session bit for bit. Working
+    memory: one aligned copy of ``points`` and block-sized temporaries.
 
     Returns:
-        ``template (*, 6, 3)`` (NaN where fewer than ``min_frames`` complete frames) and
-        ``frames (*,)`` int64.
+        ``template (*, 6, 3)`` (NaN where fewer than ``min_frames`` usable frames, or a point seen
+        in fewer) and ``frames (*,)`` int64.
     """
-    frames = complete.sum(-1)
-    F = centred.shape[-3]
-    first = torch.argmax(complete.to(torch.int8), dim=-1) if F else torch.zeros(complete.shape[:-1], dtype=torch.int64)
-    index = first[..., None, None, None].expand(*first.shape, 1, *centred.shape[-2:])
-    template = (torch.nan_to_num(torch.gather(centred, -3, index)[..., 0, :, :]) if F
-                else centred.new_zeros((*centred.shape[:-3], *centred.shape[-2:])))
+    F, K = points.shape[-3], points.shape[-2]
+    seen = torch.isfinite(points).all(-1) & usable.unsqueeze(-1)  # (*, F, 6)
+    frames = usable.sum(-1)
+    if F:
+        order = torch.arange(F, 0, -1, device=points.device)  # earlier first among equals
+        score = torch.where(usable, seen.sum(-1) * (F + 1) + order, -1)
+        first = torch.argmax(score, dim=-1)
+        template = torch.gather(points, -3, first[..., None, None, None].expand(*first.shape, 1, K, 3))[..., 0, :, :]
+    else:
+        template = points.new_full((*points.shape[:-3], K, 3), float("nan"))
+    template = template - _nanmean_rows(template)
     # aligned frames, point and coordinate first: the median runs over a contiguous last axis
-    aligned = centred.new_empty((*centred.shape[:-3], *centred.shape[-2:], F))
+    aligned = points.new_empty((*points.shape[:-3], K, 3, F))
     for _ in range(iterations):
-        # rotate every frame onto the template: inverse of the template -> frame fit, a block of
-        # frames at a time (the fit's temporaries are ~20 arrays of the block's size)
+        have = torch.isfinite(template).all(-1)  # (*, 6): the start may miss points
+        source = torch.nan_to_num(template)
+        # carry every frame onto the template on the points both have: the inverse of the
+        # template -> frame fit, a block of frames at a time (~20 temporaries of the block's size)
         for start in range(0, F, _FRAME_BLOCK):
             part = slice(start, start + _FRAME_BLOCK)
-            c, done = centred[..., part, :, :], complete[..., part]
-            w = done.unsqueeze(-1).to(centred.dtype).expand(c.shape[:-1])
-            R, _, ok = weighted_kabsch(template.unsqueeze(-3), c, w)
-            aligned[..., part] = (torch.nan_to_num(c) @ torch.nan_to_num(R)).masked_fill(
-                ~(ok & done)[..., None, None], float("nan")).movedim(-3, -1)
+            p, s = points[..., part, :, :], seen[..., part, :]
+            w = (s & have.unsqueeze(-2)).to(points.dtype)
+            R, t, ok = weighted_kabsch(source.unsqueeze(-3), p, w)
+            frame = (torch.nan_to_num(p) - torch.nan_to_num(t).unsqueeze(-2)) @ torch.nan_to_num(R)
+            aligned[..., part] = frame.masked_fill(~(ok.unsqueeze(-1) & s).unsqueeze(-1), float("nan")).movedim(-3, -1)
         # the median over the frames one palm point at a time (the sort's copies a sixth the size)
-        template = torch.nan_to_num(torch.stack([torch.nanmedian(aligned[..., j, :, :], dim=-1).values
-                                                 for j in range(aligned.shape[-3])], -2))  # 0 where no frame
-        template = template - template.mean(-2, keepdim=True)
-    enough = frames >= min_frames
-    return torch.where(enough[..., None, None], template, float("nan")), frames
+        template = torch.stack([torch.nanmedian(aligned[..., j, :, :], dim=-1).values for j in range(K)], -2)
+        template = template - _nanmean_rows(template)
+    enough = (frames >= min_frames) & (seen.sum(-2) >= min_frames).all(-1) & torch.isfinite(template).all(-1).all(-1)
+    return torch.where(enough[..., None, None], torch.nan_to_num(template), float("nan")), frames
+
+
+def _nanmean_rows(points: Tensor) -> Tensor:
+    """``(*, 1, 3)`` the mean of the finite rows of ``(*, K, 3)`` (0 where none)."""
+    finite = torch.isfinite(points).all(-1, keepdim=True)
+    total = torch.where(finite, points, 0.0).sum(-2, keepdim=True)
+    return total / finite.sum(-2, keepdim=True).clamp(min=1)
 
 
 def palm_axes(template: Tensor, palmar_sign: Tensor | float) -> tuple[Tensor, Tensor]:

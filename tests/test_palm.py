@@ -98,7 +98,7 @@ def test_template_from_a_session_is_the_palm_shape_despite_bad_frames():
     valid = np.ones((F, 6), bool)
     valid[5::7, 4] = False
     template, count = estimate_palm_template(torch.from_numpy(frames), torch.from_numpy(valid))
-    assert int(count) == F - len(range(5, F, 7))
+    assert int(count) == F  # a frame missing one point counts too
     R, _, _ = weighted_kabsch(template, torch.from_numpy(palm - palm.mean(0)), torch.ones(6, dtype=torch.float64))
     aligned = template @ R.T
     assert float(torch.linalg.vector_norm(aligned - torch.from_numpy(palm - palm.mean(0)), dim=-1).max()) < 0.002
@@ -171,11 +171,11 @@ def test_rotation_variance_is_the_kabsch_fits_own_scatter():
     assert predicted == pytest.approx(empirical, rel=0.1)
 
 
-def test_template_from_the_complete_frames_alone_is_the_sessions_bit_for_bit(dtype, device):
-    """template_from_centred on just the complete frames' centred palm points (the streamed
-    trajectory stage keeps only those, hands padded to one length) gives estimate_palm_template
-    of the whole session, bits and frame counts."""
-    from handtraj.kernels.palm import palm_complete, template_from_centred
+def test_template_from_the_usable_frames_alone_is_the_sessions_bit_for_bit(dtype, device):
+    """template_from_frames on just the usable frames' palm points (the streamed trajectory stage
+    keeps only those, hands padded to one length) gives estimate_palm_template of the whole
+    session, bits and frame counts."""
+    from handtraj.kernels.palm import palm_usable, template_from_frames
 
     rng = np.random.default_rng(7)
     palm = right_hand()[list(PALM_KEYPOINTS)]
@@ -183,21 +183,49 @@ def test_template_from_the_complete_frames_alone_is_the_sessions_bit_for_bit(dty
     rotations = Rotation.random(2 * F, random_state=8)
     frames = np.stack([rotations[f].apply(palm) for f in range(2 * F)]).reshape(2, F, 6, 3)
     frames = frames + rng.normal(0, 0.002, frames.shape)
-    valid = rng.random((2, F, 6)) > 0.08
-    valid[1, :30] = False  # the hands' complete counts differ
+    valid = rng.random((2, F, 6)) > 0.15
+    valid[1, :30, :3] = False  # the hands' usable counts differ
     points = as_tensor(np.where(valid[..., None], frames, np.nan), dtype, device)
     valid = torch.from_numpy(valid).to(device)
     whole, count = estimate_palm_template(points, valid)
-    complete = palm_complete(points, valid)
-    n = complete.sum(-1)
-    centred = torch.full((2, int(n.max()), 6, 3), float("nan"), dtype=dtype, device=device)
-    kept = torch.zeros(centred.shape[:2], dtype=torch.bool, device=device)
+    usable = palm_usable(points, valid)
+    n = usable.sum(-1)
+    kept = torch.full((2, int(n.max()), 6, 3), float("nan"), dtype=dtype, device=device)
+    filled = torch.zeros(kept.shape[:2], dtype=torch.bool, device=device)
     for h in range(2):
-        centred[h, :n[h]] = (points - points.mean(-2, keepdim=True))[h][complete[h]]
-        kept[h, :n[h]] = True
-    compact, compact_count = template_from_centred(centred, kept)
+        kept[h, :n[h]] = points[h][usable[h]]
+        filled[h, :n[h]] = True
+    compact, compact_count = template_from_frames(kept, filled)
     assert torch.equal(compact_count, count) and bool(torch.isfinite(whole).all())
     torch.testing.assert_close(compact, whole, rtol=0, atol=0)
+
+
+def test_template_from_frames_that_each_miss_a_point(dtype, device):
+    """No frame has all six palm points (the wrist or the thumb CMC hidden in every frame, as in a
+    pinch): the template still comes out, the true palm within the noise, from frames aligned on
+    the points they have."""
+    rng = np.random.default_rng(5)
+    palm = right_hand()[list(PALM_KEYPOINTS)]
+    F = 40
+    rotations = Rotation.random(F, random_state=6)
+    frames = np.stack([rotations[f].apply(palm) for f in range(F)]) + rng.normal(0, [0.1, 0.1, 1.0], (F, 1, 3))
+    frames += rng.normal(0, 0.001, frames.shape)
+    valid = np.ones((F, 6), bool)
+    valid[::2, 0] = False  # the wrist in every other frame
+    valid[1::2, 1] = False  # the CMC in the others
+    valid[::5, 4] = False  # and a knuckle now and then
+    points = as_tensor(np.where(valid[..., None], frames, np.nan), dtype, device)
+    template, count = estimate_palm_template(points, torch.from_numpy(valid).to(device))
+    assert int(count) == F
+    truth = as_tensor(palm - palm.mean(0), dtype, device)
+    R, _, _ = weighted_kabsch(template, truth, torch.ones(6, dtype=dtype, device=device))
+    error = torch.linalg.vector_norm(template @ R.T - truth, dim=-1)
+    assert float(error.max()) < 0.002
+    # a point seen in fewer than min_frames frames gives no template
+    sparse = valid.copy()
+    sparse[4:, 0] = False
+    none, _ = estimate_palm_template(points, torch.from_numpy(sparse).to(device), min_frames=5)
+    assert bool(torch.isnan(none).all())
 
 
 @pytest.mark.parametrize("shift_m", [0.0, 0.005, -0.005, 0.02, -0.02, 0.0049])

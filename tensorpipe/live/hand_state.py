@@ -10,9 +10,9 @@ their causal form, each frame using only the frames before it:
    (:func:`~handtraj.tensorpipe.process.trajectory.joint_variance`). Then per hand (:class:`HandState`):
 2. **Per frame**: position (``trajectory.position``: the keypoint, or the fitted palm centre),
    orientation (the person's palm template fitted by weighted Kabsch, ``kernels.palm``; the
-   template and the palm's side are built from the first ``palm.calibration_frames`` complete
-   palm frames, then frozen, and built again once the fit has the person's bone lengths; before
-   ``palm.min_frames`` complete frames there is no orientation) or the
+   template and the palm's side are built from the first ``palm.calibration_frames`` frames with
+   enough palm points (``kernels.palm.palm_usable``), then frozen, and built again once the fit
+   has the person's bone lengths; before ``palm.min_frames`` such frames there is no orientation) or the
    thesis triple (``trajectory.orientation_method: triple``), thumb-index aperture. A frame whose
    orientation disagrees with most of the frames of the last ``orientation_outlier_window_s``
    (``kernels.orientation.rotation_outliers`` on the past only) is dropped.
@@ -37,7 +37,8 @@ from handtraj.kernels.gripper import grasp_state
 from handtraj.kernels.handfit import OnlineHandFit, edge_lengths_from_bones, table_palm_spans
 from handtraj.kernels.kalman import RotationResult, kalman_filter, rotation_smoother
 from handtraj.kernels.orientation import frames_from_keypoints, rotation_outliers, rotation_to_quaternion
-from handtraj.kernels.palm import PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palmar_sign, rotation_variance
+from handtraj.kernels.palm import (PALM_KEYPOINTS, PALMAR_SIGN, estimate_palm_template, fit_palm, palm_axes, palm_usable,
+                                   palmar_sign, rotation_variance)
 from handtraj.tensorpipe.hand import angle_limits_tensor, bone_lengths_tensor
 from handtraj.tensorpipe.process.lifting import HANDEDNESS, fit_weights
 from handtraj.tensorpipe.process.trajectory import joint_variance
@@ -159,7 +160,7 @@ class PalmCalibration:
 
     def __init__(self, hand: int, calibration_frames: int, min_frames: int) -> None:
         self.hand, self.calibration_frames, self.min_frames = hand, calibration_frames, min_frames
-        self._points: list[Tensor] = []  # (21, 3) per complete frame
+        self._points: list[Tensor] = []  # (21, 3) per frame with enough palm points
         self._valid: list[Tensor] = []
         self.template: Tensor | None = None  # (6, 3)
         self.axes: Tensor | None = None  # (3, 3)
@@ -171,7 +172,7 @@ class PalmCalibration:
         self._points, self._valid, self.frozen = [], [], False
 
     def update(self, points: Tensor, valid: Tensor) -> None:
-        if self.frozen or not bool(valid[_PALM].all()):
+        if self.frozen or not bool(palm_usable(points[_PALM], valid[_PALM])):
             return
         self._points.append(points)
         self._valid.append(valid)

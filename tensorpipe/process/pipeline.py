@@ -61,6 +61,7 @@ from torch import Tensor
 from handtraj.kernels.camera import PinholeCamera
 from handtraj.kernels.hand_model import FINGER_CHAINS, FINGER_NAMES, HAND_NAMES, KEYPOINT_NAMES, NUM_KEYPOINTS
 from handtraj.kernels.resample import segments
+from handtraj.kernels.palm import TEMPLATE_MIN_POINTS
 from handtraj.tensorpipe import __version__
 from handtraj.tensorpipe.config import LIFTING_METHODS, ConfigError, ProcessingConfig, load_processing_config, to_mapping
 from handtraj.tensorpipe.hand import fill_short_gaps
@@ -759,8 +760,9 @@ def _process_frames(session, session_dir, cfg, timestamps, order, handed_over, p
                        f"{list(cfg.trajectory.orientation_keypoints)} in 3D; its trajectory is all invalid")
 
         if cfg.trajectory.orientation_method == "palm" and stages.orientation_method[h] != "palm" and bool(present[:, h].any()):
-            notes.warn(f"the {name} hand has too few frames with all six palm points (0, 1, 5, 9, 13, 17) for a palm "
-                       f"template; its orientation is the triple {list(cfg.trajectory.orientation_keypoints)}")
+            notes.warn(f"the {name} hand has too few frames with {TEMPLATE_MIN_POINTS} of its six palm points "
+                       f"(0, 1, 5, 9, 13, 17), or a palm point seen in too few, for a palm template; its "
+                       f"orientation is the triple {list(cfg.trajectory.orientation_keypoints)}")
     return stages, lifted, tally, frame_ok, gap_count, (output_frame, frames.rate_hz, output_rate)
 
 

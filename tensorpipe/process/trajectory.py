@@ -56,8 +56,8 @@ from handtraj.kernels.itp import SOURCE_NAMES
 from handtraj.kernels.kalman import (most_likely_pair, noise_grid, psd_grid, residual_line_false_alarm, rotation_difference,
                                      rotation_log_likelihood, rotation_smoother, select_noise, smooth_channels)
 from handtraj.kernels.one_euro import one_euro, one_euro_rotation
-from handtraj.kernels.palm import (PALM_KEYPOINTS, PALMAR_SIGN, fit_palm, palm_axes, palm_complete, palmar_counts,
-                                   palmar_offsets, palmar_sign_from_counts, rotation_variance, template_from_centred)
+from handtraj.kernels.palm import (PALM_KEYPOINTS, PALMAR_SIGN, fit_palm, palm_axes, palm_usable, palmar_counts,
+                                   palmar_offsets, palmar_sign_from_counts, rotation_variance, template_from_frames)
 from handtraj.kernels.orientation import (
     frames_from_keypoints,
     quaternion_multiply,
@@ -145,7 +145,7 @@ class TrajectoryStages:
     raw_position_sigma: Tensor | None = None  # (F, 2) metres, measurement sigma per axis
     raw_rotation_sigma: Tensor | None = None  # (F, 2) radians, measurement sigma per axis
     palm_template: Tensor | None = None  # (2, 6, 3) metres, centred (NaN: not estimated)
-    palm_template_frames: Tensor | None = None  # (2,) complete frames the template was built from
+    palm_template_frames: Tensor | None = None  # (2,) frames the template was built from (palm.palm_usable)
     orientation_method: tuple[str, str] = ("triple", "triple")  # per hand, as used (palm falls back to triple)
     #: rts: the process-noise PSDs used {position (2, 3), orientation (2,), aperture (2,)} and
     #: noise_scale {position, orientation, aperture} (2,) each: the lifting's variance times it
@@ -314,9 +314,10 @@ def _session_palm(points: Tensor, valid: Tensor, cfg: ProcessingConfig) -> tuple
     side of it is palmar (kernels/palm.py), read a block of frames at a time.
 
     The palmar side comes from counts of the finger joints' offsets (:func:`palmar_counts`, the
-    exact decision of :func:`palmar_sign`'s median); the template needs every complete frame's
-    palm points (a median over them), so only those are kept: the centred six palm points of the
-    complete frames, ``(2, C, 6, 3)`` for ``C`` complete frames, not the session's 21 joints.
+    exact decision of :func:`palmar_sign`'s median); the template needs every usable frame's palm
+    points (a median over them), so only those are kept: the six palm points (NaN where missing)
+    of the frames with enough of them (:func:`palm_usable`), ``(2, C, 6, 3)`` for ``C`` such
+    frames, not the session's 21 joints.
 
     Returns:
         ``template (2, 6, 3)`` (NaN: not estimated), ``frames (2,)`` int64, ``sign (2,)``.
@@ -324,31 +325,30 @@ def _session_palm(points: Tensor, valid: Tensor, cfg: ProcessingConfig) -> tuple
     F, dtype, device = points.shape[0], points.dtype, points.device
     palm_idx = list(PALM_KEYPOINTS)
     counts = torch.zeros(2, 3, dtype=torch.int64, device=device)
-    complete_blocks = []
+    usable_blocks = []
     for start in range(0, F, FRAME_BLOCK):
         P, V, _ = _joint_blocks(points, valid, cfg, None, None, start, start + FRAME_BLOCK)
         counts += palmar_counts(palmar_offsets(P, V))
-        complete_blocks.append(palm_complete(P[:, :, palm_idx], V[:, :, palm_idx]))
-    complete = torch.cat(complete_blocks, 1)  # (2, F) bool
-    del complete_blocks
-    n = complete.sum(-1)
+        usable_blocks.append(palm_usable(P[:, :, palm_idx], V[:, :, palm_idx]))
+    usable = torch.cat(usable_blocks, 1)  # (2, F) bool
+    del usable_blocks
+    n = usable.sum(-1)
     rows = max(int(n.max()), 1)
-    centred = torch.full((2, rows, len(palm_idx), 3), float("nan"), dtype=dtype, device=device)
+    kept = torch.full((2, rows, len(palm_idx), 3), float("nan"), dtype=dtype, device=device)
     filled = torch.zeros(2, rows, dtype=torch.bool, device=device)
     at = [0, 0]
     for start in range(0, F, FRAME_BLOCK):
-        done = complete[:, start:start + FRAME_BLOCK]
+        done = usable[:, start:start + FRAME_BLOCK]
         if not bool(done.any()):
             continue
         P, V, _ = _joint_blocks(points, valid, cfg, None, None, start, start + FRAME_BLOCK)
-        palm = P[:, :, palm_idx]
-        palm = palm - palm.mean(-2, keepdim=True)
+        palm = torch.where(V[:, :, palm_idx].unsqueeze(-1), P[:, :, palm_idx], float("nan"))
         for h in range(2):
             c = int(done[h].sum())
-            centred[h, at[h]:at[h] + c] = palm[h][done[h]]
+            kept[h, at[h]:at[h] + c] = palm[h][done[h]]
             filled[h, at[h]:at[h] + c] = True
             at[h] += c
-    template, frames = template_from_centred(centred, filled)
+    template, frames = template_from_frames(kept, filled)
     sign = palmar_sign_from_counts(counts, torch.tensor(PALMAR_SIGN, dtype=dtype, device=device), dtype)
     return template, frames, sign
 
