@@ -60,29 +60,23 @@ def edges_of(bones: np.ndarray) -> torch.Tensor:
     return edge_lengths_from_bones(lengths, table_palm_spans(lengths))
 
 
-def moving_hand(bones: np.ndarray, frames: int, seed: int = 0) -> np.ndarray:
-    """``(F, 21, 3)`` one hand drifting and turning slowly in front of the camera (15 frames/s)."""
+def moving_hand(bones: np.ndarray, frames: int, seed: int = 0, tilt: float = 0.2, distance: float = 0.9) -> np.ndarray:
+    """``(F, 21, 3)`` one hand drifting and turning slowly in front of the camera (15 frames/s),
+    its palm tilted by ``tilt`` rad about the camera's x axis, the wrist ``distance`` m away."""
     rng = np.random.default_rng(seed)
-    base = rotation_matrix([0, 0, 1], 0.3) @ rotation_matrix([1, 0, 0], 0.2)
+    base = rotation_matrix([0, 0, 1], 0.3) @ rotation_matrix([1, 0, 0], tilt)
     out = []
     for f in range(frames):
         turn = rotation_matrix([0, 1, 0], 0.15 * math.sin(f / 6)) @ base
-        wrist = np.array([0.05 * math.sin(f / 9), 0.03 * math.cos(f / 7), 0.9 + 0.03 * math.sin(f / 11)])
+        wrist = np.array([0.05 * math.sin(f / 9), 0.03 * math.cos(f / 7), distance + 0.03 * math.sin(f / 11)])
         out.append(synthetic_hand(rng, bones, FLEXION, wrist=wrist, palm_rotation=turn))
     return np.stack(out)
 
 
 def pointing_hand(bones: np.ndarray, frames: int, seed: int = 0) -> np.ndarray:
-    """``(F, 21, 3)`` like :func:`moving_hand`, its fingers pointing at the camera: the wrist ~7 cm
+    """``(F, 21, 3)`` :func:`moving_hand` with its fingers pointing at the camera: the wrist ~7 cm
     behind the knuckles, the finger tips ~10 cm in front of them (a hand held out to the camera)."""
-    rng = np.random.default_rng(seed)
-    base = rotation_matrix([0, 0, 1], 0.3) @ rotation_matrix([1, 0, 0], -1.0)
-    out = []
-    for f in range(frames):
-        turn = rotation_matrix([0, 1, 0], 0.15 * math.sin(f / 6)) @ base
-        wrist = np.array([0.05 * math.sin(f / 9), 0.03 * math.cos(f / 7), 1.0 + 0.03 * math.sin(f / 11)])
-        out.append(synthetic_hand(rng, bones, FLEXION, wrist=wrist, palm_rotation=turn))
-    return np.stack(out)
+    return moving_hand(bones, frames, seed, tilt=-1.0, distance=1.0)
 
 
 def observations(points: np.ndarray, dtype=torch.float64, device="cpu"):

@@ -87,13 +87,19 @@ def test_kabsch_refuses_too_few_or_collinear_points_and_never_reflects():
     assert bool(valid) and float(torch.linalg.det(R)) == pytest.approx(1.0)
 
 
-def test_template_from_a_session_is_the_palm_shape_despite_bad_frames():
-    rng = np.random.default_rng(3)
+def turning_palms(frames: int, seed: int, rotations_seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A right hand's six palm points ``(6, 3)`` and ``(F, 6, 3)`` of them at random rotations and
+    places in front of the camera, 1 mm of noise."""
+    rng = np.random.default_rng(seed)
     palm = right_hand()[list(PALM_KEYPOINTS)]
+    rotations = Rotation.random(frames, random_state=rotations_seed)
+    out = np.stack([rotations[f].apply(palm) for f in range(frames)]) + rng.normal(0, [0.1, 0.1, 1.0], (frames, 1, 3))
+    return palm, out + rng.normal(0, 0.001, out.shape)
+
+
+def test_template_from_a_session_is_the_palm_shape_despite_bad_frames():
+    palm, frames = turning_palms(60, seed=3, rotations_seed=4)
     F = 60
-    rotations = Rotation.random(F, random_state=4)
-    frames = np.stack([rotations[f].apply(palm) for f in range(F)]) + rng.normal(0, [0.1, 0.1, 1.0], (F, 1, 3))
-    frames += rng.normal(0, 0.001, frames.shape)
     frames[::10, 2] += 0.03  # a wrong index MCP in one frame of ten
     valid = np.ones((F, 6), bool)
     valid[5::7, 4] = False
@@ -204,12 +210,8 @@ def test_template_from_frames_that_each_miss_a_point(dtype, device):
     """No frame has all six palm points (the wrist or the thumb CMC hidden in every frame, as in a
     pinch): the template still comes out, the true palm within the noise, from frames aligned on
     the points they have."""
-    rng = np.random.default_rng(5)
-    palm = right_hand()[list(PALM_KEYPOINTS)]
+    palm, frames = turning_palms(40, seed=5, rotations_seed=6)
     F = 40
-    rotations = Rotation.random(F, random_state=6)
-    frames = np.stack([rotations[f].apply(palm) for f in range(F)]) + rng.normal(0, [0.1, 0.1, 1.0], (F, 1, 3))
-    frames += rng.normal(0, 0.001, frames.shape)
     valid = np.ones((F, 6), bool)
     valid[::2, 0] = False  # the wrist in every other frame
     valid[1::2, 1] = False  # the CMC in the others
