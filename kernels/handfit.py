@@ -45,7 +45,7 @@ detection no hand could reach is taken as missing, :func:`_stray_detections`):
    the joints that fit places on their own surfaces (:func:`_refine_lengths`: a joint hidden just
    behind a surface, where the first fit sat it, no longer counts); and how often each joint is
    hidden behind its measured surface in those fits sets its depth mixture's prior odds
-   (:func:`_occlusion_prior`: a joint hidden in most frames has its occluder branch made likelier);
+   (:func:`_occlusion_prior`: a joint hidden in most frames has its occluder branch made likelier).
    Steps 1-2 run twice (``far_wrist_start``): from the measured depths and from the wrist
    behind its knuckles (:func:`_far_wrist_depth`); per hand the start whose fit has the lower
    energy is kept. A hand held out to the camera hides its wrist behind its own fingers; started
