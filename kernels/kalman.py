@@ -597,17 +597,6 @@ def psd_grid(psd: float, span: float, points: int = 9) -> Tensor:
     return float(psd) * torch.logspace(-math.log10(span), math.log10(span), points, dtype=torch.float64)
 
 
-def most_likely(log_likelihood: Tensor, grid: Tensor) -> Tensor:
-    """The grid value of highest log-likelihood: ``(G, *)`` over ``(G,)`` candidates -> ``(*,)``.
-
-    Channels without a measurement (all log-likelihoods equal) get the grid's middle value.
-    """
-    best = torch.argmax(log_likelihood, dim=0)
-    flat = (log_likelihood.amax(0) - log_likelihood.amin(0)) <= 0
-    best = torch.where(flat, grid.numel() // 2, best)
-    return grid.to(log_likelihood.device)[best]
-
-
 def noise_grid(span: float, points: int = 5) -> Tensor:
     """``(points,)`` float64 measurement-variance scales log-spaced from ``1 / span^2`` to 1: the
     measurement sigma from the given one (the upper end) down to ``sigma / span``."""
