@@ -221,13 +221,12 @@ def template_from_frames(points: Tensor, usable: Tensor, iterations: int = 3, mi
     F, K = points.shape[-3], points.shape[-2]
     seen = torch.isfinite(points).all(-1) & usable.unsqueeze(-1)  # (*, F, 6)
     frames = usable.sum(-1)
-    if F:
-        order = torch.arange(F, 0, -1, device=points.device)  # earlier first among equals
-        score = torch.where(usable, seen.sum(-1) * (F + 1) + order, -1)
-        first = torch.argmax(score, dim=-1)
-        template = torch.gather(points, -3, first[..., None, None, None].expand(*first.shape, 1, K, 3))[..., 0, :, :]
-    else:
-        template = points.new_full((*points.shape[:-3], K, 3), float("nan"))
+    if F == 0:
+        return points.new_full((*points.shape[:-3], K, 3), float("nan")), frames
+    order = torch.arange(F, 0, -1, device=points.device)  # earlier first among equals
+    score = torch.where(usable, seen.sum(-1) * (F + 1) + order, -1)
+    first = torch.argmax(score, dim=-1)
+    template = torch.gather(points, -3, first[..., None, None, None].expand(*first.shape, 1, K, 3))[..., 0, :, :]
     template = template - _nanmean_rows(template)
     # aligned frames, point and coordinate first: the median runs over a contiguous last axis
     aligned = points.new_empty((*points.shape[:-3], K, 3, F))

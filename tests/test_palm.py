@@ -110,6 +110,8 @@ def test_template_from_a_session_is_the_palm_shape_despite_bad_frames():
     assert float(torch.linalg.vector_norm(aligned - torch.from_numpy(palm - palm.mean(0)), dim=-1).max()) < 0.002
     none, zero = estimate_palm_template(torch.from_numpy(frames[:3]), torch.from_numpy(valid[:3]))
     assert int(zero) == 3 and bool(torch.isnan(none).all())  # fewer than min_frames
+    none, zero = estimate_palm_template(torch.from_numpy(frames[:0]), torch.from_numpy(valid[:0]))
+    assert int(zero) == 0 and bool(torch.isnan(none).all())  # no frame at all
 
 
 def test_convention_palm_frame_axes():
