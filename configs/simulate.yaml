@@ -114,3 +114,5 @@ leap:                       # `tensorpipe simulate --leap FILE`: a real Leap Mot
   azimuth_deg: 0.0          # turned about the vertical (+: towards the person's right)
   start_s: 0.0              # use the recording from here ...
   duration_s: null          # ... for this long (null: to its end)
+  shuffle: false            # true: each frame a pose from a pseudo-random time of that stretch (single
+                            # poses, as an annotated pose set is, no motion between frames)

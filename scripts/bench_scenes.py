@@ -12,7 +12,10 @@ noise of configs/simulate.yaml, each simulated person with their own bone propor
 - ``leap-*``: the five real Leap Motion recordings (real motion and real finger proportions of a
   real hand, one hand) in front of the simulated Kinect at 1.2 m (``tensorpipe simulate --leap``);
   ``leap-confidence-demo-low``, ``leap-brian-low``: two of them at the ``low`` noise level, real
-  motion in the held-out set's regime.
+  motion in the held-out set's regime; ``leap-confidence-demo-poses``, ``leap-brian-poses``: the
+  same two as sets of single poses (``leap.shuffle``: each frame a pose from anywhere in the
+  recording, no motion between frames) at 0.95 m and the ``low`` level, the regime of an annotated
+  pose set (their trajectory columns measure nothing real: the poses do not form a motion).
 
 For each lifting method named on the command line (passed through to ``tensorpipe process
 --lifting`` unchanged; a name the pipeline rejects gives an "unavailable" row) the session is
@@ -80,7 +83,11 @@ SYNTHETIC = {
 LEAP = ("confidence-demo", "brian", "test-paddle-rightwards", "pinch", "HandSplay-110fps")
 #: Leap recordings also at the held-out set's noise regime (a detector's 1-2 px: the low level), real motion
 LEAP_LOW = ("confidence-demo", "brian")
-SCENES = list(SYNTHETIC) + [f"leap-{name}" for name in LEAP] + [f"leap-{name}-low" for name in LEAP_LOW]
+#: ... and as a set of single poses (leap.shuffle: each frame a pose from anywhere in the recording,
+#: no motion between frames) at 0.95 m, low noise: the regime of an annotated pose set
+LEAP_POSES = ("confidence-demo", "brian")
+SCENES = (list(SYNTHETIC) + [f"leap-{name}" for name in LEAP] + [f"leap-{name}-low" for name in LEAP_LOW]
+          + [f"leap-{name}-poses" for name in LEAP_POSES])
 DOCS = REPO / "docs" / "benchmarks.md"
 BEGIN, END = "<!-- scenes:begin -->", "<!-- scenes:end -->"
 
@@ -248,7 +255,9 @@ def main(argv=None) -> int:
             f"{args.duration:g} s, nominal noise (`*-low-0.95m`: the low level at 0.95 m), each its own person (per-bone "
             "proportions); `leap-*`: real Leap "
             "Motion recordings (one real hand) at 1.2 m, the Kinect 35 deg above the hand (`leap:` in configs/simulate.yaml), "
-            "`leap-*-low` at the low noise level. "
+            "`leap-*-low` at the low noise level, `leap-*-poses` as sets of single poses (each frame a pose from "
+            "anywhere in the recording, `leap.shuffle`) at 0.95 m and the low level (their trajectory columns "
+            "measure nothing real). "
             "See the script's docstring for the scene list.\n\n"
             f"Machine: {machine} (shared with other jobs while measured; times are indicative).\n\n"
             f"    {command}\n\n" + text)
@@ -264,12 +273,17 @@ def scene_session(scene: str, session: Path, duration_s: float, leap_dir: Path) 
         shutil.rmtree(session)
     tick = time.perf_counter()
     if scene.startswith("leap-"):
-        name, low = (scene[5:-4], True) if scene.endswith("-low") else (scene[5:], False)
+        name, variant = scene[5:], ""
+        for suffix in ("-low", "-poses"):
+            if name.endswith(suffix):
+                name, variant = name[:-len(suffix)], suffix
         path = leap_dir / f"{name}.json.lz"
         if not path.exists():
             raise FileNotFoundError(f"Leap recording {path} not found (set HANDTRAJ_SHARED_DATA)")
-        overrides = {"seed": 200 + LEAP.index(name) + (50 if low else 0)}
-        config = load_simulation_config(overrides=merge_overrides(NOISE_LEVELS["low"], overrides) if low else overrides)
+        overrides = {"seed": 200 + LEAP.index(name) + {"": 0, "-low": 50, "-poses": 70}[variant]}
+        if variant == "-poses":
+            overrides["leap"] = {"shuffle": True, "distance_m": 0.95}
+        config = load_simulation_config(overrides=merge_overrides(NOISE_LEVELS["low"], overrides) if variant else overrides)
         result = simulate_session(session, config, leap=path)
     else:
         settings = dict(SYNTHETIC[scene])

@@ -201,6 +201,9 @@ class LeapConfig:
     azimuth_deg: float = 0.0
     start_s: float = 0.0
     duration_s: Optional[float] = None
+    #: each frame a pose from a pseudo-random time of the recording (its poses as a set of single
+    #: annotated poses, with no motion between frames), not the recording's motion
+    shuffle: bool = False
 
     def __post_init__(self) -> None:
         require(self.start_s >= 0, "leap.start_s must be >= 0")

@@ -279,6 +279,20 @@ class LeapPerformance:
                 self.bones[side] = np.median(bone_lengths(hand.keypoints), axis=0)[1:].reshape(5, 4)
         self._slerp = {side: Slerp(h.times, Rotation.from_matrix(h.palm_rotation)) for side, h in recording.hands.items()}
 
+    def _recording_times(self, times: np.ndarray, recorded: np.ndarray) -> np.ndarray:
+        """The recording's times the scene ``times`` show: ``leap.start_s`` on, or with ``leap.shuffle``
+        a pseudo-random time of the used stretch per scene time (a golden-ratio sequence over the
+        time in microseconds: the same scene time always shows the same pose, the depth, colour
+        and truth of one frame agree, and neighbouring frames are unrelated poses)."""
+        leap = self.config.leap
+        if not leap.shuffle:
+            return times + leap.start_s
+        first = recorded[0] + leap.start_s
+        last = recorded[-1] if leap.duration_s is None else min(recorded[-1], first + leap.duration_s)
+        key = np.round(times * 1e6).astype(np.int64)
+        fraction = np.mod(key * 0.6180339887498949, 1.0)
+        return first + fraction * max(last - first, 0.0)
+
     def _to_camera(self, points: np.ndarray) -> np.ndarray:
         return points @ self.rotation.T + self.translation
 
@@ -290,7 +304,7 @@ class LeapPerformance:
         elbow = np.full((T, 2, 3), np.nan)
         shoulder = np.full((T, 2, 3), np.nan)
         for side, hand in self.recording.hands.items():
-            t = np.clip(times + self.config.leap.start_s, hand.times[0], hand.times[-1])
+            t = np.clip(self._recording_times(times, hand.times), hand.times[0], hand.times[-1])
             index = np.clip(np.searchsorted(hand.times, t, side="right") - 1, 0, len(hand.times) - 2)
             w = ((t - hand.times[index]) / (hand.times[index + 1] - hand.times[index]))[:, None, None]
             leap_points = (1 - w) * hand.keypoints[index] + w * hand.keypoints[index + 1]

@@ -110,6 +110,21 @@ def test_placement_in_front_of_the_kinect(recording):
     np.testing.assert_allclose(np.linalg.det(state.palm_rotation[:, 1]), 1.0, atol=1e-9)
 
 
+def test_shuffled_scene_shows_single_poses_of_the_recording(recording):
+    """leap.shuffle: each frame time a pose from a pseudo-random time of the recording: the same
+    time the same pose, neighbouring frames far apart in the recording, every pose one it holds."""
+    times = np.arange(60) / 30.0
+    plain = LeapPerformance(recording, load_simulation_config()).state(times).keypoints[:, 1]
+    shuffled_perf = LeapPerformance(recording, load_simulation_config(overrides={"leap": {"shuffle": True}}))
+    shuffled = shuffled_perf.state(times).keypoints[:, 1]
+    np.testing.assert_array_equal(shuffled_perf.state(times[[7, 3]]).keypoints[:, 1], shuffled[[7, 3]])
+    step = lambda k: np.linalg.norm(np.diff(k[:, 8], axis=0), axis=-1)  # noqa: E731  index tip, per frame
+    assert np.median(step(shuffled)) > 5 * np.median(step(plain))
+    shown = shuffled_perf._recording_times(times, recording.hands[RIGHT].times)
+    span = recording.hands[RIGHT].times
+    assert shown.min() >= span[0] and shown.max() <= span[-1] and np.ptp(shown) > 0.5 * (span[-1] - span[0])
+
+
 def test_leap_session_opens_and_processes(tmp_path, short_recording):
     """``tensorpipe simulate --leap`` writes a normal session that ``process`` runs on unchanged."""
     import json
