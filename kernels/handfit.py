@@ -1471,8 +1471,11 @@ class OnlineHandFit:
     """The fit frame by frame, for live use: bone lengths calibrated once, then frozen.
 
     Every new frame is solved together with the ``window - 1`` frames before it (their detections
-    and depths are kept; the motion prior needs them), starting from the previous solution, with
-    ``weights.iterations`` L-BFGS iterations; only the newest frame is returned, so nothing waits
+    and depths are kept; the motion prior needs them), each joint starting from its measured depth
+    and, where it has none, from where the previous solve left it (``init_depth``; starting the
+    frames solved before from their previous solutions instead changed nothing measurable: the
+    newest frame's convergence is the limit), with ``weights.iterations`` L-BFGS iterations; only
+    the newest frame is returned, so nothing waits
     for the future. Until ``calibration_frames`` frames with a fitted hand have been seen the
     table lengths are used; then the lengths are fitted once on those frames (as
     :func:`fit_hands` does offline) and frozen.
@@ -1553,7 +1556,7 @@ class OnlineHandFit:
         result = fit_hands(stack(0), stack(1), stack(2), times, self.camera, self.prior_lengths, self.angle_limits,
                            self.weights, init_depth=start, lengths=lengths, handedness=self.handedness,
                            motion_sigma=motion, compiled=compiled, occluder_k=occluder)
-        # every frame of the window starts the next solve from where this one left it
+        # where a joint of the window has no measured depth, the next solve starts it from here
         depth = torch.where(result.valid, result.points[..., 2], float("nan"))
         self._recent = [frame[:4] + (depth[i],) for i, frame in enumerate(self._recent)]
         self._last = result
