@@ -143,6 +143,8 @@ class HandFit(NamedTuple):
         handedness: ``(H,)`` +1 / -1 the palm side the flexion prior used (0: none).
         occluder_k: ``(H, 21)`` the depth mixture's switch point per hand and joint the fit used
             (:func:`_occlusion_prior`; ``weights.occluder_sigmas`` where not estimated).
+        far_wrist: ``(H,)`` bool, the hands whose calibration kept the start with the wrist behind
+            the knuckles (``weights.far_wrist_start``; None where no calibration ran).
     """
 
     points: Tensor
@@ -156,6 +158,7 @@ class HandFit(NamedTuple):
     motion_sigma_m_s2: Tensor
     handedness: Tensor
     occluder_k: Tensor | None = None
+    far_wrist: Tensor | None = None
 
 
 #: the :class:`HandFit` fields with frames first
@@ -729,10 +732,11 @@ def _stray_at(observed_px: Tensor, observed: Tensor, hand_depth: Tensor, focal: 
 
 
 def _initial_depth(measured: Tensor, has_depth: Tensor, init_depth: Tensor | None, reach_m: float,
-                   hand_depth: Tensor | None = None) -> Tensor:
-    """Start depth per joint: its measurement where it lies within the hand's reach of the hand's
-    depth in that frame (``hand_depth (F, H, 1)``, default :func:`_hand_depth` of these frames),
-    else the given start (e.g. exact ITP) where it does, else that depth."""
+                   hand_depth: Tensor | None = None, warm_depth: Tensor | None = None) -> Tensor:
+    """Start depth per joint: ``warm_depth`` (a warm start) where it lies within the hand's reach of
+    the hand's depth in that frame (``hand_depth (F, H, 1)``, default :func:`_hand_depth` of these
+    frames), else its measurement where that does, else the given start (e.g. exact ITP) where it
+    does, else that depth."""
     nan = torch.full_like(measured, float("nan"))
     median = _hand_depth(measured, has_depth, reach_m) if hand_depth is None else hand_depth
     near = has_depth & ((measured - median).abs() <= reach_m)
@@ -740,6 +744,8 @@ def _initial_depth(measured: Tensor, has_depth: Tensor, init_depth: Tensor | Non
     if init_depth is not None:
         usable = torch.isfinite(init_depth) & ((init_depth - median).abs() <= reach_m)
         start = torch.where(torch.isfinite(start), start, torch.where(usable, init_depth, nan))
+    if warm_depth is not None:
+        start = torch.where(torch.isfinite(warm_depth) & ((warm_depth - median).abs() <= reach_m), warm_depth, start)
     return torch.where(torch.isfinite(start), start, median.expand_as(start))
 
 
@@ -1099,6 +1105,7 @@ def fit_hands(
     out: dict | None = None,
     allocate=None,
     occluder_k: Tensor | None = None,
+    warm_depth: Tensor | None = None,
 ) -> HandFit:
     """Fit the hand model to every frame and hand at once (see the module docstring).
 
@@ -1126,6 +1133,9 @@ def fit_hands(
         occluder_k: ``(H, 21)`` the depth mixture's switch point per hand and joint to use as it is
             (a previous fit's ``HandFit.occluder_k``); None = estimated in the calibration
             (:func:`_occlusion_prior`), or ``weights.occluder_sigmas`` where nothing calibrates.
+        warm_depth: ``(F, H, 21)`` depths to start from where finite and within the hand's reach,
+            before the measured ones (a warm start: :class:`OnlineHandFit` starts a joint its last
+            solve found hidden from where that solve left it); NaN where none.
         out: where the per-frame results go (a sink), one array per name of
             :data:`PER_FRAME_FIELDS` with :class:`HandFit`'s shapes and dtypes (``x[a:b] = rows``;
             e.g. a file-backed ``tensorpipe.process.spool.DiskRows``): each block of
@@ -1147,6 +1157,9 @@ def fit_hands(
     """
     timestamps = torch.as_tensor(timestamps, device=uv.device)
     _check(uv, confidence, measured_depth, timestamps, init_depth)
+    if warm_depth is not None and warm_depth.shape != measured_depth.shape:
+        raise ValueError(f"warm_depth must have the shape of measured_depth {tuple(measured_depth.shape)}, "
+                         f"got {tuple(warm_depth.shape)}")
     F, H = uv.shape[:2]
     # solved in float32 whatever the inputs (0.1 um at 1 m; twice the speed of float64), returned
     # in the inputs' dtype
@@ -1209,9 +1222,10 @@ def fit_hands(
     hand_depth = hand_depth_now()
     for rows in blocks:
         z = _initial_depth(torch.where(has_depth[rows], measured[rows], float("nan")), has_depth[rows],
-                           None if init_depth is None else init_depth[rows].to(dtype), reach, hand_depth[rows])
+                           None if init_depth is None else init_depth[rows].to(dtype), reach, hand_depth[rows],
+                           None if warm_depth is None else warm_depth[rows].to(device=device, dtype=dtype))
         depth_out[rows] = torch.where(active[rows].unsqueeze(-1), z, torch.ones_like(z))
-    del init_depth, hand_depth
+    del init_depth, warm_depth, hand_depth
     if bool(active.any()):  # the active hands' start depths, in frame order (one whole-session index)
         typical_z = float(torch.nanmedian(torch.cat([depth_out[rows][active[rows]] for rows in blocks])))
     else:
@@ -1306,10 +1320,11 @@ def fit_hands(
     else:
         log_lengths = log_prior.expand(H, -1).clone()
     rows = _calibration_frames(active, weights.chunk_frames) if len(chunks) > 1 else torch.arange(F, device=device)
+    far_wrist = None  # (H,) bool: which start each hand's calibration kept
     if calibrate and rows.numel() > 0:
         start = depth_out[rows]
         result = calibration_fit(rows, start)
-        far = None
+        far_wrist = torch.zeros(H, dtype=torch.bool, device=device)
         if weights.far_wrist_start:
             # a wrist hidden behind its own fingers (a hand pointing at the camera) starts on the
             # fingers' surface, in front of its knuckles, and the fit keeps it there: the mirror
@@ -1318,15 +1333,15 @@ def fit_hands(
             # whose fit has the lower energy is kept, per hand
             far = _far_wrist_depth(observed_px[rows], observed[rows], start, focal, z_unit, prior_lengths.to(dtype))
             other = calibration_fit(rows, far)
-            pick = other.energy < result.energy  # (H,)
-            result = result.choose(pick, other)
-            if len(chunks) > 1 and bool(pick.any()):
+            far_wrist = other.energy < result.energy  # (H,)
+            result = result.choose(far_wrist, other)
+            if len(chunks) > 1 and bool(far_wrist.any()):
                 # the chunks' own first solves start from the far wrist too, for the hands it won
                 for block in blocks:
                     here = depth_out[block]
                     alternative = _far_wrist_depth(observed_px[block], observed[block], here, focal, z_unit,
                                                    prior_lengths.to(dtype))
-                    depth_out[block] = torch.where(pick.view(1, -1, 1), alternative, here)
+                    depth_out[block] = torch.where(far_wrist.view(1, -1, 1), alternative, here)
         if len(chunks) == 1:
             rays_out, depth_out, first_pass_done = result.rays_px, result.depth_units, True
         log_lengths, hands, motion_sigma, occ_k = result.log_lengths, result.handedness, result.motion_sigma, result.occluder_k
@@ -1374,7 +1389,7 @@ def fit_hands(
     used_k = occ_k if occ_k is not None else torch.full((H, NUM_KEYPOINTS), weights.occluder_sigmas)
     return result._replace(motion_sigma_m_s2=used_sigma.to(device=device, dtype=out_dtype),
                            handedness=used_hands.to(device=device, dtype=out_dtype),
-                           occluder_k=used_k.to(device=device, dtype=out_dtype))
+                           occluder_k=used_k.to(device=device, dtype=out_dtype), far_wrist=far_wrist)
 
 
 class _Summary:
@@ -1467,18 +1482,43 @@ def _summarise(points: Tensor, rays_px: Tensor, problem: _Problem, observed: Ten
     )
 
 
+def far_wrist_depths(uv: Tensor, depth_m: Tensor, camera: PinholeCamera, prior_lengths: Tensor) -> Tensor:
+    """Depths with the wrist (and thumb CMC) behind the knuckles: :func:`_far_wrist_depth` in pixels and metres.
+
+    Args:
+        uv: ``(*, H, 21, 2)`` detections, NaN where missing. depth_m: ``(*, H, 21)`` the knuckles'
+            (and the rest's) depths, metres. prior_lengths: ``(E,)`` metres.
+
+    Returns:
+        ``(*, H, 21)`` metres: ``depth_m`` with the wrist and CMC moved where the far root is defined.
+    """
+    seen = torch.isfinite(uv).all(-1)
+    rays = pixel_rays(torch.where(seen.unsqueeze(-1), uv, torch.zeros_like(uv)), camera).to(depth_m.dtype)
+    focal = torch.tensor([camera.fx, camera.fy], dtype=depth_m.dtype, device=depth_m.device)
+    observed_px = rays[..., :2] / rays[..., 2:] * focal
+    one = torch.ones((), dtype=depth_m.dtype, device=depth_m.device)
+    return _far_wrist_depth(observed_px, seen, depth_m, focal, one, prior_lengths.to(depth_m))
+
+
+#: the wrist and the thumb CMC: the joints the far wrist start moves (:func:`_far_wrist_depth`)
+_WRIST_CMC = torch.tensor([j in (0, 1) for j in range(NUM_KEYPOINTS)])
+
+
 class OnlineHandFit:
     """The fit frame by frame, for live use: bone lengths calibrated once, then frozen.
 
     Every new frame is solved together with the ``window - 1`` frames before it (their detections
-    and depths are kept; the motion prior needs them), each joint starting from its measured depth
-    and, where it has none, from where the previous solve left it (``init_depth``; starting the
-    frames solved before from their previous solutions instead changed nothing measurable: the
-    newest frame's convergence is the limit), with ``weights.iterations`` L-BFGS iterations; only
-    the newest frame is returned, so nothing waits
-    for the future. Until ``calibration_frames`` frames with a fitted hand have been seen the
-    table lengths are used; then the lengths are fitted once on those frames (as
-    :func:`fit_hands` does offline) and frozen.
+    and depths are kept; the motion prior needs them), with ``weights.iterations`` L-BFGS
+    iterations; only the newest frame is returned, so nothing waits for the future. Each joint
+    starts from its measured depth, where it has none from where the previous solve left it
+    (starting every joint of the frames solved before from their previous solutions changed
+    nothing measurable: the newest frame's convergence is the limit); the wrist and the thumb
+    CMC, where the previous solve found them hidden, start from there too (``warm_depth``), so a
+    wrist behind its own fingers stays behind them. Until ``calibration_frames`` frames with a
+    fitted hand have been seen the table lengths are used; then the lengths are fitted once on
+    those frames (as :func:`fit_hands` does offline, both wrist starts included) and frozen, and
+    the hands whose calibration kept the wrist behind the knuckles (``HandFit.far_wrist``) start
+    their next solve's wrist there (:func:`far_wrist_depths`).
 
     Args:
         camera, prior_lengths, angle_limits, handedness: as :func:`fit_hands` (``H`` hands).
@@ -1517,7 +1557,10 @@ class OnlineHandFit:
         self.motion_sigma: Tensor | None = None
         self.occluder_k: Tensor | None = None  # (H, 21) once calibrated
         self._pending = None  # concurrent.futures.Future of a background calibration
-        self._recent: list[tuple[Tensor, Tensor, Tensor, float, Tensor | None]] = []
+        # per frame of the window: uv, confidence, measured depth, time, the last solve's depths and
+        # which joints it found hidden (None before the first solve)
+        self._recent: list[tuple[Tensor, Tensor, Tensor, float, Tensor | None, Tensor | None]] = []
+        self._reseed: Tensor | None = None  # (H,) hands whose next solve starts the wrist behind the knuckles
         self._calibration: list[tuple[Tensor, Tensor, Tensor, float]] = []
 
     @property
@@ -1535,8 +1578,8 @@ class OnlineHandFit:
         if uv.dim() != 3 or uv.shape[-2:] != (NUM_KEYPOINTS, 2):
             raise ValueError(f"uv must have shape (H, 21, 2), got {tuple(uv.shape)}")
         self._steps += 1
-        previous_depth = self._recent[-1][4] if self._recent else None
-        self._recent.append((uv, confidence, measured_depth, float(timestamp), previous_depth))
+        previous = self._recent[-1] if self._recent else (None,) * 6
+        self._recent.append((uv, confidence, measured_depth, float(timestamp), previous[4], previous[5]))
         self._recent = self._recent[-self.window:]
         if self._pending is not None and self._pending.done():
             self._adopt(self._pending.result())  # re-raises the worker's error
@@ -1547,18 +1590,33 @@ class OnlineHandFit:
         times = torch.tensor([frame[3] for frame in self._recent], dtype=torch.float64)
         start = torch.stack([frame[4] if frame[4] is not None else torch.full_like(frame[2], float("nan"))
                              for frame in self._recent])
+        hidden = torch.stack([frame[5] if frame[5] is not None else torch.zeros_like(frame[1], dtype=torch.bool)
+                              for frame in self._recent])
         lengths = self.lengths if self.calibrated else self.prior_lengths.expand(uv.shape[0], -1)
         motion = self.motion_sigma if self.calibrated else self._floor(uv.shape[0])
         # always a tensor, so a compiled solve keeps one signature before and after calibrating
         occluder = self.occluder_k if self.occluder_k is not None else self._default_k(uv.shape[0], uv.dtype)
         # compiled for the full window only: one shape, one compilation
         compiled = self.compile and len(self._recent) == self.window
+        # a joint starts from its measured depth; the wrist and the CMC, where the last solve found
+        # that surface not their own (occluded, or the background past them), from where that solve
+        # left them: a wrist hidden behind its fingers stays behind them from frame to frame
+        # (warm-starting every hidden joint so cost the fingers behind the leather ~1 mm)
+        wrist_cmc = _WRIST_CMC.to(hidden.device)
+        warm = torch.where(hidden & wrist_cmc, start, float("nan"))
+        if self._reseed is not None:
+            # the calibration kept the wrist behind the knuckles for these hands: the window starts
+            # it there once (from its measured depth it would keep the palm's mirror)
+            far = far_wrist_depths(stack(0), torch.where(torch.isfinite(start), start, stack(2)), self.camera,
+                                   self.prior_lengths)
+            warm = torch.where(self._reseed.to(warm.device).view(1, -1, 1) & wrist_cmc, far, warm)
+            self._reseed = None
         result = fit_hands(stack(0), stack(1), stack(2), times, self.camera, self.prior_lengths, self.angle_limits,
                            self.weights, init_depth=start, lengths=lengths, handedness=self.handedness,
-                           motion_sigma=motion, compiled=compiled, occluder_k=occluder)
-        # where a joint of the window has no measured depth, the next solve starts it from here
+                           motion_sigma=motion, compiled=compiled, occluder_k=occluder, warm_depth=warm)
         depth = torch.where(result.valid, result.points[..., 2], float("nan"))
-        self._recent = [frame[:4] + (depth[i],) for i, frame in enumerate(self._recent)]
+        hidden_now = (result.evidence == EVIDENCE_OCCLUDED) | (result.evidence == EVIDENCE_BACKGROUND)
+        self._recent = [frame[:4] + (depth[i], hidden_now[i]) for i, frame in enumerate(self._recent)]
         self._last = result
         fitted = int(sum(bool(frame[1].gt(0).any()) for frame in self._calibration))
         if not self.calibrated and self._pending is None and fitted >= self.calibration_frames:
@@ -1628,6 +1686,8 @@ class OnlineHandFit:
         side, how often each joint is hidden (the depth mixture's switch points)."""
         self.lengths, self.motion_sigma = calibration.lengths, calibration.motion_sigma_m_s2
         self.occluder_k = calibration.occluder_k
+        picked = calibration.far_wrist
+        self._reseed = picked.cpu() if picked is not None and bool(picked.any()) else None
         if self.handedness is not None:
             self.handedness = torch.where(calibration.handedness != 0, calibration.handedness,
                                           torch.as_tensor(self.handedness).to(calibration.handedness))

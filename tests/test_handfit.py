@@ -279,7 +279,7 @@ def test_the_result_is_summarised_in_blocks_with_the_numbers_of_one_call(dtype):
     whole = _summarise(_points(rays, depth, session), rays, session, observed, lengths, weights)
     blocks = _Summary(rays, depth, problem, observed, lengths, weights, dtype).up_to(F)
     for name in whole._fields:
-        if name in ("motion_sigma_m_s2", "handedness", "occluder_k"):  # set by fit_hands, not by _summarise
+        if name in ("motion_sigma_m_s2", "handedness", "occluder_k", "far_wrist"):  # set by fit_hands, not by _summarise
             continue
         expected = getattr(whole, name)
         got = getattr(blocks, name)
@@ -620,6 +620,9 @@ def test_a_sink_and_inputs_read_in_blocks_give_the_numbers_of_the_returned_fit(d
         if name in PER_FRAME_FIELDS:
             assert value is sink[name] and isinstance(value, DiskRows)
             value = value[:]
+        if getattr(plain, name) is None:  # far_wrist: no calibration ran
+            assert value is None, name
+            continue
         expected = getattr(plain, name).cpu()
         assert value.dtype == expected.dtype, name
         torch.testing.assert_close(value.cpu(), expected, rtol=0, atol=0, equal_nan=True, msg=name)
@@ -733,6 +736,7 @@ def test_a_wrist_hidden_behind_its_fingers_is_placed_behind_its_knuckles():
         weights = FitWeights(far_wrist_start=far, chunk_frames=chunk, chunk_overlap=4)
         result = run_fit(uv, confidence, depth, 30, weights=weights)
         wrist_error[far, chunk] = float((result.points[:, 0, 0] - torch.as_tensor(truth[:, 0])).norm(dim=-1).mean())
+        assert result.far_wrist.tolist() == [far]  # which start the calibration kept
         if far:
             assert (result.evidence[:, 0, [0, 1]] == EVIDENCE_OCCLUDED).float().mean() > 0.9
     assert wrist_error[True, 1024] < 0.006 and wrist_error[True, 12] < 0.006, wrist_error
@@ -767,3 +771,28 @@ def test_a_failed_line_search_restarts_the_solver_with_the_iterations_left(monke
     assert made[:2] == [EXACT.iterations // 2, EXACT.iterations // 2 - used[0]]  # the first solve: the rest of its budget
     error = (result.points[:, 0] - torch.as_tensor(truth)).norm(dim=-1)
     assert float(error.max()) < 0.002
+
+
+def test_the_online_fit_takes_the_calibrations_wrist_behind_the_knuckles_and_keeps_it():
+    # a hand held out to the camera, the wrist hidden behind its fingers: before the calibration
+    # the online fit sits the wrist on them (the palm's mirror, ~10 cm off); the calibration keeps
+    # the far start, the next solve starts the wrist there and the later ones keep it, hidden
+    from handtraj.kernels.handfit import OnlineHandFit
+
+    truth = pointing_hand(TABLE, 40)
+    uv, confidence, depth = observations(truth)
+    rng = np.random.default_rng(1)
+    uv = uv + torch.as_tensor(rng.normal(0, 1.0, uv.shape))
+    depth = depth + torch.as_tensor(rng.normal(0, 0.004, depth.shape))
+    depth[:, 0, [0, 1]] = torch.as_tensor(truth[:, [12], 2] + 0.01)  # the fingers' surface
+    online = OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0), FitWeights(iterations=10),
+                           handedness=torch.ones(1), calibration_frames=15)
+    error = []
+    for f in range(40):
+        result = online.step(uv[f], confidence[f], depth[f], f / 15.0)
+        error.append(float((result.points[0, 0, 0] - torch.as_tensor(truth[f, 0])).norm()))
+        if f == 14:
+            assert online.calibrated and bool(online._reseed.all())
+    error = np.array(error)
+    assert error[:10].mean() > 0.05  # the mirror, before the calibration
+    assert error[16:].max() < 0.012, error[16:]
