@@ -719,17 +719,24 @@ def test_frame_energy_is_the_energy_split_over_hand_frames():
     assert float(per_frame.sum()) == pytest.approx(float(total), rel=1e-12)
 
 
+def hidden_wrist_observations(truth: np.ndarray):
+    """:func:`observations` of a :func:`pointing_hand` with 1 px and 4 mm of noise, the wrist's and
+    CMC's measured depth the surface of the fingers in front of them (1 cm behind the middle tip)."""
+    uv, confidence, depth = observations(truth)
+    rng = np.random.default_rng(1)
+    uv = uv + torch.as_tensor(rng.normal(0, 1.0, uv.shape))
+    depth = depth + torch.as_tensor(rng.normal(0, 0.004, depth.shape))
+    depth[:, 0, [0, 1]] = torch.as_tensor(truth[:, [12], 2] + 0.01)
+    return uv, confidence, depth
+
+
 def test_a_wrist_hidden_behind_its_fingers_is_placed_behind_its_knuckles():
     # a hand held out to the camera: at the wrist's and CMC's pixels the camera sees the fingers,
     # 10 cm in front of them. Started there, the fit keeps the palm's mirror (the wrist in front
     # of the knuckles, the metacarpals' other root), which fits the 2D, the bones and that depth;
     # the second start behind the knuckles has the lower energy and is kept
     truth = pointing_hand(TABLE, 30)
-    uv, confidence, depth = observations(truth)
-    rng = np.random.default_rng(1)
-    uv = uv + torch.as_tensor(rng.normal(0, 1.0, uv.shape))
-    depth = depth + torch.as_tensor(rng.normal(0, 0.004, depth.shape))
-    depth[:, 0, [0, 1]] = torch.as_tensor(truth[:, [12], 2] + 0.01)  # the fingers' surface
+    uv, confidence, depth = hidden_wrist_observations(truth)
     wrist_error = {}
     # (one session, and the same in chunks: each chunk's first solve starts from the far wrist too)
     for far, chunk in ((False, 1024), (True, 1024), (True, 12)):
@@ -780,11 +787,7 @@ def test_the_online_fit_takes_the_calibrations_wrist_behind_the_knuckles_and_kee
     from handtraj.kernels.handfit import OnlineHandFit
 
     truth = pointing_hand(TABLE, 40)
-    uv, confidence, depth = observations(truth)
-    rng = np.random.default_rng(1)
-    uv = uv + torch.as_tensor(rng.normal(0, 1.0, uv.shape))
-    depth = depth + torch.as_tensor(rng.normal(0, 0.004, depth.shape))
-    depth[:, 0, [0, 1]] = torch.as_tensor(truth[:, [12], 2] + 0.01)  # the fingers' surface
+    uv, confidence, depth = hidden_wrist_observations(truth)
     online = OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0), FitWeights(iterations=10),
                            handedness=torch.ones(1), calibration_frames=15)
     error = []
