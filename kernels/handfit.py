@@ -507,24 +507,38 @@ class _Calibration(NamedTuple):
         return _Calibration(*(one(name, a, b) for name, a, b in zip(self._fields, self, other)))
 
 
+def _terms(rays_px: Tensor, points: Tensor, lengths: Tensor, problem: _Problem, w: FitWeights,
+           depth_sigma_m: float) -> list[tuple[Tensor, bool]]:
+    """Every energy term but the motion prior's and the lengths' prior, each ``(F, H, ...)`` with
+    whether it counts only in fitted hand-frames (``problem.active``): the 2D and depth data, then
+    the bones, angles, palm and flexion priors."""
+    terms = [(reprojection_energy(rays_px, problem.observed_px, problem.weight, w.pixel_sigma_px), False),
+             (depth_energy(points[..., 2], problem.measured, problem.has_depth, depth_sigma_m,
+                           _occluder_k(problem, w), w.background_sigmas), False),
+             (edge_energy(points, lengths, w.bone_sigma_m), True),
+             (angle_energy(points, problem.limits, w.angle_sigma_rad), True)]
+    if w.palm_flatness_m > 0:
+        terms.append((palm_flatness_energy(points, w.palm_flatness_m), True))
+    if problem.handedness is not None:
+        terms.append((flexion_energy(points, problem.handedness, w.hyperextension_rad, w.angle_sigma_rad), True))
+    return terms
+
+
+def _motion_terms(points: Tensor, problem: _Problem, w: FitWeights) -> Tensor:
+    """``(F - 2, H, 21)`` the motion prior's energies (frame ``i`` centred on frame ``i + 1``)."""
+    sigma_a = w.acceleration_sigma_m_s2 if problem.acceleration_sigma is None else problem.acceleration_sigma.view(-1, 1)
+    return acceleration_energy(points, problem.timestamps, problem.active, sigma_a)
+
+
 def _frame_energy(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, problem: _Problem, w: FitWeights) -> Tensor:
     """``(F, H)`` :func:`_energy` at frozen lengths per hand-frame (an acceleration term counts to its middle frame)."""
     points = _points(rays_px, depth_units, problem)
-    active = problem.active
-    lengths = torch.exp(log_lengths)
-    total = reprojection_energy(rays_px, problem.observed_px, problem.weight, w.pixel_sigma_px).sum(-1)
-    total = total + depth_energy(points[..., 2], problem.measured, problem.has_depth, w.depth_sigma_m,
-                                 _occluder_k(problem, w), w.background_sigmas).sum(-1)
-    per_hand = edge_energy(points, lengths, w.bone_sigma_m).sum(-1) + angle_energy(points, problem.limits, w.angle_sigma_rad).sum(-1)
-    if w.palm_flatness_m > 0:
-        per_hand = per_hand + palm_flatness_energy(points, w.palm_flatness_m).sum(-1)
-    if problem.handedness is not None:
-        per_hand = per_hand + flexion_energy(points, problem.handedness, w.hyperextension_rad, w.angle_sigma_rad).sum(-1)
-    total = total + torch.where(active, per_hand, 0.0)
-    sigma_a = w.acceleration_sigma_m_s2 if problem.acceleration_sigma is None else problem.acceleration_sigma.view(-1, 1)
+    total = torch.zeros(problem.active.shape, dtype=points.dtype, device=points.device)
+    for energy, fitted_only in _terms(rays_px, points, torch.exp(log_lengths), problem, w, w.depth_sigma_m):
+        per_frame = energy.reshape(*total.shape, -1).sum(-1)
+        total = total + (torch.where(problem.active, per_frame, 0.0) if fitted_only else per_frame)
     if points.shape[0] >= 3:
-        motion = acceleration_energy(points, problem.timestamps, problem.active, sigma_a).sum(-1)  # (F - 2, H)
-        total = total + torch.nn.functional.pad(motion, (0, 0, 1, 1))
+        total = total + torch.nn.functional.pad(_motion_terms(points, problem, w).sum(-1), (0, 0, 1, 1))
     return total
 
 
@@ -564,21 +578,14 @@ def _far_wrist_depth(observed_px: Tensor, observed: Tensor, depth_units: Tensor,
 
 def _energy(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, log_scale: Tensor, problem: _Problem,
             w: FitWeights, depth_sigma_m: float, free_lengths: bool) -> Tensor:
+    """The whole energy (the module docstring's terms, :func:`_terms` and :func:`_motion_terms`),
+    with free lengths their prior too."""
     points = _points(rays_px, depth_units, problem)
     active = problem.active.unsqueeze(-1)
-    lengths = torch.exp(log_lengths)  # (H, E)
-    total = reprojection_energy(rays_px, problem.observed_px, problem.weight, w.pixel_sigma_px).sum()
-    total = total + depth_energy(points[..., 2], problem.measured, problem.has_depth, depth_sigma_m,
-                                 _occluder_k(problem, w), w.background_sigmas).sum()
-    total = total + torch.where(active, edge_energy(points, lengths, w.bone_sigma_m), 0.0).sum()
-    total = total + torch.where(active, angle_energy(points, problem.limits, w.angle_sigma_rad), 0.0).sum()
-    if w.palm_flatness_m > 0:
-        total = total + torch.where(active, palm_flatness_energy(points, w.palm_flatness_m), 0.0).sum()
-    if problem.handedness is not None:
-        flexion = flexion_energy(points, problem.handedness, w.hyperextension_rad, w.angle_sigma_rad)
-        total = total + torch.where(active, flexion, 0.0).sum()
-    sigma_a = w.acceleration_sigma_m_s2 if problem.acceleration_sigma is None else problem.acceleration_sigma.view(-1, 1)
-    total = total + acceleration_energy(points, problem.timestamps, problem.active, sigma_a).sum()
+    total = 0.0
+    for energy, fitted_only in _terms(rays_px, points, torch.exp(log_lengths), problem, w, depth_sigma_m):
+        total = total + (torch.where(active, energy, 0.0).sum() if fitted_only else energy.sum())
+    total = total + _motion_terms(points, problem, w).sum()
     if free_lengths:
         total = total + length_prior_energy(log_lengths, problem.log_prior, log_scale, w.length_log_sigma,
                                             w.scale_log_sigma).sum()
@@ -661,6 +668,13 @@ def _minimise(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengt
 
 
 # ---------------------------------------------------------------------------- entry point
+def _observed_px(uv: Tensor, seen: Tensor, camera: PinholeCamera, focal: Tensor) -> Tensor:
+    """``(*, 21, 2)`` pixels (``seen`` ones; 0 elsewhere) as the fit's units: normalised image
+    coordinates (distortion undone, :func:`~kernels.camera.pixel_rays`) times the focal lengths."""
+    rays = pixel_rays(torch.where(seen.unsqueeze(-1), uv, torch.zeros_like(uv)), camera).to(focal.dtype)
+    return torch.where(seen.unsqueeze(-1), rays[..., :2] / rays[..., 2:] * focal, 0.0)
+
+
 def _check(uv: Tensor, confidence: Tensor, measured_depth: Tensor, timestamps: Tensor, init_depth: Tensor | None) -> None:
     if uv.dim() < 3 or uv.shape[-2:] != (NUM_KEYPOINTS, 2):
         raise ValueError(f"uv must have shape (F, H, 21, 2), got {tuple(uv.shape)}")
@@ -1030,7 +1044,7 @@ def _moment_lengths(problem: _Problem, sigma_m: float, fitted_points: Tensor, fi
 
 
 def _refine_lengths(calibration: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor,
-                    w: FitWeights) -> tuple[Tensor, Tensor, Tensor]:
+                    w: FitWeights) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Alternate a fit at frozen lengths with the moments of the joints it places on their own surfaces.
 
     Step 2b of :func:`fit_hands`: at most ``w.length_iterations`` rounds, stopping once no edge
@@ -1184,10 +1198,9 @@ def fit_hands(
     for rows in blocks:
         uv_rows, confidence_rows = uv[rows], confidence[rows]
         seen = torch.isfinite(uv_rows).all(-1) & (confidence_rows >= weights.min_confidence)
-        rays = pixel_rays(torch.where(seen.unsqueeze(-1), uv_rows, torch.zeros_like(uv_rows)), camera).to(dtype)
         measured_rows = measured_depth[rows].to(dtype)
         observed[rows] = seen
-        observed_px[rows] = torch.where(seen.unsqueeze(-1), rays[..., :2] / rays[..., 2:] * focal, 0.0)
+        observed_px[rows] = _observed_px(uv_rows, seen, camera, focal)
         weight[rows] = torch.where(seen, confidence_rows.to(dtype).clamp(0, 1), 0.0).to(dtype)
         measured[rows] = measured_rows
         has_depth[rows] = seen & torch.isfinite(measured_rows) & (measured_rows > 0)
@@ -1493,11 +1506,9 @@ def far_wrist_depths(uv: Tensor, depth_m: Tensor, camera: PinholeCamera, prior_l
         ``(*, H, 21)`` metres: ``depth_m`` with the wrist and CMC moved where the far root is defined.
     """
     seen = torch.isfinite(uv).all(-1)
-    rays = pixel_rays(torch.where(seen.unsqueeze(-1), uv, torch.zeros_like(uv)), camera).to(depth_m.dtype)
     focal = torch.tensor([camera.fx, camera.fy], dtype=depth_m.dtype, device=depth_m.device)
-    observed_px = rays[..., :2] / rays[..., 2:] * focal
     one = torch.ones((), dtype=depth_m.dtype, device=depth_m.device)
-    return _far_wrist_depth(observed_px, seen, depth_m, focal, one, prior_lengths.to(depth_m))
+    return _far_wrist_depth(_observed_px(uv, seen, camera, focal), seen, depth_m, focal, one, prior_lengths.to(depth_m))
 
 
 #: the wrist and the thumb CMC: the joints the far wrist start moves (:func:`_far_wrist_depth`)
