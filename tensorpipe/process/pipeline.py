@@ -60,8 +60,8 @@ from torch import Tensor
 
 from handtraj.kernels.camera import PinholeCamera
 from handtraj.kernels.hand_model import FINGER_CHAINS, FINGER_NAMES, HAND_NAMES, KEYPOINT_NAMES, NUM_KEYPOINTS
-from handtraj.kernels.resample import segments
 from handtraj.kernels.palm import TEMPLATE_MIN_POINTS
+from handtraj.kernels.resample import segments
 from handtraj.tensorpipe import __version__
 from handtraj.tensorpipe.config import LIFTING_METHODS, ConfigError, ProcessingConfig, load_processing_config, to_mapping
 from handtraj.tensorpipe.hand import fill_short_gaps
