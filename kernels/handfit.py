@@ -145,6 +145,9 @@ class HandFit(NamedTuple):
             (:func:`_occlusion_prior`; ``weights.occluder_sigmas`` where not estimated).
         far_wrist: ``(H,)`` bool, the hands whose calibration kept the start with the wrist behind
             the knuckles (``weights.far_wrist_start``; None where no calibration ran).
+        energy: ``(F, H)`` the energy per hand-frame at the final solution (:func:`_frame_energy`,
+            in units of squared noise scales; a chunk's, before its overlap is blended), 0 where
+            not fitted: two solves of the same detections compare by it.
     """
 
     points: Tensor
@@ -159,6 +162,7 @@ class HandFit(NamedTuple):
     handedness: Tensor
     occluder_k: Tensor | None = None
     far_wrist: Tensor | None = None
+    energy: Tensor | None = None
 
 
 #: the :class:`HandFit` fields with frames first
@@ -169,7 +173,10 @@ def _frame_of(fit: HandFit, index: int) -> HandFit:
     """One frame of ``fit`` (frames axis kept, length 1); the per-hand fields whole (by name: a window
     of ``H`` frames has the lengths' shape)."""
     stop = index + 1 if index != -1 else None
-    return fit._replace(**{name: getattr(fit, name)[index:stop] for name in PER_FRAME_FIELDS})
+    fields = {name: getattr(fit, name)[index:stop] for name in PER_FRAME_FIELDS}
+    if fit.energy is not None:
+        fields["energy"] = fit.energy[index:stop]
+    return fit._replace(**fields)
 
 
 def edge_lengths_from_bones(bone_lengths: Tensor, palm_spans: Tensor) -> Tensor:
@@ -1361,6 +1368,7 @@ def fit_hands(
     lengths_m = torch.exp(log_lengths)
 
     # the result, chunk_frames frames at a time: into the sink as soon as no later chunk changes them
+    energy = torch.zeros((F, H), dtype=dtype, device=device)
     summary = _Summary(rays_out, depth_out, problem, observed, torch.exp(log_lengths), weights, out_dtype, out)
     previous_stop = 0
     for index, (start, stop) in enumerate(chunks):
@@ -1385,6 +1393,8 @@ def fit_hands(
         #    settle on a finger's mirror solution, which no small step leaves), then the final fit
         d = _chain_start(r, d, _unplaced(_points(r, d, chunk), chunk, weights), chunk, lengths_m)
         r, d, _ = _minimise(chunk, r, d, log_lengths, weights, False, energy_fn)
+        with torch.no_grad():
+            energy[rows] = _frame_energy(r, d, log_lengths, chunk, weights)
         # the overlap with the previous chunk: blend linearly so the two solutions meet without a step
         overlap = max(previous_stop - start, 0)
         if overlap > 0:
@@ -1402,7 +1412,8 @@ def fit_hands(
     used_k = occ_k if occ_k is not None else torch.full((H, NUM_KEYPOINTS), weights.occluder_sigmas)
     return result._replace(motion_sigma_m_s2=used_sigma.to(device=device, dtype=out_dtype),
                            handedness=used_hands.to(device=device, dtype=out_dtype),
-                           occluder_k=used_k.to(device=device, dtype=out_dtype), far_wrist=far_wrist)
+                           occluder_k=used_k.to(device=device, dtype=out_dtype), far_wrist=far_wrist,
+                           energy=energy.to(out_dtype))
 
 
 class _Summary:
@@ -1523,19 +1534,35 @@ class OnlineHandFit:
     iterations; only the newest frame is returned, so nothing waits for the future. Each joint
     starts from its measured depth, where it has none from where the previous solve left it
     (starting every joint of the frames solved before from their previous solutions changed
-    nothing measurable: the newest frame's convergence is the limit); the wrist and the thumb
-    CMC, where the previous solve found them hidden, start from there too (``warm_depth``), so a
-    wrist behind its own fingers stays behind them. Until ``calibration_frames`` frames with a
-    fitted hand have been seen the table lengths are used; then the lengths are fitted once on
-    those frames (as :func:`fit_hands` does offline, both wrist starts included) and frozen, and
-    the hands whose calibration kept the wrist behind the knuckles (``HandFit.far_wrist``) start
-    their next solve's wrist there (:func:`far_wrist_depths`).
+    nothing measurable: the newest frame's convergence is the limit).
+
+    The wrist and the thumb CMC are solved from two starts per hand, in one batch, and the one
+    with the lower energy over the window is kept (:meth:`_solve_both_starts`): from their
+    measured depths, and from where the previous solves found them hidden (``warm_depth``;
+    frames without their detection carry the last solved depth on), so a wrist hidden behind
+    its own fingers stays behind them and one that a solve pushed behind a surface that is its
+    own comes back.
+
+    Until ``calibration_frames`` frames with a fitted hand have been seen the table lengths are
+    used; then the lengths are fitted once on those frames (as :func:`fit_hands` does offline,
+    both calibration wrist starts included) and frozen, and the hands whose calibration kept the
+    wrist behind the knuckles (``HandFit.far_wrist``) start their next solve's wrist there
+    (:func:`far_wrist_depths`). That choice is made early as well: after ``wrist_check_frames``
+    frames, and again each time their number has doubled (up to half the calibration window),
+    the same two-start calibration fit runs on the frames so far for the wrist start alone (a
+    hand held out to the camera would otherwise keep the palm's mirror, the wrist ~10 cm in
+    front of the knuckles, until the calibration); the calibration decides again with all its
+    frames. ``revision`` counts, per hand, the changes of model (wrist start, lengths), so that
+    what is built from the joints (a palm template) can start again.
 
     Args:
         camera, prior_lengths, angle_limits, handedness: as :func:`fit_hands` (``H`` hands).
         weights: noise scales; ``iterations`` per frame (default 10 here: a warm start needs few).
         window: frames solved together (>= 3 for the motion prior).
         calibration_frames: frames kept for the one-off length fit.
+        wrist_check_frames: frames with a fitted hand after which the wrist start is chosen
+            early, then again at twice as many, up to half ``calibration_frames`` (0, or over
+            half of it: at the calibration only).
         compile: solve full windows with :func:`compiled_energy` (about 10x faster per step once
             compiled; call :meth:`warm_up` before the first frame, or the first full window waits
             for the compilation).
@@ -1551,7 +1578,7 @@ class OnlineHandFit:
     def __init__(self, camera: PinholeCamera, prior_lengths: Tensor, angle_limits: Tensor,
                  weights: FitWeights = FitWeights(iterations=10), handedness: Tensor | None = None,
                  window: int = 6, calibration_frames: int = 150, compile: bool = False,
-                 background: bool = False, lag: int = 0) -> None:
+                 background: bool = False, lag: int = 0, wrist_check_frames: int = 30) -> None:
         if window < 3:
             raise ValueError(f"window must be >= 3 frames, got {window}")
         if not 0 <= lag < window:
@@ -1559,7 +1586,7 @@ class OnlineHandFit:
         self.camera, self.prior_lengths, self.angle_limits = camera, prior_lengths, angle_limits
         self.weights, self.handedness, self.window = weights, handedness, window
         self.calibration_frames, self.compile, self.background = calibration_frames, compile, background
-        self.lag = lag
+        self.lag, self.wrist_check_frames = lag, wrist_check_frames
         self._steps = 0
         self._last: HandFit | None = None  # the last window's solve
         self.lengths: Tensor | None = None  # (H, E) once calibrated
@@ -1567,11 +1594,17 @@ class OnlineHandFit:
         # weights' floor and the given labels until then)
         self.motion_sigma: Tensor | None = None
         self.occluder_k: Tensor | None = None  # (H, 21) once calibrated
-        self._pending = None  # concurrent.futures.Future of a background calibration
+        # (kind, concurrent.futures.Future) of a fit on the worker: "wrist" (the early wrist check) or "lengths"
+        self._pending: tuple[str, object] | None = None
+        # fitted frames at which the wrist start is checked next (doubling up to half the calibration
+        # window, so that no check holds the worker when the calibration is due; 0 = no more checks)
+        self._next_check = wrist_check_frames if 0 < 2 * wrist_check_frames <= calibration_frames else 0
+        self.far_wrist: Tensor | None = None  # (H,) the wrist start in use: behind the knuckles, or measured
+        self.revision: Tensor | None = None  # (H,) int64, +1 per change of a hand's wrist start or lengths
         # per frame of the window: uv, confidence, measured depth, time, the last solve's depths and
         # which joints it found hidden (None before the first solve)
         self._recent: list[tuple[Tensor, Tensor, Tensor, float, Tensor | None, Tensor | None]] = []
-        self._reseed: Tensor | None = None  # (H,) hands whose next solve starts the wrist behind the knuckles
+        self._restart: Tensor | None = None  # (H,) hands whose next solve starts the wrist and CMC afresh
         self._calibration: list[tuple[Tensor, Tensor, Tensor, float]] = []
 
     @property
@@ -1592,10 +1625,13 @@ class OnlineHandFit:
         previous = self._recent[-1] if self._recent else (None,) * 6
         self._recent.append((uv, confidence, measured_depth, float(timestamp), previous[4], previous[5]))
         self._recent = self._recent[-self.window:]
-        if self._pending is not None and self._pending.done():
-            self._adopt(self._pending.result())  # re-raises the worker's error
+        if self.revision is None:
+            self.revision = torch.zeros(uv.shape[0], dtype=torch.int64)
+        if self._pending is not None and self._pending[1].done():
+            kind, future = self._pending
             self._pending = None
-        if not self.calibrated and self._pending is None:
+            self._adopt(future.result(), lengths=kind == "lengths")  # re-raises the worker's error
+        if not self.calibrated and (self._pending is None or self._pending[0] == "wrist"):
             self._calibration.append((uv, confidence, measured_depth, float(timestamp)))
         stack = lambda i: torch.stack([frame[i] for frame in self._recent])  # noqa: E731
         times = torch.tensor([frame[3] for frame in self._recent], dtype=torch.float64)
@@ -1611,35 +1647,43 @@ class OnlineHandFit:
         compiled = self.compile and len(self._recent) == self.window
         # a joint starts from its measured depth; the wrist and the CMC, where the last solve found
         # that surface not their own (occluded, or the background past them), from where that solve
-        # left them: a wrist hidden behind its fingers stays behind them from frame to frame
-        # (warm-starting every hidden joint so cost the fingers behind the leather ~1 mm)
+        # left them as well: a wrist hidden behind its fingers stays behind them from frame to
+        # frame, where the measured start would sit it on them (warm-starting every hidden joint
+        # so cost the fingers behind the leather ~1 mm)
         wrist_cmc = _WRIST_CMC.to(hidden.device)
         warm = torch.where(hidden & wrist_cmc, start, float("nan"))
-        if self._reseed is not None:
-            # the calibration kept the wrist behind the knuckles for these hands: the window starts
-            # it there once (from its measured depth it would keep the palm's mirror)
+        if self._restart is not None:
+            # the wrist start changed for these hands: the window starts their wrist and CMC once
+            # behind the knuckles (from its measured depth it would keep the palm's mirror), or
+            # back at the measured depth
             far = far_wrist_depths(stack(0), torch.where(torch.isfinite(start), start, stack(2)), self.camera,
                                    self.prior_lengths)
-            warm = torch.where(self._reseed.to(warm.device).view(1, -1, 1) & wrist_cmc, far, warm)
-            self._reseed = None
-        result = fit_hands(stack(0), stack(1), stack(2), times, self.camera, self.prior_lengths, self.angle_limits,
-                           self.weights, init_depth=start, lengths=lengths, handedness=self.handedness,
-                           motion_sigma=motion, compiled=compiled, occluder_k=occluder, warm_depth=warm)
+            fresh = torch.where(self.far_wrist.to(warm.device).view(1, -1, 1), far, float("nan"))
+            warm = torch.where(self._restart.to(warm.device).view(1, -1, 1) & wrist_cmc, fresh, warm)
+            self._restart = None
+        result = self._solve_both_starts(stack(0), stack(1), stack(2), times, start, warm, lengths, motion, occluder,
+                                         compiled)
         depth = torch.where(result.valid, result.points[..., 2], float("nan"))
         hidden_now = (result.evidence == EVIDENCE_OCCLUDED) | (result.evidence == EVIDENCE_BACKGROUND)
-        self._recent = [frame[:4] + (depth[i], hidden_now[i]) for i, frame in enumerate(self._recent)]
+        # a wrist or CMC this solve left out (not detected in that frame) keeps what its frame started
+        # from, so a hidden wrist stays behind the knuckles across a frame without its detection
+        carry = ~torch.isfinite(depth) & wrist_cmc
+        self._recent = [frame[:4] + ((depth[i], hidden_now[i]) if frame[4] is None else
+                                     (torch.where(carry[i], frame[4], depth[i]), torch.where(carry[i], frame[5], hidden_now[i])))
+                        for i, frame in enumerate(self._recent)]
         self._last = result
         fitted = int(sum(bool(frame[1].gt(0).any()) for frame in self._calibration))
-        if not self.calibrated and self._pending is None and fitted >= self.calibration_frames:
-            frames, self._calibration = self._calibration, []
-            if self.background:
-                from concurrent.futures import ThreadPoolExecutor
-
-                worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="handfit-calibration")
-                self._pending = worker.submit(self._calibration_fit, frames)
-                worker.shutdown(wait=False)  # the thread ends with its one task
-            else:
-                self._adopt(self._calibration_fit(frames))
+        if not self.calibrated and self._pending is None:
+            if fitted >= self.calibration_frames:
+                frames, self._calibration = self._calibration, []
+                self._run("lengths", frames)
+            elif self._next_check and fitted >= self._next_check:
+                # (a check that comes due late, the worker busy with the one before, is skipped
+                # once past half the calibration window)
+                self._next_check *= 2
+                self._next_check = self._next_check if 2 * self._next_check <= self.calibration_frames else 0
+                if 2 * fitted <= self.calibration_frames:
+                    self._run("wrist", list(self._calibration))
         if self._steps <= self.lag:
             return None
         return _frame_of(result, -1 - self.lag)
@@ -1675,9 +1719,9 @@ class OnlineHandFit:
             for depth in (0.8, 0.9):
                 measured = (depth + 0.002 * joints).expand(self.window, hands, -1)
                 times = torch.arange(self.window, dtype=torch.float64) / 30.0 + depth
-                fit_hands(uv, confidence, measured, times, camera, self.prior_lengths, self.angle_limits, self.weights,
-                          lengths=lengths, handedness=self.handedness, motion_sigma=self._floor(hands), compiled=True,
-                          occluder_k=self._default_k(hands, dtype))
+                nowhere = torch.full_like(measured, float("nan"))
+                self._solve_both_starts(uv, confidence, measured, times, nowhere, nowhere, lengths, self._floor(hands),
+                                        self._default_k(hands, dtype), compiled=True)
         except Exception as exc:  # inductor's failures have no common base class
             import warnings
 
@@ -1686,19 +1730,78 @@ class OnlineHandFit:
             self.compile = False
         return self.compile
 
+    def _solve_both_starts(self, uv: Tensor, confidence: Tensor, measured_depth: Tensor, times: Tensor, start: Tensor,
+                           warm: Tensor, lengths: Tensor, motion: Tensor, occluder: Tensor, compiled: bool) -> HandFit:
+        """The window solved from two starts per hand, kept per hand by the lower energy.
+
+        The wrist and CMC start once from ``warm`` (where it is finite: where the last solves left
+        them hidden, or a changed wrist start) and once from their measured depths, both in one
+        batch of ``2H`` hands. Either start alone settles wrongly on real motion: the measured one
+        keeps a hidden wrist on the fingers in front of it (the palm's mirror), the warm one keeps
+        a wrist that a solve once pushed behind the surface there while it is in view.
+
+        Args:
+            uv, confidence, measured_depth, times: the window (``(W, H, 21, ...)``, ``(W,)``), as
+                :func:`fit_hands`. start: ``(W, H, 21)`` metres where the measured depth is missing.
+            warm: ``(W, H, 21)`` metres, NaN where the joint starts from its measurement.
+            lengths: ``(H, E)``. motion: ``(H,)``. occluder: ``(H, 21)``. compiled: as :func:`fit_hands`.
+        """
+        H = uv.shape[1]
+        frames_twice = lambda x: torch.cat((x, x), dim=1)  # noqa: E731
+        hands_twice = lambda x: torch.cat((x, x), dim=0)  # noqa: E731
+        handedness = None if self.handedness is None else hands_twice(torch.as_tensor(self.handedness))
+        both = fit_hands(frames_twice(uv), frames_twice(confidence), frames_twice(measured_depth), times, self.camera,
+                         self.prior_lengths, self.angle_limits, self.weights, init_depth=frames_twice(start),
+                         lengths=hands_twice(lengths), handedness=handedness, motion_sigma=hands_twice(motion),
+                         compiled=compiled, occluder_k=hands_twice(occluder),
+                         warm_depth=torch.cat((warm, torch.full_like(warm, float("nan"))), dim=1))
+        energy = both.energy.sum(0)
+        measured_wins = energy[H:] < energy[:H]  # (H,)
+
+        def pick(value: Tensor, axis: int) -> Tensor:
+            warm_solve, measured_solve = value.split(H, dim=axis)
+            shape = [H if d == axis else 1 for d in range(value.dim())]
+            return torch.where(measured_wins.to(value.device).view(shape), measured_solve, warm_solve)
+
+        per_hand = ("lengths", "motion_sigma_m_s2", "handedness", "occluder_k")
+        return both._replace(**{name: pick(getattr(both, name), 1) for name in PER_FRAME_FIELDS + ("energy",)},
+                             **{name: pick(getattr(both, name), 0) for name in per_hand})
+
     def _default_k(self, hands: int, dtype: torch.dtype) -> Tensor:
         return torch.full((hands, NUM_KEYPOINTS), self.weights.occluder_sigmas, dtype=dtype)
 
     def _floor(self, hands: int) -> Tensor:
         return torch.full((hands,), self.weights.acceleration_sigma_m_s2, dtype=self.prior_lengths.dtype)
 
-    def _adopt(self, calibration: HandFit) -> None:
-        """Freeze what the calibration fit found: the lengths, the motion prior's scale, the palm
-        side, how often each joint is hidden (the depth mixture's switch points)."""
+    def _run(self, kind: str, frames: list[tuple[Tensor, Tensor, Tensor, float]]) -> None:
+        """The calibration fit of ``frames``, on the worker with ``background``; ``kind`` "wrist"
+        adopts its wrist start only, "lengths" all of it."""
+        if self.background:
+            from concurrent.futures import ThreadPoolExecutor
+
+            worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="handfit-calibration")
+            self._pending = (kind, worker.submit(self._calibration_fit, frames))
+            worker.shutdown(wait=False)  # the thread ends with its one task
+        else:
+            self._adopt(self._calibration_fit(frames), lengths=kind == "lengths")
+
+    def _adopt(self, calibration: HandFit, lengths: bool = True) -> None:
+        """Take the calibration fit's wrist start per hand, and with ``lengths`` freeze the rest of
+        what it found: the lengths, the motion prior's scale, the palm side, how often each joint
+        is hidden (the depth mixture's switch points)."""
+        picked = calibration.far_wrist
+        if picked is not None:
+            picked = picked.cpu()
+            now = self.far_wrist if self.far_wrist is not None else torch.zeros_like(picked)
+            changed = picked != now
+            self.far_wrist = picked
+            self._restart = changed if bool(changed.any()) else None
+            self.revision = self.revision + changed
+        if not lengths:
+            return
+        self.revision = self.revision + 1
         self.lengths, self.motion_sigma = calibration.lengths, calibration.motion_sigma_m_s2
         self.occluder_k = calibration.occluder_k
-        picked = calibration.far_wrist
-        self._reseed = picked.cpu() if picked is not None and bool(picked.any()) else None
         if self.handedness is not None:
             self.handedness = torch.where(calibration.handedness != 0, calibration.handedness,
                                           torch.as_tensor(self.handedness).to(calibration.handedness))

@@ -279,7 +279,7 @@ def test_the_result_is_summarised_in_blocks_with_the_numbers_of_one_call(dtype):
     whole = _summarise(_points(rays, depth, session), rays, session, observed, lengths, weights)
     blocks = _Summary(rays, depth, problem, observed, lengths, weights, dtype).up_to(F)
     for name in whole._fields:
-        if name in ("motion_sigma_m_s2", "handedness", "occluder_k", "far_wrist"):  # set by fit_hands, not by _summarise
+        if name in ("motion_sigma_m_s2", "handedness", "occluder_k", "far_wrist", "energy"):  # set by fit_hands, not by _summarise
             continue
         expected = getattr(whole, name)
         got = getattr(blocks, name)
@@ -342,7 +342,7 @@ def test_online_fit_calibrates_in_the_background_to_the_same_lengths():
             online.step(uv[f], confidence[f], depth[f], f / 15.0)
     sync, background = fits
     assert sync.calibrated and background._pending is not None
-    background._pending.result()  # wait for the worker
+    background._pending[1].result()  # wait for the worker
     background.step(uv[9], confidence[9], depth[9], 9 / 15.0)
     assert background.calibrated
     torch.testing.assert_close(background.lengths, sync.lengths)
@@ -795,7 +795,70 @@ def test_the_online_fit_takes_the_calibrations_wrist_behind_the_knuckles_and_kee
         result = online.step(uv[f], confidence[f], depth[f], f / 15.0)
         error.append(float((result.points[0, 0, 0] - torch.as_tensor(truth[f, 0])).norm()))
         if f == 14:
-            assert online.calibrated and bool(online._reseed.all())
+            assert online.calibrated and online.far_wrist.tolist() == [True]
+            assert online.revision.tolist() == [2]  # the wrist start and the lengths changed
     error = np.array(error)
     assert error[:10].mean() > 0.05  # the mirror, before the calibration
     assert error[16:].max() < 0.012, error[16:]
+
+
+def test_the_online_fit_chooses_the_wrist_start_before_the_calibration():
+    # the same hand with a long calibration window: the early wrist check after 10 frames moves
+    # the wrist behind the knuckles while the lengths still wait for the calibration; a frame
+    # without the wrist's detection does not lose it (the next one starts from where it was)
+    from handtraj.kernels.handfit import OnlineHandFit
+
+    truth = pointing_hand(TABLE, 40)
+    uv, confidence, depth = hidden_wrist_observations(truth)
+    dropped = [14, 20, 21, 30]
+    uv[dropped, 0, 0], confidence[dropped, 0, 0] = float("nan"), 0.0
+    online = OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0), FitWeights(iterations=10),
+                           handedness=torch.ones(1), calibration_frames=60, wrist_check_frames=10)
+    error = []
+    for f in range(40):
+        result = online.step(uv[f], confidence[f], depth[f], f / 15.0)
+        error.append(float((result.points[0, 0, 0] - torch.as_tensor(truth[f, 0])).norm()))
+    assert not online.calibrated and online.far_wrist.tolist() == [True] and online.revision.tolist() == [1]
+    error = np.array(error)
+    assert error[:9].mean() > 0.05  # the mirror, before the check
+    kept = [f for f in range(11, 40) if f not in dropped]
+    assert error[kept].max() < 0.015, error[kept]
+
+
+def test_the_online_fit_brings_back_a_wrist_a_solve_left_behind_its_surface():
+    # the warm start keeps a hidden wrist where the last solve left it; where a solve once pushed
+    # a wrist in view 6 cm behind its surface (and found it hidden there), the start from its
+    # measured depth, solved beside it, has the lower energy and is kept
+    from handtraj.kernels.handfit import OnlineHandFit
+
+    truth = moving_hand(TABLE, 12)
+    uv, confidence, depth = observations(truth)
+    rng = np.random.default_rng(2)
+    uv = uv + torch.as_tensor(rng.normal(0, 1.0, uv.shape))
+    depth = depth + torch.as_tensor(rng.normal(0, 0.004, depth.shape))
+    online = OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0), FitWeights(iterations=10),
+                           handedness=torch.ones(1), calibration_frames=100)
+    for f in range(10):
+        online.step(uv[f], confidence[f], depth[f], f / 15.0)
+    for i, frame in enumerate(online._recent):
+        solved, hidden = frame[4].clone(), frame[5].clone()
+        solved[0, [0, 1]] += 0.06
+        hidden[0, [0, 1]] = True
+        online._recent[i] = frame[:4] + (solved, hidden)
+    result = online.step(uv[10], confidence[10], depth[10], 10 / 15.0)
+    wrist_error = float((result.points[0, 0, 0] - torch.as_tensor(truth[10, 0])).norm())
+    assert wrist_error < 0.01, wrist_error
+    assert result.evidence[0, 0, 0] == EVIDENCE_MEASURED
+
+
+def test_the_fit_reports_its_energy_per_hand_frame():
+    # the energy the online fit's two starts compare by: per hand-frame, 0 where not fitted, and
+    # lower where the detections agree with each other than where one of them is 5 cm off
+    truth = moving_hand(TABLE, 8)
+    uv, confidence, depth = observations(truth)
+    depth[5, 0, 8] += 0.05
+    uv[3, 0] = float("nan")  # a frame without the hand
+    result = run_fit(uv, confidence, depth, 8)
+    assert result.energy.shape == (8, 1) and result.energy.dtype == uv.dtype
+    assert float(result.energy[3, 0]) == 0.0 and not bool(result.fitted[3, 0])
+    assert float(result.energy[5, 0]) > float(result.energy[[0, 1, 6, 7], 0].max())
