@@ -12,6 +12,11 @@ fit:                      # the online lifting fit (kernels.handfit.OnlineHandFi
   iterations: 10          # L-BFGS iterations per frame (warm started from the previous frame)
   window: 6               # frames solved together (motion prior); >= 3
   calibration_frames: 150 # frames with the hand seen before the bone lengths are fitted and frozen
+  wrist_check_frames: 30  # frames after which the wrist start (behind the knuckles, or at its measured depth) is
+                          # chosen early by the calibration's two-start fit, and again at 2x, 4x ... the frames
+                          # up to half calibration_frames
+                          # (a hand held out to the camera keeps the palm's mirror until then); 0 = at the
+                          # calibration only
   lag: 0                  # frames a pose waits for (fixed lag); 1: each frame is also solved with the next one,
                           # its joints nearer the offline fit and the truth (scripts/bench_live.py --fit-sweep
                           # 10x6x0,10x6x1: 10.9 -> 10.3 mm and 16.8 -> 15.7 mm) one frame period (33 ms at

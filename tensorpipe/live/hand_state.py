@@ -193,12 +193,14 @@ class PalmCalibration:
 @dataclass
 class LiftedFrame:
     """Both hands' 3D joints of one frame: ``points (2, 21, 3)`` m, ``valid (2, 21)``, ``sigma (2, 21)`` m,
-    ``calibrated`` (the person's bone lengths in use), ``seconds`` the solve took."""
+    ``calibrated`` (the person's bone lengths in use), ``revision (2,)`` int64 the count of changes of each
+    hand's model (wrist start, lengths: ``OnlineHandFit.revision``), ``seconds`` the solve took."""
 
     points: Tensor
     valid: Tensor
     sigma: Tensor
     calibrated: bool
+    revision: Tensor
     seconds: float
 
 
@@ -218,7 +220,7 @@ class OnlineLift:
         self.fit = OnlineHandFit(camera, prior, limits, replace(fit_weights(config), iterations=fit.iterations),
                                  handedness=HANDEDNESS.double(), window=fit.window,
                                  calibration_frames=fit.calibration_frames, compile=fit.compile, background=True,
-                                 lag=fit.lag)
+                                 lag=fit.lag, wrist_check_frames=fit.wrist_check_frames)
 
     @property
     def compiles(self) -> bool:
@@ -251,7 +253,7 @@ class OnlineLift:
     def _lifted(self, fitted, seconds: float) -> LiftedFrame:
         points, valid = fitted.points[0].double(), fitted.valid[0]
         return LiftedFrame(points, valid & torch.isfinite(points).all(-1), fitted.sigma_m[0].double(),
-                           self.fit.calibrated, seconds)
+                           self.fit.calibrated, self.fit.revision.clone(), seconds)
 
 
 class HandState:
@@ -278,7 +280,7 @@ class HandState:
         self._recent: list[tuple[float, Tensor]] = []
         self._grasp = False
         self._last_q: Tensor | None = None
-        self._fit_calibrated = False
+        self._revision = 0  # the fit's model revision the palm template was built with
 
     # ------------------------------------------------------------------ stage 2
     def _measure(self, points: Tensor, valid: Tensor, variance: Tensor):
@@ -327,18 +329,22 @@ class HandState:
         return outlier
 
     # ------------------------------------------------------------------ one frame
-    def step(self, t: float, points: Tensor, valid: Tensor, sigma: Tensor, calibrated: bool) -> HandPose:
+    def step(self, t: float, points: Tensor, valid: Tensor, sigma: Tensor, calibrated: bool,
+             revision: int = 0) -> HandPose:
         """One frame of this hand.
 
         Args:
             t: capture time, seconds (strictly increasing from call to call).
             points: ``(21, 3)`` lifted joints, metres, camera frame. valid: ``(21,)`` bool.
             sigma: ``(21,)`` the fit's per-joint sigma, metres. calibrated: the fit's lengths are the person's.
+            revision: the count of changes of this hand's model in the fit (``LiftedFrame.revision``).
         """
         tick = time.perf_counter()
-        if calibrated and not self._fit_calibrated:
-            self.palm.restart()  # the joints now come from the person's bones: so must the template
-        self._fit_calibrated = calibrated
+        if revision != self._revision:
+            # the joints now come from the person's bones, or the wrist moved behind the knuckles
+            # (or back): so must the template
+            self.palm.restart()
+            self._revision = revision
         variance = joint_variance(valid, self.config, joint_sigma_m=sigma)
         position, position_var, rotation, rotation_var, aperture = self._measure(points, valid, variance)
         valid_pose = position is not None and rotation is not None and not self._outlier(t, rotation)

@@ -159,7 +159,8 @@ class LivePipeline:
     def _smooth(self, item):
         frame, lifted = item
         tick = time.perf_counter()
-        poses = [state.step(frame.timestamp_s, lifted.points[h], lifted.valid[h], lifted.sigma[h], lifted.calibrated)
+        poses = [state.step(frame.timestamp_s, lifted.points[h], lifted.valid[h], lifted.sigma[h], lifted.calibrated,
+                            int(lifted.revision[h]))
                  for h, state in enumerate(self.hands)]
         self.latency.duration("smooth", time.perf_counter() - tick)
         self.latency.note("smooth", frame.captured)

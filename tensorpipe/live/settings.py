@@ -31,10 +31,12 @@ class FitSettings:
     calibration_frames: int = 150
     compile: bool = False
     lag: int = 0
+    wrist_check_frames: int = 30
 
     def __post_init__(self) -> None:
-        if self.iterations < 1 or self.window < 3 or self.calibration_frames < 1:
-            raise ConfigError(f"fit needs iterations >= 1, window >= 3, calibration_frames >= 1, got {self}")
+        if self.iterations < 1 or self.window < 3 or self.calibration_frames < 1 or self.wrist_check_frames < 0:
+            raise ConfigError("fit needs iterations >= 1, window >= 3, calibration_frames >= 1, "
+                              f"wrist_check_frames >= 0, got {self}")
         if not 0 <= self.lag < self.window:
             raise ConfigError(f"fit.lag must be in [0, window), got {self.lag} for a window of {self.window}")
 

@@ -286,3 +286,29 @@ def load_processing_config_without_tracking():
     from handtraj.tensorpipe.config import load_processing_config
 
     return load_processing_config(overrides={"filter": {"zero_phase": False}, "tracking": {"enabled": False}})
+
+
+def test_the_palm_template_starts_again_when_the_fits_model_changes():
+    # the online fit moves a hand's wrist behind the knuckles (or fits its lengths): the template
+    # built from the joints before it no longer fits them, and is built again from the next frames
+    from handtraj.tensorpipe.live.hand_state import HandState
+    from handtraj.tensorpipe.live.settings import load_live_settings
+
+    generator = torch.Generator().manual_seed(3)
+    base = torch.randn(21, 3, generator=generator, dtype=torch.float64) * 0.03 + torch.tensor([0.0, 0.0, 0.8],
+                                                                                          dtype=torch.float64)
+    mirrored = base.clone()
+    mirrored[0, 2] -= 0.08  # the wrist in front of the knuckles
+    settings = load_live_settings(overrides={"palm": {"calibration_frames": 6, "min_frames": 2}})
+    state = HandState(1, _config(), settings.palm)
+    valid, sigma = torch.ones(21, dtype=torch.bool), torch.full((21,), 0.005, dtype=torch.float64)
+    for k in range(8):
+        state.step(k / 30.0, mirrored, valid, sigma, calibrated=False, revision=0)
+    before = state.palm.template.clone()
+    assert state.palm.frozen
+    for k in range(8, 16):
+        state.step(k / 30.0, base, valid, sigma, calibrated=False, revision=1)
+    span = lambda template, a, b: float((template[a] - template[b]).norm())  # noqa: E731  (template rows: 0 1 5 9 13 17)
+    wrist_to_middle = float((base[0] - base[9]).norm())
+    assert span(state.palm.template, 0, 3) == pytest.approx(wrist_to_middle, abs=1e-9)
+    assert span(before, 0, 3) != pytest.approx(wrist_to_middle, abs=1e-3)
