@@ -1537,7 +1537,7 @@ class OnlineHandFit:
     nothing measurable: the newest frame's convergence is the limit).
 
     The wrist and the thumb CMC are solved from two starts per hand, in one batch, and the one
-    with the lower energy over the window is kept (:meth:`_solve_both_starts`): from their
+    with the lower energy over the window is kept (:meth:`_solve_from_starts`): from their
     measured depths, and from where the previous solves found them hidden (``warm_depth``;
     frames without their detection carry the last solved depth on), so a wrist hidden behind
     its own fingers stays behind them and one that a solve pushed behind a surface that is its
@@ -1649,7 +1649,7 @@ class OnlineHandFit:
         # that surface not their own (occluded, or the background past them), from where that solve
         # left them as well: a wrist hidden behind its fingers stays behind them from frame to
         # frame, where the measured start would sit it on them (warm-starting every hidden joint
-        # so cost the fingers behind the leather ~1 mm)
+        # as the only start cost the fingers behind the leather ~1 mm)
         wrist_cmc = _WRIST_CMC.to(hidden.device)
         warm = torch.where(hidden & wrist_cmc, start, float("nan"))
         if self._restart is not None:
@@ -1661,7 +1661,15 @@ class OnlineHandFit:
             fresh = torch.where(self.far_wrist.to(warm.device).view(1, -1, 1), far, float("nan"))
             warm = torch.where(self._restart.to(warm.device).view(1, -1, 1) & wrist_cmc, fresh, warm)
             self._restart = None
-        result = self._solve_both_starts(stack(0), stack(1), stack(2), times, start, warm, lengths, motion, occluder,
+        # solved from that start and from the measured depths, the lower energy kept per hand:
+        # either alone settles wrongly on real motion (the measured one keeps a hidden wrist on the
+        # fingers in front of it, the palm's mirror; the warm one keeps a wrist that a solve once
+        # pushed behind the surface there while it is in view). A third start with every hidden
+        # joint warm won on some scenes and lost on others (this online fit alone on bench_scenes'
+        # inputs, all joints of frames 30-150: clap 25.5 -> 23.6 mm, paddle 20.1 -> 18.4, pinch
+        # 29.9 -> 30.1, confidence-demo 15.8 -> 16.1), so it is not used.
+        warms = [warm, torch.full_like(warm, float("nan"))]
+        result = self._solve_from_starts(stack(0), stack(1), stack(2), times, start, warms, lengths, motion, occluder,
                                          compiled)
         depth = torch.where(result.valid, result.points[..., 2], float("nan"))
         hidden_now = (result.evidence == EVIDENCE_OCCLUDED) | (result.evidence == EVIDENCE_BACKGROUND)
@@ -1720,8 +1728,8 @@ class OnlineHandFit:
                 measured = (depth + 0.002 * joints).expand(self.window, hands, -1)
                 times = torch.arange(self.window, dtype=torch.float64) / 30.0 + depth
                 nowhere = torch.full_like(measured, float("nan"))
-                self._solve_both_starts(uv, confidence, measured, times, nowhere, nowhere, lengths, self._floor(hands),
-                                        self._default_k(hands, dtype), compiled=True)
+                self._solve_from_starts(uv, confidence, measured, times, nowhere, [nowhere] * 2, lengths,
+                                        self._floor(hands), self._default_k(hands, dtype), compiled=True)
         except Exception as exc:  # inductor's failures have no common base class
             import warnings
 
@@ -1730,42 +1738,37 @@ class OnlineHandFit:
             self.compile = False
         return self.compile
 
-    def _solve_both_starts(self, uv: Tensor, confidence: Tensor, measured_depth: Tensor, times: Tensor, start: Tensor,
-                           warm: Tensor, lengths: Tensor, motion: Tensor, occluder: Tensor, compiled: bool) -> HandFit:
-        """The window solved from two starts per hand, kept per hand by the lower energy.
-
-        The wrist and CMC start once from ``warm`` (where it is finite: where the last solves left
-        them hidden, or a changed wrist start) and once from their measured depths, both in one
-        batch of ``2H`` hands. Either start alone settles wrongly on real motion: the measured one
-        keeps a hidden wrist on the fingers in front of it (the palm's mirror), the warm one keeps
-        a wrist that a solve once pushed behind the surface there while it is in view.
+    def _solve_from_starts(self, uv: Tensor, confidence: Tensor, measured_depth: Tensor, times: Tensor, start: Tensor,
+                           warms: list[Tensor], lengths: Tensor, motion: Tensor, occluder: Tensor,
+                           compiled: bool) -> HandFit:
+        """The window solved from several starts per hand in one batch, kept per hand by the lowest energy.
 
         Args:
             uv, confidence, measured_depth, times: the window (``(W, H, 21, ...)``, ``(W,)``), as
                 :func:`fit_hands`. start: ``(W, H, 21)`` metres where the measured depth is missing.
-            warm: ``(W, H, 21)`` metres, NaN where the joint starts from its measurement.
+            warms: ``S`` starts, each ``(W, H, 21)`` metres, NaN where the joint starts from its
+                measurement (``fit_hands``' ``warm_depth``); solved as ``S * H`` hands.
             lengths: ``(H, E)``. motion: ``(H,)``. occluder: ``(H, 21)``. compiled: as :func:`fit_hands`.
         """
-        H = uv.shape[1]
-        frames_twice = lambda x: torch.cat((x, x), dim=1)  # noqa: E731
-        hands_twice = lambda x: torch.cat((x, x), dim=0)  # noqa: E731
-        handedness = None if self.handedness is None else hands_twice(torch.as_tensor(self.handedness))
-        both = fit_hands(frames_twice(uv), frames_twice(confidence), frames_twice(measured_depth), times, self.camera,
-                         self.prior_lengths, self.angle_limits, self.weights, init_depth=frames_twice(start),
-                         lengths=hands_twice(lengths), handedness=handedness, motion_sigma=hands_twice(motion),
-                         compiled=compiled, occluder_k=hands_twice(occluder),
-                         warm_depth=torch.cat((warm, torch.full_like(warm, float("nan"))), dim=1))
-        energy = both.energy.sum(0)
-        measured_wins = energy[H:] < energy[:H]  # (H,)
+        H, S = uv.shape[1], len(warms)
+        frames_repeated = lambda x: torch.cat((x,) * S, dim=1)  # noqa: E731
+        hands_repeated = lambda x: torch.cat((x,) * S, dim=0)  # noqa: E731
+        handedness = None if self.handedness is None else hands_repeated(torch.as_tensor(self.handedness))
+        every = fit_hands(frames_repeated(uv), frames_repeated(confidence), frames_repeated(measured_depth), times,
+                          self.camera, self.prior_lengths, self.angle_limits, self.weights,
+                          init_depth=frames_repeated(start), lengths=hands_repeated(lengths), handedness=handedness,
+                          motion_sigma=hands_repeated(motion), compiled=compiled, occluder_k=hands_repeated(occluder),
+                          warm_depth=torch.cat(warms, dim=1))
+        best = every.energy.sum(0).view(S, H).argmin(0)  # (H,) the start kept per hand
 
         def pick(value: Tensor, axis: int) -> Tensor:
-            warm_solve, measured_solve = value.split(H, dim=axis)
-            shape = [H if d == axis else 1 for d in range(value.dim())]
-            return torch.where(measured_wins.to(value.device).view(shape), measured_solve, warm_solve)
+            solves = torch.stack(value.split(H, dim=axis))  # (S, ...)
+            index = best.to(value.device).view([1] + [H if d == axis else 1 for d in range(value.dim())])
+            return solves.gather(0, index.expand((1,) + solves.shape[1:]))[0]
 
         per_hand = ("lengths", "motion_sigma_m_s2", "handedness", "occluder_k")
-        return both._replace(**{name: pick(getattr(both, name), 1) for name in PER_FRAME_FIELDS + ("energy",)},
-                             **{name: pick(getattr(both, name), 0) for name in per_hand})
+        return every._replace(**{name: pick(getattr(every, name), 1) for name in PER_FRAME_FIELDS + ("energy",)},
+                              **{name: pick(getattr(every, name), 0) for name in per_hand})
 
     def _default_k(self, hands: int, dtype: torch.dtype) -> Tensor:
         return torch.full((hands, NUM_KEYPOINTS), self.weights.occluder_sigmas, dtype=dtype)
