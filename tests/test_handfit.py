@@ -825,19 +825,19 @@ def test_the_online_fit_chooses_the_wrist_start_before_the_calibration():
     assert error[kept].max() < 0.015, error[kept]
 
 
-def test_the_online_fit_brings_back_a_wrist_a_solve_left_behind_its_surface():
+def test_the_online_fit_brings_back_a_wrist_a_solve_left_behind_its_surface(dtype, device):
     # the warm start keeps a hidden wrist where the last solve left it; where a solve once pushed
     # a wrist in view 6 cm behind its surface (and found it hidden there), the start from its
     # measured depth, solved beside it, has the lower energy and is kept
     from handtraj.kernels.handfit import OnlineHandFit
 
     truth = moving_hand(TABLE, 12)
-    uv, confidence, depth = observations(truth)
+    uv, confidence, depth = observations(truth, dtype, device)
     rng = np.random.default_rng(2)
-    uv = uv + torch.as_tensor(rng.normal(0, 1.0, uv.shape))
-    depth = depth + torch.as_tensor(rng.normal(0, 0.004, depth.shape))
-    online = OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0), FitWeights(iterations=10),
-                           handedness=torch.ones(1), calibration_frames=100)
+    uv = uv + torch.as_tensor(rng.normal(0, 1.0, uv.shape), dtype=dtype, device=device)
+    depth = depth + torch.as_tensor(rng.normal(0, 0.004, depth.shape), dtype=dtype, device=device)
+    online = OnlineHandFit(CAMERA, edges_of(TABLE).to(device), angle_limits_tensor(CONFIG.hand, 5.0).to(device),
+                           FitWeights(iterations=10), handedness=torch.ones(1, device=device), calibration_frames=100)
     for f in range(10):
         online.step(uv[f], confidence[f], depth[f], f / 15.0)
     for i, frame in enumerate(online._recent):
@@ -846,19 +846,20 @@ def test_the_online_fit_brings_back_a_wrist_a_solve_left_behind_its_surface():
         hidden[0, [0, 1]] = True
         online._recent[i] = frame[:4] + (solved, hidden)
     result = online.step(uv[10], confidence[10], depth[10], 10 / 15.0)
-    wrist_error = float((result.points[0, 0, 0] - torch.as_tensor(truth[10, 0])).norm())
+    assert result.points.dtype == dtype
+    wrist_error = float((result.points[0, 0, 0].cpu().double() - torch.as_tensor(truth[10, 0])).norm())
     assert wrist_error < 0.01, wrist_error
     assert result.evidence[0, 0, 0] == EVIDENCE_MEASURED
 
 
-def test_the_fit_reports_its_energy_per_hand_frame():
+def test_the_fit_reports_its_energy_per_hand_frame(dtype, device):
     # the energy the online fit's two starts compare by: per hand-frame, 0 where not fitted, and
     # lower where the detections agree with each other than where one of them is 5 cm off
     truth = moving_hand(TABLE, 8)
-    uv, confidence, depth = observations(truth)
+    uv, confidence, depth = observations(truth, dtype, device)
     depth[5, 0, 8] += 0.05
     uv[3, 0] = float("nan")  # a frame without the hand
     result = run_fit(uv, confidence, depth, 8)
-    assert result.energy.shape == (8, 1) and result.energy.dtype == uv.dtype
+    assert result.energy.shape == (8, 1) and result.energy.dtype == dtype and result.energy.device.type == device.type
     assert float(result.energy[3, 0]) == 0.0 and not bool(result.fitted[3, 0])
     assert float(result.energy[5, 0]) > float(result.energy[[0, 1, 6, 7], 0].max())
