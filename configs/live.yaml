@@ -7,16 +7,19 @@ pipeline:
   when_full: drop         # drop (live: latency stays bounded) | wait (a replay that must not lose frames)
   print_every_s: 1.0      # live latency / drop line on stderr; 0 = quiet
   torch_threads: 1        # intra-op threads per stage thread (the hands run on threads of their own)
+  switch_interval_s: 0.001  # how long a thread holds the GIL before another may take it (Python's default 0.005),
+                          # for the run: while the calibration fits on its worker, the lift's many short torch
+                          # calls each wait up to this long (scripts/bench_live.py --real-time-runs 3
+                          # --switch-interval S, in the same minutes: 231-241 of 301 poses sent at 0.005,
+                          # 248-287 at 0.001; the shared machine's own swings are larger than that)
 
 fit:                      # the online lifting fit (kernels.handfit.OnlineHandFit), per hand
   iterations: 10          # L-BFGS iterations per frame (warm started from the previous frame)
   window: 6               # frames solved together (motion prior); >= 3
   calibration_frames: 150 # frames with the hand seen before the bone lengths are fitted and frozen
-  wrist_check_frames: 30  # frames after which the wrist start (behind the knuckles, or at its measured depth) is
-                          # chosen early by the calibration's two-start fit, and again at 2x, 4x ... the frames
-                          # up to half calibration_frames
-                          # (a hand held out to the camera keeps the palm's mirror until then); 0 = at the
-                          # calibration only
+  wrist_check_frames: 30 # frames after which the wrist start (behind the knuckles, or at its measured depth) is
+                          # chosen early, once, by the calibration's two-start fit (a hand held out to the camera
+                          # keeps the palm's mirror until then; ~1 s on the worker); 0 = at the calibration only
   lag: 0                  # frames a pose waits for (fixed lag); 1: each frame is also solved with the next one,
                           # its joints nearer the offline fit and the truth (scripts/bench_live.py --fit-sweep
                           # 10x6x0,10x6x1: 10.9 -> 10.3 mm and 16.8 -> 15.7 mm) one frame period (33 ms at

@@ -1548,10 +1548,10 @@ class OnlineHandFit:
     both calibration wrist starts included) and frozen, and the hands whose calibration kept the
     wrist behind the knuckles (``HandFit.far_wrist``) start their next solve's wrist there
     (:func:`far_wrist_depths`). That choice is made early as well: after ``wrist_check_frames``
-    frames, and again each time their number has doubled (up to half the calibration window),
-    the same two-start calibration fit runs on the frames so far for the wrist start alone (a
-    hand held out to the camera would otherwise keep the palm's mirror, the wrist ~10 cm in
-    front of the knuckles, until the calibration); the calibration decides again with all its
+    frames the same two-start calibration fit runs on them for the wrist start alone (a hand
+    held out to the camera would otherwise keep the palm's mirror, the wrist ~10 cm in front of
+    the knuckles, until the calibration; a second check at twice the frames changed nothing
+    measurable and slowed the steps while it ran); the calibration decides again with all its
     frames. ``revision`` counts, per hand, the changes of model (wrist start, lengths), so that
     what is built from the joints (a palm template) can start again.
 
@@ -1561,8 +1561,7 @@ class OnlineHandFit:
         window: frames solved together (>= 3 for the motion prior).
         calibration_frames: frames kept for the one-off length fit.
         wrist_check_frames: frames with a fitted hand after which the wrist start is chosen
-            early, then again at twice as many, up to half ``calibration_frames`` (0, or over
-            half of it: at the calibration only).
+            early (0, or not below ``calibration_frames``: at the calibration only).
         compile: solve full windows with :func:`compiled_energy` (about 10x faster per step once
             compiled; call :meth:`warm_up` before the first frame, or the first full window waits
             for the compilation).
@@ -1596,9 +1595,7 @@ class OnlineHandFit:
         self.occluder_k: Tensor | None = None  # (H, 21) once calibrated
         # (kind, concurrent.futures.Future) of a fit on the worker: "wrist" (the early wrist check) or "lengths"
         self._pending: tuple[str, object] | None = None
-        # fitted frames at which the wrist start is checked next (doubling up to half the calibration
-        # window, so that no check holds the worker when the calibration is due; 0 = no more checks)
-        self._next_check = wrist_check_frames if 0 < 2 * wrist_check_frames <= calibration_frames else 0
+        self._wrist_checked = not 0 < wrist_check_frames < calibration_frames  # (or none to run)
         self.far_wrist: Tensor | None = None  # (H,) the wrist start in use: behind the knuckles, or measured
         self.revision: Tensor | None = None  # (H,) int64, +1 per change of a hand's wrist start or lengths
         # per frame of the window: uv, confidence, measured depth, time, the last solve's depths and
@@ -1667,7 +1664,8 @@ class OnlineHandFit:
         # pushed behind the surface there while it is in view). A third start with every hidden
         # joint warm won on some scenes and lost on others (this online fit alone on bench_scenes'
         # inputs, all joints of frames 30-150: clap 25.5 -> 23.6 mm, paddle 20.1 -> 18.4, pinch
-        # 29.9 -> 30.1, confidence-demo 15.8 -> 16.1), so it is not used.
+        # 29.9 -> 30.1, confidence-demo 15.8 -> 16.1), so it is not used. (Two starts even where no
+        # hand has a warm one: one compiled shape; a single solve there saved ~2 % of the time.)
         warms = [warm, torch.full_like(warm, float("nan"))]
         result = self._solve_from_starts(stack(0), stack(1), stack(2), times, start, warms, lengths, motion, occluder,
                                          compiled)
@@ -1685,13 +1683,9 @@ class OnlineHandFit:
             if fitted >= self.calibration_frames:
                 frames, self._calibration = self._calibration, []
                 self._run("lengths", frames)
-            elif self._next_check and fitted >= self._next_check:
-                # (a check that comes due late, the worker busy with the one before, is skipped
-                # once past half the calibration window)
-                self._next_check *= 2
-                self._next_check = self._next_check if 2 * self._next_check <= self.calibration_frames else 0
-                if 2 * fitted <= self.calibration_frames:
-                    self._run("wrist", list(self._calibration))
+            elif not self._wrist_checked and fitted >= self.wrist_check_frames:
+                self._wrist_checked = True
+                self._run("wrist", list(self._calibration))
         if self._steps <= self.lag:
             return None
         return _frame_of(result, -1 - self.lag)
@@ -1706,8 +1700,8 @@ class OnlineHandFit:
     def warm_up(self, hands: int, dtype: torch.dtype = torch.float64) -> bool:
         """Compile the full window's solve before the first frame (with ``compile``), on a made-up window.
 
-        Two solves: the compiler specialises on the first call's inputs and generalises on the
-        second. Where compiling fails (no C++ compiler for inductor, an unsupported platform)
+        Two solves (of ``2H`` hands: the window's two starts): the compiler specialises on the
+        first call's inputs and generalises on the second. Where compiling fails (no C++ compiler for inductor, an unsupported platform)
         ``compile`` is switched off with a warning and the plain energy is used.
 
         Args:

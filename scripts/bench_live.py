@@ -193,6 +193,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fit-sweep", type=str, default=None, help="online fit variants ITERATIONSxWINDOW[xLAG],...")
     parser.add_argument("--sweep-frames", type=int, default=120)
     parser.add_argument("--only-sweep", action="store_true", help="with --offline: run part 4 only")
+    parser.add_argument("--switch-interval", type=float, default=None,
+                        help="pipeline.switch_interval_s (the GIL's switch interval during the run)")
+    parser.add_argument("--real-time-runs", type=int, default=1,
+                        help="part 1 this many times (a shared machine's spread; the report keeps the last)")
     args = parser.parse_args(argv)
     print(describe_machine())
     work = Path(tempfile.mkdtemp(prefix="bench_live_"))
@@ -207,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides.setdefault("fit", {})["iterations"] = args.fit_iterations
     if args.fit_lag is not None:
         overrides.setdefault("fit", {})["lag"] = args.fit_lag
+    if args.switch_interval is not None:
+        overrides["pipeline"]["switch_interval_s"] = args.switch_interval
     settings = load_live_settings(overrides=overrides)
     print(f"live settings: pipeline {vars(settings.pipeline)}, fit {vars(settings.fit)}, palm {vars(settings.palm)}")
 
@@ -236,8 +242,13 @@ def main(argv: list[str] | None = None) -> int:
             args.json.write_text(json.dumps(report, indent=2, default=str) + "\n")
         return 0
     # 1. real time
-    result, messages, wall = live_run(session, overrides, True, config)
+    sent = []
+    for _ in range(args.real_time_runs):
+        result, messages, wall = live_run(session, overrides, True, config)
+        sent.append(result.published["left"])
     print(f"\n1. real time (paced at the recorded timestamps, queues of {settings.pipeline.queue_size} dropping the oldest):")
+    if args.real_time_runs > 1:
+        print(f"   {args.real_time_runs} runs: poses sent per hand {sent} of {frames} frames; the last run:")
     print(f"   {result.frames} frames captured over {wall:.1f} s; sent left {result.published['left']}, "
           f"right {result.published['right']}; sustained {result.rate_hz['left']:.1f} / {result.rate_hz['right']:.1f} "
           f"messages/s per hand (camera: {frames / max(float(np.ptp(Session.open(session).timestamps)), 1e-9):.1f} fps)")
@@ -251,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     report["real_time"]["messages_received"] = len(messages)
 
     # 2. lossless: accuracy against the offline causal output
-    result, messages, wall = live_run(session, {**overrides, "pipeline": {"print_every_s": 0.0, "when_full": "wait"}},
+    result, messages, wall = live_run(session, {**overrides, "pipeline": {**overrides["pipeline"], "when_full": "wait"}},
                                       False, config)
     print(f"\n2. lossless (unpaced, queues wait): {result.published} messages in {wall:.1f} s "
           f"({sum(result.published.values()) / wall:.1f} hand-frames/s); received {len(messages)}")

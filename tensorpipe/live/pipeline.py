@@ -183,9 +183,17 @@ class LivePipeline:
 
     # ------------------------------------------------------------------ run
     def run(self) -> LiveResult:
+        torch.set_num_threads(self.settings.pipeline.torch_threads)
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(self.settings.pipeline.switch_interval_s)  # restored at the end of the run
+        try:
+            return self._run()
+        finally:
+            sys.setswitchinterval(switch_interval)
+
+    def _run(self) -> LiveResult:
         from .hand_state import warm_up_solver
 
-        torch.set_num_threads(self.settings.pipeline.torch_threads)
         warm_up_solver()  # before the first frame is captured
         if self.lift.compiles and self.settings.pipeline.print_every_s > 0:
             print("live: compiling the online fit for its window (once per process; 20-60 s the first time)",

@@ -14,8 +14,11 @@ class PipelineSettings:
     when_full: str = "drop"
     print_every_s: float = 1.0
     torch_threads: int = 1
+    switch_interval_s: float = 0.001
 
     def __post_init__(self) -> None:
+        if not self.switch_interval_s > 0:
+            raise ConfigError(f"pipeline.switch_interval_s must be > 0, got {self.switch_interval_s}")
         if self.queue_size < 1:
             raise ConfigError(f"pipeline.queue_size must be >= 1, got {self.queue_size}")
         if self.when_full not in ("drop", "wait"):
