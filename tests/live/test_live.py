@@ -5,6 +5,7 @@ filter equal to the offline causal one; the queue's drop policy."""
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 
@@ -51,10 +52,12 @@ def test_replayed_session_arrives_on_udp_with_the_schema_and_near_the_truth(sess
     from handtraj.tensorpipe.live.cli import run_live
 
     receiver = PoseReceiver()
+    switch_interval = sys.getswitchinterval()
     # lossless and unpaced: every frame is lifted, whatever the machine's load
     result = run_live(_settings(receiver.port, lag, when_full="wait"), _config(), replay=session,
                       keypoints=session / "openpose_json", ros=False, max_frames=FRAMES, paced=False)
     messages = receiver.close()
+    assert sys.getswitchinterval() == switch_interval  # pipeline.switch_interval_s holds for the run only
     assert result.frames == FRAMES and result.stop_reason == "end of source"
     assert result.published == {"left": FRAMES, "right": FRAMES}
     assert all(q["dropped"] == 0 for q in result.queues.values())
@@ -216,6 +219,10 @@ def test_a_fit_lag_outside_the_window_is_refused():
     assert load_live_settings(overrides={"fit": {"lag": 2}}).fit.lag == 2
     with pytest.raises(ConfigError, match="fit.lag"):
         load_live_settings(overrides={"fit": {"lag": 6, "window": 6}})
+    with pytest.raises(ConfigError, match="switch_interval_s"):
+        load_live_settings(overrides={"pipeline": {"switch_interval_s": 0.0}})
+    with pytest.raises(ConfigError, match="wrist_check_frames"):
+        load_live_settings(overrides={"fit": {"wrist_check_frames": -1}})
 
 
 def test_rerun_view_writes_a_recording(tmp_path):
