@@ -25,7 +25,8 @@ poses sent to a loopback UDP socket that this script reads.
 
 The reference in the same run: the offline ``process`` throughput (frames/s) on the same session.
 
-    .venv/bin/python scripts/bench_live.py [--duration 10] [--session SESSION [--offline OUT]] [--fit-iterations 10]
+    .venv/bin/python scripts/bench_live.py [--duration 10] [--session SESSION [--offline OUT] | --leap FILE.json.lz]
+        [--fit-iterations 10] [--switch-interval 0.001] [--real-time-runs 3]
         [--fit-lag 1] [--fit-sweep 10x6,30x6,10x12,20x6x1 [--sweep-frames 120] [--only-sweep]]
 """
 
@@ -48,13 +49,17 @@ from handtraj.tensorpipe.live.messages import PoseReceiver
 from handtraj.tensorpipe.live.settings import load_live_settings
 from handtraj.tensorpipe.machine import describe_machine
 
-def simulate(folder: Path, duration: float) -> Path:
+def simulate(folder: Path, duration: float, leap: Path | None = None) -> Path:
+    """The replayed session: the periodic two-hand scene, or with ``leap`` that real Leap Motion
+    recording (one hand, as ``tensorpipe simulate --leap``; ``duration`` cuts it)."""
     from handtraj.tensorpipe.simulate import load_simulation_config, simulate_session
 
-    config = load_simulation_config(overrides={"duration_s": duration, "seed": 11, "motion": "periodic", "hands": 2,
-                                               "timing": {"store_time_mean_s": 0.0, "store_time_sd_s": 0.0,
-                                                          "stall_probability": 0.0}})
-    simulate_session(folder, config)
+    overrides = {"seed": 11, "timing": {"store_time_mean_s": 0.0, "store_time_sd_s": 0.0, "stall_probability": 0.0}}
+    if leap is None:
+        overrides.update(duration_s=duration, motion="periodic", hands=2)
+    else:
+        overrides["leap"] = {"duration_s": duration}
+    simulate_session(folder, load_simulation_config(overrides=overrides), leap=leap)
     return folder
 
 
@@ -107,6 +112,9 @@ def smoothing_only(offline: Path, config, settings) -> dict:
                             torch.from_numpy(lifted["valid"][k, hand]), torch.from_numpy(lifted["joint_sigma_m"][k, hand]).double(),
                             True) for k in range(t.size)]
         keep = [k for k, p in enumerate(poses) if p.valid]
+        if not keep:  # (a one-hand session: the other hand)
+            print(f"   {name}: no valid pose")
+            continue
         position = np.array([poses[k].position for k in keep])
         quaternion = np.array([poses[k].quaternion for k in keep])
         off_p, off_q = offline_at(read_trajectory_csv(offline / f"trajectory_{name}.csv"), t[keep])
@@ -185,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration", type=float, default=10.0, help="simulated seconds")
     parser.add_argument("--session", type=Path, default=None, help="an existing session with openpose_json/")
+    parser.add_argument("--leap", type=Path, default=None,
+                        help="simulate this Leap Motion recording (*.json.lz, one real hand) instead of the periodic scene")
     parser.add_argument("--offline", type=Path, default=None,
                         help="an existing `process` output of --session with filter.zero_phase: false (skips the reference run)")
     parser.add_argument("--fit-iterations", type=int, default=None)
@@ -203,8 +213,9 @@ def main(argv: list[str] | None = None) -> int:
     session = args.session
     if session is None:
         tick = time.perf_counter()
-        session = simulate(work / "session", args.duration)
-        print(f"simulated {args.duration:g} s at 30 fps in {time.perf_counter() - tick:.1f} s: {session}")
+        session = simulate(work / "session", args.duration, args.leap)
+        what = f"the Leap recording {args.leap.name} (at most {args.duration:g} s)" if args.leap else f"{args.duration:g} s"
+        print(f"simulated {what} at 30 fps in {time.perf_counter() - tick:.1f} s: {session}")
     config = load_processing_config(overrides={"filter": {"zero_phase": False}})
     overrides = {"pipeline": {"print_every_s": 0.0}}
     if args.fit_iterations:
