@@ -17,12 +17,12 @@ fit:                      # the online lifting fit (kernels.handfit.OnlineHandFi
   iterations: 10          # L-BFGS iterations per frame (warm started from the previous frame)
   window: 6               # frames solved together (motion prior); >= 3
   calibration_frames: 150 # frames with the hand seen before the bone lengths are fitted and frozen
-  wrist_check_frames: 30 # frames after which the wrist start (behind the knuckles, or at its measured depth) is
+  wrist_check_frames: 30  # frames after which the wrist start (behind the knuckles, or at its measured depth) is
                           # chosen early, once, by the calibration's two-start fit (a hand held out to the camera
                           # keeps the palm's mirror until then; ~1 s on the worker); 0 = at the calibration only
   lag: 0                  # frames a pose waits for (fixed lag); 1: each frame is also solved with the next one,
                           # its joints nearer the offline fit and the truth (scripts/bench_live.py --fit-sweep
-                          # 10x6x0,10x6x1: 10.9 -> 10.3 mm and 16.8 -> 15.7 mm) one frame period (33 ms at
+                          # 10x6x0,10x6x1: 11.5 -> 10.5 mm and 16.8 -> 16.0 mm) one frame period (33 ms at
                           # 30 fps) later: camera to UDP p95 124 ms against the 100 ms target on 2 shared cores
   compile: true           # torch.compile the fit's energy for the window's shape, before the first frame (~20-60 s
                           # once per process; scripts/bench_live.py: the lift then takes ~12 ms a frame instead

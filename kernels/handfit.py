@@ -1701,8 +1701,9 @@ class OnlineHandFit:
         """Compile the full window's solve before the first frame (with ``compile``), on a made-up window.
 
         Two solves (of ``2H`` hands: the window's two starts): the compiler specialises on the
-        first call's inputs and generalises on the second. Where compiling fails (no C++ compiler for inductor, an unsupported platform)
-        ``compile`` is switched off with a warning and the plain energy is used.
+        first call's inputs and generalises on the second. Where compiling fails (no C++ compiler
+        for inductor, an unsupported platform) ``compile`` is switched off with a warning and the
+        plain energy is used.
 
         Args:
             hands: ``H`` of the frames :meth:`step` will get. dtype: their dtype.

@@ -11,8 +11,9 @@ their causal form, each frame using only the frames before it:
 2. **Per frame**: position (``trajectory.position``: the keypoint, or the fitted palm centre),
    orientation (the person's palm template fitted by weighted Kabsch, ``kernels.palm``; the
    template and the palm's side are built from the first ``palm.calibration_frames`` frames with
-   enough palm points (``kernels.palm.palm_usable``), then frozen, and built again once the fit
-   has the person's bone lengths; before ``palm.min_frames`` such frames there is no orientation) or the
+   enough palm points (``kernels.palm.palm_usable``), then frozen, and built again whenever the
+   fit's model of that hand changes (its wrist start, the person's bone lengths:
+   ``LiftedFrame.revision``); before ``palm.min_frames`` such frames there is no orientation) or the
    thesis triple (``trajectory.orientation_method: triple``), thumb-index aperture. A frame whose
    orientation disagrees with most of the frames of the last ``orientation_outlier_window_s``
    (``kernels.orientation.rotation_outliers`` on the past only) is dropped.
