@@ -8,10 +8,10 @@ pipeline:
   print_every_s: 1.0      # live latency / drop line on stderr; 0 = quiet
   torch_threads: 1        # intra-op threads per stage thread (the hands run on threads of their own)
   switch_interval_s: 0.001  # how long a thread holds the GIL before another may take it (Python's default 0.005),
-                          # for the run: while the calibration fits on its worker, the lift's many short torch
-                          # calls each wait up to this long (scripts/bench_live.py --real-time-runs 3
-                          # --switch-interval S, in the same minutes: 231-241 of 301 poses sent at 0.005,
-                          # 248-287 at 0.001; the shared machine's own swings are larger than that)
+                          # for the run: while another stage holds it, the lift's many short torch calls each
+                          # wait up to this long (scripts/bench_live.py --real-time-runs 3 --switch-interval S,
+                          # with the calibration on a thread, in the same minutes: 231-241 of 301 poses sent at
+                          # 0.005, 248-287 at 0.001; the shared machine's own swings are larger than that)
 
 fit:                      # the online lifting fit (kernels.handfit.OnlineHandFit), per hand
   iterations: 10          # L-BFGS iterations per frame (warm started from the previous frame)
@@ -27,6 +27,10 @@ fit:                      # the online lifting fit (kernels.handfit.OnlineHandFi
   compile: true           # torch.compile the fit's energy for the window's shape, before the first frame (~20-60 s
                           # once per process; scripts/bench_live.py: the lift then takes ~12 ms a frame instead
                           # of ~60 ms); false: plain torch
+  background: process     # where the calibration fits run beside the steps: process (a worker process of its own,
+                          # started before the first frame: it shares only the cores) | thread (it shares the
+                          # interpreter's lock: the lift's steps took 1.3-1.7x as long while it ran, against
+                          # 0.5-1.4x with the process; scripts/bench_live.py --background thread|process)
 
 palm:
   calibration_frames: 150 # complete palm frames the person's palm template is built from, then frozen

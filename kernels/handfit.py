@@ -73,6 +73,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from .background import MODES as BACKGROUND_MODES
+from .background import BackgroundWorker
 from .camera import PinholeCamera, pixel_rays
 from .hand_model import NUM_KEYPOINTS, PARENT
 
@@ -1565,8 +1567,12 @@ class OnlineHandFit:
         compile: solve full windows with :func:`compiled_energy` (about 10x faster per step once
             compiled; call :meth:`warm_up` before the first frame, or the first full window waits
             for the compilation).
-        background: run the one-off length fit on a worker thread; the steps go on with the table
-            lengths until it is done (live: no step takes the whole calibration fit, ~0.5 s).
+        background: run the calibration fits (the wrist check, the lengths) beside the steps, which
+            go on with what they have until a fit is done (live: no step takes the whole fit, ~1 s):
+            "process" in a worker process of its own (started at :meth:`warm_up`, or at the first
+            fit; :mod:`kernels.background`), "thread" on a worker thread (it shares the
+            interpreter's lock with the steps, which then take ~3x as long), False: in the step
+            that completes the frames (True means "thread"). :meth:`close` stops the worker.
         lag: frames a result waits for (fixed-lag smoothing): :meth:`step` returns the frame
             ``lag`` steps back, solved with the frames after it as well. A frame seen from both
             sides in time is placed nearer to where the offline fit puts it (one frame: the
@@ -1577,14 +1583,18 @@ class OnlineHandFit:
     def __init__(self, camera: PinholeCamera, prior_lengths: Tensor, angle_limits: Tensor,
                  weights: FitWeights = FitWeights(iterations=10), handedness: Tensor | None = None,
                  window: int = 6, calibration_frames: int = 150, compile: bool = False,
-                 background: bool = False, lag: int = 0, wrist_check_frames: int = 30) -> None:
+                 background: bool | str = False, lag: int = 0, wrist_check_frames: int = 30) -> None:
         if window < 3:
             raise ValueError(f"window must be >= 3 frames, got {window}")
         if not 0 <= lag < window:
             raise ValueError(f"lag must be in [0, window), got {lag} for a window of {window}")
         self.camera, self.prior_lengths, self.angle_limits = camera, prior_lengths, angle_limits
         self.weights, self.handedness, self.window = weights, handedness, window
+        background = "thread" if background is True else background
+        if background not in (False, *BACKGROUND_MODES):
+            raise ValueError(f"background must be False, True or one of {BACKGROUND_MODES}, got {background!r}")
         self.calibration_frames, self.compile, self.background = calibration_frames, compile, background
+        self._worker = BackgroundWorker(background, "handfit-calibration") if background else None
         self.lag, self.wrist_check_frames = lag, wrist_check_frames
         self._steps = 0
         self._last: HandFit | None = None  # the last window's solve
@@ -1603,6 +1613,7 @@ class OnlineHandFit:
         self._recent: list[tuple[Tensor, Tensor, Tensor, float, Tensor | None, Tensor | None]] = []
         self._restart: Tensor | None = None  # (H,) hands whose next solve starts the wrist and CMC afresh
         self._calibration: list[tuple[Tensor, Tensor, Tensor, float]] = []
+        self._calibration_seen = 0  # frames of ``_calibration`` with a detected hand
 
     @property
     def calibrated(self) -> bool:
@@ -1627,9 +1638,10 @@ class OnlineHandFit:
         if self._pending is not None and self._pending[1].done():
             kind, future = self._pending
             self._pending = None
-            self._adopt(future.result(), lengths=kind == "lengths")  # re-raises the worker's error
+            self._adopt(self._worker.result(future), lengths=kind == "lengths")  # re-raises the worker's error
         if not self.calibrated and (self._pending is None or self._pending[0] == "wrist"):
             self._calibration.append((uv, confidence, measured_depth, float(timestamp)))
+            self._calibration_seen += bool(confidence.gt(0).any())
         stack = lambda i: torch.stack([frame[i] for frame in self._recent])  # noqa: E731
         times = torch.tensor([frame[3] for frame in self._recent], dtype=torch.float64)
         start = torch.stack([frame[4] if frame[4] is not None else torch.full_like(frame[2], float("nan"))
@@ -1678,12 +1690,11 @@ class OnlineHandFit:
                                      (torch.where(carry[i], frame[4], depth[i]), torch.where(carry[i], frame[5], hidden_now[i])))
                         for i, frame in enumerate(self._recent)]
         self._last = result
-        fitted = int(sum(bool(frame[1].gt(0).any()) for frame in self._calibration))
         if not self.calibrated and self._pending is None:
-            if fitted >= self.calibration_frames:
-                frames, self._calibration = self._calibration, []
+            if self._calibration_seen >= self.calibration_frames:
+                frames, self._calibration, self._calibration_seen = self._calibration, [], 0
                 self._run("lengths", frames)
-            elif not self._wrist_checked and fitted >= self.wrist_check_frames:
+            elif not self._wrist_checked and self._calibration_seen >= self.wrist_check_frames:
                 self._wrist_checked = True
                 self._run("wrist", list(self._calibration))
         if self._steps <= self.lag:
@@ -1711,6 +1722,8 @@ class OnlineHandFit:
         Returns:
             True when the compiled solve is in use.
         """
+        if self._worker is not None:
+            self._worker.start()  # a worker process imports torch meanwhile
         if not self.compile:
             return False
         camera = self.camera
@@ -1771,23 +1784,32 @@ class OnlineHandFit:
     def _floor(self, hands: int) -> Tensor:
         return torch.full((hands,), self.weights.acceleration_sigma_m_s2, dtype=self.prior_lengths.dtype)
 
+    def close(self) -> None:
+        """Stop the background worker (a fit in flight is abandoned); the steps go on without it."""
+        if self._worker is not None:
+            self._worker.close()
+        self._pending = None
+
     def _run(self, kind: str, frames: list[tuple[Tensor, Tensor, Tensor, float]]) -> None:
         """The calibration fit of ``frames``, on the worker with ``background``; ``kind`` "wrist"
         adopts its wrist start only, "lengths" all of it."""
-        if self.background:
-            from concurrent.futures import ThreadPoolExecutor
-
-            worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="handfit-calibration")
-            self._pending = (kind, worker.submit(self._calibration_fit, frames))
-            worker.shutdown(wait=False)  # the thread ends with its one task
+        stack = lambda i: torch.stack([frame[i] for frame in frames]).cpu().numpy()  # noqa: E731
+        times = torch.tensor([frame[3] for frame in frames], dtype=torch.float64).numpy()
+        handedness = None if self.handedness is None else torch.as_tensor(self.handedness).cpu().numpy()
+        job = (self.camera, self.prior_lengths.cpu().numpy(), self.angle_limits.cpu().numpy(),
+               replace(self.weights, iterations=FitWeights().iterations), handedness, stack(0), stack(1), stack(2), times)
+        if self._worker is not None:
+            self._pending = (kind, self._worker.submit(calibration_job, *job))
         else:
-            self._adopt(self._calibration_fit(frames), lengths=kind == "lengths")
+            self._adopt(calibration_job(*job), lengths=kind == "lengths")
 
-    def _adopt(self, calibration: HandFit, lengths: bool = True) -> None:
+    def _adopt(self, found: dict, lengths: bool = True) -> None:
         """Take the calibration fit's wrist start per hand, and with ``lengths`` freeze the rest of
         what it found: the lengths, the motion prior's scale, the palm side, how often each joint
-        is hidden (the depth mixture's switch points)."""
-        picked = calibration.far_wrist
+        is hidden (the depth mixture's switch points). ``found``: :func:`calibration_job`'s arrays."""
+        device = self.prior_lengths.device
+        calibration = {name: None if value is None else torch.from_numpy(value).to(device) for name, value in found.items()}
+        picked = calibration["far_wrist"]
         if picked is not None:
             picked = picked.cpu()
             now = self.far_wrist if self.far_wrist is not None else torch.zeros_like(picked)
@@ -1798,15 +1820,33 @@ class OnlineHandFit:
         if not lengths:
             return
         self.revision = self.revision + 1
-        self.lengths, self.motion_sigma = calibration.lengths, calibration.motion_sigma_m_s2
-        self.occluder_k = calibration.occluder_k
+        self.lengths, self.motion_sigma = calibration["lengths"], calibration["motion_sigma_m_s2"]
+        self.occluder_k = calibration["occluder_k"]
         if self.handedness is not None:
-            self.handedness = torch.where(calibration.handedness != 0, calibration.handedness,
-                                          torch.as_tensor(self.handedness).to(calibration.handedness))
+            found_side = calibration["handedness"]
+            self.handedness = torch.where(found_side != 0, found_side, torch.as_tensor(self.handedness).to(found_side))
 
-    def _calibration_fit(self, frames: list[tuple[Tensor, Tensor, Tensor, float]]) -> HandFit:
-        """The offline fit of ``frames`` (as :func:`fit_hands` calibrates a session)."""
-        stack = lambda i: torch.stack([frame[i] for frame in frames])  # noqa: E731
-        times = torch.tensor([frame[3] for frame in frames], dtype=torch.float64)
-        return fit_hands(stack(0), stack(1), stack(2), times, self.camera, self.prior_lengths, self.angle_limits,
-                         replace(self.weights, iterations=FitWeights().iterations), handedness=self.handedness)
+
+#: what :meth:`OnlineHandFit._adopt` takes from a calibration fit
+CALIBRATION_FIELDS = ("far_wrist", "lengths", "motion_sigma_m_s2", "occluder_k", "handedness")
+
+
+def calibration_job(camera: PinholeCamera, prior_lengths, angle_limits, weights: FitWeights, handedness,
+                    uv, confidence, measured_depth, timestamps) -> dict:
+    """The online fit's calibration: the offline fit of its frames (as :func:`fit_hands` calibrates
+    a session), in numpy arrays both ways, so that it runs as well in a worker process
+    (:class:`OnlineHandFit` with ``background="process"``) as in the caller's.
+
+    Args:
+        camera, weights: as :func:`fit_hands`. prior_lengths ``(E,)``, angle_limits ``(21, 2)``,
+            handedness ``(H,)`` or None, uv ``(F, H, 21, 2)``, confidence ``(F, H, 21)``,
+            measured_depth ``(F, H, 21)`` metres, timestamps ``(F,)`` seconds: numpy arrays.
+
+    Returns:
+        ``{name: array or None}`` of the :class:`HandFit` fields in :data:`CALIBRATION_FIELDS`.
+    """
+    tensor = torch.from_numpy
+    fit = fit_hands(tensor(uv), tensor(confidence), tensor(measured_depth), tensor(timestamps), camera,
+                    tensor(prior_lengths), tensor(angle_limits), weights,
+                    handedness=None if handedness is None else tensor(handedness))
+    return {name: None if getattr(fit, name) is None else getattr(fit, name).cpu().numpy() for name in CALIBRATION_FIELDS}

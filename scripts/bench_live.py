@@ -8,7 +8,9 @@ poses sent to a loopback UDP socket that this script reads.
 1. **real time** (paced at the recorded timestamps, queues drop): latency p50 / p95 from the
    capture time to the end of each stage (capture = file read, detect = keypoints + depth at
    them, lift = online fit, smooth = palm frame + causal filter + gripper, published = on the
-   wire), frames dropped per queue, messages per second per hand sustained.
+   wire), frames dropped per queue, messages per second per hand sustained; the online fit's step
+   time while a calibration fit (wrist check, lengths) runs beside it against the rest of the same
+   run (``--background process|thread``: where that fit runs).
 2. **lossless** (``--unpaced --lossless``: every frame lifted, as fast as the machine allows): the
    live poses at their frame times against the offline ``process`` output of the same session
    and keypoints with ``filter.zero_phase: false`` (its 100 Hz CSV interpolated to the frame
@@ -26,7 +28,7 @@ poses sent to a loopback UDP socket that this script reads.
 The reference in the same run: the offline ``process`` throughput (frames/s) on the same session.
 
     .venv/bin/python scripts/bench_live.py [--duration 10] [--session SESSION [--offline OUT] | --leap FILE.json.lz]
-        [--fit-iterations 10] [--switch-interval 0.001] [--real-time-runs 3]
+        [--fit-iterations 10] [--switch-interval 0.001] [--background process|thread] [--real-time-runs 3]
         [--fit-lag 1] [--fit-sweep 10x6,30x6,10x12,20x6x1 [--sweep-frames 120] [--only-sweep]]
 """
 
@@ -63,9 +65,43 @@ def simulate(folder: Path, duration: float, leap: Path | None = None) -> Path:
     return folder
 
 
+#: (a calibration fit was running on the worker, seconds) per online fit step of the last live_run
+STEPS: list[tuple[bool, float]] = []
+
+
+def _timed_steps() -> None:
+    """Time every ``OnlineHandFit.step`` into :data:`STEPS`, with whether a calibration fit (the
+    wrist check, the lengths) ran beside it: the slow-down it causes, as a ratio within one run
+    (robust to a shared machine's swings from run to run)."""
+    from handtraj.kernels.handfit import OnlineHandFit
+
+    plain = OnlineHandFit.step
+
+    def step(self, *args, **kwargs):
+        beside = self._pending is not None
+        tick = time.perf_counter()
+        out = plain(self, *args, **kwargs)
+        STEPS.append((beside, time.perf_counter() - tick))
+        return out
+
+    OnlineHandFit.step = step
+
+
+def steps_beside_a_fit() -> str:
+    """The step times of the last run, with and without a calibration fit beside them."""
+    beside = 1e3 * np.array([s for running, s in STEPS if running])
+    alone = 1e3 * np.array([s for running, s in STEPS if not running])
+    if not beside.size or not alone.size:
+        return "no steps both with and without a calibration fit beside them"
+    ratio = np.median(beside) / np.median(alone)
+    return (f"p50 {np.median(beside):.1f} ms over {beside.size} steps while a calibration fit ran beside them, "
+            f"{np.median(alone):.1f} ms over {alone.size} otherwise ({ratio:.2f}x)")
+
+
 def live_run(session: Path, settings_overrides: dict, paced: bool, config):
     receiver = PoseReceiver(buffer_bytes=1 << 22)
     settings = load_live_settings(overrides={**settings_overrides, "udp": {"port": receiver.port}})
+    STEPS.clear()
     started = time.perf_counter()
     result = run_live(settings, config, replay=session, keypoints=session / "openpose_json", ros=False, paced=paced)
     wall = time.perf_counter() - started
@@ -205,6 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only-sweep", action="store_true", help="with --offline: run part 4 only")
     parser.add_argument("--switch-interval", type=float, default=None,
                         help="pipeline.switch_interval_s (the GIL's switch interval during the run)")
+    parser.add_argument("--background", choices=("process", "thread"), default=None,
+                        help="fit.background (where the calibration fits run beside the steps)")
     parser.add_argument("--real-time-runs", type=int, default=1,
                         help="part 1 this many times (a shared machine's spread; the report keeps the last)")
     args = parser.parse_args(argv)
@@ -224,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides.setdefault("fit", {})["lag"] = args.fit_lag
     if args.switch_interval is not None:
         overrides["pipeline"]["switch_interval_s"] = args.switch_interval
+    if args.background is not None:
+        overrides.setdefault("fit", {})["background"] = args.background
     settings = load_live_settings(overrides=overrides)
     print(f"live settings: pipeline {vars(settings.pipeline)}, fit {vars(settings.fit)}, palm {vars(settings.palm)}")
 
@@ -253,10 +293,12 @@ def main(argv: list[str] | None = None) -> int:
             args.json.write_text(json.dumps(report, indent=2, default=str) + "\n")
         return 0
     # 1. real time
-    sent = []
+    sent, beside = [], []
+    _timed_steps()
     for _ in range(args.real_time_runs):
         result, messages, wall = live_run(session, overrides, True, config)
         sent.append(result.published["left"])
+        beside.append(steps_beside_a_fit())
     print(f"\n1. real time (paced at the recorded timestamps, queues of {settings.pipeline.queue_size} dropping the oldest):")
     if args.real_time_runs > 1:
         print(f"   {args.real_time_runs} runs: poses sent per hand {sent} of {frames} frames; the last run:")
@@ -269,8 +311,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"   {stage:>9} from capture: p50 {s['p50_ms']:7.1f} ms, p95 {s['p95_ms']:7.1f} ms  ({s['count']} samples)")
     for stage, s in result.latency["work"].items():
         print(f"   {stage:>9} work per frame: p50 {s['p50_ms']:7.1f} ms, p95 {s['p95_ms']:7.1f} ms")
+    print(f"   the online fit's steps (fit.background: {settings.fit.background}), per run:")
+    for line in beside:
+        print(f"     {line}")
     report["real_time"] = result.as_dict()
     report["real_time"]["messages_received"] = len(messages)
+    report["real_time"]["steps_beside_a_fit"] = beside
 
     # 2. lossless: accuracy against the offline causal output
     result, messages, wall = live_run(session, {**overrides, "pipeline": {**overrides["pipeline"], "when_full": "wait"}},

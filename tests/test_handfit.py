@@ -326,26 +326,34 @@ def test_calibration_sample_is_runs_of_consecutive_frames_over_the_session():
     assert torch.equal(_calibration_frames(short, 1024), torch.arange(700))
 
 
-def test_online_fit_calibrates_in_the_background_to_the_same_lengths():
-    """background=True: the length fit runs on a worker thread while the steps go on with the
-    table lengths; once it is done the lengths are those of the synchronous calibration."""
+@pytest.mark.parametrize("mode", ["thread", "process"])
+def test_online_fit_calibrates_in_the_background_to_the_same_lengths(mode):
+    """background="thread" / "process": the length fit runs on a worker thread, or in a worker
+    process, while the steps go on with the table lengths; once it is done the lengths are those
+    of the synchronous calibration."""
     from handtraj.kernels.handfit import OnlineHandFit
 
     truth = moving_hand(TABLE * 1.1, 16, seed=5)
     uv, confidence, depth = observations(truth)
     weights = FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, bone_sigma_m=0.001, iterations=10)
     fits = [OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0), weights,
-                          handedness=torch.ones(1), window=4, calibration_frames=8, background=background)
-            for background in (False, True)]
-    for f in range(9):
-        for online in fits:
-            online.step(uv[f], confidence[f], depth[f], f / 15.0)
-    sync, background = fits
-    assert sync.calibrated and background._pending is not None
-    background._pending[1].result()  # wait for the worker
-    background.step(uv[9], confidence[9], depth[9], 9 / 15.0)
-    assert background.calibrated
-    torch.testing.assert_close(background.lengths, sync.lengths)
+                          handedness=torch.ones(1), window=4, calibration_frames=8, background=background,
+                          wrist_check_frames=0)
+            for background in (False, mode)]
+    try:
+        for f in range(9):
+            for online in fits:
+                online.step(uv[f], confidence[f], depth[f], f / 15.0)
+        sync, background = fits
+        assert sync.calibrated and background._pending is not None
+        background._pending[1].result()  # wait for the worker
+        background.step(uv[9], confidence[9], depth[9], 9 / 15.0)
+        assert background.calibrated and background._pending is None
+        torch.testing.assert_close(background.lengths, sync.lengths)
+        torch.testing.assert_close(background.occluder_k, sync.occluder_k)
+        torch.testing.assert_close(background.motion_sigma, sync.motion_sigma)
+    finally:
+        fits[1].close()
 
 
 def test_compiled_online_fit_matches_the_plain_one():

@@ -220,7 +220,7 @@ class OnlineLift:
         limits = angle_limits_tensor(config.hand, config.itp.angle_margin_deg, torch.float64, "cpu")
         self.fit = OnlineHandFit(camera, prior, limits, replace(fit_weights(config), iterations=fit.iterations),
                                  handedness=HANDEDNESS.double(), window=fit.window,
-                                 calibration_frames=fit.calibration_frames, compile=fit.compile, background=True,
+                                 calibration_frames=fit.calibration_frames, compile=fit.compile, background=fit.background,
                                  lag=fit.lag, wrist_check_frames=fit.wrist_check_frames)
 
     @property
@@ -232,6 +232,10 @@ class OnlineLift:
         """Compile the solve before the first frame when ``fit.compile`` (see ``OnlineHandFit.warm_up``);
         True when the compiled solve is in use."""
         return self.fit.warm_up(hands=2, dtype=torch.float64)
+
+    def close(self) -> None:
+        """Stop the calibration's worker (its process, with ``fit.background: process``)."""
+        self.fit.close()
 
     @property
     def lag(self) -> int:

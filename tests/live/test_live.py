@@ -39,6 +39,23 @@ def _settings(port: int, lag: int = 0, **pipeline):
                                          "palm": {"calibration_frames": 8, "min_frames": 2}})
 
 
+def _calibration_workers() -> list[int]:
+    """The pids of this process's children that are calibration workers (Linux /proc; [] elsewhere)."""
+    import os
+    from pathlib import Path
+
+    found = []
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            command = (proc / "cmdline").read_bytes()
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == os.getpid() and b"handtraj.kernels.background" in command:
+            found.append(int(proc.name))
+    return found
+
+
 def _config():
     from handtraj.tensorpipe.config import load_processing_config
 
@@ -58,6 +75,7 @@ def test_replayed_session_arrives_on_udp_with_the_schema_and_near_the_truth(sess
                       keypoints=session / "openpose_json", ros=False, max_frames=FRAMES, paced=False)
     messages = receiver.close()
     assert sys.getswitchinterval() == switch_interval  # pipeline.switch_interval_s holds for the run only
+    assert _calibration_workers() == []  # the run stopped its calibration's worker process
     assert result.frames == FRAMES and result.stop_reason == "end of source"
     assert result.published == {"left": FRAMES, "right": FRAMES}
     assert all(q["dropped"] == 0 for q in result.queues.values())
@@ -223,6 +241,8 @@ def test_a_fit_lag_outside_the_window_is_refused():
         load_live_settings(overrides={"pipeline": {"switch_interval_s": 0.0}})
     with pytest.raises(ConfigError, match="wrist_check_frames"):
         load_live_settings(overrides={"fit": {"wrist_check_frames": -1}})
+    with pytest.raises(ConfigError, match="fit.background"):
+        load_live_settings(overrides={"fit": {"background": "fork"}})
 
 
 def test_rerun_view_writes_a_recording(tmp_path):
