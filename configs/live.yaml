@@ -7,6 +7,9 @@ pipeline:
   when_full: drop         # drop (live: latency stays bounded) | wait (a replay that must not lose frames)
   print_every_s: 1.0      # live latency / drop line on stderr; 0 = quiet
   torch_threads: 1        # intra-op threads per stage thread (the hands run on threads of their own)
+  lift_process: true      # the online fit in a worker process of its own (tensorpipe/live/lift_process.py): its
+                          # many short torch calls then do not wait for the other stages on the interpreter's
+                          # lock; false: on the lift stage's thread
   switch_interval_s: 0.001  # how long a thread holds the GIL before another may take it (Python's default 0.005),
                           # for the run: while another stage holds it, the lift's many short torch calls each
                           # wait up to this long (scripts/bench_live.py --real-time-runs 3 --switch-interval S,
@@ -31,6 +34,10 @@ fit:                      # the online lifting fit (kernels.handfit.OnlineHandFi
                           # started before the first frame: it shares only the cores) | thread (it shares the
                           # interpreter's lock: the lift's steps took 1.3-1.7x as long while it ran, against
                           # 0.5-1.4x with the process; scripts/bench_live.py --background thread|process)
+  background_nice: 19     # that process's niceness (0..19): at 19 the cores go to the live stages first and the
+                          # calibration gets what is left (--background-nice N, in the same minutes: 271-273 of
+                          # 301 poses sent and 106-107 ms p95 to UDP at 0, 292-299 and 71-83 ms at 10, 300 and
+                          # 52-55 ms at 19); a machine whose cores the live stages fill calibrates late
 
 palm:
   calibration_frames: 150 # complete palm frames the person's palm template is built from, then frozen

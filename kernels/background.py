@@ -40,20 +40,26 @@ class WorkerDied(RuntimeError):
     """The worker process ended (killed, crashed) before it returned a job's result."""
 
 
-class _Process:
-    """A worker process of this module: jobs in over its stdin, results out in order, FIFO futures."""
+class WorkerProcess:
+    """A worker process of this module: jobs in over its stdin, results out in order, FIFO futures.
 
-    def __init__(self) -> None:
+    A job may keep state in its module (a module-level dict of objects it made): the process runs
+    its jobs one after another and keeps its imports from job to job.
+    """
+
+    def __init__(self, nice: int = 0) -> None:
         self._popen = subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.PIPE,
                                        stdout=subprocess.PIPE, close_fds=True)
         self._lock = threading.Lock()
         self._waiting: deque[Future] = deque()
-        pickle.dump(list(sys.path), self._popen.stdin)  # the same imports as here (tests' helpers included)
+        # the same imports as here (tests' helpers included), and its scheduling priority
+        pickle.dump((list(sys.path), nice), self._popen.stdin)
         self._popen.stdin.flush()
         self._reader = threading.Thread(target=self._read, name="background-results", daemon=True)
         self._reader.start()
 
     def submit(self, function: Callable[..., Any], *args: Any) -> Future:
+        """Run ``function(*args)`` there; raises :class:`WorkerDied` if the process has ended."""
         module, name = function.__module__, function.__qualname__
         if module == "__main__" or "<locals>" in name:
             raise ValueError(f"a worker process needs a function importable by name, got {module}.{name}")
@@ -108,13 +114,15 @@ class BackgroundWorker:
     Args:
         mode: "thread" or "process".
         name: names the thread (``name_0``) and the warnings.
+        nice: added to the worker process's niceness (POSIX; higher: the scheduler prefers the
+            caller's processes when the cores are short).
     """
 
-    def __init__(self, mode: str = "thread", name: str = "background") -> None:
+    def __init__(self, mode: str = "thread", name: str = "background", nice: int = 0) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        self.mode, self.name = mode, name
-        self._executor: _Process | ThreadPoolExecutor | None = None
+        self.mode, self.name, self.nice = mode, name, nice
+        self._executor: WorkerProcess | ThreadPoolExecutor | None = None
         self._finalizer: weakref.finalize | None = None
         self._job: tuple[Callable[..., Any], tuple] | None = None  # the last job, to run again on a thread
 
@@ -123,7 +131,7 @@ class BackgroundWorker:
         if self._executor is not None:
             return
         if self.mode == "process":
-            self._executor = _Process()
+            self._executor = WorkerProcess(self.nice)
             self._finalizer = weakref.finalize(self, self._executor.stop)
         else:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=self.name)
@@ -167,7 +175,9 @@ def _serve() -> None:
     jobs = sys.stdin.buffer
     results = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
     os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
-    sys.path[:] = pickle.load(jobs)
+    sys.path[:], nice = pickle.load(jobs)
+    if nice and hasattr(os, "nice"):
+        os.nice(nice)
     import torch
 
     torch.set_num_threads(1)  # the loop beside it keeps the other cores

@@ -1573,6 +1573,9 @@ class OnlineHandFit:
             fit; :mod:`kernels.background`), "thread" on a worker thread (it shares the
             interpreter's lock with the steps, which then take ~3x as long), False: in the step
             that completes the frames (True means "thread"). :meth:`close` stops the worker.
+        background_nice: the worker process's niceness (POSIX): at 19 the scheduler gives the
+            cores to the steps first and the fit what is left (a machine whose cores the live
+            loop fills calibrates late).
         lag: frames a result waits for (fixed-lag smoothing): :meth:`step` returns the frame
             ``lag`` steps back, solved with the frames after it as well. A frame seen from both
             sides in time is placed nearer to where the offline fit puts it (one frame: the
@@ -1583,7 +1586,8 @@ class OnlineHandFit:
     def __init__(self, camera: PinholeCamera, prior_lengths: Tensor, angle_limits: Tensor,
                  weights: FitWeights = FitWeights(iterations=10), handedness: Tensor | None = None,
                  window: int = 6, calibration_frames: int = 150, compile: bool = False,
-                 background: bool | str = False, lag: int = 0, wrist_check_frames: int = 30) -> None:
+                 background: bool | str = False, lag: int = 0, wrist_check_frames: int = 30,
+                 background_nice: int = 19) -> None:
         if window < 3:
             raise ValueError(f"window must be >= 3 frames, got {window}")
         if not 0 <= lag < window:
@@ -1594,7 +1598,7 @@ class OnlineHandFit:
         if background not in (False, *BACKGROUND_MODES):
             raise ValueError(f"background must be False, True or one of {BACKGROUND_MODES}, got {background!r}")
         self.calibration_frames, self.compile, self.background = calibration_frames, compile, background
-        self._worker = BackgroundWorker(background, "handfit-calibration") if background else None
+        self._worker = BackgroundWorker(background, "handfit-calibration", nice=background_nice) if background else None
         self.lag, self.wrist_check_frames = lag, wrist_check_frames
         self._steps = 0
         self._last: HandFit | None = None  # the last window's solve
@@ -1618,6 +1622,11 @@ class OnlineHandFit:
     @property
     def calibrated(self) -> bool:
         return self.lengths is not None
+
+    @property
+    def calibrating(self) -> bool:
+        """A calibration fit (the wrist check, the lengths) runs on the background worker now."""
+        return self._pending is not None
 
     def step(self, uv: Tensor, confidence: Tensor, measured_depth: Tensor, timestamp: float) -> HandFit | None:
         """One frame: ``uv (H, 21, 2)``, ``confidence (H, 21)``, ``measured_depth (H, 21)`` metres, its time in seconds.

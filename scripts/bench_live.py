@@ -10,7 +10,8 @@ poses sent to a loopback UDP socket that this script reads.
    them, lift = online fit, smooth = palm frame + causal filter + gripper, published = on the
    wire), frames dropped per queue, messages per second per hand sustained; the online fit's step
    time while a calibration fit (wrist check, lengths) runs beside it against the rest of the same
-   run (``--background process|thread``: where that fit runs).
+   run (``--background process|thread``: where that fit runs; ``--lift-process on|off``: the
+   online fit in a worker process of its own, or on the lift stage's thread).
 2. **lossless** (``--unpaced --lossless``: every frame lifted, as fast as the machine allows): the
    live poses at their frame times against the offline ``process`` output of the same session
    and keypoints with ``filter.zero_phase: false`` (its 100 Hz CSV interpolated to the frame
@@ -28,7 +29,8 @@ poses sent to a loopback UDP socket that this script reads.
 The reference in the same run: the offline ``process`` throughput (frames/s) on the same session.
 
     .venv/bin/python scripts/bench_live.py [--duration 10] [--session SESSION [--offline OUT] | --leap FILE.json.lz]
-        [--fit-iterations 10] [--switch-interval 0.001] [--background process|thread] [--real-time-runs 3]
+        [--fit-iterations 10] [--switch-interval 0.001] [--lift-process on|off] [--background process|thread]
+        [--background-nice 19] [--real-time-runs 3]
         [--fit-lag 1] [--fit-sweep 10x6,30x6,10x12,20x6x1 [--sweep-frames 120] [--only-sweep]]
 """
 
@@ -70,21 +72,21 @@ STEPS: list[tuple[bool, float]] = []
 
 
 def _timed_steps() -> None:
-    """Time every ``OnlineHandFit.step`` into :data:`STEPS`, with whether a calibration fit (the
-    wrist check, the lengths) ran beside it: the slow-down it causes, as a ratio within one run
-    (robust to a shared machine's swings from run to run)."""
-    from handtraj.kernels.handfit import OnlineHandFit
+    """Record every lifted frame's solve time into :data:`STEPS`, with whether a calibration fit
+    (the wrist check, the lengths) ran beside it (``LiftedFrame.seconds``, ``.calibrating``; the
+    lift on the stage's thread or in its worker process alike): the slow-down it causes, as a ratio
+    within one run (robust to a shared machine's swings from run to run)."""
+    from handtraj.tensorpipe.live.hand_state import OnlineLift
+    from handtraj.tensorpipe.live.lift_process import LiftProcess
 
-    plain = OnlineHandFit.step
+    for kind in (OnlineLift, LiftProcess):
+        def step(self, *args, _plain=kind.step, **kwargs):
+            lifted = _plain(self, *args, **kwargs)
+            if lifted is not None:
+                STEPS.append((lifted.calibrating, lifted.seconds))
+            return lifted
 
-    def step(self, *args, **kwargs):
-        beside = self._pending is not None
-        tick = time.perf_counter()
-        out = plain(self, *args, **kwargs)
-        STEPS.append((beside, time.perf_counter() - tick))
-        return out
-
-    OnlineHandFit.step = step
+        kind.step = step
 
 
 def steps_beside_a_fit() -> str:
@@ -209,6 +211,7 @@ def _fit_sweep(session: Path, offline: Path, config, variants: list[tuple[int, .
                 both = valid & lifted["valid"][position]
                 to_offline.append(np.linalg.norm(points - lifted["keypoints"][position], axis=-1)[both])
                 to_truth.append(np.linalg.norm(points - truth["keypoints3d"][position], axis=-1)[valid])
+        lift.close()
         to_offline, to_truth = 1e3 * np.concatenate(to_offline), 1e3 * np.concatenate(to_truth)
         print(f"   {iterations} iterations, window {window}, lag {lag}: {1e3 * np.median(seconds):.0f} ms/frame; joints after "
               f"calibration: to the offline fit median {np.median(to_offline):.1f} mm, to the truth {np.median(to_truth):.1f} mm "
@@ -241,6 +244,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only-sweep", action="store_true", help="with --offline: run part 4 only")
     parser.add_argument("--switch-interval", type=float, default=None,
                         help="pipeline.switch_interval_s (the GIL's switch interval during the run)")
+    parser.add_argument("--lift-process", choices=("on", "off"), default=None,
+                        help="pipeline.lift_process (the online fit in a worker process of its own)")
+    parser.add_argument("--background-nice", type=int, default=None, help="fit.background_nice (0..19)")
     parser.add_argument("--background", choices=("process", "thread"), default=None,
                         help="fit.background (where the calibration fits run beside the steps)")
     parser.add_argument("--real-time-runs", type=int, default=1,
@@ -262,8 +268,12 @@ def main(argv: list[str] | None = None) -> int:
         overrides.setdefault("fit", {})["lag"] = args.fit_lag
     if args.switch_interval is not None:
         overrides["pipeline"]["switch_interval_s"] = args.switch_interval
+    if args.lift_process is not None:
+        overrides["pipeline"]["lift_process"] = args.lift_process == "on"
     if args.background is not None:
         overrides.setdefault("fit", {})["background"] = args.background
+    if args.background_nice is not None:
+        overrides.setdefault("fit", {})["background_nice"] = args.background_nice
     settings = load_live_settings(overrides=overrides)
     print(f"live settings: pipeline {vars(settings.pipeline)}, fit {vars(settings.fit)}, palm {vars(settings.palm)}")
 
@@ -311,7 +321,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"   {stage:>9} from capture: p50 {s['p50_ms']:7.1f} ms, p95 {s['p95_ms']:7.1f} ms  ({s['count']} samples)")
     for stage, s in result.latency["work"].items():
         print(f"   {stage:>9} work per frame: p50 {s['p50_ms']:7.1f} ms, p95 {s['p95_ms']:7.1f} ms")
-    print(f"   the online fit's steps (fit.background: {settings.fit.background}), per run:")
+    print(f"   the online fit's steps (pipeline.lift_process: {settings.pipeline.lift_process}, "
+          f"fit.background: {settings.fit.background}, nice {settings.fit.background_nice}), per run:")
     for line in beside:
         print(f"     {line}")
     report["real_time"] = result.as_dict()

@@ -88,3 +88,16 @@ def test_a_worker_process_refuses_a_function_it_cannot_import():
 def test_an_unknown_mode_is_refused():
     with pytest.raises(ValueError, match="mode must be one of"):
         BackgroundWorker("fork")
+
+
+def _niceness() -> int:
+    return os.nice(0)
+
+
+@pytest.mark.skipif(not hasattr(os, "nice"), reason="POSIX niceness")
+def test_a_worker_process_runs_at_the_niceness_asked_for():
+    worker = BackgroundWorker("process", "test", nice=5)
+    try:
+        assert worker.result(worker.submit(_niceness)) == min(os.nice(0) + 5, 19)
+    finally:
+        worker.close()

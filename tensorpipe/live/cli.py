@@ -172,12 +172,20 @@ def run_live(settings, config, *, replay=None, device_name="kinect", keypoints=N
 
         recording = RecordingSink(record_to, source.camera, source.nominal_rate_hz,
                                   "float32_m" if replay is not None else device.depth_unit, source.info)
-    lift = OnlineLift(source.camera, config, settings.fit)
+    if settings.pipeline.lift_process:
+        from .lift_process import LiftProcess
+
+        lift = LiftProcess(source.camera, config, settings.fit)
+    else:
+        lift = OnlineLift(source.camera, config, settings.fit)
     hands = [HandState(h, config, settings.palm) for h in range(2)]
     pipeline = LivePipeline(source, provider, lift, hands, config.depth, settings, sinks, recording,
                             on_status=print_status if settings.pipeline.print_every_s else None,
                             tracking=config.tracking)
-    result = pipeline.run()
+    try:
+        result = pipeline.run()
+    finally:
+        lift.close()  # its worker processes (the run closes it too; twice is harmless)
     result.source = {"replay": str(replay) if replay else None, "device": None if replay else device_name,
                      "keypoints": getattr(provider, "source", None), "paced": paced, "speed": speed}
     result.settings = {"pipeline": vars(settings.pipeline).copy(), "fit": vars(settings.fit).copy(),

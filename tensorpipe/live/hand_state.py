@@ -195,7 +195,8 @@ class PalmCalibration:
 class LiftedFrame:
     """Both hands' 3D joints of one frame: ``points (2, 21, 3)`` m, ``valid (2, 21)``, ``sigma (2, 21)`` m,
     ``calibrated`` (the person's bone lengths in use), ``revision (2,)`` int64 the count of changes of each
-    hand's model (wrist start, lengths: ``OnlineHandFit.revision``), ``seconds`` the solve took."""
+    hand's model (wrist start, lengths: ``OnlineHandFit.revision``), ``seconds`` the solve took,
+    ``calibrating`` whether a calibration fit ran on the background worker while it did."""
 
     points: Tensor
     valid: Tensor
@@ -203,6 +204,7 @@ class LiftedFrame:
     calibrated: bool
     revision: Tensor
     seconds: float
+    calibrating: bool = False
 
 
 class OnlineLift:
@@ -221,6 +223,7 @@ class OnlineLift:
         self.fit = OnlineHandFit(camera, prior, limits, replace(fit_weights(config), iterations=fit.iterations),
                                  handedness=HANDEDNESS.double(), window=fit.window,
                                  calibration_frames=fit.calibration_frames, compile=fit.compile, background=fit.background,
+                                 background_nice=fit.background_nice,
                                  lag=fit.lag, wrist_check_frames=fit.wrist_check_frames)
 
     @property
@@ -247,18 +250,19 @@ class OnlineLift:
 
         Returns the lifted frame ``lag`` steps back (None for the first ``lag`` steps; :meth:`flush` at the end)."""
         tick = time.perf_counter()
+        calibrating = self.fit.calibrating
         keypoints = keypoints.double()
         fitted = self.fit.step(keypoints[..., :2], keypoints[..., 2], measured_depth.double(), t)
-        return None if fitted is None else self._lifted(fitted, time.perf_counter() - tick)
+        return None if fitted is None else self._lifted(fitted, time.perf_counter() - tick, calibrating)
 
     def flush(self) -> list[LiftedFrame]:
         """The frames the lag still holds at the end of the stream, oldest first."""
         return [self._lifted(fitted, 0.0) for fitted in self.fit.flush()]
 
-    def _lifted(self, fitted, seconds: float) -> LiftedFrame:
+    def _lifted(self, fitted, seconds: float, calibrating: bool = False) -> LiftedFrame:
         points, valid = fitted.points[0].double(), fitted.valid[0]
         return LiftedFrame(points, valid & torch.isfinite(points).all(-1), fitted.sigma_m[0].double(),
-                           self.fit.calibrated, self.fit.revision.clone(), seconds)
+                           self.fit.calibrated, self.fit.revision.clone(), seconds, calibrating)
 
 
 class HandState:

@@ -9,9 +9,12 @@ Every arrow is a :class:`~.stages.DropQueue` of ``pipeline.queue_size`` frames, 
 thread: when a stage cannot keep up, its queue drops the oldest frame and counts it
 (``pipeline.when_full: wait`` makes the producer wait instead, for a replay that must keep every
 frame). The lifting solves both hands at once (:class:`~.hand_state.OnlineLift`: the solver costs
-per call, hardly per hand); each hand then has its own :class:`~.hand_state.HandState` (palm
-frame, causal filter, gripper) and its own message. Latency from the capture time is noted after
-every stage (:mod:`.latency`).
+per call, hardly per hand), by default in a worker process of its own
+(:class:`~.lift_process.LiftProcess`, ``pipeline.lift_process``: the lift stage's thread then
+waits for it without holding the interpreter's lock, and the solver's many short torch calls do
+not wait for the other stages' Python); each hand then has its own
+:class:`~.hand_state.HandState` (palm frame, causal filter, gripper) and its own message. Latency
+from the capture time is noted after every stage (:mod:`.latency`).
 """
 
 from __future__ import annotations
@@ -227,7 +230,7 @@ class LivePipeline:
             for thread in threads.values():  # the end marker travels behind the last frame
                 thread.join()
             if hasattr(self.lift, "close"):
-                self.lift.close()  # the calibration's worker process
+                self.lift.close()  # its worker processes (lift, calibration)
         errors = [f"{name}: {t.first_error} ({t.errors} frames)" for name, t in threads.items() if t.errors]
         recording = None
         if self.recording is not None:

@@ -15,6 +15,7 @@ class PipelineSettings:
     print_every_s: float = 1.0
     torch_threads: int = 1
     switch_interval_s: float = 0.001
+    lift_process: bool = True
 
     def __post_init__(self) -> None:
         if not self.switch_interval_s > 0:
@@ -36,8 +37,11 @@ class FitSettings:
     lag: int = 0
     wrist_check_frames: int = 30
     background: str = "process"
+    background_nice: int = 19
 
     def __post_init__(self) -> None:
+        if not 0 <= self.background_nice <= 19:
+            raise ConfigError(f"fit.background_nice must be in 0..19, got {self.background_nice}")
         if self.background not in ("process", "thread"):
             raise ConfigError(f"fit.background must be process or thread, got {self.background!r}")
         if self.iterations < 1 or self.window < 3 or self.calibration_frames < 1 or self.wrist_check_frames < 0:

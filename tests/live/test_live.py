@@ -34,7 +34,9 @@ def session(tmp_path_factory):
 def _settings(port: int, lag: int = 0, **pipeline):
     from handtraj.tensorpipe.live.settings import load_live_settings
 
-    return load_live_settings(overrides={"udp": {"port": port}, "pipeline": {"print_every_s": 0.0, **pipeline},
+    # the lift on the stage's thread unless asked: a worker process compiles the fit again per run
+    pipeline = {"print_every_s": 0.0, "lift_process": False, **pipeline}
+    return load_live_settings(overrides={"udp": {"port": port}, "pipeline": pipeline,
                                          "fit": {"iterations": 3, "calibration_frames": 8, "lag": lag},
                                          "palm": {"calibration_frames": 8, "min_frames": 2}})
 
@@ -62,20 +64,21 @@ def _config():
     return load_processing_config(overrides={"filter": {"zero_phase": False}})
 
 
-@pytest.mark.parametrize("lag", [0, 1])
-def test_replayed_session_arrives_on_udp_with_the_schema_and_near_the_truth(session, lag):
+@pytest.mark.parametrize("lag, lift_process", [(0, True), (1, False)])
+def test_replayed_session_arrives_on_udp_with_the_schema_and_near_the_truth(session, lag, lift_process):
     """Every frame once, in order, near the truth; with fit.lag 1 the lift stage holds each frame
-    until the next one is solved and flushes the last at the end of the stream."""
+    until the next one is solved and flushes the last at the end of the stream; the lift in its
+    worker process (pipeline.lift_process, the default) or on the stage's thread."""
     from handtraj.tensorpipe.live.cli import run_live
 
     receiver = PoseReceiver()
     switch_interval = sys.getswitchinterval()
     # lossless and unpaced: every frame is lifted, whatever the machine's load
-    result = run_live(_settings(receiver.port, lag, when_full="wait"), _config(), replay=session,
+    result = run_live(_settings(receiver.port, lag, when_full="wait", lift_process=lift_process), _config(), replay=session,
                       keypoints=session / "openpose_json", ros=False, max_frames=FRAMES, paced=False)
     messages = receiver.close()
     assert sys.getswitchinterval() == switch_interval  # pipeline.switch_interval_s holds for the run only
-    assert _calibration_workers() == []  # the run stopped its calibration's worker process
+    assert _calibration_workers() == []  # the run stopped its worker processes (lift, calibration)
     assert result.frames == FRAMES and result.stop_reason == "end of source"
     assert result.published == {"left": FRAMES, "right": FRAMES}
     assert all(q["dropped"] == 0 for q in result.queues.values())
@@ -243,6 +246,8 @@ def test_a_fit_lag_outside_the_window_is_refused():
         load_live_settings(overrides={"fit": {"wrist_check_frames": -1}})
     with pytest.raises(ConfigError, match="fit.background"):
         load_live_settings(overrides={"fit": {"background": "fork"}})
+    with pytest.raises(ConfigError, match="fit.background_nice"):
+        load_live_settings(overrides={"fit": {"background_nice": 20}})
 
 
 def test_rerun_view_writes_a_recording(tmp_path):
@@ -339,3 +344,65 @@ def test_the_palm_template_starts_again_when_the_fits_model_changes():
     wrist_to_middle = float((base[0] - base[9]).norm())
     assert span(state.palm.template, 0, 3) == pytest.approx(wrist_to_middle, abs=1e-9)
     assert span(before, 0, 3) != pytest.approx(wrist_to_middle, abs=1e-3)
+
+
+def _lift_inputs(frames: int = 8):
+    """Both hands' made-up detections and depths (a straight fan of joints at ~0.9 m)."""
+    import torch
+
+    generator = torch.Generator().manual_seed(3)
+    joints = torch.arange(21, dtype=torch.float64)
+    uv = torch.stack((200.0 + 3 * joints, 200.0 + 2 * (joints % 5)), dim=-1)
+    for f in range(frames):
+        noise = 0.3 * torch.randn(2, 21, 2, generator=generator, dtype=torch.float64)
+        keypoints = torch.cat((uv.expand(2, -1, -1) + noise, torch.ones(2, 21, 1, dtype=torch.float64)), dim=-1)
+        yield f / 30.0, keypoints, (0.9 + 0.002 * joints + 0.001 * f).expand(2, -1).clone()
+
+
+def _lifts():
+    from handtraj.kernels.intrinsics import PinholeCamera
+    from handtraj.tensorpipe.live.hand_state import OnlineLift
+    from handtraj.tensorpipe.live.lift_process import LiftProcess
+    from handtraj.tensorpipe.live.settings import load_live_settings
+
+    camera = PinholeCamera(365.0, 365.0, 256.0, 212.0, 512, 424)
+    fit = load_live_settings(overrides={"fit": {"compile": False, "iterations": 4, "calibration_frames": 100,
+                                                "wrist_check_frames": 0}}).fit
+    return OnlineLift(camera, _config(), fit), LiftProcess(camera, _config(), fit)
+
+
+def test_the_lift_in_its_worker_process_gives_the_same_frames():
+    here, there = _lifts()
+    try:
+        assert there.warm_up() is False and there.lag == 0 and not there.compiles
+        assert _calibration_workers(), "the worker process runs"
+        for t, keypoints, depth in _lift_inputs():
+            mine, theirs = here.step(t, keypoints, depth), there.step(t, keypoints, depth)
+            torch_testing_close(theirs.points, mine.points)
+            assert theirs.valid.equal(mine.valid) and theirs.revision.equal(mine.revision)
+        assert there.flush() == []
+    finally:
+        here.close()
+        there.close()
+    assert _calibration_workers() == []
+
+
+def test_a_lift_whose_worker_process_died_goes_on_in_this_process():
+    here, there = _lifts()
+    try:
+        frames = list(_lift_inputs(4))
+        there.step(*frames[0])
+        there._process._popen.kill()
+        with pytest.warns(RuntimeWarning, match="worker process died"):
+            lifted = there.step(*frames[1])
+        assert lifted is not None and lifted.points.shape == (2, 21, 3)
+        assert there.step(*frames[2]).valid.any()
+    finally:
+        here.close()
+        there.close()
+
+
+def torch_testing_close(actual, expected):
+    import torch
+
+    torch.testing.assert_close(actual, expected, equal_nan=True)
