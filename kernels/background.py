@@ -131,7 +131,13 @@ class BackgroundWorker:
         if self._executor is not None:
             return
         if self.mode == "process":
-            self._executor = WorkerProcess(self.nice)
+            try:
+                self._executor = WorkerProcess(self.nice)
+            except OSError as exc:  # no interpreter to start (an embedded Python), no processes left
+                warnings.warn(f"the {self.name} worker process could not start ({exc}); running its jobs on a thread",
+                              RuntimeWarning, stacklevel=2)
+                self.mode = "thread"
+                return self.start()
             self._finalizer = weakref.finalize(self, self._executor.stop)
         else:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=self.name)
@@ -172,6 +178,11 @@ class BackgroundWorker:
 def _serve() -> None:
     """The worker process: jobs from stdin, ``("ok", result)`` or ``("error", exception)`` to the
     results pipe (the original stdout; the job's own prints go to stderr)."""
+    import signal
+
+    # Ctrl-C at a terminal reaches the whole process group: the caller handles it (and stops this
+    # process when it is done); dying here would lose the job in the middle of the caller's shutdown
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     jobs = sys.stdin.buffer
     results = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
     os.dup2(sys.stderr.fileno(), sys.stdout.fileno())

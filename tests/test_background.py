@@ -101,3 +101,32 @@ def test_a_worker_process_runs_at_the_niceness_asked_for():
         assert worker.result(worker.submit(_niceness)) == min(os.nice(0) + 5, 19)
     finally:
         worker.close()
+
+
+@pytest.mark.skipif(not hasattr(os, "kill") or os.name != "posix", reason="POSIX signals")
+def test_a_worker_process_outlives_a_ctrl_c_meant_for_its_caller():
+    """Ctrl-C reaches the whole process group; the caller finishes its frames and stops the worker."""
+    import signal
+
+    worker = BackgroundWorker("process", "test")
+    try:
+        assert worker.result(worker.submit(_sleep, 0.0)) == 0.0  # started, its handlers set
+        os.kill(worker._executor._popen.pid, signal.SIGINT)
+        assert worker.result(worker.submit(_process_and_sum, np.ones(3)))[1] == 3.0
+        assert worker.mode == "process"
+    finally:
+        worker.close()
+
+
+def test_a_worker_process_that_cannot_start_leaves_its_jobs_to_a_thread(monkeypatch):
+    import sys
+
+    monkeypatch.setattr(sys, "executable", "/nonexistent/python")
+    worker = BackgroundWorker("process", "test")
+    try:
+        with pytest.warns(RuntimeWarning, match="could not start"):
+            worker.start()
+        assert worker.mode == "thread"
+        assert worker.result(worker.submit(_process_and_sum, np.ones(2)))[0] == os.getpid()
+    finally:
+        worker.close()

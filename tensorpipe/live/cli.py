@@ -172,11 +172,18 @@ def run_live(settings, config, *, replay=None, device_name="kinect", keypoints=N
 
         recording = RecordingSink(record_to, source.camera, source.nominal_rate_hz,
                                   "float32_m" if replay is not None else device.depth_unit, source.info)
+    lift = None
     if settings.pipeline.lift_process:
         from .lift_process import LiftProcess
 
-        lift = LiftProcess(source.camera, config, settings.fit)
-    else:
+        try:
+            lift = LiftProcess(source.camera, config, settings.fit)
+        except OSError as exc:  # no interpreter to start (an embedded Python), no processes left
+            import warnings
+
+            warnings.warn(f"the lift's worker process could not start ({exc}); lifting on the stage's thread",
+                          RuntimeWarning, stacklevel=2)
+    if lift is None:
         lift = OnlineLift(source.camera, config, settings.fit)
     hands = [HandState(h, config, settings.palm) for h in range(2)]
     pipeline = LivePipeline(source, provider, lift, hands, config.depth, settings, sinks, recording,
