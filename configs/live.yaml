@@ -30,10 +30,13 @@ fit:                      # the online lifting fit (kernels.handfit.OnlineHandFi
   compile: true           # torch.compile the fit's energy for the window's shape, before the first frame (~20-60 s
                           # once per process; scripts/bench_live.py: the lift then takes ~12 ms a frame instead
                           # of ~60 ms); false: plain torch
-  background: process     # where the calibration fits run beside the steps: process (a worker process of its own,
-                          # started before the first frame: it shares only the cores) | thread (it shares the
-                          # interpreter's lock: the lift's steps took 1.3-1.7x as long while it ran, against
-                          # 0.5-1.4x with the process; scripts/bench_live.py --background thread|process)
+  background: auto        # where the calibration fits (the wrist check, the lengths) run: auto = process where
+                          # frames may be dropped, inline where the queues wait (--lossless: the step that
+                          # completes the frames fits them, so a lossless replay gives the same poses on any
+                          # machine) | process (a worker process of its own, started before the first frame: it
+                          # shares only the cores) | thread (it shares the interpreter's lock: the lift's steps
+                          # took 1.3-1.7x as long while it ran, against 0.5-1.4x with the process;
+                          # scripts/bench_live.py --background thread|process) | inline
   background_nice: 19     # that process's niceness (0..19): at 19 the cores go to the live stages first and the
                           # calibration gets what is left (--background-nice N, in the same minutes: 271-273 of
                           # 301 poses sent and 106-107 ms p95 to UDP at 0, 292-299 and 71-83 ms at 10, 300 and

@@ -10,7 +10,7 @@ poses sent to a loopback UDP socket that this script reads.
    them, lift = online fit, smooth = palm frame + causal filter + gripper, published = on the
    wire), frames dropped per queue, messages per second per hand sustained; the online fit's step
    time while a calibration fit (wrist check, lengths) runs beside it against the rest of the same
-   run (``--background process|thread``: where that fit runs; ``--lift-process on|off``: the
+   run (``--background auto|process|thread|inline``: where that fit runs; ``--lift-process on|off``: the
    online fit in a worker process of its own, or on the lift stage's thread).
 2. **lossless** (``--unpaced --lossless``: every frame lifted, as fast as the machine allows): the
    live poses at their frame times against the offline ``process`` output of the same session
@@ -29,7 +29,7 @@ poses sent to a loopback UDP socket that this script reads.
 The reference in the same run: the offline ``process`` throughput (frames/s) on the same session.
 
     .venv/bin/python scripts/bench_live.py [--duration 10] [--session SESSION [--offline OUT] | --leap FILE.json.lz]
-        [--fit-iterations 10] [--switch-interval 0.001] [--lift-process on|off] [--background process|thread]
+        [--fit-iterations 10] [--switch-interval 0.001] [--lift-process on|off] [--background auto|process|thread|inline]
         [--background-nice 19] [--real-time-runs 3]
         [--fit-lag 1] [--fit-sweep 10x6,30x6,10x12,20x6x1 [--sweep-frames 120] [--only-sweep]]
 """
@@ -247,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lift-process", choices=("on", "off"), default=None,
                         help="pipeline.lift_process (the online fit in a worker process of its own)")
     parser.add_argument("--background-nice", type=int, default=None, help="fit.background_nice (0..19)")
-    parser.add_argument("--background", choices=("process", "thread"), default=None,
+    parser.add_argument("--background", choices=("auto", "process", "thread", "inline"), default=None,
                         help="fit.background (where the calibration fits run beside the steps)")
     parser.add_argument("--real-time-runs", type=int, default=1,
                         help="part 1 this many times (a shared machine's spread; the report keeps the last)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import click
@@ -172,19 +173,25 @@ def run_live(settings, config, *, replay=None, device_name="kinect", keypoints=N
 
         recording = RecordingSink(record_to, source.camera, source.nominal_rate_hz,
                                   "float32_m" if replay is not None else device.depth_unit, source.info)
+    fit = settings.fit
+    if fit.background == "auto":
+        # frames may be dropped: the calibration beside the steps, so that none waits for it; the
+        # queues wait (lossless): in the step that completes its frames, so that every result is
+        # the same on any machine
+        fit = replace(fit, background="inline" if settings.pipeline.when_full == "wait" else "process")
     lift = None
     if settings.pipeline.lift_process:
         from .lift_process import LiftProcess
 
         try:
-            lift = LiftProcess(source.camera, config, settings.fit)
+            lift = LiftProcess(source.camera, config, fit)
         except OSError as exc:  # no interpreter to start (an embedded Python), no processes left
             import warnings
 
             warnings.warn(f"the lift's worker process could not start ({exc}); lifting on the stage's thread",
                           RuntimeWarning, stacklevel=2)
     if lift is None:
-        lift = OnlineLift(source.camera, config, settings.fit)
+        lift = OnlineLift(source.camera, config, fit)
     hands = [HandState(h, config, settings.palm) for h in range(2)]
     pipeline = LivePipeline(source, provider, lift, hands, config.depth, settings, sinks, recording,
                             on_status=print_status if settings.pipeline.print_every_s else None,

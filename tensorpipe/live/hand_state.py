@@ -222,7 +222,8 @@ class OnlineLift:
         limits = angle_limits_tensor(config.hand, config.itp.angle_margin_deg, torch.float64, "cpu")
         self.fit = OnlineHandFit(camera, prior, limits, replace(fit_weights(config), iterations=fit.iterations),
                                  handedness=HANDEDNESS.double(), window=fit.window,
-                                 calibration_frames=fit.calibration_frames, compile=fit.compile, background=fit.background,
+                                 calibration_frames=fit.calibration_frames, compile=fit.compile,
+                                 background={"auto": "process", "inline": False}.get(fit.background, fit.background),
                                  background_nice=fit.background_nice,
                                  lag=fit.lag, wrist_check_frames=fit.wrist_check_frames)
 

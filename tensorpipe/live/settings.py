@@ -36,14 +36,14 @@ class FitSettings:
     compile: bool = False
     lag: int = 0
     wrist_check_frames: int = 30
-    background: str = "process"
+    background: str = "auto"
     background_nice: int = 19
 
     def __post_init__(self) -> None:
         if not 0 <= self.background_nice <= 19:
             raise ConfigError(f"fit.background_nice must be in 0..19, got {self.background_nice}")
-        if self.background not in ("process", "thread"):
-            raise ConfigError(f"fit.background must be process or thread, got {self.background!r}")
+        if self.background not in ("auto", "process", "thread", "inline"):
+            raise ConfigError(f"fit.background must be auto, process, thread or inline, got {self.background!r}")
         if self.iterations < 1 or self.window < 3 or self.calibration_frames < 1 or self.wrist_check_frames < 0:
             raise ConfigError("fit needs iterations >= 1, window >= 3, calibration_frames >= 1, "
                               f"wrist_check_frames >= 0, got {self}")

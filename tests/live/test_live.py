@@ -406,3 +406,20 @@ def torch_testing_close(actual, expected):
     import torch
 
     torch.testing.assert_close(actual, expected, equal_nan=True)
+
+
+def test_a_lossless_replay_gives_the_same_poses_every_time(session):
+    """With the queues waiting, fit.background auto calibrates in the step that completes the
+    calibration's frames: the poses do not depend on how fast the machine ran the run."""
+    from handtraj.tensorpipe.live.cli import run_live
+
+    runs = []
+    for _ in range(2):
+        receiver = PoseReceiver()
+        result = run_live(_settings(receiver.port, when_full="wait"), _config(), replay=session,
+                          keypoints=session / "openpose_json", ros=False, max_frames=FRAMES, paced=False)
+        runs.append(sorted((m["hand"], m["frame"], m["calibrated"], tuple(m["position"] or ()), tuple(m["quaternion"] or ()))
+                           for m in receiver.close()))
+        assert result.published == {"left": FRAMES, "right": FRAMES}
+    assert runs[0] == runs[1]
+    assert any(calibrated for _, _, calibrated, _, _ in runs[0])  # the bone lengths came in during the run
