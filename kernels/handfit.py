@@ -615,6 +615,33 @@ def compiled_energy():
     return torch.compile(_energy, dynamic=False)
 
 
+def energy_and_gradient(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, log_scale: Tensor,
+                        problem: _Problem, w: FitWeights, depth_sigma_m: float) -> tuple[tuple[Tensor, Tensor], Tensor]:
+    """``((d E / d rays_px, d E / d depth_units), E)`` of :func:`_energy` with the lengths fixed, by
+    ``torch.func.grad_and_value``: under ``torch.compile`` (:func:`compiled_energy_and_gradient`) the
+    forward and the backward are one graph, with no autograd engine between them."""
+    def energy(rays: Tensor, depths: Tensor) -> Tensor:
+        return _energy(rays, depths, log_lengths, log_scale, problem, w, depth_sigma_m, False)
+
+    return torch.func.grad_and_value(energy, argnums=(0, 1))(rays_px, depth_units)
+
+
+@functools.cache
+def compiled_energy_and_gradient():
+    """:func:`energy_and_gradient` through ``torch.compile``, built once per process, for the
+    online fit's final solves (:func:`_minimise` with :func:`compiled_energy` and fixed lengths).
+
+    One compiled call per evaluation instead of the compiled forward, autograd's engine and the
+    compiled backward: 0.16 against 0.29 ms an evaluation for 6 frames x 4 hands on one CPU thread,
+    the same energy and gradient to the bit there; an online step 1.17x faster (two lifts stepped
+    alternately in one process), its joints as near the offline fit (``scripts/bench_live.py
+    --fit-sweep 10x6x0``: 11.4 against 11.5 mm). The first pass of a window (no palm-side prior)
+    keeps the compiled forward and backward: the transform under inductor fails there ("Cannot
+    access storage of TensorWrapper", torch 2.13).
+    """
+    return torch.compile(energy_and_gradient, dynamic=False)
+
+
 #: fresh starts of L-BFGS after a failed line search, within the iteration budget (:func:`_minimise`)
 LINE_SEARCH_RESTARTS = 3
 
@@ -656,6 +683,17 @@ def _minimise(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengt
                            problem, w, w.depth_sigma_m, free_lengths)
         energy.backward()
         return energy
+
+    if energy_fn is compiled_energy() and not free_lengths and problem.handedness is not None:
+        fused = compiled_energy_and_gradient()
+
+        def closure() -> Tensor:  # noqa: F811  (the same energy and gradient in one compiled call)
+            log_lengths, log_scale = lengths_now()
+            (ray_gradient, depth_gradient), energy = fused(
+                rays_px.detach().to(work), depth_units.detach().to(work), log_lengths.to(work), log_scale.to(work),
+                problem, w, w.depth_sigma_m)
+            rays_px.grad, depth_units.grad = ray_gradient.to(rays_px.dtype), depth_gradient.to(depth_units.dtype)
+            return energy.detach()
 
     # The strong-Wolfe line search can find no step (t = 0) where the energy has a kink along the
     # search direction (a joint started on its parent: a bone's |p_a - p_b| at 0), and L-BFGS then

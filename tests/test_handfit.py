@@ -359,7 +359,8 @@ def test_online_fit_calibrates_in_the_background_to_the_same_lengths(mode):
 def test_compiled_online_fit_matches_the_plain_one():
     """OnlineHandFit(compile=True): full windows solved with the torch.compile'd energy reach the
     same joints as the plain energy on exact data (and the energies agree to float rounding)."""
-    from handtraj.kernels.handfit import OnlineHandFit, _energy, _Problem, compiled_energy
+    from handtraj.kernels.handfit import (OnlineHandFit, _energy, _Problem, compiled_energy, compiled_energy_and_gradient,
+                                         energy_and_gradient)
 
     truth = moving_hand(TABLE, 14, seed=3)
     uv, confidence, depth = observations(truth)
@@ -385,8 +386,14 @@ def test_compiled_online_fit_matches_the_plain_one():
     for energy in (_energy, compiled_energy()):
         value = energy(rays, units, lengths, scale, problem, weights, weights.depth_sigma_m, False)
         values.append((value.detach(), *torch.autograd.grad(value, (rays, units))))
-    for plain, compiled in zip(*values):
-        assert torch.allclose(plain, compiled, rtol=1e-4, atol=1e-3 * float(plain.abs().max()))
+    # the energy and gradient in one call (torch.func), plain and compiled: the online fit's final solves
+    for fused in (energy_and_gradient, compiled_energy_and_gradient()):
+        (ray_gradient, unit_gradient), value = fused(rays.detach(), units.detach(), lengths, scale, problem, weights,
+                                                     weights.depth_sigma_m)
+        values.append((value, ray_gradient, unit_gradient))
+    for other in values[1:]:
+        for plain, compiled in zip(values[0], other):
+            assert torch.allclose(plain, compiled, rtol=1e-4, atol=1e-3 * float(plain.abs().max()))
 
 
 def test_kernel_defaults_are_the_configured_defaults():
