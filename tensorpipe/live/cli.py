@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import click
@@ -173,25 +172,22 @@ def run_live(settings, config, *, replay=None, device_name="kinect", keypoints=N
 
         recording = RecordingSink(record_to, source.camera, source.nominal_rate_hz,
                                   "float32_m" if replay is not None else device.depth_unit, source.info)
-    fit = settings.fit
-    if fit.background == "auto":
-        # frames may be dropped: the calibration beside the steps, so that none waits for it; the
-        # queues wait (lossless): in the step that completes its frames, so that every result is
-        # the same on any machine
-        fit = replace(fit, background="inline" if settings.pipeline.when_full == "wait" else "process")
+    # the queues wait: fit.background auto calibrates in the step, so a replay's poses do not
+    # depend on the machine's speed
+    lift_args = (source.camera, config, settings.fit, settings.pipeline.when_full == "wait")
     lift = None
     if settings.pipeline.lift_process:
         from .lift_process import LiftProcess
 
         try:
-            lift = LiftProcess(source.camera, config, fit)
+            lift = LiftProcess(*lift_args)
         except OSError as exc:  # no interpreter to start (an embedded Python), no processes left
             import warnings
 
             warnings.warn(f"the lift's worker process could not start ({exc}); lifting on the stage's thread",
                           RuntimeWarning, stacklevel=2)
     if lift is None:
-        lift = OnlineLift(source.camera, config, fit)
+        lift = OnlineLift(*lift_args)
     hands = [HandState(h, config, settings.palm) for h in range(2)]
     pipeline = LivePipeline(source, provider, lift, hands, config.depth, settings, sinks, recording,
                             on_status=print_status if settings.pipeline.print_every_s else None,
@@ -199,7 +195,7 @@ def run_live(settings, config, *, replay=None, device_name="kinect", keypoints=N
     try:
         result = pipeline.run()
     finally:
-        lift.close()  # its worker processes (the run closes it too; twice is harmless)
+        lift.close()  # its worker processes (lift, calibration)
     result.source = {"replay": str(replay) if replay else None, "device": None if replay else device_name,
                      "keypoints": getattr(provider, "source", None), "paced": paced, "speed": speed}
     result.settings = {"pipeline": vars(settings.pipeline).copy(), "fit": vars(settings.fit).copy(),

@@ -214,16 +214,17 @@ class OnlineLift:
         camera: the registered frame's intrinsics.
         config: the processing settings (hand model, ``fit`` noise scales, ``itp.angle_margin_deg``).
         fit: ``LiveSettings.fit`` (iterations, window, calibration frames).
+        lossless: the pipeline's queues wait (``fit.background: auto`` then calibrates in the step).
     """
 
-    def __init__(self, camera, config, fit) -> None:
+    def __init__(self, camera, config, fit, lossless: bool = False) -> None:
         table = bone_lengths_tensor(config.hand, torch.float64, "cpu")
         prior = edge_lengths_from_bones(table, table_palm_spans(table))
         limits = angle_limits_tensor(config.hand, config.itp.angle_margin_deg, torch.float64, "cpu")
         self.fit = OnlineHandFit(camera, prior, limits, replace(fit_weights(config), iterations=fit.iterations),
                                  handedness=HANDEDNESS.double(), window=fit.window,
                                  calibration_frames=fit.calibration_frames, compile=fit.compile,
-                                 background={"auto": "process", "inline": False}.get(fit.background, fit.background),
+                                 background=fit.calibration_mode(lossless),
                                  background_nice=fit.background_nice,
                                  lag=fit.lag, wrist_check_frames=fit.wrist_check_frames)
 

@@ -27,10 +27,10 @@ _LIFTS: dict = {}
 _KEYS = itertools.count()
 
 
-def _create(key: str, camera, config, fit) -> None:
+def _create(key: str, camera, config, fit, lossless: bool) -> None:
     from .hand_state import OnlineLift
 
-    _LIFTS[key] = OnlineLift(camera, config, fit)
+    _LIFTS[key] = OnlineLift(camera, config, fit, lossless)
 
 
 def _call(key: str, method: str, *args):
@@ -50,13 +50,13 @@ class LiftProcess:
     an answer (:meth:`warm_up`, :meth:`step`) waits for it.
     """
 
-    def __init__(self, camera, config, fit) -> None:
-        self._arguments = (camera, config, fit)
+    def __init__(self, camera, config, fit, lossless: bool = False) -> None:
+        self._arguments = (camera, config, fit, lossless)
         self._fit = fit
         self._key = f"{os.getpid()}-{next(_KEYS)}"
         self._local = None  # the OnlineLift in this process, once the worker died
         self._process: WorkerProcess | None = WorkerProcess()
-        self._created = self._process.submit(_create, self._key, camera, config, fit)
+        self._created = self._process.submit(_create, self._key, *self._arguments)
 
     @property
     def compiles(self) -> bool:

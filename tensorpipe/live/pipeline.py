@@ -229,8 +229,6 @@ class LivePipeline:
             capture.join()
             for thread in threads.values():  # the end marker travels behind the last frame
                 thread.join()
-            if hasattr(self.lift, "close"):
-                self.lift.close()  # its worker processes (lift, calibration)
         errors = [f"{name}: {t.first_error} ({t.errors} frames)" for name, t in threads.items() if t.errors]
         recording = None
         if self.recording is not None:

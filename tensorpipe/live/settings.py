@@ -50,6 +50,14 @@ class FitSettings:
         if not 0 <= self.lag < self.window:
             raise ConfigError(f"fit.lag must be in [0, window), got {self.lag} for a window of {self.window}")
 
+    def calibration_mode(self, lossless: bool) -> str | bool:
+        """``OnlineHandFit``'s ``background`` for ``background``: "auto" is a worker process where
+        frames may be dropped (no step waits for the fit) and the step itself where the queues wait
+        (``lossless``: every result the same on any machine); "inline" is the step itself (False)."""
+        if self.background == "auto":
+            return False if lossless else "process"
+        return False if self.background == "inline" else self.background
+
 
 @dataclass(frozen=True)
 class PalmSettings:

@@ -248,6 +248,10 @@ def test_a_fit_lag_outside_the_window_is_refused():
         load_live_settings(overrides={"fit": {"background": "fork"}})
     with pytest.raises(ConfigError, match="fit.background_nice"):
         load_live_settings(overrides={"fit": {"background_nice": 20}})
+    mode = lambda background, lossless: load_live_settings(  # noqa: E731
+        overrides={"fit": {"background": background}}).fit.calibration_mode(lossless)
+    assert (mode("auto", False), mode("auto", True)) == ("process", False)
+    assert (mode("thread", True), mode("process", True), mode("inline", False)) == ("thread", "process", False)
 
 
 def test_rerun_view_writes_a_recording(tmp_path):
