@@ -17,7 +17,12 @@ pipeline:
                           # 0.005, 248-287 at 0.001; the shared machine's own swings are larger than that)
 
 fit:                      # the online lifting fit (kernels.handfit.OnlineHandFit), per hand
-  iterations: 10          # L-BFGS iterations per frame (warm started from the previous frame)
+  iterations: 15          # L-BFGS iterations per frame (warm started from the previous frame)
+  solver: batched         # batched: each hand and start its own L-BFGS (history, step), one evaluation per
+                          # iteration, the update compiled (kernels/lbfgs.py) | lbfgs: torch.optim.LBFGS over
+                          # all of them (strong-Wolfe line search). A step of 15 batched iterations takes what
+                          # 10 of lbfgs took (~12 ms), its joints 1-2 mm nearer the offline fit
+                          # (scripts/bench_live.py --fit-sweep 10x6x0:lbfgs,15x6x0:batched)
   window: 6               # frames solved together (motion prior); >= 3
   calibration_frames: 150 # frames with the hand seen before the bone lengths are fitted and frozen
   wrist_check_frames: 30  # frames after which the wrist start (behind the knuckles, or at its measured depth) is

@@ -77,6 +77,7 @@ from .background import MODES as BACKGROUND_MODES
 from .background import BackgroundWorker
 from .camera import PinholeCamera, pixel_rays
 from .hand_model import NUM_KEYPOINTS, PARENT
+from .lbfgs import minimise_batched
 
 #: knuckle-to-knuckle spans that make the palm a rigid fan (index-middle, middle-ring, ring-little,
 #: index-little); not bones, but a person's palm keeps them
@@ -122,6 +123,7 @@ class FitWeights:
     min_keypoints: int = 5
     min_depths: int = 2
     iterations: int = 80
+    solver: str = "lbfgs"
     far_wrist_start: bool = True
     length_iterations: int = 1
     length_tolerance_log: float = 0.01
@@ -216,6 +218,11 @@ _INDEX_CACHE: dict[tuple[str, torch.device], Tensor] = {}
 def _take(points: Tensor, name: str) -> Tensor:
     """``points[..., _INDEX[name], :]`` by ``index_select`` (much cheaper than list indexing, and its
     gradient an ``index_add``)."""
+    if torch.compiler.is_compiling():
+        # a constant of the traced graph: a tensor made while tracing must not reach the cache
+        # (under torch.func's transforms it is a wrapper that inductor cannot read back:
+        # "Cannot access storage of TensorWrapper" where a compiled gradient was the first call)
+        return points.index_select(-2, torch.tensor(_INDEX[name], dtype=torch.long, device=points.device))
     key = (name, points.device)
     if key not in _INDEX_CACHE:
         _INDEX_CACHE[key] = torch.tensor(_INDEX[name], dtype=torch.long, device=points.device)
@@ -642,6 +649,99 @@ def compiled_energy_and_gradient():
     return torch.compile(energy_and_gradient, dynamic=False)
 
 
+def hand_energies(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, problem: _Problem, w: FitWeights,
+                  depth_sigma_m: float) -> Tensor:
+    """``(H,)`` :func:`_energy` at fixed lengths, per hand (each hand's terms summed over its frames
+    and joints): the hands are independent problems, which :func:`minimise_batched` solves apart."""
+    points = _points(rays_px, depth_units, problem)
+    active = problem.active.unsqueeze(-1)
+    per_hand = lambda energy: energy.sum(dim=[d for d in range(energy.dim()) if d != 1])  # noqa: E731
+    total = 0.0
+    for energy, fitted_only in _terms(rays_px, points, torch.exp(log_lengths), problem, w, depth_sigma_m):
+        total = total + per_hand(torch.where(active, energy, 0.0) if fitted_only else energy)
+    return total + per_hand(_motion_terms(points, problem, w))
+
+
+def hand_energies_and_gradient(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, problem: _Problem,
+                               w: FitWeights, depth_sigma_m: float) -> tuple[tuple[Tensor, Tensor], Tensor]:
+    """``((d E / d rays_px, d E / d depth_units), E (H,))`` of :func:`hand_energies` (``E``'s sum
+    differentiated: a hand's gradient is its own energy's), by ``torch.func.grad_and_value``."""
+    def total(rays: Tensor, depths: Tensor) -> tuple[Tensor, Tensor]:
+        per_hand = hand_energies(rays, depths, log_lengths, problem, w, depth_sigma_m)
+        return per_hand.sum(), per_hand
+
+    gradient, (_, per_hand) = torch.func.grad_and_value(total, argnums=(0, 1), has_aux=True)(rays_px, depth_units)
+    return gradient, per_hand
+
+
+def _flatten_per_hand(rays_px: Tensor, depth_units: Tensor) -> Tensor:
+    """``(H, F * 21 * 3)``: each hand's rays ``(F, H, 21, 2)`` then depths ``(F, H, 21)``, in a row."""
+    H = rays_px.shape[1]
+    return torch.cat((rays_px.transpose(0, 1).reshape(H, -1), depth_units.transpose(0, 1).reshape(H, -1)), -1)
+
+
+def _unflatten_per_hand(x: Tensor, F: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """:func:`_flatten_per_hand`'s inverse, in ``dtype``: ``(rays_px (F, H, 21, 2), depth_units (F, H, 21))``."""
+    H = x.shape[0]
+    rays = x[:, :F * NUM_KEYPOINTS * 2].reshape(H, F, NUM_KEYPOINTS, 2).transpose(0, 1)
+    depths = x[:, F * NUM_KEYPOINTS * 2:].reshape(H, F, NUM_KEYPOINTS).transpose(0, 1)
+    return rays.to(dtype).contiguous(), depths.to(dtype).contiguous()
+
+
+def flat_hand_energies_and_gradient(x: Tensor, log_lengths: Tensor, problem: _Problem, w: FitWeights,
+                                    depth_sigma_m: float) -> tuple[Tensor, Tensor]:
+    """``(E (H,), d E / d x (H, n))`` of :func:`hand_energies` at the variables ``x``
+    (:func:`_flatten_per_hand`'s rows, any float dtype; evaluated in the problem's), both in ``x``'s dtype."""
+    rays_px, depth_units = _unflatten_per_hand(x, problem.active.shape[0], problem.observed_px.dtype)
+    (ray_gradient, depth_gradient), energy = hand_energies_and_gradient(rays_px, depth_units, log_lengths, problem, w,
+                                                                        depth_sigma_m)
+    return energy.to(x.dtype), _flatten_per_hand(ray_gradient, depth_gradient).to(x.dtype)
+
+
+@functools.cache
+def compiled_hand_energies_and_gradient():
+    """:func:`flat_hand_energies_and_gradient` through ``torch.compile`` (the unflattening, the
+    forward and the backward one graph), built once per process: the online fit's evaluation with
+    ``FitWeights.solver == "batched"``."""
+    return torch.compile(flat_hand_energies_and_gradient, dynamic=False)
+
+
+#: the solvers of :func:`_minimise` (``FitWeights.solver``)
+SOLVERS = ("lbfgs", "batched")
+
+
+def _minimise_batched(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, w: FitWeights,
+                      compiled: bool) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`_minimise` at fixed lengths by :func:`~kernels.lbfgs.minimise_batched`: each hand its
+    own problem (its own history and step), one evaluation per iteration.
+
+    The variables are flattened per hand (:func:`_flatten_per_hand`, float64 like ``_minimise``'s);
+    the energy and its gradient are evaluated in the problem's dtype, with ``compiled`` as one graph
+    (:func:`compiled_hand_energies_and_gradient`), and the update between them too
+    (:func:`~kernels.lbfgs.compiled_advance`).
+    """
+    work = problem.observed_px.dtype
+    F, H = rays_px.shape[:2]
+    if compiled:
+        if problem.handedness is None:
+            # the first pass (no palm-side prior) as the final solve's graph: handedness 0 makes
+            # every bend 0 and the flexion term a constant, so one compiled shape serves both
+            problem = replace(problem, handedness=torch.zeros(H, dtype=work, device=problem.observed_px.device))
+    lengths = log_lengths.detach().to(work)
+    evaluate_fn = compiled_hand_energies_and_gradient() if compiled else flat_hand_energies_and_gradient
+
+    def evaluate(x: Tensor) -> tuple[Tensor, Tensor]:
+        return evaluate_fn(x, lengths, problem, w, w.depth_sigma_m)
+
+    x0 = _flatten_per_hand(rays_px.detach(), depth_units.detach()).double()
+    solved = minimise_batched(evaluate, x0, w.iterations, history=min(LBFGS_HISTORY, w.iterations), compiled=compiled)
+    rays, depths = _unflatten_per_hand(solved.x, F, work)
+    return rays, depths, lengths
+
+
+#: pairs of history of either solver
+LBFGS_HISTORY = 20
+
 #: fresh starts of L-BFGS after a failed line search, within the iteration budget (:func:`_minimise`)
 LINE_SEARCH_RESTARTS = 3
 
@@ -654,6 +754,8 @@ def _minimise(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengt
     overflow float32); the energy is evaluated in the problem's dtype, by ``energy_fn`` (a
     compiled :func:`_energy`, :func:`compiled_energy`) or :func:`_energy`.
     """
+    if w.solver == "batched" and not free_lengths:
+        return _minimise_batched(problem, rays_px, depth_units, log_lengths, w, energy_fn is compiled_energy())
     energy_fn = _energy if energy_fn is None else energy_fn
     work = problem.observed_px.dtype
     rays_px = rays_px.detach().double().clone().requires_grad_(True)
@@ -704,7 +806,7 @@ def _minimise(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengt
     for _ in range(1 + LINE_SEARCH_RESTARTS):
         if remaining <= 0:
             break
-        optimiser = torch.optim.LBFGS(variables, lr=1.0, max_iter=remaining, history_size=20,
+        optimiser = torch.optim.LBFGS(variables, lr=1.0, max_iter=remaining, history_size=LBFGS_HISTORY,
                                       line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
         optimiser.step(closure)
         state = optimiser.state[variables[0]]
@@ -1844,7 +1946,7 @@ class OnlineHandFit:
         times = torch.tensor([frame[3] for frame in frames], dtype=torch.float64).numpy()
         handedness = None if self.handedness is None else torch.as_tensor(self.handedness).cpu().numpy()
         job = (self.camera, self.prior_lengths.cpu().numpy(), self.angle_limits.cpu().numpy(),
-               replace(self.weights, iterations=FitWeights().iterations), handedness, stack(0), stack(1), stack(2), times)
+               replace(self.weights, iterations=FitWeights().iterations, solver=FitWeights().solver), handedness, stack(0), stack(1), stack(2), times)
         if self._worker is not None:
             self._pending = (kind, self._worker.submit(calibration_job, *job))
         else:

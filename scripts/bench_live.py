@@ -22,14 +22,15 @@ poses sent to a loopback UDP socket that this script reads.
    live per-hand stage (palm template from the first frames, causal filter carried frame to
    frame) against the same offline output: what the online fit adds is the difference to 2.
 
-4. ``--fit-sweep 10x6,30x6,20x6x1``: the online fit alone (iterations x window [x lag]) on the
-   first ``--sweep-frames`` frames, bones calibrated after half of them: its joints after
-   calibration against the offline fit's joints and the truth, and its time per frame.
+4. ``--fit-sweep 10x6,30x6,20x6x1,15x6x0:lbfgs``: the online fit alone (iterations x window [x
+   lag] [: solver, ``fit.solver``; the configured one without]) on the first ``--sweep-frames``
+   frames, bones calibrated after half of them: its joints after calibration against the offline
+   fit's joints and the truth, and its time per frame.
 
 The reference in the same run: the offline ``process`` throughput (frames/s) on the same session.
 
     .venv/bin/python scripts/bench_live.py [--duration 10] [--session SESSION [--offline OUT] | --leap FILE.json.lz]
-        [--fit-iterations 10] [--switch-interval 0.001] [--lift-process on|off] [--background auto|process|thread|inline]
+        [--fit-iterations 15] [--fit-solver batched|lbfgs] [--switch-interval 0.001] [--lift-process on|off] [--background auto|process|thread|inline]
         [--background-nice 19] [--real-time-runs 3]
         [--fit-lag 1] [--fit-sweep 10x6,30x6,10x12,20x6x1 [--sweep-frames 120] [--only-sweep]]
 """
@@ -163,14 +164,14 @@ def smoothing_only(offline: Path, config, settings) -> dict:
     return out
 
 
-def fit_sweep(session: Path, offline: Path, config, variants: list[tuple[int, ...]], frames: int) -> dict:
+def fit_sweep(session: Path, offline: Path, config, variants: list[tuple], frames: int) -> dict:
     from handtraj.tensorpipe.machine import torch_threads
 
     with torch_threads(load_live_settings().pipeline.torch_threads):  # as the live lift stage runs it
         return _fit_sweep(session, offline, config, variants, frames)
 
 
-def _fit_sweep(session: Path, offline: Path, config, variants: list[tuple[int, ...]], frames: int) -> dict:
+def _fit_sweep(session: Path, offline: Path, config, variants: list[tuple], frames: int) -> dict:
     import torch
 
     from handtraj.tensorpipe.live.detection import StoredKeypoints, joint_depths
@@ -192,10 +193,11 @@ def _fit_sweep(session: Path, offline: Path, config, variants: list[tuple[int, .
     rows = [p for *_, p in data[half:]]
     offline_truth = 1e3 * np.linalg.norm(lifted["keypoints"][rows] - truth["keypoints3d"][rows], axis=-1)[lifted["valid"][rows]]
     out = {}
-    for iterations, window, *lag in variants:
+    for solver, (iterations, window, *lag) in variants:
         lag = lag[0] if lag else 0
-        settings = load_live_settings(overrides={"fit": {"iterations": iterations, "window": window, "lag": lag,
-                                                         "calibration_frames": half}})
+        fit = {"iterations": iterations, "window": window, "lag": lag, "calibration_frames": half}
+        settings = load_live_settings(overrides={"fit": dict(fit, **({"solver": solver} if solver else {}))})
+        solver = settings.fit.solver
         lift = OnlineLift(replay.camera, config, settings.fit)
         lift.warm_up()
         seconds, to_offline, to_truth = [], [], []
@@ -213,10 +215,10 @@ def _fit_sweep(session: Path, offline: Path, config, variants: list[tuple[int, .
                 to_truth.append(np.linalg.norm(points - truth["keypoints3d"][position], axis=-1)[valid])
         lift.close()
         to_offline, to_truth = 1e3 * np.concatenate(to_offline), 1e3 * np.concatenate(to_truth)
-        print(f"   {iterations} iterations, window {window}, lag {lag}: {1e3 * np.median(seconds):.0f} ms/frame; joints after "
+        print(f"   {iterations} iterations, window {window}, lag {lag}, solver {solver}: {1e3 * np.median(seconds):.0f} ms/frame; joints after "
               f"calibration: to the offline fit median {np.median(to_offline):.1f} mm, to the truth {np.median(to_truth):.1f} mm "
               f"(offline fit to the truth {np.median(offline_truth):.1f} mm)", flush=True)
-        out[f"{iterations}x{window}x{lag}"] = {"ms_per_frame": 1e3 * float(np.median(seconds)),
+        out[f"{iterations}x{window}x{lag}:{solver}"] = {"ms_per_frame": 1e3 * float(np.median(seconds)),
                                          "to_offline_mm": float(np.median(to_offline)), "to_truth_mm": float(np.median(to_truth))}
     return out
 
@@ -237,9 +239,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--offline", type=Path, default=None,
                         help="an existing `process` output of --session with filter.zero_phase: false (skips the reference run)")
     parser.add_argument("--fit-iterations", type=int, default=None)
+    parser.add_argument("--fit-solver", choices=("batched", "lbfgs"), default=None,
+                        help="fit.solver (the online fit's L-BFGS: each hand its own, or torch.optim.LBFGS)")
     parser.add_argument("--fit-lag", type=int, default=None, help="frames the online fit waits for (fit.lag)")
     parser.add_argument("--json", type=Path, default=None, help="also write the numbers here")
-    parser.add_argument("--fit-sweep", type=str, default=None, help="online fit variants ITERATIONSxWINDOW[xLAG],...")
+    parser.add_argument("--fit-sweep", type=str, default=None,
+                        help="online fit variants ITERATIONSxWINDOW[xLAG][:SOLVER],...")
     parser.add_argument("--sweep-frames", type=int, default=120)
     parser.add_argument("--only-sweep", action="store_true", help="with --offline: run part 4 only")
     parser.add_argument("--switch-interval", type=float, default=None,
@@ -264,6 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     overrides = {"pipeline": {"print_every_s": 0.0}}
     if args.fit_iterations:
         overrides.setdefault("fit", {})["iterations"] = args.fit_iterations
+    if args.fit_solver is not None:
+        overrides.setdefault("fit", {})["solver"] = args.fit_solver
     if args.fit_lag is not None:
         overrides.setdefault("fit", {})["lag"] = args.fit_lag
     if args.switch_interval is not None:
@@ -295,7 +302,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{frames / offline_s:.1f} frames/s")
 
     report: dict = {"machine": describe_machine(), "frames": frames, "offline_process_s": offline_s}
-    variants = [tuple(int(x) for x in v.split("x")) for v in args.fit_sweep.split(",")] if args.fit_sweep else []
+    variants = []
+    for variant in args.fit_sweep.split(",") if args.fit_sweep else []:
+        shape, _, solver = variant.partition(":")
+        variants.append((solver or args.fit_solver, tuple(int(x) for x in shape.split("x"))))
     if args.only_sweep:
         print("\n4. the online fit alone:")
         report["fit_sweep"] = fit_sweep(session, work / "offline", config, variants, args.sweep_frames)

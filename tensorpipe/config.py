@@ -337,6 +337,10 @@ class FitConfig:
     #: L-BFGS iterations of the final solve; the calibration solve (lengths free) runs half as many.
     #: The motion prior couples the frames, and those slow temporal modes need about this many
     iterations: int = 80
+    #: the solver of the solves at fixed lengths: lbfgs (torch.optim.LBFGS, one strong-Wolfe line
+    #: search over every hand) | batched (kernels.lbfgs: each hand its own history and step, one
+    #: evaluation per iteration)
+    solver: str = "lbfgs"
     #: calibrate each hand a second time from its wrist behind the knuckles (a hand pointing at the
     #: camera hides its wrist behind its fingers, whose surface the wrist would otherwise start and
     #: stay on) and keep, per hand, the start whose fit has the lower energy
@@ -361,6 +365,7 @@ class FitConfig:
         require(1 <= self.min_keypoints <= 21, "fit.min_keypoints must be within 1..21")
         require(1 <= self.min_depths <= 21, "fit.min_depths must be within 1..21")
         require(0 <= self.iterations <= 10000, "fit.iterations must be within 0..10000")
+        require(self.solver in ("lbfgs", "batched"), f"fit.solver must be lbfgs or batched, got {self.solver!r}")
         require(0 <= self.length_iterations <= 100, "fit.length_iterations must be within 0..100")
         require(math.isfinite(self.length_tolerance_log) and self.length_tolerance_log >= 0,
                 f"fit.length_tolerance_log must be 0 or a positive number, got {self.length_tolerance_log!r}")

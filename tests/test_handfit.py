@@ -396,6 +396,56 @@ def test_compiled_online_fit_matches_the_plain_one():
             assert torch.allclose(plain, compiled, rtol=1e-4, atol=1e-3 * float(plain.abs().max()))
 
 
+@pytest.mark.parametrize("compile", [False, True])
+def test_batched_solver_online_fit_reaches_the_exact_joints(compile):
+    """FitWeights(solver="batched"): each hand (and start) its own L-BFGS problem, plain or with the
+    iteration compiled, reaches the exact joints as the default solver does."""
+    from handtraj.kernels.handfit import OnlineHandFit
+
+    truth = moving_hand(TABLE, 14, seed=3)
+    uv, confidence, depth = observations(truth)
+    weights = FitWeights(pixel_sigma_px=0.3, depth_sigma_m=0.003, bone_sigma_m=0.001, iterations=20, solver="batched")
+    online = OnlineHandFit(CAMERA, edges_of(TABLE), angle_limits_tensor(CONFIG.hand, 5.0), weights,
+                           handedness=torch.ones(1), window=4, calibration_frames=6, compile=compile)
+    assert online.warm_up(hands=1) == compile
+    points = torch.cat([online.step(uv[f], confidence[f], depth[f], f / 15.0).points for f in range(14)])
+    assert float((points[:, 0] - torch.as_tensor(truth)).norm(dim=-1).max()) < 3e-3
+
+
+def test_hand_energies_are_the_energy_split_by_hand():
+    """:func:`hand_energies` sums to :func:`_energy` at fixed lengths, each hand's gradient is its
+    own energy's, and the flattened evaluation (plain and compiled) gives the same numbers."""
+    from handtraj.kernels.handfit import (_energy, _flatten_per_hand, _Problem, compiled_hand_energies_and_gradient,
+                                         flat_hand_energies_and_gradient, hand_energies)
+
+    d = dict(dtype=torch.float32)
+    F, H = 4, 2
+    generator = torch.Generator().manual_seed(4)
+    rays = (torch.randn(F, H, 21, 2, generator=generator, **d) * 50).requires_grad_()
+    units = (300 + torch.randn(F, H, 21, generator=generator, **d)).requires_grad_()
+    problem = _Problem(rays.detach() + 1, torch.ones(F, H, 21, **d), torch.full((F, H, 21), 0.9, **d),
+                       torch.ones(F, H, 21, dtype=torch.bool), torch.arange(F, dtype=torch.float64) / 15,
+                       torch.ones(F, H, dtype=torch.bool), torch.tensor([365.0, 365.0], **d), torch.tensor(0.003, **d),
+                       angle_limits_tensor(CONFIG.hand, 5.0).float(), torch.log(edges_of(TABLE).float()),
+                       torch.tensor([1.0, -1.0], **d))
+    weights = FitWeights()
+    lengths = problem.log_prior.expand(H, -1)
+    per_hand = hand_energies(rays, units, lengths, problem, weights, weights.depth_sigma_m)
+    assert per_hand.shape == (H,)
+    total = _energy(rays, units, lengths, torch.zeros(H, **d), problem, weights, weights.depth_sigma_m, False)
+    torch.testing.assert_close(per_hand.sum(), total, rtol=1e-5, atol=0)
+    ray_gradient, unit_gradient = torch.autograd.grad(per_hand[0], (rays, units))
+    assert float(ray_gradient[:, 1].abs().max()) == 0 and float(unit_gradient[:, 1].abs().max()) == 0  # hand 0's own
+    full = torch.autograd.grad(total, (rays, units))
+    x = _flatten_per_hand(rays.detach(), units.detach()).double()
+    for evaluate in (flat_hand_energies_and_gradient, compiled_hand_energies_and_gradient()):
+        energy, gradient = evaluate(x, lengths, problem, weights, weights.depth_sigma_m)
+        assert energy.dtype == gradient.dtype == torch.float64 and gradient.shape == x.shape
+        torch.testing.assert_close(energy.float(), per_hand.detach(), rtol=1e-5, atol=0)
+        expected = _flatten_per_hand(*full).double()
+        torch.testing.assert_close(gradient, expected, rtol=1e-4, atol=1e-4 * float(expected.abs().max()))
+
+
 def test_kernel_defaults_are_the_configured_defaults():
     from handtraj.tensorpipe.process.lifting import fit_weights
 

@@ -221,7 +221,7 @@ class OnlineLift:
         table = bone_lengths_tensor(config.hand, torch.float64, "cpu")
         prior = edge_lengths_from_bones(table, table_palm_spans(table))
         limits = angle_limits_tensor(config.hand, config.itp.angle_margin_deg, torch.float64, "cpu")
-        self.fit = OnlineHandFit(camera, prior, limits, replace(fit_weights(config), iterations=fit.iterations),
+        self.fit = OnlineHandFit(camera, prior, limits, replace(fit_weights(config), iterations=fit.iterations, solver=fit.solver),
                                  handedness=HANDEDNESS.double(), window=fit.window,
                                  calibration_frames=fit.calibration_frames, compile=fit.compile,
                                  background=fit.calibration_mode(lossless),

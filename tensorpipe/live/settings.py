@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from handtraj.kernels.handfit import SOLVERS
 from handtraj.tensorpipe.config import ConfigError, load_settings
 
 
@@ -30,7 +31,7 @@ class PipelineSettings:
 
 @dataclass(frozen=True)
 class FitSettings:
-    iterations: int = 10
+    iterations: int = 15
     window: int = 6
     calibration_frames: int = 150
     compile: bool = False
@@ -38,8 +39,11 @@ class FitSettings:
     wrist_check_frames: int = 30
     background: str = "auto"
     background_nice: int = 19
+    solver: str = "batched"
 
     def __post_init__(self) -> None:
+        if self.solver not in SOLVERS:
+            raise ConfigError(f"fit.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
         if not 0 <= self.background_nice <= 19:
             raise ConfigError(f"fit.background_nice must be in 0..19, got {self.background_nice}")
         if self.background not in ("auto", "process", "thread", "inline"):
