@@ -20,9 +20,11 @@ fit:                      # the online lifting fit (kernels.handfit.OnlineHandFi
   iterations: 15          # L-BFGS iterations per frame (warm started from the previous frame)
   solver: batched         # batched: each hand and start its own L-BFGS (history, step), one evaluation per
                           # iteration, the update compiled (kernels/lbfgs.py) | lbfgs: torch.optim.LBFGS over
-                          # all of them (strong-Wolfe line search). A step of 15 batched iterations takes what
-                          # 10 of lbfgs took (~12 ms), its joints 1-2 mm nearer the offline fit
-                          # (scripts/bench_live.py --fit-sweep 10x6x0:lbfgs,15x6x0:batched)
+                          # all of them (strong-Wolfe line search). 15 batched iterations took 0.91-0.97x the
+                          # time of 10 lbfgs ones (the old default), their joints 0-1.4 mm nearer the offline
+                          # fit; 12: 0.79-0.88x, 0.1-1.0 mm; 20: 1.15-1.21x, 0.4-2.5 mm (a simulated periodic
+                          # scene and three Leap recordings; scripts/bench_live.py --fit-sweep
+                          # 10x6x0:lbfgs,12x6x0,15x6x0,20x6x0 --only-sweep, docs/benchmarks.md "Live")
   window: 6               # frames solved together (motion prior); >= 3
   calibration_frames: 150 # frames with the hand seen before the bone lengths are fitted and frozen
   wrist_check_frames: 30  # frames after which the wrist start (behind the knuckles, or at its measured depth) is

@@ -56,7 +56,13 @@ detection no hand could reach is taken as missing, :func:`_stray_detections`):
 
 Long sessions are solved in overlapping chunks, with steps 1-2 on frames spread over the session.
 :class:`OnlineHandFit` is the same fit frame by frame for live use (a short window warm-started
-from the previous frame, lengths calibrated once and frozen).
+from the previous frame, lengths calibrated once and frozen). With ``solver="batched"`` the solves
+at fixed lengths treat each hand as its own problem (:mod:`kernels.lbfgs`: its own history and
+step, one evaluation per iteration, :func:`hand_energies`): the live default, where a window's
+few hundred unknowns per hand make the line search's bookkeeping, not the energy, the cost.
+Offline (``fit.solver`` of ``configs/default.yaml``) it reached the same joints on the fit
+inputs of ``scripts/bench_scenes.py``'s scenes in about twice the time (an eager update over
+whole-chunk histories), so ``lbfgs`` stays the offline default.
 
 Shapes: ``F`` frames (time order), ``H`` hands, 21 keypoints (``kernels.hand_model``), ``E`` edges
 (``EDGES``: the 20 bones, indexed like ``PARENT``, then the palm spans). Metres, seconds, radians,
@@ -130,6 +136,15 @@ class FitWeights:
     chunk_frames: int = 1024
     chunk_overlap: int = 16
 
+    def __post_init__(self) -> None:
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
+
+
+#: the solvers of the solves at fixed lengths (``FitWeights.solver``): ``lbfgs`` = ``torch.optim.LBFGS``
+#: over every hand at once, ``batched`` = :func:`~kernels.lbfgs.minimise_batched`, each hand its own
+SOLVERS = ("lbfgs", "batched")
+
 
 class HandFit(NamedTuple):
     """Result of :func:`fit_hands`.
@@ -180,6 +195,14 @@ def _frame_of(fit: HandFit, index: int) -> HandFit:
     fields = {name: getattr(fit, name)[index:stop] for name in PER_FRAME_FIELDS}
     if fit.energy is not None:
         fields["energy"] = fit.energy[index:stop]
+    return fit._replace(**fields)
+
+
+def _frames_from(fit: HandFit, first: int) -> HandFit:
+    """``fit``'s frames from ``first`` on (the per-hand fields whole)."""
+    fields = {name: getattr(fit, name)[first:] for name in PER_FRAME_FIELDS}
+    if fit.energy is not None:
+        fields["energy"] = fit.energy[first:]
     return fit._replace(**fields)
 
 
@@ -698,16 +721,24 @@ def flat_hand_energies_and_gradient(x: Tensor, log_lengths: Tensor, problem: _Pr
     return energy.to(x.dtype), _flatten_per_hand(ray_gradient, depth_gradient).to(x.dtype)
 
 
+def flat_hand_energies_by_autograd(x: Tensor, log_lengths: Tensor, problem: _Problem, w: FitWeights,
+                                   depth_sigma_m: float) -> tuple[Tensor, Tensor]:
+    """:func:`flat_hand_energies_and_gradient` by autograd's engine: the same numbers, and uncompiled
+    about 3x faster than ``torch.func``'s transform (whose wrappers every eager operation pays)."""
+    x = x.detach().requires_grad_(True)
+    with torch.enable_grad():
+        rays_px, depth_units = _unflatten_per_hand(x, problem.active.shape[0], problem.observed_px.dtype)
+        energy = hand_energies(rays_px, depth_units, log_lengths, problem, w, depth_sigma_m)
+        (gradient,) = torch.autograd.grad(energy.sum(), x)
+    return energy.detach().to(x.dtype), gradient
+
+
 @functools.cache
 def compiled_hand_energies_and_gradient():
     """:func:`flat_hand_energies_and_gradient` through ``torch.compile`` (the unflattening, the
     forward and the backward one graph), built once per process: the online fit's evaluation with
     ``FitWeights.solver == "batched"``."""
     return torch.compile(flat_hand_energies_and_gradient, dynamic=False)
-
-
-#: the solvers of :func:`_minimise` (``FitWeights.solver``)
-SOLVERS = ("lbfgs", "batched")
 
 
 def _minimise_batched(problem: _Problem, rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, w: FitWeights,
@@ -728,7 +759,7 @@ def _minimise_batched(problem: _Problem, rays_px: Tensor, depth_units: Tensor, l
             # every bend 0 and the flexion term a constant, so one compiled shape serves both
             problem = replace(problem, handedness=torch.zeros(H, dtype=work, device=problem.observed_px.device))
     lengths = log_lengths.detach().to(work)
-    evaluate_fn = compiled_hand_energies_and_gradient() if compiled else flat_hand_energies_and_gradient
+    evaluate_fn = compiled_hand_energies_and_gradient() if compiled else flat_hand_energies_by_autograd
 
     def evaluate(x: Tensor) -> tuple[Tensor, Tensor]:
         return evaluate_fn(x, lengths, problem, w, w.depth_sigma_m)
@@ -1673,7 +1704,8 @@ class OnlineHandFit:
 
     Every new frame is solved together with the ``window - 1`` frames before it (their detections
     and depths are kept; the motion prior needs them), with ``weights.iterations`` L-BFGS
-    iterations; only the newest frame is returned, so nothing waits for the future. Each joint
+    iterations (by ``weights.solver``; the calibration fits use the offline defaults' solver and
+    iterations); only the newest frame is returned, so nothing waits for the future. Each joint
     starts from its measured depth, where it has none from where the previous solve left it
     (starting every joint of the frames solved before from their previous solutions changed
     nothing measurable: the newest frame's convergence is the limit).
@@ -1791,18 +1823,26 @@ class OnlineHandFit:
         if not self.calibrated and (self._pending is None or self._pending[0] == "wrist"):
             self._calibration.append((uv, confidence, measured_depth, float(timestamp)))
             self._calibration_seen += bool(confidence.gt(0).any())
-        stack = lambda i: torch.stack([frame[i] for frame in self._recent])  # noqa: E731
-        times = torch.tensor([frame[3] for frame in self._recent], dtype=torch.float64)
-        start = torch.stack([frame[4] if frame[4] is not None else torch.full_like(frame[2], float("nan"))
-                             for frame in self._recent])
-        hidden = torch.stack([frame[5] if frame[5] is not None else torch.zeros_like(frame[1], dtype=torch.bool)
+        # with ``compile`` a window not yet full is padded at its start with frames without
+        # detections (no hand fitted there: they add no term), so every step is the compiled solve
+        # of the full window's shape; solved plainly instead, each of the first frames took 2-4x a
+        # compiled step (32-56 ms at 10-15 iterations, over a 30 fps camera's frame interval)
+        pad = self.window - len(self._recent) if self.compile else 0
+        empty = (torch.full_like(uv, float("nan")), torch.zeros_like(confidence), torch.full_like(measured_depth, float("nan")))
+        stack = lambda i: torch.stack([empty[i]] * pad + [frame[i] for frame in self._recent])  # noqa: E731
+        first_time = self._recent[0][3]
+        times = torch.tensor([first_time - (pad - k) / 30.0 for k in range(pad)] + [frame[3] for frame in self._recent],
+                             dtype=torch.float64)
+        start = torch.stack([empty[2]] * pad + [frame[4] if frame[4] is not None else torch.full_like(frame[2], float("nan"))
+                                                for frame in self._recent])
+        hidden = torch.stack([torch.zeros_like(confidence, dtype=torch.bool)] * pad +
+                             [frame[5] if frame[5] is not None else torch.zeros_like(frame[1], dtype=torch.bool)
                               for frame in self._recent])
         lengths = self.lengths if self.calibrated else self.prior_lengths.expand(uv.shape[0], -1)
         motion = self.motion_sigma if self.calibrated else self._floor(uv.shape[0])
         # always a tensor, so a compiled solve keeps one signature before and after calibrating
         occluder = self.occluder_k if self.occluder_k is not None else self._default_k(uv.shape[0], uv.dtype)
-        # compiled for the full window only: one shape, one compilation
-        compiled = self.compile and len(self._recent) == self.window
+        compiled = self.compile  # (the window's one shape, one compilation)
         # a joint starts from its measured depth; the wrist and the CMC, where the last solve found
         # that surface not their own (occluded, or the background past them), from where that solve
         # left them as well: a wrist hidden behind its fingers stays behind them from frame to
@@ -1828,8 +1868,8 @@ class OnlineHandFit:
         # 29.9 -> 30.1, confidence-demo 15.8 -> 16.1), so it is not used. (Two starts even where no
         # hand has a warm one: one compiled shape; a single solve there saved ~2 % of the time.)
         warms = [warm, torch.full_like(warm, float("nan"))]
-        result = self._solve_from_starts(stack(0), stack(1), stack(2), times, start, warms, lengths, motion, occluder,
-                                         compiled)
+        result = _frames_from(self._solve_from_starts(stack(0), stack(1), stack(2), times, start, warms, lengths, motion,
+                                                      occluder, compiled), pad)
         depth = torch.where(result.valid, result.points[..., 2], float("nan"))
         hidden_now = (result.evidence == EVIDENCE_OCCLUDED) | (result.evidence == EVIDENCE_BACKGROUND)
         # a wrist or CMC this solve left out (not detected in that frame) keeps what its frame started

@@ -17,7 +17,8 @@ poses sent to a loopback UDP socket that this script reads.
    and keypoints with ``filter.zero_phase: false`` (its 100 Hz CSV interpolated to the frame
    times: positions linearly, rotations by slerp), median / p95 position error (mm) and angle
    (deg), over all frames and over those after the bone lengths were calibrated (``calibrated``);
-   both against the simulator's true keypoint 5 for context.
+   both against the simulator's true keypoint 5 for context; the gripper aperture (thumb-index tip
+   distance) live against offline and both against the true tips' distance.
 3. **the live smoothing alone**: the offline lifting's 3D joints (``keypoints3d.npz``) through the
    live per-hand stage (palm template from the first frames, causal filter carried frame to
    frame) against the same offline output: what the online fit adds is the difference to 2.
@@ -192,34 +193,45 @@ def _fit_sweep(session: Path, offline: Path, config, variants: list[tuple], fram
     half = len(data) // 2
     rows = [p for *_, p in data[half:]]
     offline_truth = 1e3 * np.linalg.norm(lifted["keypoints"][rows] - truth["keypoints3d"][rows], axis=-1)[lifted["valid"][rows]]
-    out = {}
+    # every variant's lift steps the same frame in turn (interleaved), so the machine's phases
+    # (its speed swings within minutes) reach them alike and their times compare within the run
+    runs = []
     for solver, (iterations, window, *lag) in variants:
         lag = lag[0] if lag else 0
         fit = {"iterations": iterations, "window": window, "lag": lag, "calibration_frames": half}
         settings = load_live_settings(overrides={"fit": dict(fit, **({"solver": solver} if solver else {}))})
-        solver = settings.fit.solver
         lift = OnlineLift(replay.camera, config, settings.fit)
         lift.warm_up()
-        seconds, to_offline, to_truth = [], [], []
-        for k, (t, keypoints, depth, _) in enumerate(data):
-            result = lift.step(t, keypoints, depth)
+        runs.append({"name": f"{iterations}x{window}x{lag}:{settings.fit.solver}", "lift": lift, "lag": lag,
+                     "seconds": [], "to_offline": [], "to_truth": []})
+    for k, (t, keypoints, depth, _) in enumerate(data):
+        for run in runs:
+            result = run["lift"].step(t, keypoints, depth)
             if result is None:  # the lag's first frames
                 continue
-            k -= lag  # the frame this result is of
-            position = data[k][3]
-            seconds.append(result.seconds)
-            if k >= half:
+            frame = k - run["lag"]  # the frame this result is of
+            position = data[frame][3]
+            run["seconds"].append(result.seconds)
+            if frame >= half:
                 points, valid = result.points.numpy(), result.valid.numpy()
                 both = valid & lifted["valid"][position]
-                to_offline.append(np.linalg.norm(points - lifted["keypoints"][position], axis=-1)[both])
-                to_truth.append(np.linalg.norm(points - truth["keypoints3d"][position], axis=-1)[valid])
-        lift.close()
-        to_offline, to_truth = 1e3 * np.concatenate(to_offline), 1e3 * np.concatenate(to_truth)
-        print(f"   {iterations} iterations, window {window}, lag {lag}, solver {solver}: {1e3 * np.median(seconds):.0f} ms/frame; joints after "
-              f"calibration: to the offline fit median {np.median(to_offline):.1f} mm, to the truth {np.median(to_truth):.1f} mm "
-              f"(offline fit to the truth {np.median(offline_truth):.1f} mm)", flush=True)
-        out[f"{iterations}x{window}x{lag}:{solver}"] = {"ms_per_frame": 1e3 * float(np.median(seconds)),
-                                         "to_offline_mm": float(np.median(to_offline)), "to_truth_mm": float(np.median(to_truth))}
+                run["to_offline"].append(np.linalg.norm(points - lifted["keypoints"][position], axis=-1)[both])
+                known = valid & np.isfinite(truth["keypoints3d"][position]).all(-1)
+                run["to_truth"].append(np.linalg.norm(points - truth["keypoints3d"][position], axis=-1)[known])
+    out = {}
+    reference = None
+    for run in runs:
+        run["lift"].close()
+        to_offline, to_truth = 1e3 * np.concatenate(run["to_offline"]), 1e3 * np.concatenate(run["to_truth"])
+        ms = 1e3 * float(np.median(run["seconds"]))
+        reference = reference or ms
+        iterations, window, lag_solver = run["name"].split("x", 2)
+        print(f"   {iterations} iterations, window {window}, lag {lag_solver.replace(':', ', solver ')}: {ms:.1f} ms/frame "
+              f"({ms / reference:.2f}x the first); joints after calibration: to the offline fit median "
+              f"{np.median(to_offline):.1f} mm, to the truth {np.median(to_truth):.1f} mm "
+              f"(offline fit to the truth {np.nanmedian(offline_truth):.1f} mm)", flush=True)
+        out[run["name"]] = {"ms_per_frame": ms, "to_offline_mm": float(np.median(to_offline)),
+                            "to_truth_mm": float(np.median(to_truth))}
     return out
 
 
@@ -368,6 +380,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"       after calibration only: position mm {stats(d_mm[calibrated])}; angle deg {stats(d_deg[calibrated])}")
         print(f"     vs truth (keypoint 5): live mm {stats(live_truth_mm)} (after calibration {stats(live_truth_mm[calibrated])}); "
               f"offline causal mm {stats(off_truth_mm)}")
+        # the gripper's degree of freedom: the thumb-index aperture, live against the offline CSV's
+        # (linear between its 100 Hz samples) and against the true tips' distance
+        aperture = np.array([np.nan if m.get("aperture") is None else m["aperture"] for m in mine], dtype=float)
+        offline_aperture = (np.interp(t, table.t, table.aperture, left=np.nan, right=np.nan)
+                            if table.aperture is not None else np.full(t.size, np.nan))
+        true_aperture = np.linalg.norm(truth["keypoints3d"][rows, hand, 4] - truth["keypoints3d"][rows, hand, 8], axis=-1)
+        d_aperture_mm = 1e3 * np.abs(aperture - offline_aperture)
+        print(f"     aperture: live vs offline causal mm {stats(d_aperture_mm)}; to the true tips' distance: live mm "
+              f"{stats(1e3 * np.abs(aperture - true_aperture))}, offline causal mm {stats(1e3 * np.abs(offline_aperture - true_aperture))}")
         report["lossless"]["hands"][name] = {
             "valid": len(mine), "calibrated": int(calibrated.sum()),
             "live_vs_offline_mm_median": float(np.nanmedian(d_mm)), "live_vs_offline_deg_median": float(np.nanmedian(d_deg)),
@@ -375,6 +396,7 @@ def main(argv: list[str] | None = None) -> int:
             "live_vs_offline_deg_median_calibrated": float(np.nanmedian(d_deg[calibrated])) if calibrated.any() else None,
             "live_vs_truth_mm_median": float(np.nanmedian(live_truth_mm)),
             "offline_vs_truth_mm_median": float(np.nanmedian(off_truth_mm)),
+            "aperture_live_vs_offline_mm_median": float(np.nanmedian(d_aperture_mm)) if np.isfinite(d_aperture_mm).any() else None,
         }
     (work / "live_messages.jsonl").write_text("".join(json.dumps(m) + "\n" for m in messages))
 

@@ -294,6 +294,11 @@ class LiftingConfig:
                 f"lifting.method must be one of {', '.join(LIFTING_METHODS)}, got {self.method!r}")
 
 
+#: the fit's solvers at fixed lengths (``kernels.handfit.SOLVERS``; named here so that loading a
+#: configuration does not import torch)
+FIT_SOLVERS = ("lbfgs", "batched")
+
+
 @dataclass(frozen=True)
 class FitConfig:
     """Noise scales and solver of the hand-model fit (``kernels.handfit``), physical units."""
@@ -365,7 +370,7 @@ class FitConfig:
         require(1 <= self.min_keypoints <= 21, "fit.min_keypoints must be within 1..21")
         require(1 <= self.min_depths <= 21, "fit.min_depths must be within 1..21")
         require(0 <= self.iterations <= 10000, "fit.iterations must be within 0..10000")
-        require(self.solver in ("lbfgs", "batched"), f"fit.solver must be lbfgs or batched, got {self.solver!r}")
+        require(self.solver in FIT_SOLVERS, f"fit.solver must be lbfgs or batched, got {self.solver!r}")
         require(0 <= self.length_iterations <= 100, "fit.length_iterations must be within 0..100")
         require(math.isfinite(self.length_tolerance_log) and self.length_tolerance_log >= 0,
                 f"fit.length_tolerance_log must be 0 or a positive number, got {self.length_tolerance_log!r}")

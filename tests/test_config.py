@@ -59,6 +59,7 @@ def test_round_trip_through_plain_mappings():
         ({"depht": {}}, "config", ["unknown key", "depht"]),
         pytest.param({"lifting": {"method": "magic"}}, "config.lifting", ["fit, itp, itp-sweep, naive"]),
         pytest.param({"fit": {"depth_sigma_m": -1}}, "config.fit", ["positive"]),
+        ({"fit": {"solver": "adam"}}, "config.fit", ["lbfgs or batched"]),
         ({"itp": {"sweep_step_m": "5mm"}}, "config.itp.sweep_step_m", ["expected a number"]),
         pytest.param({"depth": {"window_px": 4}}, "config.depth", ["odd"]),
         ({"depth": {"window_px": 7.0}}, "config.depth.window_px", ["integer"]),

@@ -449,9 +449,16 @@ def test_hand_energies_are_the_energy_split_by_hand():
 def test_kernel_defaults_are_the_configured_defaults():
     from handtraj.tensorpipe.process.lifting import fit_weights
 
+    from handtraj.kernels.handfit import SOLVERS
+    from handtraj.tensorpipe.config import FIT_SOLVERS
+
     configured = fit_weights(CONFIG)
     for name, value in vars(FitWeights()).items():
-        assert getattr(configured, name) == pytest.approx(value), name
+        expected = pytest.approx(value) if isinstance(value, float) else value
+        assert getattr(configured, name) == expected, name
+    assert SOLVERS == FIT_SOLVERS
+    with pytest.raises(ValueError, match="solver"):
+        FitWeights(solver="adam")
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

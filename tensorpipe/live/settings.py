@@ -5,8 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from handtraj.kernels.handfit import SOLVERS
-from handtraj.tensorpipe.config import ConfigError, load_settings
+from handtraj.tensorpipe.config import FIT_SOLVERS, ConfigError, load_settings
 
 
 @dataclass(frozen=True)
@@ -42,8 +41,8 @@ class FitSettings:
     solver: str = "batched"
 
     def __post_init__(self) -> None:
-        if self.solver not in SOLVERS:
-            raise ConfigError(f"fit.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        if self.solver not in FIT_SOLVERS:
+            raise ConfigError(f"fit.solver must be one of {', '.join(FIT_SOLVERS)}, got {self.solver!r}")
         if not 0 <= self.background_nice <= 19:
             raise ConfigError(f"fit.background_nice must be in 0..19, got {self.background_nice}")
         if self.background not in ("auto", "process", "thread", "inline"):

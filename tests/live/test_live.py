@@ -248,6 +248,9 @@ def test_a_fit_lag_outside_the_window_is_refused():
         load_live_settings(overrides={"fit": {"background": "fork"}})
     with pytest.raises(ConfigError, match="fit.background_nice"):
         load_live_settings(overrides={"fit": {"background_nice": 20}})
+    with pytest.raises(ConfigError, match="fit.solver"):
+        load_live_settings(overrides={"fit": {"solver": "adam"}})
+    assert load_live_settings().fit.solver == "batched"
     mode = lambda background, lossless: load_live_settings(  # noqa: E731
         overrides={"fit": {"background": background}}).fit.calibration_mode(lossless)
     assert (mode("auto", False), mode("auto", True)) == ("process", False)
