@@ -1736,9 +1736,11 @@ class OnlineHandFit:
         calibration_frames: frames kept for the one-off length fit.
         wrist_check_frames: frames with a fitted hand after which the wrist start is chosen
             early (0, or not below ``calibration_frames``: at the calibration only).
-        compile: solve full windows with :func:`compiled_energy` (about 10x faster per step once
-            compiled; call :meth:`warm_up` before the first frame, or the first full window waits
-            for the compilation).
+        compile: solve every window compiled, in the full window's shape (a window not yet full
+            padded with empty frames): :func:`compiled_energy`, or with ``weights.solver ==
+            "batched"`` :func:`compiled_hand_energies_and_gradient` and the compiled L-BFGS update
+            (about 10x faster per step once compiled; call :meth:`warm_up` before the first frame,
+            or the first frame waits for the compilation).
         background: run the calibration fits (the wrist check, the lengths) beside the steps, which
             go on with what they have until a fit is done (live: no step takes the whole fit, ~1 s):
             "process" in a worker process of its own (started at :meth:`warm_up`, or at the first
