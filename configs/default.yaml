@@ -75,7 +75,8 @@ fit:                        # hand-model fit (lifting.method: fit); noise scales
                             # motion prior couples frames, its slow temporal modes need them
   solver: lbfgs             # of the solves at fixed lengths: lbfgs (torch.optim.LBFGS, one line search over
                             # all hands) | batched (kernels/lbfgs.py, each hand its own history and step):
-                            # the same joints offline in ~2x the time; live's default (configs/live.yaml)
+                            # the same joints offline in 1.7x the time (scripts/bench_fit_speed.py
+                            # --fit-variant solver=batched); live's default (configs/live.yaml)
   far_wrist_start: true     # calibrate each hand also from its wrist behind the knuckles (a hand pointing
                             # at the camera hides the wrist behind its fingers, whose surface the wrist
                             # would start and stay on) and keep per hand the start with the lower energy

@@ -60,9 +60,9 @@ from the previous frame, lengths calibrated once and frozen). With ``solver="bat
 at fixed lengths treat each hand as its own problem (:mod:`kernels.lbfgs`: its own history and
 step, one evaluation per iteration, :func:`hand_energies`): the live default, where a window's
 few hundred unknowns per hand make the line search's bookkeeping, not the energy, the cost.
-Offline (``fit.solver`` of ``configs/default.yaml``) it reached the same joints on the fit
-inputs of ``scripts/bench_scenes.py``'s scenes in about twice the time (an eager update over
-whole-chunk histories), so ``lbfgs`` stays the offline default.
+Offline (``fit.solver`` of ``configs/default.yaml``) it reaches the same joints in 1.7x the time
+(an eager update over whole-chunk histories; ``scripts/bench_fit_speed.py --fit-variant
+solver=batched``), so ``lbfgs`` stays the offline default.
 
 Shapes: ``F`` frames (time order), ``H`` hands, 21 keypoints (``kernels.hand_model``), ``E`` edges
 (``EDGES``: the 20 bones, indexed like ``PARENT``, then the palm spans). Metres, seconds, radians,
