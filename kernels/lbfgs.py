@@ -15,13 +15,15 @@ problem and spends exactly one evaluation per iteration:
 - a trial step ``x + t d`` evaluated for every problem at once; accepted per problem where it
   satisfies Armijo's sufficient decrease (``f(x + t d) <= f(x) + c1 t g.d``), else ``t`` shrinks to
   the minimiser of the quadratic through ``f(x)``, ``g.d`` and ``f(x + t d)``, clamped to
-  ``[0.1 t, 0.5 t]`` (backtracking, N&W sec. 3.5), and the problem waits at ``x``;
+  ``[0.1 t, 0.5 t]`` (backtracking, N&W sec. 3.5), and the problem waits at ``x``; after an
+  accepted step the next trial starts again at ``t = 1`` (no extrapolation: the quasi-Newton step
+  is scaled by ``gamma``);
 - an accepted pair is stored only with positive curvature (``s.y > 0``), so the inverse Hessian
   stays positive definite without Wolfe's curvature condition.
 
 Every operation is over the whole batch with ``torch.where`` for the per-problem choices: no
-branch on a tensor's value, so a step is the same sequence of calls at every iteration (and can be
-compiled, :func:`lbfgs_step` is pure). Reference: :func:`scipy.optimize.minimize` (``L-BFGS-B``)
+branch on a tensor's value, so a step is the same sequence of calls at every iteration, and the
+update between two evaluations compiles into one graph (:func:`compiled_advance`). Reference: :func:`scipy.optimize.minimize` (``L-BFGS-B``)
 on each problem alone reaches the same minima (``tests/test_lbfgs.py``).
 """
 
