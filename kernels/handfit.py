@@ -188,22 +188,18 @@ class HandFit(NamedTuple):
 PER_FRAME_FIELDS = ("points", "valid", "evidence", "residual_px", "residual_depth_m", "sigma_m", "fitted")
 
 
+def _frames(fit: HandFit, rows: slice) -> HandFit:
+    """The frames ``rows`` of ``fit`` (frames axis kept); the per-hand fields whole (by name: a
+    window of ``H`` frames has the lengths' shape)."""
+    fields = {name: getattr(fit, name)[rows] for name in PER_FRAME_FIELDS}
+    if fit.energy is not None:
+        fields["energy"] = fit.energy[rows]
+    return fit._replace(**fields)
+
+
 def _frame_of(fit: HandFit, index: int) -> HandFit:
-    """One frame of ``fit`` (frames axis kept, length 1); the per-hand fields whole (by name: a window
-    of ``H`` frames has the lengths' shape)."""
-    stop = index + 1 if index != -1 else None
-    fields = {name: getattr(fit, name)[index:stop] for name in PER_FRAME_FIELDS}
-    if fit.energy is not None:
-        fields["energy"] = fit.energy[index:stop]
-    return fit._replace(**fields)
-
-
-def _frames_from(fit: HandFit, first: int) -> HandFit:
-    """``fit``'s frames from ``first`` on (the per-hand fields whole)."""
-    fields = {name: getattr(fit, name)[first:] for name in PER_FRAME_FIELDS}
-    if fit.energy is not None:
-        fields["energy"] = fit.energy[first:]
-    return fit._replace(**fields)
+    """One frame of ``fit`` (frames axis kept, length 1), as :func:`_frames`."""
+    return _frames(fit, slice(index, index + 1 if index != -1 else None))
 
 
 def edge_lengths_from_bones(bone_lengths: Tensor, palm_spans: Tensor) -> Tensor:
@@ -615,16 +611,25 @@ def _far_wrist_depth(observed_px: Tensor, observed: Tensor, depth_units: Tensor,
     return depth_units
 
 
+def _counted_energies(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, problem: _Problem, w: FitWeights,
+                      depth_sigma_m: float) -> list[Tensor]:
+    """Every term's energies as they count (:func:`_terms`, the fitted-only ones 0 outside
+    ``problem.active``; then :func:`_motion_terms`), each ``(F, H, ...)`` (motion ``(F - 2, H, 21)``)
+    at the lengths ``exp(log_lengths)``: what :func:`_energy` and :func:`hand_energies` sum."""
+    points = _points(rays_px, depth_units, problem)
+    active = problem.active.unsqueeze(-1)
+    counted = [torch.where(active, energy, 0.0) if fitted_only else energy
+               for energy, fitted_only in _terms(rays_px, points, torch.exp(log_lengths), problem, w, depth_sigma_m)]
+    return counted + [_motion_terms(points, problem, w)]
+
+
 def _energy(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, log_scale: Tensor, problem: _Problem,
             w: FitWeights, depth_sigma_m: float, free_lengths: bool) -> Tensor:
     """The whole energy (the module docstring's terms, :func:`_terms` and :func:`_motion_terms`),
     with free lengths their prior too."""
-    points = _points(rays_px, depth_units, problem)
-    active = problem.active.unsqueeze(-1)
     total = 0.0
-    for energy, fitted_only in _terms(rays_px, points, torch.exp(log_lengths), problem, w, depth_sigma_m):
-        total = total + (torch.where(active, energy, 0.0).sum() if fitted_only else energy.sum())
-    total = total + _motion_terms(points, problem, w).sum()
+    for energy in _counted_energies(rays_px, depth_units, log_lengths, problem, w, depth_sigma_m):
+        total = total + energy.sum()
     if free_lengths:
         total = total + length_prior_energy(log_lengths, problem.log_prior, log_scale, w.length_log_sigma,
                                             w.scale_log_sigma).sum()
@@ -666,8 +671,7 @@ def compiled_energy_and_gradient():
     the same energy and gradient to the bit there; an online step 1.17x faster (two lifts stepped
     alternately in one process), its joints as near the offline fit (``scripts/bench_live.py
     --fit-sweep 10x6x0``: 11.4 against 11.5 mm). The first pass of a window (no palm-side prior)
-    keeps the compiled forward and backward: the transform under inductor fails there ("Cannot
-    access storage of TensorWrapper", torch 2.13).
+    keeps the compiled forward and autograd's backward.
     """
     return torch.compile(energy_and_gradient, dynamic=False)
 
@@ -676,13 +680,10 @@ def hand_energies(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, pro
                   depth_sigma_m: float) -> Tensor:
     """``(H,)`` :func:`_energy` at fixed lengths, per hand (each hand's terms summed over its frames
     and joints): the hands are independent problems, which :func:`minimise_batched` solves apart."""
-    points = _points(rays_px, depth_units, problem)
-    active = problem.active.unsqueeze(-1)
-    per_hand = lambda energy: energy.sum(dim=[d for d in range(energy.dim()) if d != 1])  # noqa: E731
     total = 0.0
-    for energy, fitted_only in _terms(rays_px, points, torch.exp(log_lengths), problem, w, depth_sigma_m):
-        total = total + per_hand(torch.where(active, energy, 0.0) if fitted_only else energy)
-    return total + per_hand(_motion_terms(points, problem, w))
+    for energy in _counted_energies(rays_px, depth_units, log_lengths, problem, w, depth_sigma_m):
+        total = total + energy.sum(dim=[d for d in range(energy.dim()) if d != 1])  # all but the hands' axis
+    return total
 
 
 def hand_energies_and_gradient(rays_px: Tensor, depth_units: Tensor, log_lengths: Tensor, problem: _Problem,
@@ -1870,8 +1871,8 @@ class OnlineHandFit:
         # 29.9 -> 30.1, confidence-demo 15.8 -> 16.1), so it is not used. (Two starts even where no
         # hand has a warm one: one compiled shape; a single solve there saved ~2 % of the time.)
         warms = [warm, torch.full_like(warm, float("nan"))]
-        result = _frames_from(self._solve_from_starts(stack(0), stack(1), stack(2), times, start, warms, lengths, motion,
-                                                      occluder, compiled), pad)
+        result = _frames(self._solve_from_starts(stack(0), stack(1), stack(2), times, start, warms, lengths, motion,
+                                                 occluder, compiled), slice(pad, None))
         depth = torch.where(result.valid, result.points[..., 2], float("nan"))
         hidden_now = (result.evidence == EVIDENCE_OCCLUDED) | (result.evidence == EVIDENCE_BACKGROUND)
         # a wrist or CMC this solve left out (not detected in that frame) keeps what its frame started
