@@ -414,9 +414,9 @@ def test_batched_solver_online_fit_reaches_the_exact_joints(compile):
 
 def test_hand_energies_are_the_energy_split_by_hand():
     """:func:`hand_energies` sums to :func:`_energy` at fixed lengths, each hand's gradient is its
-    own energy's, and the flattened evaluation (plain and compiled) gives the same numbers."""
+    own energy's, and the flattened evaluation (torch.func, autograd, compiled) gives the same numbers."""
     from handtraj.kernels.handfit import (_energy, _flatten_per_hand, _Problem, compiled_hand_energies_and_gradient,
-                                         flat_hand_energies_and_gradient, hand_energies)
+                                         flat_hand_energies_and_gradient, flat_hand_energies_by_autograd, hand_energies)
 
     d = dict(dtype=torch.float32)
     F, H = 4, 2
@@ -438,7 +438,7 @@ def test_hand_energies_are_the_energy_split_by_hand():
     assert float(ray_gradient[:, 1].abs().max()) == 0 and float(unit_gradient[:, 1].abs().max()) == 0  # hand 0's own
     full = torch.autograd.grad(total, (rays, units))
     x = _flatten_per_hand(rays.detach(), units.detach()).double()
-    for evaluate in (flat_hand_energies_and_gradient, compiled_hand_energies_and_gradient()):
+    for evaluate in (flat_hand_energies_and_gradient, flat_hand_energies_by_autograd, compiled_hand_energies_and_gradient()):
         energy, gradient = evaluate(x, lengths, problem, weights, weights.depth_sigma_m)
         assert energy.dtype == gradient.dtype == torch.float64 and gradient.shape == x.shape
         torch.testing.assert_close(energy.float(), per_hand.detach(), rtol=1e-5, atol=0)
