@@ -11,7 +11,9 @@ poses sent to a loopback UDP socket that this script reads.
    wire), frames dropped per queue, messages per second per hand sustained; the online fit's step
    time while a calibration fit (wrist check, lengths) runs beside it against the rest of the same
    run (``--background auto|process|thread|inline``: where that fit runs; ``--lift-process on|off``: the
-   online fit in a worker process of its own, or on the lift stage's thread).
+   online fit in a worker process of its own, or on the lift stage's thread). ``--against
+   SECTION.KEY=VALUE,...`` alternates every run with a run of those settings, so the two compare
+   in the same minutes.
 2. **lossless** (``--unpaced --lossless``: every frame lifted, as fast as the machine allows): the
    live poses at their frame times against the offline ``process`` output of the same session
    and keypoints with ``filter.zero_phase: false`` (its 100 Hz CSV interpolated to the frame
@@ -32,7 +34,7 @@ The reference in the same run: the offline ``process`` throughput (frames/s) on 
 
     .venv/bin/python scripts/bench_live.py [--duration 10] [--session SESSION [--offline OUT] | --leap FILE.json.lz]
         [--fit-iterations 15] [--fit-solver batched|lbfgs] [--switch-interval 0.001] [--lift-process on|off] [--background auto|process|thread|inline]
-        [--background-nice 19] [--real-time-runs 3]
+        [--background-nice 19] [--real-time-runs 3 [--against fit.solver=lbfgs,fit.iterations=10]]
         [--fit-lag 1] [--fit-sweep 10x6,30x6,10x12,20x6x1 [--sweep-frames 120] [--only-sweep]]
 """
 
@@ -47,6 +49,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 from scipy.spatial.transform import Rotation, Slerp
 
 from handtraj.tensorpipe.config import load_processing_config
@@ -266,6 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--background-nice", type=int, default=None, help="fit.background_nice (0..19)")
     parser.add_argument("--background", choices=("auto", "process", "thread", "inline"), default=None,
                         help="fit.background (where the calibration fits run beside the steps)")
+    parser.add_argument("--against", type=str, default=None, metavar="SECTION.KEY=VALUE[,...]",
+                        help="part 1 alternates run by run with these live settings (e.g. fit.solver=lbfgs,fit.iterations=10)")
     parser.add_argument("--real-time-runs", type=int, default=1,
                         help="part 1 this many times (a shared machine's spread; the report keeps the last)")
     args = parser.parse_args(argv)
@@ -294,6 +299,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.background_nice is not None:
         overrides.setdefault("fit", {})["background_nice"] = args.background_nice
     settings = load_live_settings(overrides=overrides)
+    against = None
+    if args.against:  # the other settings, dotted keys, merged over this run's
+        against = {section: dict(values) for section, values in overrides.items()}
+        for item in args.against.split(","):
+            key, _, value = item.partition("=")
+            section, _, name = key.partition(".")
+            against.setdefault(section, {})[name] = yaml.safe_load(value)
+        load_live_settings(overrides=against)  # refused here, before any run, if not valid
     print(f"live settings: pipeline {vars(settings.pipeline)}, fit {vars(settings.fit)}, palm {vars(settings.palm)}")
 
     # the reference: offline process (causal filter) on the same session and keypoints
@@ -327,10 +340,22 @@ def main(argv: list[str] | None = None) -> int:
     # 1. real time
     sent, beside = [], []
     _timed_steps()
-    for _ in range(args.real_time_runs):
+    if against is not None:
+        print(f"\nreal time, alternating run by run with {args.against} (the machine's speed swings within minutes):")
+    for run in range(args.real_time_runs):
+        if against is not None:
+            other, _, _ = live_run(session, against, True, config)
+            line = steps_beside_a_fit()
+            print(f"   run {run + 1}, {args.against}: sent {other.published['left']} / {other.published['right']}, "
+                  f"published p95 {other.latency['from_capture']['published']['p95_ms']:.1f} ms, lift work p50 "
+                  f"{other.latency['work']['lift']['p50_ms']:.1f} ms; {line}", flush=True)
         result, messages, wall = live_run(session, overrides, True, config)
         sent.append(result.published["left"])
         beside.append(steps_beside_a_fit())
+        if against is not None:
+            print(f"   run {run + 1}, these settings: sent {result.published['left']} / {result.published['right']}, "
+                  f"published p95 {result.latency['from_capture']['published']['p95_ms']:.1f} ms, lift work p50 "
+                  f"{result.latency['work']['lift']['p50_ms']:.1f} ms; {beside[-1]}", flush=True)
     print(f"\n1. real time (paced at the recorded timestamps, queues of {settings.pipeline.queue_size} dropping the oldest):")
     if args.real_time_runs > 1:
         print(f"   {args.real_time_runs} runs: poses sent per hand {sent} of {frames} frames; the last run:")
